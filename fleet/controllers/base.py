@@ -1,0 +1,111 @@
+"""The pure-controller interface: observation and neighbour table in, setpoint out.
+
+No sockets, no clocks, no globals: the same object runs inside a companion process (MAVLink +
+Zenoh) and inside the in-process batch runner. Frames: world NED, body FRD, quaternions wxyz
+body->world. Times are simulation seconds.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+G_MPS2 = 9.81
+
+
+@dataclass(frozen=True)
+class VehicleInfo:
+    """What a companion learns about its airframe (through the parameter protocol)."""
+
+    mass_kg: float
+    max_thrust_N: float  # thrust at thrust_01 = 1 (the autopilot maps thrust_01 linearly)
+    g_mps2: float = G_MPS2
+
+
+@dataclass
+class Observation:
+    """What the drone's own sensors and telemetry say at sim time t_s (all noisy, never truth)."""
+
+    t_s: float
+    drone_id: int
+    pos_ned_m: np.ndarray  # (3,)
+    vel_ned_mps: np.ndarray  # (3,)
+    quat_wxyz: np.ndarray  # (4,)
+    omega_body_radps: np.ndarray  # (3,)
+    armed: bool = True
+    mode: str = "OFFBOARD"
+    # world sensors by kind, each absent when nothing was sensed this tick:
+    #   "leader":    (9,)  z_i = [q, p, u] of the virtual leader, NED (FOLLOW_TARGET)
+    #   "next_ring": (8,)  [cx, cy, cz, qw, qx, qy, qz, radius_m] ring centre NED and orientation
+    #                      (ring normal = the ring frame's +x axis rotated to NED) (LANDING_TARGET)
+    #   "obstacles": (k,3) closest points of sensed obstacles, NED (OBSTACLE_DISTANCE_3D)
+    sensors: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+@dataclass
+class Neighbour:
+    """A neighbour's last delivered bus message (after radio emulation)."""
+
+    drone_id: int
+    t_s: float  # sim time at which the neighbour sent it
+    pos_ned_m: np.ndarray  # (3,)
+    vel_ned_mps: np.ndarray  # (3,)
+    block: np.ndarray  # controller-specific float vector (KCF estimate, next ring, slot, ...)
+
+
+@dataclass
+class Setpoint:
+    """What goes into SET_ATTITUDE_TARGET, plus the acceleration command for logs."""
+
+    quat_wxyz: np.ndarray  # (4,) attitude setpoint
+    thrust_01: float  # normalised collective thrust
+    body_rates_radps: np.ndarray | None = None  # (3,) feed-forward/rate setpoint, None to ignore
+    accel_cmd_ned_mps2: np.ndarray | None = None  # the virtual acceleration u_i, if the law has one
+
+
+class Controller:
+    """Base class. Subclasses set `name` and implement `update`; `block()` is what they publish."""
+
+    name: ClassVar[str] = ""
+    block_size: ClassVar[int] = 0
+
+    def __init__(self, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo) -> None:
+        self.drone_id = drone_id
+        self.n_drones = n_drones
+        self.params = params
+        self.vehicle = vehicle
+
+    def update(self, obs: Observation, neighbours: list[Neighbour]) -> Setpoint:
+        raise NotImplementedError
+
+    def block(self) -> np.ndarray:
+        """Controller-specific state to publish on the bus (float64, length block_size)."""
+        return np.zeros(self.block_size)
+
+    def metrics(self) -> dict[str, float]:
+        """Per-drone figures for logs and reports (e.g. the KCF error against its own estimate)."""
+        return {}
+
+
+REGISTRY: dict[str, type[Controller]] = {}
+
+
+def register(cls: type[Controller]) -> type[Controller]:
+    if not cls.name or cls.name in REGISTRY:
+        raise ValueError(f"controller name {cls.name!r} empty or taken")
+    REGISTRY[cls.name] = cls
+    return cls
+
+
+def make(name: str, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo) -> Controller:
+    try:
+        cls = REGISTRY[name]
+    except KeyError:
+        raise ValueError(f"unknown controller {name!r}; known: {', '.join(sorted(REGISTRY))}") from None
+    return cls(drone_id, n_drones, params, vehicle)
+
+
+Factory = Callable[..., Controller]

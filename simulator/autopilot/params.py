@@ -1,0 +1,82 @@
+"""Autopilot parameters: typed, bounded, one store per drone.
+
+The set of names is fixed at start-up (stock GCS tools require the parameter list not to change
+after it has been read); values change through `set`, which validates type and range.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class ParamDef:
+    name: str  # at most 16 chars (MAVLink param_id)
+    default: float
+    min: float
+    max: float
+    is_int: bool = False
+    doc: str = ""
+
+
+class ParamError(ValueError):
+    pass
+
+
+class ParamStore(Mapping[str, float]):
+    """Parameter values for one drone, keyed by name, in definition order (the MAVLink index)."""
+
+    def __init__(self, defs: list[ParamDef]) -> None:
+        for d in defs:
+            if len(d.name) > 16:
+                raise ValueError(f"parameter name longer than 16 chars: {d.name}")
+        self._defs: dict[str, ParamDef] = {d.name: d for d in defs}
+        if len(self._defs) != len(defs):
+            raise ValueError("duplicate parameter names")
+        self._values: dict[str, float] = {d.name: float(d.default) for d in defs}
+        self._names = [d.name for d in defs]
+        self.rejected_sets = 0
+
+    def __getitem__(self, name: str) -> float:
+        return self._values[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._names)
+
+    def __len__(self) -> int:
+        return len(self._names)
+
+    def definition(self, name: str) -> ParamDef:
+        return self._defs[name]
+
+    def index_of(self, name: str) -> int:
+        return self._names.index(name)
+
+    def name_at(self, index: int) -> str | None:
+        return self._names[index] if 0 <= index < len(self._names) else None
+
+    def set(self, name: str, value: float) -> float:
+        """Set and return the stored value; raises ParamError (and counts it) when invalid."""
+        d = self._defs.get(name)
+        try:
+            if d is None:
+                raise ParamError(f"unknown parameter {name!r}")
+            v = float(value)
+            if not math.isfinite(v):
+                raise ParamError(f"{name}: value must be finite, got {value!r}")
+            if d.is_int:
+                if v != round(v):
+                    raise ParamError(f"{name}: integer parameter, got {v}")
+                v = float(round(v))
+            if not d.min <= v <= d.max:
+                raise ParamError(f"{name}: {v} outside [{d.min}, {d.max}]")
+        except ParamError:
+            self.rejected_sets += 1
+            raise
+        self._values[name] = v
+        return v
+
+    def get_int(self, name: str) -> int:
+        return int(round(self._values[name]))
