@@ -10,6 +10,8 @@ import math
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 
+import numpy as np
+
 
 @dataclass(frozen=True)
 class ParamDef:
@@ -80,3 +82,41 @@ class ParamStore(Mapping[str, float]):
 
     def get_int(self, name: str) -> int:
         return int(round(self._values[name]))
+
+
+class FleetParams(Mapping[str, "float | np.ndarray"]):
+    """Read view over all drones' stores for vectorised code.
+
+    `view[name]` is a float when every drone has the same value (the usual case), else a numpy
+    array of shape (n,) with one value per drone. Cached; `invalidate(name)` after a set.
+    """
+
+    def __init__(self, stores: list[ParamStore]) -> None:
+        self.stores = stores
+        self._cache: dict[str, float | np.ndarray] = {}
+        self.version = 0  # bumped on every invalidate, so vectorised code can cache derived gains
+
+    def __getitem__(self, name: str) -> float | np.ndarray:
+        v = self._cache.get(name)
+        if v is None:
+            vals = np.array([s[name] for s in self.stores])
+            v = float(vals[0]) if np.all(vals == vals[0]) else vals
+            self._cache[name] = v
+        return v
+
+    def per_drone(self, name: str) -> np.ndarray:
+        """Always an (n,) array."""
+        return np.broadcast_to(np.asarray(self[name], dtype=float), (len(self.stores),))
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.stores[0])
+
+    def __len__(self) -> int:
+        return len(self.stores[0])
+
+    def invalidate(self, name: str | None = None) -> None:
+        self.version += 1
+        if name is None:
+            self._cache.clear()
+        else:
+            self._cache.pop(name, None)

@@ -69,3 +69,18 @@ def make(param_id: int, n: int, airframe: Airframe, params: Mapping[str, float])
 
 
 Factory = Callable[[int, Airframe, Mapping[str, float]], AttitudeController]
+
+
+def per_axis(roll: float | np.ndarray, pitch: float | np.ndarray, yaw: float | np.ndarray) -> np.ndarray:
+    """Stack per-axis gains into shape (3,) (uniform) or (n, 3) (per-drone values).
+
+    Parameter views give a float when all drones agree, else an (n,) array; this keeps both
+    broadcastable against (n, 3) state arrays.
+    """
+    return np.stack(np.broadcast_arrays(*(np.asarray(g, dtype=float) for g in (roll, pitch, yaw))), axis=-1)
+
+
+def column(x: float | np.ndarray) -> np.ndarray:
+    """A scalar-or-(n,) parameter as something that broadcasts against (n, k) arrays."""
+    a = np.asarray(x, dtype=float)
+    return a[:, None] if a.ndim == 1 else a

@@ -1,0 +1,185 @@
+"""BELBIC attitude controller (paper 000, section 4), ATT_CTRL = 1, vectorised over N drones.
+
+One BELBIC per axis (roll, pitch, yaw), each with two sensory inputs and its own weights:
+    e      = Theta_d - Theta (ZYX Euler error, each wrapped to (-pi, pi]; rad)
+    SI     = [ks1 e, ks2 int e]
+    REW    = kr1 e + kr2 int e + kr3 u_prev       (u_prev: the previous output E_b)
+    A = V . SI,  O = W . SI,  E_b = A - O
+    dV     = a_v SI max(0, REW - A)
+    dW     = a_w SI (A - O - REW)                  (BEL_W_RULE = 0, default)
+           = a_w SI (REW - A + O)                  (BEL_W_RULE = 1, the paper's text)
+Choices (docs/flocking.md):
+  * OFC rule: the paper prints dW = a_w SI (REW - A + O). With O = W.SI that gives
+    O_{k+1} - (A - REW) = (1 + a_w ||SI||^2) (O_k - (A - REW)): the OFC output runs away from
+    its fixed point for every positive rate, contradicting the paper's own stability theorem,
+    whose bound a < 2/||SI||^2 is exactly the condition for the error-correcting form
+    dW = a_w SI (E_b - REW) of the standard BELBIC (Lucas et al. 2004). Default is that form;
+    the literal one is selectable (BEL_W_RULE = 1) and diverges (tests/unit/test_belbic.py).
+  * Learning-rate bound: each step the effective rates are min(a, BEL_LR_FRAC * 2/||SI||^2)
+    per axis (BEL_LR_FRAC = 0.5 -> a ||SI||^2 <= 1, strictly inside the theorem's (0, 2)).
+    At |e| = 0.2 rad the paper's a_v = 0.0025 alone gives a_v ||SI||^2 = 2.4 > 2, so the clip
+    matters. Weights are learned per control step (the paper gives no sample rate).
+  * Output mapping: E_b is an angular-acceleration command (rad/s^2). The paper's plant has no
+    damping and the reward makes E_b ~ (kr1 e + kr2 int e)/(1 - kr3), a PI law, which on
+    J theta'' = tau is an undamped oscillator; so the torque is
+        tau = J (BEL_OUT_K E_b + BEL_KD (rate_sp - omega))
+    with the rate-damping term BEL_KD an addition of ours (set it to 0 for the paper's form).
+  * int e is clamped to +-BEL_I_MAX (anti-windup); the paper's gains are quoted "for |e| < 0.2",
+    the other gain set is not given, so one set is used everywhere.
+  * rate_only axes: tau_k = J_k BEL_RATE_P (rate_sp_k - omega_k), a plain rate P loop; that
+    axis's integrator is held at zero and its BELBIC does not learn.
+The Euler error is applied per body axis (small-angle approximation of Euler rates = body rates).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any, ClassVar
+
+import numpy as np
+
+from simulator.autopilot.attitude.base import AttitudeController, register
+from simulator.autopilot.params import ParamDef
+
+PARAM_DEFS: list[ParamDef] = [
+    ParamDef("BEL_KS1", 156.25, 0.0, 1e4, doc="SI gain on the attitude error"),
+    ParamDef("BEL_KS2", 15.75, 0.0, 1e4, doc="SI gain on the integral of the error"),
+    ParamDef("BEL_KR1", 17.5, -1e4, 1e4, doc="reward gain on the error"),
+    ParamDef("BEL_KR2", 0.75, -1e4, 1e4, doc="reward gain on the integral of the error"),
+    ParamDef("BEL_KR3", 0.25, -0.99, 0.99, doc="reward gain on the previous output"),
+    ParamDef("BEL_ALPHA_V", 0.0025, 0.0, 10.0, doc="amygdala learning rate"),
+    ParamDef("BEL_ALPHA_W", 0.015, 0.0, 10.0, doc="OFC learning rate"),
+    ParamDef("BEL_LR_FRAC", 0.5, 0.0, 0.999, doc="rate clip as a fraction of 2/||SI||^2"),
+    ParamDef("BEL_W_RULE", 0, 0, 1, is_int=True, doc="OFC rule: 0 standard, 1 paper text"),
+    ParamDef("BEL_OUT_K", 1.0, 0.0, 1e3, doc="E_b -> angular accel scale (rad/s^2)"),
+    ParamDef("BEL_KD", 6.0, 0.0, 1e3, doc="rate damping (1/s), ours; 0 = paper"),
+    ParamDef("BEL_I_MAX", 0.5, 0.0, 100.0, doc="integral clamp (rad s)"),
+    ParamDef("BEL_RATE_P", 20.0, 0.0, 1e3, doc="rate-only axes: rate P gain (1/s)"),
+]
+_DEFAULTS = {d.name: float(d.default) for d in PARAM_DEFS}
+
+
+def inertia_diag(airframe: Any) -> np.ndarray:
+    """(3,) principal inertia (kg m^2) from an Airframe, tolerant of the field naming."""
+    for name in ("inertia_diag_kgm2", "inertia_kgm2", "J_kgm2", "inertia", "J"):
+        val = getattr(airframe, name, None)
+        if val is not None:
+            arr = np.asarray(val, dtype=float)
+            return np.diag(arr).copy() if arr.shape == (3, 3) else np.broadcast_to(arr, (3,)).copy()
+    for names in (("Jx", "Jy", "Jz"), ("Ixx", "Iyy", "Izz"), ("Jx_kgm2", "Jy_kgm2", "Jz_kgm2"),
+                  ("Ix", "Iy", "Iz"), ("I_x", "I_y", "I_z"), ("J_x", "J_y", "J_z")):
+        if all(hasattr(airframe, k) for k in names):
+            return np.array([float(getattr(airframe, k)) for k in names])
+    raise AttributeError("airframe has no recognisable inertia field (e.g. inertia_kgm2 (3,) or Jx/Jy/Jz)")
+
+
+def wrap_pi(a: np.ndarray) -> np.ndarray:
+    """Wrap angles (rad) to (-pi, pi]."""
+    return -((-np.asarray(a) + np.pi) % (2 * np.pi) - np.pi)
+
+
+def quat_to_euler(q_wxyz: np.ndarray) -> np.ndarray:
+    """(n, 4) wxyz -> (n, 3) ZYX Euler [roll, pitch, yaw] (rad)."""
+    q = np.asarray(q_wxyz, dtype=float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2 * (w * y - x * z), -1.0, 1.0))
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.stack([roll, pitch, yaw], axis=-1)
+
+
+class BelbicCore:
+    """BELBIC learning and output for arrays of independent axes, shape (n, k)."""
+
+    def __init__(self, shape: tuple[int, ...], params: Mapping[str, float] | None = None) -> None:
+        self.shape = tuple(shape)
+        self.params = params if params is not None else {}
+        self.V = np.zeros(self.shape + (2,))
+        self.W = np.zeros(self.shape + (2,))
+        self.integ = np.zeros(self.shape)
+        self.u_prev = np.zeros(self.shape)
+
+    def p(self, name: str) -> float:
+        return float(self.params.get(name, _DEFAULTS[name]))
+
+    def reset(self, mask: np.ndarray) -> None:
+        m = np.asarray(mask, dtype=bool)
+        while m.ndim < len(self.shape):
+            m = m[..., None]
+        m = np.broadcast_to(m, self.shape)
+        self.V[m] = 0.0
+        self.W[m] = 0.0
+        self.integ[m] = 0.0
+        self.u_prev[m] = 0.0
+
+    def step(self, e: np.ndarray, dt_s: float, active: np.ndarray | None = None) -> np.ndarray:
+        """Learn from the error e (rad) and return E_b (rad/s^2); inactive axes return 0."""
+        e = np.where(np.isfinite(e), e, 0.0)
+        act = np.ones(self.shape, dtype=bool) if active is None else np.asarray(active, dtype=bool)
+        imax = self.p("BEL_I_MAX")
+        self.integ = np.where(act, np.clip(self.integ + e * dt_s, -imax, imax), 0.0)
+        si = np.stack([self.p("BEL_KS1") * e, self.p("BEL_KS2") * self.integ], axis=-1)
+        a = np.sum(self.V * si, axis=-1)
+        o = np.sum(self.W * si, axis=-1)
+        rew = self.p("BEL_KR1") * e + self.p("BEL_KR2") * self.integ + self.p("BEL_KR3") * self.u_prev
+        s2 = np.sum(si * si, axis=-1)
+        bound = np.where(s2 > 0, self.p("BEL_LR_FRAC") * 2.0 / np.where(s2 > 0, s2, 1.0), np.inf)
+        av = np.minimum(self.p("BEL_ALPHA_V"), bound)
+        aw = np.minimum(self.p("BEL_ALPHA_W"), bound)
+        dv = (av * np.maximum(0.0, rew - a))[..., None] * si
+        err_w = (rew - a + o) if int(self.p("BEL_W_RULE")) == 1 else (a - o - rew)
+        dw = (aw * err_w)[..., None] * si
+        self.V = np.where(act[..., None], self.V + dv, self.V)
+        self.W = np.where(act[..., None], self.W + dw, self.W)
+        out = np.sum((self.V - self.W) * si, axis=-1)
+        out = np.where(act & np.isfinite(out), out, 0.0)
+        self.u_prev = out
+        return out
+
+
+@register
+class BelbicAttitude(AttitudeController):
+    """Paper 000's BELBIC inner loop (one BELBIC per axis) with documented rate damping."""
+
+    name: ClassVar[str] = "belbic"
+    param_id: ClassVar[int] = 1
+    PARAM_DEFS: ClassVar[list[ParamDef]] = PARAM_DEFS
+
+    def __init__(self, n: int, airframe: Any, params: Mapping[str, float]) -> None:
+        super().__init__(n, airframe, params)
+        self.J = inertia_diag(airframe)
+        self.core = BelbicCore((n, 3), params)
+        self.last_error = np.zeros((n, 3))
+        self.last_output = np.zeros((n, 3))
+
+    def reset(self, mask: np.ndarray) -> None:
+        self.core.reset(np.asarray(mask, dtype=bool))
+
+    def update(
+        self,
+        dt_s: float,
+        q_sp_wxyz: np.ndarray,
+        rate_sp_body_radps: np.ndarray,
+        rate_only: np.ndarray,
+        q_wxyz: np.ndarray,
+        omega_body_radps: np.ndarray,
+    ) -> np.ndarray:
+        """Body torque (n, 3) N m from the attitude setpoint (Euler error per axis)."""
+        rate_only = np.asarray(rate_only, dtype=bool).reshape(self.n, 3)
+        omega = np.asarray(omega_body_radps, dtype=float).reshape(self.n, 3)
+        rate_sp = np.asarray(rate_sp_body_radps, dtype=float).reshape(self.n, 3)
+        rate_sp = np.where(np.isfinite(rate_sp), rate_sp, 0.0)
+        e = wrap_pi(quat_to_euler(q_sp_wxyz) - quat_to_euler(q_wxyz))
+        e = np.where(rate_only, 0.0, e)
+        eb = self.core.step(e, dt_s, active=~rate_only)
+        kd = self.core.p("BEL_KD")
+        acc_att = self.core.p("BEL_OUT_K") * eb + kd * (rate_sp - omega)
+        acc_rate = self.core.p("BEL_RATE_P") * (rate_sp - omega)
+        acc = np.where(rate_only, acc_rate, acc_att)
+        self.last_error = e
+        self.last_output = eb
+        return self.J[None, :] * acc
+
+    def telemetry(self) -> dict[str, np.ndarray]:
+        return {"belbic_error_rad": self.last_error.copy(), "belbic_output": self.last_output.copy()}

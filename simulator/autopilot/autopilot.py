@@ -1,0 +1,479 @@
+"""Per-drone flight firmware, vectorised over N drones: modes, arming, failsafes, control cascade.
+
+The autopilot sees the physics state (it plays the part of the flight controller's own state
+estimator) and produces rotor-speed commands each physics step. The outside world talks to it only
+through the methods below (the MAVLink adapter and the batch runner call them).
+World NED, body FRD, quaternions wxyz body->world, simulation seconds.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Sequence
+
+import numpy as np
+
+from simulator.autopilot import battery as battery_mod
+from simulator.autopilot import modes
+from simulator.autopilot import position as position_mod
+from simulator.autopilot.api import (
+    ACCEPTED,
+    IGNORE_ATTITUDE,
+    IGNORE_PITCH_RATE,
+    IGNORE_ROLL_RATE,
+    IGNORE_THRUST,
+    IGNORE_YAW_RATE,
+    CommandResult,
+    LandedState,
+    MavResult,
+    VehicleSnapshot,
+    denied,
+    temporarily_rejected,
+)
+from simulator.autopilot.attitude import REGISTRY as ATT_REGISTRY
+from simulator.autopilot.attitude import AttitudeController, make
+from simulator.autopilot.modes import FlightMode
+from simulator.autopilot.params import FleetParams, ParamDef, ParamError, ParamStore
+from simulator.physics import quaternion as quat
+from simulator.physics.airframe import Airframe
+from simulator.physics.mixer import Mixer
+
+SEV_CRITICAL, SEV_WARNING, SEV_NOTICE, SEV_INFO = 2, 4, 5, 6
+
+PARAM_DEFS = [
+    ParamDef("ATT_CTRL", 0, 0, 9, is_int=True, doc="attitude controller: 0 pid, 1 belbic, 2 eso"),
+    ParamDef("COM_OF_LOSS_T", 0.5, 0.05, 60.0, doc="offboard setpoint loss timeout (s)"),
+    ParamDef("COM_OF_STRM_T", 0.3, 0.0, 10.0, doc="setpoints must stream this long before OFFBOARD (s)"),
+    ParamDef("COM_OBL_HOLD_T", 3.0, 0.0, 600.0, doc="after offboard loss: hold this long, then land (s)"),
+    ParamDef("COM_DISARM_LAND", 2.0, 0.0, 60.0, doc="auto-disarm this long after landing (s)"),
+    ParamDef("COM_DISARM_PRFLT", 10.0, 0.0, 600.0, doc="auto-disarm if armed on ground without takeoff (s)"),
+    ParamDef("MIS_TAKEOFF_ALT", 2.5, 0.5, 500.0, doc="default takeoff altitude above home (m)"),
+    ParamDef("RTL_RETURN_ALT", 10.0, 1.0, 500.0, doc="RTL cruise altitude above home (m)"),
+    ParamDef("OFFB_TILT_MAX", 60.0, 5.0, 89.0, doc="offboard attitude setpoints beyond this tilt are clamped (deg)"),
+    ParamDef("CRASH_STOP", 1, 0, 1, is_int=True, doc="a collided drone is marked crashed and stops"),
+]
+# Read-only vehicle constants (min == max, so a set to another value is refused).
+_INFO_DEFS = ("VEH_MASS_KG", "THR_MAX_N", "HOVER_THR")
+_MAX_RATE_SP_RADPS = 20.0
+
+
+class Autopilot:
+    """Firmware for n drones over one QuadPhysics. See docs/architecture.md (Autopilot API)."""
+
+    def __init__(self, physics, airframe: Airframe, extra_param_defs: Sequence[ParamDef] = (),
+                 home_ned_m: np.ndarray | None = None, pos_rate_div: int = 10) -> None:
+        self.physics = physics
+        self.airframe = airframe
+        n = self.n = physics.pos_ned_m.shape[0]
+        info = [
+            ParamDef("VEH_MASS_KG", airframe.mass_kg, airframe.mass_kg, airframe.mass_kg, doc="vehicle mass (kg)"),
+            ParamDef("THR_MAX_N", airframe.max_thrust_N, airframe.max_thrust_N, airframe.max_thrust_N,
+                     doc="thrust at normalised thrust 1 (N); thrust_N = thrust_01 * THR_MAX_N"),
+            ParamDef("HOVER_THR", airframe.hover_thrust_01, airframe.hover_thrust_01, airframe.hover_thrust_01,
+                     doc="normalised hover thrust"),
+        ]
+        defs = list(PARAM_DEFS) + info + position_mod.PARAM_DEFS + battery_mod.PARAM_DEFS
+        for cls in ATT_REGISTRY.values():
+            defs += cls.PARAM_DEFS
+        defs += list(extra_param_defs)
+        self.params: list[ParamStore] = [ParamStore(defs) for _ in range(n)]
+        self.p = FleetParams(self.params)
+        self.events: deque[tuple[int, int, str]] = deque(maxlen=1000)
+        self.mixer = Mixer(airframe)
+        self.battery = battery_mod.Battery(n, self.params)
+        self.pos_ctrl = position_mod.PositionController(n, airframe.mass_kg, airframe.gravity_mps2,
+                                                        airframe.max_thrust_N, self.p)
+        self.att_ctrls: dict[int, AttitudeController] = {}
+        self.pos_rate_div = pos_rate_div
+        self._step_count = 0
+        self.t_s = 0.0
+
+        self.armed = np.zeros(n, dtype=bool)
+        self.mode = np.full(n, int(FlightMode.HOLD))
+        self.home_ned_m = physics.pos_ned_m.copy() if home_ned_m is None else np.array(home_ned_m, float)
+        self.pos_sp = physics.pos_ned_m.copy()
+        self.yaw_sp = quat.yaw(physics.quat_wxyz)
+        self.rtl_phase = np.zeros(n, dtype=int)  # 0 climb, 1 transit, 2 land
+        self.has_flown = np.zeros(n, dtype=bool)
+        self.landed_time_s = np.zeros(n)
+        self.in_air_hold_failsafe = np.zeros(n, dtype=bool)
+        self.failsafe_t_s = np.full(n, np.nan)
+        self.low_batt_stage = np.zeros(n, dtype=int)
+        self.crash_reported = np.zeros(n, dtype=bool)
+        # offboard setpoint state
+        self.sp_q = quat.identity(n)
+        self.sp_rates = np.zeros((n, 3))
+        self.sp_thrust_01 = np.zeros(n)
+        self.sp_mask = np.zeros(n, dtype=int)
+        self.sp_rx_t_s = np.full(n, -np.inf)
+        self.sp_stream_start_t_s = np.full(n, np.inf)
+        self.rejected_setpoints = np.zeros(n, dtype=int)
+        # outputs of the cascade
+        self.q_sp = physics.quat_wxyz.copy()
+        self.rate_sp = np.zeros((n, 3))
+        self.rate_only = np.zeros((n, 3), dtype=bool)
+        self.thrust_sp_N = np.zeros(n)
+        self.rotor_cmd = np.zeros((n, 4))
+
+    # ---- parameters ------------------------------------------------------------------------
+    def set_param(self, i: int, name: str, value: float) -> float:
+        """Validated set with side effects (ATT_CTRL must name a registered controller)."""
+        if name == "ATT_CTRL" and int(round(value)) not in ATT_REGISTRY:
+            self.params[i].rejected_sets += 1
+            known = ", ".join(f"{k}={c.name}" for k, c in sorted(ATT_REGISTRY.items()))
+            raise ParamError(f"ATT_CTRL {value}: unknown controller (known: {known})")
+        if name in ("ATT_CTRL",) and self.armed[i] and not self.physics.landed[i]:
+            old = self.params[i]["ATT_CTRL"]
+            if old != value:
+                self.params[i].rejected_sets += 1
+                raise ParamError("ATT_CTRL can only change on the ground")
+        v = self.params[i].set(name, value)
+        self.p.invalidate(name)
+        if name == "ATT_CTRL":
+            for c in self.att_ctrls.values():
+                c.reset(np.arange(self.n) == i)
+        return v
+
+    def _event(self, i: int, sev: int, text: str) -> None:
+        self.events.append((i, sev, text[:50]))
+
+    # ---- commands --------------------------------------------------------------------------
+    def _prearm_failures(self, i: int) -> list[str]:
+        reasons = []
+        if self.physics.crashed[i]:
+            reasons.append("vehicle crashed")
+        if self.battery.remaining()[i] <= self.params[i]["BAT_CRIT_THR"]:
+            reasons.append("battery critical")
+        if float(quat.tilt_rad(self.physics.quat_wxyz[i])) > np.radians(30):
+            reasons.append("attitude not level")
+        if not self.physics.landed[i]:
+            reasons.append("not on ground")
+        return reasons
+
+    def prearm_ok(self, i: int) -> bool:
+        return not self._prearm_failures(i)
+
+    def arm(self, i: int, force: bool = False) -> CommandResult:
+        if self.armed[i]:
+            return ACCEPTED
+        if self.physics.crashed[i]:
+            return denied("vehicle crashed")
+        fails = self._prearm_failures(i)
+        if fails and not force:
+            return denied("pre-arm: " + ", ".join(fails))
+        if self.mode[i] == FlightMode.OFFBOARD and not self._stream_ok(i):
+            return denied("offboard setpoints not streaming")
+        self.armed[i] = True
+        self.has_flown[i] = False
+        self.landed_time_s[i] = 0.0
+        self.pos_sp[i] = self.physics.pos_ned_m[i]
+        self.yaw_sp[i] = float(quat.yaw(self.physics.quat_wxyz[i]))
+        self._reset_controllers(i)
+        self._event(i, SEV_INFO, "Armed")
+        return ACCEPTED
+
+    def disarm(self, i: int, force: bool = False) -> CommandResult:
+        if not self.armed[i]:
+            return ACCEPTED
+        if not self.physics.landed[i] and not force:
+            return denied("in air: land first or force-disarm")
+        self._disarm(i, "Disarmed")
+        return ACCEPTED
+
+    def _disarm(self, i: int, text: str) -> None:
+        self.armed[i] = False
+        self._event(i, SEV_INFO, text)
+
+    def set_mode(self, i: int, main: int, sub: int) -> CommandResult:
+        mode = modes.decode(main, sub)
+        if mode is None:
+            return CommandResult(MavResult.UNSUPPORTED, f"mode main={main} sub={sub} not supported")
+        if self.physics.crashed[i]:
+            return denied("vehicle crashed")
+        return self._enter(i, mode)
+
+    def _enter(self, i: int, mode: FlightMode) -> CommandResult:
+        if mode == FlightMode.TAKEOFF:
+            return self.takeoff(i)
+        if mode == FlightMode.OFFBOARD and not self._stream_ok(i):
+            return temporarily_rejected("offboard setpoints not streaming")
+        self._set_mode(i, mode)
+        return ACCEPTED
+
+    def _set_mode(self, i: int, mode: FlightMode) -> None:
+        if self.mode[i] == mode:
+            return
+        self.mode[i] = int(mode)
+        self.in_air_hold_failsafe[i] = False
+        if mode in (FlightMode.HOLD, FlightMode.POSCTL):
+            self.pos_sp[i] = self.physics.pos_ned_m[i] + 0.3 * self.physics.vel_ned_mps[i]
+            self.yaw_sp[i] = float(quat.yaw(self.physics.quat_wxyz[i]))
+        if mode == FlightMode.RTL:
+            self.rtl_phase[i] = 0
+            self.pos_sp[i] = self.physics.pos_ned_m[i]
+        self._event(i, SEV_INFO, f"Mode {mode.name}")
+
+    def takeoff(self, i: int, alt_m: float | None = None) -> CommandResult:
+        if alt_m is None or not np.isfinite(alt_m):
+            alt_m = self.params[i]["MIS_TAKEOFF_ALT"]
+        if not 0.5 <= alt_m <= 500.0:
+            return denied(f"takeoff altitude {alt_m:g} m outside 0.5..500")
+        if not self.armed[i]:
+            return denied("not armed")
+        if self.physics.crashed[i]:
+            return denied("vehicle crashed")
+        self.pos_sp[i] = self.physics.pos_ned_m[i].copy()
+        self.pos_sp[i, 2] = self.home_ned_m[i, 2] - alt_m
+        self.yaw_sp[i] = float(quat.yaw(self.physics.quat_wxyz[i]))
+        self.mode[i] = int(FlightMode.TAKEOFF)
+        self._event(i, SEV_INFO, f"Takeoff to {alt_m:.1f} m")
+        return ACCEPTED
+
+    def land(self, i: int) -> CommandResult:
+        if not self.armed[i]:
+            return denied("not armed")
+        self._set_mode(i, FlightMode.LAND)
+        self.pos_sp[i, :2] = self.physics.pos_ned_m[i, :2]
+        return ACCEPTED
+
+    def rtl(self, i: int) -> CommandResult:
+        if not self.armed[i]:
+            return denied("not armed")
+        self._set_mode(i, FlightMode.RTL)
+        return ACCEPTED
+
+    def set_attitude_target(self, i: int, t_s: float, type_mask: int, q_wxyz: Sequence[float],
+                            body_rates_radps: Sequence[float], thrust_01: float) -> CommandResult:
+        """Validate and store an offboard setpoint; rejected ones are counted, never applied."""
+        q = np.asarray(q_wxyz, dtype=float)
+        rates = np.asarray(body_rates_radps, dtype=float)
+        reason = ""
+        if not type_mask & IGNORE_ATTITUDE:
+            norm = float(np.linalg.norm(q)) if q.shape == (4,) and np.all(np.isfinite(q)) else np.nan
+            if not np.isfinite(norm):
+                reason = "attitude quaternion not finite"
+            elif abs(norm - 1.0) > 0.05:
+                reason = f"quaternion norm {norm:.3f} is not 1"
+            else:
+                q = q / norm
+        if not reason and not type_mask & IGNORE_THRUST:
+            if not np.isfinite(thrust_01) or not 0.0 <= thrust_01 <= 1.0:
+                reason = f"thrust {thrust_01} outside 0..1"
+        if not reason:
+            ignored = [type_mask & b for b in (IGNORE_ROLL_RATE, IGNORE_PITCH_RATE, IGNORE_YAW_RATE)]
+            used = np.array([not b for b in ignored])
+            if rates.shape != (3,) or not np.all(np.isfinite(rates[used])):
+                reason = "body rates not finite"
+            elif np.any(np.abs(rates[used]) > _MAX_RATE_SP_RADPS):
+                reason = f"body rate above {_MAX_RATE_SP_RADPS} rad/s"
+        if reason:
+            self.rejected_setpoints[i] += 1
+            return denied(reason)
+        if self.t_s - self.sp_rx_t_s[i] > self.params[i]["COM_OF_LOSS_T"]:
+            self.sp_stream_start_t_s[i] = self.t_s
+        self.sp_rx_t_s[i] = self.t_s
+        self.sp_mask[i] = type_mask
+        if not type_mask & IGNORE_ATTITUDE:
+            self.sp_q[i] = q
+        self.sp_rates[i] = np.where(np.isfinite(rates), rates, 0.0)
+        if not type_mask & IGNORE_THRUST:
+            self.sp_thrust_01[i] = thrust_01
+        return ACCEPTED
+
+    def _stream_ok(self, i: int) -> bool:
+        p = self.params[i]
+        age = self.t_s - self.sp_rx_t_s[i]
+        return age <= p["COM_OF_LOSS_T"] and self.t_s - self.sp_stream_start_t_s[i] >= p["COM_OF_STRM_T"]
+
+    # ---- control cascade -------------------------------------------------------------------
+    def _reset_controllers(self, i: int) -> None:
+        mask = np.arange(self.n) == i
+        self.pos_ctrl.reset(mask)
+        for c in self.att_ctrls.values():
+            c.reset(mask)
+
+    def _attitude_controller(self, pid: int) -> AttitudeController:
+        c = self.att_ctrls.get(pid)
+        if c is None:
+            c = self.att_ctrls[pid] = make(pid, self.n, self.airframe, self.p)
+        return c
+
+    def control(self, dt_s: float) -> np.ndarray:
+        """One physics step of firmware: returns rotor commands (n, 4) in rad/s."""
+        self.t_s = self.physics.t_s
+        if self._step_count % self.pos_rate_div == 0:
+            self._mode_logic(dt_s * self.pos_rate_div)
+        self._step_count += 1
+        ph = self.physics
+        att_ids = self.p.per_drone("ATT_CTRL").astype(int)
+        torque = np.zeros((self.n, 3))
+        for pid in np.unique(att_ids):
+            ctrl = self._attitude_controller(int(pid))
+            tq = ctrl.update(dt_s, self.q_sp, self.rate_sp, self.rate_only, ph.quat_wxyz, ph.omega_body_radps)
+            sel = att_ids == pid
+            torque[sel] = tq[sel]
+        cmd = self.mixer.wrench_to_rotor_cmd(self.thrust_sp_N, torque)
+        idle = self.armed & ph.landed & (self.thrust_sp_N < 0.5 * self.airframe.weight_N)
+        cmd[idle] = self.airframe.omega_min_radps
+        cmd[~self.armed | ph.crashed] = 0.0
+        self.rotor_cmd = cmd
+        return cmd
+
+    def _mode_logic(self, dt_s: float) -> None:
+        ph = self.physics
+        n = self.n
+        t = self.t_s
+        p = self.p
+        self.battery.update(dt_s, self.thrust_sp_N, self.armed)
+        self._failsafes(t)
+        self._auto_disarm(dt_s)
+
+        mode = self.mode
+        pos = ph.pos_ned_m
+        vz_override = np.full(n, np.nan)
+        climb_limit = np.full(n, np.inf)
+
+        to = mode == FlightMode.TAKEOFF
+        climb_limit[to] = np.broadcast_to(np.asarray(p["MPC_TKO_SPEED"], float), (n,))[to]
+        for i in np.flatnonzero(to & self.armed & (np.abs(pos[:, 2] - self.pos_sp[:, 2]) < 0.3)):
+            target_z = self.pos_sp[i, 2]
+            self._set_mode(int(i), FlightMode.HOLD)
+            self.pos_sp[i, 2] = target_z
+
+        rtl = mode == FlightMode.RTL
+        for i in np.flatnonzero(rtl & self.armed):
+            self._rtl_step(int(i))
+        landing = (mode == FlightMode.LAND) | (rtl & (self.rtl_phase == 2))
+        vz_override[landing] = np.broadcast_to(np.asarray(p["MPC_LAND_SPEED"], float), (n,))[landing]
+
+        q_sp, thrust = self.pos_ctrl.update(dt_s, pos, ph.vel_ned_mps, self.pos_sp, vz_override,
+                                            climb_limit, self.yaw_sp)
+        off = (mode == FlightMode.OFFBOARD) & self.armed
+        self.q_sp = np.where(off[:, None], self._offboard_q(), q_sp)
+        self.thrust_sp_N = np.where(off, self.sp_thrust_01 * self.airframe.max_thrust_N, thrust)
+        rates_used = np.stack([(self.sp_mask & b) == 0 for b in
+                               (IGNORE_ROLL_RATE, IGNORE_PITCH_RATE, IGNORE_YAW_RATE)], axis=1)
+        att_ignored = (self.sp_mask & IGNORE_ATTITUDE) != 0
+        self.rate_sp = np.where(off[:, None] & rates_used, self.sp_rates, 0.0)
+        self.rate_only = off[:, None] & rates_used & att_ignored[:, None]
+        # on the ground in a position mode: stay down at idle until a takeoff is commanded
+        grounded = ph.landed & ~off & (mode != FlightMode.TAKEOFF)
+        self.thrust_sp_N[grounded | ~self.armed] = 0.0
+        self.pos_ctrl.reset(grounded | ~self.armed)
+        self.has_flown |= self.armed & ~ph.landed
+
+    def _offboard_q(self) -> np.ndarray:
+        """Offboard attitude setpoints, tilt-clamped (OFFB_TILT_MAX); ignored attitude -> hold current."""
+        q = np.where(((self.sp_mask & IGNORE_ATTITUDE) != 0)[:, None], self.physics.quat_wxyz, self.sp_q)
+        tilt = quat.tilt_rad(q)
+        tmax = np.radians(self.p.per_drone("OFFB_TILT_MAX"))
+        over = tilt > tmax
+        if np.any(over):  # keep yaw, scale roll and pitch down to the tilt limit
+            eul = quat.to_euler(q[over])
+            s = tmax[over] / tilt[over]
+            q[over] = quat.from_euler(eul[:, 0] * s, eul[:, 1] * s, eul[:, 2])
+        return q
+
+    def _rtl_step(self, i: int) -> None:
+        ph = self.physics
+        home = self.home_ned_m[i]
+        rtl_z = home[2] - self.params[i]["RTL_RETURN_ALT"]
+        pos = ph.pos_ned_m[i]
+        if self.rtl_phase[i] == 0:
+            self.pos_sp[i] = [pos[0], pos[1], min(rtl_z, self.pos_sp[i, 2], pos[2])]
+            if pos[2] <= self.pos_sp[i, 2] + 0.5:
+                self.rtl_phase[i] = 1
+                self.pos_sp[i] = [home[0], home[1], self.pos_sp[i, 2]]
+        elif self.rtl_phase[i] == 1:
+            if np.linalg.norm(pos[:2] - home[:2]) < 1.0 and np.linalg.norm(ph.vel_ned_mps[i]) < 1.0:
+                self.rtl_phase[i] = 2
+                self.pos_sp[i, :2] = home[:2]
+                self._event(i, SEV_INFO, "RTL: landing at home")
+
+    def _failsafes(self, t: float) -> None:
+        ph = self.physics
+        for i in np.flatnonzero(ph.crashed & ~self.crash_reported):
+            self.crash_reported[i] = True
+            self.armed[i] = False
+            self._event(int(i), SEV_CRITICAL, "CRASH: vehicle stopped")
+        p = self.p
+        loss_t = p.per_drone("COM_OF_LOSS_T")
+        off = (self.mode == FlightMode.OFFBOARD) & self.armed
+        lost = off & (t - self.sp_rx_t_s > loss_t)
+        for i in np.flatnonzero(lost):
+            i = int(i)
+            self._set_mode(i, FlightMode.HOLD)
+            self.in_air_hold_failsafe[i] = True
+            self.failsafe_t_s[i] = t
+            self._event(i, SEV_WARNING, "Failsafe: offboard lost, holding")
+        hold_t = p.per_drone("COM_OBL_HOLD_T")
+        expire = self.in_air_hold_failsafe & (self.mode == FlightMode.HOLD) & (t - self.failsafe_t_s > hold_t)
+        for i in np.flatnonzero(expire & self.armed):
+            i = int(i)
+            self._set_mode(i, FlightMode.LAND)
+            self.pos_sp[i, :2] = ph.pos_ned_m[i, :2]
+            self._event(i, SEV_WARNING, "Failsafe: landing")
+        soc = self.battery.remaining()
+        flying = self.armed & ~ph.landed
+        low = flying & (soc < p.per_drone("BAT_LOW_THR")) & (self.low_batt_stage < 1)
+        for i in np.flatnonzero(low):
+            self.low_batt_stage[i] = 1
+            self._set_mode(int(i), FlightMode.RTL)
+            self._event(int(i), SEV_WARNING, "Low battery: returning")
+        crit = flying & (soc < p.per_drone("BAT_CRIT_THR")) & (self.low_batt_stage < 2)
+        for i in np.flatnonzero(crit):
+            self.low_batt_stage[i] = 2
+            self._set_mode(int(i), FlightMode.LAND)
+            self.pos_sp[i, :2] = ph.pos_ned_m[i, :2]
+            self._event(int(i), SEV_CRITICAL, "Battery critical: landing")
+
+    def _auto_disarm(self, dt_s: float) -> None:
+        ph = self.physics
+        on_ground = self.armed & ph.landed & (self.thrust_sp_N < self.airframe.weight_N)
+        self.landed_time_s = np.where(on_ground, self.landed_time_s + dt_s, 0.0)
+        limit = np.where(self.has_flown, self.p.per_drone("COM_DISARM_LAND"), self.p.per_drone("COM_DISARM_PRFLT"))
+        for i in np.flatnonzero(on_ground & (self.landed_time_s > limit) & (limit > 0)):
+            self._disarm(int(i), "Landed: auto-disarmed" if self.has_flown[i] else "Auto-disarmed (no takeoff)")
+
+    # ---- telemetry ---------------------------------------------------------------------------
+    def landed_state(self, i: int) -> LandedState:
+        ph = self.physics
+        if ph.landed[i] or not self.armed[i]:
+            return LandedState.ON_GROUND
+        if self.mode[i] == FlightMode.TAKEOFF:
+            return LandedState.TAKEOFF
+        if self.mode[i] == FlightMode.LAND or (self.mode[i] == FlightMode.RTL and self.rtl_phase[i] == 2):
+            return LandedState.LANDING
+        return LandedState.IN_AIR
+
+    def snapshot(self, i: int) -> VehicleSnapshot:
+        ph = self.physics
+        extra: dict[str, tuple[float, ...]] = {}
+        pid = int(self.params[i]["ATT_CTRL"])
+        ctrl = self.att_ctrls.get(pid)
+        if ctrl is not None:
+            for k, arr in ctrl.telemetry().items():
+                extra[k] = tuple(float(x) for x in np.atleast_1d(arr[i]))
+        return VehicleSnapshot(
+            index=i,
+            t_s=self.t_s,
+            armed=bool(self.armed[i]),
+            mode=int(self.mode[i]),
+            custom_mode=modes.encode(FlightMode(int(self.mode[i]))),
+            landed_state=self.landed_state(i),
+            crashed=bool(ph.crashed[i]),
+            pos_ned_m=tuple(ph.pos_ned_m[i].tolist()),
+            vel_ned_mps=tuple(ph.vel_ned_mps[i].tolist()),
+            quat_wxyz=tuple(ph.quat_wxyz[i].tolist()),
+            omega_body_radps=tuple(ph.omega_body_radps[i].tolist()),
+            specific_force_body_mps2=tuple(ph.specific_force_body_mps2[i].tolist()),
+            home_ned_m=tuple(self.home_ned_m[i].tolist()),
+            thrust_01=float(self.thrust_sp_N[i] / self.airframe.max_thrust_N),
+            battery_voltage_v=float(self.battery.voltage_v[i]),
+            battery_current_a=float(self.battery.current_a[i]),
+            battery_remaining_pct=float(100.0 * self.battery.remaining()[i]),
+            battery_consumed_mah=float(self.battery.consumed_mah[i]),
+            setpoint_age_s=float(self.t_s - self.sp_rx_t_s[i]),
+            prearm_ok=self.prearm_ok(i),
+            extra=extra,
+        )

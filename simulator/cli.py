@@ -1,0 +1,173 @@
+"""`sitl run`: the simulator process (physics + autopilots + one MAVLink endpoint per drone)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+DEFAULT_BASE_PORT = 14540
+DEFAULT_FLEET = "default"
+
+
+def _positive_int(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {s!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {v}")
+    return v
+
+
+def _positive_float(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
+    if not (v > 0 and np.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {s}")
+    return v
+
+
+def _port(s: str) -> int:
+    v = _positive_int(s)
+    if not 1024 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be in 1024..65535, got {v}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="sitl", description="swarm-sitl simulator")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    run = sub.add_parser("run", help="run the simulator with one MAVLink endpoint per drone")
+    run.add_argument("--drones", type=_positive_int, default=1, help="number of drones (default 1)")
+    run.add_argument("--world", default="empty", help="built-in world name (empty, flock, race, formation) or TOML file")
+    run.add_argument("--lockstep", action="store_true", help="advance only when companions answered each tick")
+    run.add_argument("--speed", type=_positive_float, default=1.0, help="real-time factor target (default 1)")
+    run.add_argument("--base-port", type=_port, default=DEFAULT_BASE_PORT,
+                     help=f"drone i listens on UDP base+i (default {DEFAULT_BASE_PORT})")
+    run.add_argument("--host", default="127.0.0.1", help="address to bind the endpoints (default 127.0.0.1)")
+    run.add_argument("--seed", type=int, default=0, help="seed for spawn, noise and wind (default 0)")
+    run.add_argument("--signing-key", type=Path, help="file with a 32-byte MAVLink 2 signing key (hex or raw)")
+    run.add_argument("--airframe", help="airframe TOML file (default: the formation paper's airframe)")
+    run.add_argument("--physics-hz", type=_positive_float, default=500.0, help="physics rate (default 500)")
+    run.add_argument("--output", action="append", default=[],
+                     help="also push telemetry to HOST:PORT (may use {i} or {port}, e.g. 127.0.0.1:{15000+i})")
+    run.add_argument("--fleet", default=DEFAULT_FLEET, help="fleet name for the Zenoh ground-truth key")
+    run.add_argument("--no-truth", action="store_true", help="do not publish ground truth on Zenoh")
+    run.add_argument("--zenoh-connect", action="append", default=[], help="Zenoh endpoint to connect to")
+    run.add_argument("--zenoh-listen", action="append", default=[], help="Zenoh endpoint to listen on")
+    run.add_argument("--out", type=Path, help="run directory: tlog per drone and sim_metrics.json")
+    run.add_argument("--duration", type=_positive_float, help="stop after this many simulated seconds")
+    run.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                     help="set an autopilot parameter on every drone at start (repeatable)")
+    return ap
+
+
+def _read_key(path: Path) -> bytes:
+    raw = path.read_bytes().strip()
+    try:
+        key = bytes.fromhex(raw.decode("ascii"))
+    except (UnicodeDecodeError, ValueError):
+        key = raw
+    if len(key) != 32:
+        raise SystemExit(f"sitl: signing key {path} must be 32 bytes (or 64 hex chars), got {len(key)} bytes")
+    return key
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.cmd == "run":
+        return run(args)
+    return 2
+
+
+def run(args: argparse.Namespace) -> int:
+    from simulator.mavlink.endpoint import PARAM_DEFS as MAV_PARAM_DEFS
+    from simulator.mavlink.endpoint import MavlinkEndpoints
+    from simulator.physics.airframe import AirframeError, Airframe, default_airframe
+    from simulator.runner import SitlRunner
+    from simulator.sensors.noise import PARAM_DEFS as SENSOR_PARAM_DEFS
+    from simulator.sim import Simulation
+    from simulator.worlds.registry import WorldError, load_world_config, make_world, wind_config
+
+    def fail(msg: str) -> int:
+        print(f"sitl: error: {msg}", file=sys.stderr)
+        return 2
+
+    try:
+        airframe = Airframe.from_toml(args.airframe) if args.airframe else default_airframe()
+        cfg, source = load_world_config(args.world)
+        world = make_world(cfg, args.drones, args.seed, source)
+        wind = wind_config(cfg)
+    except (AirframeError, WorldError, OSError) as exc:
+        return fail(str(exc))
+    key = _read_key(args.signing_key) if args.signing_key else None
+    try:
+        sim = Simulation(args.drones, world, airframe, dt_s=1.0 / args.physics_hz, seed=args.seed,
+                         extra_param_defs=list(MAV_PARAM_DEFS) + list(SENSOR_PARAM_DEFS), wind=wind)
+    except ValueError as exc:
+        return fail(str(exc))
+    for item in args.param:
+        name, _, value = item.partition("=")
+        try:
+            for i in range(args.drones):
+                sim.autopilot.set_param(i, name.strip(), float(value))
+        except (ValueError, KeyError) as exc:
+            return fail(f"--param {item}: {exc}")
+    if args.out:
+        args.out.mkdir(parents=True, exist_ok=True)
+    try:
+        endpoints = MavlinkEndpoints(sim.autopilot, base_port=args.base_port, host=args.host, outputs=args.output,
+                                     signing_key=key, tlog_dir=args.out, seed=args.seed)
+    except OSError as exc:
+        return fail(str(exc))
+    truth = None
+    if not args.no_truth:
+        from fleet.bus.truth import TruthPublisher
+        from fleet.bus.zenoh_session import open_session
+
+        session = open_session(connect=args.zenoh_connect, listen=args.zenoh_listen)
+        truth = TruthPublisher(session, args.fleet)
+    runner = SitlRunner(sim, endpoints, lockstep=args.lockstep, speed=args.speed, truth_publisher=truth)
+
+    def on_signal(signum, frame):  # noqa: ANN001, ARG001
+        runner.stop()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    last = args.base_port + args.drones - 1
+    print(f"sitl: {args.drones} drone(s) in world {args.world!r} on udp {args.host}:{args.base_port}"
+          f"{'..' + str(last) if last != args.base_port else ''}, "
+          f"{'lockstep' if args.lockstep else f'real time x{args.speed:g}'}, pid {os.getpid()}", flush=True)
+    wall0 = time.monotonic()
+    code = 0
+    try:
+        runner.run(args.duration)
+    except Exception as exc:  # noqa: BLE001 - report, still write what was recorded
+        print(f"sitl: error: simulator stopped: {exc!r}", file=sys.stderr)
+        code = 1
+    finally:
+        endpoints.close()
+        if truth is not None:
+            truth.close()
+        wall = time.monotonic() - wall0
+        metrics = sim.metrics()
+        metrics.update({"wall_time_s": round(wall, 3), "real_time_factor": round(sim.t_s / max(wall, 1e-9), 3),
+                        "lockstep_timeouts": runner.stats.lockstep_timeouts, "mavlink": endpoints.counters_summary()})
+        if args.out:
+            (args.out / "sim_metrics.json").write_text(json.dumps(metrics, indent=2))
+        print(f"sitl: stopped at t={sim.t_s:.2f} s sim, {wall:.2f} s wall (x{metrics['real_time_factor']:.2f}), "
+              f"{metrics['collisions']} collision(s)", flush=True)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

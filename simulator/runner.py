@@ -1,0 +1,171 @@
+"""The SITL main loop: steps the Simulation against a clock and serves the MAVLink endpoints.
+
+Clocks:
+- real time (default): sim time follows wall time times `speed`. Under overload the simulation
+  slows down (the achieved real-time factor drops and is reported); physics steps and control
+  ticks are never skipped.
+- lockstep: the simulator advances one control tick (LOCKSTEP_TICK_S of sim time), sends that
+  tick's telemetry, then waits until every armed drone whose companion is attached has answered
+  the tick (a SET_ATTITUDE_TARGET stamped with time_boot_ms >= the tick), or LOCKSTEP_TIMEOUT_S of
+  wall time passes (counted). With no attached companion it paces at `speed` like real time, so a
+  GCS can still arm and take off at a human pace.
+"""
+
+from __future__ import annotations
+
+import select
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from simulator.sim import Simulation
+
+LOCKSTEP_TICK_S = 0.02
+LOCKSTEP_TIMEOUT_S = 1.0
+TELEMETRY_PERIOD_S = 0.004  # how often the runner offers the endpoints a chance to send (sim s)
+RTF_WINDOW_S = 2.0
+
+
+@dataclass
+class RunnerStats:
+    wall_start_s: float = field(default_factory=time.monotonic)
+    lockstep_timeouts: int = 0
+    lockstep_waits: int = 0
+    rtf: float = 0.0
+    _rtf_mark: tuple[float, float] = (0.0, 0.0)  # (wall, sim)
+
+    def update_rtf(self, wall_s: float, sim_s: float) -> None:
+        w0, s0 = self._rtf_mark
+        if w0 == 0.0:
+            self._rtf_mark = (wall_s, sim_s)
+        elif wall_s - w0 >= RTF_WINDOW_S:
+            self.rtf = (sim_s - s0) / (wall_s - w0)
+            self._rtf_mark = (wall_s, sim_s)
+
+
+class SitlRunner:
+    """Owns the loop; `endpoints` is the MAVLink adapter (or None for a headless run)."""
+
+    def __init__(self, sim: Simulation, endpoints, lockstep: bool = False, speed: float = 1.0,
+                 truth_publisher=None, truth_period_s: float = 0.02,
+                 on_tick: Callable[[SitlRunner], None] | None = None) -> None:
+        if not (speed > 0 and np.isfinite(speed)):
+            raise ValueError(f"speed must be a positive number, got {speed}")
+        self.sim = sim
+        self.endpoints = endpoints
+        self.lockstep = lockstep
+        self.speed = speed
+        self.truth_publisher = truth_publisher
+        self.truth_period_s = truth_period_s
+        self.on_tick = on_tick
+        self.stats = RunnerStats()
+        self.stopped = False
+        self._next_send_t = 0.0
+        self._next_truth_t = 0.0
+        self._next_sensor_t = 0.0
+        self._sensors: dict = {}
+        self._fds = endpoints.fileno() if endpoints is not None else []
+
+    def stop(self) -> None:
+        self.stopped = True
+
+    # ---- pieces --------------------------------------------------------------------------
+    def _io(self, wait_s: float) -> None:
+        """Wait up to wait_s for datagrams, then handle everything pending."""
+        if self.endpoints is None:
+            if wait_s > 0:
+                time.sleep(wait_s)
+            return
+        if wait_s > 0 and self._fds:
+            try:
+                select.select(self._fds, [], [], wait_s)
+            except (InterruptedError, ValueError):
+                pass
+        self.endpoints.poll(self.sim.t_s)
+
+    def _after_step(self) -> None:
+        t = self.sim.t_s
+        if t + 1e-9 >= self._next_send_t:
+            self._next_send_t = t + TELEMETRY_PERIOD_S
+            if t + 1e-9 >= self._next_sensor_t:
+                self._next_sensor_t = t + 0.1
+                self._sensors = self.sim.sensors()
+            else:
+                self._sensors = {}
+            if self.endpoints is not None:
+                self.endpoints.send_due(t, self._sensors)
+        if self.truth_publisher is not None and t + 1e-9 >= self._next_truth_t:
+            self._next_truth_t = t + self.truth_period_s
+            self.truth_publisher.publish(t, self.sim.physics.pos_ned_m)
+
+    def _advance(self, sim_dt_s: float) -> None:
+        steps = int(round(sim_dt_s / self.sim.dt_s))
+        for _ in range(max(steps, 1)):
+            self.sim.step()
+            self._after_step()
+
+    def _waiting_for(self, tick_t_s: float) -> list[int]:
+        """Armed drones with an attached companion that have not answered the tick yet."""
+        ep = self.endpoints
+        if ep is None:
+            return []
+        tick_ms = int(round(tick_t_s * 1000))
+        out = []
+        ap = self.sim.autopilot
+        for i in np.flatnonzero(ap.armed & ~self.sim.physics.crashed):
+            ans = ep.companion_answer_t_s(int(i))
+            if ans is not None and int(round(ans * 1000)) < tick_ms - 1:
+                out.append(int(i))
+        return out
+
+    # ---- loops ---------------------------------------------------------------------------
+    def run(self, duration_s: float | None = None) -> None:
+        """Run until stop() (e.g. from a signal handler) or until duration_s of sim time."""
+        end_t = np.inf if duration_s is None else self.sim.t_s + duration_s
+        wall0 = time.monotonic()
+        sim0 = self.sim.t_s
+        tick = LOCKSTEP_TICK_S
+        while not self.stopped and self.sim.t_s < end_t - 1e-9:
+            now = time.monotonic()
+            self.stats.update_rtf(now, self.sim.t_s)
+            attached = self.lockstep and self._any_attached()
+            if attached:
+                self._advance(tick)
+                self._lockstep_wait(self.sim.t_s)
+                wall0, sim0 = time.monotonic(), self.sim.t_s  # re-anchor real-time pacing
+            else:
+                target = sim0 + (now - wall0) * self.speed
+                behind = target - self.sim.t_s
+                if behind >= self.sim.dt_s:
+                    chunk = min(behind, 0.05)  # never more than 50 ms of sim per pass: keeps I/O responsive
+                    self._advance(chunk)
+                    if behind > 0.25:  # overloaded: slow down instead of skipping ticks
+                        wall0, sim0 = time.monotonic(), self.sim.t_s
+                    self._io(0.0)
+                else:
+                    self._io(max(0.0, (self.sim.dt_s - behind) / self.speed))
+            if self.on_tick is not None:
+                self.on_tick(self)
+
+    def _any_attached(self) -> bool:
+        ep = self.endpoints
+        if ep is None:
+            return False
+        ap = self.sim.autopilot
+        return any(ep.companion_answer_t_s(int(i)) is not None for i in np.flatnonzero(ap.armed))
+
+    def _lockstep_wait(self, tick_t_s: float) -> None:
+        deadline = time.monotonic() + LOCKSTEP_TIMEOUT_S
+        self._io(0.0)
+        self.stats.lockstep_waits += 1
+        while not self.stopped:
+            waiting = self._waiting_for(tick_t_s)
+            if not waiting:
+                return
+            left = deadline - time.monotonic()
+            if left <= 0:
+                self.stats.lockstep_timeouts += 1
+                return
+            self._io(min(left, 0.005))

@@ -1,0 +1,145 @@
+"""Simulation: physics + autopilot + world + collision bookkeeping, stepped at the physics rate.
+
+No sockets and no clocks here: the SITL runner (simulator/runner.py) and the batch runner
+(fleet/batch.py) both drive this object. World NED, simulation seconds.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from simulator.autopilot.autopilot import SEV_CRITICAL, Autopilot
+from simulator.autopilot.modes import FlightMode
+from simulator.autopilot.params import ParamDef
+from simulator.physics import collisions
+from simulator.physics.airframe import Airframe, default_airframe
+from simulator.physics.rigid_body import QuadPhysics
+from simulator.worlds.base import World
+
+COLLISION_CHECK_DIV = 5  # drone-drone checks every 5 physics steps (10 ms at 500 Hz)
+
+
+@dataclass
+class CollisionEvent:
+    t_s: float
+    kind: str  # "drone", "ground", "world"
+    drone: int
+    other: int = -1  # the other drone for kind "drone"
+    detail: str = ""
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"t_s": round(self.t_s, 4), "kind": self.kind, "drone": self.drone, "other": self.other,
+                "detail": self.detail}
+
+
+class Simulation:
+    """N drones in a world. `step()` advances one physics step; `run_for(s)` many."""
+
+    def __init__(
+        self,
+        n: int,
+        world: World | None = None,
+        airframe: Airframe | None = None,
+        dt_s: float = 0.002,
+        seed: int = 0,
+        extra_param_defs: Sequence[ParamDef] = (),
+        wind: Any = None,
+    ) -> None:
+        self.n = n
+        self.airframe = airframe or default_airframe()
+        self.world = world if world is not None else World({}, n, seed)
+        self.rng = np.random.default_rng(seed)
+        self.sensor_rng = np.random.default_rng([seed, 1])
+        self.physics = QuadPhysics(self.airframe, n, dt_s=dt_s, wind=wind, seed=seed)
+        spawn = self.world.spawn(self.rng)
+        for i in range(n):
+            self.physics.reset_drone(i, spawn.pos_ned_m[i], float(spawn.yaw_rad[i]), spawn.vel_ned_mps[i])
+        home = spawn.pos_ned_m.copy()
+        home[:, 2] = self.physics.ground_z_m
+        self.autopilot = Autopilot(self.physics, self.airframe, extra_param_defs, home_ned_m=home)
+        # drones spawned in the air start armed, holding (an "air start")
+        for i in np.flatnonzero(~self.physics.landed):
+            self.autopilot.armed[i] = True
+            self.autopilot.has_flown[i] = True
+            self.autopilot.mode[i] = int(FlightMode.HOLD)
+            self.autopilot.pos_sp[i] = spawn.pos_ned_m[i]
+        self.collisions: list[CollisionEvent] = []
+        self._pair_seen: set[tuple[int, int]] = set()
+        self.min_distance_m = np.inf
+        self._prev_pos = self.physics.pos_ned_m.copy()
+        self._crashed_before = self.physics.crashed.copy()
+        self.steps = 0
+
+    @property
+    def t_s(self) -> float:
+        return self.physics.t_s
+
+    @property
+    def dt_s(self) -> float:
+        return self.physics.dt_s
+
+    def step(self) -> None:
+        ph = self.physics
+        cmd = self.autopilot.control(ph.dt_s)
+        self._prev_pos[:] = ph.pos_ned_m
+        ph.step(cmd)
+        self.world.step(ph.t_s, ph.dt_s, ph.pos_ned_m, ph.vel_ned_mps)
+        self.steps += 1
+        hits = self.world.hits(ph.pos_ned_m, self._prev_pos, self.airframe.collision_radius_m)
+        for i in np.flatnonzero(hits.hit & ~ph.crashed):
+            self._crash(int(i), "world", hits.reasons.get(int(i), "hit world geometry"))
+        if self.steps % COLLISION_CHECK_DIV == 0:
+            self._check_drone_collisions()
+        new_crash = ph.crashed & ~self._crashed_before
+        for i in np.flatnonzero(new_crash):
+            if not any(c.drone == i for c in self.collisions[-4:]):
+                self.collisions.append(CollisionEvent(ph.t_s, "ground", int(i), detail="hard touchdown"))
+        self._crashed_before[:] = ph.crashed
+
+    def _check_drone_collisions(self) -> None:
+        ph = self.physics
+        active = ~ph.crashed & ~ph.landed
+        if active.sum() >= 2:
+            self.min_distance_m = min(self.min_distance_m, collisions.min_pairwise_distance(ph.pos_ned_m, active))
+        pairs = collisions.colliding_pairs(ph.pos_ned_m, self.airframe.collision_radius_m, active)
+        for i, j in np.asarray(pairs).reshape(-1, 2):
+            key = (int(min(i, j)), int(max(i, j)))
+            if key in self._pair_seen:
+                continue
+            self._pair_seen.add(key)
+            self.collisions.append(CollisionEvent(ph.t_s, "drone", key[0], key[1]))
+            for k in key:
+                self._crash(k, None, f"collision with drone {key[1] + 1 if k == key[0] else key[0] + 1}")
+
+    def _crash(self, i: int, kind: str | None, detail: str) -> None:
+        if kind is not None:
+            self.collisions.append(CollisionEvent(self.t_s, kind, i, detail=detail))
+        self.autopilot._event(i, SEV_CRITICAL, f"Collision: {detail}")
+        if self.autopilot.params[i].get_int("CRASH_STOP"):
+            mask = np.zeros(self.n, dtype=bool)
+            mask[i] = True
+            self.physics.set_crashed(mask)
+            self._crashed_before[i] = True
+
+    def run_for(self, duration_s: float) -> None:
+        for _ in range(int(round(duration_s / self.dt_s))):
+            self.step()
+
+    def sensors(self) -> dict[str, dict[int, np.ndarray]]:
+        ph = self.physics
+        return self.world.sensors(ph.t_s, ph.pos_ned_m, ph.vel_ned_mps, self.sensor_rng)
+
+    def metrics(self) -> dict[str, Any]:
+        return {
+            "n_drones": self.n,
+            "sim_time_s": round(self.t_s, 3),
+            "collisions": len(self.collisions),
+            "collision_events": [c.as_dict() for c in self.collisions],
+            "crashed": int(self.physics.crashed.sum()),
+            "min_distance_m": None if not np.isfinite(self.min_distance_m) else round(float(self.min_distance_m), 3),
+            "world": self.world.metrics(),
+        }
