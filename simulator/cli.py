@@ -48,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="cmd", required=True)
     run = sub.add_parser("run", help="run the simulator with one MAVLink endpoint per drone")
     run.add_argument("--drones", type=_positive_int, default=1, help="number of drones (default 1)")
-    run.add_argument("--world", default="empty", help="built-in world name (empty, flock, race, formation) or TOML file")
+    run.add_argument("--world", default="empty", help="built-in world (empty, flock, race, formation) or TOML file")
     run.add_argument("--lockstep", action="store_true", help="advance only when companions answered each tick")
     run.add_argument("--speed", type=_positive_float, default=1.0, help="real-time factor target (default 1)")
     run.add_argument("--base-port", type=_port, default=DEFAULT_BASE_PORT,
@@ -90,11 +90,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from simulator.mavlink.endpoint import PARAM_DEFS as MAV_PARAM_DEFS
+    from simulator.mavlink import PARAM_DEFS as MAV_PARAM_DEFS
     from simulator.mavlink.endpoint import MavlinkEndpoints
-    from simulator.physics.airframe import AirframeError, Airframe, default_airframe
+    from simulator.physics.airframe import Airframe, AirframeError, default_airframe
     from simulator.runner import SitlRunner
-    from simulator.sensors.noise import PARAM_DEFS as SENSOR_PARAM_DEFS
     from simulator.sim import Simulation
     from simulator.worlds.registry import WorldError, load_world_config, make_world, wind_config
 
@@ -112,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
     key = _read_key(args.signing_key) if args.signing_key else None
     try:
         sim = Simulation(args.drones, world, airframe, dt_s=1.0 / args.physics_hz, seed=args.seed,
-                         extra_param_defs=list(MAV_PARAM_DEFS) + list(SENSOR_PARAM_DEFS), wind=wind)
+                         extra_param_defs=MAV_PARAM_DEFS, wind=wind)
     except ValueError as exc:
         return fail(str(exc))
     for item in args.param:
@@ -132,10 +131,10 @@ def run(args: argparse.Namespace) -> int:
     truth = None
     if not args.no_truth:
         from fleet.bus.truth import TruthPublisher
-        from fleet.bus.zenoh_session import open_session
+        from fleet.ports import zenoh_config
 
-        session = open_session(connect=args.zenoh_connect, listen=args.zenoh_listen)
-        truth = TruthPublisher(session, args.fleet)
+        zcfg = zenoh_config(args.base_port, 0, args.zenoh_connect, args.zenoh_listen)
+        truth = TruthPublisher(args.fleet, args.drones, zenoh_config=zcfg)
     runner = SitlRunner(sim, endpoints, lockstep=args.lockstep, speed=args.speed, truth_publisher=truth)
 
     def on_signal(signum, frame):  # noqa: ANN001, ARG001
@@ -161,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
         wall = time.monotonic() - wall0
         metrics = sim.metrics()
         metrics.update({"wall_time_s": round(wall, 3), "real_time_factor": round(sim.t_s / max(wall, 1e-9), 3),
-                        "lockstep_timeouts": runner.stats.lockstep_timeouts, "mavlink": endpoints.counters_summary()})
+                        "lockstep_timeouts": runner.stats.lockstep_timeouts, "mavlink": {i + 1: endpoints.counters(i) for i in range(args.drones)}})
         if args.out:
             (args.out / "sim_metrics.json").write_text(json.dumps(metrics, indent=2))
         print(f"sitl: stopped at t={sim.t_s:.2f} s sim, {wall:.2f} s wall (x{metrics['real_time_factor']:.2f}), "

@@ -66,7 +66,7 @@ class SitlRunner:
         self._next_truth_t = 0.0
         self._next_sensor_t = 0.0
         self._sensors: dict = {}
-        self._fds = endpoints.fileno() if endpoints is not None else []
+        self._fds = endpoints.filenos() if endpoints is not None else []
 
     def stop(self) -> None:
         self.stopped = True

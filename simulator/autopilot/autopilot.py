@@ -305,14 +305,19 @@ class Autopilot:
             self._mode_logic(dt_s * self.pos_rate_div)
         self._step_count += 1
         ph = self.physics
-        att_ids = self.p.per_drone("ATT_CTRL").astype(int)
-        torque = np.zeros((self.n, 3))
-        for pid in np.unique(att_ids):
-            ctrl = self._attitude_controller(int(pid))
-            tq = ctrl.update(dt_s, self.q_sp, self.rate_sp, self.rate_only, ph.quat_wxyz, ph.omega_body_radps)
-            sel = att_ids == pid
-            torque[sel] = tq[sel]
-        cmd = self.mixer.wrench_to_rotor_cmd(self.thrust_sp_N, torque)
+        att = self.p["ATT_CTRL"]
+        if isinstance(att, float):  # every drone runs the same controller (the usual case)
+            torque = self._attitude_controller(int(att)).update(
+                dt_s, self.q_sp, self.rate_sp, self.rate_only, ph.quat_wxyz, ph.omega_body_radps)
+        else:
+            att_ids = att.astype(int)
+            torque = np.zeros((self.n, 3))
+            for pid in np.unique(att_ids):
+                ctrl = self._attitude_controller(int(pid))
+                tq = ctrl.update(dt_s, self.q_sp, self.rate_sp, self.rate_only, ph.quat_wxyz, ph.omega_body_radps)
+                sel = att_ids == pid
+                torque[sel] = tq[sel]
+        cmd = self.mixer.wrench_to_rotor_cmd_fast(self.thrust_sp_N, torque)
         idle = self.armed & ph.landed & (self.thrust_sp_N < 0.5 * self.airframe.weight_N)
         cmd[idle] = self.airframe.omega_min_radps
         cmd[~self.armed | ph.crashed] = 0.0

@@ -1,0 +1,547 @@
+"""In-process batch runner: the simulator core and the same controller objects, no sockets.
+
+What one SITL companion does per control tick (fleet/companion.py), reproduced for all drones:
+
+- telemetry: each control tick the drone's own state goes through the SITL sensor model
+  (simulator/sensors/noise.py `SensorModel`, SENS_* stds from each drone's parameters, seeded like
+  the MAVLink endpoint) and is rounded to float32 like the LOCAL_POSITION_NED / ATTITUDE_QUATERNION
+  fields on the wire; world sensors come from `sim.sensors()` every 0.1 s of sim time (the SITL
+  runner's cadence) and are offered while no older than 0.25 s (the companion's `sensors_at`);
+- bus: one `BusReceiver` per drone, fed with `encode_state` payloads (published at the bus rate,
+  20 Hz like the companion default) and `encode_truth` snapshots every 20 ms (the simulator's
+  truth period); the radio emulation (range, loss, latency, jitter) is the same code;
+- setpoints: `controller.update(obs, neighbours)` on the sim-time control grid, applied at the
+  tick's sim time through `autopilot.set_attitude_target` (as in lockstep SITL), mask 7 when the
+  controller gives no body rates; non-finite setpoints are not sent, thrust is clipped to 0..1;
+- mission: landed drones arm and take off (AUTO), setpoints stream from the start, and once
+  every drone holds, `on_mission_start` runs and OFFBOARD is requested (retried every 0.5 s).
+
+Differences from SITL (by design, see `run_batch`): all drones tick in lockstep with no transport
+delay between the setpoint and the autopilot; a bus message published at tick t is seen by
+neighbours from the next tick on (in SITL it depends on process timing); the sensor RNG streams
+are not bit-identical to the endpoint's (the endpoint draws for other messages too).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fleet.bus.codec import encode_state
+from fleet.bus.link_emulation import LinkParams
+from fleet.bus.receiver import BusReceiver
+from fleet.bus.truth import encode_truth
+from fleet.controllers import load_all, make_controller
+from fleet.controllers.base import Controller, Observation, VehicleInfo
+from fleet.scenario import CONTROLLER_SCHEMAS, Field, Scenario, load_scenario, parse_scenario
+from simulator.autopilot.modes import FlightMode
+from simulator.sensors.noise import STD_DEFAULTS, STD_NAMES, SensorModel, Truth
+from simulator.sim import Simulation
+
+MODE_RETRY_S = 0.5  # companion: OFFBOARD request retry period
+SENSOR_PERIOD_S = 0.1  # SITL runner: world sensors every 0.1 s of sim time
+SENSOR_MAX_AGE_S = 0.25  # companion: sensors_at max_age_s
+TRUTH_PERIOD_S = 0.02  # SITL runner: truth snapshot period
+BUS_RATE_HZ = 20.0  # companion default bus publish rate
+TAKEOFF_TIMEOUT_S = 120.0
+DEFAULT_TAKEOFF_ALT_M = 10.0
+_EPS = 1e-6
+
+
+class BatchError(RuntimeError):
+    """The batch run could not reach its mission phase (takeoff or OFFBOARD refused)."""
+
+
+# ---- scenario helpers --------------------------------------------------------------------------
+
+_PY_KIND = {float: "float", int: "int", str: "str", list: "floats", bool: "bool"}
+
+
+def ensure_controller_schemas() -> None:
+    """Register scenario schemas for shipped controllers that only declare a tuple SCENARIO_SCHEMA.
+
+    fleet.scenario knows only the controllers that call register_controller_schema (kcf); hover
+    and consensus declare `{key: (python_type, min, max)}`. Those are converted here (all keys
+    optional, default None, dropped before the controller sees them). Existing schemas are kept.
+    """
+    import importlib
+
+    reg = load_all()
+    for name, cls in reg.items():
+        if name in CONTROLLER_SCHEMAS:
+            continue
+        schema = getattr(importlib.import_module(cls.__module__), "SCENARIO_SCHEMA", None)
+        if not isinstance(schema, Mapping):
+            continue
+        out: dict[str, Field] = {}
+        for key, spec in schema.items():
+            if not (isinstance(spec, tuple) and spec and isinstance(spec[0], type) and spec[0] in _PY_KIND):
+                out = {}
+                break
+            lo = spec[1] if len(spec) > 1 else None
+            hi = spec[2] if len(spec) > 2 else None
+            out[key] = Field(_PY_KIND[spec[0]], None, lo, hi)
+        if out:
+            CONTROLLER_SCHEMAS[name] = out
+
+
+def _as_scenario(src: Scenario | Mapping[str, Any] | str | Path) -> Scenario:
+    if isinstance(src, Scenario):
+        return src
+    ensure_controller_schemas()
+    if isinstance(src, Mapping):
+        return parse_scenario(src)
+    return load_scenario(src)
+
+
+RUNNER_DEFAULTS: dict[str, float] = {
+    "physics_hz": 500.0,
+    "bus_rate_hz": BUS_RATE_HZ,
+    "truth_period_s": TRUTH_PERIOD_S,
+    "sensor_period_s": SENSOR_PERIOD_S,
+    "takeoff_timeout_s": TAKEOFF_TIMEOUT_S,
+}
+
+
+def apply_overrides(sc: Scenario, overrides: Mapping[str, Any] | None) -> tuple[Scenario, dict[str, float]]:
+    """Dotted overrides: fleet.X, world.X, controller.params.X, autopilot.NAME, or a runner key.
+
+    Runner keys (RUNNER_DEFAULTS): physics_hz, bus_rate_hz, truth_period_s, sensor_period_s,
+    takeoff_timeout_s. Returns the new scenario and the runner settings.
+    """
+    runner = dict(RUNNER_DEFAULTS)
+    fleet_kw: dict[str, Any] = {}
+    world = dict(sc.world.params)
+    ctl = dict(sc.controller.params)
+    ap = dict(sc.autopilot)
+    for key, val in (overrides or {}).items():
+        if key in runner:
+            runner[key] = float(val)
+        elif key.startswith("fleet."):
+            name = key[6:]
+            if name not in {f.name for f in dataclasses.fields(sc.fleet)}:
+                raise KeyError(f"override {key}: unknown fleet field")
+            fleet_kw[name] = val
+        elif key.startswith("world."):
+            world[key[6:]] = val
+        elif key.startswith("controller.params."):
+            ctl[key[18:]] = val
+        elif key.startswith("autopilot."):
+            ap[key[10:]] = float(val)
+        else:
+            raise KeyError(f"override {key!r}: use fleet.*, world.*, controller.params.*, autopilot.* or "
+                           f"one of {', '.join(RUNNER_DEFAULTS)}")
+    sc = dataclasses.replace(
+        sc,
+        fleet=dataclasses.replace(sc.fleet, **fleet_kw),
+        world=dataclasses.replace(sc.world, params=world),
+        controller=dataclasses.replace(sc.controller, params=ctl),
+        autopilot=ap,
+    )
+    return sc, runner
+
+
+def link_params(sc: Scenario, seed: int) -> LinkParams:
+    """The radio parameters the companion CLI derives from a scenario's [fleet] section."""
+    return LinkParams.from_dict({"seed": seed, "range_m": sc.fleet.range_m, "p_loss": sc.fleet.dropout,
+                                 "latency_s": sc.fleet.latency_ms / 1000.0, "jitter_s": sc.fleet.jitter_ms / 1000.0})
+
+
+# ---- result ------------------------------------------------------------------------------------
+
+
+@dataclass
+class BatchResult:
+    """Time series and summary of one batch run. Times are sim seconds; NED metres."""
+
+    scenario: str
+    n_drones: int
+    seed: int
+    duration_s: float
+    mission_start_t_s: float
+    times: np.ndarray  # (k,)
+    pos: np.ndarray  # (k, n, 3) true positions
+    vel: np.ndarray  # (k, n, 3) true velocities
+    ctrl_metrics: dict[str, np.ndarray]  # name -> (k, n), NaN where a drone did not report it
+    world_truth: dict[str, np.ndarray]  # name -> (k, ...) stacked world.truth() entries
+    sim_metrics: dict[str, Any]
+    bus: dict[str, Any]
+    wall_time_s: float
+    real_time_factor: float
+    ticks: int = 0
+    rejected_setpoints: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def delivery_ratio(self) -> float | None:
+        sent = self.bus["totals"].get("sent", 0)
+        return None if sent == 0 else self.bus["totals"]["delivered"] / sent
+
+    def to_metrics(self) -> dict[str, Any]:
+        """Summary figures (JSON-ready)."""
+        dr = self.delivery_ratio
+        return {
+            "scenario": self.scenario,
+            "n_drones": self.n_drones,
+            "seed": self.seed,
+            "duration_s": self.duration_s,
+            "collisions": self.sim_metrics["collisions"],
+            "crashed": self.sim_metrics["crashed"],
+            "min_distance_m": self.sim_metrics["min_distance_m"],
+            "wall_time_s": round(self.wall_time_s, 3),
+            "real_time_factor": round(self.real_time_factor, 3),
+            "delivery_ratio": None if dr is None else round(dr, 4),
+            "bus": self.bus["totals"],
+            "ticks": self.ticks,
+            "rejected_setpoints": self.rejected_setpoints,
+            "world": self.sim_metrics.get("world", {}),
+        }
+
+    def save(self, run_dir: str | Path) -> Path:
+        """Write metrics.json and series.npz (times, pos, vel, ctrl_*, truth_*) into run_dir."""
+        d = Path(run_dir)
+        d.mkdir(parents=True, exist_ok=True)
+        m = self.to_metrics()
+        m["collision_events"] = self.sim_metrics.get("collision_events", [])
+        (d / "metrics.json").write_text(json.dumps(m, indent=2, default=_json_default) + "\n", encoding="utf-8")
+        arrays: dict[str, np.ndarray] = {"times": self.times, "pos": self.pos, "vel": self.vel}
+        arrays.update({f"ctrl_{k}": v for k, v in self.ctrl_metrics.items()})
+        arrays.update({f"truth_{k}": v for k, v in self.world_truth.items()})
+        np.savez_compressed(d / "series.npz", **arrays)
+        return d
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+# ---- runner ------------------------------------------------------------------------------------
+
+
+class BatchRunner:
+    """Steps one Simulation with n controllers and n bus receivers. `run_batch` is the usual entry."""
+
+    def __init__(self, sc: Scenario, n: int, seed: int, runner: Mapping[str, float], takeoff_alt_m: float,
+                 record_every_s: float) -> None:
+        from simulator.mavlink import PARAM_DEFS
+        from simulator.worlds.registry import make_world, wind_config
+
+        self.sc = sc
+        self.n = n
+        self.seed = seed
+        self.takeoff_alt_m = takeoff_alt_m
+        world_cfg = dict(sc.world.params)
+        world = make_world(world_cfg, n, seed, sc.source)
+        self.sim = Simulation(n, world, dt_s=1.0 / runner["physics_hz"], seed=seed, extra_param_defs=PARAM_DEFS,
+                              wind=wind_config(world_cfg))
+        ap = self.sim.autopilot
+        for i in range(n):
+            for name, val in sc.autopilot.items():
+                ap.set_param(i, name, val)
+        self.std = np.array([[max(0.0, float(ap.params[i].get(nm, d))) for nm, d in zip(STD_NAMES, STD_DEFAULTS,
+                                                                                        strict=True)]
+                             for i in range(n)])
+        self.model = SensorModel(n, seed)  # the endpoint's seeding
+        self.rows = np.arange(n)
+        params = {k: v for k, v in sc.controller.params.items() if v is not None}
+        self.controllers: list[Controller] = []
+        for i in range(n):
+            veh = VehicleInfo(mass_kg=float(ap.params[i]["VEH_MASS_KG"]), max_thrust_N=float(ap.params[i]["THR_MAX_N"]))
+            self.controllers.append(make_controller(sc.controller.name, i, n, params, veh))
+        self.link = link_params(sc, seed)
+        self.receivers = [BusReceiver(i, n, "batch", self.link) for i in range(n)]
+        self.need_truth = math.isfinite(self.link.range_m)
+        self.period_s = 1.0 / sc.fleet.rate_hz
+        self.bus_period_s = 1.0 / runner["bus_rate_hz"]
+        self.truth_period_s = runner["truth_period_s"]
+        self.sensor_period_s = runner["sensor_period_s"]
+        self.takeoff_timeout_s = runner["takeoff_timeout_s"]
+        self.record_every_s = record_every_s
+        self._next_tick = 0.0
+        self._bus_next = np.full(n, -math.inf)  # RateLimiter schedule per drone
+        self._seq = np.zeros(n, dtype=np.int64)
+        self._next_truth = 0.0
+        self._next_sensor = 0.0
+        self._sensors: dict[str, dict[int, np.ndarray]] = {}
+        self._sensor_t: dict[str, float] = {}
+        self._first_sp_t = np.full(n, math.inf)
+        self.ticks = 0
+        self.setpoints_sent = 0
+        self.recording = False
+        self._next_rec = 0.0
+        self.rec_t: list[float] = []
+        self.rec_pos: list[np.ndarray] = []
+        self.rec_vel: list[np.ndarray] = []
+        self.rec_ctrl: list[list[dict[str, float]]] = []
+        self.rec_truth: list[dict[str, Any]] = []
+
+    # -- per-tick pieces ---------------------------------------------------------------------
+    def _telemetry(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Noisy own state of every drone (SITL sensor model, float32 like the MAVLink fields)."""
+        ph = self.sim.physics
+        truth = Truth(ph.pos_ned_m, ph.vel_ned_mps, ph.quat_wxyz, ph.omega_body_radps, ph.specific_force_body_mps2)
+        me = self.model.measure(self.rows, truth, self.std)
+        f32 = np.float32
+        return (me.pos_ned_m.astype(f32).astype(float), me.vel_ned_mps.astype(f32).astype(float),
+                me.quat_wxyz.astype(f32).astype(float), me.omega_body_radps.astype(f32).astype(float))
+
+    def _sensors_for(self, i: int, t: float) -> dict[str, np.ndarray]:
+        out: dict[str, np.ndarray] = {}
+        for kind, per in self._sensors.items():
+            if i in per and t - self._sensor_t[kind] <= SENSOR_MAX_AGE_S:
+                out[kind] = np.array(per[i], dtype=float)
+        return out
+
+    def _observations(self, t: float) -> list[Observation]:
+        pos, vel, q, w = self._telemetry()
+        ap = self.sim.autopilot
+        off = int(FlightMode.OFFBOARD)
+        return [Observation(t_s=t, drone_id=i, pos_ned_m=pos[i], vel_ned_mps=vel[i], quat_wxyz=q[i],
+                            omega_body_radps=w[i], armed=bool(ap.armed[i]),
+                            mode="OFFBOARD" if int(ap.mode[i]) == off else "OTHER", sensors=self._sensors_for(i, t))
+                for i in range(self.n)]
+
+    def _control_tick(self, t: float) -> list[Observation]:
+        ap = self.sim.autopilot
+        for rx in self.receivers:
+            rx.deliver(t)
+        obs = self._observations(t)
+        for i, (c, o) in enumerate(zip(self.controllers, obs, strict=True)):
+            sp = c.update(o, self.receivers[i].neighbours(t))
+            q = np.asarray(sp.quat_wxyz, dtype=float)
+            if np.all(np.isfinite(q)) and np.isfinite(sp.thrust_01):
+                thr = float(np.float32(np.clip(sp.thrust_01, 0.0, 1.0)))
+                if sp.body_rates_radps is None:
+                    mask, rates = 7, np.zeros(3)
+                else:
+                    mask, rates = 0, np.asarray(sp.body_rates_radps, dtype=float).astype(np.float32).astype(float)
+                ap.set_attitude_target(i, t, mask, q.astype(np.float32).astype(float), rates, thr)
+                self.setpoints_sent += 1
+                if self._first_sp_t[i] == math.inf:
+                    self._first_sp_t[i] = t
+        self._publish(t, obs)
+        self.ticks += 1
+        return obs
+
+    def _publish(self, t: float, obs: list[Observation]) -> None:
+        """Bus publish (RateLimiter semantics per drone); payloads reach every other receiver."""
+        for i, o in enumerate(obs):
+            nxt = self._bus_next[i]
+            if t < nxt - self.bus_period_s:
+                nxt = -math.inf
+            if t + 1e-12 < nxt:
+                continue
+            cand = nxt + self.bus_period_s
+            self._bus_next[i] = cand if t < cand else t + self.bus_period_s
+            try:
+                payload = encode_state(i, int(self._seq[i]), t, o.pos_ned_m, o.vel_ned_mps, self.controllers[i].block())
+            except ValueError:
+                continue  # a non-finite local state is not put on the air
+            self._seq[i] = (self._seq[i] + 1) % (2**32)
+            self.receivers[i].counters.published += 1
+            for j, rx in enumerate(self.receivers):
+                if j != i:
+                    rx.ingest(None, payload, t)
+
+    def _after_step(self) -> None:
+        sim = self.sim
+        t = sim.t_s
+        if self.need_truth and t + 1e-9 >= self._next_truth:
+            self._next_truth = t + self.truth_period_s
+            payload = encode_truth(t, sim.physics.pos_ned_m)
+            for rx in self.receivers:
+                rx.ingest_truth(payload)
+        if t + 1e-9 >= self._next_sensor:
+            self._next_sensor = t + self.sensor_period_s
+            for kind, per in sim.sensors().items():
+                self._sensors[kind] = {int(k): np.asarray(v) for k, v in per.items()}
+                self._sensor_t[kind] = t
+        if self.recording and t + 1e-9 >= self._next_rec:
+            self._next_rec += self.record_every_s
+            self._record(t)
+
+    def _record(self, t: float) -> None:
+        ph = self.sim.physics
+        self.rec_t.append(t)
+        self.rec_pos.append(ph.pos_ned_m.copy())
+        self.rec_vel.append(ph.vel_ned_mps.copy())
+        self.rec_ctrl.append([c.metrics() for c in self.controllers])
+        self.rec_truth.append({k: np.array(v, dtype=float) for k, v in self.sim.world.truth().items()})
+
+    def advance_to(self, t_end: float, until: Any = None) -> bool:
+        """Step physics (and control ticks on the sim-time grid) until t_end or until() is true."""
+        sim = self.sim
+        while sim.t_s < t_end - 1e-9:
+            t = sim.t_s
+            if t + _EPS >= self._next_tick:
+                self._next_tick = (math.floor(t / self.period_s + _EPS) + 1) * self.period_s
+                self._control_tick(t)
+                if until is not None and until():
+                    return True
+            sim.step()
+            self._after_step()
+        return until is not None and bool(until())
+
+    # -- phases ------------------------------------------------------------------------------
+    def takeoff(self) -> None:
+        """Arm and take off every landed drone; run until all hold (air starts already do)."""
+        ap, ph = self.sim.autopilot, self.sim.physics
+        landed = np.flatnonzero(ph.landed & ~ph.crashed)
+        for i in landed:
+            r = ap.arm(int(i))
+            if r.result != 0:
+                raise BatchError(f"drone {i}: arm refused: {r.reason}")
+            r = ap.takeoff(int(i), self.takeoff_alt_m)
+            if r.result != 0:
+                raise BatchError(f"drone {i}: takeoff refused: {r.reason}")
+        hold = int(FlightMode.HOLD)
+
+        def all_hold() -> bool:
+            return bool(np.all((ap.mode == hold) | ph.crashed))
+
+        if not self.advance_to(self.sim.t_s + self.takeoff_timeout_s, all_hold):
+            raise BatchError(f"takeoff not finished after {self.takeoff_timeout_s} s: modes {ap.mode.tolist()}")
+
+    def start_mission(self) -> None:
+        """on_mission_start, then OFFBOARD once setpoints streamed >= COM_OF_STRM_T (retried like the companion)."""
+        ap, ph = self.sim.autopilot, self.sim.physics
+        t = self.sim.t_s
+        obs = self._observations(t)
+        for c, o in zip(self.controllers, obs, strict=True):
+            start = getattr(c, "on_mission_start", None)
+            if start is not None:
+                start(o)
+        strm = max(float(ap.params[i]["COM_OF_STRM_T"]) for i in range(self.n))
+        off = int(FlightMode.OFFBOARD)
+        deadline = t + 10.0
+        while True:
+            t = self.sim.t_s
+            for i in range(self.n):
+                if int(ap.mode[i]) != off and not ph.crashed[i] and t - self._first_sp_t[i] >= strm - _EPS:
+                    ap.set_mode(i, 6, 0)
+            if bool(np.all((ap.mode == off) | ph.crashed)):
+                return
+            if t > deadline:
+                raise BatchError(f"OFFBOARD not entered by all drones: modes {ap.mode.tolist()}")
+            step = MODE_RETRY_S if np.all(np.isfinite(self._first_sp_t)) else self.period_s
+            self.advance_to(t + step)
+
+    def run_mission(self, duration_s: float) -> float:
+        t0 = self.sim.t_s
+        self.recording = True
+        self._next_rec = t0
+        self._record(t0)
+        self._next_rec = t0 + self.record_every_s
+        self.advance_to(t0 + duration_s)
+        return t0
+
+    def result(self, duration_s: float, t0: float, wall_s: float) -> BatchResult:
+        k = len(self.rec_t)
+        names = sorted({key for row in self.rec_ctrl for m in row for key in m})
+        ctrl = {nm: np.array([[m.get(nm, np.nan) for m in row] for row in self.rec_ctrl], dtype=float).reshape(k, self.n)
+                for nm in names}
+        truth: dict[str, np.ndarray] = {}
+        for key in sorted({key for d in self.rec_truth for key in d}):
+            try:
+                truth[key] = np.stack([d[key] for d in self.rec_truth])
+            except (KeyError, ValueError):
+                pass  # ragged or intermittent entries are left out of the arrays
+        sim_time = self.sim.t_s
+        return BatchResult(
+            scenario=self.sc.name, n_drones=self.n, seed=self.seed, duration_s=duration_s, mission_start_t_s=t0,
+            times=np.array(self.rec_t), pos=np.array(self.rec_pos).reshape(k, self.n, 3),
+            vel=np.array(self.rec_vel).reshape(k, self.n, 3), ctrl_metrics=ctrl, world_truth=truth,
+            sim_metrics=self.sim.metrics(), bus=bus_summary(self.receivers), wall_time_s=wall_s,
+            real_time_factor=sim_time / wall_s if wall_s > 0 else math.inf, ticks=self.ticks,
+            rejected_setpoints=int(self.sim.autopilot.rejected_setpoints.sum()),
+            extra={"sim_time_s": sim_time, "setpoints_sent": self.setpoints_sent},
+        )
+
+
+def bus_summary(receivers: list[BusReceiver]) -> dict[str, Any]:
+    """Counters summed over receivers ("totals") plus the link matrices [receiver, sender]."""
+    totals: dict[str, int] = {}
+    for rx in receivers:
+        for k, v in rx.counters.totals().items():
+            totals[k] = totals.get(k, 0) + int(v)
+    links = {f: np.stack([rx.counters.links[f] for rx in receivers]) for f in receivers[0].counters.links}
+    return {"totals": totals, "links": links}
+
+
+def run_batch(
+    scenario_or_path: Scenario | Mapping[str, Any] | str | Path,
+    *,
+    n_drones: int | None = None,
+    duration_s: float | None = None,
+    seed: int | None = None,
+    overrides: Mapping[str, Any] | None = None,
+    takeoff_alt_m: float | None = None,
+    record_every_s: float = 0.1,
+) -> BatchResult:
+    """Run one scenario in-process: takeoff, OFFBOARD, then duration_s of sim time under the controller.
+
+    n_drones/duration_s/seed default to the scenario's [fleet] values; seed seeds spawn, wind,
+    sensor noise and the radio, as in SITL. overrides: see `apply_overrides`. Wall time and the
+    real-time factor cover the whole run (takeoff included), sim time over wall time.
+    """
+    sc, runner = apply_overrides(_as_scenario(scenario_or_path), overrides)
+    n = int(n_drones if n_drones is not None else sc.fleet.n_drones)
+    dur = float(duration_s if duration_s is not None else sc.fleet.duration_s)
+    sd = int(seed if seed is not None else sc.fleet.seed)
+    if takeoff_alt_m is None:
+        takeoff_alt_m = float(sc.world.params.get("takeoff_alt_m", DEFAULT_TAKEOFF_ALT_M))
+    w0 = time.perf_counter()
+    br = BatchRunner(sc, n, sd, runner, float(takeoff_alt_m), record_every_s)
+    br.takeoff()
+    br.start_mission()
+    t0 = br.run_mission(dur)
+    return br.result(dur, t0, time.perf_counter() - w0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m fleet.batch", description="in-process batch run of a scenario")
+    p.add_argument("scenario", help="scenario TOML file")
+    p.add_argument("--drones", type=int, default=None)
+    p.add_argument("--duration", type=float, default=None, help="mission sim seconds (after OFFBOARD)")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--out", default=None, help="run directory for metrics.json and series.npz")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override, e.g. fleet.dropout=0.2 or physics_hz=1000 (repeatable)")
+    args = p.parse_args(argv)
+    overrides: dict[str, Any] = {}
+    for kv in args.set:
+        key, sep, val = kv.partition("=")
+        if not sep:
+            p.error(f"--set {kv!r}: expected KEY=VALUE")
+        try:
+            overrides[key] = json.loads(val)
+        except json.JSONDecodeError:
+            overrides[key] = val
+    try:
+        res = run_batch(args.scenario, n_drones=args.drones, duration_s=args.duration, seed=args.seed,
+                        overrides=overrides)
+    except (BatchError, ValueError, KeyError, OSError) as exc:
+        print(f"fleet.batch: error: {exc}", file=sys.stderr)
+        return 2
+    if args.out:
+        res.save(args.out)
+    print(json.dumps(res.to_metrics(), indent=2, default=_json_default))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

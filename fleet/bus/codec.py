@@ -1,0 +1,175 @@
+"""Versioned binary codec for neighbour-bus state messages (struct, little-endian, never pickle).
+
+Layout of a STATE payload (version 1), 66 bytes + 8 bytes per block element::
+
+    offset size type     field
+    0      1    u8       magic 0x53 ('S', the message kind)
+    1      1    u8       version (1)
+    2      2    i16      drone_id (signed so a negative id is representable and rejected)
+    4      4    u32      seq, per-sender sequence number (starts at 0, +1 per published message)
+    8      8    f64      t_s, sim time at which the sender published, seconds
+    16     24   3 x f64  pos_ned_m
+    40     24   3 x f64  vel_ned_mps
+    64     2    u16      k = block length (number of float64 elements)
+    66     8k   k x f64  controller-specific block
+
+Decoding never raises: every failure returns a reason string from `REJECT_REASONS` so that the
+receiver can count it. Nothing that fails validation is ever applied.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+
+STATE_MAGIC = 0x53
+STATE_VERSION = 1
+MAX_BLOCK_LEN = 1024  # float64 elements; bigger is rejected as "block_too_long"
+
+_HEADER = struct.Struct("<BBhId6dH")
+HEADER_SIZE = _HEADER.size  # 66
+
+# Every reason a decoded (or transport-level) message can be rejected for, in a fixed order.
+REJECT_REASONS: tuple[str, ...] = (
+    "truncated",  # shorter than the header or than header + block
+    "bad_magic",  # first byte is not STATE_MAGIC (garbage or another message kind)
+    "bad_version",  # magic fine, version unknown
+    "bad_length",  # trailing bytes after the declared block
+    "block_too_long",  # declared block length > MAX_BLOCK_LEN
+    "non_finite",  # NaN/Inf in time, position, velocity or block
+    "bad_time",  # negative sim time
+    "unknown_id",  # drone_id < 0 or >= n_drones
+    "future",  # t_s > receiver sim time + future tolerance
+    "bad_key",  # key expression does not parse as swarm/<fleet>/drone/<id>/state
+    "key_mismatch",  # id in the key differs from the id in the payload
+    "replay",  # seq not increasing and time not increasing (duplicate or replayed message)
+)
+
+
+@dataclass(frozen=True)
+class StateMsg:
+    """A validated state message."""
+
+    drone_id: int
+    seq: int
+    t_s: float
+    pos_ned_m: np.ndarray  # (3,) float64
+    vel_ned_mps: np.ndarray  # (3,) float64
+    block: np.ndarray  # (k,) float64
+    size_bytes: int  # payload size on the wire, for the bandwidth emulation
+
+
+def encode_state(
+    drone_id: int,
+    seq: int,
+    t_s: float,
+    pos_ned_m: np.ndarray,
+    vel_ned_mps: np.ndarray,
+    block: np.ndarray | None = None,
+    *,
+    validate: bool = True,
+    version: int = STATE_VERSION,
+    magic: int = STATE_MAGIC,
+) -> bytes:
+    """Pack one state message. With validate=True (default) bad local input raises ValueError.
+
+    validate=False / version / magic exist so tests can build hostile payloads.
+    """
+    pos = np.asarray(pos_ned_m, dtype=np.float64).reshape(3)
+    vel = np.asarray(vel_ned_mps, dtype=np.float64).reshape(3)
+    blk = np.zeros(0) if block is None else np.asarray(block, dtype=np.float64).reshape(-1)
+    if validate:
+        if not (0 <= drone_id <= 32767):
+            raise ValueError(f"drone_id {drone_id} out of range")
+        if not (0 <= seq < 2**32):
+            raise ValueError(f"seq {seq} out of range")
+        if not (math.isfinite(t_s) and t_s >= 0.0):
+            raise ValueError(f"bad t_s {t_s}")
+        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel)) and np.all(np.isfinite(blk))):
+            raise ValueError("non-finite position, velocity or block")
+        if blk.size > MAX_BLOCK_LEN:
+            raise ValueError(f"block of {blk.size} > {MAX_BLOCK_LEN} elements")
+    head = _HEADER.pack(magic, version, drone_id, seq, t_s, *pos, *vel, blk.size)
+    return head + blk.astype("<f8").tobytes()
+
+
+def decode_state(
+    buf: bytes,
+    n_drones: int,
+    t_now_s: float | None = None,
+    future_tol_s: float = 1.0,
+) -> tuple[StateMsg | None, str | None]:
+    """Validate and unpack. Returns (msg, None) or (None, reason); never raises.
+
+    t_now_s is the receiver's sim time; a message stamped later than t_now_s + future_tol_s is
+    rejected as "future" (the tolerance absorbs the normal skew between processes' sim clocks).
+    """
+    try:
+        if len(buf) < HEADER_SIZE:
+            if len(buf) >= 1 and buf[0] != STATE_MAGIC:
+                return None, "bad_magic"
+            if len(buf) >= 2 and buf[1] != STATE_VERSION:
+                return None, "bad_version"
+            return None, "truncated"
+        magic, version, drone_id, seq, t_s, px, py, pz, vx, vy, vz, k = _HEADER.unpack_from(buf, 0)
+        if magic != STATE_MAGIC:
+            return None, "bad_magic"
+        if version != STATE_VERSION:
+            return None, "bad_version"
+        if k > MAX_BLOCK_LEN:
+            return None, "block_too_long"
+        need = HEADER_SIZE + 8 * k
+        if len(buf) < need:
+            return None, "truncated"
+        if len(buf) > need:
+            return None, "bad_length"
+        block = np.frombuffer(buf, dtype="<f8", count=k, offset=HEADER_SIZE).astype(np.float64)
+        if not all(map(math.isfinite, (t_s, px, py, pz, vx, vy, vz))) or (k and not np.isfinite(block).all()):
+            return None, "non_finite"
+        if t_s < 0.0:
+            return None, "bad_time"
+        if drone_id < 0 or drone_id >= n_drones:
+            return None, "unknown_id"
+        if t_now_s is not None and t_s > t_now_s + future_tol_s:
+            return None, "future"
+        return (
+            StateMsg(drone_id, seq, t_s, np.array((px, py, pz)), np.array((vx, vy, vz)), block, len(buf)),
+            None,
+        )
+    except Exception:  # hostile input must never escape as an exception
+        return None, "bad_length"
+
+
+def state_key(fleet: str, drone_id: int) -> str:
+    """Key expression on which drone `drone_id` publishes its state."""
+    return f"swarm/{fleet}/drone/{drone_id}/state"
+
+
+def stats_key(fleet: str, drone_id: int) -> str:
+    """Key expression on which drone `drone_id` publishes its bus counters (JSON, ~1 Hz)."""
+    return f"swarm/{fleet}/drone/{drone_id}/stats"
+
+
+def truth_key(fleet: str) -> str:
+    """Key expression on which the simulator publishes ground truth (radio emulation only)."""
+    return f"swarm/{fleet}/truth"
+
+
+def parse_state_key(key: str, fleet: str) -> int | None:
+    """Drone id from 'swarm/<fleet>/drone/<id>/state', or None if the key does not match."""
+    parts = key.split("/")
+    if len(parts) != 5 or parts[0] != "swarm" or parts[1] != fleet or parts[2] != "drone":
+        return None
+    if parts[4] != "state" or not parts[3].isdigit() or len(parts[3]) > 6:
+        return None
+    return int(parts[3])
+
+
+def check_fleet_name(fleet: str) -> str:
+    """Fleet names go into key expressions: letters, digits, '_' and '-' only."""
+    if not fleet or not all(c.isalnum() or c in "_-" for c in fleet) or not fleet.isascii():
+        raise ValueError(f"bad fleet name {fleet!r}: use [A-Za-z0-9_-]+")
+    return fleet

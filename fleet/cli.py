@@ -1,0 +1,217 @@
+"""`fleet up|down|companion`: the companion computers of a swarm."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from fleet.ports import DEFAULT_FLEET, DEFAULT_MAVLINK_BASE_PORT
+
+
+def _int_at_least(lo: int):  # noqa: ANN202
+    def parse(s: str) -> int:
+        try:
+            v = int(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {s!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"must be at least {lo}, got {v}")
+        return v
+    return parse
+
+
+def _float_in(lo: float, hi: float):  # noqa: ANN202
+    def parse(s: str) -> float:
+        try:
+            v = float(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"must be in [{lo}, {hi}], got {v}")
+        return v
+    return parse
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--drones", type=_int_at_least(1), help="number of drones (default: scenario's, else 1)")
+    p.add_argument("--controller", help="controller name (hover, consensus, kcf, lqr_race, formation)")
+    p.add_argument("--scenario", type=Path, help="scenario TOML (controller, its parameters, radio)")
+    p.add_argument("--base-port", type=_int_at_least(1024), default=DEFAULT_MAVLINK_BASE_PORT,
+                   help=f"drone i's MAVLink endpoint is UDP base+i (default {DEFAULT_MAVLINK_BASE_PORT})")
+    p.add_argument("--host", default="127.0.0.1", help="simulator host (default 127.0.0.1)")
+    p.add_argument("--fleet", default=DEFAULT_FLEET, help=f"fleet name, the Zenoh key prefix (default {DEFAULT_FLEET})")
+    p.add_argument("--range", dest="range_m", type=_float_in(0.0, 1e9), help="radio range (m)")
+    p.add_argument("--dropout", type=_float_in(0.0, 1.0), help="Bernoulli message loss probability")
+    p.add_argument("--latency-ms", type=_float_in(0.0, 1e5), help="radio latency (ms of sim time)")
+    p.add_argument("--jitter-ms", type=_float_in(0.0, 1e5), help="radio latency jitter (ms)")
+    p.add_argument("--seed", type=int, help="seed for the radio emulation (default: scenario's, else 0)")
+    p.add_argument("--control-hz", type=_float_in(1.0, 1000.0), help="control rate (default: scenario's, else 50)")
+    p.add_argument("--autostart", action="store_true", help="start the mission without waiting for the GCS")
+    p.add_argument("--signing-key", type=Path, help="MAVLink 2 signing key file (same as sitl's)")
+    p.add_argument("--zenoh-connect", action="append", default=[], help="Zenoh endpoint to connect to")
+    p.add_argument("--zenoh-listen", action="append", default=[], help="Zenoh endpoint to listen on")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="fleet", description="swarm-sitl companion computers")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    up = sub.add_parser("up", help="start one companion process per drone and supervise them")
+    _common(up)
+    up.add_argument("--run-dir", type=Path, help="where per-companion logs go (default runs/fleet-<fleet>-<time>)")
+    up.add_argument("--timeout", type=_float_in(1.0, 3600.0), default=60.0, help="startup timeout (s)")
+    down = sub.add_parser("down", help="stop the companions started by `fleet up`")
+    down.add_argument("--fleet", default=DEFAULT_FLEET)
+    down.add_argument("--base-port", type=_int_at_least(1024), default=DEFAULT_MAVLINK_BASE_PORT)
+    comp = sub.add_parser("companion", help="run one companion (what `fleet up` starts)")
+    comp.add_argument("--id", type=_int_at_least(0), required=True, help="drone index (sysid - 1)")
+    _common(comp)
+    return ap
+
+
+def companion_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """Merge scenario file and flags (flags win) into CompanionConfig keyword arguments."""
+    from fleet.scenario import ScenarioError, load_scenario
+
+    out: dict[str, Any] = {"controller": None, "controller_params": {}, "n_drones": 1, "seed": 0,
+                           "control_rate_hz": 50.0, "link": {}}
+    if args.scenario is not None:
+        try:
+            sc = load_scenario(args.scenario)
+        except (ScenarioError, OSError) as exc:
+            raise SystemExit(f"fleet: error: {exc}") from None
+        out.update(controller=sc.controller.name, controller_params=dict(sc.controller.params),
+                   n_drones=sc.fleet.n_drones, seed=sc.fleet.seed, control_rate_hz=sc.fleet.rate_hz)
+        out["link"] = {"range_m": sc.fleet.range_m, "p_loss": sc.fleet.dropout,
+                       "latency_s": sc.fleet.latency_ms / 1000.0, "jitter_s": sc.fleet.jitter_ms / 1000.0}
+    if args.controller:
+        if out["controller"] and args.controller != out["controller"]:
+            out["controller_params"] = {}
+        out["controller"] = args.controller
+    if out["controller"] is None:
+        raise SystemExit("fleet: error: give --controller NAME or --scenario FILE")
+    from fleet.controllers import load_all
+
+    known = load_all()
+    if out["controller"] not in known:
+        raise SystemExit(f"fleet: error: unknown controller {out['controller']!r}; known: {', '.join(sorted(known))}")
+    if args.drones:
+        out["n_drones"] = args.drones
+    if args.seed is not None:
+        out["seed"] = args.seed
+    if args.control_hz:
+        out["control_rate_hz"] = args.control_hz
+    link = out["link"]
+    if args.range_m is not None:
+        link["range_m"] = args.range_m
+    if args.dropout is not None:
+        link["p_loss"] = args.dropout
+    if args.latency_ms is not None:
+        link["latency_s"] = args.latency_ms / 1000.0
+    if args.jitter_ms is not None:
+        link["jitter_s"] = args.jitter_ms / 1000.0
+    return out
+
+
+def _forward_args(args: argparse.Namespace) -> list[str]:
+    """The flags `fleet up` passes on to every companion."""
+    out: list[str] = []
+    for flag, val in (("--drones", args.drones), ("--controller", args.controller), ("--scenario", args.scenario),
+                      ("--base-port", args.base_port), ("--host", args.host), ("--fleet", args.fleet),
+                      ("--range", args.range_m), ("--dropout", args.dropout), ("--latency-ms", args.latency_ms),
+                      ("--jitter-ms", args.jitter_ms), ("--seed", args.seed), ("--control-hz", args.control_hz),
+                      ("--signing-key", args.signing_key)):
+        if val is not None:
+            out += [flag, str(val)]
+    for ep in args.zenoh_connect:
+        out += ["--zenoh-connect", ep]
+    for ep in args.zenoh_listen:
+        out += ["--zenoh-listen", ep]
+    if args.autostart:
+        out.append("--autostart")
+    return out
+
+
+def cmd_companion(args: argparse.Namespace) -> int:
+    from fleet.companion import CompanionConfig, run_companion
+
+    s = companion_settings(args)
+    if args.id >= s["n_drones"]:
+        raise SystemExit(f"fleet: error: --id {args.id} but the fleet has {s['n_drones']} drone(s)")
+    key = None
+    if args.signing_key:
+        from simulator.cli import _read_key
+
+        key = _read_key(args.signing_key)
+    cfg = CompanionConfig(drone_id=args.id, host=args.host, base_port=args.base_port, fleet=args.fleet,
+                          signing_key=key, autostart=args.autostart, zenoh_connect=args.zenoh_connect,
+                          zenoh_listen=args.zenoh_listen, **s)
+    return run_companion(cfg)
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.progress import Progress
+
+    from fleet.launcher import FleetLauncher, state_file
+
+    s = companion_settings(args)  # validate once here, before starting N processes
+    n = s["n_drones"]
+    if state_file(args.fleet, args.base_port).exists():
+        print(f"fleet: error: a fleet {args.fleet!r} on base port {args.base_port} is already up "
+              f"({state_file(args.fleet, args.base_port)}); run `fleet down` first", file=sys.stderr)
+        return 2
+    run_dir = args.run_dir or Path("runs") / f"fleet-{args.fleet}-{time.strftime('%Y%m%d-%H%M%S')}"
+    launcher = FleetLauncher(n, _forward_args(args), run_dir, args.fleet, args.base_port)
+    console = Console(stderr=True)
+    stop = {"flag": False}
+
+    def on_signal(signum, frame):  # noqa: ANN001, ARG001
+        stop["flag"] = True
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        with Progress(console=console, transient=True) as prog:
+            task = prog.add_task(f"starting {n} companions ({s['controller']})", total=n)
+            failed = launcher.up(args.timeout, lambda done, tot: prog.update(task, completed=done))
+        if failed:
+            for msg in launcher.check():
+                console.print(f"[red]{msg}")
+            console.print(f"[red]fleet: {len(failed)} companion(s) not ready: {failed} (logs in {launcher.log_dir})")
+            return 1
+        console.print(f"fleet: {n} companions up ({s['controller']}), logs in {launcher.log_dir}; "
+                      "`fleet down` or Ctrl-C stops them")
+        while not stop["flag"]:
+            for msg in launcher.check():
+                console.print(f"[red]fleet: {msg}")
+            if not launcher.alive():
+                console.print("[red]fleet: every companion has exited")
+                return 1
+            time.sleep(0.5)
+        return 0
+    finally:
+        launcher.down()
+
+
+def cmd_down(args: argparse.Namespace) -> int:
+    from fleet.launcher import stop_from_state
+
+    try:
+        print(f"fleet: {stop_from_state(args.fleet, args.base_port)}")
+    except FileNotFoundError as exc:
+        print(f"fleet: error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return {"up": cmd_up, "down": cmd_down, "companion": cmd_companion}[args.cmd](args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,165 @@
+"""Virtual acceleration -> collective thrust and attitude (the shared outer/inner-loop interface).
+
+Every position-level controller (KCF flocking, LQR racing, formation) produces a virtual
+acceleration ``u`` (world NED, m/s^2): the acceleration the drone should have, gravity included
+in the plant. This module turns it into a thrust U1 (N) and an attitude quaternion (wxyz,
+body FRD -> world NED) so that the rigid-body translational equation
+
+    v_dot = R(q) @ [0, 0, -U1/m] + [0, 0, g]          (NED, thrust along -z_body)
+
+reproduces ``u`` exactly whenever no limit is active.
+
+Paper 000 (z up) writes U1 = m sqrt(ux^2 + uy^2 + (uz + g)^2),
+phi_d = asin(m/U1 (ux sin psi - uy cos psi)), theta_d = acos((uz + g) m / (U1 cos phi_d)).
+In NED (uz positive down) the same conversion is, with a = g - u_z (the vertical specific-force
+demand, > 0 in hover) and U1 = m sqrt(ux^2 + uy^2 + a^2):
+
+    phi_d   = asin( m/U1 (u_y cos psi - u_x sin psi) )
+    theta_d = atan2( -(u_x cos psi + u_y sin psi), a )
+
+(derived from R e3 = -(u - g e3) m/U1 with R = Rz(psi) Ry(theta) Rx(phi), ZYX). The paper's acos
+returns theta >= 0 only and so loses the sign of the pitch; the atan2 form above keeps it and is
+equal in magnitude (cos theta = a m / (U1 cos phi)). North acceleration gives theta < 0: nose
+down in FRD; east acceleration gives phi > 0: right wing down.
+
+Limits, applied in this priority (documented contract for every controller):
+  1. vertical first: a = g - u_z is clipped into [min_thrust_N/m, max_thrust_N/m] (so a
+     commanded free fall or inverted thrust becomes min thrust, level);
+  2. then the horizontal part is scaled down (direction kept) so that the tilt stays within
+     max_tilt_rad and the total thrust within max_thrust_N.
+The returned ``accel_limited_ned_mps2`` is the acceleration the attitude/thrust really produce.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+G_MPS2 = 9.81
+
+
+@dataclass
+class AttitudeCommand:
+    """Output of :func:`accel_to_attitude`; leading shape (N,) or () follows the input."""
+
+    quat_wxyz: np.ndarray  # (..., 4) body FRD -> world NED
+    thrust_N: np.ndarray  # (...,) total thrust U1
+    thrust_01: np.ndarray  # (...,) U1 / max_thrust_N, in [0, 1]
+    roll_rad: np.ndarray  # (...,) phi_d
+    pitch_rad: np.ndarray  # (...,) theta_d
+    yaw_rad: np.ndarray  # (...,) psi_d
+    accel_limited_ned_mps2: np.ndarray  # (..., 3) acceleration actually commanded
+    saturated: np.ndarray  # (...,) bool, any limit active
+
+
+def euler_zyx_to_quat_wxyz(roll_rad: np.ndarray, pitch_rad: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
+    """ZYX Euler (rad) -> quaternion wxyz, q = qz(yaw) * qy(pitch) * qx(roll). Broadcasts."""
+    cr, sr = np.cos(np.asarray(roll_rad) / 2), np.sin(np.asarray(roll_rad) / 2)
+    cp, sp = np.cos(np.asarray(pitch_rad) / 2), np.sin(np.asarray(pitch_rad) / 2)
+    cy, sy = np.cos(np.asarray(yaw_rad) / 2), np.sin(np.asarray(yaw_rad) / 2)
+    w = cr * cp * cy + sr * sp * sy
+    x = sr * cp * cy - cr * sp * sy
+    y = cr * sp * cy + sr * cp * sy
+    z = cr * cp * sy - sr * sp * cy
+    return np.stack(np.broadcast_arrays(w, x, y, z), axis=-1)
+
+
+def quat_wxyz_to_rotmat(q_wxyz: np.ndarray) -> np.ndarray:
+    """Quaternion wxyz (..., 4) -> rotation matrix (..., 3, 3), body -> world. Normalises."""
+    q = np.asarray(q_wxyz, dtype=float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    r = np.empty(q.shape[:-1] + (3, 3))
+    r[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    r[..., 0, 1] = 2 * (x * y - w * z)
+    r[..., 0, 2] = 2 * (x * z + w * y)
+    r[..., 1, 0] = 2 * (x * y + w * z)
+    r[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    r[..., 1, 2] = 2 * (y * z - w * x)
+    r[..., 2, 0] = 2 * (x * z - w * y)
+    r[..., 2, 1] = 2 * (y * z + w * x)
+    r[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return r
+
+
+def quat_wxyz_to_euler_zyx(q_wxyz: np.ndarray) -> np.ndarray:
+    """Quaternion wxyz (..., 4) -> ZYX Euler (..., 3) as [roll, pitch, yaw] in rad."""
+    q = np.asarray(q_wxyz, dtype=float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2 * (w * y - x * z), -1.0, 1.0))
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.stack([roll, pitch, yaw], axis=-1)
+
+
+def accel_to_attitude(
+    u_ned_mps2: np.ndarray,
+    yaw_rad: float | np.ndarray,
+    mass_kg: float,
+    max_thrust_N: float,
+    *,
+    g_mps2: float = G_MPS2,
+    max_tilt_rad: float = math.radians(45.0),
+    min_thrust_N: float = 0.0,
+) -> AttitudeCommand:
+    """Convert virtual acceleration u (NED, m/s^2, shape (3,) or (N, 3)) and desired yaw (rad)
+    into thrust (N), thrust_01 and attitude quaternion wxyz, with tilt and thrust limits.
+
+    Priority: vertical acceleration is kept first (clipped only by the thrust limits), then the
+    horizontal acceleration is scaled (direction kept) to respect tilt and max thrust.
+    """
+    if not (mass_kg > 0 and max_thrust_N > 0 and g_mps2 > 0):
+        raise ValueError("mass_kg, max_thrust_N and g_mps2 must be > 0")
+    if not 0.0 <= min_thrust_N <= max_thrust_N:
+        raise ValueError("need 0 <= min_thrust_N <= max_thrust_N")
+    if not 0.0 <= max_tilt_rad < math.pi / 2:
+        raise ValueError("max_tilt_rad must be in [0, pi/2)")
+    u = np.asarray(u_ned_mps2, dtype=float)
+    if u.shape[-1] != 3 or u.ndim > 2:
+        raise ValueError(f"u_ned_mps2 must have shape (3,) or (N, 3), got {u.shape}")
+    u = np.where(np.isfinite(u), u, 0.0)  # a non-finite demand becomes hover on that axis
+    yaw = np.broadcast_to(np.asarray(yaw_rad, dtype=float), u.shape[:-1])
+
+    a_min = min_thrust_N / mass_kg
+    a_max = max_thrust_N / mass_kg
+    a_v_raw = g_mps2 - u[..., 2]  # vertical specific force demand, up positive
+    a_v = np.clip(a_v_raw, a_min, a_max)
+    h_vec = u[..., :2]
+    h = np.linalg.norm(h_vec, axis=-1)
+    h_max = np.minimum(a_v * math.tan(max_tilt_rad), np.sqrt(np.maximum(a_max**2 - a_v**2, 0.0)))
+    scale = np.where(h > h_max, h_max / np.where(h > 0, h, 1.0), 1.0)
+    h_vec = h_vec * scale[..., None]
+    saturated = (a_v != a_v_raw) | (scale < 1.0)
+
+    ux, uy = h_vec[..., 0], h_vec[..., 1]
+    spec = np.sqrt(ux**2 + uy**2 + a_v**2)  # U1 / m
+    thrust = mass_kg * spec
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    safe = np.where(spec > 0, spec, 1.0)
+    roll = np.where(spec > 0, np.arcsin(np.clip((uy * cy - ux * sy) / safe, -1.0, 1.0)), 0.0)
+    pitch = np.where(spec > 0, np.arctan2(-(ux * cy + uy * sy), a_v), 0.0)
+    quat = euler_zyx_to_quat_wxyz(roll, pitch, yaw)
+    u_lim = np.stack([ux, uy, g_mps2 - a_v], axis=-1)
+    return AttitudeCommand(
+        quat_wxyz=quat,
+        thrust_N=thrust,
+        thrust_01=np.clip(thrust / max_thrust_N, 0.0, 1.0),
+        roll_rad=roll,
+        pitch_rad=pitch,
+        yaw_rad=np.array(yaw, dtype=float),
+        accel_limited_ned_mps2=u_lim,
+        saturated=saturated,
+    )
+
+
+def thrust_attitude_to_accel(
+    quat_wxyz: np.ndarray, thrust_N: np.ndarray, mass_kg: float, g_mps2: float = G_MPS2
+) -> np.ndarray:
+    """Rigid-body translational acceleration (NED, m/s^2) from attitude and thrust (no drag)."""
+    r = quat_wxyz_to_rotmat(quat_wxyz)
+    f_body = np.zeros(np.shape(thrust_N) + (3,))
+    f_body[..., 2] = -np.asarray(thrust_N) / mass_kg
+    return np.einsum("...ij,...j->...i", r, f_body) + np.array([0.0, 0.0, g_mps2])

@@ -1,0 +1,344 @@
+"""Consensus formation controller with a Q-learning + B-spline virtual leader (paper 002).
+
+Law (NED, per follower i, the paper's U^P_i):
+    U_i = -sum_j a_ij [g1 (P~_i - P~_j) + g2 (V~_i - V~_j)] - a_i0 (g1 P~_i + g2 V~_i) + F_i  (+ a_0 if
+    leader_accel_ff), with P~_i = P_i - P_0(t) - offset_i, V~_i = V_i - V_0(t)
+and F_i the paper's repulsion (see `repulsion`) from sensed obstacle points and neighbour drones.
+|U_i| is limited to accel_max_mps2, then `fleet.control.accel_to_attitude` gives attitude + thrust.
+
+Virtual leader: every drone plans the same leader path at construction from the scenario's prior
+map (obstacles with known = true), by seeded Q-learning (deterministic: same map, parameters and
+seed -> same table and path) and the B-spline fit; version 0 of the plan departs at t_start_s.
+Only the planner drone (`planner_id`, default 0) replans: it adds cells around sensed obstacle points
+to its map, and when they block the rest of the path it warm-starts Q-learning from the current
+leader cell, fits a new spline from the current leader position and bumps the plan version.
+Every drone publishes its current leader reference with the version in its block; a drone that hears
+a higher version (directly or relayed) switches to that broadcast reference, extrapolated to its own
+time with p + v dt + a dt^2 / 2, and relays it. a_ij = 1 for every neighbour whose message is younger
+than stale_s; a_i0 = pinning gain (every drone knows the leader reference, so default 1).
+
+Block layout (BLOCK_SIZE = 18 floats):
+    [0] slot index  [1:4] P~_i (m)  [4:7] V~_i (m/s)  [7] plan version  [8] leader reference time t (s)
+    [9:12] P_0 (m)  [12:15] V_0 (m/s)  [15:18] A_0 (m/s^2)      (all NED)
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from fleet.control.accel_to_attitude import accel_to_attitude
+from fleet.controllers.base import Controller, Neighbour, Observation, Setpoint, VehicleInfo, register
+from fleet.planners.bspline import FitReport, LeaderTrajectory, SplineConfig, fit_trajectory
+from fleet.planners.qlearning import QLearningConfig, QLearningPlanner, TrainResult
+from simulator.worlds.grid import DEFAULT_OFFSETS, GridWorld
+
+BLOCK_SIZE = 18
+
+# key -> (type, (min, max) or None, default, doc). Nested tables "world", "planner", "spline" are
+# validated by GridWorld, QLearningConfig.from_dict and SplineConfig.from_dict respectively.
+SCENARIO_SCHEMA: dict[str, tuple[str, tuple[float, float] | None, Any, str]] = {
+    "offsets_ned_m": ("list[list[float]]", (-100.0, 100.0), DEFAULT_OFFSETS, "formation slot of drone i (NED m)"),
+    "gamma1": ("float|list[float]", (0.0, 100.0), 1.0, "position consensus gain gamma_1i (1/s^2)"),
+    "gamma2": ("float|list[float]", (0.0, 100.0), 2.0, "velocity consensus gain gamma_2i (1/s)"),
+    "a_i0": ("float|list[float]", (0.0, 10.0), 1.0, "leader pinning gain a_i0 per drone"),
+    "stale_s": ("float", (0.01, 60.0), 1.0, "neighbour messages older than this are ignored (s)"),
+    "kappa_obs": ("float", (0.0, 1000.0), 4.0, "obstacle repulsion coefficient kappa_c (m^2/s^2 * m)"),
+    "R_s_obs_m": ("float", (0.0, 50.0), 1.0, "obstacle safety distance R_s (m)"),
+    "R_p_obs_m": ("float", (0.1, 100.0), 5.0, "obstacle repulsion range R_p (m)"),
+    "kappa_drone": ("float", (0.0, 1000.0), 1.0, "inter-drone repulsion coefficient"),
+    "R_s_drone_m": ("float", (0.0, 50.0), 0.6, "inter-drone safety distance (m)"),
+    "R_p_drone_m": ("float", (0.1, 100.0), 2.5, "inter-drone repulsion range (m)"),
+    "repulsion_form": ("str", None, "continuous", "'continuous' (zero at R_p) or 'paper' (1/R_p term)"),
+    "repulsion_max_mps2": ("float", (0.0, 100.0), 10.0, "cap on |F_i| (also used inside R_s) (m/s^2)"),
+    "accel_max_mps2": ("float", (0.1, 100.0), 8.0, "cap on |U_i| (m/s^2)"),
+    "leader_accel_ff": ("bool", None, False, "add the leader acceleration (not in the paper)"),
+    "t_start_s": ("float", (0.0, 3600.0), 5.0, "sim time at which the leader leaves the start (s)"),
+    "yaw_rad": ("float", (-math.pi, math.pi), 0.0, "yaw setpoint (rad)"),
+    "max_tilt_deg": ("float", (1.0, 80.0), 35.0, "tilt limit of the accel -> attitude conversion (deg)"),
+    "planner_id": ("int", (0, 10000), 0, "the drone that replans on newly sensed obstacles"),
+    "replan": ("bool", None, True, "enable replanning on the planner drone"),
+    "replan_inflate_m": ("float", (0.0, 20.0), 7.0, "cells within this of a sensed point become blocked (m)"),
+    "replan_min_interval_s": ("float", (0.0, 600.0), 3.0, "newly sensed cells are batched for this long (s)"),
+    "explained_tol_m": ("float", (0.0, 10.0), 0.5, "sensed points this close to a prior-map obstacle are ignored"),
+    "world": ("table", None, {}, "grid world config (GridWorld keys; its `map` is the prior map)"),
+    "planner": ("table", None, {}, "Q-learning parameters (QLearningConfig fields)"),
+    "spline": ("table", None, {}, "B-spline/timing parameters (SplineConfig fields)"),
+}
+
+
+def validate_params(params: Mapping[str, Any]) -> dict[str, Any]:
+    """Defaults filled in; raises ValueError naming the bad key."""
+    bad = sorted(set(params) - set(SCENARIO_SCHEMA))
+    if bad:
+        raise ValueError(f"formation: unknown key(s) {bad}; allowed: {sorted(SCENARIO_SCHEMA)}")
+    out: dict[str, Any] = {}
+    for key, (typ, rng, default, _doc) in SCENARIO_SCHEMA.items():
+        v = params.get(key, default)
+        if typ == "bool":
+            if not isinstance(v, bool):
+                raise ValueError(f"formation: '{key}' must be true/false, got {v!r}")
+        elif typ == "str":
+            if v not in ("continuous", "paper"):
+                raise ValueError(f"formation: '{key}' must be 'continuous' or 'paper', got {v!r}")
+        elif typ == "table":
+            if not isinstance(v, Mapping):
+                raise ValueError(f"formation: '{key}' must be a table")
+            v = dict(v)
+        else:
+            try:
+                a = np.asarray(v, dtype=float)
+            except (TypeError, ValueError):
+                raise ValueError(f"formation: '{key}' must be numeric ({typ}), got {v!r}") from None
+            if typ == "list[list[float]]" and (a.ndim != 2 or a.shape[1] != 3):
+                raise ValueError(f"formation: '{key}' must be a list of [n, e, d], got {v!r}")
+            if typ in ("float", "int") and a.ndim != 0:
+                raise ValueError(f"formation: '{key}' must be a number, got {v!r}")
+            if typ == "float|list[float]" and a.ndim > 1:
+                raise ValueError(f"formation: '{key}' must be a number or a list, got {v!r}")
+            if not np.all(np.isfinite(a)) or (rng and (np.any(a < rng[0]) or np.any(a > rng[1]))):
+                raise ValueError(f"formation: '{key}' must be finite and in {list(rng or [])}, got {v!r}")
+            if typ == "int" and float(a) != round(float(a)):
+                raise ValueError(f"formation: '{key}' must be an integer, got {v!r}")
+            v = int(a) if typ == "int" else (float(a) if a.ndim == 0 else a)
+        out[key] = v
+    if out["R_p_obs_m"] <= out["R_s_obs_m"] or out["R_p_drone_m"] <= out["R_s_drone_m"]:
+        raise ValueError("formation: R_p must exceed R_s ('R_p_obs_m' > 'R_s_obs_m', 'R_p_drone_m' > 'R_s_drone_m')")
+    QLearningConfig.from_dict(out["planner"])
+    SplineConfig.from_dict(out["spline"])
+    return out
+
+
+def repulsion_magnitude(dist_m: np.ndarray, kappa: float, r_s: float, r_p: float, form: str = "continuous",
+                        f_max: float = np.inf) -> np.ndarray:  # fmt: skip
+    """|F_{i,c}| (m/s^2) of the paper's potential at distance(s) R (m); 0 for R >= R_p.
+
+    paper:      kappa (1/(R-R_s) - 1/R_p) / (R-R_s)^2          for R_s < R < R_p
+    continuous: kappa (1/(R-R_s) - 1/(R_p-R_s)) / (R-R_s)^2    (vanishes at R_p: no jump)
+    Inside R_s (where the paper's F is 0 or undefined) and near it the magnitude is capped at f_max.
+    """
+    d = np.asarray(dist_m, dtype=float)
+    x = np.maximum(d - r_s, 1e-9)
+    ref = r_p if form == "paper" else (r_p - r_s)
+    mag = kappa * (1.0 / x - 1.0 / ref) / x**2
+    mag = np.where(d >= r_p, 0.0, np.maximum(mag, 0.0))
+    return np.minimum(mag, f_max)
+
+
+def repulsion(p_ned_m: np.ndarray, points_ned_m: np.ndarray, kappa: float, r_s: float, r_p: float,
+              form: str = "continuous", f_max: float = np.inf) -> np.ndarray:  # fmt: skip
+    """F_i (3,) = sum_c F_{i,c} R_ic/|R_ic| with R_ic = c - P_i and F_{i,c} = -|F| (points away from c)."""
+    pts = np.asarray(points_ned_m, dtype=float).reshape(-1, 3)
+    if len(pts) == 0:
+        return np.zeros(3)
+    r_vec = pts - p_ned_m[None]
+    r = np.linalg.norm(r_vec, axis=1)
+    mag = repulsion_magnitude(r, kappa, r_s, r_p, form, f_max)
+    unit = r_vec / np.maximum(r, 1e-9)[:, None]
+    return (-mag[:, None] * unit).sum(axis=0)
+
+
+_PLAN_CACHE: dict[str, tuple[QLearningPlanner, TrainResult, LeaderTrajectory, FitReport, GridWorld]] = {}
+
+
+def plan_leader(p: Mapping[str, Any], n_drones: int) -> tuple[QLearningPlanner, TrainResult, LeaderTrajectory,
+                                                                FitReport, GridWorld]:  # fmt: skip
+    """Version-0 plan from the prior map (cached per parameter set inside one process)."""
+    key = json.dumps({k: p[k] for k in ("world", "planner", "spline")}, sort_keys=True, default=str)
+    if key not in _PLAN_CACHE:
+        world = GridWorld(p["world"], max(n_drones, 1), 0)
+        occ = world.planner_occupancy(only_known=True)
+        pl = QLearningPlanner(occ, world.start_cell, world.goal_cell, QLearningConfig.from_dict(p["planner"]),
+                              cell_m=world.grid.cell_m)  # fmt: skip
+        res = pl.train()
+        if res.path is None:
+            raise RuntimeError(f"formation: Q-learning found no path ({res.iterations} iterations)")
+        known = world.obstacles.subset(world.obstacles.known)
+        traj, rep = fit_trajectory(world.grid.centers(res.path), SplineConfig.from_dict(p["spline"]), known)
+        _PLAN_CACHE[key] = (pl, res, traj, rep, world)
+    return _PLAN_CACHE[key]
+
+
+@register
+class FormationController(Controller):
+    """Paper 002 follower: consensus on formation errors + repulsion, leader from planner + spline."""
+
+    name = "formation"
+    block_size = BLOCK_SIZE
+
+    def __init__(self, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo) -> None:
+        super().__init__(drone_id, n_drones, params, vehicle)
+        self.p = validate_params(params)
+        offs = np.asarray(self.p["offsets_ned_m"], dtype=float)
+        self.offsets = np.zeros((max(n_drones, len(offs)), 3))
+        self.offsets[: len(offs)] = offs
+        self.offset = self.offsets[drone_id] if drone_id < len(self.offsets) else np.zeros(3)
+        pl, res, traj, rep, world = plan_leader(self.p, n_drones)
+        self.grid = world.grid
+        self.initial_train = res
+        self.fit_report = rep
+        self.traj = traj
+        self.traj_t0 = float(self.p["t_start_s"])
+        self.version = 0
+        self.is_planner = drone_id == self.p["planner_id"] and self.p["replan"]
+        self.planner = copy.deepcopy(pl) if self.is_planner else None
+        self.prior = world.obstacles.subset(world.obstacles.known)  # the prior map (known obstacles)
+        self.path_cells = res.path
+        self.known_new = np.zeros(self.grid.shape, dtype=bool)
+        self.bcast: np.ndarray | None = None  # adopted broadcast reference [version, t, p, v, a]
+        self.replans = 0
+        self.replan_wall_s = 0.0
+        self._last_replan_t = -math.inf
+        self._block = np.zeros(BLOCK_SIZE)
+        self._err = np.zeros(3)
+        self._min_obs = math.inf
+        self._gain = {k: self._per_drone(self.p[k]) for k in ("gamma1", "gamma2", "a_i0")}
+
+    def _per_drone(self, v: float | np.ndarray) -> float:
+        a = np.atleast_1d(np.asarray(v, dtype=float))
+        return float(a[self.drone_id] if a.size > 1 and self.drone_id < a.size else a[0])
+
+    # ---- leader reference ---------------------------------------------------------------
+    def leader_ref(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(P_0, V_0, A_0) at sim time t_s from the own plan or the adopted broadcast."""
+        if self.bcast is not None and self.bcast[0] > self.version:
+            dt = max(0.0, t_s - self.bcast[1])
+            p0, v0, a0 = self.bcast[2:5], self.bcast[5:8], self.bcast[8:11]
+            return p0 + v0 * dt + 0.5 * a0 * dt * dt, v0 + a0 * dt, a0.copy()
+        return self.traj.sample(t_s - self.traj_t0)
+
+    def _listen(self, t_s: float, neighbours: list[Neighbour]) -> None:
+        best = self.bcast
+        for nb in neighbours:
+            b = np.asarray(nb.block, dtype=float)
+            if b.size != BLOCK_SIZE or not np.all(np.isfinite(b)):
+                continue
+            cand = np.concatenate([[b[7], b[8]], b[9:18]])
+            mine = max(self.version, best[0] if best is not None else -1)
+            if cand[0] > mine or (best is not None and cand[0] == best[0] and cand[1] > best[1]):
+                best = cand
+        if best is not None and best[0] > self.version:
+            self.bcast = best
+
+    def _maybe_replan(self, obs: Observation, p0: np.ndarray, v0: np.ndarray) -> None:
+        pts = obs.sensors.get("obstacles")
+        if self.planner is None or pts is None or len(pts) == 0:
+            return
+        pts = np.asarray(pts, dtype=float).reshape(-1, 3)
+        if self.prior.count:  # points the prior map explains are not news
+            pts = pts[self.prior.min_distance(pts) > self.p["explained_tol_m"]]
+        if len(pts) == 0:
+            return
+        r = self.p["replan_inflate_m"]
+        c = self.grid.cell_m
+        m = int(math.ceil(r / c)) + 1
+        rng = np.arange(-m, m + 1)
+        off = np.stack(np.meshgrid(rng, rng, rng, indexing="ij"), axis=-1).reshape(-1, 3)
+        base = self.grid.cell_of(pts)
+        cells = (base[:, None, :] + off[None]).reshape(-1, 3)
+        cells = cells[self.grid.inside(cells)]
+        near = np.min(np.linalg.norm(self.grid.centers(cells)[:, None, :] - pts[None], axis=-1), axis=1) < r
+        cells = cells[near]
+        new = np.zeros(self.grid.shape, dtype=bool)
+        new[tuple(cells.T)] = True
+        new &= ~self.planner.blocked & ~self.known_new
+        if not new.any():
+            return
+        self.known_new |= new
+        if obs.t_s - self._last_replan_t < self.p["replan_min_interval_s"]:
+            return
+        # does it block the rest of the leader path (sampled every 0.5 s ahead)?
+        tau = obs.t_s - self.traj_t0
+        ts = np.arange(max(tau, 0.0), self.traj.duration_s + 0.5, 0.5)
+        ahead = self.grid.cell_of(self.traj.sample(ts)[0])
+        ahead = ahead[self.grid.inside(ahead)]
+        if not np.any(self.known_new[tuple(ahead.T)]):
+            return
+        start = self.grid.cell_of(p0)
+        mask = self.known_new.copy()
+        mask[tuple(start)] = False
+        res = self.planner.replan(mask, start=start)
+        self.replan_wall_s += res.wall_s
+        if res.path is None:
+            return  # keep the old plan; logged through metrics
+        wp = np.vstack([p0[None], self.grid.centers(res.path[1:])])
+        traj, rep = fit_trajectory(wp, SplineConfig.from_dict(self.p["spline"]), None, v0_mps=float(np.linalg.norm(v0)))
+        self.traj, self.fit_report, self.path_cells = traj, rep, res.path
+        self.traj_t0 = obs.t_s
+        self.version += 1
+        self.replans += 1
+        self._last_replan_t = obs.t_s
+        self.known_new[:] = False
+
+    # ---- control ------------------------------------------------------------------------
+    def update(self, obs: Observation, neighbours: list[Neighbour]) -> Setpoint:
+        t = obs.t_s
+        self._listen(t, neighbours)
+        p0, v0, a0 = self.leader_ref(t)
+        if self.is_planner and self.bcast is None:
+            self._maybe_replan(obs, p0, v0)
+            p0, v0, a0 = self.leader_ref(t)
+        g1, g2, ai0 = self._gain["gamma1"], self._gain["gamma2"], self._gain["a_i0"]
+        pos = np.asarray(obs.pos_ned_m, dtype=float)
+        vel = np.asarray(obs.vel_ned_mps, dtype=float)
+        e_p = pos - p0 - self.offset
+        e_v = vel - v0
+        u = -ai0 * (g1 * e_p + g2 * e_v)
+        nb_pos = []
+        for nb in neighbours:
+            age = t - nb.t_s
+            if nb.drone_id == self.drone_id or age > self.p["stale_s"]:
+                continue
+            pj = np.asarray(nb.pos_ned_m, dtype=float) + np.asarray(nb.vel_ned_mps, dtype=float) * max(age, 0.0)
+            off_j = self.offsets[nb.drone_id] if 0 <= nb.drone_id < len(self.offsets) else np.zeros(3)
+            e_pj = pj - p0 - off_j
+            e_vj = np.asarray(nb.vel_ned_mps, dtype=float) - v0
+            u -= g1 * (e_p - e_pj) + g2 * (e_v - e_vj)
+            nb_pos.append(pj)
+        pr = self.p
+        f = np.zeros(3)
+        pts = obs.sensors.get("obstacles")
+        if pts is not None and len(pts):
+            pts = np.asarray(pts, dtype=float).reshape(-1, 3)
+            self._min_obs = min(self._min_obs, float(np.linalg.norm(pts - pos, axis=1).min()))
+            f += repulsion(pos, pts, pr["kappa_obs"], pr["R_s_obs_m"], pr["R_p_obs_m"], pr["repulsion_form"],
+                           pr["repulsion_max_mps2"])  # fmt: skip
+        if nb_pos:
+            f += repulsion(pos, np.array(nb_pos), pr["kappa_drone"], pr["R_s_drone_m"], pr["R_p_drone_m"],
+                           pr["repulsion_form"], pr["repulsion_max_mps2"])  # fmt: skip
+        fn = np.linalg.norm(f)
+        if fn > pr["repulsion_max_mps2"]:
+            f *= pr["repulsion_max_mps2"] / fn
+        u = u + f
+        if pr["leader_accel_ff"]:
+            u = u + a0
+        un = np.linalg.norm(u)
+        if un > pr["accel_max_mps2"]:
+            u *= pr["accel_max_mps2"] / un
+        self._err = e_p
+        ver = self.bcast[0] if self.bcast is not None and self.bcast[0] > self.version else float(self.version)
+        self._block = np.concatenate([[float(self.drone_id)], e_p, e_v, [ver, t], p0, v0, a0])
+        cmd = accel_to_attitude(u, pr["yaw_rad"], self.vehicle.mass_kg, self.vehicle.max_thrust_N,
+                                g_mps2=self.vehicle.g_mps2, max_tilt_rad=math.radians(pr["max_tilt_deg"]))  # fmt: skip
+        return Setpoint(quat_wxyz=np.asarray(cmd.quat_wxyz), thrust_01=float(cmd.thrust_01), body_rates_radps=None,
+                        accel_cmd_ned_mps2=np.asarray(cmd.accel_limited_ned_mps2))  # fmt: skip
+
+    def block(self) -> np.ndarray:
+        return self._block.copy()
+
+    def metrics(self) -> dict[str, float]:
+        return {
+            "formation_err_m": float(np.linalg.norm(self._err)),
+            "plan_version": float(self._block[7]),
+            "replans": float(self.replans),
+            "replan_wall_s": self.replan_wall_s,
+            "plan_train_wall_s": self.initial_train.wall_s,
+            "plan_episodes": float(self.initial_train.episodes),
+            "min_sensed_obstacle_m": self._min_obs,
+            "leader_min_clearance_m": self.fit_report.min_clearance_m,
+        }

@@ -1,0 +1,178 @@
+"""Controller "kcf": paper 000's KCF leader estimate + flocking law + accel -> attitude/thrust.
+
+Per tick: (1) the drone's KCF predicts to obs.t_s, fuses the neighbours' published estimates
+(Neighbour.block = their x_hat, propagated by their age) and its own leader measurement
+obs.sensors["leader"] when present; (2) the flocking law uses the drone's own position and
+velocity, the neighbours' (extrapolated by age: q_j + p_j age), and the KCF estimate; (3)
+accel_to_attitude turns u_i into thrust_01 and a quaternion (desired yaw ``yaw_rad``).
+
+gamma_i (the paper's indicator ||q_i - q_gamma|| <= R_max uses the true leader, which a drone
+never has). ``gamma_mode``:
+  "estimate" (default): 1 iff the KCF is initialised and ||q_i - q_hat_i|| <= R_max_m;
+  "sensed":  1 iff the leader was measured within the last ``sensed_hold_s``;
+  "always":  1 whenever the KCF is initialised.
+block(): x_hat (9,) [q, p, u] NED, NaN while uninitialised (neighbours ignore NaN).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any, ClassVar
+
+import numpy as np
+
+from fleet.control.accel_to_attitude import accel_to_attitude
+from fleet.controllers.base import Controller, Neighbour, Observation, Setpoint, VehicleInfo, register
+from fleet.controllers.flocking import FlockingParams, flocking_accel
+from fleet.estimators.kcf import KalmanConsensusFilter
+from fleet.scenario import Field, ScenarioError, register_controller_schema, validate_section
+
+KCF_SCHEMA: dict[str, Field] = {
+    "k1": Field("float", 7.5, 0.0, 1e3, doc="alignment gain"),
+    "k2": Field("float", 5.0, 0.0, 1e3, doc="potential gain"),
+    "k3": Field("float", 0.75, 0.0, 1e3, doc="leader position gain (1/s^2)"),
+    "k4": Field("float", 0.75, 0.0, 1e3, doc="leader velocity gain (1/s)"),
+    "sigma1": Field("float", 1.5, 0.0, 1e3),
+    "sigma2": Field("float", 0.8, 0.0, 1e3),
+    "R0_m": Field("float", 15.0, 1e-3, 1e4, doc="desired spacing"),
+    "d_max_m": Field("float", 60.0, 1e-3, 1e4, doc="interaction range"),
+    "alpha": Field("float", 0.5, 1e-6, 1e6, doc="phi scale (not in the paper)"),
+    "beta": Field("float", 1.0, 1e-6, 100.0, doc="phi exponent (not in the paper)"),
+    "potential": Field("str", "paper", choices=("paper", "near")),
+    "near_ratio": Field("float", 1.2, 1e-3, 100.0, doc="'near' spring range / R0"),
+    "a_max_mps2": Field("float", 10.0, 0.0, 100.0, doc="norm limit of u_i (0 = none)"),
+    "coupling_dt_s": Field("float", 0.0, 0.0, 1.0, doc="variant: velocity-coupling cap period (0 = off)"),
+    "coupling_cap": Field("float", 0.5, 1e-3, 1.99),
+    "mu": Field("float", 1.0, 0.0, 1e6, doc="KCF consensus gain"),
+    "R_max_m": Field("float", 60.0, 0.0, 1e6, doc="leader tracking radius"),
+    "q_psd": Field("float", 1.0, 0.0, 1e6, doc="leader jerk PSD Q (m^2/s^5)"),
+    "r_q": Field("float", 0.5, 1e-9, 1e6, doc="R_i position block (m^2)"),
+    "r_p": Field("float", 0.5, 1e-9, 1e6, doc="R_i velocity block"),
+    "r_u": Field("float", 0.5, 1e-9, 1e6, doc="R_i acceleration block"),
+    "p0_q": Field("float", 100.0, 1e-9, 1e9, doc="initial P position block"),
+    "p0_p": Field("float", 25.0, 1e-9, 1e9),
+    "p0_u": Field("float", 4.0, 1e-9, 1e9),
+    "consensus_cap": Field("float", 0.5, 1e-6, 0.999, doc="max eig of the consensus step"),
+    "neighbour_max_age_s": Field("float", 1.0, 0.0, 60.0, doc="older neighbour data is ignored"),
+    "gamma_mode": Field("str", "estimate", choices=("estimate", "sensed", "always")),
+    "sensed_hold_s": Field("float", 1.0, 0.0, 1e4),
+    "yaw_rad": Field("float", 0.0, -math.pi, math.pi, doc="desired yaw psi_d"),
+    "max_tilt_deg": Field("float", 45.0, 0.0, 89.0),
+    "min_thrust_01": Field("float", 0.0, 0.0, 1.0),
+    "dt_s": Field("float", 0.02, 1e-4, 1.0, doc="step assumed at the first tick"),
+}
+register_controller_schema("kcf", KCF_SCHEMA)
+
+
+@register
+class KcfFlockingController(Controller):
+    """KCF + flocking + accel_to_attitude for one drone (pure; no sockets)."""
+
+    name: ClassVar[str] = "kcf"
+    block_size: ClassVar[int] = 9
+
+    def __init__(self, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo) -> None:
+        try:
+            p = validate_section(dict(params), KCF_SCHEMA, "controller.params")
+        except ScenarioError as e:
+            raise ValueError(str(e)) from None
+        super().__init__(drone_id, n_drones, p, vehicle)
+        self.p = p
+        self.flock = FlockingParams.from_mapping(p)
+        self.kcf = KalmanConsensusFilter(
+            q_psd=p["q_psd"],
+            r_meas=np.repeat([p["r_q"], p["r_p"], p["r_u"]], 3),
+            mu=p["mu"],
+            p0_diag=np.repeat([p["p0_q"], p["p0_p"], p["p0_u"]], 3),
+            consensus_cap=p["consensus_cap"],
+            max_age_s=p["neighbour_max_age_s"],
+        )
+        self._t_last: float | None = None
+        self._t_sensed = -math.inf
+        self.gamma = 0.0
+        self.last_u = np.zeros(3)
+        self.last_z: np.ndarray | None = None
+
+    def _gamma(self, t_s: float, pos: np.ndarray, x_hat: np.ndarray) -> float:
+        if not self.kcf.initialised:
+            return 0.0
+        mode = self.p["gamma_mode"]
+        if mode == "always":
+            return 1.0
+        if mode == "sensed":
+            return 1.0 if t_s - self._t_sensed <= self.p["sensed_hold_s"] else 0.0
+        return 1.0 if np.linalg.norm(pos - x_hat[:3]) <= self.p["R_max_m"] else 0.0
+
+    def update(self, obs: Observation, neighbours: list[Neighbour]) -> Setpoint:
+        t = float(obs.t_s)
+        dt = self.p["dt_s"] if self._t_last is None else max(0.0, t - self._t_last)
+        self._t_last = t
+        z = obs.sensors.get("leader")
+        if z is not None:
+            z = np.asarray(z, dtype=float)
+            if z.shape == (9,) and np.all(np.isfinite(z)):
+                self._t_sensed = t
+                self.last_z = z
+            else:
+                z = None
+
+        max_age = self.p["neighbour_max_age_s"]
+        ests, ages, qn, pn = [], [], [], []
+        for nb in neighbours:
+            if nb.drone_id == self.drone_id:
+                continue
+            age = t - float(nb.t_s)
+            if not math.isfinite(age) or age > max_age or age < -1e-6:
+                continue
+            blk = np.asarray(nb.block, dtype=float).ravel()
+            if blk.size >= 9:
+                ests.append(blk[:9])
+                ages.append(max(age, 0.0))
+            q_j = np.asarray(nb.pos_ned_m, dtype=float)
+            p_j = np.asarray(nb.vel_ned_mps, dtype=float)
+            if q_j.shape == (3,) and p_j.shape == (3,) and np.all(np.isfinite(q_j)) and np.all(np.isfinite(p_j)):
+                qn.append(q_j + p_j * max(age, 0.0))
+                pn.append(p_j)
+
+        x_hat = self.kcf.step(dt, z, ests, ages)
+        pos = np.asarray(obs.pos_ned_m, dtype=float)
+        vel = np.asarray(obs.vel_ned_mps, dtype=float)
+        self.gamma = self._gamma(t, pos, x_hat)
+        qj = np.asarray(qn).reshape(-1, 3)
+        pj = np.asarray(pn).reshape(-1, 3)
+        u = flocking_accel(pos, vel, qj, pj, x_hat[:3], x_hat[3:6], x_hat[6:9], self.gamma, self.flock)
+        v = self.vehicle
+        cmd = accel_to_attitude(
+            u, self.p["yaw_rad"], v.mass_kg, v.max_thrust_N, g_mps2=v.g_mps2,
+            max_tilt_rad=math.radians(self.p["max_tilt_deg"]),
+            min_thrust_N=self.p["min_thrust_01"] * v.max_thrust_N,
+        )
+        self.last_u = cmd.accel_limited_ned_mps2
+        return Setpoint(
+            quat_wxyz=cmd.quat_wxyz,
+            thrust_01=float(cmd.thrust_01),
+            body_rates_radps=None,
+            accel_cmd_ned_mps2=cmd.accel_limited_ned_mps2.copy(),
+        )
+
+    def block(self) -> np.ndarray:
+        return self.kcf.x
+
+    def metrics(self) -> dict[str, float]:
+        """KCF figures a drone can know: its estimate, innovation vs its own measurement, P."""
+        x = self.kcf.x
+        out = {
+            "kcf_initialised": float(self.kcf.initialised),
+            "kcf_n_neighbours": float(self.kcf.last_n_neighbours),
+            "kcf_trace_P_pos": float(np.trace(self.kcf.P[:3, :3])),
+            "gamma": self.gamma,
+            "u_norm_mps2": float(np.linalg.norm(self.last_u)),
+        }
+        for k, axis in enumerate(("n", "e", "d")):
+            out[f"kcf_q_hat_{axis}_m"] = float(x[k])
+            out[f"kcf_p_hat_{axis}_mps"] = float(x[3 + k])
+        if self.last_z is not None and self.kcf.initialised:
+            out["kcf_err_pos_m"] = float(np.linalg.norm(x[:3] - self.last_z[:3]))
+            out["kcf_err_vel_mps"] = float(np.linalg.norm(x[3:6] - self.last_z[3:6]))
+        return out

@@ -1,0 +1,177 @@
+"""Kalman-Consensus Filter (paper 000, section 3.1), one instance per drone.
+
+Continuous form in the paper:
+    x_hat' = A x_hat + K (z - H x_hat) + mu P sum_j (x_hat_j - x_hat),  K = P H^T R^-1
+    P'     = A P + P A^T + B Q B^T - K R K^T
+
+Discretisation at the control step dt (each call of :meth:`KalmanConsensusFilter.step`):
+  1. predict with the exact transition F = expm(A dt) and Qd from Van Loan (filterpy predict);
+  2. consensus: x_hat += g P sum_j (x_hat_j - x_hat) with g = min(mu dt, c / (|N| lambda_max(P)))
+     and c = ``consensus_cap`` (< 1, default 0.5). Writing M = g |N| P, the step is
+     x_hat <- (I - M) x_hat + M mean_j(x_hat_j), and the eigenvalues of M (P is symmetric
+     positive definite) lie in (0, c] subset (0, 1): along every eigen-direction of P the estimate
+     moves a fraction < 1 of the way to the neighbour mean, never past it. That is the discrete
+     analogue of the paper's consensus flow; without the cap an explicit Euler step of mu P at a
+     large P (a drone that has not seen the leader for a while) would overshoot and diverge.
+     Neighbour estimates are propagated to the current time with expm(A age) first; stale
+     (age > max_age_s), wrong-sized or non-finite ones are ignored;
+  3. measurement update when z is present: the discrete Kalman update (filterpy update) with
+     R = R_i (the paper's K R K^T term in the P flow is what the discrete update does).
+P is not changed by consensus (the paper's P flow has no consensus term); to keep a drone that
+never sees the leader numerically sane, P is scaled down when lambda_max(P) > p_max.
+
+Leader state x = [q, p, u] (NED m, m/s, m/s^2). Q: continuous jerk PSD (m^2/s^5), R: per-sample
+measurement covariance (m^2, (m/s)^2, (m/s^2)^2). Before the first measurement or neighbour
+estimate, the filter is uninitialised and :attr:`x` is NaN (neighbours ignore NaN blocks).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from simulator.worlds.leader import A_LEADER, B_LEADER, discretise
+
+DIM = 9
+
+
+def measurement_matrix(kind: str = "full") -> np.ndarray:
+    """H_i: "full" = I9 (the leader sensor reports [q, p, u]), "pos_vel" = first 6 states."""
+    if kind == "full":
+        return np.eye(DIM)
+    if kind == "pos_vel":
+        return np.eye(DIM)[:6]
+    raise ValueError(f"unknown measurement kind {kind!r}")
+
+
+class KalmanConsensusFilter:
+    """Per-drone KCF over the 9-state leader model; call :meth:`step` once per control tick."""
+
+    def __init__(
+        self,
+        q_psd: float | np.ndarray = 1.0,
+        r_meas: float | np.ndarray = 0.5,
+        mu: float = 1.0,
+        *,
+        H: np.ndarray | None = None,
+        p0_diag: float | np.ndarray = (100.0,) * 3 + (25.0,) * 3 + (4.0,) * 3,
+        consensus_cap: float = 0.5,
+        max_age_s: float = 1.0,
+        p_max: float = 1e6,
+    ) -> None:
+        if mu < 0 or not 0 < consensus_cap < 1:
+            raise ValueError("need mu >= 0 and 0 < consensus_cap < 1")
+        self.H = measurement_matrix() if H is None else np.asarray(H, dtype=float)
+        m = self.H.shape[0]
+        self.Q = np.asarray(q_psd, dtype=float) * np.eye(3) if np.ndim(q_psd) == 0 else np.asarray(q_psd)
+        r = np.asarray(r_meas, dtype=float)
+        self.R = r * np.eye(m) if r.ndim == 0 else (np.diag(r) if r.ndim == 1 else r)
+        self.mu = float(mu)
+        self.consensus_cap = float(consensus_cap)
+        self.max_age_s = float(max_age_s)
+        self.p_max = float(p_max)
+        self.P0 = np.diag(np.broadcast_to(np.asarray(p0_diag, dtype=float), (DIM,)))
+        self.kf = KalmanFilter(dim_x=DIM, dim_z=m)
+        self.kf.H = self.H.copy()
+        self.kf.R = self.R.copy()
+        self.kf.P = self.P0.copy()
+        self.initialised = False
+        self.last_consensus_gain = 0.0
+        self.last_n_neighbours = 0
+        self.last_innovation = np.full(m, np.nan)
+        self._disc: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+
+    # -- state -----------------------------------------------------------------------------
+    @property
+    def x(self) -> np.ndarray:
+        """Estimate [q, p, u] (9,), NaN until initialised."""
+        return self.kf.x.ravel().copy() if self.initialised else np.full(DIM, np.nan)
+
+    @property
+    def P(self) -> np.ndarray:
+        return self.kf.P.copy()
+
+    def _transition(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+        key = round(dt_s, 9)
+        if key not in self._disc:
+            if len(self._disc) > 32:
+                self._disc.clear()
+            self._disc[key] = discretise(A_LEADER, B_LEADER, self.Q, dt_s)
+        return self._disc[key]
+
+    def _init_from(self, x0: np.ndarray) -> None:
+        self.kf.x = np.asarray(x0, dtype=float).reshape(DIM, 1).copy()
+        self.kf.P = self.P0.copy()
+        self.initialised = True
+
+    # -- one tick --------------------------------------------------------------------------
+    def step(
+        self,
+        dt_s: float,
+        z: np.ndarray | None = None,
+        neighbour_estimates: Iterable[np.ndarray] = (),
+        neighbour_ages_s: Iterable[float] | None = None,
+    ) -> np.ndarray:
+        """Predict by dt_s, fuse neighbour estimates (consensus), then the measurement z (or None).
+
+        ``neighbour_estimates``: their x_hat_j (9,) as received; ``neighbour_ages_s``: how old
+        each is (s), used to propagate them to now and to drop stale ones. Returns the estimate.
+        """
+        nbrs = []
+        ages = list(neighbour_ages_s) if neighbour_ages_s is not None else None
+        for k, xj in enumerate(neighbour_estimates):
+            xj = np.asarray(xj, dtype=float).ravel()
+            age = 0.0 if ages is None else float(ages[k])
+            if xj.shape != (DIM,) or not np.all(np.isfinite(xj)) or not np.isfinite(age):
+                continue
+            if age > self.max_age_s or age < -1e-6:
+                continue
+            if age > 1e-9:  # propagate to now: expm(A age) = I + A age + A^2 age^2 / 2 (A^3 = 0)
+                q, p, u = xj[:3], xj[3:6], xj[6:]
+                xj = np.concatenate([q + p * age + 0.5 * u * age * age, p + u * age, u])
+            nbrs.append(xj)
+        zv = None
+        if z is not None:
+            zv = np.asarray(z, dtype=float).ravel()
+            if zv.shape != (self.H.shape[0],) or not np.all(np.isfinite(zv)):
+                zv = None
+
+        if not self.initialised:
+            if zv is not None:
+                x0 = np.linalg.lstsq(self.H, zv, rcond=None)[0]
+                self._init_from(x0)
+                self.last_innovation = np.zeros(self.H.shape[0])
+                self.last_n_neighbours = len(nbrs)
+                return self.x
+            if nbrs:
+                self._init_from(np.mean(nbrs, axis=0))
+                self.last_n_neighbours = len(nbrs)
+                return self.x
+            return self.x
+
+        if dt_s > 0:
+            f, qd = self._transition(dt_s)
+            self.kf.F, self.kf.Q = f, qd
+            self.kf.predict()
+
+        self.last_n_neighbours = len(nbrs)
+        self.last_consensus_gain = 0.0
+        if nbrs and self.mu > 0:
+            x = self.kf.x.ravel()
+            disagreement = np.sum(np.asarray(nbrs) - x, axis=0)
+            lam = float(np.linalg.eigvalsh(self.kf.P)[-1])
+            g = min(self.mu * max(dt_s, 0.0), self.consensus_cap / (len(nbrs) * max(lam, 1e-12)))
+            self.last_consensus_gain = g
+            self.kf.x = (x + g * (self.kf.P @ disagreement)).reshape(DIM, 1)
+
+        if zv is not None:
+            self.kf.update(zv)
+            self.last_innovation = np.asarray(self.kf.y).ravel().copy()
+
+        lam = float(np.linalg.eigvalsh(self.kf.P)[-1])
+        if lam > self.p_max:
+            self.kf.P *= self.p_max / lam
+        self.kf.P = 0.5 * (self.kf.P + self.kf.P.T)
+        return self.x

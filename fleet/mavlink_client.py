@@ -1,0 +1,257 @@
+"""A companion computer's MAVLink link to its own drone (pymavlink over UDP).
+
+Keeps a timestamped vehicle state from telemetry (sim time from time_boot_ms), decodes the world
+sensor messages into Observation.sensors, sends SET_ATTITUDE_TARGET and commands with acks.
+World NED, body FRD, quaternions wxyz body->world.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
+
+EARTH_RADIUS_M = 6378137.0  # same flat-earth model as the simulator's GLOBAL_POSITION_INT
+MAV_COMP_ID_ONBOARD_COMPUTER = 191
+PX4_MAIN_OFFBOARD, PX4_MAIN_AUTO, PX4_SUB_LOITER = 6, 4, 3
+# what the controllers need, and how often (Hz)
+CONTROL_STREAMS = {
+    mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: None,  # = control rate
+    mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: None,
+    mavlink2.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+    mavlink2.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+}
+QUIET_RATE_HZ = 4.0
+QUIET_STREAMS = (  # telemetry a companion does not use: slowed (not stopped: a stock GCS may show it)
+    mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+    mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU, mavlink2.MAVLINK_MSG_ID_GPS_RAW_INT, mavlink2.MAVLINK_MSG_ID_VFR_HUD,
+    mavlink2.MAVLINK_MSG_ID_ALTITUDE,
+)
+
+
+class LinkTimeout(RuntimeError):
+    """The drone did not answer in time; the message says which drone, where, and what to check."""
+
+
+@dataclass
+class VehicleState:
+    t_s: float = -1.0  # sim time of the latest LOCAL_POSITION_NED
+    pos_ned_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    vel_ned_mps: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    quat_wxyz: np.ndarray = field(default_factory=lambda: np.array([1.0, 0, 0, 0]))
+    omega_body_radps: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    armed: bool = False
+    custom_mode: int = 0
+    landed_state: int = 0
+    heartbeat_wall_s: float = 0.0
+    origin_lat_deg: float | None = None
+    origin_lon_deg: float | None = None
+    origin_alt_m: float = 0.0
+    sensors: dict[str, np.ndarray] = field(default_factory=dict)
+    sensor_t_s: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def main_mode(self) -> int:
+        return (self.custom_mode >> 16) & 0xFF
+
+    @property
+    def offboard(self) -> bool:
+        return self.main_mode == PX4_MAIN_OFFBOARD
+
+
+class VehicleLink:
+    """One drone's MAVLink connection from its companion (sysid = drone's, compid 191)."""
+
+    def __init__(self, drone_id: int, host: str = "127.0.0.1", base_port: int = 14540,
+                 signing_key: bytes | None = None) -> None:
+        self.drone_id = drone_id
+        self.sysid = drone_id + 1
+        self.address = f"{host}:{base_port + drone_id}"
+        self.conn = mavutil.mavlink_connection(f"udpout:{self.address}", source_system=self.sysid,
+                                               source_component=MAV_COMP_ID_ONBOARD_COMPUTER, dialect="ardupilotmega")
+        if signing_key is not None:
+            self.conn.setup_signing(signing_key, sign_outgoing=True)
+        self.mav = self.conn.mav
+        self.state = VehicleState()
+        self.acks: dict[int, int] = {}
+        self.params: dict[str, float] = {}
+        self.statustext: list[str] = []
+        self._last_hb_sent = 0.0
+        self._obstacles: dict[int, tuple[float, np.ndarray]] = {}
+
+    # ---- receiving -----------------------------------------------------------------------
+    def fileno(self) -> int:
+        return self.conn.port.fileno()
+
+    def poll(self) -> int:
+        """Drain every pending message; returns how many were handled."""
+        n = 0
+        while True:
+            try:
+                msg = self.conn.recv_match(blocking=False)
+            except Exception:  # noqa: BLE001 - a corrupt datagram must not stop the companion
+                continue
+            if msg is None:
+                break
+            n += 1
+            self._handle(msg)
+        now = time.monotonic()
+        if now - self._last_hb_sent >= 1.0:
+            self._last_hb_sent = now
+            self.mav.heartbeat_send(mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
+                                    mavlink2.MAV_STATE_ACTIVE)
+        return n
+
+    def _handle(self, msg) -> None:  # noqa: ANN001, C901
+        if msg.get_srcSystem() != self.sysid or msg.get_srcComponent() != 1:
+            return
+        t = msg.get_type()
+        s = self.state
+        if t == "LOCAL_POSITION_NED":
+            s.t_s = msg.time_boot_ms / 1000.0
+            s.pos_ned_m = np.array([msg.x, msg.y, msg.z])
+            s.vel_ned_mps = np.array([msg.vx, msg.vy, msg.vz])
+        elif t == "ATTITUDE_QUATERNION":
+            s.quat_wxyz = np.array([msg.q1, msg.q2, msg.q3, msg.q4])
+            s.omega_body_radps = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed])
+        elif t == "HEARTBEAT":
+            s.armed = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
+            s.custom_mode = msg.custom_mode
+            s.heartbeat_wall_s = time.monotonic()
+        elif t == "EXTENDED_SYS_STATE":
+            s.landed_state = msg.landed_state
+        elif t == "HOME_POSITION":
+            lat0 = msg.latitude / 1e7 - math.degrees(msg.x / EARTH_RADIUS_M)
+            s.origin_lat_deg = lat0
+            s.origin_lon_deg = msg.longitude / 1e7 - math.degrees(
+                msg.y / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
+            s.origin_alt_m = msg.altitude / 1000.0 + msg.z
+        elif t == "COMMAND_ACK":
+            self.acks[msg.command] = msg.result
+        elif t == "PARAM_VALUE":
+            self.params[msg.param_id] = msg.param_value
+        elif t == "STATUSTEXT":
+            self.statustext.append(msg.text)
+            del self.statustext[:-50]
+        elif t == "FOLLOW_TARGET":
+            self._follow_target(msg)
+        elif t == "LANDING_TARGET":
+            ring = [msg.x, msg.y, msg.z, *msg.q, msg.size_x, msg.target_num]
+            self._sensor("next_ring", np.array(ring, dtype=float), msg.time_usec / 1e6)
+        elif t == "OBSTACLE_DISTANCE_3D":
+            self._obstacles[msg.obstacle_id] = (msg.time_boot_ms / 1000.0, np.array([msg.x, msg.y, msg.z]))
+
+    def _sensor(self, kind: str, value: np.ndarray, t_s: float) -> None:
+        if np.all(np.isfinite(value)):
+            self.state.sensors[kind] = value
+            self.state.sensor_t_s[kind] = t_s
+
+    def _follow_target(self, msg) -> None:  # noqa: ANN001
+        s = self.state
+        if s.origin_lat_deg is None:
+            return
+        north = math.radians(msg.lat / 1e7 - s.origin_lat_deg) * EARTH_RADIUS_M
+        east = math.radians(msg.lon / 1e7 - s.origin_lon_deg) * EARTH_RADIUS_M * math.cos(
+            math.radians(s.origin_lat_deg))
+        down = s.origin_alt_m - msg.alt
+        z = np.array([north, east, down, *msg.vel, *msg.acc], dtype=float)
+        self._sensor("leader", z, msg.timestamp / 1000.0)
+
+    def sensors_at(self, t_s: float, max_age_s: float = 0.25) -> dict[str, np.ndarray]:
+        """World sensor readings no older than max_age_s at sim time t_s."""
+        out = {k: v for k, v in self.state.sensors.items() if t_s - self.state.sensor_t_s.get(k, -1e9) <= max_age_s}
+        obs = [p for (ts, p) in self._obstacles.values() if t_s - ts <= max_age_s]
+        if obs:
+            out["obstacles"] = np.array(obs)
+        return out
+
+    # ---- sending -------------------------------------------------------------------------
+    def send_attitude_target(self, t_s: float, q_wxyz: np.ndarray, thrust_01: float,
+                             body_rates_radps: np.ndarray | None = None) -> None:
+        mask = 0
+        rates = body_rates_radps
+        if rates is None:
+            mask |= 1 | 2 | 4
+            rates = np.zeros(3)
+        self.mav.set_attitude_target_send(int(round(t_s * 1000)), self.sysid, 1, mask,
+                                          [float(x) for x in q_wxyz], float(rates[0]), float(rates[1]),
+                                          float(rates[2]), float(thrust_01))
+
+    def set_message_interval(self, msg_id: int, rate_hz: float | None) -> None:
+        interval = -1 if rate_hz is None or rate_hz <= 0 else int(1e6 / rate_hz)
+        self.mav.command_long_send(self.sysid, 1, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                   msg_id, interval, 0, 0, 0, 0, 0)
+
+    def command(self, cmd: int, *params: float, timeout_s: float = 2.0, retries: int = 3) -> int:
+        """COMMAND_LONG with retransmission; returns MAV_RESULT or raises LinkTimeout."""
+        p = list(params) + [0.0] * (7 - len(params))
+        for attempt in range(retries):
+            self.acks.pop(cmd, None)
+            self.mav.command_long_send(self.sysid, 1, cmd, attempt, *p)
+            deadline = time.monotonic() + timeout_s / retries
+            while time.monotonic() < deadline:
+                self.wait_readable(0.02)
+                self.poll()
+                if cmd in self.acks:
+                    return self.acks[cmd]
+        raise LinkTimeout(f"drone {self.drone_id}: no COMMAND_ACK for command {cmd} from udp {self.address} "
+                          f"after {timeout_s:g} s")
+
+    def set_mode_px4(self, main: int, sub: int = 0, timeout_s: float = 2.0) -> int:
+        return self.command(mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub,
+                            timeout_s=timeout_s)
+
+    def get_param(self, name: str, timeout_s: float = 3.0) -> float:
+        deadline = time.monotonic() + timeout_s
+        self.params.pop(name, None)
+        next_send = 0.0
+        while time.monotonic() < deadline:
+            if time.monotonic() >= next_send:
+                self.mav.param_request_read_send(self.sysid, 1, name.encode(), -1)
+                next_send = time.monotonic() + 0.5
+            self.wait_readable(0.02)
+            self.poll()
+            if name in self.params:
+                return self.params[name]
+        raise LinkTimeout(f"drone {self.drone_id}: no PARAM_VALUE for {name} from udp {self.address} "
+                          f"after {timeout_s:g} s - is `sitl run` running?")
+
+    def wait_readable(self, timeout_s: float) -> None:
+        import select
+
+        try:
+            select.select([self.fileno()], [], [], timeout_s)
+        except (OSError, ValueError):
+            time.sleep(timeout_s)
+
+    def connect(self, control_rate_hz: float, timeout_s: float = 10.0) -> None:
+        """Wait for the drone's heartbeat and ask for the telemetry the controllers need."""
+        deadline = time.monotonic() + timeout_s
+        while self.state.heartbeat_wall_s == 0.0:
+            if time.monotonic() > deadline:
+                raise LinkTimeout(f"no heartbeat from drone {self.drone_id} on udp {self.address} after "
+                                  f"{timeout_s:g} s - is `sitl run` running with enough drones on that base port?")
+            # any datagram makes the endpoint add us as a client
+            self.mav.heartbeat_send(mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
+                                    mavlink2.MAV_STATE_ACTIVE)
+            self.wait_readable(0.2)
+            self.poll()
+        for msg_id, rate in CONTROL_STREAMS.items():
+            self.set_message_interval(msg_id, control_rate_hz if rate is None else rate)
+        for msg_id in QUIET_STREAMS:
+            self.set_message_interval(msg_id, QUIET_RATE_HZ)
+        self.mav.command_long_send(self.sysid, 1, mavlink2.MAV_CMD_REQUEST_MESSAGE, 0,
+                                   mavlink2.MAVLINK_MSG_ID_HOME_POSITION, 0, 0, 0, 0, 0, 0)
+
+    def close(self) -> None:
+        try:
+            self.conn.close()
+        except OSError:
+            pass

@@ -1,0 +1,92 @@
+"""Mission commands from the GCS to the fleet over Zenoh, acknowledged per drone.
+
+Keys: the GCS puts a command on `swarm/<fleet>/mission`; every companion answers on
+`swarm/<fleet>/drone/<id>/mission_ack`. Payloads are UTF-8 JSON objects with a version field
+(small, rare, human-debuggable; the 20 Hz state stream is binary). A command the fleet did not
+acknowledge within the GCS's timeout is an error there, not silence.
+
+command: {"v": 1, "id": str, "action": "start"|"stop", "mission": str,
+          "controller": str|null, "params": {...}|null}
+ack:     {"v": 1, "id": str, "drone": int, "ok": bool, "reason": str}
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+VERSION = 1
+ACTIONS = ("start", "stop")
+
+
+def mission_key(fleet: str) -> str:
+    return f"swarm/{fleet}/mission"
+
+
+def ack_key(fleet: str, drone_id: int | str = "*") -> str:
+    return f"swarm/{fleet}/drone/{drone_id}/mission_ack"
+
+
+@dataclass
+class MissionCommand:
+    id: str
+    action: str
+    mission: str = ""
+    controller: str | None = None
+    params: dict[str, Any] | None = None
+    v: int = VERSION
+
+    def encode(self) -> bytes:
+        return json.dumps(asdict(self), separators=(",", ":")).encode()
+
+
+@dataclass
+class MissionAck:
+    id: str
+    drone: int
+    ok: bool
+    reason: str = ""
+    v: int = VERSION
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def encode(self) -> bytes:
+        return json.dumps(asdict(self), separators=(",", ":")).encode()
+
+
+class MissionError(ValueError):
+    pass
+
+
+def _load(payload: bytes) -> dict[str, Any]:
+    try:
+        d = json.loads(payload.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise MissionError(f"not JSON: {exc}") from None
+    if not isinstance(d, dict):
+        raise MissionError("not a JSON object")
+    if d.get("v") != VERSION:
+        raise MissionError(f"unsupported version {d.get('v')!r}")
+    return d
+
+
+def decode_command(payload: bytes) -> MissionCommand:
+    d = _load(payload)
+    if d.get("action") not in ACTIONS or not isinstance(d.get("id"), str):
+        raise MissionError(f"bad mission command: action={d.get('action')!r} id={d.get('id')!r}")
+    params = d.get("params")
+    if params is not None and not isinstance(params, dict):
+        raise MissionError("params must be an object")
+    ctrl = d.get("controller")
+    if ctrl is not None and not isinstance(ctrl, str):
+        raise MissionError("controller must be a string")
+    return MissionCommand(d["id"], d["action"], str(d.get("mission", "")), ctrl, params)
+
+
+def decode_ack(payload: bytes) -> MissionAck:
+    d = _load(payload)
+    try:
+        return MissionAck(str(d["id"]), int(d["drone"]), bool(d["ok"]), str(d.get("reason", "")),
+                          extra=dict(d.get("extra") or {}))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise MissionError(f"bad ack: {exc}") from None

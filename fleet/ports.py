@@ -1,0 +1,33 @@
+"""The port scheme shared by `sitl`, `fleet` and `gcs` (see the README's port table).
+
+MAVLink: drone i listens on UDP `base_port + i` (default 14540 + i).
+Zenoh: every process listens on TCP 127.0.0.1 at `zenoh_base + slot`, where slot 0 is the simulator,
+1 + i is drone i's companion, and GCS tools take slots from 1000 up. zenoh_base follows the
+MAVLink base port (default 7450 for 14540) so two swarms with different --base-port values do
+not collide; $SWARM_ZENOH_BASE_PORT overrides it.
+"""
+
+from __future__ import annotations
+
+import os
+
+from fleet.bus.zenoh_session import BASE_PORT_ENV, DEFAULT_BASE_PORT, ZenohConfig
+
+DEFAULT_MAVLINK_BASE_PORT = 14540
+DEFAULT_FLEET = "default"
+GCS_SLOT_BASE = 1000
+
+
+def zenoh_base_port(mavlink_base_port: int = DEFAULT_MAVLINK_BASE_PORT) -> int:
+    env = os.environ.get(BASE_PORT_ENV)
+    if env:
+        return int(env)
+    return DEFAULT_BASE_PORT + (mavlink_base_port - DEFAULT_MAVLINK_BASE_PORT)
+
+
+def zenoh_config(mavlink_base_port: int, slot: int, connect: list[str] | None = None,
+                 listen: list[str] | None = None) -> ZenohConfig:
+    """Loopback peer config for a process in `slot`, or the user's explicit endpoints."""
+    if connect or listen:
+        return ZenohConfig(connect=tuple(connect or ()), listen=tuple(listen or ()))
+    return ZenohConfig.loopback(zenoh_base_port(mavlink_base_port), slot)

@@ -1,0 +1,288 @@
+"""Scenario files: TOML -> validated, typed sections.
+
+Layout (every section optional except [controller]; unknown sections and keys are errors):
+
+    [scenario]   name, description
+    [fleet]      n_drones, duration_s, seed, range_m, dropout, latency_ms, jitter_ms, rate_hz
+    [world]      kind = "leader" | "empty" | ...; the other keys are checked by that kind's
+                 validator (WORLD_VALIDATORS)
+    [controller] name = "kcf" | ...; [controller.params] checked against the controller's
+                 schema (CONTROLLER_SCHEMAS, filled by the controller modules in SCHEMA_MODULES)
+    [autopilot]  parameter name -> number (ATT_CTRL, BEL_KS1, ...): names of at most 16 chars
+                 [A-Z0-9_]; known names (ATT_CTRL and the attitude controllers' PARAM_DEFS) are
+                 range-checked, others are passed through for the autopilot to check.
+
+Errors are :class:`ScenarioError` with the dotted key, e.g. ``controller.params.k1: expected a
+number, got 'x'``. A new controller adds a schema: ``register_controller_schema("lqr", {...})``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import re
+import tomllib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+REQUIRED = object()
+
+
+class ScenarioError(ValueError):
+    """Invalid scenario; the message starts with the dotted key that is wrong."""
+
+
+@dataclass(frozen=True)
+class Field:
+    """One key of a schema. kind: "float" | "int" | "bool" | "str" | "vec3" | "floats"."""
+
+    kind: str
+    default: Any = REQUIRED
+    min: float | None = None
+    max: float | None = None
+    choices: tuple[str, ...] | None = None
+    doc: str = ""
+
+
+Schema = Mapping[str, Field]
+
+
+def _check_number(name: str, val: Any, f: Field) -> float:
+    if isinstance(val, bool) or not isinstance(val, int | float):
+        raise ScenarioError(f"{name}: expected a number, got {val!r}")
+    if not math.isfinite(val):
+        raise ScenarioError(f"{name}: must be finite, got {val!r}")
+    if (f.min is not None and val < f.min) or (f.max is not None and val > f.max):
+        raise ScenarioError(f"{name}: {val} outside [{f.min}, {f.max}]")
+    return float(val)
+
+
+def validate_section(data: Mapping[str, Any], schema: Schema, where: str) -> dict[str, Any]:
+    """Check data against schema (unknown keys, types, ranges, choices); fill defaults."""
+    if not isinstance(data, Mapping):
+        raise ScenarioError(f"{where}: expected a table, got {data!r}")
+    for key in data:
+        if key not in schema:
+            raise ScenarioError(f"{where}.{key}: unknown key; known: {', '.join(sorted(schema))}")
+    out: dict[str, Any] = {}
+    for key, f in schema.items():
+        name = f"{where}.{key}"
+        if key not in data:
+            if f.default is REQUIRED:
+                raise ScenarioError(f"{name}: required key missing")
+            out[key] = f.default
+            continue
+        val = data[key]
+        if f.kind == "float":
+            out[key] = _check_number(name, val, f)
+        elif f.kind == "int":
+            if isinstance(val, bool) or not isinstance(val, int):
+                raise ScenarioError(f"{name}: expected an integer, got {val!r}")
+            out[key] = int(_check_number(name, val, f))
+        elif f.kind == "bool":
+            if not isinstance(val, bool):
+                raise ScenarioError(f"{name}: expected true or false, got {val!r}")
+            out[key] = val
+        elif f.kind == "str":
+            if not isinstance(val, str):
+                raise ScenarioError(f"{name}: expected a string, got {val!r}")
+            if f.choices is not None and val not in f.choices:
+                raise ScenarioError(f"{name}: {val!r} not one of {', '.join(f.choices)}")
+            out[key] = val
+        elif f.kind in ("vec3", "floats"):
+            if not isinstance(val, list | tuple) or (f.kind == "vec3" and len(val) != 3):
+                want = "3 numbers" if f.kind == "vec3" else "a list of numbers"
+                raise ScenarioError(f"{name}: expected {want}, got {val!r}")
+            out[key] = [_check_number(f"{name}[{i}]", v, f) for i, v in enumerate(val)]
+        else:  # pragma: no cover - schema bug
+            raise ScenarioError(f"{name}: schema kind {f.kind!r} unknown")
+    return out
+
+
+# ---- registries ------------------------------------------------------------------------------
+
+CONTROLLER_SCHEMAS: dict[str, Schema] = {}
+SCHEMA_MODULES: list[str] = ["fleet.controllers.kcf_flocking"]  # imported to fill the registry
+
+
+def register_controller_schema(name: str, schema: Schema) -> None:
+    CONTROLLER_SCHEMAS[name] = schema
+
+
+def _validate_leader_world(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    from simulator.worlds.leader import LeaderConfigError, validate_leader_config
+
+    try:
+        return validate_leader_config(cfg, where="world")
+    except LeaderConfigError as e:
+        raise ScenarioError(str(e)) from None
+
+
+def _validate_empty_world(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    return validate_section(cfg, {"kind": Field("str", "empty")}, "world")
+
+
+WORLD_VALIDATORS: dict[str, Callable[[Mapping[str, Any]], dict[str, Any]]] = {
+    "leader": _validate_leader_world,
+    "empty": _validate_empty_world,
+}
+
+
+def _load_schema_modules() -> None:
+    """Import the modules that register schemas (kcf, plus every shipped controller module)."""
+    for mod in SCHEMA_MODULES:
+        importlib.import_module(mod)
+    try:
+        from fleet.controllers import load_all
+    except ImportError:  # pragma: no cover - registry module absent
+        return
+    load_all()
+
+
+def known_autopilot_params() -> dict[str, tuple[float, float, bool]]:
+    """name -> (min, max, is_int) for the autopilot parameters this loader can range-check."""
+    known: dict[str, tuple[float, float, bool]] = {"ATT_CTRL": (0.0, 2.0, True)}
+    try:
+        from simulator.autopilot.attitude.belbic import PARAM_DEFS as BEL_DEFS
+    except ImportError:  # pragma: no cover - partial checkout
+        BEL_DEFS = []
+    for d in BEL_DEFS:
+        known[d.name] = (d.min, d.max, d.is_int)
+    return known
+
+
+# ---- typed sections --------------------------------------------------------------------------
+
+FLEET_SCHEMA: dict[str, Field] = {
+    "n_drones": Field("int", 1, 1, 1000, doc="number of drones"),
+    "duration_s": Field("float", 60.0, 0.0, 1e6, doc="mission length"),
+    "seed": Field("int", 0, 0, 2**63 - 1, doc="master seed (spawn, noise, radio)"),
+    "range_m": Field("float", 60.0, 0.0, 1e6, doc="radio range"),
+    "dropout": Field("float", 0.0, 0.0, 1.0, doc="Bernoulli loss probability"),
+    "latency_ms": Field("float", 0.0, 0.0, 1e5, doc="one-way radio latency"),
+    "jitter_ms": Field("float", 0.0, 0.0, 1e5, doc="latency jitter (std)"),
+    "rate_hz": Field("float", 50.0, 0.1, 1000.0, doc="controller / bus publish rate"),
+}
+SCENARIO_SCHEMA: dict[str, Field] = {"name": Field("str", ""), "description": Field("str", "")}
+TOP_LEVEL = ("scenario", "fleet", "world", "controller", "autopilot")
+_PARAM_NAME = re.compile(r"^[A-Z][A-Z0-9_]{0,15}$")
+
+
+@dataclass(frozen=True)
+class FleetConfig:
+    n_drones: int
+    duration_s: float
+    seed: int
+    range_m: float
+    dropout: float
+    latency_ms: float
+    jitter_ms: float
+    rate_hz: float
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    kind: str
+    params: dict[str, Any]  # full world config (kind included), defaults filled
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    name: str
+    params: dict[str, Any]  # validated against CONTROLLER_SCHEMAS[name], defaults filled
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str
+    fleet: FleetConfig
+    world: WorldConfig
+    controller: ControllerConfig
+    autopilot: dict[str, float] = field(default_factory=dict)
+    source: str = "<dict>"
+
+
+def _validate_autopilot(data: Mapping[str, Any]) -> dict[str, float]:
+    if not isinstance(data, Mapping):
+        raise ScenarioError(f"autopilot: expected a table, got {data!r}")
+    known = known_autopilot_params()
+    out: dict[str, float] = {}
+    for name, val in data.items():
+        where = f"autopilot.{name}"
+        if not _PARAM_NAME.match(name):
+            raise ScenarioError(f"{where}: parameter names are 1..16 chars of A-Z, 0-9, _ (upper case)")
+        lo, hi, is_int = known.get(name, (None, None, False))
+        v = _check_number(where, val, Field("float", min=lo, max=hi))
+        if is_int and v != round(v):
+            raise ScenarioError(f"{where}: integer parameter, got {val!r}")
+        out[name] = v
+    return out
+
+
+def parse_scenario(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
+    """Validate an already-parsed TOML document and return the typed :class:`Scenario`."""
+    try:
+        return _parse(data, source)
+    except ScenarioError as e:
+        raise ScenarioError(f"{source}: {e}") from None
+
+
+def _parse(data: Mapping[str, Any], source: str) -> Scenario:
+    for key in data:
+        if key not in TOP_LEVEL:
+            raise ScenarioError(f"{key}: unknown section; known: {', '.join(TOP_LEVEL)}")
+    meta = validate_section(data.get("scenario", {}), SCENARIO_SCHEMA, "scenario")
+    fleet = FleetConfig(**validate_section(data.get("fleet", {}), FLEET_SCHEMA, "fleet"))
+
+    world_raw = data.get("world", {"kind": "empty"})
+    if not isinstance(world_raw, Mapping):
+        raise ScenarioError(f"world: expected a table, got {world_raw!r}")
+    kind = world_raw.get("kind", "empty")
+    if kind not in WORLD_VALIDATORS:
+        raise ScenarioError(f"world.kind: unknown world {kind!r}; known: {', '.join(sorted(WORLD_VALIDATORS))}")
+    world = WorldConfig(kind, WORLD_VALIDATORS[kind](world_raw))
+
+    if "controller" not in data:
+        raise ScenarioError("controller: required section missing")
+    ctl_raw = data["controller"]
+    if not isinstance(ctl_raw, Mapping):
+        raise ScenarioError(f"controller: expected a table, got {ctl_raw!r}")
+    for key in ctl_raw:
+        if key not in ("name", "params"):
+            raise ScenarioError(f"controller.{key}: unknown key; known: name, params")
+    name = ctl_raw.get("name")
+    if not isinstance(name, str):
+        raise ScenarioError(f"controller.name: expected a string, got {name!r}")
+    _load_schema_modules()
+    if name not in CONTROLLER_SCHEMAS:
+        raise ScenarioError(
+            f"controller.name: no schema for {name!r}; known: {', '.join(sorted(CONTROLLER_SCHEMAS))}"
+        )
+    params = validate_section(ctl_raw.get("params", {}), CONTROLLER_SCHEMAS[name], "controller.params")
+    autopilot = _validate_autopilot(data.get("autopilot", {}))
+    return Scenario(
+        name=meta["name"] or Path(source).stem,
+        description=meta["description"],
+        fleet=fleet,
+        world=world,
+        controller=ControllerConfig(name, params),
+        autopilot=autopilot,
+        source=source,
+    )
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario TOML file; raises ScenarioError naming the bad key."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ScenarioError(f"{p}: cannot read scenario: {e.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"{p}: not valid TOML: {e}") from None
+    return parse_scenario(data, str(p))

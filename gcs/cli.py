@@ -1,0 +1,337 @@
+"""`gcs`: the ground-station CLI (status, watch, vehicle commands, parameters, missions).
+
+Every subcommand takes --base-port, --drones and --fleet with the same defaults as `sitl run`
+and `fleet up`. Exit codes: 0 all selected drones succeeded, 1 some drone refused or did not
+answer, 2 bad arguments. See docs/gcs.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+
+from gcs.link import GcsError, LinkSet
+
+DEFAULT_BASE_PORT = 14540
+DEFAULT_FLEET = "default"
+HEARTBEAT_TIMEOUT_S = 5.0
+
+
+# ---- argument types ----------------------------------------------------------------------
+def _positive_int(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {s!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {v}")
+    return v
+
+
+def _port(s: str) -> int:
+    v = _positive_int(s)
+    if not 1024 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be in 1024..65535, got {v}")
+    return v
+
+
+def _positive_float(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
+    if not (v > 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {s}")
+    return v
+
+
+def _finite_float(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"must be finite, got {s}")
+    return v
+
+
+def parse_selection(spec: str, n: int) -> list[int]:
+    """`all`, `ID`, `A-B` or a comma list of those -> sorted drone ids, each in 0..n-1."""
+    ids: set[int] = set()
+    for part in spec.split(","):
+        part = part.strip().lower()
+        if part == "all":
+            ids.update(range(n))
+            continue
+        try:
+            if "-" in part:
+                a, b = (int(x) for x in part.split("-", 1))
+                if a > b:
+                    raise ValueError
+                ids.update(range(a, b + 1))
+            else:
+                ids.add(int(part))
+        except ValueError:
+            raise ValueError(f"--drone {spec!r}: expected ID, A-B, all or a comma list of those") from None
+    bad = sorted(i for i in ids if not 0 <= i < n)
+    if bad:
+        raise ValueError(f"--drone {spec!r}: drone id(s) {bad} outside 0..{n - 1} (--drones {n})")
+    return sorted(ids)
+
+
+# ---- parser ------------------------------------------------------------------------------
+def _common() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(add_help=False)
+    g = p.add_argument_group("fleet selection")
+    g.add_argument("--base-port", type=_port, default=DEFAULT_BASE_PORT,
+                   help=f"MAVLink base port: drone i on UDP base+i (default {DEFAULT_BASE_PORT})")
+    g.add_argument("--drones", type=_positive_int, default=1, help="number of drones in the fleet (default 1)")
+    g.add_argument("--fleet", default=DEFAULT_FLEET, help=f"fleet name on the Zenoh bus (default {DEFAULT_FLEET!r})")
+    return p
+
+
+def _select(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--drone", default="all", metavar="ID|all|A-B",
+                   help="which drones (default all); comma lists allowed, e.g. 0,2-4")
+
+
+def _timeout(p: argparse.ArgumentParser, default: float, what: str) -> None:
+    p.add_argument("--timeout", type=_positive_float, default=default,
+                   help=f"seconds to wait for {what} (default {default:g})")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    common = _common()
+    ap = argparse.ArgumentParser(prog="gcs", description="swarm-sitl ground station")
+    sub = ap.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("status", parents=[common], help="one row per drone: mode, armed, position, bus")
+    p.add_argument("--json", action="store_true", help="print a JSON list of objects (fields: docs/gcs.md)")
+    _select(p)
+    p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("watch", parents=[common], help="live status table with swarm figures (Ctrl-C exits)")
+    p.add_argument("--rate", type=_positive_float, default=2.0, help="refresh rate in Hz (default 2)")
+    _select(p)
+    p.set_defaults(func=cmd_watch)
+
+    for name, help_ in (("arm", "arm the motors"), ("disarm", "disarm the motors"), ("land", "land in place"),
+                        ("rtl", "return to launch")):
+        p = sub.add_parser(name, parents=[common], help=help_)
+        _select(p)
+        _timeout(p, 5.0, "the COMMAND_ACKs")
+        if name in ("arm", "disarm"):
+            p.add_argument("--force", action="store_true", help="force (param2 = 21196), skips checks")
+        p.set_defaults(func=cmd_vehicle)
+
+    p = sub.add_parser("takeoff", parents=[common], help="take off to ALT metres above home")
+    p.add_argument("alt", type=_positive_float, nargs="?", default=None, metavar="ALT",
+                   help="altitude in m (default: the autopilot's takeoff altitude)")
+    _select(p)
+    _timeout(p, 5.0, "the COMMAND_ACKs")
+    p.set_defaults(func=cmd_vehicle)
+
+    from gcs.commands import SETTABLE_MODES
+
+    p = sub.add_parser("mode", parents=[common], help="set the flight mode")
+    p.add_argument("mode_name", metavar="NAME", help=f"one of {', '.join(SETTABLE_MODES)}")
+    _select(p)
+    _timeout(p, 5.0, "the COMMAND_ACKs")
+    p.set_defaults(func=cmd_vehicle)
+
+    p = sub.add_parser("param", help="read or write an autopilot parameter")
+    psub = p.add_subparsers(dest="param_cmd", required=True, metavar="get|set")
+    g = psub.add_parser("get", parents=[common], help="PARAM_REQUEST_READ")
+    g.add_argument("name", metavar="NAME")
+    _select(g)
+    _timeout(g, 3.0, "PARAM_VALUE")
+    g.set_defaults(func=cmd_param)
+    s = psub.add_parser("set", parents=[common], help="PARAM_SET; non-zero exit when the drone keeps another value")
+    s.add_argument("name", metavar="NAME")
+    s.add_argument("value", type=_finite_float, metavar="VALUE")
+    _select(s)
+    _timeout(s, 3.0, "PARAM_VALUE")
+    s.set_defaults(func=cmd_param)
+
+    from gcs.mission import BUILTIN_MISSIONS
+
+    p = sub.add_parser("mission", help="start or stop the fleet's mission over Zenoh")
+    msub = p.add_subparsers(dest="mission_cmd", required=True, metavar="start|stop")
+    m = msub.add_parser("start", parents=[common], help="start a mission; every companion must acknowledge")
+    m.add_argument("mission", metavar="NAME|FILE", help=f"built-in ({', '.join(BUILTIN_MISSIONS)}) or scenario TOML")
+    _timeout(m, 10.0, "every drone's ack")
+    m.set_defaults(func=cmd_mission)
+    m = msub.add_parser("stop", parents=[common], help="stop the mission (drones hold)")
+    _timeout(m, 10.0, "every drone's ack")
+    m.set_defaults(func=cmd_mission)
+    return ap
+
+
+# ---- output ------------------------------------------------------------------------------
+def _console():  # noqa: ANN202
+    from rich.console import Console
+
+    return Console(highlight=False)
+
+
+def _err(msg: str) -> None:
+    print(f"gcs: error: {msg}", file=sys.stderr, flush=True)
+
+
+def _print_results(title: str, results: list) -> int:  # list[DroneResult]
+    """Per-drone result lines; returns the exit code (1 if any failed)."""
+    con = _console()
+    for r in sorted(results, key=lambda r: r.drone_id):
+        colour = "green" if r.ok else "red"
+        val = "" if r.value is None else f" = {r.value:g}"
+        why = f" - {r.reason}" if r.reason else ""
+        con.print(f"drone {r.drone_id}: {title} [{colour}]{r.status}[/{colour}]{val}{why}")
+    bad = [r for r in results if not r.ok]
+    if bad:
+        _err(f"{title}: {len(bad)} of {len(results)} drone(s) failed: {', '.join(str(r.drone_id) for r in bad)}")
+        return 1
+    return 0
+
+
+def _with_links(args: argparse.Namespace, action: Callable[[LinkSet], list]) -> list:
+    """Open links to the selected drones, wait for heartbeats, run action on the online ones."""
+    from gcs.commands import DroneResult
+
+    ids = parse_selection(args.drone, args.drones)
+    with LinkSet(ids, args.base_port) as links:
+        silent = links.wait_heartbeats(HEARTBEAT_TIMEOUT_S)
+        out = [DroneResult(i, False, "NO_HEARTBEAT", links.heartbeat_error(i, HEARTBEAT_TIMEOUT_S)) for i in silent]
+        online = [i for i in ids if i not in silent]
+        if online:
+            out += action(links.subset(online))
+    return out
+
+
+# ---- commands ----------------------------------------------------------------------------
+def cmd_vehicle(args: argparse.Namespace) -> int:
+    from gcs import commands as c
+
+    if args.cmd in ("arm", "disarm"):
+        cmd, params = c.MAV_CMD_COMPONENT_ARM_DISARM, (1.0 if args.cmd == "arm" else 0.0,
+                                                       21196.0 if args.force else 0.0)
+    elif args.cmd == "takeoff":
+        alt = math.nan if args.alt is None else args.alt
+        cmd, params = c.MAV_CMD_NAV_TAKEOFF, (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, alt)
+    elif args.cmd == "land":
+        cmd, params = c.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan)
+    elif args.cmd == "rtl":
+        cmd, params = c.MAV_CMD_NAV_RETURN_TO_LAUNCH, ()
+    else:
+        cmd, params = c.MAV_CMD_DO_SET_MODE, c.mode_params(args.mode_name)
+    title = args.cmd if args.cmd != "mode" else f"mode {args.mode_name.upper()}"
+    results = _with_links(args, lambda links: c.run_command(links, cmd, params, timeout_s=args.timeout))
+    return _print_results(title, results)
+
+
+def cmd_param(args: argparse.Namespace) -> int:
+    from gcs import commands as c
+
+    name = args.name.upper()
+    if not 0 < len(name) <= 16:
+        raise ValueError(f"parameter name {args.name!r} must be 1..16 characters")
+    if args.param_cmd == "get":
+        results = _with_links(args, lambda links: c.param_get(links, name, args.timeout))
+        return _print_results(name, results)
+    results = _with_links(args, lambda links: c.param_set(links, name, args.value, args.timeout))
+    return _print_results(f"{name} := {args.value:g}:", results)
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    from gcs.status import gather, table
+
+    ids = parse_selection(args.drone, args.drones)
+    with LinkSet(ids, args.base_port) as links:
+        silent = links.wait_heartbeats(HEARTBEAT_TIMEOUT_S)
+        rows = gather(links, args.fleet, args.drones, args.base_port)
+        for i in silent:
+            _err(links.heartbeat_error(i, HEARTBEAT_TIMEOUT_S))
+    if args.json:
+        print(json.dumps(rows, indent=2), flush=True)
+    else:
+        _console().print(table(rows, f"fleet {args.fleet!r}, udp base {args.base_port}"))
+    return 1 if silent else 0
+
+
+def cmd_watch(args: argparse.Namespace) -> int:
+    from rich.console import Group
+    from rich.live import Live
+    from rich.text import Text
+
+    from gcs.status import StatsPoller, row, swarm_figures, table
+
+    ids = parse_selection(args.drone, args.drones)
+    poller = StatsPoller(args.base_port, args.fleet, args.drones)
+    period = 1.0 / args.rate
+    try:
+        with LinkSet(ids, args.base_port) as links, Live(console=_console(), auto_refresh=False) as live:
+            for ln in links:
+                ln.send_heartbeat()
+            while True:
+                t_end = time.monotonic() + period
+                while time.monotonic() < t_end:
+                    links.poll(0.02)
+                rows = [row(ln, poller.stats) for ln in links]
+                fig = swarm_figures(rows)
+                online = sum(r["online"] for r in rows)
+
+                def f(v: float | None, unit: str) -> str:
+                    return "-" if v is None else f"{v:.2f} {unit}"
+
+                summary = Text(f"{online}/{len(rows)} online, {sum(r['companion'] for r in rows)} companion(s); "
+                               f"min distance {f(fig['min_distance_m'], 'm')}, "
+                               f"velocity spread {f(fig['velocity_spread_mps'], 'm/s')}   (Ctrl-C to exit)")
+                live.update(Group(table(rows, f"fleet {args.fleet!r}, udp base {args.base_port}"), summary),
+                            refresh=True)
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        poller.close()
+
+
+def cmd_mission(args: argparse.Namespace) -> int:
+    from gcs.mission import build_command, send_mission
+
+    cmd = build_command(args.mission_cmd, getattr(args, "mission", ""))
+    acks = send_mission(cmd, args.fleet, args.drones, args.base_port, args.timeout)
+    con = _console()
+    what = f"mission {args.mission_cmd}" + (f" {cmd.mission}" if cmd.mission else "")
+    bad = []
+    for i in range(args.drones):
+        a = acks.get(i)
+        if a is None:
+            bad.append(i)
+            con.print(f"drone {i}: {what} [red]NO ACK[/red] after {args.timeout:g} s - is `fleet up` running "
+                      f"with --fleet {args.fleet} --base-port {args.base_port}?")
+        elif a.ok:
+            con.print(f"drone {i}: {what} [green]ok[/green]")
+        else:
+            bad.append(i)
+            con.print(f"drone {i}: {what} [red]refused[/red] - {a.reason or 'no reason given'}")
+    if bad:
+        _err(f"{what}: {len(bad)} of {args.drones} drone(s) refused or did not answer")
+        return 1
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, GcsError, RuntimeError, OSError) as exc:
+        _err(str(exc))
+        return 2 if isinstance(exc, ValueError) else 1
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,215 @@
+"""GCS MAVLink links: one pymavlink UDP connection per selected drone (sysid 255, compid 190).
+
+Drone i listens on UDP `base_port + i` and has MAVLink system id `i + 1`. The endpoint adds any
+address that sends it a datagram as a telemetry client, so every link sends a heartbeat first and
+then once a second. `LinkSet` polls all links with one select() so waits are concurrent.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import struct
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
+
+M = mavlink2
+GCS_SYSID = 255
+GCS_COMPID = M.MAV_COMP_ID_MISSIONPLANNER  # 190
+DEFAULT_HOST = "127.0.0.1"
+_INT_PARAM_TYPES = {
+    M.MAV_PARAM_TYPE_UINT8: "<B", M.MAV_PARAM_TYPE_INT8: "<b", M.MAV_PARAM_TYPE_UINT16: "<H",
+    M.MAV_PARAM_TYPE_INT16: "<h", M.MAV_PARAM_TYPE_UINT32: "<I", M.MAV_PARAM_TYPE_INT32: "<i",
+}
+
+
+class GcsError(RuntimeError):
+    """A user-facing failure (no heartbeat, bad arguments); the message says what to check."""
+
+
+def decode_param_value(value: float, param_type: int) -> float:
+    """PARAM_VALUE.param_value as a number: int types carry int bytes in the float (PX4 style)."""
+    fmt = _INT_PARAM_TYPES.get(param_type)
+    if fmt is None:
+        return float(value)
+    raw = struct.pack("<f", value)
+    return float(struct.unpack(fmt, raw[: struct.calcsize(fmt)])[0])
+
+
+def encode_param_value(value: float, param_type: int) -> float:
+    """The float to put in PARAM_SET.param_value for `value` of `param_type` (int bytes for ints)."""
+    fmt = _INT_PARAM_TYPES.get(param_type)
+    if fmt is None:
+        return float(value)
+    raw = struct.pack(fmt, int(round(value))).ljust(4, b"\x00")
+    return struct.unpack("<f", raw)[0]
+
+
+@dataclass
+class DroneState:
+    """What the GCS knows about one drone from its telemetry (NED metres, m/s)."""
+
+    heartbeat_wall_s: float = 0.0
+    custom_mode: int = 0
+    base_mode: int = 0
+    system_status: int = 0
+    pos_ned_m: tuple[float, float, float] | None = None
+    vel_ned_mps: tuple[float, float, float] | None = None
+    battery_pct: float | None = None
+    landed_state: int | None = None
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+
+
+@dataclass
+class DroneLink:
+    """One drone's MAVLink connection from the GCS."""
+
+    drone_id: int
+    base_port: int
+    host: str = DEFAULT_HOST
+    state: DroneState = field(default_factory=DroneState)
+    statustext: list[tuple[float, str]] = field(default_factory=list)  # (wall time, text)
+    handlers: list[Callable[[DroneLink, object], None]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.sysid = self.drone_id + 1
+        self.port = self.base_port + self.drone_id
+        self.address = f"{self.host}:{self.port}"
+        self.conn = mavutil.mavlink_connection(f"udpout:{self.address}", source_system=GCS_SYSID,
+                                               source_component=GCS_COMPID, dialect="ardupilotmega")
+        self.mav = self.conn.mav
+        self._last_hb_sent = 0.0
+
+    def fileno(self) -> int:
+        return self.conn.port.fileno()
+
+    def send_heartbeat(self) -> None:
+        try:
+            self.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE)
+        except OSError:
+            pass  # nothing listening yet (ICMP port unreachable); the wait reports it
+        self._last_hb_sent = time.monotonic()
+
+    def poll(self) -> int:
+        """Drain pending messages from this drone; heartbeat the endpoint once a second."""
+        n = 0
+        while True:
+            try:
+                msg = self.conn.recv_match(blocking=False)
+            except Exception:  # noqa: BLE001 - ICMP errors or a corrupt datagram: keep going
+                break
+            if msg is None:
+                break
+            n += 1
+            self._handle(msg)
+        if time.monotonic() - self._last_hb_sent >= 1.0:
+            self.send_heartbeat()
+        return n
+
+    def _handle(self, msg: object) -> None:
+        if msg.get_srcSystem() != self.sysid or msg.get_srcComponent() != M.MAV_COMP_ID_AUTOPILOT1:
+            return
+        t = msg.get_type()
+        s = self.state
+        if t == "HEARTBEAT":
+            s.heartbeat_wall_s = time.monotonic()
+            s.custom_mode, s.base_mode, s.system_status = msg.custom_mode, msg.base_mode, msg.system_status
+        elif t == "LOCAL_POSITION_NED":
+            s.pos_ned_m = (msg.x, msg.y, msg.z)
+            s.vel_ned_mps = (msg.vx, msg.vy, msg.vz)
+        elif t == "SYS_STATUS":
+            if msg.battery_remaining >= 0:
+                s.battery_pct = float(msg.battery_remaining)
+        elif t == "BATTERY_STATUS":
+            if msg.battery_remaining >= 0 and s.battery_pct is None:
+                s.battery_pct = float(msg.battery_remaining)
+        elif t == "EXTENDED_SYS_STATE":
+            s.landed_state = msg.landed_state
+        elif t == "STATUSTEXT":
+            self.statustext.append((time.monotonic(), msg.text))
+            del self.statustext[:-50]
+        for h in self.handlers:
+            h(self, msg)
+
+    def close(self) -> None:
+        try:
+            self.conn.close()
+        except OSError:
+            pass
+
+
+class LinkSet:
+    """The links of the selected drones, polled together."""
+
+    def __init__(self, ids: Iterable[int], base_port: int, host: str = DEFAULT_HOST) -> None:
+        self.links: dict[int, DroneLink] = {i: DroneLink(i, base_port, host) for i in ids}
+
+    def __iter__(self):  # noqa: ANN204
+        return iter(self.links.values())
+
+    def __len__(self) -> int:
+        return len(self.links)
+
+    def poll(self, wait_s: float = 0.02) -> None:
+        """Wait up to wait_s for any datagram, then drain every link."""
+        fds = [ln.fileno() for ln in self]
+        try:
+            select.select(fds, [], [], wait_s)
+        except (OSError, ValueError):
+            time.sleep(wait_s)
+        for ln in self:
+            ln.poll()
+
+    def subset(self, ids: Iterable[int]) -> LinkSet:
+        """A LinkSet sharing these links (closing it closes them)."""
+        out = LinkSet((), 0)
+        out.links = {i: self.links[i] for i in ids}
+        return out
+
+    def wait_heartbeats(self, timeout_s: float) -> list[int]:
+        """Heartbeat every link and wait for each drone's heartbeat; returns the ids still silent."""
+        for ln in self:
+            ln.send_heartbeat()
+        deadline = time.monotonic() + timeout_s
+        next_hb = time.monotonic() + 0.25
+        while any(ln.state.heartbeat_wall_s == 0.0 for ln in self):
+            now = time.monotonic()
+            if now > deadline:
+                break
+            if now >= next_hb:  # re-announce quickly while waiting (first datagrams may be lost)
+                for ln in self:
+                    if ln.state.heartbeat_wall_s == 0.0:
+                        ln.send_heartbeat()
+                next_hb = now + 0.25
+            self.poll(0.05)
+        return [ln.drone_id for ln in self if ln.state.heartbeat_wall_s == 0.0]
+
+    def heartbeat_error(self, drone_id: int, timeout_s: float) -> str:
+        ln = self.links[drone_id]
+        return (f"no heartbeat from drone {drone_id} on udp {ln.address} after {timeout_s:g} s"
+                " - is `sitl run` running (with enough --drones on that --base-port)?")
+
+    def wait_until(self, cond: Callable[[], bool], timeout_s: float) -> bool:
+        """Poll until cond() is true or timeout_s passes; returns cond()."""
+        deadline = time.monotonic() + timeout_s
+        while not cond() and time.monotonic() < deadline:
+            self.poll(0.02)
+        return cond()
+
+    def close(self) -> None:
+        for ln in self:
+            ln.close()
+
+    def __enter__(self) -> LinkSet:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

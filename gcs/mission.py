@@ -1,0 +1,71 @@
+"""`gcs mission start|stop`: a MissionCommand on Zenoh, acknowledged by every drone's companion."""
+
+from __future__ import annotations
+
+import contextlib
+import time
+import uuid
+from pathlib import Path
+
+from fleet.mission import MissionAck, MissionCommand, MissionError, ack_key, decode_ack, mission_key
+
+BUILTIN_MISSIONS = ("flock", "race", "formation", "hover", "consensus")
+REPUBLISH_S = 0.5
+
+
+def build_command(action: str, name: str = "") -> MissionCommand:
+    """The command for a built-in mission name (fleet's own controller) or a scenario TOML path."""
+    mid = uuid.uuid4().hex[:12]
+    if action == "stop":
+        return MissionCommand(mid, "stop")
+    if name in BUILTIN_MISSIONS:
+        return MissionCommand(mid, "start", mission=name)
+    path = Path(name)
+    if not path.is_file():
+        raise ValueError(f"mission {name!r} is neither a built-in ({', '.join(BUILTIN_MISSIONS)}) "
+                         f"nor a scenario file")
+    from fleet.scenario import load_scenario
+
+    sc = load_scenario(path)  # ScenarioError (a ValueError) names the bad key
+    return MissionCommand(mid, "start", mission=sc.name or path.stem, controller=sc.controller.name,
+                          params=dict(sc.controller.params))
+
+
+def send_mission(cmd: MissionCommand, fleet: str, n: int, base_port: int,
+                 timeout_s: float = 10.0) -> dict[int, MissionAck]:
+    """Publish cmd (re-published every 0.5 s) until drones 0..n-1 acked or timeout_s; returns the acks."""
+    import zenoh
+
+    from gcs.status import open_zenoh
+
+    session = open_zenoh(base_port)
+    if session is None:
+        raise RuntimeError(f"could not open a Zenoh session for base port {base_port}")
+    acks: dict[int, MissionAck] = {}
+    try:
+        sub = session.declare_subscriber(ack_key(fleet, "*"), zenoh.handlers.RingChannel(max(64, 4 * n)))
+        pub = session.declare_publisher(mission_key(fleet))
+        deadline = time.monotonic() + timeout_s
+        next_pub = 0.0
+        payload = cmd.encode()
+        while len(acks) < n and time.monotonic() < deadline:
+            if time.monotonic() >= next_pub:
+                pub.put(payload)
+                next_pub = time.monotonic() + REPUBLISH_S
+            s = sub.try_recv()
+            if s is None:
+                time.sleep(0.01)
+                continue
+            try:
+                ack = decode_ack(s.payload.to_bytes())
+            except MissionError:
+                continue
+            if ack.id == cmd.id and 0 <= ack.drone < n and ack.drone not in acks:
+                acks[ack.drone] = ack
+        with contextlib.suppress(Exception):
+            sub.undeclare()
+            pub.undeclare()
+    finally:
+        with contextlib.suppress(Exception):
+            session.close()
+    return acks

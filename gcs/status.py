@@ -1,0 +1,176 @@
+"""Fleet status: per-drone rows from MAVLink telemetry + Zenoh bus stats, as JSON or a rich table.
+
+The JSON row layout is documented in docs/gcs.md; keep the two in step.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import threading
+import time
+from typing import Any
+
+from gcs.link import DroneLink, LinkSet
+from simulator.autopilot import modes
+
+JSON_FIELDS = ("id", "online", "mode", "custom_mode", "armed", "pos_ned_m", "alt_m", "vel_ned_mps", "speed_mps",
+               "battery_pct", "heartbeat_age_s", "companion", "neighbours", "delivery_ratio")
+LANDED = {0: "?", 1: "ground", 2: "air", 3: "takeoff", 4: "landing"}
+
+
+def mode_name(custom_mode: int) -> str:
+    m = modes.decode_custom_mode(custom_mode)
+    return modes.name(m) if m is not None else f"UNKNOWN(0x{custom_mode:08x})"
+
+
+def open_zenoh(base_port: int) -> Any:
+    """A Zenoh session in the first free GCS slot (1000 up); None when Zenoh cannot be opened."""
+    from fleet.bus.zenoh_session import open_session
+    from fleet.ports import GCS_SLOT_BASE, zenoh_config
+
+    for k in range(10):
+        try:
+            return open_session(zenoh_config(base_port, GCS_SLOT_BASE + k))
+        except Exception:  # noqa: BLE001 - port in use or bad config: try the next slot
+            continue
+    return None
+
+
+def bus_stats(session: Any, fleet: str, n: int, timeout_s: float = 1.0) -> dict[int, dict]:
+    """{drone_id: stats} from the companions (empty when none answered or no session)."""
+    if session is None:
+        return {}
+    from fleet.bus.bus import collect_stats
+
+    try:
+        return collect_stats(session, fleet, n, timeout_s)
+    except Exception:  # noqa: BLE001 - the bus is optional for status
+        return {}
+
+
+def companion_figures(i: int, stats: dict[int, dict]) -> tuple[bool, int | None, float | None]:
+    """(connected, neighbour count, delivery ratio) of drone i from the bus stats."""
+    d = stats.get(i)
+    if d is None:
+        return False, None, None
+    delivered = d.get("links", {}).get("delivered", [])
+    neighbours = sum(1 for j, c in enumerate(delivered) if j != i and c > 0)
+    tot = d.get("totals", {})
+    sent = tot.get("sent", 0)
+    ratio = round(tot.get("delivered", 0) / sent, 4) if sent else None
+    return True, neighbours, ratio
+
+
+def row(ln: DroneLink, stats: dict[int, dict], now: float | None = None) -> dict[str, Any]:
+    """One drone's status row (see JSON_FIELDS / docs/gcs.md)."""
+    now = time.monotonic() if now is None else now
+    s = ln.state
+    online = s.heartbeat_wall_s > 0
+    comp, nbrs, ratio = companion_figures(ln.drone_id, stats)
+    pos = [round(v, 3) for v in s.pos_ned_m] if s.pos_ned_m else None
+    vel = [round(v, 3) for v in s.vel_ned_mps] if s.vel_ned_mps else None
+    return {
+        "id": ln.drone_id,
+        "online": online,
+        "mode": mode_name(s.custom_mode) if online else None,
+        "custom_mode": s.custom_mode if online else None,
+        "armed": s.armed if online else None,
+        "pos_ned_m": pos,
+        "alt_m": round(-pos[2], 3) if pos else None,
+        "vel_ned_mps": vel,
+        "speed_mps": round(math.hypot(*vel), 3) if vel else None,
+        "battery_pct": s.battery_pct,
+        "heartbeat_age_s": round(now - s.heartbeat_wall_s, 2) if online else None,
+        "companion": comp,
+        "neighbours": nbrs,
+        "delivery_ratio": ratio,
+    }
+
+
+def swarm_figures(rows: list[dict[str, Any]]) -> dict[str, float | None]:
+    """Min inter-drone distance (m) and velocity spread (max pairwise |v_i - v_j|, m/s)."""
+    pos = [r["pos_ned_m"] for r in rows if r["pos_ned_m"]]
+    vel = [r["vel_ned_mps"] for r in rows if r["vel_ned_mps"]]
+
+    def pair_extreme(pts: list[list[float]], fn: Any) -> float | None:
+        vals = [math.dist(a, b) for k, a in enumerate(pts) for b in pts[k + 1:]]
+        return round(fn(vals), 3) if vals else None
+
+    return {"min_distance_m": pair_extreme(pos, min), "velocity_spread_mps": pair_extreme(vel, max)}
+
+
+def _fmt(v: Any, spec: str = "") -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, list):
+        return " ".join(format(x, "6.1f") for x in v)
+    return format(v, spec)
+
+
+def table(rows: list[dict[str, Any]], title: str = "") -> Any:
+    """A rich Table of status rows."""
+    from rich.table import Table
+
+    t = Table(title=title or None)
+    for col in ("id", "mode", "armed", "pos NED (m)", "speed m/s", "batt %", "hb age s", "companion", "nbrs",
+                "delivery"):
+        t.add_column(col, justify="right" if col not in ("mode", "pos NED (m)") else "left")
+    for r in rows:
+        style = None if r["online"] else "red"
+        t.add_row(str(r["id"]), _fmt(r["mode"]) if r["online"] else "OFFLINE", _fmt(r["armed"]),
+                  _fmt(r["pos_ned_m"]), _fmt(r["speed_mps"], ".2f"), _fmt(r["battery_pct"], ".0f"),
+                  _fmt(r["heartbeat_age_s"], ".1f"), _fmt(r["companion"]), _fmt(r["neighbours"]),
+                  _fmt(r["delivery_ratio"], ".1%"), style=style)
+    return t
+
+
+class StatsPoller:
+    """Background thread refreshing the bus stats every period_s (for `gcs watch`)."""
+
+    def __init__(self, base_port: int, fleet: str, n: int, period_s: float = 2.0) -> None:
+        self.base_port, self.fleet, self.n, self.period_s = base_port, fleet, n, period_s
+        self.stats: dict[int, dict] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        session = open_zenoh(self.base_port)
+        try:
+            while not self._stop.is_set():
+                self.stats = bus_stats(session, self.fleet, self.n, timeout_s=1.0)
+                self._stop.wait(self.period_s)
+        finally:
+            if session is not None:
+                with contextlib.suppress(Exception):
+                    session.close()
+
+    def close(self) -> None:
+        self._stop.set()
+
+
+def gather(links: LinkSet, fleet: str, n: int, base_port: int, settle_s: float = 1.2,
+           stats_timeout_s: float = 1.0) -> list[dict[str, Any]]:
+    """Rows for the drones in `links`: telemetry for settle_s after the heartbeats, bus stats in parallel."""
+    result: dict[int, dict] = {}
+
+    def get_stats() -> None:
+        session = open_zenoh(base_port)
+        try:
+            time.sleep(0.3)  # let gossip connect us to the companions before querying
+            result.update(bus_stats(session, fleet, n, stats_timeout_s))
+        finally:
+            if session is not None:
+                with contextlib.suppress(Exception):
+                    session.close()
+
+    th = threading.Thread(target=get_stats, daemon=True)
+    th.start()
+    # wait for position and battery (SYS_STATUS is 1 Hz) from every online drone, at most settle_s
+    links.wait_until(lambda: all(ln.state.pos_ned_m and ln.state.battery_pct is not None
+                                 for ln in links if ln.state.heartbeat_wall_s > 0), settle_s)
+    th.join(stats_timeout_s + 2.5)
+    return [row(ln, result) for ln in links]

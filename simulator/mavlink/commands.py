@@ -1,0 +1,141 @@
+"""Command protocol: COMMAND_LONG / COMMAND_INT -> autopilot calls -> exactly one COMMAND_ACK.
+
+`execute()` validates parameters (NaN where a number is required, out of range -> DENIED with a
+reason), calls the autopilot and returns an `Outcome`; the endpoint sends the ACK, a STATUSTEXT
+for every non-accepted result, and then runs `Outcome.then` (e.g. the message a REQUEST_MESSAGE
+asked for). Unknown commands -> UNSUPPORTED.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from simulator.autopilot.api import CommandResult, MavResult
+
+if TYPE_CHECKING:
+    from simulator.mavlink.endpoint import MavlinkEndpoints
+
+M = mavlink2
+FORCE_MAGIC = 21196  # ARM_DISARM param2 that forces arming/disarming (PX4, ArduPilot)
+
+# commands whose effect is a state change: a retransmission (confirmation > 0) with the same
+# parameters within DUPLICATE_WINDOW_S gets the cached ACK and is not executed again
+STATEFUL = {
+    M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_NAV_TAKEOFF, M.MAV_CMD_NAV_LAND,
+    M.MAV_CMD_NAV_RETURN_TO_LAUNCH, M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_SET_MESSAGE_INTERVAL,
+}
+DUPLICATE_WINDOW_S = 5.0
+GLOBAL_AMSL_FRAMES = {M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT}
+
+
+@dataclass(frozen=True)
+class CommandRequest:
+    """One received command; params are param1..param7 (COMMAND_INT: x, y, z as params 5..7)."""
+
+    command: int
+    params: tuple[float, float, float, float, float, float, float]
+    src_system: int
+    src_component: int
+    confirmation: int = 0
+    frame: int | None = None  # COMMAND_INT frame; None for COMMAND_LONG
+
+
+@dataclass
+class Outcome:
+    result: int
+    reason: str = ""
+    then: list[Callable[[], None]] = field(default_factory=list)
+
+
+def _from(r: CommandResult) -> Outcome:
+    return Outcome(int(r.result), r.reason)
+
+
+def _deny(reason: str) -> Outcome:
+    return Outcome(int(MavResult.DENIED), reason)
+
+
+def _int_param(v: float, name: str, lo: int, hi: int) -> int | str:
+    """Integer value of a param, or an error text."""
+    if not math.isfinite(v):
+        return f"{name} must be a number, got {v}"
+    if v != round(v):
+        return f"{name} must be an integer, got {v}"
+    iv = int(round(v))
+    if not lo <= iv <= hi:
+        return f"{name} {iv} outside [{lo}, {hi}]"
+    return iv
+
+
+def execute(ep: MavlinkEndpoints, i: int, t_s: float, req: CommandRequest) -> Outcome:
+    """Run one command for drone i at sim time t_s (seconds)."""
+    ap = ep.autopilot
+    p = req.params
+    c = req.command
+    if c == M.MAV_CMD_COMPONENT_ARM_DISARM:
+        if p[0] not in (0.0, 1.0):
+            return _deny(f"ARM_DISARM param1 must be 0 or 1, got {p[0]}")
+        force = p[1] == FORCE_MAGIC
+        return _from(ap.arm(i, force=force) if p[0] == 1.0 else ap.disarm(i, force=force))
+    if c == M.MAV_CMD_NAV_TAKEOFF:
+        alt = p[6]
+        if math.isnan(alt):
+            return _from(ap.takeoff(i, None))
+        if not math.isfinite(alt):
+            return _deny(f"takeoff altitude must be finite, got {alt}")
+        if req.frame in GLOBAL_AMSL_FRAMES:  # COMMAND_INT in an AMSL frame: make it relative to home
+            alt = alt - ep.home_amsl_m(i)
+        if alt <= 0.0:
+            return _deny(f"takeoff altitude must be above home, got {alt:.2f} m")
+        return _from(ap.takeoff(i, float(alt)))
+    if c == M.MAV_CMD_NAV_LAND:
+        return _from(ap.land(i))
+    if c == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+        return _from(ap.rtl(i))
+    if c == M.MAV_CMD_DO_SET_MODE:
+        base = _int_param(p[0], "base_mode", 0, 255)
+        if isinstance(base, str):
+            return _deny(base)
+        if not base & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return _deny("DO_SET_MODE needs MAV_MODE_FLAG_CUSTOM_MODE_ENABLED (PX4 modes only)")
+        main = _int_param(p[1], "custom main mode", 0, 255)
+        sub = _int_param(p[2] if not math.isnan(p[2]) else 0.0, "custom sub mode", 0, 255)
+        if isinstance(main, str):
+            return _deny(main)
+        if isinstance(sub, str):
+            return _deny(sub)
+        return _from(ap.set_mode(i, main, sub))
+    if c == M.MAV_CMD_REQUEST_MESSAGE:
+        mid = _int_param(p[0], "message id", 0, 0xFFFFFF)
+        if isinstance(mid, str):
+            return _deny(mid)
+        if not ep.can_build(mid):
+            return Outcome(int(MavResult.UNSUPPORTED), f"cannot send message {mid}")
+        return Outcome(int(MavResult.ACCEPTED), then=[lambda: ep.send_message(i, mid, t_s)])
+    if c == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+        if p[0] != 1.0:
+            return _deny("REQUEST_AUTOPILOT_CAPABILITIES param1 must be 1")
+        return Outcome(int(MavResult.ACCEPTED),
+                       then=[lambda: ep.send_message(i, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, t_s)])
+    if c == M.MAV_CMD_SET_MESSAGE_INTERVAL:
+        mid = _int_param(p[0], "message id", 0, 0xFFFFFF)
+        if isinstance(mid, str):
+            return _deny(mid)
+        if not ep.is_stream(mid):
+            return _deny(f"message {mid} cannot be streamed")
+        us = p[1]
+        if not math.isfinite(us) or us != round(us) or (us < 0 and us != -1) or us > 2**31 - 1:
+            return _deny(f"interval must be -1, 0 or a positive number of us, got {us}")
+        ep.set_interval(i, mid, int(us), t_s)
+        return Outcome(int(MavResult.ACCEPTED))
+    if c == M.MAV_CMD_GET_MESSAGE_INTERVAL:
+        mid = _int_param(p[0], "message id", 0, 0xFFFFFF)
+        if isinstance(mid, str):
+            return _deny(mid)
+        return Outcome(int(MavResult.ACCEPTED), then=[lambda: ep.send_message_interval(i, mid)])
+    return Outcome(int(MavResult.UNSUPPORTED), f"command {c} not supported")

@@ -1,0 +1,776 @@
+"""One MAVLink 2 UDP endpoint per drone over the autopilot API (see docs/mavlink.md).
+
+Drone i (sysid i+1, compid 1) listens on UDP host:base_port+i. Every address that sent a valid
+frame within `client_timeout_s` (wall clock) is a client; every outgoing frame is encoded once and
+the same bytes go to every client and every configured output. Frames for one drone are packed
+into datagrams of at most `max_datagram_bytes` (as PX4 does); 0 sends one frame per datagram.
+All times on the wire are simulation time.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+import select
+import socket
+import struct
+import time
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from simulator.autopilot.api import MavResult
+from simulator.mavlink import commands
+from simulator.mavlink.commands import CommandRequest, Outcome
+from simulator.mavlink.framing import Encoder, Parser, crc16, payload_of
+from simulator.mavlink.params_protocol import ParamTable, decode_name, decode_set_value
+from simulator.mavlink.telemetry import (
+    MSG_CLASS,
+    STATE_BUILDERS,
+    STATE_COLS,
+    STREAM_INDEX,
+    STREAMS,
+    Origin,
+    StateBatch,
+    sensor_payloads,
+)
+from simulator.mavlink.tlog import TlogWriter
+from simulator.sensors.noise import STD_DEFAULTS, STD_NAMES, SensorModel
+
+log = logging.getLogger(__name__)
+M = mavlink2
+
+# unsigned frames accepted when a signing key is set: requests that change nothing
+ALLOW_UNSIGNED: frozenset[int] = frozenset({
+    M.MAVLINK_MSG_ID_HEARTBEAT, M.MAVLINK_MSG_ID_SYSTEM_TIME, M.MAVLINK_MSG_ID_PARAM_REQUEST_READ,
+    M.MAVLINK_MSG_ID_PARAM_REQUEST_LIST, M.MAVLINK_MSG_ID_MISSION_REQUEST_LIST, M.MAVLINK_MSG_ID_TIMESYNC,
+    M.MAVLINK_MSG_ID_RADIO_STATUS, M.MAVLINK_MSG_ID_REQUEST_DATA_STREAM,
+})
+# received and deliberately ignored (not counted as unhandled)
+IGNORED: frozenset[int] = frozenset({
+    M.MAVLINK_MSG_ID_HEARTBEAT, M.MAVLINK_MSG_ID_SYSTEM_TIME, M.MAVLINK_MSG_ID_RADIO_STATUS,
+    M.MAVLINK_MSG_ID_REQUEST_DATA_STREAM,
+})
+
+COUNTER_KEYS: tuple[str, ...] = (
+    "rx_datagrams", "rx_frames", "bad_crc", "parse_errors", "unknown_msgid", "wrong_target",
+    "unsigned_rejected", "bad_signature", "rejected_setpoints", "rejected_commands", "rejected_params",
+    "unhandled", "handler_errors", "bad_sensor", "tx_frames", "tx_errors", "encode_errors",
+)
+
+CAPABILITIES = (
+    M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+)
+FLIGHT_SW_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | M.FIRMWARE_VERSION_TYPE_DEV  # 0.1.0 dev
+UID_BASE = 0x5357524D00000000  # "SWRM" << 32, | sysid
+
+_SEV_WARNING = M.MAV_SEVERITY_WARNING
+_SEV_INFO = M.MAV_SEVERITY_INFO
+_CMD_PARAMS = struct.Struct("<7f")
+_OUTPUT_RE = re.compile(r"\{\s*(?:(\d+)\s*\+\s*)?(i|sysid)\s*\}")
+MAX_DATAGRAMS_PER_POLL = 2000  # per socket per poll() call
+_SAT = M.MAVLink_set_attitude_target_message
+_SAT_ID = bytes((M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET & 0xFF, M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET >> 8, 0))
+_SAT_EXTRA = bytes((_SAT.crc_extra,))
+_SAT_SIZE = _SAT.unpacker.size
+
+
+def expand_output(template: str, i: int) -> tuple[str, int]:
+    """'host:port' template for drone i -> (host, port). '{i}', '{sysid}', '{N+i}', '{N+sysid}' expand."""
+    def sub(m: re.Match[str]) -> str:
+        base = int(m.group(1) or 0)
+        return str(base + (i if m.group(2) == "i" else i + 1))
+
+    text = _OUTPUT_RE.sub(sub, str(template))
+    host, sep, port_s = text.rpartition(":")
+    if not sep or not host or not port_s.isdigit() or not 0 < int(port_s) < 65536:
+        raise ValueError(f"output {template!r} must be 'host:port' (port 1..65535, '{{15000+i}}' allowed)")
+    return host, int(port_s)
+
+
+class _Drone:
+    """Per-drone link state."""
+
+    def __init__(self, i: int, sock: socket.socket, port: int) -> None:
+        self.i = i
+        self.sysid = i + 1
+        self.sock = sock
+        self.port = port
+        self.mav = Parser(None, srcSystem=self.sysid, srcComponent=M.MAV_COMP_ID_AUTOPILOT1)
+        self.mav.robust_parsing = True
+        self.enc: Encoder
+        self.clients: dict[tuple[str, int], float] = {}
+        self.outputs: list[tuple[str, int]] = []
+        self.dests: list[tuple[str, int]] = []
+        self.out: list[bytes] = []
+        self.counters: dict[str, int] = dict.fromkeys(COUNTER_KEYS, 0)
+        self.tlog: TlogWriter | None = None
+        self.params: ParamTable
+        self.param_next: int | None = None
+        self.ack_cache: dict[tuple[int, int, int], tuple[bytes, int, float]] = {}
+        self.last_sp_t: float | None = None
+        self.last_hb_wall = -math.inf
+        self.statustext_id = 0
+        self.last_pos: list[float] | None = None
+
+    def rebuild_dests(self) -> None:
+        seen = dict.fromkeys(self.outputs)
+        seen.update(dict.fromkeys(self.clients))
+        self.dests = list(seen)
+
+
+class MavlinkEndpoints:
+    """MAVLink endpoints for all drones of one autopilot.
+
+    Call `poll(t_s)` often (it reads and answers), `send_due(t_s, sensors)` every sim tick
+    (telemetry at SR_* rates in sim time), `close()` at the end.
+    """
+
+    def __init__(
+        self,
+        autopilot: Any,
+        base_port: int = 14540,
+        host: str = "127.0.0.1",
+        outputs: Iterable[str] = (),
+        signing_key: bytes | None = None,
+        sensor_model: SensorModel | None = None,
+        home_lat_deg: float = 47.397742,
+        home_lon_deg: float = 8.545594,
+        home_alt_m: float = 488.0,
+        tlog_dir: str | Path | None = None,
+        client_timeout_s: float = 5.0,
+        *,
+        seed: int = 0,
+        params_per_poll: int = 20,
+        max_datagram_bytes: int = 1400,
+    ) -> None:
+        self.autopilot = autopilot
+        self.n = int(autopilot.n)
+        self.base_port = int(base_port)
+        self.host = host
+        self.client_timeout_s = float(client_timeout_s)
+        self.params_per_poll = max(1, int(params_per_poll))
+        self.max_datagram_bytes = int(max_datagram_bytes)
+        self.origin = Origin(float(home_lat_deg), float(home_lon_deg), float(home_alt_m))
+        self.model = sensor_model if sensor_model is not None else SensorModel(self.n, seed)
+        self._aux_model = SensorModel(self.n, seed + 7919)  # on-request messages: keep the main stream reproducible
+        if signing_key is not None and len(bytes(signing_key)) != 32:
+            raise ValueError(f"signing_key must be 32 bytes, got {len(bytes(signing_key))}")
+        self.signing_key = bytes(signing_key) if signing_key is not None else None
+        self.wall0_s = time.time()
+        self._t_s = 0.0
+        self._closed = False
+        out_templates = list(outputs)
+        self._drones: list[_Drone] = []
+        self._by_fd: dict[int, _Drone] = {}
+        self._poller = select.poll()
+        try:
+            for i in range(self.n):
+                port = self.base_port + i
+                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                try:
+                    sock.bind((host, port))
+                except OSError as e:
+                    sock.close()
+                    raise OSError(e.errno, f"drone {i + 1}: cannot bind UDP {host}:{port}: {e.strerror}"
+                                  f" (port in use? choose another --base-port)") from e
+                sock.setblocking(False)
+                for opt in (socket.SO_RCVBUF, socket.SO_SNDBUF):
+                    try:
+                        sock.setsockopt(socket.SOL_SOCKET, opt, 1 << 20)
+                    except OSError:
+                        pass
+                d = _Drone(i, sock, port)
+                self._drones.append(d)
+                d.enc = Encoder(d.mav, self.signing_key, link_id=0)
+                if self.signing_key is not None:
+                    d.mav.signing.allow_unsigned_callback = _allow_unsigned
+                d.outputs = [expand_output(t, i) for t in out_templates]
+                d.rebuild_dests()
+                d.params = ParamTable(autopilot.params[i], d.counters)
+                if tlog_dir is not None:
+                    d.tlog = TlogWriter(Path(tlog_dir) / f"drone_{i + 1}.tlog", self.wall0_s)
+                self._by_fd[sock.fileno()] = d
+                self._poller.register(sock.fileno(), select.POLLIN)
+        except BaseException:
+            self.close()
+            raise
+        ns = len(STREAMS)
+        self._rate_hz = np.zeros((self.n, ns))
+        self._override_us = np.zeros((self.n, ns), dtype=np.int64)
+        self._interval_s = np.full((self.n, ns), np.inf)
+        self._next_due = np.zeros((self.n, ns))
+        self._std = np.tile(np.array(STD_DEFAULTS), (self.n, 1))
+        self._sensor_cols = {s.sensor: k for k, s in enumerate(STREAMS) if s.sensor}
+        self._last_refresh_t = -math.inf
+        self._params_dirty = True
+        self._last_maint_wall = time.monotonic()
+        self._refresh_params(0.0, initial=True)
+        self._handlers = {
+            M.MAVLINK_MSG_ID_COMMAND_LONG: self._on_command_long,
+            M.MAVLINK_MSG_ID_COMMAND_INT: self._on_command_int,
+            M.MAVLINK_MSG_ID_SET_MODE: self._on_set_mode,
+            M.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: self._on_param_request_list,
+            M.MAVLINK_MSG_ID_PARAM_REQUEST_READ: self._on_param_request_read,
+            M.MAVLINK_MSG_ID_PARAM_SET: self._on_param_set,
+            M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET: self._on_set_attitude_target,
+            M.MAVLINK_MSG_ID_TIMESYNC: self._on_timesync,
+            M.MAVLINK_MSG_ID_MISSION_REQUEST_LIST: self._on_mission_request_list,
+            M.MAVLINK_MSG_ID_MISSION_COUNT: self._on_mission_count,
+            M.MAVLINK_MSG_ID_MISSION_CLEAR_ALL: self._on_mission_clear_all,
+        }
+
+    # ------------------------------------------------------------------ public API
+
+    @property
+    def ports(self) -> list[int]:
+        """UDP port of each drone (index i)."""
+        return [d.port for d in self._drones]
+
+    def filenos(self) -> list[int]:
+        """Socket file descriptors, for select()/poll() by the caller."""
+        return [d.sock.fileno() for d in self._drones if d.sock.fileno() >= 0]
+
+    def counters(self, i: int) -> dict[str, int]:
+        """A copy of drone i's link counters (keys COUNTER_KEYS)."""
+        return dict(self._drones[i].counters)
+
+    def clients(self, i: int) -> list[tuple[str, int]]:
+        """Addresses currently receiving drone i's telemetry (clients and outputs)."""
+        return list(self._drones[i].dests)
+
+    def companion_answer_t_s(self, i: int) -> float | None:
+        """Sim time (time_boot_ms / 1000) of the last accepted SET_ATTITUDE_TARGET for drone i."""
+        return self._drones[i].last_sp_t
+
+    def poll(self, t_s: float) -> int:
+        """Read and handle all pending datagrams at sim time t_s; returns the number of valid frames."""
+        if self._closed:
+            return 0
+        self._t_s = t_s
+        handled = 0
+        for fd, _ev in self._poller.poll(0):
+            d = self._by_fd.get(fd)
+            if d is None:
+                continue
+            for _ in range(MAX_DATAGRAMS_PER_POLL):
+                try:
+                    data, addr = d.sock.recvfrom(65535)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:  # e.g. ECONNREFUSED from an ICMP error; keep going
+                    continue
+                handled += self._on_datagram(d, data, addr, t_s)
+        wall = time.monotonic()
+        for d in self._drones:
+            if d.param_next is not None:
+                self._stream_params(d)
+            if wall - d.last_hb_wall >= 1.0 and self._rate_hz[d.i, 0] > 0 and self._override_us[d.i, 0] >= 0:
+                # keep-alive: stock GCSs drop a vehicle after ~3.5 s without heartbeat (wall clock)
+                self.send_message(d.i, M.MAVLINK_MSG_ID_HEARTBEAT, t_s)
+        self._flush_all()
+        self._maintain(wall)
+        return handled
+
+    def send_due(self, t_s: float, sensors: Mapping[str, Mapping[int, np.ndarray]] | None = None) -> int:
+        """Send telemetry and world-sensor messages due at sim time t_s, and pending STATUSTEXTs.
+
+        Returns the number of frames queued.
+        """
+        if self._closed:
+            return 0
+        self._t_s = t_s
+        if self._params_dirty or t_s - self._last_refresh_t >= 1.0 or t_s < self._last_refresh_t:
+            self._refresh_params(t_s)
+        n_frames = self._pop_events(t_s)
+        due = self._next_due <= t_s + 1e-6
+        if sensors:
+            present = np.zeros((self.n, len(STREAMS)), dtype=bool)
+            present[:, STATE_COLS] = True
+            for kind, per_drone in sensors.items():
+                col = self._sensor_cols.get(kind)
+                if col is None or not per_drone:
+                    continue
+                for i in per_drone:
+                    if isinstance(i, (int, np.integer)) and 0 <= i < self.n:
+                        present[i, col] = True
+            due &= present
+        else:
+            due[:, ~STATE_COLS] = False
+        if due.any():
+            n_frames += self._send_streams(t_s, due, sensors or {})
+            nd = self._next_due
+            nd[due] += self._interval_s[due]
+            lag = due & (nd <= t_s)
+            nd[lag] = t_s + self._interval_s[lag]
+        self._flush_all()
+        self._maintain(time.monotonic())
+        return n_frames
+
+    def close(self) -> None:
+        """Close sockets and tlogs (idempotent)."""
+        self._closed = True
+        for d in self._drones:
+            try:
+                self._flush(d)
+            except Exception:  # noqa: BLE001 - closing must not fail
+                pass
+            try:
+                self._poller.unregister(d.sock.fileno())
+            except (KeyError, ValueError, OSError):
+                pass
+            d.sock.close()
+            if d.tlog is not None:
+                d.tlog.close()
+
+    def __enter__(self) -> MavlinkEndpoints:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ used by commands.py
+
+    def home_amsl_m(self, i: int) -> float:
+        """AMSL altitude of drone i's home, m."""
+        return self.origin.alt_m - float(self.autopilot.snapshot(i).home_ned_m[2])
+
+    def is_stream(self, msg_id: int) -> bool:
+        return msg_id in STREAM_INDEX
+
+    def can_build(self, msg_id: int) -> bool:
+        return msg_id in STATE_BUILDERS or msg_id in (M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, M.MAVLINK_MSG_ID_STATUSTEXT)
+
+    def interval_us(self, i: int, msg_id: int) -> int:
+        """Current interval of a stream in us (-1 disabled, 0 not a stream)."""
+        k = STREAM_INDEX.get(msg_id)
+        if k is None:
+            return 0
+        iv = self._interval_s[i, k]
+        return -1 if not math.isfinite(iv) else int(round(iv * 1e6))
+
+    def set_interval(self, i: int, msg_id: int, interval_us: int, t_s: float) -> None:
+        """SET_MESSAGE_INTERVAL: -1 stop, 0 back to the SR_* default, >0 interval in us."""
+        k = STREAM_INDEX[msg_id]
+        self._override_us[i, k] = interval_us
+        self._recompute_interval(i, k, t_s)
+
+    def send_message(self, i: int, msg_id: int, t_s: float) -> bool:
+        """Queue one message for drone i now (REQUEST_MESSAGE and friends); False if unknown."""
+        d = self._drones[i]
+        if msg_id in STATE_BUILDERS:
+            batch = self._batch(np.array([i]), t_s, self._aux_model)
+            ok = self._emit_values(d, MSG_CLASS[msg_id], STATE_BUILDERS[msg_id](batch, 0), t_s)
+            if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT and ok:
+                d.last_hb_wall = time.monotonic()
+            return ok
+        if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            z8 = (0,) * 8
+            vals = (CAPABILITIES, UID_BASE | d.sysid, FLIGHT_SW_VERSION, 0, 0, 0, 0, 0, *z8, *z8, *z8, *(0,) * 18)
+            return self._emit_values(d, M.MAVLink_autopilot_version_message, vals, t_s)
+        if msg_id == M.MAVLINK_MSG_ID_STATUSTEXT:
+            c = d.counters
+            text = ("LNK " + " ".join(f"{k}={c[k]}" for k in COUNTER_KEYS if c[k] or k == "rx_frames"))
+            self._statustext(d, _SEV_INFO, text, t_s)
+            return True
+        return False
+
+    def send_message_interval(self, i: int, msg_id: int) -> None:
+        self._emit_values(self._drones[i], M.MAVLink_message_interval_message,
+                          (self.interval_us(i, msg_id), msg_id), self._t_s)
+
+    # ------------------------------------------------------------------ receiving
+
+    def _fast_setpoint(self, d: _Drone, data: bytes, addr: tuple[str, int], t_s: float) -> bool:
+        """Fast path for the commonest datagram: one unsigned MAVLink 2 SET_ATTITUDE_TARGET frame.
+
+        Returns False (caller falls back to pymavlink) for anything else or a bad CRC.
+        """
+        plen = data[1]
+        if len(data) != plen + 12 or data[2] != 0 or data[7:10] != _SAT_ID:
+            return False
+        if crc16(data[1 : 10 + plen] + _SAT_EXTRA) != int.from_bytes(data[10 + plen : 12 + plen], "little"):
+            return False
+        v = _SAT.unpacker.unpack(data[10 : 10 + plen].ljust(_SAT_SIZE, b"\x00")[:_SAT_SIZE])
+        c = d.counters
+        c["rx_frames"] += 1
+        self._register(d, addr)
+        if d.tlog is not None:
+            d.tlog.write(t_s, data)
+        if (v[9] != 0 and v[9] != d.sysid) or v[10] not in (0, M.MAV_COMP_ID_AUTOPILOT1):
+            c["wrong_target"] += 1
+            return True
+        try:
+            self._setpoint(d, v[0], v[11], v[1:5], v[5:8], v[8])
+        except Exception:  # noqa: BLE001
+            c["handler_errors"] += 1
+            log.exception("drone %d: error handling SET_ATTITUDE_TARGET", d.sysid)
+        return True
+
+    def _register(self, d: _Drone, addr: tuple[str, int]) -> None:
+        known = addr in d.clients
+        d.clients[addr] = time.monotonic()
+        if not known:
+            d.rebuild_dests()
+
+    def _on_datagram(self, d: _Drone, data: bytes, addr: tuple[str, int], t_s: float) -> int:
+        c = d.counters
+        c["rx_datagrams"] += 1
+        if self.signing_key is None and len(data) > 12 and data[0] == 253 and self._fast_setpoint(d, data, addr, t_s):
+            return 1
+        mav = d.mav
+        mav.reset_buffer()
+        msgs: list[Any] = []
+        try:
+            m = mav.parse_char(data)
+            while m is not None:
+                msgs.append(m)
+                m = mav.parse_char(b"")
+        except Exception:  # noqa: BLE001 - pymavlink may raise on hostile input
+            c["parse_errors"] += 1
+        if mav.buf_len() > 0:  # truncated frame at the end of the datagram
+            c["parse_errors"] += 1
+        mav.reset_buffer()
+        handled = 0
+        for m in msgs:
+            mid = m.get_msgId()
+            if mid == M.MAVLINK_MSG_ID_BAD_DATA:
+                self._count_bad(d, m)
+                continue
+            if mid == M.MAVLINK_MSG_ID_UNKNOWN:
+                c["unknown_msgid"] += 1
+                continue
+            c["rx_frames"] += 1
+            handled += 1
+            self._register(d, addr)
+            if d.tlog is not None:
+                d.tlog.write(t_s, bytes(m.get_msgbuf()))
+            handler = self._handlers.get(mid)
+            if handler is None:
+                if mid not in IGNORED:
+                    c["unhandled"] += 1
+                continue
+            ts = getattr(m, "target_system", 0)
+            tc = getattr(m, "target_component", 0)
+            if (ts != 0 and ts != d.sysid) or tc not in (0, M.MAV_COMP_ID_AUTOPILOT1):
+                c["wrong_target"] += 1
+                continue
+            try:
+                handler(d, m, t_s)
+            except Exception:  # noqa: BLE001 - one bad message must not stop the simulator
+                c["handler_errors"] += 1
+                log.exception("drone %d: error handling %s", d.sysid, m.get_type())
+        return handled
+
+    @staticmethod
+    def _count_bad(d: _Drone, m: Any) -> None:
+        reason = str(getattr(m, "reason", ""))
+        c = d.counters
+        if "signature" in reason:
+            data = bytes(getattr(m, "data", b""))
+            signed = len(data) > 2 and data[0] == 253 and data[2] & M.MAVLINK_IFLAG_SIGNED
+            c["bad_signature" if signed else "unsigned_rejected"] += 1
+        elif "CRC" in reason:
+            c["bad_crc"] += 1
+        else:
+            c["parse_errors"] += 1
+
+    def _src(self, m: Any) -> tuple[int, int]:
+        return m.get_srcSystem(), m.get_srcComponent()
+
+    def _on_command_long(self, d: _Drone, m: Any, t_s: float) -> None:
+        params = (m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7)
+        self._command(d, CommandRequest(m.command, params, *self._src(m), confirmation=m.confirmation), t_s)
+
+    def _on_command_int(self, d: _Drone, m: Any, t_s: float) -> None:
+        params = (m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z)
+        self._command(d, CommandRequest(m.command, params, *self._src(m), frame=m.frame), t_s)
+
+    def _command(self, d: _Drone, req: CommandRequest, t_s: float) -> None:
+        key = (req.src_system, req.src_component, req.command)
+        pkey = _CMD_PARAMS.pack(*req.params)
+        now = time.monotonic()
+        if req.confirmation > 0 and req.command in commands.STATEFUL:
+            cached = d.ack_cache.get(key)
+            if cached is not None and cached[0] == pkey and now - cached[2] < commands.DUPLICATE_WINDOW_S:
+                self._ack(d, req.command, cached[1], req.src_system, req.src_component, t_s)
+                return
+        try:
+            out = commands.execute(self, d.i, t_s, req)
+        except Exception as e:  # noqa: BLE001 - the ACK must go out whatever happens
+            d.counters["handler_errors"] += 1
+            log.exception("drone %d: command %d failed", d.sysid, req.command)
+            out = Outcome(int(MavResult.FAILED), f"internal error: {e}")
+        self._finish_command(d, req.command, out, req.src_system, req.src_component, t_s)
+        if req.command in commands.STATEFUL:
+            if len(d.ack_cache) > 64:
+                d.ack_cache.clear()
+            d.ack_cache[key] = (pkey, out.result, now)
+
+    def _finish_command(self, d: _Drone, command: int, out: Outcome, src_sys: int, src_comp: int,
+                        t_s: float) -> None:
+        if out.result != MavResult.ACCEPTED:
+            d.counters["rejected_commands"] += 1
+            if out.reason:
+                self._statustext(d, _SEV_WARNING, out.reason, t_s)
+        self._ack(d, command, out.result, src_sys, src_comp, t_s)
+        for f in out.then:
+            f()
+
+    def _ack(self, d: _Drone, command: int, result: int, src_sys: int, src_comp: int, t_s: float) -> None:
+        self._emit_values(d, M.MAVLink_command_ack_message, (command, int(result), 0, 0, src_sys, src_comp), t_s)
+
+    def _on_set_mode(self, d: _Drone, m: Any, t_s: float) -> None:
+        if not m.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            out = Outcome(int(MavResult.DENIED), "SET_MODE needs MAV_MODE_FLAG_CUSTOM_MODE_ENABLED")
+        else:
+            main, sub = (m.custom_mode >> 16) & 0xFF, (m.custom_mode >> 24) & 0xFF
+            r = self.autopilot.set_mode(d.i, main, sub)
+            out = Outcome(int(r.result), r.reason)
+        # PX4 answers SET_MODE with a COMMAND_ACK for MAV_CMD_DO_SET_MODE
+        self._finish_command(d, M.MAV_CMD_DO_SET_MODE, out, *self._src(m), t_s)
+
+    def _on_set_attitude_target(self, d: _Drone, m: Any, t_s: float) -> None:
+        self._setpoint(d, m.time_boot_ms, m.type_mask, m.q, (m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate),
+                       m.thrust)
+
+    def _setpoint(self, d: _Drone, time_boot_ms: int, type_mask: int, q: Any, rates: Any, thrust: float) -> None:
+        t_sp = time_boot_ms / 1000.0
+        r = self.autopilot.set_attitude_target(d.i, t_sp, int(type_mask), tuple(q), tuple(rates), thrust)
+        if r.ok:
+            d.last_sp_t = t_sp
+        else:
+            d.counters["rejected_setpoints"] += 1
+
+    def _on_timesync(self, d: _Drone, m: Any, t_s: float) -> None:
+        if m.tc1 == 0:  # a request: answer with our (sim) time in ns, echo ts1
+            self._emit_values(d, M.MAVLink_timesync_message, (max(1, int(t_s * 1e9)), m.ts1), t_s)
+
+    def _on_mission_request_list(self, d: _Drone, m: Any, t_s: float) -> None:
+        self._emit_values(d, M.MAVLink_mission_count_message, (0, *self._src(m), m.mission_type), t_s)
+
+    def _on_mission_count(self, d: _Drone, m: Any, t_s: float) -> None:
+        result = M.MAV_MISSION_ACCEPTED if m.count == 0 else M.MAV_MISSION_UNSUPPORTED
+        self._emit_values(d, M.MAVLink_mission_ack_message, (*self._src(m), result, m.mission_type), t_s)
+
+    def _on_mission_clear_all(self, d: _Drone, m: Any, t_s: float) -> None:
+        self._emit_values(d, M.MAVLink_mission_ack_message,
+                          (*self._src(m), M.MAV_MISSION_ACCEPTED, m.mission_type), t_s)
+
+    # ------------------------------------------------------------------ parameters
+
+    def _on_param_request_list(self, d: _Drone, m: Any, t_s: float) -> None:
+        d.param_next = 0  # (re)start the paced list; see _stream_params
+
+    def _on_param_request_read(self, d: _Drone, m: Any, t_s: float) -> None:
+        table = d.params
+        if m.param_index >= 0:
+            if m.param_index < table.count:
+                self._emit_param(d, m.param_index, t_s)
+            else:
+                self._statustext(d, _SEV_WARNING, f"no parameter at index {m.param_index}", t_s)
+            return
+        name = decode_name(m.param_id)
+        k = table.index.get(name)
+        if k is None:
+            self._statustext(d, _SEV_WARNING, f"unknown parameter {name}", t_s)
+        else:
+            self._emit_param(d, k, t_s)
+
+    def _on_param_set(self, d: _Drone, m: Any, t_s: float) -> None:
+        table = d.params
+        name = decode_name(m.param_id)
+        k = table.index.get(name)
+        c = d.counters
+        if k is None:
+            c["rejected_params"] += 1
+            self._statustext(d, _SEV_WARNING, f"param set: unknown parameter {name}", t_s)
+            return
+        if table.is_counter(name):
+            c["rejected_params"] += 1
+            self._statustext(d, _SEV_WARNING, f"param set: {name} is read-only", t_s)
+        else:
+            try:
+                value = decode_set_value(payload_of(m)[:4], m.param_type)
+                self.autopilot.set_param(d.i, name, value)
+                if name.startswith(("SR_", "SENS_")):
+                    self._params_dirty = True
+            except Exception as e:  # noqa: BLE001 - ParamError, bad type, side effects
+                c["rejected_params"] += 1
+                self._statustext(d, _SEV_WARNING, f"param set {name}: {e}", t_s)
+        self._emit_param(d, k, t_s)  # always answer with the current value
+
+    def _stream_params(self, d: _Drone) -> None:
+        count = d.params.count
+        k = d.param_next if d.param_next is not None else count
+        end = min(count, k + self.params_per_poll)
+        for idx in range(k, end):
+            self._emit_param(d, idx, self._t_s)
+        d.param_next = end if end < count else None
+
+    def _emit_param(self, d: _Drone, index: int, t_s: float) -> None:
+        self._emit(d, d.enc.pack_raw(M.MAVLink_param_value_message, d.params.payload(index)), t_s)
+
+    def _refresh_params(self, t_s: float, initial: bool = False) -> None:
+        """Re-read SR_* rates and SENS_* stds from the parameter stores (1 Hz sim, or after a set)."""
+        for d in self._drones:
+            store = self.autopilot.params[d.i]
+            for k, s in enumerate(STREAMS):
+                self._rate_hz[d.i, k] = float(store.get(s.param, s.default_hz))
+            for j, name in enumerate(STD_NAMES):
+                self._std[d.i, j] = max(0.0, float(store.get(name, STD_DEFAULTS[j])))
+        for i in range(self.n):
+            for k in range(len(STREAMS)):
+                self._recompute_interval(i, k, t_s, initial=initial)
+        self._params_dirty = False
+        self._last_refresh_t = t_s
+
+    def _recompute_interval(self, i: int, k: int, t_s: float, initial: bool = False) -> None:
+        ov = int(self._override_us[i, k])
+        if ov > 0:
+            iv = ov * 1e-6
+        elif ov < 0:
+            iv = math.inf
+        else:
+            hz = self._rate_hz[i, k]
+            iv = 1.0 / hz if hz > 0 and math.isfinite(hz) else math.inf
+        old = self._interval_s[i, k]
+        if initial:
+            self._interval_s[i, k] = iv
+            self._next_due[i, k] = 0.0 if math.isfinite(iv) else math.inf
+        elif iv != old:
+            self._interval_s[i, k] = iv
+            self._next_due[i, k] = t_s + iv if math.isfinite(iv) else math.inf
+
+    # ------------------------------------------------------------------ sending
+
+    def _batch(self, rows: np.ndarray, t_s: float, model: SensorModel) -> StateBatch:
+        snaps = [self.autopilot.snapshot(int(i)) for i in rows]
+        return StateBatch(t_s, rows, snaps, model, self._std, self.origin, self.wall0_s)
+
+    def _send_streams(self, t_s: float, due: np.ndarray, sensors: Mapping[str, Mapping[int, Any]]) -> int:
+        rows = np.flatnonzero(due[:, STATE_COLS].any(axis=1))
+        batch = self._batch(rows, t_s, self.model) if rows.size else None
+        pos_of = {int(i): r for r, i in enumerate(rows)}
+        if batch is not None:
+            for i, r in pos_of.items():
+                self._drones[i].last_pos = batch.pos[r]
+        n_frames = 0
+        wall = time.monotonic()
+        ii, kk = np.nonzero(due)
+        for i, k in zip(ii.tolist(), kk.tolist(), strict=True):
+            d = self._drones[i]
+            s = STREAMS[k]
+            if s.sensor:
+                try:
+                    items = sensor_payloads(s.sensor, sensors[s.sensor][i], t_s, self.origin, d.last_pos)
+                except Exception:  # noqa: BLE001 - a bad world reading must not stop telemetry
+                    d.counters["bad_sensor"] += 1
+                    continue
+                for cls, vals in items:
+                    n_frames += self._emit_values(d, cls, vals, t_s)
+                continue
+            assert batch is not None
+            if self._emit_values(d, MSG_CLASS[s.msg_id], STATE_BUILDERS[s.msg_id](batch, pos_of[i]), t_s):
+                n_frames += 1
+                if k == 0:
+                    d.last_hb_wall = wall
+        return n_frames
+
+    def _pop_events(self, t_s: float) -> int:
+        events = getattr(self.autopilot, "events", None)
+        n = 0
+        while events:
+            try:
+                i, sev, text = events.popleft()
+            except (IndexError, ValueError, TypeError):
+                break
+            if isinstance(i, (int, np.integer)) and 0 <= i < self.n:
+                n += self._statustext(self._drones[int(i)], int(sev) & 0xFF, str(text), t_s)
+        return n
+
+    def _statustext(self, d: _Drone, severity: int, text: str, t_s: float) -> int:
+        """STATUSTEXT, chunked (id/chunk_seq) when longer than 50 bytes; returns frames queued."""
+        raw = text.encode("ascii", errors="replace")
+        if len(raw) <= 50:
+            return int(self._emit_values(d, M.MAVLink_statustext_message, (severity, raw, 0, 0), t_s))
+        d.statustext_id = d.statustext_id % 65535 + 1
+        chunks = [raw[k : k + 50] for k in range(0, len(raw), 50)]
+        if len(chunks[-1]) == 50:
+            chunks.append(b"")  # a terminating empty chunk
+        n = 0
+        for seq, chunk in enumerate(chunks[:256]):
+            n += self._emit_values(d, M.MAVLink_statustext_message, (severity, chunk, d.statustext_id, seq), t_s)
+        return n
+
+    def _emit_values(self, d: _Drone, cls: Any, values: tuple, t_s: float) -> bool:
+        try:
+            frame = d.enc.pack(cls, values)
+        except (struct.error, OverflowError, TypeError, ValueError):
+            d.counters["encode_errors"] += 1
+            return False
+        self._emit(d, frame, t_s)
+        return True
+
+    def _emit(self, d: _Drone, frame: bytes, t_s: float) -> None:
+        d.out.append(frame)
+        if d.tlog is not None:
+            d.tlog.write(t_s, frame)
+
+    def _flush_all(self) -> None:
+        for d in self._drones:
+            if d.out:
+                self._flush(d)
+
+    def _flush(self, d: _Drone) -> None:
+        out = d.out
+        if not out:
+            return
+        d.out = []
+        d.counters["tx_frames"] += len(out)
+        maxd = self.max_datagram_bytes
+        if maxd <= 0 or len(out) == 1:
+            chunks = out
+        else:
+            chunks = []
+            cur: list[bytes] = []
+            size = 0
+            for f in out:
+                if cur and size + len(f) > maxd:
+                    chunks.append(b"".join(cur))
+                    cur, size = [], 0
+                cur.append(f)
+                size += len(f)
+            chunks.append(b"".join(cur))
+        sock = d.sock
+        for dest in d.dests:
+            for ch in chunks:
+                try:
+                    sock.sendto(ch, dest)
+                except OSError:
+                    d.counters["tx_errors"] += 1
+
+    def _maintain(self, wall: float) -> None:
+        """Once a second (wall): drop silent clients, flush tlogs."""
+        if wall - self._last_maint_wall < 1.0:
+            return
+        self._last_maint_wall = wall
+        for d in self._drones:
+            stale = [a for a, t in d.clients.items() if wall - t > self.client_timeout_s]
+            if stale:
+                for a in stale:
+                    del d.clients[a]
+                d.rebuild_dests()
+            if d.tlog is not None:
+                d.tlog.flush()
+
+
+def _allow_unsigned(mav: Any, msg_id: int) -> bool:
+    """pymavlink allow_unsigned_callback: only harmless requests pass without a valid signature."""
+    return msg_id in ALLOW_UNSIGNED

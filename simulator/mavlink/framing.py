@@ -1,0 +1,127 @@
+"""MAVLink 2 framing: a fast packer sharing sequence/signing state with a pymavlink parser.
+
+Dialect: ardupilotmega (includes common). `Link` is a pymavlink `MAVLink` object used both to
+parse incoming bytes and as the sequence/signing state for outgoing frames. `Encoder.pack()`
+builds a frame from a message class and a tuple of payload values in wire order (struct order
+of `cls.unpacker`), which is ~3x cheaper than building a pymavlink message object and packing it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import struct
+import time
+from typing import Any
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+try:  # the same C CRC pymavlink uses when available
+    from fastcrc.crc16 import mcrf4xx as _mcrf4xx  # type: ignore[import-not-found]
+
+    def crc16(data: bytes) -> int:
+        return _mcrf4xx(data, 0xFFFF)
+
+except ImportError:  # pragma: no cover - exercised only without fastcrc
+
+    def crc16(data: bytes) -> int:
+        return mavlink2.x25crc(data).crc
+
+
+EPOCH_2015_S = 1420070400.0  # MAVLink signing timestamps count 10 us since 2015-01-01
+_HDR = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+_TS48 = struct.Struct("<Q")
+
+
+def signing_now_10us() -> int:
+    """Current wall time as a MAVLink signing timestamp (units of 10 us since 2015-01-01)."""
+    return int((time.time() - EPOCH_2015_S) * 100_000)
+
+
+class Parser(mavlink2.MAVLink):
+    """pymavlink MAVLink with a safer signature check.
+
+    pymavlink records a stream's timestamp before verifying the signature, so one forged frame with
+    a huge timestamp would lock the real sender out. Here the timestamp is stored only for frames
+    whose signature verifies.
+    """
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        key = self.signing.secret_key
+        if key is None or len(msgbuf) < 13:
+            return False
+        link_id = msgbuf[-13]
+        timestamp = int.from_bytes(msgbuf[-12:-6], "little")
+        stream_key = (link_id, srcSystem, srcComponent)
+        last = self.signing.stream_timestamps.get(stream_key)
+        if last is not None and timestamp <= last:
+            return False  # replay or reordering
+        if last is None and timestamp + 6_000_000 < self.signing.timestamp:
+            return False  # new stream more than 60 s behind our clock
+        sig = hashlib.sha256(bytes(key) + bytes(msgbuf[:-6])).digest()[:6]
+        if sig != bytes(msgbuf[-6:]):
+            return False
+        self.signing.stream_timestamps[stream_key] = timestamp
+        self.signing.timestamp = max(self.signing.timestamp, timestamp)
+        return True
+
+    def reset_buffer(self) -> None:
+        """Drop any partial frame (each UDP datagram is parsed on its own)."""
+        self.buf = bytearray()
+        self.buf_index = 0
+        self.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        self.have_prefix_error = False
+
+
+class Encoder:
+    """Builds outgoing MAVLink 2 frames for one (sysid, compid), optionally signed."""
+
+    def __init__(self, mav: Parser, signing_key: bytes | None = None, link_id: int = 0) -> None:
+        self.mav = mav
+        self.key = bytes(signing_key) if signing_key else None
+        if self.key is not None:
+            if len(self.key) != 32:
+                raise ValueError(f"signing key must be 32 bytes, got {len(self.key)}")
+            mav.signing.secret_key = self.key
+            mav.signing.sign_outgoing = True
+            mav.signing.link_id = link_id
+            mav.signing.timestamp = signing_now_10us()
+        self.frames = 0
+
+    def _frame(self, msg_id: int, crc_extra: int, payload: bytes) -> bytes:
+        payload = payload.rstrip(b"\x00") or b"\x00"  # MAVLink 2 payload truncation
+        mav = self.mav
+        signed = self.key is not None
+        hdr = _HDR.pack(
+            253, len(payload), 1 if signed else 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+            msg_id & 0xFFFF, msg_id >> 16,
+        )
+        mav.seq = (mav.seq + 1) & 0xFF
+        body = hdr + payload
+        frame = body + _CRC.pack(crc16(body[1:] + bytes((crc_extra,))))
+        self.frames += 1
+        if signed:
+            sg = mav.signing
+            ts = max(sg.timestamp, signing_now_10us())
+            sg.timestamp = ts + 1
+            frame += bytes((sg.link_id,)) + _TS48.pack(ts)[:6]
+            frame += hashlib.sha256(self.key + frame).digest()[:6]
+        return frame
+
+    def pack(self, cls: type[mavlink2.MAVLink_message], values: tuple[Any, ...]) -> bytes:
+        """Frame for message class `cls` with payload `values` in `cls.unpacker` order."""
+        return self._frame(cls.id, cls.crc_extra, cls.unpacker.pack(*values))
+
+    def pack_raw(self, cls: type[mavlink2.MAVLink_message], payload: bytes) -> bytes:
+        """Frame for an already packed payload (e.g. PARAM_VALUE with a byte-wise int32)."""
+        return self._frame(cls.id, cls.crc_extra, payload)
+
+
+def payload_of(msg: mavlink2.MAVLink_message) -> bytes:
+    """The received payload bytes, zero-padded to the full length (MAVLink 1 or 2 frame)."""
+    buf = bytes(msg.get_msgbuf())
+    hlen = 10 if buf and buf[0] == 253 else 6
+    plen = buf[1] if len(buf) > 1 else 0
+    raw = buf[hlen : hlen + plen]
+    size = type(msg).unpacker.size
+    return raw.ljust(size, b"\x00")[:size]

@@ -1,0 +1,371 @@
+"""Telemetry: the stream table (SR_* rates), vectorised state batches and payload builders.
+
+Every builder returns a payload tuple in the wire order of its message class (`cls.unpacker`),
+for `Encoder.pack`. Times on the wire are simulation time: time_boot_ms = t_s * 1000,
+time_usec = t_s * 1e6; SYSTEM_TIME.time_unix_usec = wall time at start + t_s.
+Global coordinates come from the configured origin (home_lat/lon/alt of the world origin) with a
+flat-earth approximation; LOCAL_POSITION_NED is relative to that origin.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from simulator.autopilot.api import LandedState, VehicleSnapshot
+from simulator.autopilot.params import ParamDef
+from simulator.sensors.noise import Measured, SensorModel, Truth
+
+M = mavlink2
+EARTH_RADIUS_M = 6378137.0
+MAG_NED_GAUSS = (0.21, 0.0, 0.42)  # a mid-latitude field, no declination
+
+
+@dataclass(frozen=True)
+class Stream:
+    """A periodic message: MAVLink id, the SR_* rate parameter (Hz, 0 = off) and its default."""
+
+    msg_id: int
+    param: str
+    default_hz: float
+    sensor: str = ""  # world sensor kind for sensor streams ("" = vehicle state)
+
+
+STREAMS: tuple[Stream, ...] = (
+    Stream(M.MAVLINK_MSG_ID_HEARTBEAT, "SR_HEARTBEAT", 1.0),
+    Stream(M.MAVLINK_MSG_ID_SYS_STATUS, "SR_SYS_STATUS", 1.0),
+    Stream(M.MAVLINK_MSG_ID_ATTITUDE, "SR_ATTITUDE", 50.0),
+    Stream(M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, "SR_ATT_QUAT", 50.0),
+    Stream(M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, "SR_LOCAL_POS", 50.0),
+    Stream(M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, "SR_GLOBAL_POS", 50.0),
+    Stream(M.MAVLINK_MSG_ID_GPS_RAW_INT, "SR_GPS_RAW", 5.0),
+    Stream(M.MAVLINK_MSG_ID_VFR_HUD, "SR_VFR_HUD", 4.0),
+    Stream(M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, "SR_EXT_SYS_STATE", 1.0),
+    Stream(M.MAVLINK_MSG_ID_HOME_POSITION, "SR_HOME_POS", 0.5),
+    Stream(M.MAVLINK_MSG_ID_BATTERY_STATUS, "SR_BATTERY", 1.0),
+    Stream(M.MAVLINK_MSG_ID_HIGHRES_IMU, "SR_HIGHRES_IMU", 50.0),
+    Stream(M.MAVLINK_MSG_ID_SYSTEM_TIME, "SR_SYSTEM_TIME", 1.0),
+    Stream(M.MAVLINK_MSG_ID_ALTITUDE, "SR_ALTITUDE", 1.0),
+    Stream(M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, "SR_GPS_ORIGIN", 0.2),
+    Stream(M.MAVLINK_MSG_ID_FOLLOW_TARGET, "SR_FOLLOW_TGT", 50.0, sensor="leader"),
+    Stream(M.MAVLINK_MSG_ID_LANDING_TARGET, "SR_LANDING_TGT", 50.0, sensor="next_ring"),
+    Stream(M.MAVLINK_MSG_ID_OBSTACLE_DISTANCE_3D, "SR_OBSTACLE", 50.0, sensor="obstacles"),
+)
+STREAM_INDEX: dict[int, int] = {s.msg_id: k for k, s in enumerate(STREAMS)}
+STATE_COLS = np.array([not s.sensor for s in STREAMS])
+
+SR_PARAM_DEFS: list[ParamDef] = [
+    ParamDef(s.param, s.default_hz, 0.0, 1000.0, doc=f"rate of {M.mavlink_map[s.msg_id].msgname}, Hz (0 off)")
+    for s in STREAMS
+]
+
+# SYS_STATUS sensor bits
+_S = M
+SENSORS_PRESENT = (
+    _S.MAV_SYS_STATUS_SENSOR_3D_GYRO | _S.MAV_SYS_STATUS_SENSOR_3D_ACCEL | _S.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | _S.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | _S.MAV_SYS_STATUS_SENSOR_GPS
+    | _S.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | _S.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | _S.MAV_SYS_STATUS_SENSOR_YAW_POSITION | _S.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+    | _S.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | _S.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | _S.MAV_SYS_STATUS_AHRS | _S.MAV_SYS_STATUS_SENSOR_BATTERY | _S.MAV_SYS_STATUS_PREARM_CHECK
+)
+_UNHEALTHY_WHEN_CRASHED = _S.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | _S.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+
+_MODE_AUTO_FLAGS = M.MAV_MODE_FLAG_AUTO_ENABLED | M.MAV_MODE_FLAG_GUIDED_ENABLED
+
+
+def base_mode_for(custom_mode: int, armed: bool) -> int:
+    """HEARTBEAT.base_mode like PX4: custom + stabilize, auto/guided for AUTO and OFFBOARD modes."""
+    bm = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
+    main = (custom_mode >> 16) & 0xFF
+    if main in (4, 6):  # AUTO, OFFBOARD
+        bm |= _MODE_AUTO_FLAGS
+    if armed:
+        bm |= M.MAV_MODE_FLAG_SAFETY_ARMED
+    return bm
+
+
+def _clamp_int(v: float, lo: int, hi: int) -> int:
+    if v != v:  # NaN
+        return 0
+    return lo if v < lo else hi if v > hi else int(v)
+
+
+@dataclass
+class Origin:
+    """World-origin geodetic reference for the flat-earth conversion."""
+
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+
+    def to_global(self, ned_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(k,3) NED -> (lat degE7 int, lon degE7 int, alt AMSL m float)."""
+        lat = self.lat_deg + np.degrees(ned_m[:, 0] / EARTH_RADIUS_M)
+        lon = self.lon_deg + np.degrees(ned_m[:, 1] / (EARTH_RADIUS_M * math.cos(math.radians(self.lat_deg))))
+        return np.rint(lat * 1e7).astype(np.int64), np.rint(lon * 1e7).astype(np.int64), self.alt_m - ned_m[:, 2]
+
+
+def euler_zyx(q: np.ndarray) -> np.ndarray:
+    """(k,4) wxyz body->world -> (k,3) roll, pitch, yaw (rad)."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
+    yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return np.stack([roll, pitch, yaw], axis=1)
+
+
+def rotate_world_to_body(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate world vectors v (k,3) into the body frame of q (k,4 wxyz body->world)."""
+    w = q[:, 0:1]
+    u = -q[:, 1:4]  # conjugate
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def pressure_hpa(alt_amsl_m: np.ndarray) -> np.ndarray:
+    """ISA static pressure at an altitude, hPa."""
+    return 1013.25 * np.power(np.maximum(1.0 - 2.25577e-5 * alt_amsl_m, 1e-6), 5.25588)
+
+
+class StateBatch:
+    """Noisy telemetry quantities for a set of drones at one sim time, as Python lists per row."""
+
+    def __init__(
+        self, t_s: float, rows: np.ndarray, snaps: Sequence[VehicleSnapshot], model: SensorModel,
+        std: np.ndarray, origin: Origin, wall0_s: float,
+    ) -> None:
+        self.t_s = t_s
+        self.t_ms = int(t_s * 1000.0) & 0xFFFFFFFF
+        self.t_us = max(int(t_s * 1e6), 0)
+        self.unix_us = int((wall0_s + t_s) * 1e6)
+        self.snaps = snaps
+        truth = Truth(
+            np.array([s.pos_ned_m for s in snaps], dtype=float).reshape(-1, 3),
+            np.array([s.vel_ned_mps for s in snaps], dtype=float).reshape(-1, 3),
+            np.array([s.quat_wxyz for s in snaps], dtype=float).reshape(-1, 4),
+            np.array([s.omega_body_radps for s in snaps], dtype=float).reshape(-1, 3),
+            np.array([s.specific_force_body_mps2 for s in snaps], dtype=float).reshape(-1, 3),
+        )
+        me: Measured = model.measure(rows, truth, std)
+        home = np.array([s.home_ned_m for s in snaps], dtype=float).reshape(-1, 3)
+        lat, lon, alt = origin.to_global(me.pos_ned_m)
+        hlat, hlon, halt = origin.to_global(home)
+        baro_amsl = origin.alt_m + me.baro_alt_m
+        eul = euler_zyx(me.quat_wxyz)
+        yaw_cdeg = np.rint(np.degrees(eul[:, 2]) * 100.0) % 36000
+        vel = me.vel_ned_mps
+        gs = np.hypot(vel[:, 0], vel[:, 1])
+        cog = np.where(gs > 0.1, np.rint(np.degrees(np.arctan2(vel[:, 1], vel[:, 0])) * 100.0) % 36000, 0)
+        mag = rotate_world_to_body(me.quat_wxyz, np.broadcast_to(np.array(MAG_NED_GAUSS), vel.shape))
+        self.pos = me.pos_ned_m.tolist()
+        self.vel = vel.tolist()
+        self.quat = me.quat_wxyz.tolist()
+        self.euler = eul.tolist()
+        self.gyro = me.omega_body_radps.tolist()
+        self.acc = me.specific_force_body_mps2.tolist()
+        self.mag = mag.tolist()
+        self.lat = lat.tolist()
+        self.lon = lon.tolist()
+        self.alt_m = alt.tolist()
+        self.rel_alt_m = (home[:, 2] - me.pos_ned_m[:, 2]).tolist()
+        self.home = home.tolist()
+        self.home_lat = hlat.tolist()
+        self.home_lon = hlon.tolist()
+        self.home_alt_m = halt.tolist()
+        self.baro_amsl = baro_amsl.tolist()
+        self.baro_rel = (baro_amsl - halt).tolist()
+        self.baro_local = me.baro_alt_m.tolist()
+        self.pressure = pressure_hpa(baro_amsl).tolist()
+        self.hdg = yaw_cdeg.astype(int).tolist()
+        self.gs = gs.tolist()
+        self.cog = np.asarray(cog).astype(int).tolist()
+        self.h_acc_mm = np.maximum(std[rows, 0] * 1000.0, 1.0).tolist()
+        self.v_acc_mm = np.maximum(std[rows, 0] * 1500.0, 1.0).tolist()
+        self.vel_acc_mm = np.maximum(std[rows, 1] * 1000.0, 1.0).tolist()
+        self.origin = origin
+
+
+# --- builders: (batch, row) -> payload tuple in wire order ---------------------------------------
+
+
+def b_heartbeat(b: StateBatch, r: int) -> tuple:
+    s = b.snaps[r]
+    if s.crashed:
+        status = M.MAV_STATE_CRITICAL
+    elif s.armed:
+        status = M.MAV_STATE_ACTIVE
+    else:
+        status = M.MAV_STATE_STANDBY
+    return (s.custom_mode & 0xFFFFFFFF, M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4,
+            base_mode_for(s.custom_mode, s.armed), status, 3)
+
+
+def b_sys_status(b: StateBatch, r: int) -> tuple:
+    s = b.snaps[r]
+    health = SENSORS_PRESENT
+    if not s.prearm_ok:
+        health &= ~M.MAV_SYS_STATUS_PREARM_CHECK
+    if s.crashed:
+        health &= ~_UNHEALTHY_WHEN_CRASHED
+    return (SENSORS_PRESENT, SENSORS_PRESENT, health, 0,
+            _clamp_int(s.battery_voltage_v * 1000.0, 0, 65534), _clamp_int(s.battery_current_a * 100.0, -1, 32767),
+            0, 0, 0, 0, 0, 0, _clamp_int(s.battery_remaining_pct, -1, 100), 0, 0, 0)
+
+
+def b_attitude(b: StateBatch, r: int) -> tuple:
+    e, g = b.euler[r], b.gyro[r]
+    return (b.t_ms, e[0], e[1], e[2], g[0], g[1], g[2])
+
+
+def b_attitude_quaternion(b: StateBatch, r: int) -> tuple:
+    q, g = b.quat[r], b.gyro[r]
+    return (b.t_ms, q[0], q[1], q[2], q[3], g[0], g[1], g[2], 0.0, 0.0, 0.0, 0.0)
+
+
+def b_local_position(b: StateBatch, r: int) -> tuple:
+    p, v = b.pos[r], b.vel[r]
+    return (b.t_ms, p[0], p[1], p[2], v[0], v[1], v[2])
+
+
+def b_global_position(b: StateBatch, r: int) -> tuple:
+    v = b.vel[r]
+    return (b.t_ms, b.lat[r], b.lon[r], _clamp_int(b.alt_m[r] * 1000.0, -2**31, 2**31 - 1),
+            _clamp_int(b.rel_alt_m[r] * 1000.0, -2**31, 2**31 - 1),
+            _clamp_int(v[0] * 100.0, -32768, 32767), _clamp_int(v[1] * 100.0, -32768, 32767),
+            _clamp_int(v[2] * 100.0, -32768, 32767), b.hdg[r])
+
+
+def b_gps_raw(b: StateBatch, r: int) -> tuple:
+    alt_mm = _clamp_int(b.alt_m[r] * 1000.0, -2**31, 2**31 - 1)
+    return (b.t_us, b.lat[r], b.lon[r], alt_mm, 80, 120, _clamp_int(b.gs[r] * 100.0, 0, 65534), b.cog[r],
+            M.GPS_FIX_TYPE_3D_FIX, 12, alt_mm, int(b.h_acc_mm[r]), int(b.v_acc_mm[r]), int(b.vel_acc_mm[r]), 0, 0)
+
+
+def b_vfr_hud(b: StateBatch, r: int) -> tuple:
+    s = b.snaps[r]
+    return (b.gs[r], b.gs[r], b.baro_amsl[r], -b.vel[r][2], b.hdg[r] // 100,
+            _clamp_int(s.thrust_01 * 100.0, 0, 100))
+
+
+def b_extended_sys_state(b: StateBatch, r: int) -> tuple:
+    return (M.MAV_VTOL_STATE_UNDEFINED, int(b.snaps[r].landed_state))
+
+
+def b_home_position(b: StateBatch, r: int) -> tuple:
+    h = b.home[r]
+    return (b.home_lat[r], b.home_lon[r], _clamp_int(b.home_alt_m[r] * 1000.0, -2**31, 2**31 - 1),
+            h[0], h[1], h[2], 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, b.t_us)
+
+
+_U16MAX = 65535
+
+
+def b_battery_status(b: StateBatch, r: int) -> tuple:
+    s = b.snaps[r]
+    pct = s.battery_remaining_pct
+    if pct <= 10.0:
+        charge = M.MAV_BATTERY_CHARGE_STATE_CRITICAL
+    elif pct <= 20.0:
+        charge = M.MAV_BATTERY_CHARGE_STATE_LOW
+    else:
+        charge = M.MAV_BATTERY_CHARGE_STATE_OK
+    cells = (_clamp_int(s.battery_voltage_v * 1000.0, 0, 65534),) + (_U16MAX,) * 9
+    return (_clamp_int(s.battery_consumed_mah, -1, 2**31 - 1), -1, 32767, *cells,
+            _clamp_int(s.battery_current_a * 100.0, -1, 32767), 0, M.MAV_BATTERY_FUNCTION_ALL,
+            M.MAV_BATTERY_TYPE_LIPO, _clamp_int(pct, -1, 100), 0, charge, 0, 0, 0, 0, 0, 0)
+
+
+def b_highres_imu(b: StateBatch, r: int) -> tuple:
+    a, g, m = b.acc[r], b.gyro[r], b.mag[r]
+    return (b.t_us, a[0], a[1], a[2], g[0], g[1], g[2], m[0], m[1], m[2], b.pressure[r], 0.0,
+            b.baro_amsl[r], 20.0, 0x1FFF, 0)
+
+
+def b_system_time(b: StateBatch, r: int) -> tuple:
+    return (b.unix_us, b.t_ms)
+
+
+def b_altitude(b: StateBatch, r: int) -> tuple:
+    local = b.baro_local[r]
+    return (b.t_us, b.baro_amsl[r], b.baro_amsl[r], local, b.baro_rel[r], local, local)
+
+
+def b_gps_global_origin(b: StateBatch, r: int) -> tuple:
+    o = b.origin
+    return (int(round(o.lat_deg * 1e7)), int(round(o.lon_deg * 1e7)), int(round(o.alt_m * 1000.0)), b.t_us)
+
+
+STATE_BUILDERS = {
+    M.MAVLINK_MSG_ID_HEARTBEAT: b_heartbeat,
+    M.MAVLINK_MSG_ID_SYS_STATUS: b_sys_status,
+    M.MAVLINK_MSG_ID_ATTITUDE: b_attitude,
+    M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: b_attitude_quaternion,
+    M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: b_local_position,
+    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: b_global_position,
+    M.MAVLINK_MSG_ID_GPS_RAW_INT: b_gps_raw,
+    M.MAVLINK_MSG_ID_VFR_HUD: b_vfr_hud,
+    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: b_extended_sys_state,
+    M.MAVLINK_MSG_ID_HOME_POSITION: b_home_position,
+    M.MAVLINK_MSG_ID_BATTERY_STATUS: b_battery_status,
+    M.MAVLINK_MSG_ID_HIGHRES_IMU: b_highres_imu,
+    M.MAVLINK_MSG_ID_SYSTEM_TIME: b_system_time,
+    M.MAVLINK_MSG_ID_ALTITUDE: b_altitude,
+    M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: b_gps_global_origin,
+}
+MSG_CLASS = {mid: M.mavlink_map[mid] for mid in [s.msg_id for s in STREAMS]}
+
+
+# --- world sensors ------------------------------------------------------------------------------
+
+
+def sensor_payloads(
+    kind: str, reading: np.ndarray, t_s: float, origin: Origin, own_pos_ned_m: Sequence[float] | None
+) -> list[tuple[type, tuple]]:
+    """Message class + payload tuples for one drone's world-sensor reading (see docs/mavlink.md).
+
+    leader (9,) or (10,): [q(3) pos NED m, p(3) vel m/s, u(3) accel m/s^2, (pos std m)] -> FOLLOW_TARGET.
+    next_ring (8,) or (9,): [cx, cy, cz, qw, qx, qy, qz, radius_m, (ring index)] -> LANDING_TARGET.
+    obstacles (k,3): closest points NED -> one OBSTACLE_DISTANCE_3D per point (obstacle_id = row).
+    Raises ValueError for a reading of the wrong shape or with non-finite values.
+    """
+    a = np.asarray(reading, dtype=float)
+    t_ms = int(t_s * 1000.0) & 0xFFFFFFFF
+    t_us = max(int(t_s * 1e6), 0)
+    if kind == "leader":
+        if a.shape not in ((9,), (10,)) or not np.all(np.isfinite(a[:9])):
+            raise ValueError(f"leader reading must be finite (9,) or (10,), got {a.shape}")
+        lat, lon, alt = origin.to_global(a[None, 0:3])
+        cov = float(a[9]) ** 2 if a.shape == (10,) else float("nan")
+        v, u = a[3:6].tolist(), a[6:9].tolist()
+        return [(M.MAVLink_follow_target_message, (
+            t_ms, 0, int(lat[0]), int(lon[0]), float(alt[0]), *v, *u, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+            cov, cov, cov, 1 | 2 | 4))]
+    if kind == "next_ring":
+        if a.shape not in ((8,), (9,)) or not np.all(np.isfinite(a)):
+            raise ValueError(f"next_ring reading must be finite (8,) or (9,), got {a.shape}")
+        c = a[0:3]
+        dist = float(np.linalg.norm(c - np.asarray(own_pos_ned_m))) if own_pos_ned_m is not None else 0.0
+        num = int(a[8]) & 0xFF if a.shape == (9,) else 0
+        r = float(a[7])
+        return [(M.MAVLink_landing_target_message, (
+            t_us, 0.0, 0.0, dist, r, r, num, M.MAV_FRAME_LOCAL_NED, float(c[0]), float(c[1]), float(c[2]),
+            *a[3:7].tolist(), M.LANDING_TARGET_TYPE_VISION_OTHER, 1))]
+    if kind == "obstacles":
+        pts = a.reshape(-1, 3) if a.size % 3 == 0 else None
+        if pts is None or not np.all(np.isfinite(pts)):
+            raise ValueError(f"obstacles reading must be finite (k,3), got {a.shape}")
+        out = []
+        for k, p in enumerate(pts.tolist()):
+            out.append((M.MAVLink_obstacle_distance_3d_message, (
+                t_ms, p[0], p[1], p[2], 0.0, 1000.0, k & 0xFFFF, M.MAV_DISTANCE_SENSOR_UNKNOWN, M.MAV_FRAME_LOCAL_NED)))
+        return out
+    raise ValueError(f"unknown sensor kind {kind!r}")
+
+
+def landed_name(state: int) -> str:
+    return LandedState(state).name

@@ -1,0 +1,113 @@
+"""Framing, builders and parameter encoding without sockets."""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from simulator.autopilot.api import LandedState, VehicleSnapshot
+from simulator.autopilot.params import ParamDef, ParamStore
+from simulator.mavlink.endpoint import expand_output
+from simulator.mavlink.framing import Encoder, Parser
+from simulator.mavlink.params_protocol import ParamTable, decode_set_value
+from simulator.mavlink.telemetry import MSG_CLASS, STATE_BUILDERS, Origin, StateBatch, sensor_payloads
+from simulator.sensors.noise import SensorModel
+
+
+def snap(i: int = 0) -> VehicleSnapshot:
+    return VehicleSnapshot(
+        index=i, t_s=1.5, armed=True, mode=5, custom_mode=6 << 16, landed_state=LandedState.IN_AIR,
+        crashed=False, pos_ned_m=(100.0, -50.0, -10.0), vel_ned_mps=(1.0, 1.0, -0.5),
+        quat_wxyz=(math.cos(0.25), 0.0, 0.0, math.sin(0.25)), omega_body_radps=(0.01, 0.02, 0.03),
+        specific_force_body_mps2=(0.0, 0.0, -9.81), home_ned_m=(0.0, 0.0, 0.0), thrust_01=0.55,
+        battery_voltage_v=15.9, battery_current_a=12.3, battery_remaining_pct=64.0, battery_consumed_mah=800.0,
+        setpoint_age_s=0.01, prearm_ok=True, extra={},
+    )
+
+
+def batch() -> StateBatch:
+    std = np.zeros((1, 6))
+    return StateBatch(1.5, np.array([0]), [snap()], SensorModel(1), std, Origin(47.0, 8.0, 400.0), 1.7e9)
+
+
+@pytest.mark.parametrize("msg_id", sorted(STATE_BUILDERS))
+def test_fast_pack_matches_pymavlink(msg_id):
+    b = batch()
+    mav = Parser(None, 3, 1)
+    frame = Encoder(mav).pack(MSG_CLASS[msg_id], STATE_BUILDERS[msg_id](b, 0))
+    rx = M.MAVLink(None)
+    m = rx.parse_char(frame)
+    assert m is not None and m.get_msgId() == msg_id and m.get_srcSystem() == 3
+    ref = M.MAVLink(None, 3, 1)
+    assert m.pack(ref) == frame  # byte-identical to pymavlink's own packing
+
+
+def test_builder_values_zero_noise():
+    b = batch()
+    lp = STATE_BUILDERS[M.MAVLINK_MSG_ID_LOCAL_POSITION_NED](b, 0)
+    assert lp == (1500, 100.0, -50.0, -10.0, 1.0, 1.0, -0.5)
+    att = STATE_BUILDERS[M.MAVLINK_MSG_ID_ATTITUDE](b, 0)
+    assert att[3] == pytest.approx(0.5) and att[1] == pytest.approx(0.0)
+    gp = STATE_BUILDERS[M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT](b, 0)
+    assert gp[1] == round((47.0 + math.degrees(100.0 / 6378137.0)) * 1e7)
+    assert gp[3] == 410000 and gp[4] == 10000 and gp[8] == round(math.degrees(0.5) * 100)
+    hb = STATE_BUILDERS[M.MAVLINK_MSG_ID_HEARTBEAT](b, 0)
+    assert hb[0] == 6 << 16 and hb[3] & M.MAV_MODE_FLAG_SAFETY_ARMED and hb[4] == M.MAV_STATE_ACTIVE
+
+
+def test_signed_frames_verify_and_wrong_key_fails():
+    key = bytes(range(32))
+    enc = Encoder(Parser(None, 1, 1), key)
+    frames = [enc.pack(M.MAVLink_heartbeat_message, (0, 2, 12, 1, 3, 3)) for _ in range(3)]
+    good = Parser(None)
+    good.signing.secret_key = key
+    for f in frames:
+        m = good.parse_char(f)
+        assert m is not None and m.get_signed()
+    bad = Parser(None)
+    bad.robust_parsing = True
+    bad.signing.secret_key = bytes(32)
+    bad.signing.allow_unsigned_callback = lambda mav, mid: False
+    m = bad.parse_char(frames[0])
+    assert m.get_type() == "BAD_DATA" and "signature" in m.reason
+    # a forged frame with a far-future timestamp must not lock out the real stream
+    forged = bytearray(frames[1])
+    forged[-12:-6] = (2**47).to_bytes(6, "little")
+    good2 = Parser(None)
+    good2.robust_parsing = True
+    good2.signing.secret_key = key
+    assert good2.parse_char(bytes(forged)).get_type() == "BAD_DATA"
+    assert good2.parse_char(frames[2]).get_signed()
+
+
+def test_param_int_bytewise_and_decode():
+    store = ParamStore([ParamDef("A_FLOAT", 1.5, 0, 10), ParamDef("B_INT", -3, -10, 10, is_int=True)])
+    t = ParamTable(store, {"rx_frames": 7})
+    v, count, idx, pid, ptype = struct.unpack("<iHH16sB", t.payload(1))
+    assert (v, count, idx, ptype) == (-3, 2 + 12, 1, M.MAV_PARAM_TYPE_INT32) and pid.rstrip(b"\0") == b"B_INT"
+    f = struct.unpack("<fHH16sB", t.payload(0))
+    assert f[0] == 1.5 and f[4] == M.MAV_PARAM_TYPE_REAL32
+    assert struct.unpack("<i", t.payload(t.index["LNK_RX_FRAMES"])[:4])[0] == 7
+    assert decode_set_value(struct.pack("<i", -5), M.MAV_PARAM_TYPE_INT32) == -5.0
+    assert decode_set_value(struct.pack("<f", 2.5), M.MAV_PARAM_TYPE_REAL32) == 2.5
+    with pytest.raises(ValueError):
+        decode_set_value(b"\0\0\0\0", M.MAV_PARAM_TYPE_REAL64)
+
+
+def test_expand_output_and_sensor_validation():
+    assert expand_output("127.0.0.1:14550", 3) == ("127.0.0.1", 14550)
+    assert expand_output("127.0.0.1:{15000+i}", 3) == ("127.0.0.1", 15003)
+    assert expand_output("10.0.0.2:{14600+sysid}", 0) == ("10.0.0.2", 14601)
+    with pytest.raises(ValueError):
+        expand_output("nohost", 0)
+    o = Origin(47.0, 8.0, 400.0)
+    with pytest.raises(ValueError):
+        sensor_payloads("leader", np.zeros(4), 0.0, o, None)
+    with pytest.raises(ValueError):
+        sensor_payloads("next_ring", np.full(8, np.inf), 0.0, o, None)
+    (cls, vals), = sensor_payloads("next_ring", np.array([3.0, 4.0, 0, 1, 0, 0, 0, 0.8]), 0.0, o, [0.0, 0.0, 0.0])
+    assert cls is M.MAVLink_landing_target_message and vals[3] == pytest.approx(5.0)

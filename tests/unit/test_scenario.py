@@ -1,0 +1,78 @@
+"""Scenario loader: flock50.toml loads with the paper's table; bad keys are named."""
+
+from pathlib import Path
+
+import pytest
+
+from fleet.scenario import ScenarioError, load_scenario, parse_scenario
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_flock50_loads_with_paper_table():
+    s = load_scenario(ROOT / "scenarios" / "flock50.toml")
+    assert s.fleet.n_drones == 50 and s.fleet.duration_s == 120.0
+    assert s.world.kind == "leader" and s.world.params["path"] == "paper_helix"
+    c = s.controller
+    assert c.name == "kcf"
+    assert [c.params[k] for k in ("k1", "k2", "k3", "k4")] == [7.5, 5.0, 0.75, 0.75]
+    assert [c.params[k] for k in ("sigma1", "sigma2", "R0_m", "d_max_m")] == [1.5, 0.8, 15.0, 60.0]
+    assert (c.params["mu"], c.params["R_max_m"], c.params["q_psd"], c.params["r_q"]) == (1.0, 60.0, 1.0, 0.5)
+    ap = s.autopilot
+    assert ap["ATT_CTRL"] == 1
+    assert [ap[k] for k in ("BEL_KS1", "BEL_KS2", "BEL_KR1", "BEL_KR2", "BEL_KR3")] == [156.25, 15.75, 17.5, 0.75, 0.25]
+    assert (ap["BEL_ALPHA_V"], ap["BEL_ALPHA_W"]) == (0.0025, 0.015)
+
+
+BASE = {"controller": {"name": "kcf"}}
+
+
+@pytest.mark.parametrize(
+    "doc, key",
+    [
+        ({"controller": {"name": "kcf", "params": {"k5": 1.0}}}, "controller.params.k5"),
+        ({"controller": {"name": "kcf", "params": {"k1": "big"}}}, "controller.params.k1"),
+        ({"controller": {"name": "kcf", "params": {"mu": -1.0}}}, "controller.params.mu"),
+        ({"controller": {"name": "kcf", "params": {"potential": "far"}}}, "controller.params.potential"),
+        ({"controller": {"name": "nope"}}, "controller.name"),
+        ({"controller": {"name": "kcf", "gains": {}}}, "controller.gains"),
+        ({**BASE, "fleet": {"n_drones": 2.5}}, "fleet.n_drones"),
+        ({**BASE, "fleet": {"dropout": 1.5}}, "fleet.dropout"),
+        ({**BASE, "fleet": {"rangem": 3}}, "fleet.rangem"),
+        ({**BASE, "world": {"kind": "leader", "R_max_m": "x"}}, "world.R_max_m"),
+        ({**BASE, "world": {"kind": "moon"}}, "world.kind"),
+        ({**BASE, "autopilot": {"ATT_CTRL": 7}}, "autopilot.ATT_CTRL"),
+        ({**BASE, "autopilot": {"BEL_KS1": "x"}}, "autopilot.BEL_KS1"),
+        ({**BASE, "autopilot": {"a_very_long_param_name": 1}}, "autopilot.a_very_long_param_name"),
+        ({**BASE, "extra": {}}, "extra"),
+        ({"fleet": {}}, "controller"),
+    ],
+)
+def test_errors_name_the_bad_key(doc, key):
+    with pytest.raises(ScenarioError) as ei:
+        parse_scenario(doc)
+    assert key in str(ei.value)
+
+
+def test_defaults_and_file_errors(tmp_path):
+    s = parse_scenario(BASE)
+    assert s.world.kind == "empty" and s.controller.params["alpha"] == 0.5
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[fleet\n")
+    with pytest.raises(ScenarioError, match="not valid TOML"):
+        load_scenario(bad)
+    with pytest.raises(ScenarioError, match="cannot read"):
+        load_scenario(tmp_path / "missing.toml")
+
+
+def test_generic_schema_registration():
+    from fleet.scenario import CONTROLLER_SCHEMAS, Field, register_controller_schema
+
+    register_controller_schema("demo_ctl", {"gain": Field("float", 1.0, 0.0, 2.0)})
+    try:
+        s = parse_scenario({"controller": {"name": "demo_ctl", "params": {"gain": 1.5}}})
+        assert s.controller.params == {"gain": 1.5}
+        with pytest.raises(ScenarioError, match="controller.params.gain"):
+            parse_scenario({"controller": {"name": "demo_ctl", "params": {"gain": 3.0}}})
+    finally:
+        CONTROLLER_SCHEMAS.pop("demo_ctl")
