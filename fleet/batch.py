@@ -452,7 +452,8 @@ class BatchRunner:
     def result(self, duration_s: float, t0: float, wall_s: float) -> BatchResult:
         k = len(self.rec_t)
         names = sorted({key for row in self.rec_ctrl for m in row for key in m})
-        ctrl = {nm: np.array([[m.get(nm, np.nan) for m in row] for row in self.rec_ctrl], dtype=float).reshape(k, self.n)
+        ctrl = {nm: np.array([[m.get(nm, np.nan) for m in row] for row in self.rec_ctrl], dtype=float)
+                .reshape(k, self.n)
                 for nm in names}
         truth: dict[str, np.ndarray] = {}
         for key in sorted({key for d in self.rec_truth for key in d}):

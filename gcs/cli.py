@@ -175,7 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _console():  # noqa: ANN202
     from rich.console import Console
 
-    return Console(highlight=False)
+    return Console(highlight=False, width=None if sys.stdout.isatty() else 160)
 
 
 def _err(msg: str) -> None:
@@ -242,7 +242,7 @@ def cmd_param(args: argparse.Namespace) -> int:
         results = _with_links(args, lambda links: c.param_get(links, name, args.timeout))
         return _print_results(name, results)
     results = _with_links(args, lambda links: c.param_set(links, name, args.value, args.timeout))
-    return _print_results(f"{name} := {args.value:g}:", results)
+    return _print_results(f"set {name} {args.value:g}", results)
 
 
 def cmd_status(args: argparse.Namespace) -> int:

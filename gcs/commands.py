@@ -7,7 +7,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from gcs.link import GCS_COMPID, GCS_SYSID, M, DroneLink, LinkSet, decode_param_value, encode_param_value
+from gcs.link import GCS_COMPID, GCS_SYSID, DroneLink, LinkSet, M, decode_param_value, encode_param_value
 from simulator.autopilot import modes
 
 MAV_CMD_COMPONENT_ARM_DISARM = 400
@@ -85,8 +85,8 @@ def run_command(links: LinkSet, cmd: int, params: tuple[float, ...] = (), timeou
     for ln in links:
         r = acks.get(ln.drone_id)
         if r is None:
-            out.append(DroneResult(ln.drone_id, False, "TIMEOUT",
-                                   f"no COMMAND_ACK from drone {ln.drone_id} on udp {ln.address} after {timeout_s:g} s"))
+            why = f"no COMMAND_ACK from drone {ln.drone_id} on udp {ln.address} after {timeout_s:g} s"
+            out.append(DroneResult(ln.drone_id, False, "TIMEOUT", why))
         else:
             name = RESULT_NAMES.get(r, str(r))
             ok = r == M.MAV_RESULT_ACCEPTED

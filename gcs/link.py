@@ -87,6 +87,7 @@ class DroneLink:
                                                source_component=GCS_COMPID, dialect="ardupilotmega")
         self.mav = self.conn.mav
         self._last_hb_sent = 0.0
+        self._chunks: dict[int, dict[int, str]] = {}
 
     def fileno(self) -> int:
         return self.conn.port.fileno()
@@ -134,10 +135,23 @@ class DroneLink:
         elif t == "EXTENDED_SYS_STATE":
             s.landed_state = msg.landed_state
         elif t == "STATUSTEXT":
-            self.statustext.append((time.monotonic(), msg.text))
-            del self.statustext[:-50]
+            self._statustext(msg)
         for h in self.handlers:
             h(self, msg)
+
+    def _statustext(self, msg: object) -> None:
+        """Keep complete texts; chunked ones (id != 0) are joined until a chunk shorter than 50."""
+        text = msg.text.split("\x00", 1)[0]
+        sid = getattr(msg, "id", 0)
+        if sid:
+            parts = self._chunks.setdefault(sid, {})
+            parts[getattr(msg, "chunk_seq", 0)] = text
+            if len(text) >= 50:
+                return
+            text = "".join(parts[k] for k in sorted(parts))
+            del self._chunks[sid]
+        self.statustext.append((time.monotonic(), text))
+        del self.statustext[:-50]
 
     def close(self) -> None:
         try:

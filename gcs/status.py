@@ -115,9 +115,8 @@ def table(rows: list[dict[str, Any]], title: str = "") -> Any:
     from rich.table import Table
 
     t = Table(title=title or None)
-    for col in ("id", "mode", "armed", "pos NED (m)", "speed m/s", "batt %", "hb age s", "companion", "nbrs",
-                "delivery"):
-        t.add_column(col, justify="right" if col not in ("mode", "pos NED (m)") else "left")
+    for col in ("id", "mode", "armed", "pos NED (m)", "m/s", "batt%", "hb s", "comp", "nbrs", "dlv"):
+        t.add_column(col, justify="left" if col in ("mode", "pos NED (m)") else "right", no_wrap=True)
     for r in rows:
         style = None if r["online"] else "red"
         t.add_row(str(r["id"]), _fmt(r["mode"]) if r["online"] else "OFFLINE", _fmt(r["armed"]),

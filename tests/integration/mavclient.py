@@ -16,16 +16,22 @@ class Gcs:
                                                dialect="ardupilotmega")
         self.last: dict[str, object] = {}
         self.texts: list[str] = []
+        self._hb_t = 0.0
 
     def pump(self, duration_s: float = 0.0):
+        """Read everything that arrives for duration_s (at least one drain of what is pending)."""
         deadline = time.monotonic() + duration_s
         while True:
-            m = self.conn.recv_match(blocking=True, timeout=0.05)
+            if time.monotonic() - self._hb_t > 1.0:  # like a real GCS: the endpoint forgets silent clients
+                self._hb_t = time.monotonic()
+                self.conn.mav.heartbeat_send(6, 8, 0, 0, 0)
+            left = deadline - time.monotonic()
+            m = self.conn.recv_match(blocking=left > 0, timeout=max(0.0, min(left, 0.05)))
             if m is not None and m.get_srcSystem() == self.sysid:
                 self.last[m.get_type()] = m
                 if m.get_type() == "STATUSTEXT":
                     self.texts.append(m.text)
-            if time.monotonic() >= deadline and m is None:
+            if m is None and left <= 0:
                 return
 
     def hello(self, timeout_s: float = 15.0):

@@ -84,13 +84,13 @@ def test_observer_converges_from_wrong_state_with_noise() -> None:
     errs = []
     for k in range(int(15.0 / dt)):
         t = k * dt
-        du = np.array([0.3 * math.sin(0.5 * t), 2e-4 * math.sin(t), 2e-4 * math.cos(1.3 * t), 1e-5])
+        du = np.array([0.3 * math.cos(0.5 * t), 2e-4 * math.cos(t), 2e-4 * math.cos(1.3 * t), 1e-5 * math.cos(0.7 * t)])
         y = np.r_[x[0:3] + rng.normal(0, 0.05, 3), x[6:9] + rng.normal(0, 0.005, 3)]
         x_hat = obs.correct(x_hat, y, dt)
         errs.append(np.linalg.norm(x_hat[0:3] - x[0:3]))
         for _ in range(4):  # plant: 4 RK4 substeps
             h = dt / 4
-            f = lambda z: dynamics(z, u_e + du, BODY)  # noqa: E731
+            f = lambda z, u=u_e + du: dynamics(z, u, BODY)  # noqa: E731
             k1 = f(x)
             k2 = f(x + h / 2 * k1)
             k3 = f(x + h / 2 * k2)
@@ -240,3 +240,15 @@ def test_closed_loop_single_drone_completes_default_course() -> None:
     assert m["max_pass_offset_m"] < 0.7  # every ring passed well inside its 1 m radius
     assert est_err < 0.2  # the paper reports ~0.1 m
     assert ctrl.metrics()["compute_p50_us"] < 10_000.0  # the paper's 10 ms real-time budget
+
+
+def test_scenario_files_validate_against_schema() -> None:
+    import tomllib
+
+    single = tomllib.loads((ROOT / "scenarios" / "race_single.toml").read_text())
+    p = validate_params(single["controller"])
+    assert (p["eta"], p["zeta"], p["rho"], p["r_torque"]) == (0.1, 0.1, 1.0, 100.0)
+    three = tomllib.loads((ROOT / "scenarios" / "race3.toml").read_text())
+    assert three["scenario"]["order"] == ["qwak", "wark", "kupo"]
+    cfgs = {k: validate_params(v, f"drones.{k}") for k, v in three["drones"].items()}
+    assert cfgs["wark"]["zeta"] > cfgs["qwak"]["zeta"] and cfgs["kupo"]["rho"] > cfgs["qwak"]["rho"]

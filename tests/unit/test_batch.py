@@ -1,0 +1,73 @@
+"""Batch runner (fleet/batch.py): formation convergence, determinism, radio dropout. In-process, no sockets."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from fleet.batch import BatchResult, run_batch
+from fleet.controllers.consensus import slot_offsets
+from fleet.scenario import parse_scenario
+
+
+def _scenario(n: int, duration_s: float, radius_m: float = 6.0, dropout: float = 0.0, seed: int = 0):
+    from fleet.batch import ensure_controller_schemas
+
+    ensure_controller_schemas()
+    return parse_scenario({
+        "fleet": {"n_drones": n, "duration_s": duration_s, "seed": seed, "dropout": dropout},
+        "world": {"kind": "empty"},
+        "controller": {"name": "consensus", "params": {"radius_m": radius_m}},
+    })
+
+
+@pytest.fixture(scope="module")
+def ring5() -> BatchResult:
+    return run_batch(_scenario(5, 20.0), takeoff_alt_m=3.0)
+
+
+def test_consensus_ring_converges(ring5: BatchResult) -> None:
+    res = ring5
+    assert res.pos.shape == (len(res.times), 5, 3)
+    assert res.times[-1] == pytest.approx(res.mission_start_t_s + 20.0, abs=0.05)
+    assert res.sim_metrics["collisions"] == 0
+    p = res.pos[-1]
+    err = np.linalg.norm(p - p.mean(axis=0) - slot_offsets(5, 6.0), axis=1)
+    assert np.all(err < 0.5), err
+    m = res.to_metrics()
+    assert m["n_drones"] == 5 and m["collisions"] == 0
+    assert 0.99 <= m["delivery_ratio"] <= 1.0
+    assert m["rejected_setpoints"] == 0
+    assert "centroid_n_m" in res.ctrl_metrics and res.ctrl_metrics["centroid_n_m"].shape == (len(res.times), 5)
+
+
+def test_save_writes_metrics_and_series(ring5: BatchResult, tmp_path) -> None:
+    d = ring5.save(tmp_path / "run")
+    m = json.loads((d / "metrics.json").read_text())
+    assert m["n_drones"] == 5 and "real_time_factor" in m and "collision_events" in m
+    with np.load(d / "series.npz") as z:
+        assert z["pos"].shape == ring5.pos.shape
+        np.testing.assert_array_equal(z["times"], ring5.times)
+
+
+def test_same_seed_is_bit_identical() -> None:
+    sc = _scenario(3, 2.0, radius_m=4.0, seed=7)
+    a = run_batch(sc, takeoff_alt_m=2.0)
+    b = run_batch(sc, takeoff_alt_m=2.0)
+    np.testing.assert_array_equal(a.pos, b.pos)
+    np.testing.assert_array_equal(a.vel, b.vel)
+    assert a.bus["totals"] == b.bus["totals"]
+    c = run_batch(sc, takeoff_alt_m=2.0, seed=8)
+    assert not np.array_equal(a.pos, c.pos)
+
+
+def test_full_dropout_delivers_nothing() -> None:
+    res = run_batch(_scenario(3, 2.0, radius_m=4.0, dropout=1.0), takeoff_alt_m=2.0)
+    t = res.bus["totals"]
+    assert t["sent"] > 0 and t["published"] > 0
+    assert t["delivered"] == 0
+    assert t["dropped_loss"] == t["sent"]
+    assert res.delivery_ratio == 0.0
+    assert int(res.bus["links"]["delivered"].sum()) == 0
