@@ -1,6 +1,7 @@
 """Benchmark (not a test): neighbour-bus throughput and wall-clock latency between two processes.
 
     python bench/bench_bus.py [--base-port 27450] [--phase-s 3]
+    python bench/bench_bus.py --receive-only [--drones 50] [--sim-s 10] [--mode both|ingest|shared] [--ideal]
 
 Process A (drone 0) publishes state messages (block = [send monotonic time, phase]) through
 NeighbourBus; process B (drone 1) polls its NeighbourBus in a loop and records, for every
@@ -8,11 +9,21 @@ message applied to its neighbour table, monotonic-now minus the send time (CLOCK
 system-wide on Linux, so the two processes share it). No radio emulation (infinite range, no
 loss, zero latency): this measures the real transport + codec + receive path. Phases: fixed
 publish rates, then "max" (publish as fast as Python can).
+
+--receive-only: pure in-process receive path, no Zenoh. N receivers x N senders at 20 Hz for
+sim-s of sim time, truth at 50 Hz, polls (deliver + neighbours) at 50 Hz, range 60 m on a 15 m
+grid, p_loss 0.05, latency 20 ms, jitter 10 ms, seed 7 (--ideal: infinite range, no loss, no
+latency). Mode "ingest" feeds every receiver the raw payload (the companion path), "shared"
+decodes once and calls BusReceiver.ingest_msg on every receiver (the batch path). Prints
+receiver-messages/s, us per receiver-message (all receive work divided by the number of
+(message, receiver) pairs), the implied share of one core at 1000 msg/s, and a digest of all
+counters (same seed -> same digest, in every mode and before/after an optimisation).
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import subprocess
 import sys
@@ -24,6 +35,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fleet.bus import NeighbourBus, ZenohConfig, drone_slot  # noqa: E402
+from fleet.bus.codec import decode_state, encode_state, state_key  # noqa: E402
+from fleet.bus.link_emulation import LinkParams  # noqa: E402
+from fleet.bus.receiver import BusReceiver  # noqa: E402
+from fleet.bus.truth import encode_truth  # noqa: E402
 
 FLEET = "bench"
 RATES_HZ = [20.0, 200.0, 1000.0, 5000.0, 0.0]  # 0 = as fast as possible
@@ -86,12 +101,124 @@ def run_sub(base: int, phase_s: float) -> None:
     print(json.dumps(out), flush=True)
 
 
+def run_receive_only(n: int, sim_s: float, mode: str, ideal: bool, block_len: int = 9) -> dict:
+    """One in-process receive-path run; returns timings (s) per section and a counter digest."""
+    if ideal:
+        link = LinkParams(seed=7)
+    else:
+        link = LinkParams(range_m=60.0, p_loss=0.05, latency_s=0.02, jitter_s=0.01, seed=7)
+    fleet = "rx"
+    rxs = [BusReceiver(i, n, fleet, link) for i in range(n)]
+    side = int(np.ceil(np.sqrt(n)))
+    pos0 = np.array([[15.0 * (i % side), 15.0 * (i // side), -10.0] for i in range(n)])
+    vel = np.random.default_rng(0).normal(0.0, 1.0, (n, 3)) * [1.0, 1.0, 0.0]
+    keys = [state_key(fleet, i) for i in range(n)]
+    seqs = [0] * n
+    tick_s = 0.01  # 100 Hz base tick: truth and polls every 2 ticks (50 Hz), publish every 5 (20 Hz)
+    t_truth = t_ingest = t_deliver = t_nbs = 0.0
+    n_pairs = n_nb = 0
+    clock = time.perf_counter
+    for k in range(int(round(sim_s / tick_s)) + 1):
+        t = k * tick_s
+        pos = pos0 + vel * t
+        if k % 2 == 0 and not ideal:
+            tp = encode_truth(t, pos)
+            c0 = clock()
+            for rx in rxs:
+                rx.ingest_truth(tp)
+            t_truth += clock() - c0
+        if k % 5 == 0:
+            payloads = []
+            for i in range(n):
+                payloads.append(encode_state(i, seqs[i], t, pos[i], vel[i], np.full(block_len, 0.5 * i)))
+                seqs[i] += 1
+            c0 = clock()
+            if mode == "shared":
+                for buf in payloads:
+                    msg, _ = decode_state(buf, n)
+                    for rx in rxs:
+                        rx.ingest_msg(msg, t)
+            else:
+                for i, buf in enumerate(payloads):
+                    key = keys[i]
+                    for rx in rxs:
+                        if rx.drone_id != i:
+                            rx.ingest(key, buf, t)
+            t_ingest += clock() - c0
+            n_pairs += n * (n - 1)
+        if k % 2 == 0:
+            c0 = clock()
+            for rx in rxs:
+                rx.deliver(t)
+            c1 = clock()
+            for rx in rxs:
+                n_nb += len(rx.neighbours(t))
+            c2 = clock()
+            t_deliver += c1 - c0
+            t_nbs += c2 - c1
+    h = hashlib.sha256()
+    for rx in rxs:
+        for f in sorted(rx.counters.links):
+            h.update(rx.counters.links[f].tobytes())
+        h.update(json.dumps(rx.counters.invalid, sort_keys=True).encode())
+    totals: dict[str, int] = {}
+    for rx in rxs:
+        for f, v in rx.counters.totals().items():
+            totals[f] = totals.get(f, 0) + int(v)
+    return {
+        "mode": mode,
+        "pairs": n_pairs,
+        "neighbours_returned": n_nb,
+        "truth_s": t_truth,
+        "ingest_s": t_ingest,
+        "deliver_s": t_deliver,
+        "neighbours_s": t_nbs,
+        "digest": h.hexdigest()[:16],
+        "totals": totals,
+    }
+
+
+def receive_only(a: argparse.Namespace) -> None:
+    modes = ["ingest", "shared"] if a.mode == "both" else [a.mode]
+    if "shared" in modes and not hasattr(BusReceiver, "ingest_msg"):
+        modes.remove("shared")
+    print(
+        f"receive-only: {a.drones} receivers x {a.drones} senders x 20 Hz x {a.sim_s:g} s sim, "
+        f"{'ideal link' if a.ideal else 'range 60 m, p_loss 0.05, latency 20 ms, jitter 10 ms'}"
+    )
+    print(
+        f"{'mode':>7} {'pairs':>8} {'total s':>8} {'msgs/s':>9} {'us/msg':>7} {'ingest':>7} {'deliver':>7} "
+        f"{'nbs':>6} {'truth':>6} {'%core@1k/s':>10}  digest"
+    )
+    for m in modes:
+        r = run_receive_only(a.drones, a.sim_s, m, a.ideal)
+        tot = r["truth_s"] + r["ingest_s"] + r["deliver_s"] + r["neighbours_s"]
+        us = 1e6 * tot / r["pairs"]
+        parts = [1e6 * r[f"{p}_s"] / r["pairs"] for p in ("ingest", "deliver", "neighbours", "truth")]
+        print(
+            f"{m:>7} {r['pairs']:8d} {tot:8.2f} {r['pairs'] / tot:9.0f} {us:7.2f} "
+            + " ".join(f"{x:{w}.2f}" for x, w in zip(parts, (7, 7, 6, 6), strict=True))
+            + f" {us * 1000 / 1e6 * 100:10.3f}  {r['digest']}"
+        )
+        if a.verbose:
+            print("   ", json.dumps(r["totals"]))
+    print("(ingest/deliver/nbs/truth columns: us per receiver-message spent in that call)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--role", choices=["pub", "sub"])
     ap.add_argument("--base-port", type=int, default=27450)
     ap.add_argument("--phase-s", type=float, default=3.0)
+    ap.add_argument("--receive-only", action="store_true", help="in-process receive path only, no Zenoh")
+    ap.add_argument("--drones", type=int, default=50)
+    ap.add_argument("--sim-s", type=float, default=10.0)
+    ap.add_argument("--mode", choices=["both", "ingest", "shared"], default="both")
+    ap.add_argument("--ideal", action="store_true", help="receive-only: infinite range, no loss, no latency")
+    ap.add_argument("--verbose", action="store_true")
     a = ap.parse_args()
+    if a.receive_only:
+        return receive_only(a)
     if a.role == "pub":
         return run_pub(a.base_port, a.phase_s)
     if a.role == "sub":

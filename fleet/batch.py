@@ -434,6 +434,7 @@ class BatchRunner:
                 if int(ap.mode[i]) != off and not ph.crashed[i] and t - self._first_sp_t[i] >= strm - _EPS:
                     ap.set_mode(i, 6, 0)
             if bool(np.all((ap.mode == off) | ph.crashed)):
+                self.sim.world.on_mission_start(t)  # world hook: e.g. the ring race clock starts now
                 return
             if t > deadline:
                 raise BatchError(f"OFFBOARD not entered by all drones: modes {ap.mode.tolist()}")

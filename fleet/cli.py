@@ -68,6 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     down.add_argument("--base-port", type=_int_at_least(1024), default=DEFAULT_MAVLINK_BASE_PORT)
     comp = sub.add_parser("companion", help="run one companion (what `fleet up` starts)")
     comp.add_argument("--id", type=_int_at_least(0), required=True, help="drone index (sysid - 1)")
+    comp.add_argument("--record", type=Path, help="write controller metrics as JSON lines to this file")
     _common(comp)
     return ap
 
@@ -148,7 +149,7 @@ def cmd_companion(args: argparse.Namespace) -> int:
         key = _read_key(args.signing_key)
     cfg = CompanionConfig(drone_id=args.id, host=args.host, base_port=args.base_port, fleet=args.fleet,
                           signing_key=key, autostart=args.autostart, zenoh_connect=args.zenoh_connect,
-                          zenoh_listen=args.zenoh_listen, **s)
+                          zenoh_listen=args.zenoh_listen, record_path=str(args.record) if args.record else None, **s)
     return run_companion(cfg)
 
 

@@ -51,6 +51,8 @@ class CompanionConfig:
     zenoh_connect: list[str] = field(default_factory=list)
     zenoh_listen: list[str] = field(default_factory=list)
     log_every_s: float = 5.0
+    record_path: str | None = None  # JSON lines of controller metrics at record_rate_hz (sim time)
+    record_rate_hz: float = 10.0
 
 
 class Companion:
@@ -68,6 +70,13 @@ class Companion:
         self.late_ticks = 0
         self.ctrl_time_s: list[float] = []
         self._next_log = time.monotonic() + cfg.log_every_s
+        self._next_record_t = 0.0
+        self._record = None
+        if cfg.record_path:
+            from pathlib import Path
+
+            Path(cfg.record_path).parent.mkdir(parents=True, exist_ok=True)
+            self._record = open(cfg.record_path, "a", buffering=1)  # noqa: SIM115 - closed in close()
 
     def log(self, msg: str) -> None:
         print(f"[companion {self.cfg.drone_id}] {msg}", flush=True)
@@ -170,6 +179,9 @@ class Companion:
                 link.send_attitude_target(t, sp.quat_wxyz, float(np.clip(sp.thrust_01, 0.0, 1.0)),
                                           sp.body_rates_radps)
             self.ticks += 1
+            if self._record is not None and t + 1e-9 >= self._next_record_t:
+                self._next_record_t = t + 1.0 / self.cfg.record_rate_hz
+                self._write_record(t, sp)
             try:
                 bus.publish(t, obs.pos_ned_m, obs.vel_ned_mps, self.controller.block())
             except ValueError:
@@ -186,6 +198,18 @@ class Companion:
                                  "ctrl_ms_p50": round(1e3 * float(np.median(self.ctrl_time_s or [0])), 3),
                                  **{k: round(v, 3) for k, v in self.controller.metrics().items()}}))
 
+    def _write_record(self, t: float, sp) -> None:  # noqa: ANN001
+        def num(v: float) -> float | None:
+            return round(float(v), 6) if np.isfinite(v) else None
+
+        rec = {"t_s": round(t, 4), "mission": self.mission_active, "offboard": self.link.state.offboard,
+               "ctrl_s": num(self.ctrl_time_s[-1]) if self.ctrl_time_s else None,
+               "metrics": {k: num(v) for k, v in self.controller.metrics().items()},
+               "block": [num(x) for x in np.asarray(self.controller.block(), dtype=float).ravel()]}
+        if sp.accel_cmd_ned_mps2 is not None:
+            rec["accel_cmd_ned_mps2"] = [num(x) for x in np.ravel(sp.accel_cmd_ned_mps2)]
+        self._record.write(json.dumps(rec, separators=(",", ":")) + "\n")
+
     def run(self) -> None:
         while not self.stopped:
             self.step()
@@ -200,6 +224,8 @@ class Companion:
         if self.bus is not None:
             self.bus.close()
         self.link.close()
+        if self._record is not None:
+            self._record.close()
 
 
 def run_companion(cfg: CompanionConfig) -> int:

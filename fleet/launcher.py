@@ -54,7 +54,9 @@ class FleetLauncher:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         for i in range(self.n_drones):
             log = self.log_path(i).open("w")
-            cmd = [sys.executable, "-u", "-m", "fleet.cli", "companion", "--id", str(i), *self.companion_args]
+            record = self.run_dir / "companions" / f"drone_{i}.jsonl"
+            cmd = [sys.executable, "-u", "-m", "fleet.cli", "companion", "--id", str(i), "--record", str(record),
+                   *self.companion_args]
             self.procs[i] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                              start_new_session=True)
             log.close()

@@ -120,6 +120,15 @@ def _validate_leader_world(cfg: Mapping[str, Any]) -> dict[str, Any]:
         raise ScenarioError(str(e)) from None
 
 
+def _validate_rings_world(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    from simulator.worlds.rings import RingConfigError, resolve_ring_config
+
+    try:
+        return resolve_ring_config(cfg, where="world")
+    except RingConfigError as e:
+        raise ScenarioError(str(e)) from None
+
+
 def _validate_empty_world(cfg: Mapping[str, Any]) -> dict[str, Any]:
     return validate_section(cfg, {"kind": Field("str", "empty")}, "world")
 
@@ -127,6 +136,7 @@ def _validate_empty_world(cfg: Mapping[str, Any]) -> dict[str, Any]:
 WORLD_VALIDATORS: dict[str, Callable[[Mapping[str, Any]], dict[str, Any]]] = {
     "leader": _validate_leader_world,
     "empty": _validate_empty_world,
+    "rings": _validate_rings_world,
 }
 
 

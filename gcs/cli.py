@@ -13,6 +13,7 @@ import math
 import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 from gcs.link import GcsError, LinkSet
 
@@ -168,7 +169,64 @@ def build_parser() -> argparse.ArgumentParser:
     m = msub.add_parser("stop", parents=[common], help="stop the mission (drones hold)")
     _timeout(m, 10.0, "every drone's ack")
     m.set_defaults(func=cmd_mission)
+    _add_run_commands(sub, common)
     return ap
+
+
+def _probability(s: str) -> float:
+    v = _finite_float(s)
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {v}")
+    return v
+
+
+def _add_run_commands(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    """demo, record, report, trials (docs/gcs.md)."""
+    from gcs.demo import MISSIONS
+
+    p = sub.add_parser("demo", help="simulator + fleet + mission + report in one command")
+    p.add_argument("mission", nargs="?", default="flock", choices=sorted(MISSIONS),
+                   help="which paper's mission (default flock: the 50-drone experiment)")
+    p.add_argument("--drones", type=_positive_int, default=None, help="number of drones (default: the scenario's)")
+    p.add_argument("--duration", type=_positive_float, default=None,
+                   help="mission length in sim seconds (default: the scenario's)")
+    p.add_argument("--out", type=Path, default=None, help="run directory (default runs/demo-<mission>-<time>)")
+    p.add_argument("--dropout", type=_probability, default=None, help="radio loss probability (default: scenario's)")
+    p.add_argument("--lockstep", action="store_true", help="run the simulator in lockstep with the companions")
+    p.add_argument("--base-port", type=_port, default=DEFAULT_BASE_PORT, help="MAVLink base port (default 14540)")
+    p.add_argument("--fleet", default=DEFAULT_FLEET, help="fleet name (default 'default')")
+    p.add_argument("--seed", type=int, default=None, help="seed for spawn, noise and radio (default: scenario's)")
+    p.add_argument("--scenario", default=None, help="scenario file or name instead of the mission's own")
+    p.add_argument("--takeoff-alt", type=_positive_float, default=None, help="takeoff altitude in m")
+    p.add_argument("--no-report", action="store_true", help="do not write the report at the end")
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("record", parents=[common], help="record a tlog per drone (GCS side) and the bus counters")
+    p.add_argument("run_dir", type=Path, metavar="RUN_DIR")
+    p.add_argument("--duration", type=_positive_float, default=None, help="wall seconds (default: until Ctrl-C)")
+    _select(p)
+    p.set_defaults(func=cmd_record)
+
+    p = sub.add_parser("report", help="metrics.json, PNG plots and report.md from a run directory")
+    p.add_argument("run_dir", type=Path, metavar="RUN_DIR")
+    p.add_argument("--out", type=Path, default=None, help="where to write (default RUN_DIR)")
+    p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("trials", help="Monte Carlo trials of a scenario (batch runner by default)")
+    p.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file or name (e.g. flock50)")
+    p.add_argument("--trials", type=_positive_int, default=10, help="number of trials (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="trial k uses seed S+k (default 0)")
+    p.add_argument("--workers", type=_positive_int, default=None, help="parallel workers (default: CPU count)")
+    p.add_argument("--out", type=Path, default=None, help="output directory (default runs/trials-<name>-<time>)")
+    p.add_argument("--drones", type=_positive_int, default=None, help="drones per trial (default: scenario's)")
+    p.add_argument("--duration", type=_positive_float, default=None, help="mission sim seconds (default: scenario's)")
+    p.add_argument("--dropout", type=_probability, default=None, help="radio loss probability override")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="batch override (fleet.X, world.X, controller.params.X, autopilot.X), repeatable")
+    p.add_argument("--sitl", action="store_true", help="full SITL in lockstep per trial (sequential)")
+    p.add_argument("--base-port", type=_port, default=DEFAULT_BASE_PORT, help="MAVLink base port for --sitl")
+    p.add_argument("--fleet", default=DEFAULT_FLEET, help="fleet name for --sitl")
+    p.set_defaults(func=cmd_trials)
 
 
 # ---- output ------------------------------------------------------------------------------
@@ -320,6 +378,118 @@ def cmd_mission(args: argparse.Namespace) -> int:
         _err(f"{what}: {len(bad)} of {args.drones} drone(s) refused or did not answer")
         return 1
     return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from gcs.demo import DemoError, DemoOptions, run_demo
+
+    opt = DemoOptions(mission=args.mission, drones=args.drones, duration_s=args.duration, out=args.out,
+                      dropout=args.dropout, lockstep=args.lockstep, base_port=args.base_port, fleet=args.fleet,
+                      seed=args.seed, scenario=args.scenario, takeoff_alt_m=args.takeoff_alt,
+                      report=not args.no_report)
+    try:
+        run_dir, metrics = run_demo(opt)
+    except DemoError as exc:
+        _err(f"demo: {exc}")
+        return 1
+    con = _console()
+    con.print(f"demo: run directory {run_dir}")
+    if metrics is not None:
+        keys = ("n_drones", "duration_s", "collisions", "min_distance_m", "consensus_time_s",
+                "velocity_error_final_mps", "kcf_error_final_m", "order", "algebraic_connectivity_min")
+        con.print("demo: " + ", ".join(f"{k} = {metrics.get(k)}" for k in keys if k in metrics))
+        con.print(f"demo: report {run_dir / 'report.md'}")
+    return 0
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from gcs.record import record
+
+    ids = parse_selection(args.drone, args.drones)
+    con = _console()
+    con.print(f"record: {len(ids)} drone(s) into {args.run_dir} "
+              f"({f'{args.duration:g} s' if args.duration else 'Ctrl-C to stop'})")
+    counts = record(args.run_dir, ids, args.base_port, args.fleet, args.drones, args.duration)
+    silent = [i for i in ids if not counts.get(i)]
+    con.print(f"record: {sum(counts.values())} messages; gcs_drone_<sysid>.tlog and bus_stats.json in "
+              f"{args.run_dir}")
+    if silent:
+        _err(f"record: no telemetry from drone(s) {silent} - is `sitl run` running on base port {args.base_port}?")
+        return 1
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from gcs.report import write_report
+
+    metrics = write_report(args.run_dir, args.out)
+    out = args.out or args.run_dir
+    con = _console()
+    for note in metrics.get("notes", []):
+        con.print(f"[yellow]report: note: {note}")
+    con.print(f"report: {out / 'report.md'}, {out / 'metrics.json'}, {len(metrics['figures'])} figure(s)")
+    return 0
+
+
+def _parse_sets(items: list[str]) -> dict:
+    out: dict = {}
+    for kv in items:
+        key, sep, val = kv.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set {kv!r}: expected KEY=VALUE")
+        try:
+            out[key.strip()] = json.loads(val)
+        except json.JSONDecodeError:
+            out[key.strip()] = val
+    return out
+
+
+def cmd_trials(args: argparse.Namespace) -> int:
+    import os
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from gcs.demo import find_scenario
+    from gcs.trials import TrialJob, run_trials, write_aggregate
+
+    path = find_scenario(args.scenario).resolve()
+    from fleet.batch import _as_scenario
+
+    sc = _as_scenario(path)  # validate before starting workers (ScenarioError is a ValueError)
+    overrides = _parse_sets(args.set)
+    if args.dropout is not None:
+        overrides["fleet.dropout"] = args.dropout
+    out = args.out or Path("runs") / f"trials-{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    info = {"scenario": sc.name, "scenario_file": str(path), "seed": args.seed,
+            "mode": "sitl" if args.sitl else "batch",
+            "drones": args.drones or sc.fleet.n_drones, "duration_s": args.duration or sc.fleet.duration_s,
+            "overrides": overrides}
+    con = _console()
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=con) as prog:
+        task = prog.add_task(f"trials {sc.name}", total=args.trials)
+        failed = [0]
+
+        def tick(row: dict) -> None:
+            failed[0] += not row.get("ok")
+            prog.update(task, advance=1, description=f"trials {sc.name} ({failed[0]} failed)")
+
+        if args.sitl:
+            from gcs.trials import run_sitl_trials
+
+            rows = run_sitl_trials(path, args, out, overrides, tick)
+        else:
+            workers = min(args.workers or os.cpu_count() or 1, args.trials)
+            info["workers"] = workers
+            jobs = [TrialJob(k, str(path), args.seed + k, args.drones, args.duration, overrides)
+                    for k in range(args.trials)]
+            rows = run_trials(jobs, workers, out, tick)
+    agg = write_aggregate(rows, out, info)
+    con.print(f"trials: {agg['succeeded']}/{agg['trials']} ran; completion rate {agg['completion_rate']}; "
+              f"{out / 'trials.jsonl'}, {out / 'aggregate.json'}, {len(agg['histograms'])} histogram(s)")
+    for e in agg["errors"][:5]:
+        _err(f"trial {e['trial']} (seed {e['seed']}): {e['error']}")
+    return 0 if agg["succeeded"] == agg["trials"] else 1
 
 
 def main(argv: list[str] | None = None) -> int:

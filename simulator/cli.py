@@ -93,6 +93,7 @@ def run(args: argparse.Namespace) -> int:
     from simulator.mavlink import PARAM_DEFS as MAV_PARAM_DEFS
     from simulator.mavlink.endpoint import MavlinkEndpoints
     from simulator.physics.airframe import Airframe, AirframeError, default_airframe
+    from simulator.recorder import TruthRecorder
     from simulator.runner import SitlRunner
     from simulator.sim import Simulation
     from simulator.worlds.registry import WorldError, load_world_config, make_world, wind_config
@@ -135,7 +136,9 @@ def run(args: argparse.Namespace) -> int:
 
         zcfg = zenoh_config(args.base_port, 0, args.zenoh_connect, args.zenoh_listen)
         truth = TruthPublisher(args.fleet, args.drones, zenoh_config=zcfg)
-    runner = SitlRunner(sim, endpoints, lockstep=args.lockstep, speed=args.speed, truth_publisher=truth)
+    recorder = TruthRecorder(sim, args.out / "truth.npz") if args.out else None
+    runner = SitlRunner(sim, endpoints, lockstep=args.lockstep, speed=args.speed, truth_publisher=truth,
+                        recorder=recorder)
 
     def on_signal(signum, frame):  # noqa: ANN001, ARG001
         runner.stop()
@@ -160,7 +163,10 @@ def run(args: argparse.Namespace) -> int:
         wall = time.monotonic() - wall0
         metrics = sim.metrics()
         metrics.update({"wall_time_s": round(wall, 3), "real_time_factor": round(sim.t_s / max(wall, 1e-9), 3),
-                        "lockstep_timeouts": runner.stats.lockstep_timeouts, "mavlink": {i + 1: endpoints.counters(i) for i in range(args.drones)}})
+                        "lockstep_timeouts": runner.stats.lockstep_timeouts,
+                        "mavlink": {i + 1: endpoints.counters(i) for i in range(args.drones)}})
+        if recorder is not None:
+            recorder.save()
         if args.out:
             (args.out / "sim_metrics.json").write_text(json.dumps(metrics, indent=2))
         print(f"sitl: stopped at t={sim.t_s:.2f} s sim, {wall:.2f} s wall (x{metrics['real_time_factor']:.2f}), "

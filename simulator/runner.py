@@ -49,7 +49,7 @@ class SitlRunner:
     """Owns the loop; `endpoints` is the MAVLink adapter (or None for a headless run)."""
 
     def __init__(self, sim: Simulation, endpoints, lockstep: bool = False, speed: float = 1.0,
-                 truth_publisher=None, truth_period_s: float = 0.02,
+                 truth_publisher=None, truth_period_s: float = 0.02, recorder=None,
                  on_tick: Callable[[SitlRunner], None] | None = None) -> None:
         if not (speed > 0 and np.isfinite(speed)):
             raise ValueError(f"speed must be a positive number, got {speed}")
@@ -60,6 +60,7 @@ class SitlRunner:
         self.truth_publisher = truth_publisher
         self.truth_period_s = truth_period_s
         self.on_tick = on_tick
+        self.recorder = recorder
         self.stats = RunnerStats()
         self.stopped = False
         self._next_send_t = 0.0
@@ -67,6 +68,9 @@ class SitlRunner:
         self._next_sensor_t = 0.0
         self._sensors: dict = {}
         self._fds = endpoints.filenos() if endpoints is not None else []
+        # drones whose companion missed a tick: not waited for until it answers again (a dead
+        # companion must not slow the whole fleet down to one tick per timeout)
+        self._detached: dict[int, float | None] = {}
 
     def stop(self) -> None:
         self.stopped = True
@@ -87,6 +91,8 @@ class SitlRunner:
 
     def _after_step(self) -> None:
         t = self.sim.t_s
+        if self.recorder is not None:
+            self.recorder.sample()
         if t + 1e-9 >= self._next_send_t:
             self._next_send_t = t + TELEMETRY_PERIOD_S
             if t + 1e-9 >= self._next_sensor_t:
@@ -115,9 +121,14 @@ class SitlRunner:
         out = []
         ap = self.sim.autopilot
         for i in np.flatnonzero(ap.armed & ~self.sim.physics.crashed):
-            ans = ep.companion_answer_t_s(int(i))
+            i = int(i)
+            ans = ep.companion_answer_t_s(i)
+            if i in self._detached:
+                if ans == self._detached[i]:
+                    continue
+                del self._detached[i]  # it answered again: wait for it from now on
             if ans is not None and int(round(ans * 1000)) < tick_ms - 1:
-                out.append(int(i))
+                out.append(i)
         return out
 
     # ---- loops ---------------------------------------------------------------------------
@@ -167,5 +178,7 @@ class SitlRunner:
             left = deadline - time.monotonic()
             if left <= 0:
                 self.stats.lockstep_timeouts += 1
+                for i in waiting:
+                    self._detached[i] = self.endpoints.companion_answer_t_s(i)
                 return
             self._io(min(left, 0.005))

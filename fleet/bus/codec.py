@@ -96,6 +96,19 @@ def encode_state(
     return head + blk.astype("<f8").tobytes()
 
 
+_F8 = np.dtype("<f8")
+_NO_BLOCK = np.zeros(0)
+_NO_BLOCK.flags.writeable = False
+_BLOCK_STRUCTS: dict[int, struct.Struct] = {}  # k -> "<kd", compiled on first use
+
+
+def _block_struct(k: int) -> struct.Struct:
+    st = _BLOCK_STRUCTS.get(k)
+    if st is None:
+        st = _BLOCK_STRUCTS[k] = struct.Struct(f"<{k}d")
+    return st
+
+
 def decode_state(
     buf: bytes,
     n_drones: int,
@@ -106,12 +119,17 @@ def decode_state(
 
     t_now_s is the receiver's sim time; a message stamped later than t_now_s + future_tol_s is
     rejected as "future" (the tolerance absorbs the normal skew between processes' sim clocks).
+    t_now_s None skips that check (shared decode: `BusReceiver.ingest_msg` does it per receiver).
+
+    The arrays of the returned message are READ-ONLY zero-copy views of `buf` (bytes), so one
+    decoded message can be shared by many receivers and neighbour tables.
     """
     try:
-        if len(buf) < HEADER_SIZE:
-            if len(buf) >= 1 and buf[0] != STATE_MAGIC:
+        size = len(buf)
+        if size < HEADER_SIZE:
+            if size >= 1 and buf[0] != STATE_MAGIC:
                 return None, "bad_magic"
-            if len(buf) >= 2 and buf[1] != STATE_VERSION:
+            if size >= 2 and buf[1] != STATE_VERSION:
                 return None, "bad_version"
             return None, "truncated"
         magic, version, drone_id, seq, t_s, px, py, pz, vx, vy, vz, k = _HEADER.unpack_from(buf, 0)
@@ -122,23 +140,29 @@ def decode_state(
         if k > MAX_BLOCK_LEN:
             return None, "block_too_long"
         need = HEADER_SIZE + 8 * k
-        if len(buf) < need:
-            return None, "truncated"
-        if len(buf) > need:
-            return None, "bad_length"
-        block = np.frombuffer(buf, dtype="<f8", count=k, offset=HEADER_SIZE).astype(np.float64)
-        if not all(map(math.isfinite, (t_s, px, py, pz, vx, vy, vz))) or (k and not np.isfinite(block).all()):
+        if size != need:
+            return None, "truncated" if size < need else "bad_length"
+        # finiteness: a sum of finite values minus itself is 0; NaN/Inf (or an overflowing sum of
+        # huge finite values, re-checked exactly) is not
+        s = t_s + px + py + pz + vx + vy + vz
+        if s - s != 0.0 and not all(map(math.isfinite, (t_s, px, py, pz, vx, vy, vz))):
             return None, "non_finite"
+        if k:
+            vals = _block_struct(k).unpack_from(buf, HEADER_SIZE)
+            s = sum(vals)
+            if s - s != 0.0 and not all(map(math.isfinite, vals)):
+                return None, "non_finite"
         if t_s < 0.0:
             return None, "bad_time"
         if drone_id < 0 or drone_id >= n_drones:
             return None, "unknown_id"
         if t_now_s is not None and t_s > t_now_s + future_tol_s:
             return None, "future"
-        return (
-            StateMsg(drone_id, seq, t_s, np.array((px, py, pz)), np.array((vx, vy, vz)), block, len(buf)),
-            None,
-        )
+        if not isinstance(buf, bytes):
+            buf = bytes(buf)  # views must not alias a mutable buffer
+        tpv = np.frombuffer(buf, dtype=_F8, count=7, offset=8)
+        block = np.frombuffer(buf, dtype=_F8, count=k, offset=HEADER_SIZE) if k else _NO_BLOCK
+        return StateMsg(drone_id, seq, t_s, tpv[1:4], tpv[4:7], block, size), None
     except Exception:  # hostile input must never escape as an exception
         return None, "bad_length"
 

@@ -50,9 +50,17 @@ def link_key(seed: int, sender: int, receiver: int) -> int:
 
 
 def uniform(key: int, seq: int, stream: int) -> float:
-    """Deterministic U[0, 1) for (link key, seq, stream)."""
-    h = splitmix64(key ^ splitmix64((seq << 8) ^ stream))
-    return (h >> 11) * _INV_2_53
+    """Deterministic U[0, 1) for (link key, seq, stream): splitmix64(key ^ splitmix64((seq << 8) ^ stream)).
+
+    The two SplitMix64 rounds are inlined (same bits as `splitmix64`, ~2x faster in CPython).
+    """
+    x = (((seq << 8) ^ stream) + 0x9E3779B97F4A7C15) & _M64
+    x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & _M64
+    x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & _M64
+    x = ((key ^ x ^ (x >> 31)) + 0x9E3779B97F4A7C15) & _M64
+    x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & _M64
+    x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & _M64
+    return ((x ^ (x >> 31)) >> 11) * _INV_2_53
 
 
 @dataclass(frozen=True)
@@ -192,12 +200,17 @@ class LinkChannel:
 
     def decide(self, seq: int, t_send_s: float, size_bytes: int) -> Decision:
         """Draw loss/jitter for message `seq` (must be called in increasing seq order)."""
+        return Decision(*self.decide_tuple(seq, t_send_s, size_bytes))
+
+    def decide_tuple(self, seq: int, t_send_s: float, size_bytes: int) -> tuple[bool, bool, float]:
+        """`decide` without the Decision object: (lost, over_bandwidth, t_deliver_s) (hot path)."""
         p = self.params
-        lost = p.p_loss > 0 and uniform(self.key, seq, STREAM_LOSS) < p.p_loss
+        key = self.key
+        lost = p.p_loss > 0 and uniform(key, seq, STREAM_LOSS) < p.p_loss
         if p.burst is not None:
             self._step_ge(seq)
             q = p.burst.loss_bad if self.ge_bad else p.burst.loss_good
-            lost = (uniform(self.key, seq, STREAM_GE_LOSS) < q) or lost
+            lost = (uniform(key, seq, STREAM_GE_LOSS) < q) or lost
         over = False
         if p.bandwidth_Bps is not None:
             if self.bucket_t_s > -math.inf:
@@ -208,7 +221,8 @@ class LinkChannel:
                 self.tokens -= size_bytes
             else:
                 over = True
-        jitter = p.jitter_s * uniform(self.key, seq, STREAM_JITTER) if p.jitter_s > 0 else 0.0
         self.last_seq = seq
         self.last_t_s = t_send_s
-        return Decision(lost, over, t_send_s + p.latency_s + jitter)
+        if p.jitter_s > 0:
+            return lost, over, t_send_s + p.latency_s + p.jitter_s * uniform(key, seq, STREAM_JITTER)
+        return lost, over, t_send_s + p.latency_s + 0.0

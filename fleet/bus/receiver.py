@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import heapq
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -72,18 +73,19 @@ class BusCounters:
         }
 
 
-@dataclass(order=True)
-class _Pending:
-    t_deliver_s: float
-    sender: int
-    seq: int
-    msg: StateMsg = field(compare=False)
-    lost: bool = field(compare=False)
-    over_bandwidth: bool = field(compare=False)
+# A queued message: (t_deliver_s, sender, seq, uid, msg, lost, over_bandwidth). Plain tuples in
+# heapq; uid (a per-receiver counter) breaks exact ties so msg is never compared.
+_Pending = tuple[float, int, int, int, StateMsg, bool, bool]
 
 
 class BusReceiver:
-    """Receive side of one drone: ingest raw payloads, deliver on sim time, keep counters."""
+    """Receive side of one drone: ingest raw payloads, deliver on sim time, keep counters.
+
+    Two entry points for state messages, with identical counters and decisions:
+    `ingest(key, payload, t)` (a companion: one raw Zenoh sample) and `ingest_msg(msg, t)` (a
+    message already decoded once by `decode_state(payload, n)` and shared by many receivers, as
+    in the batch runner; see `ingest_many`).
+    """
 
     def __init__(
         self,
@@ -107,6 +109,8 @@ class BusReceiver:
         self.counters = BusCounters(n_drones, drone_id)
         self._links = [LinkChannel(self.link, j, drone_id) for j in range(n_drones)]
         self._pending: list[_Pending] = []
+        self._uid = 0
+        self._key_ids: dict[str, int] = {}  # valid state keys seen -> id (bounded by n)
 
     @property
     def n_pending(self) -> int:
@@ -118,7 +122,11 @@ class BusReceiver:
         if res is None:
             self.counters.truth_invalid[reason] += 1
             return False
-        if not self.truth.add(*res):
+        return self.ingest_truth_snapshot(*res)
+
+    def ingest_truth_snapshot(self, t_s: float, pos_ned_m: np.ndarray) -> bool:
+        """Add an already decoded (`decode_truth`) snapshot; shares one decode among receivers."""
+        if not self.truth.add(t_s, pos_ned_m):
             self.counters.truth_invalid["not_monotonic"] += 1
             return False
         self.counters.truth_received += 1
@@ -127,83 +135,138 @@ class BusReceiver:
     def _reject(self, reason: str) -> None:
         self.counters.invalid[reason] += 1
 
+    def reject(self, reason: str) -> str:
+        """Count one invalid message (e.g. a shared decode that failed); returns reason."""
+        self.counters.invalid[reason] += 1
+        return reason
+
     def ingest(self, key: str | None, payload: bytes, t_now_s: float) -> str | None:
         """Validate one state payload and queue it for delivery. Returns the reject reason or None.
 
         key None skips the key check (tests). Own messages are ignored silently.
         """
+        key_id = None
         if key is not None:
-            key_id = parse_state_key(key, self.fleet)
+            key_id = self._key_ids.get(key)
             if key_id is None:
-                self._reject("bad_key")
-                return "bad_key"
+                key_id = parse_state_key(key, self.fleet)
+                if key_id is None:
+                    self._reject("bad_key")
+                    return "bad_key"
+                if key_id < self.n:
+                    self._key_ids[key] = key_id
         msg, reason = decode_state(payload, self.n, t_now_s, self.future_tol_s)
         if msg is None:
             self._reject(reason)
             return reason
-        if key is not None and key_id != msg.drone_id:
+        if key_id is not None and key_id != msg.drone_id:
             self._reject("key_mismatch")
             return "key_mismatch"
+        return self._accept(msg)
+
+    def ingest_msg(self, msg: StateMsg, t_now_s: float) -> str | None:
+        """Queue a message decoded once elsewhere (`decode_state(payload, n)`, t_now_s=None).
+
+        Does the receiver-dependent checks that decode_state left out (unknown_id against this
+        receiver's n, future against t_now_s + future_tol_s), so the counters are exactly those
+        of `ingest(None, payload, t_now_s)`. The msg is not modified and may be shared.
+        """
+        if msg.drone_id < 0 or msg.drone_id >= self.n:
+            self._reject("unknown_id")
+            return "unknown_id"
+        if msg.t_s > t_now_s + self.future_tol_s:
+            self._reject("future")
+            return "future"
+        return self._accept(msg)
+
+    def _accept(self, msg: StateMsg) -> str | None:
+        """Replay/restart check, counters, random draws, queue (msg fully validated)."""
         j = msg.drone_id
         if j == self.drone_id:
             return None
         ch = self._links[j]
-        if ch.last_seq >= 0 and msg.seq <= ch.last_seq:
-            if msg.t_s > ch.last_t_s:  # sender restarted: its seq starts again from 0
-                ch.reset()
-                self.table.reset(j)
-            else:
-                self._reject("replay")
-                return "replay"
-        c = self.counters.links
-        if ch.last_seq >= 0:
-            c["gaps"][j] += msg.seq - ch.last_seq - 1
-        c["sent"][j] += 1
-        d = ch.decide(msg.seq, msg.t_s, msg.size_bytes)
-        heapq.heappush(self._pending, _Pending(d.t_deliver_s, j, msg.seq, msg, d.lost, d.over_bandwidth))
+        seq = msg.seq
+        last = ch.last_seq
+        if last >= 0:
+            if seq <= last:
+                if msg.t_s > ch.last_t_s:  # sender restarted: its seq starts again from 0
+                    ch.reset()
+                    self.table.reset(j)
+                    last = -1
+                else:
+                    self._reject("replay")
+                    return "replay"
+            elif seq - last > 1:
+                self.counters.links["gaps"][j] += seq - last - 1
+        self.counters.links["sent"][j] += 1
+        lost, over, t_deliver = ch.decide_tuple(seq, msg.t_s, msg.size_bytes)
+        self._uid += 1
+        heapq.heappush(self._pending, (t_deliver, j, seq, self._uid, msg, lost, over))
         return None
-
-    def _in_range(self, p: _Pending, t_now_s: float) -> bool | None:
-        """True/False, or None to wait for truth that covers the send time."""
-        if math.isinf(self.link.range_m):
-            return True
-        waited = t_now_s >= p.msg.t_s + self.truth_wait_s
-        d = self.truth.distance_m(p.msg.t_s, p.sender, self.drone_id, allow_extrapolate=waited)
-        if d is None:
-            return None if not waited else False
-        return d < self.link.range_m
 
     def deliver(self, t_now_s: float) -> int:
         """Resolve every queued message due at t_now_s; returns how many were applied."""
+        pending = self._pending
+        if not pending or pending[0][0] > t_now_s:
+            return 0
         c = self.counters.links
+        finite_range = not math.isinf(self.link.range_m)
+        range_m = self.link.range_m
+        truth = self.truth
+        wait_s = self.truth_wait_s
+        me = self.drone_id
+        apply = self.table.apply
         n_applied = 0
         wait: list[_Pending] = []
-        while self._pending and self._pending[0].t_deliver_s <= t_now_s:
-            p = heapq.heappop(self._pending)
-            j = p.sender
-            if p.over_bandwidth:
+        pop = heapq.heappop
+        while pending and pending[0][0] <= t_now_s:
+            p = pop(pending)
+            _, j, _, _, msg, lost, over = p
+            if over:
                 c["dropped_bandwidth"][j] += 1
                 continue
-            ok = self._in_range(p, t_now_s)
-            if ok is None:
-                wait.append(p)
-                continue
-            if not ok:
-                key = "dropped_range" if len(self.truth) else "dropped_no_truth"
-                c[key][j] += 1
-                continue
-            if p.lost:
+            if finite_range:
+                t_send = msg.t_s
+                waited = t_now_s >= t_send + wait_s
+                d = truth.distance_m(t_send, j, me, waited)
+                if d is None and not waited:
+                    wait.append(p)  # truth does not cover the send time yet
+                    continue
+                if d is None or not d < range_m:
+                    c["dropped_range" if len(truth) else "dropped_no_truth"][j] += 1
+                    continue
+            if lost:
                 c["dropped_loss"][j] += 1
                 continue
-            if self.table.apply(p.msg, t_now_s):
+            if apply(msg, t_now_s):
                 c["delivered"][j] += 1
                 n_applied += 1
             else:
                 c["late"][j] += 1
         for p in wait:
-            heapq.heappush(self._pending, p)
+            heapq.heappush(pending, p)
         return n_applied
 
     def neighbours(self, t_now_s: float) -> list[Neighbour]:
-        """Fresh neighbours (staleness filter) at t_now_s."""
+        """Fresh neighbours (staleness filter) at t_now_s; arrays are read-only, see NeighbourTable."""
         return self.table.neighbours(t_now_s)
+
+
+def ingest_many(receivers: Iterable[BusReceiver], payload: bytes, t_now_s: float) -> StateMsg | None:
+    """Decode one state payload ONCE and queue it on every receiver (batch runner fan-out).
+
+    Same counters as `rx.ingest(None, payload, t_now_s)` on each receiver (a payload that fails
+    decoding is counted on every receiver; own messages are ignored). Returns the decoded message
+    or None if it was invalid for all.
+    """
+    receivers = list(receivers)
+    if not receivers:
+        return None
+    msg, reason = decode_state(payload, max(rx.n for rx in receivers))
+    if msg is None:
+        for rx in receivers:
+            rx.reject(reason)
+        return None
+    for rx in receivers:
+        rx.ingest_msg(msg, t_now_s)
+    return msg

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import struct
+from bisect import bisect_left
 
 import numpy as np
 
@@ -68,6 +69,10 @@ class TruthCache:
 
     Stored contiguously in time order (capacity samples; at a 50 Hz truth rate the default 256
     covers ~5 s). Snapshots must arrive with increasing t_s; older ones are refused.
+
+    Per-message queries (`distance_m`) are O(1) in n: a bisect on a Python list of the sample
+    times, then a linear interpolation of only the two drones' rows, read from a per-sample
+    Python copy of the positions (made on the first query of that sample).
     """
 
     def __init__(self, n_drones: int, capacity: int = 256) -> None:
@@ -76,52 +81,93 @@ class TruthCache:
         self._t = np.empty(2 * capacity)
         self._pos = np.empty((2 * capacity, n_drones, 3))
         self._len = 0
+        self._tl: list[float] = []  # == self._t[:self._len], for bisect
+        self._rows: list[list[list[float]] | None] = []  # per sample: pos.tolist(), lazily
 
     def __len__(self) -> int:
         return self._len
 
     @property
     def latest_t_s(self) -> float | None:
-        return float(self._t[self._len - 1]) if self._len else None
+        return self._tl[-1] if self._len else None
 
     def add(self, t_s: float, pos_ned_m: np.ndarray) -> bool:
         """Append a snapshot; False (ignored) if not newer than the latest."""
-        if self._len and t_s <= self._t[self._len - 1]:
+        t_s = float(t_s)
+        if self._len and t_s <= self._tl[-1]:
             return False
         if self._len == 2 * self.capacity:
             self._t[: self.capacity] = self._t[self.capacity :]
             self._pos[: self.capacity] = self._pos[self.capacity :]
             self._len = self.capacity
+            del self._tl[: self.capacity]
+            del self._rows[: self.capacity]
         self._t[self._len] = t_s
         self._pos[self._len] = pos_ned_m
         self._len += 1
+        self._tl.append(t_s)
+        self._rows.append(None)
         return True
 
+    def _bracket(self, t_s: float, allow_extrapolate: bool) -> tuple[int, int, float] | None:
+        """(k0, k1, w): position at t_s = (1 - w) pos[k0] + w pos[k1]; None if truth unknown."""
+        tl = self._tl
+        if not tl:
+            return None
+        if t_s > tl[-1]:
+            return (len(tl) - 1, len(tl) - 1, 0.0) if allow_extrapolate else None
+        k = bisect_left(tl, t_s)
+        if k == 0:
+            return 0, 0, 0.0
+        t0 = tl[k - 1]
+        return k - 1, k, (t_s - t0) / (tl[k] - t0)
+
     def positions_at(self, t_s: float, allow_extrapolate: bool = False) -> np.ndarray | None:
-        """(n,3) true positions at t_s, linearly interpolated.
+        """(n,3) true positions at t_s, linearly interpolated (a new array).
 
         None when t_s is after the latest snapshot (truth not known yet) unless
         allow_extrapolate, in which case the latest snapshot is returned (held, not extrapolated).
         Before the oldest snapshot the oldest is returned.
         """
-        if self._len == 0:
+        br = self._bracket(t_s, allow_extrapolate)
+        if br is None:
             return None
-        t = self._t[: self._len]
-        if t_s > t[-1]:
-            return self._pos[self._len - 1].copy() if allow_extrapolate else None
-        k = int(np.searchsorted(t, t_s, side="left"))
-        if k == 0:
-            return self._pos[0].copy()
-        t0, t1 = t[k - 1], t[k]
-        w = (t_s - t0) / (t1 - t0)
-        return (1.0 - w) * self._pos[k - 1] + w * self._pos[k]
+        k0, k1, w = br
+        if k0 == k1:
+            return self._pos[k0].copy()
+        return (1.0 - w) * self._pos[k0] + w * self._pos[k1]
+
+    def _row(self, k: int) -> list[list[float]]:
+        r = self._rows[k]
+        if r is None:
+            r = self._rows[k] = self._pos[k].tolist()
+        return r
 
     def distance_m(self, t_s: float, a: int, b: int, allow_extrapolate: bool = False) -> float | None:
-        """True distance between drones a and b at t_s (None if truth unknown)."""
+        """True distance between drones a and b at t_s (None if truth unknown). O(1) in n."""
+        br = self._bracket(t_s, allow_extrapolate)
+        if br is None:
+            return None
+        k0, k1, w = br
+        r0 = self._row(k0)
+        pa, pb = r0[a], r0[b]
+        if k0 == k1:
+            dx, dy, dz = pa[0] - pb[0], pa[1] - pb[1], pa[2] - pb[2]
+        else:
+            r1 = self._row(k1)
+            qa, qb = r1[a], r1[b]
+            u = 1.0 - w
+            dx = (u * pa[0] + w * qa[0]) - (u * pb[0] + w * qb[0])
+            dy = (u * pa[1] + w * qa[1]) - (u * pb[1] + w * qb[1])
+            dz = (u * pa[2] + w * qa[2]) - (u * pb[2] + w * qb[2])
+        return math.sqrt(dx * dx + dy * dy + dz * dz)
+
+    def distances_from(self, t_s: float, a: int, allow_extrapolate: bool = False) -> np.ndarray | None:
+        """(n,) true distances from drone a to every drone at t_s (vectorised; None if unknown)."""
         pos = self.positions_at(t_s, allow_extrapolate)
         if pos is None:
             return None
-        return float(np.linalg.norm(pos[a] - pos[b]))
+        return np.sqrt(((pos - pos[a]) ** 2).sum(axis=1))
 
 
 class TruthPublisher:

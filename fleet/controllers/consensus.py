@@ -2,7 +2,8 @@
 
 Each drone estimates the centroid from itself and its fresh neighbours (positions minus their
 slots), then flies to centroid + its own slot with a PD law. The slot of drone i is on a ring of
-radius `radius_m` (or a line with `layout = "line"`). The centroid estimate is the consensus
+radius `radius_m`, or on a grid of that spacing (`layout = "grid"`, the default world's spawn
+pattern scaled, so drones spreading from the spawn grid never cross), or on a line. The centroid estimate is the consensus
 quantity; with all-to-all links it is exact, with partial links it converges as the graph allows.
 World NED.
 """
@@ -17,24 +18,31 @@ import numpy as np
 
 from fleet.controllers.base import Controller, Neighbour, Observation, Setpoint, VehicleInfo, register
 from fleet.controllers.hover import pd_setpoint
+from fleet.scenario import Field, register_controller_schema
 
 SCENARIO_SCHEMA = {
-    "radius_m": (float, 0.5, 500.0),
-    "layout": (str, None, None),
-    "kp": (float, 0.0, 50.0),
-    "kd": (float, 0.0, 50.0),
-    "max_tilt_deg": (float, 1.0, 80.0),
-    "altitude_m": (float, 0.5, 500.0),
+    "radius_m": Field("float", 4.0, 0.5, 500.0, doc="ring radius / line spacing of the slots (m)"),
+    "layout": Field("str", "ring", choices=("ring", "grid", "line")),
+    "kp": Field("float", 1.2, 0.0, 50.0),
+    "kd": Field("float", 2.0, 0.0, 50.0),
+    "max_tilt_deg": Field("float", 25.0, 1.0, 80.0),
+    "altitude_m": Field("float", None, 0.5, 500.0, doc="fixed altitude; default: consensus on altitude too"),
 }
+register_controller_schema("consensus", SCENARIO_SCHEMA)
 
 
 def slot_offsets(n: int, radius_m: float, layout: str = "ring") -> np.ndarray:
     """(n, 3) NED offsets of the formation slots, centred on zero, level."""
+    if layout == "grid":  # the default world's spawn pattern, scaled: slots never cross on the way
+        side = int(np.ceil(np.sqrt(n)))
+        idx = np.arange(n)
+        g = np.stack([(idx // side) * radius_m, (idx % side) * radius_m, np.zeros(n)], axis=1)
+        return g - g.mean(axis=0)
     if layout == "line":
         east = (np.arange(n) - (n - 1) / 2.0) * radius_m
         return np.stack([np.zeros(n), east, np.zeros(n)], axis=1)
     if layout != "ring":
-        raise ValueError(f"consensus: layout must be 'ring' or 'line', got {layout!r}")
+        raise ValueError(f"consensus: layout must be 'ring', 'grid' or 'line', got {layout!r}")
     ang = 2 * np.pi * np.arange(n) / n
     return np.stack([radius_m * np.cos(ang), radius_m * np.sin(ang), np.zeros(n)], axis=1)
 
@@ -46,11 +54,12 @@ class ConsensusController(Controller):
 
     def __init__(self, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo) -> None:
         super().__init__(drone_id, n_drones, params, vehicle)
-        self.slots = slot_offsets(n_drones, float(params.get("radius_m", 4.0)), str(params.get("layout", "ring")))
-        self.kp = float(params.get("kp", 1.2))
-        self.kd = float(params.get("kd", 2.0))
-        self.max_tilt_rad = math.radians(float(params.get("max_tilt_deg", 25.0)))
-        self.altitude_m = params.get("altitude_m")
+        p = {k: f.default for k, f in SCENARIO_SCHEMA.items()} | {k: v for k, v in params.items() if v is not None}
+        self.slots = slot_offsets(n_drones, float(p["radius_m"]), str(p["layout"]))
+        self.kp = float(p["kp"])
+        self.kd = float(p["kd"])
+        self.max_tilt_rad = math.radians(float(p["max_tilt_deg"]))
+        self.altitude_m = p["altitude_m"]
         self.centroid = np.full(3, np.nan)
 
     def update(self, obs: Observation, neighbours: list[Neighbour]) -> Setpoint:

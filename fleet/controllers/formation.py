@@ -266,7 +266,7 @@ class FormationController(Controller):
         self.replan_wall_s += res.wall_s
         if res.path is None:
             return  # keep the old plan; logged through metrics
-        wp = np.vstack([p0[None], self.grid.centers(res.path[1:])])
+        wp = np.vstack([p0[None], self.grid.centers(res.path)])
         traj, rep = fit_trajectory(wp, SplineConfig.from_dict(self.p["spline"]), None, v0_mps=float(np.linalg.norm(v0)))
         self.traj, self.fit_report, self.path_cells = traj, rep, res.path
         self.traj_t0 = obs.t_s

@@ -14,14 +14,16 @@ import numpy as np
 
 from fleet.control.accel_to_attitude import accel_to_attitude
 from fleet.controllers.base import Controller, Neighbour, Observation, Setpoint, VehicleInfo, register
+from fleet.scenario import Field, register_controller_schema
 
 SCENARIO_SCHEMA = {
-    "kp": (float, 0.0, 50.0),
-    "kd": (float, 0.0, 50.0),
-    "max_tilt_deg": (float, 1.0, 80.0),
-    "target_ned_m": (list, None, None),
-    "yaw_deg": (float, -360.0, 360.0),
+    "kp": Field("float", 1.5, 0.0, 50.0, doc="position gain (1/s^2)"),
+    "kd": Field("float", 2.5, 0.0, 50.0, doc="velocity gain (1/s)"),
+    "max_tilt_deg": Field("float", 30.0, 1.0, 80.0),
+    "target_ned_m": Field("vec3", None, doc="hold point; default: where the mission started"),
+    "yaw_deg": Field("float", 0.0, -360.0, 360.0),
 }
+register_controller_schema("hover", SCENARIO_SCHEMA)
 
 
 def pd_setpoint(obs: Observation, target_ned_m: np.ndarray, target_vel_ned_mps: np.ndarray, kp: float, kd: float,
@@ -41,10 +43,11 @@ class HoverController(Controller):
 
     def __init__(self, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo) -> None:
         super().__init__(drone_id, n_drones, params, vehicle)
-        self.kp = float(params.get("kp", 1.5))
-        self.kd = float(params.get("kd", 2.5))
-        self.max_tilt_rad = math.radians(float(params.get("max_tilt_deg", 30.0)))
-        self.yaw_rad = math.radians(float(params.get("yaw_deg", 0.0)))
+        p = {k: f.default for k, f in SCENARIO_SCHEMA.items()} | {k: v for k, v in params.items() if v is not None}
+        self.kp = float(p["kp"])
+        self.kd = float(p["kd"])
+        self.max_tilt_rad = math.radians(float(p["max_tilt_deg"]))
+        self.yaw_rad = math.radians(float(p["yaw_deg"]))
         tgt = params.get("target_ned_m")
         self.target: np.ndarray | None = None if tgt is None else np.asarray(tgt, dtype=float)
 

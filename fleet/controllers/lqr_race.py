@@ -98,6 +98,17 @@ SCENARIO_SCHEMA: dict[str, tuple[str, float | None, float | None, Any]] = {
     "thrust_min_01": ("float", 0.0, 1.0, 0.05),
     "thrust_max_01": ("float", 0.0, 1.0, 0.95),
     "inertia_diag_kgm2": ("vec3", 1e-6, 10.0, [6.23e-3, 6.23e-3, 1.12e-3]),
+    # per-drone configurations: comma-separated PRESETS names, drone i takes entry i mod len
+    # ("qwak,wark,kupo" = the paper's 3-drone race); a preset's keys override the other params
+    "drone_presets": ("str", None, None, ""),
+}
+
+# The paper's three racers (Table 1). It gives numbers only for Qwak (the finalized weights);
+# Wark ("more aggressive angular gains") and Kupo ("more conservative") values are ours.
+PRESETS: dict[str, dict[str, Any]] = {
+    "qwak": {"name": "Qwak"},
+    "wark": {"name": "Wark", "zeta": 10.0, "r_torque": 10.0},
+    "kupo": {"name": "Kupo", "eta": 1.0, "rho": 2.0, "speed_mps": 0.8},
 }
 
 BLOCK_SIZE = 7  # [p_hat (3) NED m, v_hat (3) NED m/s, next ring index (-1 if none)]
@@ -138,6 +149,37 @@ def validate_params(params: Mapping[str, Any], where: str = "controller") -> dic
         raise LqrParamError(f"{where}.lqr_design: {out['lqr_design']!r} not one of ('discrete', 'continuous')")
     if out["thrust_min_01"] >= out["thrust_max_01"]:
         raise LqrParamError(f"{where}.thrust_min_01: must be below thrust_max_01")
+    for name in preset_list(out["drone_presets"]):
+        if name not in PRESETS:
+            raise LqrParamError(f"{where}.drone_presets: unknown preset {name!r}; known: {', '.join(PRESETS)}")
+    return out
+
+
+def preset_list(spec: str) -> list[str]:
+    """'qwak, wark,kupo' -> ['qwak', 'wark', 'kupo'] (lower case, empty entries dropped)."""
+    return [s.strip().lower() for s in spec.split(",") if s.strip()]
+
+
+def params_for_drone(params: Mapping[str, Any], drone_id: int) -> dict[str, Any]:
+    """Validated params for one drone: drone_presets entry drone_id mod len applied on top."""
+    p = validate_params(params)
+    names = preset_list(p["drone_presets"])
+    if not names:
+        return p
+    return validate_params({**p, **PRESETS[names[drone_id % len(names)]]})
+
+
+def scenario_fields() -> dict[str, Any]:
+    """SCENARIO_SCHEMA as fleet.scenario Fields (defaults filled by the loader)."""
+    from fleet.scenario import Field
+
+    out: dict[str, Any] = {}
+    for key, (kind, lo, hi, default) in SCENARIO_SCHEMA.items():
+        if kind == "str":
+            choices = ("discrete", "continuous") if key == "lqr_design" else None
+            out[key] = Field("str", default, choices=choices)
+        else:
+            out[key] = Field(kind, list(default) if isinstance(default, list) else default, lo, hi)
     return out
 
 
@@ -302,7 +344,7 @@ class LqrRaceController(Controller):
     block_size: ClassVar[int] = BLOCK_SIZE
 
     def __init__(self, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo) -> None:
-        p = validate_params(params)
+        p = params_for_drone(params, drone_id)
         super().__init__(drone_id, n_drones, p, vehicle)
         self.p = p
         self.body = RigidBody(vehicle.mass_kg, tuple(p["inertia_diag_kgm2"]), vehicle.g_mps2)
@@ -322,6 +364,20 @@ class LqrRaceController(Controller):
         self._hold: np.ndarray | None = None
         self._t_prev: float | None = None
         self._compute_ns: list[int] = []
+        self._ref_err_sum = 0.0
+        self._n_ref = 0
+        self._est_t_s = math.nan
+
+    def on_mission_start(self, obs: Observation) -> None:
+        """Mission start (OFFBOARD follows): re-initialise the observer from telemetry and restart
+        the compute-time and error statistics, so they cover the race only (not the take-off,
+        when the setpoints were not applied)."""
+        self.x_hat = None
+        self._t_prev = None
+        self._aligning = False
+        self._hold = None
+        self.du = np.zeros(4)
+        self._compute_ns = []
         self._ref_err_sum = 0.0
         self._n_ref = 0
 
@@ -404,6 +460,7 @@ class LqrRaceController(Controller):
         thrust_01 = float(u[0] / self.max_thrust_N)
 
         self.x_hat, self.x_ref, self.du, self.u, self._t_prev = x_hat, x_ref, du, u, obs.t_s
+        self._est_t_s = obs.t_s
         self._ref_err_sum += float(np.linalg.norm(err[IDX_P]))
         self._n_ref += 1
         self._compute_ns.append(time.perf_counter_ns() - t0)
@@ -436,6 +493,11 @@ class LqrRaceController(Controller):
                 compute_frac_under_2ms=float(np.mean(us < 2000.0)),
                 ref_pos_err_mean_m=self._ref_err_sum / max(self._n_ref, 1),
             )
+        if self.x_hat is not None:  # latest estimate and reference, stamped with its telemetry time
+            out["est_t_s"] = float(self._est_t_s)
+            for k, ax in enumerate("ned"):
+                out[f"p_hat_{ax}"] = float(self.x_hat[k])
+                out[f"p_ref_{ax}"] = float(self.x_ref[k])
         return out
 
 
@@ -448,3 +510,12 @@ def _rotmat_from_quat(q: np.ndarray) -> np.ndarray:
             [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
         ]
     )
+
+
+def _register_schema() -> None:
+    from fleet.scenario import register_controller_schema
+
+    register_controller_schema(LqrRaceController.name, scenario_fields())
+
+
+_register_schema()

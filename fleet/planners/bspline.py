@@ -1,13 +1,13 @@
 """B-spline smoothing of the planner's cell path into a timed leader trajectory (paper 002).
 
 The paper fits P_0(t) = sum_m P_0^m R_{m,l}(t) through the Q-learning waypoints and says no more.
-Here: a smoothing parametric B-spline (scipy.interpolate.splprep, degree 3, chord-length parameter)
-is fitted through the waypoint cell centres (NED m); the curve is then time-parameterised along its
-arc length with a speed profile that respects v_max_mps, the tangential acceleration limit a_max_mps2
-and the lateral limit v^2 kappa, each a_max_mps2 / sqrt(2) so |a| <= a_max_mps2 (forward/backward
-pass), starting at v0 and ending at rest. Clearance: the densely sampled curve is checked against the obstacles; while its clearance is
-below `clearance_margin_m` the smoothing is divided by 4 and the spline refitted, ending with an
-interpolating spline (s = 0) through every waypoint.
+Here: a smoothing parametric B-spline (scipy.interpolate.splprep, degree 3, chord-length
+parameter) is fitted through the waypoint cell centres (NED m); the curve is then time-parameterised
+along its arc length with a speed profile that respects v_max_mps, the tangential acceleration and
+the lateral limit v^2 kappa, each a_max_mps2 / sqrt(2) so |a| <= a_max_mps2 (forward/backward
+pass), starting at v0 and ending at rest. Clearance: the densely sampled curve is checked against
+the obstacles; while its clearance is below `clearance_margin_m` the smoothing is divided by 4 and
+the spline refitted, ending with an interpolating spline (s = 0) through every waypoint.
 """
 
 from __future__ import annotations

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
-from scipy.ndimage import distance_transform_edt
+from scipy.ndimage import distance_transform_edt, label
 
 ACTIONS: np.ndarray = np.array(
     [d for d in itertools.product((-1, 0, 1), repeat=3) if d != (0, 0, 0)], dtype=np.int64
@@ -49,7 +49,7 @@ class QLearningConfig:
     proximity_weight: float = 2.0  # cost at zero distance from a blocked cell
     proximity_m: float = 6.0  # proximity penalty range from blocked cell centres (m)
     collision_penalty: float = 100.0  # reward -penalty for a move into a blocked cell / outside
-    n_walkers: int = 2048  # parallel episode walkers
+    n_walkers: int = 1024  # parallel episode walkers
     start_fraction: float = 0.25  # share of episodes that start at the start cell
     max_episode_steps: int = 0  # 0: 4 * max(grid shape)
     eval_every: int = 100  # lock-step iterations between greedy-path evaluations
@@ -218,8 +218,6 @@ class QLearningPlanner:
             if it % cfg.eval_every == 0:
                 path = self.greedy_path()
                 history.append(-1 if path is None else len(path))
-                if getattr(self, "_debug", False):
-                    print(it, None if path is None else (len(path), round(self.path_cost(path), 2)))
                 if path is not None and last is not None and path.shape == last.shape and np.all(path == last):
                     same += 1
                 else:
@@ -279,6 +277,11 @@ class QLearningPlanner:
         new[tuple(self.goal)] = False
         self.blocked |= new
         self.blocked[tuple(self.start)] = False  # the leader is there: it must be able to leave
+        # if the start is cut off from the goal, restart from the nearest free cell joined to the goal
+        lab, _ = label(~self.blocked, structure=np.ones((3, 3, 3), dtype=bool))
+        if lab[tuple(self.start)] != lab[tuple(self.goal)]:
+            cand = np.argwhere(lab == lab[tuple(self.goal)])
+            self.start = cand[np.argmin(np.linalg.norm(cand - self.start, axis=1))]
         self._build()
         self.q_flat[new.reshape(-1)] = 0.0
         return self.train()

@@ -223,7 +223,8 @@ class Autopilot:
         if self.physics.crashed[i]:
             return denied("vehicle crashed")
         self.pos_sp[i] = self.physics.pos_ned_m[i].copy()
-        self.pos_sp[i, 2] = self.home_ned_m[i, 2] - alt_m
+        # in the air already (e.g. an air start): climb to alt_m if lower, never descend
+        self.pos_sp[i, 2] = min(self.home_ned_m[i, 2] - alt_m, self.physics.pos_ned_m[i, 2])
         self.yaw_sp[i] = float(quat.yaw(self.physics.quat_wxyz[i]))
         self.mode[i] = int(FlightMode.TAKEOFF)
         self._event(i, SEV_INFO, f"Takeoff to {alt_m:.1f} m")

@@ -54,6 +54,10 @@ class World:
         """Sensor readings by kind and drone index (kinds listed in fleet/controllers/base.py)."""
         return {}
 
+    def on_mission_start(self, t_s: float) -> None:
+        """The runner calls this once when the mission starts (all drones entering OFFBOARD), with
+        the sim time; e.g. the ring world starts its race clock. Default: nothing."""
+
     def hits(self, pos_ned_m: np.ndarray, prev_pos_ned_m: np.ndarray, radius_m: float) -> WorldHits:
         """Drones whose body touched world geometry (obstacles, ring frames) during the last step."""
         return WorldHits(np.zeros(self.n, dtype=bool))

@@ -17,7 +17,6 @@ sensing). `GridSpec` is the shared cell geometry of the grid world and the plann
 
 from __future__ import annotations
 
-import math
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -315,7 +314,8 @@ class ObstacleSet:
                 kind = "box"
                 lo = [o[0] + rng.uniform(0.1, 0.8) * ext[0], o[1] + rng.uniform(0.1, 0.8) * ext[1], o[2]]
                 size = rng.uniform([3.0, 3.0, 0.3 * ext[2]], [10.0, 10.0, 0.7 * ext[2]])
-                it = {"min_ned_m": [lo[0], lo[1], o[2] - size[2]], "max_ned_m": [lo[0] + size[0], lo[1] + size[1], o[2]]}
+                it = {"min_ned_m": [lo[0], lo[1], o[2] - size[2]],
+                      "max_ned_m": [lo[0] + size[0], lo[1] + size[1], o[2]]}  # fmt: skip
             else:
                 kind = "sphere"
                 it = {
@@ -344,12 +344,3 @@ def load_obstacles(spec: str | Path | Mapping[str, Any], base_dir: str | Path | 
 def repo_root() -> Path:
     """The repository root (two levels above simulator/worlds)."""
     return Path(__file__).resolve().parents[2]
-
-
-def finite_or(value: Any, default: float) -> float:
-    """float(value) if finite, else default (helper for config parsing)."""
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        return default
-    return v if math.isfinite(v) else default

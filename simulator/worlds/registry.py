@@ -1,6 +1,6 @@
 """World lookup: a built-in name or a TOML file -> a World instance, validated on load.
 
-A world file is TOML with a top-level `kind` ("empty", "leader", "rings", "grid"), the kind's own
+A world file is TOML with a top-level `kind` (or a scenario file, whose [world] table is used) ("empty", "leader", "rings", "grid"), the kind's own
 tables, and an optional [wind] table (simulator/physics/wind.py WindConfig keys).
 """
 
@@ -42,9 +42,12 @@ def load_world_config(name_or_path: str) -> tuple[dict[str, Any], str]:
                          "and no such file")
     try:
         with p.open("rb") as fh:
-            return tomllib.load(fh), str(p)
+            data = tomllib.load(fh)
     except tomllib.TOMLDecodeError as exc:
         raise WorldError(f"world file {p}: invalid TOML: {exc}") from exc
+    if "kind" not in data and isinstance(data.get("world"), dict):  # a scenario file: use its [world]
+        return dict(data["world"]), f"{p} [world]"
+    return data, str(p)
 
 
 def make_world(config: dict[str, Any], n: int, seed: int, source: str = "<config>") -> World:

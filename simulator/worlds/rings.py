@@ -49,6 +49,7 @@ TOP_SCHEMA: dict[str, tuple[str, float | None, float | None, Any]] = {
     "next_ring_noise_m": ("float", 0.0, 100.0, 0.0),  # std of the sensed centre (m)
     "start_t_s": ("float", 0.0, None, 0.0),  # race clock start (sim s); start_race() overrides
     "time_limit_s": ("float", 0.0, None, 180.0),  # racing drones get DNF "time limit" after this
+    "takeoff_alt_m": ("float", 0.5, 100.0, 3.0),  # runners take off to this height, then the race starts
 }
 SPAWN_SCHEMA: dict[str, tuple[str, float | None, float | None, Any]] = {
     "centre_ned_m": ("vec3", None, None, [0.0, 0.0, 0.0]),
@@ -151,6 +152,34 @@ def load_ring_config(path: str | Path) -> dict[str, Any]:
     return validate_ring_config(raw, where=path.stem)
 
 
+def resolve_ring_config(config: Mapping[str, Any], where: str = "world") -> dict[str, Any]:
+    """Scenario [world] table -> validated ring config. ``file`` (optional) names the course: a
+    built-in world ("race") or a TOML path; the table's other keys override the file's top-level
+    keys, ``spawn`` is merged key by key, ``rings`` replaces the file's rings. ``wind`` passes through."""
+    cfg = dict(config)
+    wind = cfg.pop("wind", None)
+    src = cfg.pop("file", None)
+    if src is not None:
+        from simulator.worlds.registry import WorldError, load_world_config
+
+        if not isinstance(src, str):
+            raise RingConfigError(f"{where}.file: expected a string, got {src!r}")
+        try:
+            base, _ = load_world_config(src)
+        except WorldError as exc:
+            raise RingConfigError(f"{where}.file: {exc}") from None
+        base_wind = base.pop("wind", None)
+        wind = wind if wind is not None else base_wind
+        spawn = {**base.get("spawn", {}), **cfg.pop("spawn", {})}
+        base.update(cfg)
+        base["spawn"] = spawn
+        cfg = base
+    out = validate_ring_config(cfg, where=where)
+    if wind is not None:
+        out["wind"] = wind
+    return out
+
+
 def normal_to_quat(n: np.ndarray) -> np.ndarray:
     """Quaternion wxyz (roll 0) whose rotation maps +x onto the unit vector n: yaw, then pitch."""
     n = np.asarray(n, dtype=float) / np.linalg.norm(n)
@@ -244,6 +273,21 @@ class RingWorld(World):
     def start_race(self, t_s: float) -> None:
         """Start the race clock at sim time t_s (crossings before it do not count)."""
         self.start_t_s = float(t_s)
+
+    def on_mission_start(self, t_s: float) -> None:
+        """World hook: the race starts with the mission. Progress from before (take-off) is
+        cleared; DNFs from before (a crash at take-off) stand, except "time limit" (the clock
+        had not started)."""
+        self.start_race(t_s)
+        for i in range(self.n):
+            if self.dnf[i] and self.dnf_reason[i] == "time limit":
+                self.dnf[i], self.dnf_reason[i] = False, ""
+        ok = ~self.dnf
+        self.next_ring[ok] = 0
+        self.finished[ok] = False
+        self.finish_t_s[ok] = np.nan
+        self.ring_t_s[ok] = np.nan
+        self.pass_offset_m[ok] = np.nan
 
     @property
     def racing(self) -> np.ndarray:

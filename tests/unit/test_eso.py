@@ -18,7 +18,7 @@ def test_eso_converges_to_constant_disturbance_and_step_is_tracked() -> None:
     w_hat, d_hat, tau = np.zeros(1), np.zeros(1), 0.0
     c1, c2, wo = 10.0, 25.0, 40.0
     log = []
-    for k in range(2000):
+    for _ in range(2000):
         w_hat, d_hat = eso_step(w_hat, d_hat, np.array([omega]), 0.0, np.array([tau / JX]), wo, dt)
         e = theta - 0.3
         acc = backstepping_accel(np.array([e]), np.array([omega]), np.array([-c1 * e]), np.array([-c1 * omega]),

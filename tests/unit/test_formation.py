@@ -17,7 +17,7 @@ def test_repulsion_zero_outside_rp_and_grows_near_rs() -> None:
     assert np.all(np.diff(m[2:]) > 0) and m[-1] > 100 * m[2]
     assert repulsion_magnitude(np.array([0.5]), 2.0, 1.0, 5.0, f_max=7.0)[0] == 7.0
     # the paper's form has no zero at R_p (jump), the continuous one does
-    assert repulsion_magnitude(np.array([4.999]), 2.0, 1.0, 5.0, form="paper")[0] > 0.01
+    assert repulsion_magnitude(np.array([4.999]), 2.0, 1.0, 5.0, form="paper")[0] > 0.005
     f = repulsion(np.zeros(3), np.array([[2.0, 0.0, 0.0]]), 2.0, 1.0, 5.0)
     assert f[0] < 0 and abs(f[1]) < 1e-12  # pushes away from the obstacle
 

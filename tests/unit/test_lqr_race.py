@@ -166,7 +166,7 @@ def fly_course(params: dict, seed: int, t_end: float = 90.0) -> tuple[RingWorld,
     attitude loop (P 7/s on the attitude error + rate feed-forward, rate P 20/s, limits 4 rad/s;
     yaw 3/s, 8/s, 2 rad/s), noisy telemetry, through worlds/race10.toml. Returns the world,
     the controller and the mean position estimation error (m)."""
-    world = RingWorld(load_ring_config(ROOT / "worlds" / "race10.toml"), 1, seed)
+    world = RingWorld(load_ring_config(ROOT / "simulator" / "worlds" / "data" / "race10.toml"), 1, seed)
     rng = np.random.default_rng(seed)
     sp0 = world.spawn(rng)
     x = np.zeros(12)
@@ -243,12 +243,20 @@ def test_closed_loop_single_drone_completes_default_course() -> None:
 
 
 def test_scenario_files_validate_against_schema() -> None:
-    import tomllib
+    from fleet.controllers.lqr_race import params_for_drone
+    from fleet.scenario import load_scenario
 
-    single = tomllib.loads((ROOT / "scenarios" / "race_single.toml").read_text())
-    p = validate_params(single["controller"])
+    single = load_scenario(ROOT / "scenarios" / "race_single.toml")
+    assert single.world.kind == "rings" and len(single.world.params["rings"]) == 10
+    p = validate_params(single.controller.params)
     assert (p["eta"], p["zeta"], p["rho"], p["r_torque"]) == (0.1, 0.1, 1.0, 100.0)
-    three = tomllib.loads((ROOT / "scenarios" / "race3.toml").read_text())
-    assert three["scenario"]["order"] == ["qwak", "wark", "kupo"]
-    cfgs = {k: validate_params(v, f"drones.{k}") for k, v in three["drones"].items()}
-    assert cfgs["wark"]["zeta"] > cfgs["qwak"]["zeta"] and cfgs["kupo"]["rho"] > cfgs["qwak"]["rho"]
+    three = load_scenario(ROOT / "scenarios" / "race3.toml")
+    assert three.fleet.n_drones == 3
+    cfgs = [params_for_drone(three.controller.params, i) for i in range(3)]
+    assert [c["name"] for c in cfgs] == ["Qwak", "Wark", "Kupo"]
+    assert cfgs[1]["zeta"] > cfgs[0]["zeta"] and cfgs[2]["rho"] > cfgs[0]["rho"]
+
+
+def test_unknown_preset_rejected() -> None:
+    with pytest.raises(LqrParamError, match="drone_presets"):
+        validate_params({"drone_presets": "qwak,zork"})

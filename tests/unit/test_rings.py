@@ -11,7 +11,7 @@ import pytest
 from simulator.worlds.rings import RingConfigError, RingWorld, load_ring_config, validate_ring_config
 
 ROOT = Path(__file__).resolve().parents[2]
-RACE10 = ROOT / "worlds" / "race10.toml"
+RACE10 = ROOT / "simulator" / "worlds" / "data" / "race10.toml"
 
 
 def two_rings(**top) -> dict:
@@ -182,3 +182,32 @@ def test_ring_quaternion_rotates_x_onto_normal() -> None:
         x_axis = np.array([1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy + qw * qz), 2 * (qx * qz - qw * qy)])
         assert np.allclose(x_axis, n, atol=1e-12)
         assert np.linalg.norm(q) == pytest.approx(1.0)
+
+
+def test_mission_start_hook_starts_clock_and_clears_progress() -> None:
+    from simulator.worlds.base import World
+
+    World({}, 1, 0).on_mission_start(1.0)  # base: a no-op
+    w = RingWorld(two_rings(), 2, 0)
+    w.mark_dnf(1, "hard touchdown")
+    w.next_ring[0] = 1
+    w.on_mission_start(12.5)
+    assert w.start_t_s == 12.5 and w.next_ring[0] == 0
+    assert w.dnf[1] and w.dnf_reason[1] == "hard touchdown"  # a DNF from before the start stands
+
+
+def test_scenario_world_file_by_name_and_overrides() -> None:
+    from fleet.scenario import ScenarioError, parse_scenario
+
+    doc = {"world": {"kind": "rings", "file": "race", "time_limit_s": 30.0, "spawn": {"yaw_jitter_deg": 0.0}},
+           "controller": {"name": "lqr_race"}}
+    sc = parse_scenario(doc)
+    assert len(sc.world.params["rings"]) == 10 and sc.world.params["time_limit_s"] == 30.0
+    assert sc.world.params["spawn"]["yaw_jitter_deg"] == 0.0
+    assert sc.world.params["spawn"]["centre_ned_m"] == [-4.0, 0.0, 0.0]  # merged from the file
+    assert "file" not in sc.world.params
+    with pytest.raises(ScenarioError, match="world.time_limt_s: unknown key"):
+        parse_scenario({"world": {"kind": "rings", "file": "race", "time_limt_s": 1.0},
+                        "controller": {"name": "lqr_race"}})
+    with pytest.raises(ScenarioError, match="world.file"):
+        parse_scenario({"world": {"kind": "rings", "file": "nope.toml"}, "controller": {"name": "lqr_race"}})

@@ -1,0 +1,171 @@
+"""Flocking-mission figures as pure functions on arrays (paper 000: KCF flocking behind a leader).
+
+Shapes: times (k,) sim seconds, pos/vel (k, n, 3) NED metres and m/s, leader (k, 9) = [q, p, u]
+(position, velocity, acceleration of the virtual leader, NED). Nothing here reads files or plots.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+CONSENSUS_TOL_MPS = 0.5
+
+
+def pairwise_distances(pos: np.ndarray) -> np.ndarray:
+    """(n, n) distances between the rows of pos (n, 3); the diagonal is +inf."""
+    d = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    return d
+
+
+def min_distance_series(pos: np.ndarray) -> np.ndarray:
+    """(k,) minimum inter-agent distance at each sample (inf for a single drone)."""
+    return np.array([pairwise_distances(p).min() if p.shape[0] > 1 else math.inf for p in pos])
+
+
+def mean_nn_distance_series(pos: np.ndarray) -> np.ndarray:
+    """(k,) mean over drones of the distance to the nearest neighbour."""
+    return np.array([pairwise_distances(p).min(axis=1).mean() if p.shape[0] > 1 else math.nan for p in pos])
+
+
+def velocity_error(vel: np.ndarray, leader_vel: np.ndarray) -> np.ndarray:
+    """(k, n) ||v_i - v_leader||."""
+    return np.linalg.norm(vel - leader_vel[:, None, :], axis=-1)
+
+
+def consensus_time(times: np.ndarray, err_max: np.ndarray, tol: float = CONSENSUS_TOL_MPS,
+                   t0: float | None = None) -> float | None:
+    """First time (minus t0, default times[0]) after which err_max stays below tol; None if never.
+
+    err_max is (k,), e.g. max_i ||v_i - v_leader|| per sample. The last sample must be below tol.
+    """
+    times = np.asarray(times, dtype=float)
+    err = np.asarray(err_max, dtype=float)
+    if times.size == 0:
+        return None
+    ok = np.isfinite(err) & (err < tol)
+    if not ok[-1]:
+        return None
+    bad = np.flatnonzero(~ok)
+    k = 0 if bad.size == 0 else int(bad[-1]) + 1
+    base = times[0] if t0 is None else t0
+    return float(times[k] - base)
+
+
+def order_parameter(pos: np.ndarray, vel: np.ndarray, d_max: float = math.inf) -> float:
+    """Mean cosine of the velocities of neighbour pairs (r_ij < d_max) at one instant; nan if no pair.
+
+    pos, vel: (n, 3). 1 means every neighbour pair flies the same direction.
+    """
+    n = pos.shape[0]
+    if n < 2:
+        return math.nan
+    d = pairwise_distances(pos)
+    speed = np.linalg.norm(vel, axis=1)
+    moving = speed > 1e-9
+    unit = np.where(moving[:, None], vel / np.where(moving, speed, 1.0)[:, None], 0.0)
+    cos = unit @ unit.T
+    iu = np.triu_indices(n, 1)
+    mask = (d[iu] < d_max) & moving[iu[0]] & moving[iu[1]]
+    if not np.any(mask):
+        return math.nan
+    return float(cos[iu][mask].mean())
+
+
+def order_series(pos: np.ndarray, vel: np.ndarray, d_max: float = math.inf) -> np.ndarray:
+    return np.array([order_parameter(p, v, d_max) for p, v in zip(pos, vel, strict=True)])
+
+
+def adjacency(pos: np.ndarray, d_max: float) -> np.ndarray:
+    """(n, n) 0/1 adjacency of the proximity graph: edge iff r_ij < d_max."""
+    a = (pairwise_distances(pos) < d_max).astype(float)
+    np.fill_diagonal(a, 0.0)
+    return a
+
+
+def algebraic_connectivity(a: np.ndarray) -> float:
+    """lambda2 of the graph Laplacian L = D - A (0 for a disconnected graph; 0 for one node)."""
+    a = np.asarray(a, dtype=float)
+    if a.shape[0] < 2:
+        return 0.0
+    lap = np.diag(a.sum(axis=1)) - a
+    ev = np.linalg.eigvalsh(lap)
+    return float(max(ev[1], 0.0))
+
+
+def lambda2_series(pos: np.ndarray, d_max: float) -> np.ndarray:
+    """(k,) lambda2 of G(t) with edges r_ij < d_max."""
+    return np.array([algebraic_connectivity(adjacency(p, d_max)) for p in pos])
+
+
+def kcf_error(q_hat: np.ndarray, leader_pos: np.ndarray) -> np.ndarray:
+    """(k, n) ||q_hat_i - q_leader|| from estimates q_hat (k, n, 3) and leader positions (k, 3)."""
+    return np.linalg.norm(q_hat - leader_pos[:, None, :], axis=-1)
+
+
+def _r(v: float | None, nd: int = 4) -> float | None:
+    if v is None:
+        return None
+    v = float(v)
+    return round(v, nd) if math.isfinite(v) else None
+
+
+def flocking_series(times: np.ndarray, pos: np.ndarray, vel: np.ndarray, leader: np.ndarray | None,
+                    q_hat: np.ndarray | None, d_max: float) -> dict[str, np.ndarray]:
+    """Every per-sample curve the report plots (keys: min_dist, mean_nn, lambda2, order, speed, ...)."""
+    out: dict[str, np.ndarray] = {
+        "times": np.asarray(times, dtype=float),
+        "min_dist": min_distance_series(pos),
+        "mean_nn": mean_nn_distance_series(pos),
+        "lambda2": lambda2_series(pos, d_max),
+        "order": order_series(pos, vel, d_max),
+        "speed": np.linalg.norm(vel, axis=-1),
+    }
+    if leader is not None:
+        ve = velocity_error(vel, leader[:, 3:6])
+        out["vel_err"] = ve
+        out["leader_speed"] = np.linalg.norm(leader[:, 3:6], axis=-1)
+        if q_hat is not None:
+            out["kcf_err"] = kcf_error(q_hat, leader[:, :3])
+    return out
+
+
+def flocking_metrics(times: np.ndarray, pos: np.ndarray, vel: np.ndarray, leader: np.ndarray | None = None,
+                     q_hat: np.ndarray | None = None, d_max: float = 60.0, t0: float | None = None,
+                     series: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+    """Summary figures of a flocking run (JSON-ready; None where the inputs do not allow a figure).
+
+    t0: mission start (sim s), default times[0]. Final values use the last sample.
+    """
+    s = series if series is not None else flocking_series(times, pos, vel, leader, q_hat, d_max)
+    times = np.asarray(times, dtype=float)
+    finite = np.isfinite(s["min_dist"])
+    out: dict[str, Any] = {
+        "duration_s": _r(times[-1] - (times[0] if t0 is None else t0), 3) if times.size else None,
+        "min_distance_sampled_m": _r(s["min_dist"][finite].min()) if finite.any() else None,
+        "mean_nn_distance_m": _r(np.nanmean(s["mean_nn"])) if np.isfinite(s["mean_nn"]).any() else None,
+        "mean_nn_distance_final_m": _r(s["mean_nn"][-1]) if times.size else None,
+        "order": _r(s["order"][-1]) if times.size else None,
+        "order_mean": _r(np.nanmean(s["order"])) if np.isfinite(s["order"]).any() else None,
+        "algebraic_connectivity_min": _r(s["lambda2"].min()) if times.size else None,
+        "algebraic_connectivity_final": _r(s["lambda2"][-1]) if times.size else None,
+        "consensus_time_s": None,
+        "velocity_error_final_mps": None,
+        "velocity_error_final_max_mps": None,
+        "kcf_error_final_m": None,
+        "kcf_error_mean_m": None,
+    }
+    if "vel_err" in s:
+        ve = s["vel_err"]
+        out["consensus_time_s"] = _r(consensus_time(times, ve.max(axis=1), CONSENSUS_TOL_MPS, t0), 3)
+        out["velocity_error_final_mps"] = _r(ve[-1].mean())
+        out["velocity_error_final_max_mps"] = _r(ve[-1].max())
+    if "kcf_err" in s:
+        ke = s["kcf_err"]
+        last = ke[-1][np.isfinite(ke[-1])]
+        out["kcf_error_final_m"] = _r(last.mean()) if last.size else None
+        out["kcf_error_mean_m"] = _r(np.nanmean(ke)) if np.isfinite(ke).any() else None
+    return out

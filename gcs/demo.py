@@ -1,0 +1,462 @@
+"""`gcs demo flock|race|formation`: simulator + fleet + mission + report, in one command.
+
+Starts `sitl run --out RUN_DIR` and `fleet up --run-dir RUN_DIR` as subprocesses (each in its own
+process group), arms, takes off, starts the mission (acknowledged), flies --duration seconds of
+sim time, stops the mission, lands, saves the bus counters, stops everything it started (also on
+Ctrl-C, SIGTERM and errors) and writes the report. See docs/gcs.md.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+# mission -> (scenario file, built-in world name, built-in mission name for `gcs mission start`)
+MISSIONS: dict[str, tuple[str, str, str]] = {
+    "flock": ("flock50.toml", "flock", "flock"),
+    "race": ("race_single.toml", "race", "race"),
+    "formation": ("formation.toml", "formation", "formation"),
+}
+DEFAULT_TAKEOFF_ALT_M = 10.0
+HEARTBEAT_TIMEOUT_S = 30.0
+STALL_TIMEOUT_S = 20.0  # sim time must advance at least this often (wall s)
+
+
+class DemoError(RuntimeError):
+    """A demo step failed; the message says which and where the logs are."""
+
+
+def scenario_dirs() -> list[Path]:
+    """Where scenario files are looked up: package data, the repo root (editable install), ./scenarios."""
+    dirs: list[Path] = []
+    with contextlib.suppress(ImportError, TypeError, ModuleNotFoundError):
+        from importlib import resources
+
+        dirs.append(Path(str(resources.files("scenarios"))))
+    dirs.append(Path(__file__).resolve().parents[1] / "scenarios")
+    dirs.append(Path.cwd() / "scenarios")
+    out: list[Path] = []
+    for d in dirs:
+        if d not in out:
+            out.append(d)
+    return out
+
+
+def find_scenario(name_or_path: str | Path) -> Path:
+    """A scenario file by path, or by name (`flock50`, `flock50.toml`) in scenario_dirs()."""
+    p = Path(name_or_path)
+    if p.is_file():
+        return p
+    names = [p.name] if p.suffix == ".toml" else [p.name + ".toml", p.name]
+    for d in scenario_dirs():
+        for nm in names:
+            if (d / nm).is_file():
+                return d / nm
+    where = ", ".join(str(d) for d in scenario_dirs())
+    raise ValueError(f"scenario {str(name_or_path)!r} not found (looked in {where})")
+
+
+def world_arg(builtin: str, scenario: Any, run_dir: Path) -> str:
+    """The `sitl run --world` value: the built-in world if it is shipped, else the scenario's [world]."""
+    from importlib import resources
+
+    from simulator.worlds.registry import BUILTIN
+
+    if builtin in BUILTIN and resources.files("simulator.worlds.data").joinpath(BUILTIN[builtin]).is_file():
+        return builtin
+    import tomli_w
+
+    path = run_dir / "world.toml"
+    path.write_bytes(tomli_w.dumps(dict(scenario.world.params)).encode())
+    return str(path)
+
+
+# ---- processes ---------------------------------------------------------------------------
+@dataclass
+class Child:
+    """A subprocess in its own process group, logging to a file."""
+
+    name: str
+    proc: subprocess.Popen
+    log: Path
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def tail(self, n: int = 15) -> str:
+        try:
+            return "\n".join(self.log.read_text(errors="replace").splitlines()[-n:])
+        except OSError:
+            return "(no log)"
+
+    def send(self, sig: int) -> None:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(self.proc.pid, sig)
+
+    def stop(self, first: int = signal.SIGINT, grace_s: float = 15.0) -> int | None:
+        """first signal, then SIGTERM after grace_s, then SIGKILL; returns the exit code."""
+        for sig, wait in ((first, grace_s), (signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
+            if not self.alive():
+                break
+            self.send(sig)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self.proc.wait(timeout=wait)
+        return self.proc.poll()
+
+
+def start_child(name: str, args: list[str], log: Path, env: dict[str, str] | None = None) -> Child:
+    log.parent.mkdir(parents=True, exist_ok=True)
+    fh = log.open("w")
+    try:
+        p = subprocess.Popen([sys.executable, "-u", *args], stdout=fh, stderr=subprocess.STDOUT,
+                             stdin=subprocess.DEVNULL, start_new_session=True, env=env)
+    finally:
+        fh.close()
+    return Child(name, p, log)
+
+
+def _fleet_state_file(fleet: str, base_port: int) -> Path:
+    return Path(tempfile.gettempdir()) / f"swarm-sitl-fleet-{fleet}-{base_port}.json"
+
+
+def _kill_companions(pids: list[int]) -> None:
+    """Companions left behind by a supervisor that died: their own process groups."""
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        alive = []
+        for pid in pids:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(pid, sig)
+                alive.append(pid)
+        if not alive:
+            return
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline and any(Path(f"/proc/{p}").exists() for p in alive):
+            time.sleep(0.1)
+
+
+class _Terminated(BaseException):
+    """SIGTERM to the demo: unwind like Ctrl-C so everything is stopped."""
+
+
+# ---- the demo ----------------------------------------------------------------------------
+@dataclass
+class DemoOptions:
+    mission: str = "flock"
+    drones: int | None = None
+    duration_s: float | None = None
+    out: Path | None = None
+    dropout: float | None = None
+    lockstep: bool = False
+    base_port: int = 14540
+    fleet: str = "default"
+    seed: int | None = None
+    scenario: str | None = None  # override the mission's scenario file
+    takeoff_alt_m: float | None = None
+    report: bool = True
+    quiet: bool = False
+
+
+@dataclass
+class Demo:
+    opt: DemoOptions
+    children: list[Child] = field(default_factory=list)
+    companion_pids: list[int] = field(default_factory=list)
+    run: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        from rich.console import Console
+
+        from fleet.scenario import load_scenario
+
+        o = self.opt
+        if o.mission not in MISSIONS:
+            raise ValueError(f"unknown demo {o.mission!r}; one of {', '.join(MISSIONS)}")
+        sc_file, self.world_name, self.mission_name = MISSIONS[o.mission]
+        self.scenario_path = find_scenario(o.scenario or sc_file).resolve()
+        self.sc = load_scenario(self.scenario_path)  # ScenarioError (ValueError) names the bad key
+        self.n = int(o.drones or self.sc.fleet.n_drones)
+        self.duration_s = float(o.duration_s or self.sc.fleet.duration_s)
+        self.seed = int(o.seed if o.seed is not None else self.sc.fleet.seed)
+        self.dropout = float(o.dropout if o.dropout is not None else self.sc.fleet.dropout)
+        self.run_dir = (o.out or Path("runs") / f"demo-{o.mission}-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
+        self.console = Console(stderr=True, quiet=o.quiet)
+
+    # -- bookkeeping -------------------------------------------------------------------------
+    def _write_run(self, **kw: Any) -> None:
+        self.run.update(kw)
+        (self.run_dir / "run.json").write_text(json.dumps(self.run, indent=2) + "\n", encoding="utf-8")
+
+    def _check_children(self) -> None:
+        for c in self.children:
+            if not c.alive():
+                raise DemoError(f"{c.name} exited with code {c.proc.returncode}; last lines of {c.log}:\n{c.tail()}")
+
+    def _progress(self):  # noqa: ANN202
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+        return Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                        TimeElapsedColumn(), console=self.console, transient=False)
+
+    # -- steps -------------------------------------------------------------------------------
+    def start_sim(self) -> None:
+        o = self.opt
+        args = ["-m", "simulator.cli", "run", "--drones", str(self.n), "--world",
+                world_arg(self.world_name, self.sc, self.run_dir), "--out", str(self.run_dir), "--base-port",
+                str(o.base_port), "--fleet", o.fleet, "--seed", str(self.seed)]
+        if o.lockstep:
+            args.append("--lockstep")
+        for name, val in self.sc.autopilot.items():
+            if name == "ATT_CTRL":
+                continue  # cannot change in the air (air starts); the world/airframe default applies
+            args += ["--param", f"{name}={val:g}"]
+        self.children.append(start_child("sitl", args, self.run_dir / "logs" / "sitl.log"))
+
+    def start_fleet(self) -> None:
+        o = self.opt
+        state = _fleet_state_file(o.fleet, o.base_port)
+        if state.exists():
+            raise DemoError(f"a fleet {o.fleet!r} on base port {o.base_port} is already up ({state}): "
+                            "`fleet down` it or use another --base-port/--fleet")
+        args = ["-m", "fleet.cli", "up", "--scenario", str(self.scenario_path), "--drones", str(self.n),
+                "--run-dir", str(self.run_dir), "--base-port", str(o.base_port), "--fleet", o.fleet,
+                "--seed", str(self.seed), "--timeout", str(60.0 + 2.0 * self.n)]
+        if o.dropout is not None:
+            args += ["--dropout", str(o.dropout)]
+        self.children.append(start_child("fleet", args, self.run_dir / "logs" / "fleet.log"))
+
+    def wait_startup(self) -> None:
+        from gcs.link import LinkSet
+
+        n = self.n
+        logs = [self.run_dir / "logs" / f"companion_{i}.log" for i in range(n)]
+        with self._progress() as prog:
+            t_sim = prog.add_task("simulator: heartbeats", total=n)
+            with LinkSet(range(n), self.opt.base_port) as links:
+                deadline = time.monotonic() + HEARTBEAT_TIMEOUT_S
+                for ln in links:
+                    ln.send_heartbeat()
+                while True:
+                    self._check_children()
+                    links.poll(0.1)
+                    got = sum(ln.state.heartbeat_wall_s > 0 for ln in links)
+                    prog.update(t_sim, completed=got)
+                    if got == n:
+                        break
+                    if time.monotonic() > deadline:
+                        silent = [ln.drone_id for ln in links if ln.state.heartbeat_wall_s == 0]
+                        raise DemoError(f"no heartbeat from drone(s) {silent} after {HEARTBEAT_TIMEOUT_S:g} s "
+                                        f"(sitl log: {self.children[0].log})")
+            self.start_fleet()
+            t_fl = prog.add_task("fleet: companions READY", total=n)
+            deadline = time.monotonic() + 60.0 + 2.0 * n
+            ready: set[int] = set()
+            while len(ready) < n:
+                self._check_children()
+                for i in range(n):
+                    if i not in ready:
+                        with contextlib.suppress(OSError):
+                            if "READY" in logs[i].read_text(errors="replace"):
+                                ready.add(i)
+                prog.update(t_fl, completed=len(ready))
+                if time.monotonic() > deadline:
+                    missing = sorted(set(range(n)) - ready)
+                    raise DemoError(f"companion(s) {missing} not READY after {60.0 + 2.0 * n:g} s "
+                                    f"(logs in {self.run_dir / 'logs'})")
+                time.sleep(0.2)
+        with contextlib.suppress(OSError, ValueError, KeyError):
+            st = json.loads(_fleet_state_file(self.opt.fleet, self.opt.base_port).read_text())
+            self.companion_pids = [int(p) for p in st.get("companions", {}).values()]
+
+    def _command(self, links: Any, cmd: int, params: tuple[float, ...], what: str) -> None:
+        from gcs.commands import run_command
+
+        res = run_command(links, cmd, params, timeout_s=10.0)
+        bad = [r for r in res if not r.ok]
+        if bad:
+            why = ", ".join(f"{r.drone_id} ({r.status}{': ' + r.reason if r.reason else ''})" for r in bad)
+            raise DemoError(f"{what} failed on drone(s) {why}")
+
+    def takeoff(self) -> None:
+        from gcs import commands as c
+        from gcs.link import LinkSet
+        from simulator.autopilot import modes
+
+        alt = float(self.opt.takeoff_alt_m or self.sc.world.params.get("takeoff_alt_m", DEFAULT_TAKEOFF_ALT_M))
+        with LinkSet(range(self.n), self.opt.base_port) as links:
+            if links.wait_heartbeats(10.0):
+                raise DemoError("drones stopped sending heartbeats before takeoff")
+            links.wait_until(lambda: all(ln.state.pos_ned_m is not None and ln.state.landed_state is not None
+                                         for ln in links), 3.0)
+
+            def on_ground(ln: Any) -> bool:
+                if ln.state.landed_state is not None:
+                    return ln.state.landed_state == 1  # MAV_LANDED_STATE_ON_GROUND
+                return ln.state.pos_ned_m is None or -ln.state.pos_ned_m[2] < 0.3
+
+            ground = [ln.drone_id for ln in links if on_ground(ln)]
+            unarmed = [ln.drone_id for ln in links if not ln.state.armed]
+            if unarmed:
+                self._command(links.subset(unarmed), c.MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0.0), "arm")
+            if not ground:
+                self.console.print(f"demo: all {self.n} drones start in the air (armed, holding): no takeoff")
+                return
+            sub = links.subset(ground)
+            self._command(sub, c.MAV_CMD_NAV_TAKEOFF, (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, alt), "takeoff")
+            hold = modes.MODE_NAMES["HOLD"]
+            with self._progress() as prog:
+                task = prog.add_task(f"takeoff to {alt:g} m", total=len(ground))
+                deadline = time.monotonic() + 60.0 + alt * 3.0
+                while True:
+                    self._check_children()
+                    links.poll(0.05)
+                    done = sum(1 for ln in sub if ln.state.pos_ned_m is not None and -ln.state.pos_ned_m[2] >= 0.9 * alt
+                               and modes.decode_custom_mode(ln.state.custom_mode) == hold)
+                    prog.update(task, completed=done)
+                    if done == len(ground):
+                        break
+                    if time.monotonic() > deadline:
+                        raise DemoError(f"takeoff: only {done} of {len(ground)} drones at {alt:g} m in HOLD")
+
+    def mission(self) -> None:
+        from gcs.link import LinkSet
+        from gcs.mission import build_command, send_mission
+
+        o = self.opt
+        clock = {"t": -1.0}
+
+        def on_msg(ln: Any, msg: Any) -> None:
+            if msg.get_type() == "LOCAL_POSITION_NED":
+                clock["t"] = msg.time_boot_ms / 1000.0
+
+        with LinkSet([0], o.base_port) as links:  # drone 0's sim clock only (others would cost CPU)
+            links.links[0].handlers.append(on_msg)
+            links.wait_until(lambda: clock["t"] >= 0, 5.0)
+            cmd = build_command("start", self.mission_name)
+            acks = send_mission(cmd, o.fleet, self.n, o.base_port, timeout_s=15.0)
+            bad = [i for i in range(self.n) if i not in acks or not acks[i].ok]
+            if bad:
+                why = "; ".join(f"{i}: {acks[i].reason if i in acks else 'no ack'}" for i in bad[:10])
+                raise DemoError(f"mission start not acknowledged by drone(s) {bad}: {why}")
+            links.poll(0.05)
+            t0 = clock["t"]
+            self._write_run(mission_start_t_s=round(t0, 3))
+            self.console.print(f"demo: mission {self.mission_name!r} started at t = {t0:.2f} s (sim), {self.n} drones")
+            with self._progress() as prog:
+                task = prog.add_task(f"mission ({self.duration_s:g} s sim)", total=round(self.duration_s))
+                last_t, last_wall = clock["t"], time.monotonic()
+                while clock["t"] - t0 < self.duration_s:
+                    self._check_children()
+                    links.poll(0.1)
+                    if clock["t"] > last_t:
+                        last_t, last_wall = clock["t"], time.monotonic()
+                    elif time.monotonic() - last_wall > STALL_TIMEOUT_S:
+                        raise DemoError(f"sim time stuck at {last_t:.2f} s for {STALL_TIMEOUT_S:g} s")
+                    prog.update(task, completed=min(round(self.duration_s), int(clock["t"] - t0)))
+            self._write_run(mission_end_t_s=round(clock["t"], 3))
+
+    def finish(self) -> None:
+        """Mission stop, bus stats, land (commands acknowledged; touchdown is not awaited)."""
+        from gcs import commands as c
+        from gcs.link import LinkSet
+        from gcs.mission import build_command, send_mission
+        from gcs.status import bus_stats, open_zenoh
+
+        o = self.opt
+        acks = send_mission(build_command("stop"), o.fleet, self.n, o.base_port, timeout_s=10.0)
+        if len(acks) < self.n:
+            self.console.print(f"[yellow]demo: mission stop acknowledged by {len(acks)} of {self.n} drones")
+        save_bus_stats(self.run_dir / "bus_stats.json", o.base_port, o.fleet, self.n, bus_stats, open_zenoh)
+        with LinkSet(range(self.n), o.base_port) as links:
+            links.wait_heartbeats(5.0)
+            res = c.run_command(links, c.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan),
+                                timeout_s=5.0)
+            n_ok = sum(r.ok for r in res)
+            self.console.print(f"demo: land accepted by {n_ok} of {self.n} drones")
+
+    def stop_all(self) -> None:
+        """Stop the fleet (it puts the drones in HOLD), then the simulator (it writes its files)."""
+        for ch in reversed(self.children):
+            first = signal.SIGTERM if ch.name == "fleet" else signal.SIGINT
+            code = ch.stop(first, grace_s=15.0 if ch.name == "sitl" else 10.0)
+            if ch.name == "fleet":
+                if code is None or code < 0:
+                    _kill_companions(self.companion_pids)
+                with contextlib.suppress(OSError, ValueError, KeyError):
+                    st = _fleet_state_file(self.opt.fleet, self.opt.base_port)
+                    if st.exists() and int(json.loads(st.read_text())["supervisor_pid"]) == ch.proc.pid:
+                        st.unlink()
+        self.children.clear()
+
+    def execute(self) -> Path:
+        """The whole demo; returns the run directory. Stops every child on any exit."""
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        o = self.opt
+        self._write_run(mission=o.mission, scenario=self.sc.name, scenario_file=str(self.scenario_path),
+                        n_drones=self.n, duration_s=self.duration_s, seed=self.seed, dropout=self.dropout,
+                        range_m=self.sc.fleet.range_m, lockstep=o.lockstep, base_port=o.base_port, fleet=o.fleet,
+                        mission_start_t_s=None, mission_end_t_s=None, started=time.strftime("%Y-%m-%dT%H:%M:%S"))
+        old = signal.getsignal(signal.SIGTERM)
+
+        def on_term(signum, frame):  # noqa: ANN001, ARG001
+            raise _Terminated()
+
+        signal.signal(signal.SIGTERM, on_term)
+        try:
+            self.console.print(f"demo: {o.mission} with {self.n} drones, {self.duration_s:g} s sim, "
+                               f"run directory {self.run_dir}")
+            self.start_sim()
+            self.wait_startup()
+            self.takeoff()
+            self.mission()
+            self.finish()
+        finally:
+            with contextlib.suppress(_Terminated, KeyboardInterrupt):
+                self.stop_all()
+            signal.signal(signal.SIGTERM, old)
+        return self.run_dir
+
+
+def save_bus_stats(path: Path, base_port: int, fleet: str, n: int, bus_stats: Any = None,
+                   open_zenoh: Any = None) -> dict[str, Any]:
+    """fleet.bus.bus.collect_stats of every companion into path ({"drones": {id: stats}, "totals": ...})."""
+    if bus_stats is None or open_zenoh is None:
+        from gcs.status import bus_stats, open_zenoh
+    session = open_zenoh(base_port)
+    try:
+        stats = bus_stats(session, fleet, n, timeout_s=2.0)
+    finally:
+        if session is not None:
+            with contextlib.suppress(Exception):
+                session.close()
+    totals: dict[str, int] = {}
+    for d in stats.values():
+        for k, v in (d.get("totals") or {}).items():
+            if isinstance(v, int | float):
+                totals[k] = totals.get(k, 0) + v
+    out = {"fleet": fleet, "n_drones": n, "answered": sorted(stats), "totals": totals,
+           "delivery_ratio": (totals.get("delivered", 0) / totals["sent"]) if totals.get("sent") else None,
+           "drones": {str(k): v for k, v in sorted(stats.items())}}
+    path.write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
+    return out
+
+
+def run_demo(opt: DemoOptions) -> tuple[Path, dict[str, Any] | None]:
+    """Run the demo and (unless opt.report is False) the report; returns (run dir, metrics)."""
+    demo = Demo(opt)
+    run_dir = demo.execute()
+    metrics = None
+    if opt.report:
+        from gcs.report import write_report
+
+        metrics = write_report(run_dir)
+    return run_dir, metrics

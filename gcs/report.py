@@ -1,0 +1,465 @@
+"""`gcs report RUN_DIR`: metrics.json, PNG plots and report.md from a SITL or batch run directory.
+
+SITL run directory (docs/gcs.md): truth.npz (else the drones' tlogs), sim_metrics.json,
+companions/drone_<i>.jsonl, run.json (written by `gcs demo`), bus_stats.json. Batch run
+directory (fleet.batch BatchResult.save): metrics.json + series.npz. Both become a RunData on
+the same time grid, and the same analysis runs on it, so batch and SITL give the same metrics.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gcs.analysis import ANALYSERS, RunData
+
+JSONL_MAX_AGE_S = 0.25  # a grid time this far from every companion sample counts as missing
+TLOG_RATE_HZ = 10.0
+
+
+class ReportError(ValueError):
+    """The run directory has nothing to report on."""
+
+
+# ---- loading -----------------------------------------------------------------------------
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+
+
+def _scenario_meta(name_or_path: str | None) -> dict[str, Any]:
+    """dropout, range_m, controller params and world params of a scenario (empty if unknown)."""
+    if not name_or_path:
+        return {}
+    from gcs.demo import find_scenario
+
+    try:
+        from fleet.scenario import load_scenario
+
+        path = find_scenario(name_or_path)
+        sc = load_scenario(path)
+    except (ValueError, OSError):
+        return {}
+    return {"scenario": sc.name, "scenario_file": str(path), "dropout": sc.fleet.dropout,
+            "range_m": sc.fleet.range_m, "controller": sc.controller.name,
+            "controller_params": dict(sc.controller.params), "world_params": dict(sc.world.params)}
+
+
+def _resample_jsonl(path: Path, times: np.ndarray) -> tuple[dict[str, np.ndarray], float | None]:
+    """Companion metrics on the grid (last sample at or before each time, NaN if older than 0.25 s)."""
+    ts: list[float] = []
+    rows: list[dict[str, float]] = []
+    t_mission: float | None = None
+    try:
+        lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError:
+        return {}, None
+    for line in lines:
+        try:
+            d = json.loads(line)
+            t = float(d["t_s"])
+            m = d.get("metrics", {}) or {}
+        except (ValueError, KeyError, TypeError):
+            continue  # a torn last line or junk: skip it
+        if not math.isfinite(t) or not isinstance(m, dict):
+            continue
+        if d.get("mission") and t_mission is None:
+            t_mission = t
+        ts.append(t)
+        rows.append({k: float(v) for k, v in m.items() if isinstance(v, int | float)})
+    if not ts:
+        return {}, t_mission
+    order = np.argsort(ts, kind="stable")
+    t_arr = np.asarray(ts)[order]
+    rows = [rows[i] for i in order]
+    # linear interpolation between the companion's samples (the estimate at the grid time, not up to
+    # 0.1 s older); grid times farther than JSONL_MAX_AGE_S from every sample are missing
+    j = np.clip(np.searchsorted(t_arr, times), 1, max(1, t_arr.size - 1))
+    gap = np.minimum(np.abs(times - t_arr[j - 1]), np.abs(t_arr[np.minimum(j, t_arr.size - 1)] - times))
+    valid = (gap <= JSONL_MAX_AGE_S) & (times >= t_arr[0] - JSONL_MAX_AGE_S) & (times <= t_arr[-1] + JSONL_MAX_AGE_S)
+    out: dict[str, np.ndarray] = {}
+    for name in sorted({k for r in rows for k in r}):
+        col = np.array([r.get(name, np.nan) for r in rows])
+        ok = np.isfinite(col)
+        v = np.full(times.shape, np.nan)
+        if ok.any():
+            v[valid] = np.interp(times[valid], t_arr[ok], col[ok])
+        out[name] = v
+    return out, t_mission
+
+
+def _tlog_series(run_dir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Positions/velocities from the drones' tlogs (LOCAL_POSITION_NED), resampled at 10 Hz."""
+    import os
+
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+
+    paths = sorted(run_dir.glob("drone_*.tlog"), key=lambda p: int(p.stem.split("_")[1]))
+    if not paths:
+        return None
+    per: list[np.ndarray] = []
+    for p in paths:
+        rows = []
+        try:
+            mlog = mavutil.mavlink_connection(str(p), dialect="ardupilotmega")
+            while True:
+                m = mlog.recv_match(type="LOCAL_POSITION_NED")
+                if m is None:
+                    break
+                rows.append((m.time_boot_ms / 1000.0, m.x, m.y, m.z, m.vx, m.vy, m.vz))
+        except Exception:  # noqa: BLE001 - a truncated tlog keeps what was read
+            pass
+        per.append(np.array(rows).reshape(-1, 7))
+    if any(a.shape[0] < 2 for a in per):
+        return None
+    t_lo = max(a[0, 0] for a in per)
+    t_hi = min(a[-1, 0] for a in per)
+    if t_hi <= t_lo:
+        return None
+    times = np.arange(t_lo, t_hi + 1e-9, 1.0 / TLOG_RATE_HZ)
+    data = np.stack([np.stack([np.interp(times, a[:, 0], a[:, c]) for c in range(1, 7)], axis=-1) for a in per],
+                    axis=1)  # (k, n, 6)
+    return times, data[..., :3], data[..., 3:]
+
+
+def _kind(scenario: str, world: dict[str, np.ndarray], world_kind: str | None) -> str:
+    s = scenario.lower()
+    if "leader_state" in world or world_kind == "leader" or "flock" in s:
+        return "flock"
+    if world_kind == "rings" or "race" in s:
+        return "race"
+    if world_kind == "grid" or "formation" in s:
+        return "formation"
+    return "generic"
+
+
+def load_run(run_dir: str | Path) -> RunData:
+    """Read a SITL or batch run directory into a RunData cut to the mission window."""
+    d = Path(run_dir)
+    if not d.is_dir():
+        raise ReportError(f"{d}: no such run directory")
+    run_json = _read_json(d / "run.json")
+    notes: list[str] = []
+    if (d / "series.npz").is_file():
+        src = "batch"
+        z = np.load(d / "series.npz")
+        bm = _read_json(d / "batch_metrics.json") or _read_json(d / "metrics.json")
+        times, pos, vel = z["times"], z["pos"], z["vel"]
+        world = {k[6:]: z[k] for k in z.files if k.startswith("truth_")}
+        ctrl = {k[5:]: z[k] for k in z.files if k.startswith("ctrl_")}
+        scenario = str(run_json.get("scenario") or bm.get("scenario") or "")
+        meta: dict[str, Any] = {"sim_metrics": {k: bm.get(k) for k in ("collisions", "crashed", "min_distance_m",
+                                                                          "collision_events", "world")},
+                                "bus": bm.get("bus"), "delivery_ratio": bm.get("delivery_ratio"),
+                                "seed": bm.get("seed"), "real_time_factor": bm.get("real_time_factor")}
+        t0 = float(times[0]) if times.size else 0.0
+        t_end = None
+    else:
+        src = "sitl"
+        sim_metrics = _read_json(d / "sim_metrics.json")
+        if not sim_metrics:
+            notes.append("sim_metrics.json missing (simulator still running or killed): collisions unknown")
+        world = {}
+        if (d / "truth.npz").is_file():
+            z = np.load(d / "truth.npz")
+            times, pos, vel = z["t_s"], z["pos_ned_m"], z["vel_ned_mps"]
+            world = {k[6:]: z[k] for k in z.files if k.startswith("world_")}
+        else:
+            tl = _tlog_series(d)
+            if tl is None:
+                raise ReportError(f"{d}: neither truth.npz, series.npz nor readable drone_<k>.tlog files")
+            times, pos, vel = tl
+            notes.append("truth.npz missing: positions from telemetry (tlogs), no leader truth")
+        scenario = str(run_json.get("scenario") or "")
+        meta = {"sim_metrics": sim_metrics, "bus": _read_json(d / "bus_stats.json") or None,
+                "real_time_factor": sim_metrics.get("real_time_factor")}
+        n = pos.shape[1]
+        ctrl_lists: dict[str, list[np.ndarray]] = {}
+        t_starts = []
+        comp_dir = d / "companions"
+        for i in range(n):
+            m, t_m = _resample_jsonl(comp_dir / f"drone_{i}.jsonl", times)
+            if t_m is not None:
+                t_starts.append(t_m)
+            for k, v in m.items():
+                ctrl_lists.setdefault(k, [np.full(times.shape, np.nan) for _ in range(n)])[i] = v
+        ctrl = {k: np.stack(v, axis=1) for k, v in ctrl_lists.items()}
+        if not ctrl:
+            notes.append("companions/drone_<i>.jsonl missing: no controller metrics (KCF error)")
+        t0 = run_json.get("mission_start_t_s")
+        if t0 is None and t_starts:
+            t0 = min(t_starts)
+        if t0 is None:
+            t0 = float(times[0]) if times.size else 0.0
+            notes.append("mission start unknown: the whole recording is used")
+        t0 = float(t0)
+        t_end = run_json.get("mission_end_t_s")
+    keep = times >= t0 - 1e-6
+    if t_end is not None:
+        keep &= times <= float(t_end) + 1e-6
+    if not keep.any():
+        raise ReportError(f"{d}: no samples in the mission window [{t0}, {t_end}]")
+    times, pos, vel = times[keep], pos[keep], vel[keep]
+    world = {k: v[keep] for k, v in world.items() if v.shape[:1] == keep.shape}
+    ctrl = {k: v[keep] for k, v in ctrl.items() if v.shape[:1] == keep.shape}
+    sc_meta = _scenario_meta(run_json.get("scenario_file") or scenario)
+    meta.update({k: v for k, v in sc_meta.items() if k not in meta})
+    for k in ("dropout", "range_m", "n_drones", "seed", "lockstep", "mission"):
+        if k in run_json and run_json[k] is not None:
+            meta[k] = run_json[k]
+    scenario = scenario or str(meta.get("scenario", ""))
+    world_kind = (meta.get("world_params") or {}).get("kind")
+    return RunData(run_dir=d, source=src, kind=_kind(scenario, world, world_kind), scenario=scenario, times=times,
+                   pos=pos, vel=vel, world=world, ctrl=ctrl, meta=meta, t0=t0, notes=notes)
+
+
+# ---- analysis ----------------------------------------------------------------------------
+def _plt():  # noqa: ANN202
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _base_metrics(run: RunData) -> dict[str, Any]:
+    sm = run.meta.get("sim_metrics") or {}
+    from gcs.analysis.flocking import min_distance_series
+
+    md = min_distance_series(run.pos) if run.n_drones > 1 else np.array([math.inf])
+    sampled = float(md.min()) if np.isfinite(md).any() else None
+    return {
+        "scenario": run.scenario or None,
+        "kind": run.kind,
+        "source": run.source,
+        "n_drones": run.n_drones,
+        "duration_s": round(float(run.times[-1] - run.t0), 3),
+        "mission_start_t_s": round(run.t0, 3),
+        "collisions": sm.get("collisions"),
+        "crashed": sm.get("crashed"),
+        "min_distance_m": sm.get("min_distance_m") if sm.get("min_distance_m") is not None else
+        (None if sampled is None else round(sampled, 4)),
+        "dropout": run.meta.get("dropout"),
+        "range_m": run.meta.get("range_m"),
+        "real_time_factor": run.meta.get("real_time_factor"),
+    }
+
+
+def _trajectories(run: RunData, out: Path, leader: np.ndarray | None = None) -> tuple[str, str]:
+    plt = _plt()
+    fig = plt.figure(figsize=(7, 6))
+    ax = fig.add_subplot(projection="3d")
+    for i in range(run.n_drones):  # plot east, north, up
+        ax.plot(run.pos[:, i, 1], run.pos[:, i, 0], -run.pos[:, i, 2], lw=0.7)
+    if leader is not None:
+        ax.plot(leader[:, 1], leader[:, 0], -leader[:, 2], "k-", lw=2.5, label="leader")
+        ax.legend(loc="upper left")
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.set_zlabel("up (m)")
+    ax.set_title(f"trajectories ({run.n_drones} drones)")
+    fig.tight_layout()
+    fig.savefig(out / "trajectories_3d.png", dpi=110)
+    plt.close(fig)
+    return "trajectories_3d.png", "3-D trajectories" + (" with the leader (black)" if leader is not None else "")
+
+
+def _min_distance_plot(run: RunData, out: Path, t: np.ndarray, md: np.ndarray, nn: np.ndarray | None,
+                       r0: float | None) -> tuple[str, str]:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.plot(t, md, label="min inter-agent distance")
+    if nn is not None:
+        ax.plot(t, nn, label="mean nearest-neighbour distance", alpha=0.8)
+    if r0 is not None:
+        ax.axhline(r0, color="k", ls="--", lw=1, label=f"R0 = {r0:g} m")
+    ax.set_xlabel("mission time (s)")
+    ax.set_ylabel("distance (m)")
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "min_distance.png", dpi=110)
+    plt.close(fig)
+    return "min_distance.png", "minimum inter-agent distance over time" + (" (R0 dashed)" if r0 else "")
+
+
+def analyse_generic(run: RunData, out: Path) -> tuple[dict[str, Any], list[tuple[str, str]]]:
+    """Trajectories and minimum distance; for missions without their own analyser."""
+    from gcs.analysis.flocking import mean_nn_distance_series, min_distance_series
+
+    figs = [_trajectories(run, out)]
+    if run.n_drones > 1:
+        t = run.times - run.t0
+        figs.append(_min_distance_plot(run, out, t, min_distance_series(run.pos), mean_nn_distance_series(run.pos),
+                                       None))
+    return {}, figs
+
+
+def q_hat_from_ctrl(ctrl: dict[str, np.ndarray]) -> np.ndarray | None:
+    """(k, n, 3) KCF leader-position estimates from the kcf_q_hat_{n,e,d}_m controller metrics."""
+    keys = [f"kcf_q_hat_{a}_m" for a in ("n", "e", "d")]
+    if not all(k in ctrl for k in keys):
+        return None
+    q = np.stack([ctrl[k] for k in keys], axis=-1)
+    init = ctrl.get("kcf_initialised")
+    if init is not None:
+        q = np.where((init > 0.5)[..., None], q, np.nan)
+    return q
+
+
+def analyse_flock(run: RunData, out: Path) -> tuple[dict[str, Any], list[tuple[str, str]]]:
+    """Paper 000 figures: consensus, spacing, order, lambda2, KCF error; five plots."""
+    from gcs.analysis import flocking as fl
+
+    params = run.meta.get("controller_params") or {}
+    d_max = float(params.get("d_max_m") or 60.0)
+    r0 = float(params.get("R0_m") or 15.0)
+    leader = run.world.get("leader_state")
+    if leader is None:
+        run.notes.append("no leader truth (world_leader_state): consensus time, velocity and KCF errors are null")
+    q_hat = q_hat_from_ctrl(run.ctrl)
+    s = fl.flocking_series(run.times, run.pos, run.vel, leader, q_hat, d_max)
+    m = fl.flocking_metrics(run.times, run.pos, run.vel, leader, q_hat, d_max, t0=run.t0, series=s)
+    m.pop("duration_s", None)
+    m.update({"d_max_m": d_max, "R0_m": r0, "consensus_tol_mps": fl.CONSENSUS_TOL_MPS})
+    t = run.times - run.t0
+    plt = _plt()
+    figs = [_trajectories(run, out, None if leader is None else leader[:, :3])]
+
+    fig, axes = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    axes[0].plot(t, s["speed"], lw=0.6, alpha=0.6)
+    if "leader_speed" in s:
+        axes[0].plot(t, s["leader_speed"], "k-", lw=2, label="leader")
+        axes[0].legend()
+    axes[0].set_ylabel("speed (m/s)")
+    axes[0].grid(alpha=0.3)
+    if "vel_err" in s:
+        axes[1].plot(t, s["vel_err"].max(axis=1), label="max_i |v_i - v_L|")
+        axes[1].plot(t, s["vel_err"].mean(axis=1), label="mean_i |v_i - v_L|")
+        axes[1].axhline(fl.CONSENSUS_TOL_MPS, color="k", ls="--", lw=1, label="0.5 m/s")
+        if m["consensus_time_s"] is not None:
+            axes[1].axvline(m["consensus_time_s"], color="g", ls=":", label=f"consensus {m['consensus_time_s']:.1f} s")
+        axes[1].set_yscale("symlog", linthresh=1.0)
+        axes[1].legend()
+    else:
+        axes[1].text(0.5, 0.5, "no leader truth", ha="center", transform=axes[1].transAxes)
+    axes[1].set_ylabel("velocity error (m/s)")
+    axes[1].set_xlabel("mission time (s)")
+    axes[1].grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "velocity.png", dpi=110)
+    plt.close(fig)
+    figs.append(("velocity.png", "speeds (leader black) and velocity error to the leader, 0.5 m/s consensus band"))
+
+    if run.n_drones > 1:
+        figs.append(_min_distance_plot(run, out, t, s["min_dist"], s["mean_nn"], r0))
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    if "kcf_err" in s and np.isfinite(s["kcf_err"]).any():
+        ax.plot(t, s["kcf_err"], lw=0.7)
+        ax.set_yscale("log")
+    else:
+        ax.text(0.5, 0.5, "no KCF estimates recorded", ha="center", transform=ax.transAxes)
+    ax.set_xlabel("mission time (s)")
+    ax.set_ylabel("|q_hat_i - q_L| (m)")
+    ax.set_title("KCF leader-position estimation error per drone")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "kcf_error.png", dpi=110)
+    plt.close(fig)
+    figs.append(("kcf_error.png", "KCF leader-position estimation error per drone"))
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.plot(t, s["lambda2"], label="lambda2(G(t))")
+    ax.plot(t, s["order"], label="order (mean cos of neighbours' velocities)", alpha=0.8)
+    ax.set_xlabel("mission time (s)")
+    ax.set_title(f"algebraic connectivity (edges r_ij < {d_max:g} m) and order")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "lambda2.png", dpi=110)
+    plt.close(fig)
+    figs.append(("lambda2.png", "algebraic connectivity lambda2 of G(t) and the order parameter"))
+    return m, figs
+
+
+def _analyser(kind: str):  # noqa: ANN202
+    spec = ANALYSERS.get(kind, ANALYSERS["generic"])
+    mod, fn = spec.split(":")
+    try:
+        return getattr(importlib.import_module(mod), fn)
+    except (ImportError, AttributeError):
+        mod, fn = ANALYSERS["generic"].split(":")
+        return getattr(importlib.import_module(mod), fn)
+
+
+def analyse(run: RunData, out: Path) -> tuple[dict[str, Any], list[tuple[str, str]]]:
+    """Base metrics + the mission kind's analyser."""
+    out.mkdir(parents=True, exist_ok=True)
+    metrics = _base_metrics(run)
+    extra, figs = _analyser(run.kind)(run, out)
+    metrics.update(extra)
+    metrics["notes"] = list(run.notes)
+    return metrics, figs
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "n/a"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+KEY_METRICS = ("n_drones", "duration_s", "collisions", "min_distance_m", "mean_nn_distance_m", "consensus_time_s",
+               "velocity_error_final_mps", "kcf_error_final_m", "order", "algebraic_connectivity_min", "dropout",
+               "range_m", "real_time_factor")
+
+
+def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> dict[str, Any]:
+    """Analyse run_dir, write metrics.json, PNGs and report.md into out_dir (default run_dir)."""
+    run = load_run(run_dir)
+    out = Path(out_dir) if out_dir is not None else run.run_dir
+    if run.source == "batch" and out == run.run_dir and not (out / "batch_metrics.json").exists():
+        mj = out / "metrics.json"
+        if mj.is_file():  # keep the batch runner's own summary beside ours
+            (out / "batch_metrics.json").write_text(mj.read_text(encoding="utf-8"), encoding="utf-8")
+    metrics, figs = analyse(run, out)
+    if run.source == "batch":
+        bm = _read_json(run.run_dir / "batch_metrics.json") or {}
+        for k in ("seed", "delivery_ratio", "bus", "wall_time_s", "world"):
+            if k in bm:
+                metrics.setdefault(k, bm[k])
+    elif run.meta.get("bus"):
+        metrics["bus_stats_file"] = "bus_stats.json"
+    metrics["figures"] = [f for f, _ in figs]
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=_json_default) + "\n", encoding="utf-8")
+    lines = [f"# Run report: {run.scenario or run.run_dir.name}", "",
+             f"{run.source} run, {run.n_drones} drone(s), mission kind `{run.kind}`, "
+             f"{metrics['duration_s']:g} s of sim time from t = {run.t0:.2f} s.", "", "## Key metrics", "",
+             "| metric | value |", "|---|---|"]
+    lines += [f"| `{k}` | {_fmt(metrics.get(k))} |" for k in KEY_METRICS if k in metrics]
+    lines += ["", "All figures are in `metrics.json` (fields: docs/gcs.md).", "", "## Figures", ""]
+    lines += [f"- `{f}`: {cap}\n\n  ![{cap}]({f})" for f, cap in figs]
+    if run.notes:
+        lines += ["", "## Notes", ""] + [f"- {n}" for n in run.notes]
+    (out / "report.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return metrics

@@ -1,0 +1,65 @@
+"""Ground-truth recorder: the simulator's own record of a run (truth never leaves it otherwise).
+
+Samples true state and the world's truth at a fixed sim-time rate and writes RUN_DIR/truth.npz
+atomically (temp file + rename), periodically and at exit, so a crash loses at most one period.
+Arrays: t_s (k,), pos_ned_m (k,n,3), vel_ned_mps (k,n,3), quat_wxyz (k,n,4), armed (k,n), mode (k,n),
+crashed (k,n), and world_<name> for each array in World.truth() (e.g. world_leader_state (k,9)).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from simulator.sim import Simulation
+
+
+class TruthRecorder:
+    def __init__(self, sim: Simulation, path: Path, rate_hz: float = 10.0, save_every_s: float = 5.0) -> None:
+        self.sim = sim
+        self.path = Path(path)
+        self.period_s = 1.0 / rate_hz
+        self.save_every_s = save_every_s
+        self._next_t = 0.0
+        self._next_save = time.monotonic() + save_every_s
+        self.series: dict[str, list[np.ndarray]] = {}
+
+    def _add(self, name: str, value: np.ndarray) -> None:
+        self.series.setdefault(name, []).append(np.array(value, copy=True))
+
+    def sample(self) -> None:
+        """Call after each physics step; records when the sim-time period has elapsed."""
+        sim = self.sim
+        if sim.t_s + 1e-9 < self._next_t:
+            return
+        self._next_t = sim.t_s + self.period_s
+        ph, ap = sim.physics, sim.autopilot
+        self._add("t_s", np.float64(sim.t_s))
+        self._add("pos_ned_m", ph.pos_ned_m)
+        self._add("vel_ned_mps", ph.vel_ned_mps)
+        self._add("quat_wxyz", ph.quat_wxyz)
+        self._add("armed", ap.armed)
+        self._add("mode", ap.mode)
+        self._add("crashed", ph.crashed)
+        self._add("torque_disturbance_body_Nm", ph.torque_disturbance_body_Nm)
+        for k, v in sim.world.truth().items():
+            self._add(f"world_{k}", np.asarray(v, dtype=float))
+        if time.monotonic() >= self._next_save:
+            self._next_save = time.monotonic() + self.save_every_s
+            self.save()
+
+    def save(self) -> None:
+        if not self.series:
+            return
+        arrays = {}
+        for k, v in self.series.items():
+            try:
+                arrays[k] = np.stack(v)
+            except ValueError:  # ragged world truth (e.g. sets of sensed obstacles): keep as object array
+                arrays[k] = np.array(v, dtype=object)
+        tmp = self.path.with_suffix(".tmp.npz")
+        np.savez_compressed(tmp, **arrays)
+        os.replace(tmp, self.path)

@@ -1,0 +1,110 @@
+"""Simulator + 5 real companions (consensus over Zenoh) in lockstep; kill -9 one; compare with batch."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fleet.batch import run_batch
+from fleet.controllers.consensus import slot_offsets
+
+pytestmark = pytest.mark.integration
+SCENARIO = Path(__file__).resolve().parents[2] / "scenarios" / "consensus5.toml"
+N = 5
+
+
+def gcs(base: int, fleet: str, env: dict, *args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "gcs.cli", *args, "--drones", str(N), "--base-port", str(base),
+                           "--fleet", fleet], capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def status(base: int, fleet: str, env: dict) -> list[dict]:
+    r = gcs(base, fleet, env, "status", "--json")
+    try:
+        return json.loads(r.stdout)
+    except json.JSONDecodeError:
+        raise AssertionError(f"gcs status --json gave no JSON (exit {r.returncode}): {r.stdout!r} {r.stderr!r}") from None
+
+
+def wait_status(base, fleet, env, pred, timeout_s, what):
+    deadline = time.monotonic() + timeout_s
+    rows = []
+    while time.monotonic() < deadline:
+        rows = status(base, fleet, env)
+        if len(rows) == N and all(r.get("online") for r in rows) and pred(rows):
+            return rows
+        time.sleep(0.5)
+    raise AssertionError(f"timed out waiting for {what}: {rows}")
+
+
+def ring_error(pos: np.ndarray) -> np.ndarray:
+    """Per drone distance (m) from its grid slot around the swarm centroid (scenarios/consensus5.toml)."""
+    slots = slot_offsets(N, 5.0, "grid")
+    rel = pos - slots
+    return np.linalg.norm(rel - rel.mean(axis=0), axis=1)
+
+
+def test_consensus_fleet_lockstep_kill_and_batch_agreement(procs, mav_base_port, tmp_path):
+    fleet = f"t{os.getpid()}"
+    base = mav_base_port
+    env = procs.env
+    sim = procs.start("sitl", "-m", "simulator.cli", "run", "--drones", str(N), "--base-port", str(base),
+                      "--lockstep", "--fleet", fleet, "--out", str(tmp_path), "--seed", "3")
+    procs.wait_log(sim, "sitl:", 30)
+    up = procs.start("fleet", "-m", "fleet.cli", "up", "--scenario", str(SCENARIO), "--base-port", str(base),
+                     "--fleet", fleet, "--run-dir", str(tmp_path))
+    procs.wait_log(up, "companions up", 90)
+    assert gcs(base, fleet, env, "arm").returncode == 0
+    assert gcs(base, fleet, env, "takeoff", "5").returncode == 0
+    wait_status(base, fleet, env, lambda rows: all(r["mode"] == "HOLD" and r["alt_m"] > 4.5 for r in rows), 90,
+                "all holding at 5 m")
+    r = gcs(base, fleet, env, "mission", "start", str(SCENARIO))
+    assert r.returncode == 0, r.stdout + r.stderr
+    rows = wait_status(base, fleet, env, lambda rows: all(r["mode"] == "OFFBOARD" for r in rows), 30, "OFFBOARD")
+    # fly 20 s of sim time in formation
+    t_start = json.loads((tmp_path / "companions" / "drone_0.jsonl").read_text().splitlines()[-1])["t_s"]
+
+    def sim_time() -> float:
+        return json.loads((tmp_path / "companions" / "drone_0.jsonl").read_text().splitlines()[-1])["t_s"]
+
+    deadline = time.monotonic() + 120
+    while sim_time() < t_start + 20 and time.monotonic() < deadline:
+        time.sleep(0.5)
+    rows = status(base, fleet, env)
+    pos = np.array([r["pos_ned_m"] for r in rows])
+    err = ring_error(pos)
+    assert np.all(err < 0.7), f"ring error per drone {err}"
+    assert np.allclose(-pos[:, 2], 5.0, atol=0.7)
+    assert all(r["companion"] and r["neighbours"] == N - 1 for r in rows)
+
+    # kill -9 companion 2: its drone holds, then lands; the others keep their slots
+    state = json.loads(next(Path("/tmp").glob(f"swarm-sitl-fleet-{fleet}-{base}.json")).read_text())
+    os.killpg(int(state["companions"]["2"]), signal.SIGKILL)
+    rows = wait_status(base, fleet, env, lambda rows: rows[2]["mode"] in ("HOLD", "LAND"), 30, "drone 2 failsafe")
+    rows = wait_status(base, fleet, env, lambda rows: rows[2]["mode"] == "LAND" or not rows[2]["armed"], 60,
+                       "drone 2 landing")
+    others = [r for r in rows if r["id"] != 2]
+    assert all(r["mode"] == "OFFBOARD" and r["armed"] for r in others)
+    assert all(r["alt_m"] > 4.0 for r in others)
+    sim.send_signal(signal.SIGINT)
+    sim.wait(timeout=30)
+    metrics = json.loads((tmp_path / "sim_metrics.json").read_text())
+    assert metrics["collisions"] == 0
+
+    # the batch path on the same scenario and seed reaches the same formation
+    res = run_batch(SCENARIO, seed=3, duration_s=20.0, takeoff_alt_m=5.0)
+    berr = ring_error(res.pos[-1])
+    assert np.all(berr < 0.7), f"batch ring error {berr}"
+    assert res.to_metrics()["collisions"] == 0
+    # both paths put the ring centroid at the same place (spawn and takeoff are the same)
+    sitl_centroid = (pos - slot_offsets(N, 5.0, "grid")).mean(axis=0)
+    batch_centroid = (res.pos[-1] - slot_offsets(N, 5.0, "grid")).mean(axis=0)
+    assert np.linalg.norm(sitl_centroid - batch_centroid) < 1.0, (sitl_centroid, batch_centroid)

@@ -1,0 +1,116 @@
+"""gcs report on synthetic run directories (SITL layout and batch layout) and gcs trials aggregation."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gcs.cli import main
+from gcs.report import write_report
+
+FLOCK_FIGS = {"trajectories_3d.png", "velocity.png", "min_distance.png", "kcf_error.png", "lambda2.png"}
+REQUIRED = ("n_drones", "duration_s", "collisions", "min_distance_m", "mean_nn_distance_m", "consensus_time_s",
+            "velocity_error_final_mps", "kcf_error_final_m", "order", "algebraic_connectivity_min", "dropout",
+            "range_m")
+
+
+def _flock(n: int = 4, t_end: float = 12.0):  # noqa: ANN202
+    t = np.round(np.arange(0.0, t_end, 0.1), 3)
+    k = t.size
+    leader = np.zeros((k, 9))
+    leader[:, 3] = 2.0
+    leader[:, 0] = 2.0 * t
+    leader[:, 2] = -100.0
+    offs = np.array([[0.0, 0, 0], [15, 0, 0], [0, 15, 0], [15, 15, 0]])[:n]
+    pos = leader[:, None, :3] + offs[None]
+    vel = leader[:, None, 3:6] + np.exp(-t / 1.5)[:, None, None] * np.array([1.0, -1.0, 0.5]) * np.ones((1, n, 1))
+    return t, pos, vel, leader
+
+
+def _sitl_dir(d: Path, mission_start: float = 2.0) -> Path:
+    t, pos, vel, leader = _flock()
+    np.savez(d / "truth.npz", t_s=t, pos_ned_m=pos, vel_ned_mps=vel, world_leader_state=leader,
+             world_leader_nominal=leader)
+    (d / "sim_metrics.json").write_text(json.dumps({"collisions": 0, "crashed": 0, "min_distance_m": 14.9,
+                                                    "real_time_factor": 1.0, "world": {}}))
+    (d / "run.json").write_text(json.dumps({"scenario": "flock50", "mission_start_t_s": mission_start,
+                                            "dropout": 0.2, "range_m": 60.0}))
+    comp = d / "companions"
+    comp.mkdir()
+    for i in range(pos.shape[1]):
+        with (comp / f"drone_{i}.jsonl").open("w") as fh:
+            for j, tt in enumerate(t):
+                q = leader[j, :3] + 0.3 + np.array([2.0 * 0.01, 0, 0])  # estimate at t + 0.01 (leader 2 m/s north)
+                m = {"kcf_initialised": 1.0, "kcf_q_hat_n_m": q[0], "kcf_q_hat_e_m": q[1], "kcf_q_hat_d_m": q[2]}
+                row = {"t_s": float(tt) + 0.01, "mission": bool(tt >= mission_start), "metrics": m}
+                fh.write(json.dumps(row) + "\n")
+            fh.write('{"t_s": 99, "mis')  # torn last line
+    return d
+
+
+def test_report_sitl_layout(tmp_path: Path) -> None:
+    d = _sitl_dir(tmp_path)
+    m = write_report(d)
+    for k in REQUIRED:
+        assert k in m, k
+    assert m["kind"] == "flock" and m["n_drones"] == 4 and m["collisions"] == 0
+    assert m["mission_start_t_s"] == pytest.approx(2.0)
+    assert m["duration_s"] == pytest.approx(9.9, abs=0.11)
+    assert m["dropout"] == 0.2 and m["range_m"] == 60.0
+    assert m["kcf_error_final_m"] == pytest.approx(np.sqrt(3 * 0.09), rel=1e-3)
+    assert m["consensus_time_s"] is not None and m["order"] == pytest.approx(1.0, abs=1e-3)
+    assert m["algebraic_connectivity_min"] == pytest.approx(4.0)
+    for f in FLOCK_FIGS:
+        assert (d / f).stat().st_size > 1000, f
+    assert json.loads((d / "metrics.json").read_text())["figures"]
+    md = (d / "report.md").read_text()
+    assert "consensus_time_s" in md and "lambda2.png" in md
+
+
+def test_report_batch_layout_same_metrics(tmp_path: Path) -> None:
+    """A batch run directory of the same flight gives the same figures as the SITL one."""
+    t, pos, vel, leader = _flock()
+    keep = t >= 2.0 - 1e-9
+    (tmp_path / "s").mkdir()
+    sitl = _sitl_dir(tmp_path / "s")
+    batch = tmp_path / "b"
+    batch.mkdir()
+    q = np.repeat((leader[keep, :3] + 0.3)[:, None, :], 4, axis=1)
+    np.savez(batch / "series.npz", times=t[keep], pos=pos[keep], vel=vel[keep], truth_leader_state=leader[keep],
+             ctrl_kcf_initialised=np.ones(q.shape[:2]), ctrl_kcf_q_hat_n_m=q[..., 0], ctrl_kcf_q_hat_e_m=q[..., 1],
+             ctrl_kcf_q_hat_d_m=q[..., 2])
+    (batch / "metrics.json").write_text(json.dumps({"scenario": "flock50", "n_drones": 4, "seed": 3, "collisions": 0,
+                                                    "crashed": 0, "min_distance_m": 14.9, "bus": {"sent": 1}}))
+    assert main(["report", str(batch)]) == 0
+    mb = json.loads((batch / "metrics.json").read_text())
+    ms = write_report(sitl)
+    for k in ("consensus_time_s", "kcf_error_final_m", "order", "algebraic_connectivity_min", "mean_nn_distance_m",
+              "min_distance_m", "n_drones", "collisions"):
+        assert mb[k] == pytest.approx(ms[k], abs=0.02), k
+    assert mb["source"] == "batch" and mb["seed"] == 3
+    assert (batch / "batch_metrics.json").is_file()
+    assert main(["report", str(batch)]) == 0  # idempotent: batch summary kept aside
+    assert json.loads((batch / "metrics.json").read_text())["seed"] == 3
+
+
+def test_report_errors(tmp_path: Path) -> None:
+    assert main(["report", str(tmp_path / "missing")]) == 2
+    assert main(["report", str(tmp_path)]) == 2  # empty directory
+
+
+def test_trials_batch_consensus(tmp_path: Path) -> None:
+    sc = tmp_path / "ring.toml"
+    sc.write_text('[scenario]\nname = "ring"\n[fleet]\nn_drones = 2\nduration_s = 1.0\n'
+                  '[world]\nkind = "empty"\n[controller]\nname = "consensus"\n')
+    out = tmp_path / "trials"
+    assert main(["trials", str(sc), "--trials", "2", "--seed", "5", "--workers", "2", "--out", str(out)]) == 0
+    rows = [json.loads(x) for x in (out / "trials.jsonl").read_text().splitlines()]
+    assert sorted(r["seed"] for r in rows) == [5, 6] and all(r["ok"] for r in rows)
+    agg = json.loads((out / "aggregate.json").read_text())
+    assert agg["trials"] == 2 and agg["success_rate"] == 1.0
+    assert agg["metrics"]["n_drones"]["mean"] == 2.0
+    assert "min_distance_m" in agg["metrics"]
+    assert any((out / h).stat().st_size > 0 for h in agg["histograms"])
