@@ -15,7 +15,7 @@ sim-s of sim time, truth at 50 Hz, polls (deliver + neighbours) at 50 Hz, range 
 grid, p_loss 0.05, latency 20 ms, jitter 10 ms, seed 7 (--ideal: infinite range, no loss, no
 latency). Mode "ingest" feeds every receiver the raw payload (the companion path), "shared"
 decodes once and calls BusReceiver.ingest_msg on every receiver (the batch path). Prints
-receiver-messages/s, us per receiver-message (all receive work divided by the number of
+receiver-messages per CPU second, CPU us per receiver-message (all receive work divided by the number of
 (message, receiver) pairs), the implied share of one core at 1000 msg/s, and a digest of all
 counters (same seed -> same digest, in every mode and before/after an optimisation).
 """
@@ -117,7 +117,7 @@ def run_receive_only(n: int, sim_s: float, mode: str, ideal: bool, block_len: in
     tick_s = 0.01  # 100 Hz base tick: truth and polls every 2 ticks (50 Hz), publish every 5 (20 Hz)
     t_truth = t_ingest = t_deliver = t_nbs = 0.0
     n_pairs = n_nb = 0
-    clock = time.perf_counter
+    clock = time.process_time  # CPU time of this process: robust on a shared, loaded machine
     for k in range(int(round(sim_s / tick_s)) + 1):
         t = k * tick_s
         pos = pos0 + vel * t

@@ -5,6 +5,7 @@ and the 3-drone race; figures (matplotlib Agg) and numbers into bench/results/ra
     python bench/bench_race.py single --trials 100 --workers 2 [--deadline-min M]
     python bench/bench_race.py race3  --trials 100 --workers 2 [--deadline-min M]
     python bench/bench_race.py plot                           # figures from the saved results
+    python bench/bench_race.py summary                        # SUMMARY.md tables
 
 With --deadline-min the trials run in chunks of 2 x workers until the wall-clock budget is spent
 (the count actually run is what is reported).
@@ -131,9 +132,65 @@ def cmd_plot(a: argparse.Namespace) -> None:
             plt.close(fig)
 
 
+def _f(v: Any, fmt: str = "{:.1f}") -> str:
+    return "-" if v is None else fmt.format(v)
+
+
+def cmd_summary(a: argparse.Namespace) -> None:
+    """Markdown tables of the saved results -> bench/results/racing/SUMMARY.md (and stdout)."""
+    lines = ["# Racing (paper 001) - measured 2026-12-14, 2-core shared machine (loaded), batch runner", ""]
+    if (OUT / "runs" / "sweep" / "trials.jsonl").exists():
+        rows, _, _ = _load("sweep")
+        ok = [r for r in rows if r.get("all_finished")]
+        lines += [f"## Fig. 1 sweep (eta, zeta in {{0.1, 1, 10}} x rho in {{1..5}}, seed {rows[0]['seed']}, "
+                  f"1 trial each, time limit {rows[0]['overrides']['world.time_limit_s']:g} s)", "",
+                  f"{len(ok)}/{len(rows)} configurations finish. Completion time (s), DNF = did not finish:", "",
+                  "| eta | zeta | " + " | ".join(f"rho={r:g}" for r in RHOS) + " |",
+                  "|---|---|" + "---|" * len(RHOS)]
+        for e, z in itertools.product(ETAS, ZETAS):
+            cells = []
+            for rho in RHOS:
+                r = next(r for r in rows if r["overrides"]["controller.params.eta"] == e
+                         and r["overrides"]["controller.params.zeta"] == z and r["overrides"]["controller.params.rho"] == rho)
+                d = r["drones"][0] if r.get("drones") else {}
+                cells.append(_f(r.get("finish_time_s")) if r.get("all_finished") else f"DNF ({d.get('dnf_reason')})")
+            lines.append(f"| {e:g} | {z:g} | " + " | ".join(cells) + " |")
+        lines.append("")
+    for name, title in (("single", "Single drone, tuned weights (Qwak)"), ("race3", "3-drone race (Qwak, Wark, Kupo)")):
+        if not (OUT / "runs" / name / "aggregate.json").exists():
+            continue
+        rows, agg, _ = _load(name)
+        ft, col = agg["finish_time_s"], agg["collisions"]
+        lines += [f"## {title}: {agg['trials']} randomised trials (seeds {rows[0]['seed']}..{rows[-1]['seed']})", "",
+                  "| config | runs | completions | completion rate | mean finish (s) |", "|---|---|---|---|---|"]
+        for cs, b in agg["by_name"].items():
+            lines.append(f"| {cs} | {b['runs']} | {b['completions']} | {100 * b['completion_rate']:.1f} % | "
+                         f"{_f(b['mean_time_s'])} |")
+        cu, oe, te = agg["compute_us"], agg["obs_err_m"], agg["track_err_m"]
+        lines += ["", f"- all drones: completion rate {100 * agg['completion_rate']:.1f} % "
+                  f"({agg['completions']}/{agg['drone_runs']}); trials with every drone finished "
+                  f"{100 * agg['all_finished_rate']:.1f} %",
+                  f"- finish time: mean {_f(ft['mean'])} s, median {_f(ft['median'])} s, p5..p95 "
+                  f"{_f(ft['p5'])}..{_f(ft['p95'])} s, min..max {_f(ft['min'])}..{_f(ft['max'])} s",
+                  f"- collisions: drone-drone {col['drone_drone']} (trials with one: {col['trials_with_drone_collision']}),"
+                  f" ring frame {col['world']}, ground {col['ground']}; DNF reasons {agg['dnf_reasons'] or '-'}",
+                  f"- controller compute per step: p50 {_f(cu.get('p50'), '{:.0f}')} us, p99 {_f(cu.get('p99'), '{:.0f}')}"
+                  f" us, max {_f(cu.get('max'), '{:.0f}')} us (n = {cu.get('n')})",
+                  f"- observer position error: mean {_f(oe.get('mean'), '{:.3f}')} m, p95 {_f(oe.get('p95'), '{:.3f}')} m;"
+                  f" distance from the reference line: mean {_f(te.get('mean'), '{:.3f}')} m, p95 "
+                  f"{_f(te.get('p95'), '{:.3f}')} m"]
+        if agg.get("min_distance_m"):
+            md = agg["min_distance_m"]
+            lines.append(f"- closest approach of two drones: min {md['min']:.2f} m, median of trials {md['median']:.2f} m")
+        lines.append("")
+    text = "\n".join(lines)
+    (OUT / "SUMMARY.md").write_text(text, encoding="utf-8")
+    print(text)
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
-    p.add_argument("what", choices=["sweep", "single", "race3", "plot"])
+    p.add_argument("what", choices=["sweep", "single", "race3", "plot", "summary"])
     p.add_argument("--trials", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2)
@@ -141,7 +198,7 @@ def main() -> None:
     p.add_argument("--time-limit", type=float, default=120.0, help="sweep: race time limit (s)")
     a = p.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
-    {"sweep": cmd_sweep, "single": cmd_single, "race3": cmd_race3, "plot": cmd_plot}[a.what](a)
+    {"sweep": cmd_sweep, "single": cmd_single, "race3": cmd_race3, "plot": cmd_plot, "summary": cmd_summary}[a.what](a)
 
 
 if __name__ == "__main__":

@@ -82,6 +82,15 @@ def _read_key(path: Path) -> bytes:
     return key
 
 
+def _percentiles(samples_s: list[float]) -> dict[str, float] | None:
+    """p50/p99/max in ms of setpoint ages at the autopilot (None when no drone flew OFFBOARD)."""
+    if not samples_s:
+        return None
+    a = np.asarray(samples_s) * 1e3
+    return {"p50": round(float(np.percentile(a, 50)), 2), "p99": round(float(np.percentile(a, 99)), 2),
+            "max": round(float(a.max()), 2), "samples": int(a.size)}
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.cmd == "run":
@@ -164,6 +173,7 @@ def run(args: argparse.Namespace) -> int:
         metrics = sim.metrics()
         metrics.update({"wall_time_s": round(wall, 3), "real_time_factor": round(sim.t_s / max(wall, 1e-9), 3),
                         "lockstep_timeouts": runner.stats.lockstep_timeouts,
+                        "setpoint_age_ms": _percentiles(runner.stats.setpoint_age_s),
                         "mavlink": {i + 1: endpoints.counters(i) for i in range(args.drones)}})
         if recorder is not None:
             recorder.save()

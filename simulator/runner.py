@@ -34,6 +34,7 @@ class RunnerStats:
     lockstep_timeouts: int = 0
     lockstep_waits: int = 0
     rtf: float = 0.0
+    setpoint_age_s: list[float] = field(default_factory=list)  # offboard drones, sampled each 20 ms tick
     _rtf_mark: tuple[float, float] = (0.0, 0.0)  # (wall, sim)
 
     def update_rtf(self, wall_s: float, sim_s: float) -> None:
@@ -102,9 +103,17 @@ class SitlRunner:
                 self._sensors = {}
             if self.endpoints is not None:
                 self.endpoints.send_due(t, self._sensors)
-        if self.truth_publisher is not None and t + 1e-9 >= self._next_truth_t:
+        if t + 1e-9 >= self._next_truth_t:
             self._next_truth_t = t + self.truth_period_s
-            self.truth_publisher.publish(t, self.sim.physics.pos_ned_m)
+            self._sample_setpoint_age()
+            if self.truth_publisher is not None:
+                self.truth_publisher.publish(t, self.sim.physics.pos_ned_m)
+
+    def _sample_setpoint_age(self) -> None:
+        ap = self.sim.autopilot
+        off = (ap.mode == 5) & ap.armed  # FlightMode.OFFBOARD
+        if np.any(off) and len(self.stats.setpoint_age_s) < 2_000_000:
+            self.stats.setpoint_age_s.extend((ap.t_s - ap.sp_rx_t_s[off]).tolist())
 
     def _advance(self, sim_dt_s: float) -> None:
         steps = int(round(sim_dt_s / self.sim.dt_s))

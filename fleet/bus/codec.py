@@ -97,6 +97,7 @@ def encode_state(
 
 
 _F8 = np.dtype("<f8")
+_new = object.__new__
 _NO_BLOCK = np.zeros(0)
 _NO_BLOCK.flags.writeable = False
 _BLOCK_STRUCTS: dict[int, struct.Struct] = {}  # k -> "<kd", compiled on first use
@@ -162,7 +163,11 @@ def decode_state(
             buf = bytes(buf)  # views must not alias a mutable buffer
         tpv = np.frombuffer(buf, dtype=_F8, count=7, offset=8)
         block = np.frombuffer(buf, dtype=_F8, count=k, offset=HEADER_SIZE) if k else _NO_BLOCK
-        return StateMsg(drone_id, seq, t_s, tpv[1:4], tpv[4:7], block, size), None
+        msg = _new(StateMsg)  # frozen-dataclass __init__ costs ~2x; same fields, same object
+        msg.__dict__.update(
+            drone_id=drone_id, seq=seq, t_s=t_s, pos_ned_m=tpv[1:4], vel_ned_mps=tpv[4:7], block=block, size_bytes=size
+        )
+        return msg, None
     except Exception:  # hostile input must never escape as an exception
         return None, "bad_length"
 

@@ -31,6 +31,12 @@ r = lateral distance from the ring axis):
   p_ref = c + n min(s, -upstream_m) (onto the axis, and back upstream if too close), v_ref = 0.
 - hold (no ring sensed: finished, DNF or before the first reading): hover at the latched point.
 Attitude reference: roll = pitch = 0, yaw = atan2(n_e, n_n); rate reference 0.
+
+Scenarios: the schema is registered with fleet.scenario (``[controller.params]``, defaults
+filled). Per-drone configurations: ``drone_presets = "qwak,wark,kupo"`` (PRESETS; drone i takes
+entry i mod len, its keys override the shared params). ``on_mission_start`` re-initialises the
+observer and restarts the statistics; ``metrics()`` adds the latest estimate and reference
+(``est_t_s``, ``p_hat_{n,e,d}``, ``p_ref_{n,e,d}``) for the trial runner's error figures.
 """
 
 from __future__ import annotations

@@ -337,6 +337,12 @@ class RingWorld(World):
         t_prev, self.t_s = self.t_s, float(t_s)
         if prev is None or t_s < self.start_t_s:
             return
+        # fast path: no ring plane crossed by any drone this step (the usual case) -> no event
+        cn = np.einsum("kj,kj->k", self.centres, self.normals)
+        d0, d1 = prev @ self.normals.T - cn, pos @ self.normals.T - cn
+        if not np.any(((d0 < 0.0) != (d1 < 0.0)) | (np.abs(d0) < 1e-9) | (np.abs(d1) < 1e-9)):
+            self._time_limit()
+            return
         racing = self.racing.copy()
         event, frac, frame_any = self.classify(prev, pos)
         hit = racing & (frame_any | (event == FRAME))
@@ -356,9 +362,12 @@ class RingWorld(World):
             self.finished[done] = True
             self.finish_t_s[done] = self.ring_t_s[done, -1]
             self.next_ring[done] = self.n_rings - 1  # stays a valid index; finished flag rules
-        late = self.racing & (self.t_s - self.start_t_s > self.cfg["time_limit_s"])
-        for i in np.flatnonzero(late):
-            self.mark_dnf(int(i), "time limit")
+        self._time_limit()
+
+    def _time_limit(self) -> None:
+        if self.t_s - self.start_t_s > self.cfg["time_limit_s"]:
+            for i in np.flatnonzero(self.racing):
+                self.mark_dnf(int(i), "time limit")
 
     def hits(self, pos_ned_m: np.ndarray, prev_pos_ned_m: np.ndarray, radius_m: float) -> WorldHits:
         """Frame hits found by step() since the last call (arguments unused: step() did the

@@ -40,8 +40,9 @@ def test_tiny_trials_have_documented_keys(tiny: list[dict]) -> None:
 
 
 def _synthetic(trial: int, finished: list[bool], times: list[float | None], drone_col: int = 0) -> dict:
+    pairs = enumerate(zip(finished, times, strict=True))
     drones = [{"drone": i, "name": ["Qwak", "Wark", "Kupo"][i], "finished": f, "time_s": t,
-               "dnf_reason": None if f else "missed ring 3"} for i, (f, t) in enumerate(zip(finished, times, strict=True))]
+               "dnf_reason": None if f else "missed ring 3"} for i, (f, t) in pairs]
     return {"trial": trial, "n_drones": len(drones), "drones": drones, "all_finished": all(finished),
             "collisions": {"drone": drone_col, "world": 0, "ground": 0}, "min_distance_m": 1.0 + trial,
             "samples": {"compute_us": [100.0 * (trial + 1)] * 10}}
