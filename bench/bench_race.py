@@ -122,8 +122,17 @@ def cmd_plot(a: argparse.Namespace) -> None:
             x = np.asarray(x, dtype=float)
             fig, ax = plt.subplots(figsize=(5, 3))
             if "compute" in label and x.size:
-                x = np.clip(x, 0, np.percentile(x, 99.9))
-            ax.hist(x, bins=bins, color="C0")
+                cpu = np.asarray(smp["compute_cpu_us"], dtype=float)
+                edges = np.logspace(1.5, np.log10(max(x.max(), 1e3)), bins)
+                ax.hist(x, bins=edges, color="C0", alpha=0.7, label="wall (perf_counter)")
+                if cpu.size:
+                    ax.hist(cpu, bins=edges, color="C1", alpha=0.7, label="thread CPU")
+                ax.axvline(500.0, color="k", ls="--", lw=0.8, label="0.5 ms goal")
+                ax.set_xscale("log")
+                ax.set_yscale("log")
+                ax.legend(fontsize=7)
+            else:
+                ax.hist(x, bins=bins, color="C0")
             ax.set_xlabel(label)
             ax.set_ylabel("count")
             ax.set_title(f"{len(rows)} single-drone trials (n = {x.size})", fontsize=9)
@@ -150,8 +159,9 @@ def cmd_summary(a: argparse.Namespace) -> None:
         for e, z in itertools.product(ETAS, ZETAS):
             cells = []
             for rho in RHOS:
-                r = next(r for r in rows if r["overrides"]["controller.params.eta"] == e
-                         and r["overrides"]["controller.params.zeta"] == z and r["overrides"]["controller.params.rho"] == rho)
+                r = next(r for r in rows if (r["overrides"]["controller.params.eta"], r["overrides"]
+                                             ["controller.params.zeta"], r["overrides"]["controller.params.rho"])
+                         == (e, z, rho))
                 d = r["drones"][0] if r.get("drones") else {}
                 cells.append(_f(r.get("finish_time_s")) if r.get("all_finished") else f"DNF ({d.get('dnf_reason')})")
             lines.append(f"| {e:g} | {z:g} | " + " | ".join(cells) + " |")
@@ -166,22 +176,27 @@ def cmd_summary(a: argparse.Namespace) -> None:
         for cs, b in agg["by_name"].items():
             lines.append(f"| {cs} | {b['runs']} | {b['completions']} | {100 * b['completion_rate']:.1f} % | "
                          f"{_f(b['mean_time_s'])} |")
-        cu, oe, te = agg["compute_us"], agg["obs_err_m"], agg["track_err_m"]
+        cu, oe, te, cc = agg["compute_us"], agg["obs_err_m"], agg["track_err_m"], agg.get("compute_cpu_us", {})
         lines += ["", f"- all drones: completion rate {100 * agg['completion_rate']:.1f} % "
                   f"({agg['completions']}/{agg['drone_runs']}); trials with every drone finished "
                   f"{100 * agg['all_finished_rate']:.1f} %",
                   f"- finish time: mean {_f(ft['mean'])} s, median {_f(ft['median'])} s, p5..p95 "
                   f"{_f(ft['p5'])}..{_f(ft['p95'])} s, min..max {_f(ft['min'])}..{_f(ft['max'])} s",
-                  f"- collisions: drone-drone {col['drone_drone']} (trials with one: {col['trials_with_drone_collision']}),"
+                  f"- collisions: drone-drone {col['drone_drone']} "
+                  f"(trials with one: {col['trials_with_drone_collision']}),"
                   f" ring frame {col['world']}, ground {col['ground']}; DNF reasons {agg['dnf_reasons'] or '-'}",
-                  f"- controller compute per step: p50 {_f(cu.get('p50'), '{:.0f}')} us, p99 {_f(cu.get('p99'), '{:.0f}')}"
-                  f" us, max {_f(cu.get('max'), '{:.0f}')} us (n = {cu.get('n')})",
-                  f"- observer position error: mean {_f(oe.get('mean'), '{:.3f}')} m, p95 {_f(oe.get('p95'), '{:.3f}')} m;"
+                  f"- controller compute per step: p50 {_f(cu.get('p50'), '{:.0f}')} us, "
+                  f"p99 {_f(cu.get('p99'), '{:.0f}')}"
+                  f" us, max {_f(cu.get('max'), '{:.0f}')} us (wall, n = {cu.get('n')}); thread CPU p50 "
+                  f"{_f(cc.get('p50'), '{:.0f}')} us, p99 {_f(cc.get('p99'), '{:.0f}')} us (n = {cc.get('n')})",
+                  f"- observer position error: mean {_f(oe.get('mean'), '{:.3f}')} m, "
+                  f"p95 {_f(oe.get('p95'), '{:.3f}')} m;"
                   f" distance from the reference line: mean {_f(te.get('mean'), '{:.3f}')} m, p95 "
                   f"{_f(te.get('p95'), '{:.3f}')} m"]
         if agg.get("min_distance_m"):
             md = agg["min_distance_m"]
-            lines.append(f"- closest approach of two drones: min {md['min']:.2f} m, median of trials {md['median']:.2f} m")
+            lines.append(f"- closest approach of two drones: min {md['min']:.2f} m, "
+                         f"median of trials {md['median']:.2f} m")
         lines.append("")
     text = "\n".join(lines)
     (OUT / "SUMMARY.md").write_text(text, encoding="utf-8")

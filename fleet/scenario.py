@@ -129,6 +129,28 @@ def _validate_rings_world(cfg: Mapping[str, Any]) -> dict[str, Any]:
         raise ScenarioError(str(e)) from None
 
 
+def _validate_grid_world(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """Grid world (formation): built once to check every key (GridWorld raises naming the key);
+    the config is returned unchanged (its [wind] table too, which the runners pass to Simulation)."""
+    from simulator.physics.wind import WindConfig
+    from simulator.worlds.grid import GridWorld
+    from simulator.worlds.obstacles import ObstacleError
+
+    if not isinstance(cfg, Mapping):
+        raise ScenarioError(f"world: expected a table, got {cfg!r}")
+    try:
+        GridWorld({k: v for k, v in cfg.items() if k != "wind"}, 1, 0)
+    except (ObstacleError, KeyError, TypeError, ValueError) as e:
+        raise ScenarioError(f"world: {e}") from None
+    wind = cfg.get("wind")
+    if wind is not None:
+        try:
+            WindConfig.from_dict(dict(wind))
+        except (TypeError, ValueError) as e:
+            raise ScenarioError(f"world.wind: {e}") from None
+    return dict(cfg)
+
+
 def _validate_empty_world(cfg: Mapping[str, Any]) -> dict[str, Any]:
     return validate_section(cfg, {"kind": Field("str", "empty")}, "world")
 
@@ -137,6 +159,7 @@ WORLD_VALIDATORS: dict[str, Callable[[Mapping[str, Any]], dict[str, Any]]] = {
     "leader": _validate_leader_world,
     "empty": _validate_empty_world,
     "rings": _validate_rings_world,
+    "grid": _validate_grid_world,
 }
 
 

@@ -25,13 +25,15 @@ A trial dict (JSON-ready; ``samples`` holds lists):
     finished drones or None),
     collisions {drone, world, ground, total} (events; "drone" = drone-drone pairs),
     collision_events [...], min_distance_m (closest approach of two flying drones, None if n = 1),
-    compute_us, obs_err_m, track_err_m, ref_err_m: stats {n, mean, p50, p95, p99, max} pooled over drones,
+    compute_us, compute_cpu_us, obs_err_m, track_err_m, ref_err_m: stats {n, mean, p50, p95, p99, max}
+    pooled over drones,
     drones: per drone {drone, name, finished, time_s, rings_passed, dnf_reason, max_pass_offset_m,
     compute_us, obs_err_m, track_err_m, ref_err_m},
-    samples (only with keep_samples): {compute_us, obs_err_m, track_err_m, ref_err_m} lists.
+    samples (only with keep_samples): {compute_us, compute_cpu_us, obs_err_m, track_err_m, ref_err_m} lists.
 
 Definitions: compute_us = wall time of each ``lqr_race`` ``update()`` since mission start
-(``compute_times_ns``); obs_err_m = |p_hat - p_true| (observer position estimate against the
+(``compute_times_ns``; on a loaded machine it includes preemption), compute_cpu_us = its thread
+CPU time (``cpu_times_ns``); obs_err_m = |p_hat - p_true| (observer position estimate against the
 true position interpolated at the estimate's telemetry time); track_err_m = distance of the true
 position from the reference line (the axis of the drone's next ring) while racing; ref_err_m =
 |p_true - p_ref| (p_ref includes the carrot look-ahead). Samples every 0.1 s of sim time.
@@ -53,7 +55,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import multiprocessing as mp
 import sys
 import time
@@ -63,7 +64,7 @@ from typing import Any
 
 import numpy as np
 
-SAMPLE_KEYS = ("compute_us", "obs_err_m", "track_err_m", "ref_err_m")
+SAMPLE_KEYS = ("compute_us", "compute_cpu_us", "obs_err_m", "track_err_m", "ref_err_m")
 Progress = Callable[[int, int, dict[str, Any]], None]
 
 
@@ -90,6 +91,10 @@ def _errors(res: Any, t0: float) -> dict[int, dict[str, np.ndarray]]:
     racing = np.ones(pos.shape[:2], dtype=bool)
     if "finished" in tr and "dnf" in tr:
         racing = ~(tr["finished"].astype(bool) | tr["dnf"].astype(bool))
+    for e in res.sim_metrics.get("collision_events", []):  # a crashed drone is out from its crash on
+        for j in (e["drone"], e["other"]):
+            if 0 <= j < res.n_drones:
+                racing[times >= e["t_s"], j] = False
     for i in range(res.n_drones):
         d: dict[str, np.ndarray] = {"obs_err_m": np.array([]), "track_err_m": np.array([]),
                                     "ref_err_m": np.array([])}
@@ -166,10 +171,10 @@ def run_one(scenario_path: str, trial: int, seed: int, overrides: Mapping[str, A
                 reason = f"collision with drone {crash['other'] if crash['drone'] == i else crash['drone']}"
         else:
             reason = w.get("dnf_reason") or "mission ended"
-        ct = getattr(c, "compute_times_ns", None)
+        ct, cc = getattr(c, "compute_times_ns", None), getattr(c, "cpu_times_ns", None)
         cus = ct() / 1e3 if ct is not None else np.array([])
         e = errs[i]
-        per = {"compute_us": cus, **e}
+        per = {"compute_us": cus, "compute_cpu_us": cc() / 1e3 if cc is not None else np.array([]), **e}
         for k in SAMPLE_KEYS:
             pooled[k].append(np.asarray(per[k], dtype=float))
         drones.append({
@@ -353,8 +358,8 @@ def main(argv: list[str] | None = None) -> int:
     agg = aggregate(res)
     if args.out:
         write_results(args.out, res, agg)
-    print(json.dumps({k: v for k, v in agg.items()}, indent=2, default=_json_default))
-    return 0 if not math.isnan(float(agg["completion_rate"] or 0.0)) else 1
+    print(json.dumps(agg, indent=2, default=_json_default))
+    return 0
 
 
 if __name__ == "__main__":

@@ -67,12 +67,12 @@ def find_scenario(name_or_path: str | Path) -> Path:
 
 
 def world_arg(builtin: str, scenario: Any, run_dir: Path) -> str:
-    """The `sitl run --world` value: the built-in world if it is shipped, else the scenario's [world]."""
+    """The `sitl run --world` value: the built-in world if named and shipped, else the scenario's [world]."""
     from importlib import resources
 
     from simulator.worlds.registry import BUILTIN
 
-    if builtin in BUILTIN and resources.files("simulator.worlds.data").joinpath(BUILTIN[builtin]).is_file():
+    if builtin and builtin in BUILTIN and resources.files("simulator.worlds.data").joinpath(BUILTIN[builtin]).is_file():
         return builtin
     import tomli_w
 
@@ -210,9 +210,9 @@ class Demo:
     # -- steps -------------------------------------------------------------------------------
     def start_sim(self) -> None:
         o = self.opt
-        args = ["-m", "simulator.cli", "run", "--drones", str(self.n), "--world",
-                world_arg(self.world_name, self.sc, self.run_dir), "--out", str(self.run_dir), "--base-port",
-                str(o.base_port), "--fleet", o.fleet, "--seed", str(self.seed)]
+        world = world_arg("" if o.scenario else self.world_name, self.sc, self.run_dir)
+        args = ["-m", "simulator.cli", "run", "--drones", str(self.n), "--world", world, "--out", str(self.run_dir),
+                "--base-port", str(o.base_port), "--fleet", o.fleet, "--seed", str(self.seed)]
         if o.lockstep:
             args.append("--lockstep")
         for name, val in self.sc.autopilot.items():

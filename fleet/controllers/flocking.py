@@ -171,6 +171,52 @@ def flocking_accel(
     return u[0] if single else u
 
 
+def flocking_accel_one(
+    q_i: np.ndarray,
+    p_i: np.ndarray,
+    q_j: np.ndarray,
+    p_j: np.ndarray,
+    leader_q: np.ndarray,
+    leader_p: np.ndarray,
+    leader_u: np.ndarray,
+    gamma: float,
+    prm: FlockingParams,
+) -> np.ndarray:
+    """Fast single-agent u_i (3,): the same law as :func:`flocking_accel`, neighbours (K, 3) all finite.
+
+    The per-tick path of the controller (one drone, up to ~49 neighbours); equality with
+    :func:`flocking_accel` is tested. Non-finite neighbours must be removed by the caller.
+    """
+    dq = q_j - q_i
+    dp = p_j - p_i
+    r = np.sqrt(np.einsum("kd,kd->k", dq, dq))
+    ok = r > 1e-9
+    if not ok.all():
+        dq, dp, r = dq[ok], dp[ok], r[ok]
+    u = np.zeros(3)
+    if r.size:
+        inside = r <= prm.d_max_m
+        w = np.where(inside, ((1.0 + r * r) ** -prm.beta - (1.0 + prm.d_max_m**2) ** -prm.beta) / prm.alpha, 0.0)
+        a_ij = r < prm.d_max_m
+        inner = np.einsum("kd,kd->k", dp, dq)
+        c1 = np.where(a_ij, prm.sigma1 / (2.0 * r * r) * inner, 0.0)
+        spring = a_ij if prm.potential == "paper" else a_ij & (r < prm.near_ratio * prm.R0_m)
+        c2 = np.where(spring, prm.sigma2 / (2.0 * r) * (r - prm.R0_m), 0.0)
+        if prm.coupling_dt_s > 0:
+            g_i = prm.k1 * w.sum() + prm.k2 * prm.sigma1 / 2.0 * a_ij.sum()
+            s_i = min(1.0, prm.coupling_cap / (prm.coupling_dt_s * max(g_i, 1e-12)))
+            w = w * s_i
+            c1 = c1 * s_i
+        u = prm.k1 * (w @ dp) + prm.k2 * ((c1 + c2) @ dq)
+    if gamma and np.isfinite(leader_q).all() and np.isfinite(leader_p).all() and np.isfinite(leader_u).all():
+        u = u + gamma * (leader_u - prm.k3 * (q_i - leader_q) - prm.k4 * (p_i - leader_p))
+    if prm.a_max_mps2 > 0:
+        nrm = float(np.sqrt(u @ u))
+        if nrm > prm.a_max_mps2:
+            u = u * (prm.a_max_mps2 / nrm)
+    return u
+
+
 def flocking_accel_all(
     q: np.ndarray,
     p: np.ndarray,

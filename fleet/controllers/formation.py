@@ -27,7 +27,8 @@ from __future__ import annotations
 import copy
 import json
 import math
-from collections.abc import Mapping
+import time
+from collections.abc import Generator, Mapping
 from typing import Any
 
 import numpy as np
@@ -59,6 +60,8 @@ SCENARIO_SCHEMA: dict[str, tuple[str, tuple[float, float] | None, Any, str]] = {
     "accel_max_mps2": ("float", (0.1, 100.0), 8.0, "cap on |U_i| (m/s^2)"),
     "leader_accel_ff": ("bool", None, False, "add the leader acceleration (not in the paper)"),
     "t_start_s": ("float", (0.0, 3600.0), 5.0, "sim time at which the leader leaves the start (s)"),
+    "mission_delay_s": ("float", (-1.0, 3600.0), -1.0, "if >= 0: on mission start the leader departs this long "
+                        "after it (overrides t_start_s); -1: depart at t_start_s"),
     "yaw_rad": ("float", (-math.pi, math.pi), 0.0, "yaw setpoint (rad)"),
     "max_tilt_deg": ("float", (1.0, 80.0), 35.0, "tilt limit of the accel -> attitude conversion (deg)"),
     "planner_id": ("int", (0, 10000), 0, "the drone that replans on newly sensed obstacles"),
@@ -66,14 +69,110 @@ SCENARIO_SCHEMA: dict[str, tuple[str, tuple[float, float] | None, Any, str]] = {
     "replan_inflate_m": ("float", (0.0, 20.0), 7.0, "cells within this of a sensed point become blocked (m)"),
     "replan_min_interval_s": ("float", (0.0, 600.0), 3.0, "newly sensed cells are batched for this long (s)"),
     "explained_tol_m": ("float", (0.0, 10.0), 0.5, "sensed points this close to a prior-map obstacle are ignored"),
+    "replan_iters_per_s": ("float", (0.0, 1e7), 3000.0,
+                           "Q-learning iterations per second of sim time while replanning (0: all in one call)"),
+    "replan_hold_tau_s": ("float", (0.1, 60.0), 1.0, "the leader reference slows with this time constant while "
+                          "a replan is in progress (s)"),
     "world": ("table", None, {}, "grid world config (GridWorld keys; its `map` is the prior map)"),
     "planner": ("table", None, {}, "Q-learning parameters (QLearningConfig fields)"),
     "spline": ("table", None, {}, "B-spline/timing parameters (SplineConfig fields)"),
 }
 
 
+# Flat scenario keys for the nested tables (fleet.scenario has no nested-table field kind):
+# world_<key> -> world[key], planner_<field> -> planner[field], spline_<field> -> spline[field];
+# world_generate_<key> -> world["generate"][key].
+WORLD_FLAT: dict[str, tuple[str, str]] = {
+    "shape_cells": ("floats", "grid cells [n_north, n_east, n_up]"), "cell_m": ("float", "cell edge (m)"),
+    "origin_ned_m": ("vec3", "grid corner (NED m)"), "start_cell": ("floats", "start cell [i, j, k]"),
+    "goal_cell": ("floats", "goal cell [i, j, k]"), "map": ("str", "prior obstacle map (TOML path or packaged name)"),
+    "inflate_m": ("float", "planner inflation (m)"), "generate_seed": ("int", "generated map: seed"),
+    "generate_n_columns": ("int", "generated map: columns"), "generate_n_boxes": ("int", "generated map: boxes"),
+    "generate_n_spheres": ("int", "generated map: spheres"),
+}  # fmt: skip
+_INT_WORLD = {"shape_cells", "start_cell", "goal_cell"}
+
+
+def _unflatten(params: Mapping[str, Any]) -> dict[str, Any]:
+    """Fold world_*/planner_*/spline_* keys into the nested tables; None values are dropped."""
+    out: dict[str, Any] = {}
+    nested: dict[str, dict[str, Any]] = {"world": {}, "planner": {}, "spline": {}}
+    for key, v in params.items():
+        if v is None:
+            continue
+        head, _, rest = key.partition("_")
+        if key in SCENARIO_SCHEMA:
+            out[key] = v
+        elif head == "world" and rest in WORLD_FLAT:
+            if rest.startswith("generate_"):
+                nested["world"].setdefault("generate", {})[rest[9:]] = int(v)
+            else:
+                nested["world"][rest] = [int(x) for x in v] if rest in _INT_WORLD else v
+        elif head in ("planner", "spline") and rest:
+            nested[head][rest] = v
+        else:
+            out[key] = v
+    for tab, flat in nested.items():
+        if flat:
+            merged = dict(out.get(tab) or {})
+            if tab == "world" and "generate" in flat and "generate" in merged:
+                flat["generate"] = {**dict(merged["generate"]), **flat["generate"]}
+            merged.update(flat)
+            out[tab] = merged
+    offs = out.get("offsets_ned_m")
+    if offs is not None and np.asarray(offs, dtype=float).ndim == 1:  # flat [n0, e0, d0, n1, ...]
+        a = np.asarray(offs, dtype=float)
+        if a.size % 3:
+            raise ValueError(f"formation: 'offsets_ned_m' flat list needs 3 numbers per slot, got {a.size}")
+        out["offsets_ned_m"] = a.reshape(-1, 3).tolist()
+    return out
+
+
+def scenario_fields() -> dict[str, Any]:
+    """SCENARIO_SCHEMA (tuples) -> fleet.scenario Field objects, plus the flat nested-table keys.
+
+    Flat keys default to None (absent: the table's own default). offsets_ned_m is a flat list of
+    3 numbers per slot; gamma1/gamma2/a_i0 are scalars in a scenario file (per-drone lists only in
+    a params dict).
+    """
+    from dataclasses import MISSING
+    from dataclasses import fields as dc_fields
+
+    from fleet.scenario import Field
+
+    kinds = {"float": "float", "int": "int", "bool": "bool", "str": "str", "float|list[float]": "float",
+             "list[list[float]]": "floats"}
+    out: dict[str, Any] = {}
+    for key, (typ, rng, default, doc) in SCENARIO_SCHEMA.items():
+        if typ == "table":
+            continue
+        lo, hi = rng if rng else (None, None)
+        choices = ("continuous", "paper") if typ == "str" else None
+        dflt = [float(x) for row in default for x in row] if typ == "list[list[float]]" else default
+        out[key] = Field(kinds[typ], dflt, lo, hi, choices, doc)
+    for key, (kind, doc) in WORLD_FLAT.items():
+        out[f"world_{key}"] = Field(kind, None, doc=f"prior map: {doc}")
+    for prefix, cls in (("planner", QLearningConfig), ("spline", SplineConfig)):
+        for f in dc_fields(cls):
+            t = f.type if isinstance(f.type, str) else f.type.__name__
+            kind = {"float": "float", "int": "int", "str": "str"}[t]
+            dv = None if f.default is MISSING else f.default
+            choices = ("heuristic", "zero") if f.name == "init" else None
+            out[f"{prefix}_{f.name}"] = Field(kind, None, choices=choices, doc=f"{prefix}.{f.name} (default {dv})")
+    return out
+
+
+def _register_schema() -> None:
+    try:
+        from fleet.scenario import register_controller_schema
+    except ImportError:  # pragma: no cover - partial checkout
+        return
+    register_controller_schema("formation", scenario_fields())
+
+
 def validate_params(params: Mapping[str, Any]) -> dict[str, Any]:
-    """Defaults filled in; raises ValueError naming the bad key."""
+    """Defaults filled in; raises ValueError naming the bad key. Accepts nested tables or flat keys."""
+    params = _unflatten(params)
     bad = sorted(set(params) - set(SCENARIO_SCHEMA))
     if bad:
         raise ValueError(f"formation: unknown key(s) {bad}; allowed: {sorted(SCENARIO_SCHEMA)}")
@@ -194,6 +293,17 @@ class FormationController(Controller):
         self.replans = 0
         self.replan_wall_s = 0.0
         self._last_replan_t = -math.inf
+        self._session: Generator[None, None, TrainResult] | None = None  # replan in progress
+        self._session_t = 0.0
+        self._iter_credit = 0.0
+        self._hold: tuple[float, float, float] | None = None  # (t start, path time, tau) while replanning
+        self._mask = np.zeros(self.grid.shape, dtype=bool)  # cells of the replan in progress
+        self._recheck = False
+        self.replan_episodes = 0
+        self.max_update_wall_s = 0.0
+        m = int(math.ceil(self.p["replan_inflate_m"] / self.grid.cell_m)) + 1
+        rng = np.arange(-m, m + 1)
+        self._nbhd = np.stack(np.meshgrid(rng, rng, rng, indexing="ij"), axis=-1).reshape(-1, 3)
         self._block = np.zeros(BLOCK_SIZE)
         self._err = np.zeros(3)
         self._min_obs = math.inf
@@ -210,6 +320,11 @@ class FormationController(Controller):
             dt = max(0.0, t_s - self.bcast[1])
             p0, v0, a0 = self.bcast[2:5], self.bcast[5:8], self.bcast[8:11]
             return p0 + v0 * dt + 0.5 * a0 * dt * dt, v0 + a0 * dt, a0.copy()
+        if self._hold is not None:  # replan in progress: slow down along the old path (time warp)
+            t_r, tau_r, T = self._hold
+            w = math.exp(-max(0.0, t_s - t_r) / T)
+            p, v, a = self.traj.sample(tau_r + T * (1.0 - w))
+            return p, v * w, a * w * w - v * w / T
         return self.traj.sample(t_s - self.traj_t0)
 
     def _listen(self, t_s: float, neighbours: list[Neighbour]) -> None:
@@ -226,57 +341,126 @@ class FormationController(Controller):
             self.bcast = best
 
     def _maybe_replan(self, obs: Observation, p0: np.ndarray, v0: np.ndarray) -> None:
-        pts = obs.sensors.get("obstacles")
-        if self.planner is None or pts is None or len(pts) == 0:
+        """Map newly sensed obstacles; start, advance or finish a budgeted replan (see the module doc)."""
+        if self.planner is None:
             return
+        if self._session is not None:
+            self._note_cells(obs)  # keep mapping while training
+            self._advance_replan(obs.t_s)
+            return
+        retrain = self._recheck and self._hold is not None
+        self._recheck = False
+        if not self._note_cells(obs) and not retrain:
+            return
+        tau = obs.t_s - self.traj_t0
+        if not retrain:
+            if obs.t_s - self._last_replan_t < self.p["replan_min_interval_s"]:
+                return
+            # does it block the rest of the leader path (sampled every 0.5 s ahead)?
+            ts = np.arange(max(tau, 0.0), self.traj.duration_s + 0.5, 0.5)
+            ahead = self.grid.cell_of(self.traj.sample(ts)[0])
+            ahead = ahead[self.grid.inside(ahead)]
+            if not np.any(self.known_new[tuple(ahead.T)]):
+                return
+        # hold: the reference slows down along the old path; the replan starts where it will stop
+        T = self.p["replan_hold_tau_s"]
+        if self._hold is None:
+            self._hold = (obs.t_s, max(tau, 0.0), T)
+            self.version += 1  # the followers adopt the broadcast (slowing) reference
+        t_r, tau_r, T = self._hold
+        stop = self.traj.sample(tau_r + T)[0]
+        start = np.clip(self.grid.cell_of(stop), 0, np.array(self.grid.shape) - 1)
+        mask = self.known_new.copy()
+        mask[tuple(start)] = False
+        self._mask = mask
+        self._session = self.planner.replan_steps(mask, start=start)
+        self._session_t = obs.t_s
+        self._advance_replan(obs.t_s)
+
+    def _note_cells(self, obs: Observation) -> bool:
+        """Add cells within replan_inflate_m of sensed points the prior map does not explain; True if new."""
+        pts = obs.sensors.get("obstacles")
+        if pts is None or len(pts) == 0:
+            return False
         pts = np.asarray(pts, dtype=float).reshape(-1, 3)
         if self.prior.count:  # points the prior map explains are not news
             pts = pts[self.prior.min_distance(pts) > self.p["explained_tol_m"]]
         if len(pts) == 0:
             return
         r = self.p["replan_inflate_m"]
-        c = self.grid.cell_m
-        m = int(math.ceil(r / c)) + 1
-        rng = np.arange(-m, m + 1)
-        off = np.stack(np.meshgrid(rng, rng, rng, indexing="ij"), axis=-1).reshape(-1, 3)
         base = self.grid.cell_of(pts)
-        cells = (base[:, None, :] + off[None]).reshape(-1, 3)
+        cells = (base[:, None, :] + self._nbhd[None]).reshape(-1, 3)
         cells = cells[self.grid.inside(cells)]
         near = np.min(np.linalg.norm(self.grid.centers(cells)[:, None, :] - pts[None], axis=-1), axis=1) < r
         cells = cells[near]
-        new = np.zeros(self.grid.shape, dtype=bool)
-        new[tuple(cells.T)] = True
-        new &= ~self.planner.blocked & ~self.known_new
-        if not new.any():
+        cells = cells[~self.planner.blocked[tuple(cells.T)] & ~self.known_new[tuple(cells.T)]]
+        if len(cells) == 0:
+            return False
+        self.known_new[tuple(cells.T)] = True
+        return True
+
+    def _advance_replan(self, t_s: float) -> None:
+        """Run this tick's share of the Q-learning iterations; install the plan when training ends."""
+        assert self._session is not None
+        rate = self.p["replan_iters_per_s"]
+        if rate > 0:
+            self._iter_credit += rate * max(0.0, t_s - self._session_t)
+            n = max(1, int(self._iter_credit))
+            self._iter_credit -= n
+        else:
+            n = 1 << 62
+        self._session_t = t_s
+        res = None
+        for _ in range(n):
+            try:
+                next(self._session)
+            except StopIteration as stop:
+                res = stop.value
+                break
+        if res is None:
             return
-        self.known_new |= new
-        if obs.t_s - self._last_replan_t < self.p["replan_min_interval_s"]:
-            return
-        # does it block the rest of the leader path (sampled every 0.5 s ahead)?
-        tau = obs.t_s - self.traj_t0
-        ts = np.arange(max(tau, 0.0), self.traj.duration_s + 0.5, 0.5)
-        ahead = self.grid.cell_of(self.traj.sample(ts)[0])
-        ahead = ahead[self.grid.inside(ahead)]
-        if not np.any(self.known_new[tuple(ahead.T)]):
-            return
-        start = self.grid.cell_of(p0)
-        mask = self.known_new.copy()
-        mask[tuple(start)] = False
-        res = self.planner.replan(mask, start=start)
+        self._session = None
+        self._iter_credit = 0.0
         self.replan_wall_s += res.wall_s
-        if res.path is None:
-            return  # keep the old plan; logged through metrics
+        self.replan_episodes += res.episodes
+        self.known_new &= ~self._mask  # cells sensed during training stay pending
+        if res.path is not None and self.known_new.any():
+            cells = self.known_new[tuple(res.path.T)]
+            if np.any(cells):  # the new path crosses cells sensed meanwhile: train again, still holding
+                self._recheck = True
+                return
+        p0, v0, _ = self.leader_ref(t_s)
+        self._hold = None
+        self._last_replan_t = t_s
+        if res.path is None:  # keep the old plan (resume it from the held point); logged through metrics
+            self.traj_t0 = t_s - float(np.clip(self._hold_tau(p0), 0.0, self.traj.duration_s))
+            self.version += 1
+            return
         wp = np.vstack([p0[None], self.grid.centers(res.path)])
         traj, rep = fit_trajectory(wp, SplineConfig.from_dict(self.p["spline"]), None, v0_mps=float(np.linalg.norm(v0)))
         self.traj, self.fit_report, self.path_cells = traj, rep, res.path
-        self.traj_t0 = obs.t_s
+        self.traj_t0 = t_s
         self.version += 1
         self.replans += 1
-        self._last_replan_t = obs.t_s
-        self.known_new[:] = False
+
+    def _hold_tau(self, p: np.ndarray) -> float:
+        """Path time of the old trajectory closest to p (resuming after a failed replan)."""
+        ts = np.arange(0.0, self.traj.duration_s, 0.1)
+        return float(ts[np.argmin(np.linalg.norm(self.traj.sample(ts)[0] - p, axis=1))])
+
+    def on_mission_start(self, obs: Observation) -> None:
+        """With mission_delay_s >= 0 the version-0 leader departs mission_delay_s after the mission start."""
+        if self.p["mission_delay_s"] >= 0 and self.version == 0 and self.bcast is None:
+            self.traj_t0 = float(obs.t_s) + self.p["mission_delay_s"]
 
     # ---- control ------------------------------------------------------------------------
     def update(self, obs: Observation, neighbours: list[Neighbour]) -> Setpoint:
+        w0 = time.perf_counter()
+        sp = self._update(obs, neighbours)
+        self.max_update_wall_s = max(self.max_update_wall_s, time.perf_counter() - w0)
+        return sp
+
+    def _update(self, obs: Observation, neighbours: list[Neighbour]) -> Setpoint:
         t = obs.t_s
         self._listen(t, neighbours)
         p0, v0, a0 = self.leader_ref(t)
@@ -339,6 +523,14 @@ class FormationController(Controller):
             "replan_wall_s": self.replan_wall_s,
             "plan_train_wall_s": self.initial_train.wall_s,
             "plan_episodes": float(self.initial_train.episodes),
+            "replan_episodes": float(self.replan_episodes),
+            "replanning": float(self._session is not None),
+            "max_update_wall_s": self.max_update_wall_s,
+            "leader_ref_n_m": float(self._block[9]), "leader_ref_e_m": float(self._block[10]),
+            "leader_ref_d_m": float(self._block[11]),
             "min_sensed_obstacle_m": self._min_obs,
             "leader_min_clearance_m": self.fit_report.min_clearance_m,
         }
+
+
+_register_schema()

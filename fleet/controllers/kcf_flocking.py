@@ -22,9 +22,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from fleet.control.accel_to_attitude import accel_to_attitude
 from fleet.controllers.base import Controller, Neighbour, Observation, Setpoint, VehicleInfo, register
-from fleet.controllers.flocking import FlockingParams, flocking_accel
+from fleet.controllers.flocking import FlockingParams, flocking_accel_one
 from fleet.estimators.kcf import KalmanConsensusFilter
 from fleet.scenario import Field, ScenarioError, register_controller_schema, validate_section
 
@@ -63,6 +62,37 @@ KCF_SCHEMA: dict[str, Field] = {
     "dt_s": Field("float", 0.02, 1e-4, 1.0, doc="step assumed at the first tick"),
 }
 register_controller_schema("kcf", KCF_SCHEMA)
+
+
+def attitude_fast(
+    u: np.ndarray, yaw: float, mass_kg: float, max_thrust_N: float, g_mps2: float, max_tilt_rad: float,
+    min_thrust_N: float,
+) -> tuple[np.ndarray, float, np.ndarray]:
+    """Scalar :func:`fleet.control.accel_to_attitude.accel_to_attitude` for one (3,) demand.
+
+    Same limits and formulas (tested equal); returns (quat_wxyz, thrust_01, accel_limited).
+    """
+    ux, uy, uz = (float(c) if math.isfinite(c) else 0.0 for c in u)
+    a_v = min(max(g_mps2 - uz, min_thrust_N / mass_kg), max_thrust_N / mass_kg)
+    a_max = max_thrust_N / mass_kg
+    h = math.hypot(ux, uy)
+    h_max = min(a_v * math.tan(max_tilt_rad), math.sqrt(max(a_max * a_max - a_v * a_v, 0.0)))
+    if h > h_max:
+        ux, uy = ux * h_max / h, uy * h_max / h
+    spec = math.sqrt(ux * ux + uy * uy + a_v * a_v)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    if spec > 0:
+        roll = math.asin(min(1.0, max(-1.0, (uy * cy - ux * sy) / spec)))
+        pitch = math.atan2(-(ux * cy + uy * sy), a_v)
+    else:
+        roll = pitch = 0.0
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cz, sz = math.cos(yaw / 2), math.sin(yaw / 2)
+    quat = np.array([cr * cp * cz + sr * sp * sz, sr * cp * cz - cr * sp * sz,
+                     cr * sp * cz + sr * cp * sz, cr * cp * sz - sr * sp * cz])  # ZYX, as euler_zyx_to_quat_wxyz
+    thrust_01 = min(1.0, max(0.0, mass_kg * spec / max_thrust_N))
+    return quat, thrust_01, np.array([ux, uy, g_mps2 - a_v])
 
 
 @register
@@ -118,43 +148,53 @@ class KcfFlockingController(Controller):
                 z = None
 
         max_age = self.p["neighbour_max_age_s"]
-        ests, ages, qn, pn = [], [], [], []
-        for nb in neighbours:
-            if nb.drone_id == self.drone_id:
-                continue
-            age = t - float(nb.t_s)
-            if not math.isfinite(age) or age > max_age or age < -1e-6:
-                continue
-            blk = np.asarray(nb.block, dtype=float).ravel()
-            if blk.size >= 9:
-                ests.append(blk[:9])
-                ages.append(max(age, 0.0))
-            q_j = np.asarray(nb.pos_ned_m, dtype=float)
-            p_j = np.asarray(nb.vel_ned_mps, dtype=float)
-            if q_j.shape == (3,) and p_j.shape == (3,) and np.all(np.isfinite(q_j)) and np.all(np.isfinite(p_j)):
-                qn.append(q_j + p_j * max(age, 0.0))
-                pn.append(p_j)
+        nbs = [nb for nb in neighbours if nb.drone_id != self.drone_id]
+        ests = np.zeros((0, 9))
+        ages = np.zeros(0)
+        qj = np.zeros((0, 3))
+        pj = np.zeros((0, 3))
+        if nbs:
+            age = t - np.array([float(nb.t_s) for nb in nbs])
+            fresh = np.isfinite(age) & (age <= max_age) & (age >= -1e-6)
+            age = np.maximum(age, 0.0)
+            blocks = [np.asarray(nb.block, dtype=float).ravel() for nb in nbs]
+            has_blk = np.array([b.size >= 9 for b in blocks]) & fresh
+            if has_blk.any():
+                ests = np.array([b[:9] for b, h in zip(blocks, has_blk, strict=True) if h])
+                ages = age[has_blk]
+            try:
+                qa = np.array([nb.pos_ned_m for nb in nbs], dtype=float).reshape(len(nbs), 3)
+                pa = np.array([nb.vel_ned_mps for nb in nbs], dtype=float).reshape(len(nbs), 3)
+                ok = fresh & np.isfinite(qa).all(axis=1) & np.isfinite(pa).all(axis=1)
+            except ValueError:  # a wrong-sized state: fall back to per-neighbour checks
+                qa, pa, ok = self._states_slow(nbs, fresh)
+            qj = qa[ok] + pa[ok] * age[ok, None]  # extrapolate by age: q_j + p_j age
+            pj = pa[ok]
 
-        x_hat = self.kcf.step(dt, z, ests, ages)
+        x_hat = self.kcf.step_arrays(dt, z, ests, ages)
         pos = np.asarray(obs.pos_ned_m, dtype=float)
         vel = np.asarray(obs.vel_ned_mps, dtype=float)
         self.gamma = self._gamma(t, pos, x_hat)
-        qj = np.asarray(qn).reshape(-1, 3)
-        pj = np.asarray(pn).reshape(-1, 3)
-        u = flocking_accel(pos, vel, qj, pj, x_hat[:3], x_hat[3:6], x_hat[6:9], self.gamma, self.flock)
+        u = flocking_accel_one(pos, vel, qj, pj, x_hat[:3], x_hat[3:6], x_hat[6:9], self.gamma, self.flock)
         v = self.vehicle
-        cmd = accel_to_attitude(
-            u, self.p["yaw_rad"], v.mass_kg, v.max_thrust_N, g_mps2=v.g_mps2,
-            max_tilt_rad=math.radians(self.p["max_tilt_deg"]),
-            min_thrust_N=self.p["min_thrust_01"] * v.max_thrust_N,
+        quat, thrust_01, u_lim = attitude_fast(
+            u, self.p["yaw_rad"], v.mass_kg, v.max_thrust_N, v.g_mps2,
+            math.radians(self.p["max_tilt_deg"]), self.p["min_thrust_01"] * v.max_thrust_N,
         )
-        self.last_u = cmd.accel_limited_ned_mps2
-        return Setpoint(
-            quat_wxyz=cmd.quat_wxyz,
-            thrust_01=float(cmd.thrust_01),
-            body_rates_radps=None,
-            accel_cmd_ned_mps2=cmd.accel_limited_ned_mps2.copy(),
-        )
+        self.last_u = u_lim
+        return Setpoint(quat_wxyz=quat, thrust_01=thrust_01, body_rates_radps=None, accel_cmd_ned_mps2=u_lim.copy())
+
+    @staticmethod
+    def _states_slow(nbs: list[Neighbour], fresh: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        qa = np.full((len(nbs), 3), np.nan)
+        pa = np.full((len(nbs), 3), np.nan)
+        for k, nb in enumerate(nbs):
+            q_k = np.asarray(nb.pos_ned_m, dtype=float).ravel()
+            p_k = np.asarray(nb.vel_ned_mps, dtype=float).ravel()
+            if q_k.shape == (3,) and p_k.shape == (3,):
+                qa[k], pa[k] = q_k, p_k
+        ok = fresh & np.isfinite(qa).all(axis=1) & np.isfinite(pa).all(axis=1)
+        return qa, pa, ok
 
     def block(self) -> np.ndarray:
         return self.kcf.x

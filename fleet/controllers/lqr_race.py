@@ -29,7 +29,9 @@ r = lateral distance from the ring axis):
   v_ref = speed_mps n.
 - align (outside the funnel; hysteresis: back to track below half the funnel radius):
   p_ref = c + n min(s, -upstream_m) (onto the axis, and back upstream if too close), v_ref = 0.
-- hold (no ring sensed: finished, DNF or before the first reading): hover at the latched point.
+- hold (no ring sensed: finished, DNF or before the first reading): hover at the latched point;
+  with other drones, moved sideways by finish_spread_m (per drone side/distance) once the ring
+  reading has been gone for 0.5 s (out of the race).
 Attitude reference: roll = pitch = 0, yaw = atan2(n_e, n_n); rate reference 0.
 
 Scenarios: the schema is registered with fleet.scenario (``[controller.params]``, defaults
@@ -107,6 +109,9 @@ SCENARIO_SCHEMA: dict[str, tuple[str, float | None, float | None, Any]] = {
     # per-drone configurations: comma-separated PRESETS names, drone i takes entry i mod len
     # ("qwak,wark,kupo" = the paper's 3-drone race); a preset's keys override the other params
     "drone_presets": ("str", None, None, ""),
+    # multi-drone only: a drone out of the race holds finish_spread_m * (i // 2 + 1) to the left
+    # (even i) or right (odd i) of its last carrot, clear of the course's finish line (m)
+    "finish_spread_m": ("float", 0.0, 50.0, 3.0),
 }
 
 # The paper's three racers (Table 1). It gives numbers only for Qwak (the finalized weights);
@@ -370,9 +375,12 @@ class LqrRaceController(Controller):
         self._hold: np.ndarray | None = None
         self._t_prev: float | None = None
         self._compute_ns: list[int] = []
+        self._cpu_ns: list[int] = []
         self._ref_err_sum = 0.0
         self._n_ref = 0
         self._est_t_s = math.nan
+        self._lost_t: float | None = None
+        self._spread = False
 
     def on_mission_start(self, obs: Observation) -> None:
         """Mission start (OFFBOARD follows): re-initialise the observer from telemetry and restart
@@ -382,8 +390,10 @@ class LqrRaceController(Controller):
         self._t_prev = None
         self._aligning = False
         self._hold = None
+        self._lost_t, self._spread = None, False
         self.du = np.zeros(4)
         self._compute_ns = []
+        self._cpu_ns = []
         self._ref_err_sum = 0.0
         self._n_ref = 0
 
@@ -417,10 +427,21 @@ class LqrRaceController(Controller):
             self.next_ring = int(ring[8]) if len(ring) >= 9 else max(self.next_ring, 0)
             self._hold = p_ref.copy()  # if the ring disappears (finished), hold the last carrot
             self._hold_yaw = yaw_ref
+            self._lost_t, self._spread = None, False
         else:
             if self._hold is None:
                 self._hold = p_hat.copy()
                 self._hold_yaw = float(x_hat[8])
+            elif self._lost_t is None:
+                self._lost_t = obs.t_s  # the ring reading just stopped
+            elif not self._spread and self.n_drones > 1 and obs.t_s - self._lost_t >= 0.5:
+                # out of the race (finished or DNF) for 0.5 s: clear the finish line sideways, a
+                # different side and distance per drone, so later finishers do not hit a hovering one
+                self._spread = True
+                k = self.drone_id // 2 + 1
+                side = self.p["finish_spread_m"] * (k if self.drone_id % 2 == 0 else -k)
+                yaw = self._hold_yaw
+                self._hold = self._hold + side * np.array([-math.sin(yaw), math.cos(yaw), 0.0])
             p_ref, v_ref, yaw_ref = self._hold, np.zeros(3), self._hold_yaw
             self.mode = "hold"
             self.next_ring = -1
@@ -441,6 +462,7 @@ class LqrRaceController(Controller):
     def update(self, obs: Observation, neighbours: list[Neighbour]) -> Setpoint:
         """One control step: observer, reference, LQR, setpoint mapping (module docstring)."""
         t0 = time.perf_counter_ns()
+        c0 = time.thread_time_ns()
         p = self.p
         y = self._measure(obs)
         x_hat = self._estimate(obs, y)
@@ -470,6 +492,7 @@ class LqrRaceController(Controller):
         self._ref_err_sum += float(np.linalg.norm(err[IDX_P]))
         self._n_ref += 1
         self._compute_ns.append(time.perf_counter_ns() - t0)
+        self._cpu_ns.append(time.thread_time_ns() - c0)
         R = _rotmat_from_quat(q_sp)
         accel = np.array([0.0, 0.0, self.body.g_mps2]) - (u[0] / self.body.mass_kg) * R[:, 2]
         return Setpoint(quat_wxyz=q_sp, thrust_01=thrust_01, body_rates_radps=rates, accel_cmd_ned_mps2=accel)
@@ -485,6 +508,11 @@ class LqrRaceController(Controller):
     def compute_times_ns(self) -> np.ndarray:
         """Per-step wall time of update() (ns), for the compute-time histogram (paper Fig. 2)."""
         return np.asarray(self._compute_ns, dtype=np.int64)
+
+    def cpu_times_ns(self) -> np.ndarray:
+        """Per-step thread CPU time of update() (ns): compute without the preemption a loaded
+        machine adds to the wall time (coarser on some platforms)."""
+        return np.asarray(self._cpu_ns, dtype=np.int64)
 
     def metrics(self) -> dict[str, float]:
         ns = self.compute_times_ns()

@@ -119,19 +119,27 @@ class KalmanConsensusFilter:
         ``neighbour_estimates``: their x_hat_j (9,) as received; ``neighbour_ages_s``: how old
         each is (s), used to propagate them to now and to drop stale ones. Returns the estimate.
         """
-        nbrs = []
-        ages = list(neighbour_ages_s) if neighbour_ages_s is not None else None
-        for k, xj in enumerate(neighbour_estimates):
-            xj = np.asarray(xj, dtype=float).ravel()
-            age = 0.0 if ages is None else float(ages[k])
-            if xj.shape != (DIM,) or not np.all(np.isfinite(xj)) or not np.isfinite(age):
-                continue
-            if age > self.max_age_s or age < -1e-6:
-                continue
-            if age > 1e-9:  # propagate to now: expm(A age) = I + A age + A^2 age^2 / 2 (A^3 = 0)
-                q, p, u = xj[:3], xj[3:6], xj[6:]
-                xj = np.concatenate([q + p * age + 0.5 * u * age * age, p + u * age, u])
-            nbrs.append(xj)
+        ests = list(neighbour_estimates)
+        ages = None if neighbour_ages_s is None else np.asarray(list(neighbour_ages_s), dtype=float).ravel()
+        valid = [k for k, xj in enumerate(ests) if np.size(xj) == DIM]
+        if valid:
+            arr = np.array([np.asarray(ests[k], dtype=float).ravel() for k in valid])
+            age = np.zeros(len(valid)) if ages is None else ages[valid]
+        else:
+            arr, age = np.zeros((0, DIM)), np.zeros(0)
+        return self.step_arrays(dt_s, z, arr, age)
+
+    def step_arrays(self, dt_s: float, z: np.ndarray | None, ests: np.ndarray, ages_s: np.ndarray) -> np.ndarray:
+        """:meth:`step` with the neighbour estimates as one (K, 9) array and their ages (K,) (fast path)."""
+        ests = np.asarray(ests, dtype=float).reshape(-1, DIM)
+        ages_s = np.asarray(ages_s, dtype=float).reshape(-1)
+        ok = np.isfinite(ests).all(axis=1) & np.isfinite(ages_s) & (ages_s <= self.max_age_s) & (ages_s >= -1e-6)
+        xs = ests[ok]
+        a = np.where(ages_s[ok] > 1e-9, ages_s[ok], 0.0)[:, None]
+        if xs.shape[0]:  # propagate to now: expm(A age) = I + A age + A^2 age^2 / 2 (A^3 = 0)
+            q, p, u = xs[:, :3], xs[:, 3:6], xs[:, 6:]
+            xs = np.concatenate([q + p * a + 0.5 * u * a * a, p + u * a, u], axis=1)
+        nbrs = xs
         zv = None
         if z is not None:
             zv = np.asarray(z, dtype=float).ravel()
@@ -145,7 +153,7 @@ class KalmanConsensusFilter:
                 self.last_innovation = np.zeros(self.H.shape[0])
                 self.last_n_neighbours = len(nbrs)
                 return self.x
-            if nbrs:
+            if len(nbrs):
                 self._init_from(np.mean(nbrs, axis=0))
                 self.last_n_neighbours = len(nbrs)
                 return self.x
@@ -158,9 +166,9 @@ class KalmanConsensusFilter:
 
         self.last_n_neighbours = len(nbrs)
         self.last_consensus_gain = 0.0
-        if nbrs and self.mu > 0:
+        if len(nbrs) and self.mu > 0:
             x = self.kf.x.ravel()
-            disagreement = np.sum(np.asarray(nbrs) - x, axis=0)
+            disagreement = np.sum(nbrs, axis=0) - len(nbrs) * x
             lam = float(np.linalg.eigvalsh(self.kf.P)[-1])
             g = min(self.mu * max(dt_s, 0.0), self.consensus_cap / (len(nbrs) * max(lam, 1e-12)))
             self.last_consensus_gain = g
@@ -170,8 +178,9 @@ class KalmanConsensusFilter:
             self.kf.update(zv)
             self.last_innovation = np.asarray(self.kf.y).ravel().copy()
 
-        lam = float(np.linalg.eigvalsh(self.kf.P)[-1])
-        if lam > self.p_max:
-            self.kf.P *= self.p_max / lam
+        if np.trace(self.kf.P) > self.p_max:  # trace >= lambda_max (P >= 0): cheap pre-check
+            lam = float(np.linalg.eigvalsh(self.kf.P)[-1])
+            if lam > self.p_max:
+                self.kf.P *= self.p_max / lam
         self.kf.P = 0.5 * (self.kf.P + self.kf.P.T)
         return self.x

@@ -24,7 +24,7 @@ from __future__ import annotations
 import heapq
 import itertools
 import time
-from collections.abc import Mapping
+from collections.abc import Generator, Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -180,9 +180,23 @@ class QLearningPlanner:
 
     def train(self, start: np.ndarray | None = None) -> TrainResult:
         """Run Q-learning until the greedy path from start converges; returns counts and wall time."""
+        gen = self.train_steps(start)
+        while True:
+            try:
+                next(gen)
+            except StopIteration as stop:
+                return stop.value
+
+    def train_steps(self, start: np.ndarray | None = None) -> Generator[None, None, TrainResult]:
+        """`train` as a generator: yields after every lock-step iteration, returns the TrainResult.
+
+        Lets a caller spread training over many control ticks (a fixed iteration budget per tick:
+        deterministic, no threads). wall_s counts only the time spent inside the iterations.
+        """
         if start is not None:
             self.start = np.asarray(start, dtype=int)
         cfg = self.cfg
+        wall = 0.0
         t0 = time.perf_counter()
         B = cfg.n_walkers
         max_steps = cfg.max_episode_steps or 4 * max(self.shape)
@@ -226,11 +240,15 @@ class QLearningPlanner:
                 if path is not None and same >= cfg.converge_k and it >= cfg.min_iterations:
                     converged = True
                     break
+            wall += time.perf_counter() - t0
+            yield None
+            t0 = time.perf_counter()
         self.total_episodes += episodes
         path = self.greedy_path()
+        wall += time.perf_counter() - t0
         return TrainResult(
             converged=converged, episodes=episodes, iterations=it, updates=it * B,
-            wall_s=time.perf_counter() - t0, path=path,
+            wall_s=wall, path=path,
             path_cost=self.path_cost(path) if path is not None else float("nan"), history=history,
         )  # fmt: skip
 
@@ -262,6 +280,16 @@ class QLearningPlanner:
     def replan(self, known_obstacle_cells: np.ndarray, start: np.ndarray | None = None) -> TrainResult:
         """Add newly known blocked cells ((k, 3) int indices or a bool (X, Y, Z) mask) and retrain,
         warm-starting from the current Q-table. `start` (cell) defaults to the current start."""
+        gen = self.replan_steps(known_obstacle_cells, start)
+        while True:
+            try:
+                next(gen)
+            except StopIteration as stop:
+                return stop.value
+
+    def replan_steps(self, known_obstacle_cells: np.ndarray,
+                     start: np.ndarray | None = None) -> Generator[None, None, TrainResult]:  # fmt: skip
+        """`replan` as a generator (see `train_steps`); the tables are updated before the first yield."""
         cells = np.asarray(known_obstacle_cells)
         if cells.dtype == bool and cells.shape == self.shape:
             new = cells & ~self.blocked
@@ -284,7 +312,7 @@ class QLearningPlanner:
             self.start = cand[np.argmin(np.linalg.norm(cand - self.start, axis=1))]
         self._build()
         self.q_flat[new.reshape(-1)] = 0.0
-        return self.train()
+        return (yield from self.train_steps())
 
 
 def reference_shortest_path(planner: QLearningPlanner) -> tuple[float, np.ndarray | None]:

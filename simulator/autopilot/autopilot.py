@@ -122,14 +122,9 @@ class Autopilot:
             self.params[i].rejected_sets += 1
             known = ", ".join(f"{k}={c.name}" for k, c in sorted(ATT_REGISTRY.items()))
             raise ParamError(f"ATT_CTRL {value}: unknown controller (known: {known})")
-        if name in ("ATT_CTRL",) and self.armed[i] and not self.physics.landed[i]:
-            old = self.params[i]["ATT_CTRL"]
-            if old != value:
-                self.params[i].rejected_sets += 1
-                raise ParamError("ATT_CTRL can only change on the ground")
         v = self.params[i].set(name, value)
         self.p.invalidate(name)
-        if name == "ATT_CTRL":
+        if name == "ATT_CTRL":  # switching in flight is allowed (air starts need it); the new loop starts clean
             for c in self.att_ctrls.values():
                 c.reset(np.arange(self.n) == i)
         return v

@@ -7,8 +7,12 @@ Config keys (world TOML table or dict; all optional):
                      x 30 m volume, flyable for a 5-drone formation)
     origin_ned_m     NED position of the grid corner (cell (0,0,0) lower corner), default [0, 0, 0]
     start_cell       [i, j, k], default [2, 3, 2];   goal_cell [i, j, k], default [37, 26, 3]
-    map              obstacle TOML path (relative to the world file / repo root), default
-                     "worlds/formation_default.toml"; or an inline table {sphere=[..], box=[..], column=[..]}
+    map              obstacle TOML path (relative to the world file / repo root / cwd, else a map packaged
+                     in simulator/worlds/data by file name), default "formation_default.toml" (packaged,
+                     loaded with importlib.resources); or an inline table {sphere=[..], box=[..], column=[..]}
+    sphere/box/column  inline obstacle arrays at the top level (the packaged map file is itself a world:
+                     built-in world "formation"); used instead of `map`
+    wind             [wind] table (simulator/physics/wind.py WindConfig); read by the world registry
     generate         {seed, n_columns, n_boxes, n_spheres}: random obstacles instead of `map`; start and
                      goal are kept free and a 26-connected free path between them is guaranteed (the
                      seed is advanced until one exists)
@@ -36,11 +40,12 @@ from scipy.ndimage import label
 from simulator.worlds.base import Spawn, World, WorldHits
 from simulator.worlds.obstacles import GridSpec, ObstacleError, ObstacleSet, load_obstacles
 
-DEFAULT_MAP = "worlds/formation_default.toml"
+DEFAULT_MAP = "formation_default.toml"  # packaged: simulator/worlds/data/
 DEFAULT_OFFSETS = [[0.0, 0.0, 0.0], [-3.0, -3.0, 0.0], [-3.0, 3.0, 0.0], [3.0, -3.0, 0.0], [3.0, 3.0, 0.0]]
 CONFIG_KEYS = {
     "kind", "shape_cells", "cell_m", "origin_ned_m", "start_cell", "goal_cell", "map", "generate",
-    "inflate_m", "sensing_range_m", "obstacle_noise_m", "formation_offsets_ned_m", "base_dir",
+    "inflate_m", "sensing_range_m", "obstacle_noise_m", "formation_offsets_ned_m", "base_dir", "sphere", "box",
+    "column", "wind", "takeoff_alt_m",
 }  # fmt: skip
 
 
@@ -102,8 +107,11 @@ class GridWorld(World):
         if offs.ndim != 2 or offs.shape[1] != 3 or not np.all(np.isfinite(offs)):
             raise ObstacleError("grid world: 'formation_offsets_ned_m' must be a list of [n, e, d]")
         self.offsets = offs
+        inline = {k: cfg[k] for k in ("sphere", "box", "column") if k in cfg}
         if "generate" in cfg:
             self.obstacles = self._generate(dict(cfg["generate"]))
+        elif inline:
+            self.obstacles = ObstacleSet.from_dict(inline, source="grid world (inline obstacles)")
         else:
             self.obstacles = load_obstacles(cfg.get("map", DEFAULT_MAP), cfg.get("base_dir"))
         occ = self.planner_occupancy(only_known=False)

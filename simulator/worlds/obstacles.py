@@ -5,7 +5,7 @@ tall spans z in [-20, 0]). Distances are vectorised: `signed_distance(points (n,
 obstacles (negative inside), `closest_points(points) -> (n,m,3)` (the nearest surface point).
 
 Files (TOML) list obstacles as arrays of tables; papers' z-up coordinates are not used here, the
-file is NED already (see worlds/formation_default.toml):
+file is NED already (see simulator/worlds/data/formation_default.toml):
 
     [[sphere]]  name, center_ned_m = [n, e, d], radius_m
     [[box]]     name, min_ned_m = [n, e, d], max_ned_m = [n, e, d]
@@ -20,6 +20,7 @@ from __future__ import annotations
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -330,7 +331,11 @@ class ObstacleSet:
 
 
 def load_obstacles(spec: str | Path | Mapping[str, Any], base_dir: str | Path | None = None) -> ObstacleSet:
-    """A path (relative to base_dir, then to the repo root) or an inline table -> ObstacleSet."""
+    """A path or packaged map name, or an inline table -> ObstacleSet.
+
+    A relative path is tried against base_dir, the repo root and the cwd; then as a map packaged in
+    `simulator.worlds.data` (by its file name, so the old "worlds/formation_default.toml" still works).
+    """
     if isinstance(spec, Mapping):
         return ObstacleSet.from_dict(spec)
     p = Path(spec)
@@ -338,7 +343,17 @@ def load_obstacles(spec: str | Path | Mapping[str, Any], base_dir: str | Path | 
     for c in cands:
         if c.is_file():
             return ObstacleSet.from_toml(c)
-    raise ObstacleError(f"obstacle map {str(spec)!r}: file not found (tried {', '.join(map(str, cands))})")
+    if not p.is_absolute():
+        res = resources.files("simulator.worlds.data").joinpath(p.name)
+        if res.is_file():
+            with res.open("rb") as fh:
+                try:
+                    data = tomllib.load(fh)
+                except tomllib.TOMLDecodeError as exc:
+                    raise ObstacleError(f"packaged map {p.name}: invalid TOML: {exc}") from exc
+            return ObstacleSet.from_dict(data, source=f"packaged map {p.name}")
+    raise ObstacleError(f"obstacle map {str(spec)!r}: file not found (tried {', '.join(map(str, cands))} and "
+                        f"the packaged maps in simulator/worlds/data)")
 
 
 def repo_root() -> Path:

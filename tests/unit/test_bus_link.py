@@ -176,3 +176,62 @@ def test_gaps_and_sender_restart():
     rx.deliver(3.0)
     (nb,) = rx.neighbours(3.0)
     assert nb.t_s == 3.0
+
+
+def test_shared_decode_path_gives_identical_counters():
+    """ingest_many/ingest_msg (one decode, many receivers) == ingest(None, payload) per receiver."""
+    from fleet.bus.receiver import ingest_many
+
+    n = 5
+    params = LinkParams(
+        range_m=40.0,
+        p_loss=0.1,
+        burst=GilbertElliott(0.05, 0.3),
+        latency_s=0.02,
+        jitter_s=0.08,
+        bandwidth_Bps=1000.0,
+        bandwidth_burst_bytes=300.0,
+        seed=5,
+    )
+    per = [BusReceiver(i, n, FLEET, params) for i in range(n)]
+    shared = [BusReceiver(i, n, FLEET, params) for i in range(n)]
+    rng = np.random.default_rng(2)
+    seqs = [0] * n
+    for k in range(400):
+        t = k * 0.02
+        pos = np.array([[15.0 * i + 5.0 * math.sin(0.3 * t + i), 3.0 * i, -10.0] for i in range(n)])
+        tp = encode_truth(t, pos)
+        for rx in per + shared:
+            rx.ingest_truth(tp)
+        payloads = []
+        for i in range(n):
+            if (k + i) % 3 == 0:
+                payloads.append(encode_state(i, seqs[i], t, pos[i], np.zeros(3), rng.normal(size=3)))
+                seqs[i] += 1
+        if k % 50 == 7:  # hostile and edge cases: garbage, replay, future, unknown id, sender restart
+            payloads += [
+                b"\x00garbage",
+                payloads[0] if payloads else b"",
+                encode_state(1, 10**6, t + 5.0, np.zeros(3), np.zeros(3)),
+                encode_state(n, 0, t, np.zeros(3), np.zeros(3)),
+            ]
+        if k == 200:
+            seqs[3] = 0
+        for buf in payloads:
+            for rx in per:
+                rx.ingest(None, buf, t)
+            ingest_many(shared, buf, t)
+        if k % 2:
+            for a, b in zip(per, shared, strict=True):
+                assert a.deliver(t) == b.deliver(t)
+                assert [(nb.drone_id, nb.t_s) for nb in a.neighbours(t)] == [
+                    (nb.drone_id, nb.t_s) for nb in b.neighbours(t)
+                ]
+    for a, b in zip(per, shared, strict=True):
+        a.deliver(1e9)
+        b.deliver(1e9)
+        assert a.counters.to_dict() == b.counters.to_dict()
+        assert a.n_pending == b.n_pending == 0
+    tot = {f: sum(rx.counters.totals()[f] for rx in per) for f in per[0].counters.totals()}
+    for f in ("delivered", "dropped_range", "dropped_loss", "dropped_bandwidth", "late", "dropped_invalid"):
+        assert tot[f] > 0, f  # every path exercised
