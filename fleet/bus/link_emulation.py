@@ -21,6 +21,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 _M64 = (1 << 64) - 1
 _INV_2_53 = 1.0 / (1 << 53)
 
@@ -61,6 +63,21 @@ def uniform(key: int, seq: int, stream: int) -> float:
     x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & _M64
     x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & _M64
     return ((x ^ (x >> 31)) >> 11) * _INV_2_53
+
+
+_U64 = np.uint64
+_DRAW_BLOCK = 256  # per-link draws computed ahead, vectorised, for the loss/jitter streams
+
+
+def uniform_block(key: int, seq0: int, count: int, stream: int) -> list[float]:
+    """[uniform(key, s, stream) for s in seq0 .. seq0 + count - 1], bit-identical, vectorised."""
+    x = ((np.arange(seq0, seq0 + count, dtype=_U64) << _U64(8)) ^ _U64(stream)) + _U64(0x9E3779B97F4A7C15)
+    x = (x ^ (x >> _U64(30))) * _U64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> _U64(27))) * _U64(0x94D049BB133111EB)
+    x = (_U64(key) ^ x ^ (x >> _U64(31))) + _U64(0x9E3779B97F4A7C15)
+    x = (x ^ (x >> _U64(30))) * _U64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> _U64(27))) * _U64(0x94D049BB133111EB)
+    return (((x ^ (x >> _U64(31))) >> _U64(11)).astype(np.float64) * _INV_2_53).tolist()
 
 
 @dataclass(frozen=True)
@@ -175,10 +192,22 @@ class LinkChannel:
     last_t_s: float = field(default=-math.inf, init=False)
     tokens: float = field(default=0.0, init=False)
     bucket_t_s: float = field(default=-math.inf, init=False)
+    _draws: dict[int, tuple[int, list[float]]] = field(default_factory=dict, init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.key = link_key(self.params.seed, self.sender, self.receiver)
         self.tokens = self.params.bucket_depth_bytes
+
+    def draw(self, seq: int, stream: int) -> float:
+        """uniform(self.key, seq, stream), served from a block computed ahead (same bits)."""
+        blk = self._draws.get(stream)
+        if blk is not None:
+            i = seq - blk[0]
+            if 0 <= i < _DRAW_BLOCK:
+                return blk[1][i]
+        vals = uniform_block(self.key, seq, _DRAW_BLOCK, stream)
+        self._draws[stream] = (seq, vals)
+        return vals[0]
 
     def reset(self) -> None:
         """Sender restarted (seq went back while time went forward)."""
@@ -205,12 +234,11 @@ class LinkChannel:
     def decide_tuple(self, seq: int, t_send_s: float, size_bytes: int) -> tuple[bool, bool, float]:
         """`decide` without the Decision object: (lost, over_bandwidth, t_deliver_s) (hot path)."""
         p = self.params
-        key = self.key
-        lost = p.p_loss > 0 and uniform(key, seq, STREAM_LOSS) < p.p_loss
+        lost = p.p_loss > 0 and self.draw(seq, STREAM_LOSS) < p.p_loss
         if p.burst is not None:
             self._step_ge(seq)
             q = p.burst.loss_bad if self.ge_bad else p.burst.loss_good
-            lost = (uniform(key, seq, STREAM_GE_LOSS) < q) or lost
+            lost = (self.draw(seq, STREAM_GE_LOSS) < q) or lost
         over = False
         if p.bandwidth_Bps is not None:
             if self.bucket_t_s > -math.inf:
@@ -224,5 +252,5 @@ class LinkChannel:
         self.last_seq = seq
         self.last_t_s = t_send_s
         if p.jitter_s > 0:
-            return lost, over, t_send_s + p.latency_s + p.jitter_s * uniform(key, seq, STREAM_JITTER)
+            return lost, over, t_send_s + p.latency_s + p.jitter_s * self.draw(seq, STREAM_JITTER)
         return lost, over, t_send_s + p.latency_s + 0.0

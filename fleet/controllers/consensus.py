@@ -1,10 +1,11 @@
 """`consensus`: formation offsets around the swarm centroid, agreed over the neighbour bus.
 
 Each drone estimates the centroid from itself and its fresh neighbours (positions minus their
-slots), then flies to centroid + its own slot with a PD law. The slot of drone i is on a ring of
-radius `radius_m`, or on a grid of that spacing (`layout = "grid"`, the default world's spawn
-pattern scaled, so drones spreading from the spawn grid never cross), or on a line. The centroid estimate is the consensus
-quantity; with all-to-all links it is exact, with partial links it converges as the graph allows.
+slots), then flies to centroid + its own slot with a PD law. The slot of drone i is on a ring
+of radius `radius_m`, or on a grid of that spacing (`layout = "grid"`, the default world's
+spawn pattern scaled, so drones spreading from the spawn grid never cross), or on a line. The
+centroid estimate is the consensus quantity; with all-to-all links it is exact, with partial
+links it converges as the graph allows.
 World NED.
 """
 

@@ -1,7 +1,8 @@
 """World lookup: a built-in name or a TOML file -> a World instance, validated on load.
 
-A world file is TOML with a top-level `kind` (or a scenario file, whose [world] table is used) ("empty", "leader", "rings", "grid"), the kind's own
-tables, and an optional [wind] table (simulator/physics/wind.py WindConfig keys).
+A world file is TOML with a top-level `kind` ("empty", "leader", "rings", "grid"), the kind's
+own tables, and an optional [wind] table (simulator/physics/wind.py WindConfig keys). A scenario file also
+works: its [world] table is used.
 """
 
 from __future__ import annotations

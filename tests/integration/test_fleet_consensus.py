@@ -31,7 +31,8 @@ def status(base: int, fleet: str, env: dict) -> list[dict]:
     try:
         return json.loads(r.stdout)
     except json.JSONDecodeError:
-        raise AssertionError(f"gcs status --json gave no JSON (exit {r.returncode}): {r.stdout!r} {r.stderr!r}") from None
+        msg = f"gcs status --json gave no JSON (exit {r.returncode}): {r.stdout!r} {r.stderr!r}"
+        raise AssertionError(msg) from None
 
 
 def wait_status(base, fleet, env, pred, timeout_s, what):

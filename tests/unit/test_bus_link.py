@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from fleet.bus.codec import encode_state, state_key
-from fleet.bus.link_emulation import GilbertElliott, LinkChannel, LinkParams, uniform
+from fleet.bus.link_emulation import GilbertElliott, LinkChannel, LinkParams, uniform, uniform_block
 from fleet.bus.receiver import BusReceiver
 from fleet.bus.truth import encode_truth
 
@@ -36,6 +36,20 @@ def test_uniform_is_uniform_and_deterministic():
     assert abs(u.mean() - 0.5) < 4 * math.sqrt(1 / 12 / u.size)
     assert u.min() >= 0.0 and u.max() < 1.0
     assert uniform(12345, 7, 1) == uniform(12345, 7, 1) != uniform(12345, 7, 2)
+
+
+def test_vectorised_draws_are_bit_identical():
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        key, seq0, stream = (
+            int(rng.integers(0, 2**63)) * 2 + 1,
+            int(rng.integers(0, 2**32 - 600)),
+            int(rng.integers(1, 6)),
+        )
+        assert uniform_block(key, seq0, 600, stream) == [uniform(key, s, stream) for s in range(seq0, seq0 + 600)]
+    ch = LinkChannel(LinkParams(seed=9), 3, 1)
+    seqs = [5, 6, 300, 299, 0, 2**32 - 1]  # forward, jump, back, restart
+    assert [ch.draw(s, 4) for s in seqs] == [uniform(ch.key, s, 4) for s in seqs]
 
 
 def test_bernoulli_delivery_ratio_within_binomial_tolerance():

@@ -1,0 +1,190 @@
+"""Paper 000 flocking on the 6-DOF stack through the batch runner, with the issue-5 metrics.
+
+    python bench/bench_flock.py --drones 8 --duration 40 --att 1            # BELBIC
+    python bench/bench_flock.py --drones 50 --duration 120 --att 0 --dropout 0.2 --out bench/results/flocking/x.json
+
+Metrics (pure numpy on the BatchResult arrays, `flock_metrics`):
+  collisions, min_distance_m (simulator's min over every physics step), mean_nn_distance_m (mean
+  nearest-neighbour distance over the last 20 s), consensus_time_s (first time after mission start
+  after which max_i ||v_i - v_leader|| < 0.5 m/s stays true), velocity_error_final_mps (max_i at
+  the end), kcf_error_final_m (mean_i ||q_hat_i - q_leader|| at the end, truth from world_truth),
+  order (mean cosine between the velocities of neighbour pairs r_ij < d_max, last 20 s),
+  algebraic_connectivity_min (min over time of lambda2 of the graph with edges r_ij < d_max),
+  att_rms_rad (RMS of the angle between the autopilot's attitude setpoint and the attitude).
+
+ATT_CTRL workaround: the LeaderWorld air-starts drones armed, and Autopilot.set_param refuses an
+ATT_CTRL change in the air, so `run_batch` with the scenario's ATT_CTRL = 1 raises ParamError.
+`run_flock` builds the same BatchRunner with ATT_CTRL removed from the parameter list and sets it
+in the parameter store right after construction, before the first physics step (reported as a
+blocker; the fix belongs in fleet/batch.py or simulator/sim.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from fleet.batch import BatchResult, BatchRunner, _as_scenario, apply_overrides  # noqa: E402
+
+SCENARIO = Path(__file__).resolve().parents[1] / "scenarios" / "flock50.toml"
+CONSENSUS_MPS = 0.5
+
+
+class _AttRecordingRunner(BatchRunner):
+    """BatchRunner that also records the autopilot's attitude setpoint error at each sample."""
+
+    def __init__(self, *a: Any, **kw: Any) -> None:
+        super().__init__(*a, **kw)
+        self.rec_att_err: list[np.ndarray] = []
+
+    def _record(self, t: float) -> None:
+        super()._record(t)
+        q_sp = self.sim.autopilot.q_sp
+        q = self.sim.physics.quat_wxyz
+        dot = np.abs(np.sum(q_sp * q, axis=1)) / (np.linalg.norm(q_sp, axis=1) * np.linalg.norm(q, axis=1))
+        self.rec_att_err.append(2.0 * np.arccos(np.clip(dot, 0.0, 1.0)))
+
+
+def run_flock(scenario: str | Path = SCENARIO, n_drones: int = 8, duration_s: float = 40.0, seed: int = 1,
+              overrides: Mapping[str, Any] | None = None, record_every_s: float = 0.1) -> BatchResult:
+    """run_batch equivalent that honours autopilot.ATT_CTRL with air-started drones (see module doc)."""
+    sc, runner = apply_overrides(_as_scenario(scenario), overrides)
+    att = sc.autopilot.get("ATT_CTRL")
+    sc2 = dataclasses.replace(sc, autopilot={k: v for k, v in sc.autopilot.items() if k != "ATT_CTRL"})
+    w0 = time.perf_counter()
+    br = _AttRecordingRunner(sc2, n_drones, seed, runner, 10.0, record_every_s)
+    ap = br.sim.autopilot
+    if att is not None:
+        for i in range(n_drones):
+            ap.params[i].set("ATT_CTRL", float(att))
+        ap.p.invalidate("ATT_CTRL")
+    br.takeoff()
+    br.start_mission()
+    t0 = br.run_mission(duration_s)
+    res = br.result(duration_s, t0, time.perf_counter() - w0)
+    res.extra["att_err_rad"] = np.array(br.rec_att_err)
+    res.extra["ATT_CTRL"] = att
+    res.extra["d_max_m"] = float(sc.controller.params.get("d_max_m", 60.0))
+    return res
+
+
+def lambda2(pos: np.ndarray, d_max: float) -> float:
+    """Algebraic connectivity of the graph with edges r_ij < d_max, pos (n, 3)."""
+    d = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=2)
+    a = (d < d_max).astype(float)
+    np.fill_diagonal(a, 0.0)
+    lap = np.diag(a.sum(axis=1)) - a
+    return float(np.sort(np.linalg.eigvalsh(lap))[1]) if len(pos) > 1 else 0.0
+
+
+def consensus_time(t: np.ndarray, err: np.ndarray, thr: float = CONSENSUS_MPS) -> float | None:
+    """First time after which err < thr holds to the end (None if the last sample is above)."""
+    bad = np.flatnonzero(~(err < thr))
+    if bad.size == 0:
+        return float(t[0])
+    return None if bad[-1] + 1 >= len(t) else float(t[bad[-1] + 1])
+
+
+def flock_metrics(res: BatchResult, tail_s: float = 20.0) -> dict[str, Any]:
+    """The issue-5 metrics from a BatchResult (times relative to the mission start)."""
+    t = res.times - res.mission_start_t_s
+    pos, vel = res.pos, res.vel
+    leader = res.world_truth["leader_state"]
+    d_max = float(res.extra.get("d_max_m", 60.0))
+    n = pos.shape[1]
+    verr = np.linalg.norm(vel - leader[:, None, 3:6], axis=2)  # (k, n)
+    vmax = verr.max(axis=1)
+    d = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=3)
+    iu = np.triu_indices(n, 1)
+    dd = d.copy()
+    dd[:, np.arange(n), np.arange(n)] = np.inf
+    nn = dd.min(axis=2)  # (k, n)
+    tail = t >= t[-1] - tail_s
+    sp = np.linalg.norm(vel, axis=2)
+    unit = vel / np.where(sp > 1e-9, sp, 1.0)[..., None]
+    cos = np.einsum("kid,kjd->kij", unit, unit)[:, iu[0], iu[1]]
+    nbr = d[:, iu[0], iu[1]] < d_max
+    order = float(cos[tail][nbr[tail]].mean()) if nbr[tail].any() else float("nan")
+    qhat = np.stack([res.ctrl_metrics[f"kcf_q_hat_{a}_m"] for a in "ned"], axis=-1)  # (k, n, 3)
+    kcf_err = np.linalg.norm(qhat - leader[:, None, :3], axis=2)
+    phat = np.stack([res.ctrl_metrics[f"kcf_p_hat_{a}_mps"] for a in "ned"], axis=-1)
+    kcf_verr = np.linalg.norm(phat - leader[:, None, 3:6], axis=2)
+    lam = np.array([lambda2(pos[k], d_max) for k in range(0, len(t), 10)])
+    att = res.extra.get("att_err_rad")
+    out: dict[str, Any] = {
+        "n_drones": n,
+        "duration_s": res.duration_s,
+        "ATT_CTRL": res.extra.get("ATT_CTRL"),
+        "collisions": int(res.sim_metrics["collisions"]),
+        "crashed": int(res.sim_metrics["crashed"]),
+        "min_distance_m": float(res.sim_metrics["min_distance_m"]),
+        "min_distance_sampled_m": float(d[:, iu[0], iu[1]].min()),
+        "mean_nn_distance_m": float(nn[tail].mean()),
+        "consensus_time_s": consensus_time(t, vmax),
+        "velocity_error_final_mps": float(vmax[-1]),
+        "velocity_error_mean_tail_mps": float(verr[tail].mean()),
+        "kcf_error_final_m": float(np.nanmean(kcf_err[-1])),
+        "kcf_error_tail_mean_m": float(np.nanmean(kcf_err[tail])),
+        "kcf_vel_error_final_mps": float(np.nanmean(kcf_verr[-1])),
+        "order": order,
+        "algebraic_connectivity_min": float(lam.min()),
+        "centroid_leader_offset_final_m": float(np.linalg.norm(pos[-1].mean(axis=0) - leader[-1, :3])),
+        "u_norm_mean_tail_mps2": float(np.nanmean(res.ctrl_metrics["u_norm_mps2"][tail])),
+        "delivery_ratio": res.delivery_ratio,
+        "wall_time_s": round(res.wall_time_s, 1),
+    }
+    if att is not None and len(att):
+        out["att_rms_rad"] = float(np.sqrt(np.mean(np.asarray(att) ** 2)))
+        out["att_rms_tail_rad"] = float(np.sqrt(np.mean(np.asarray(att)[tail[: len(att)]] ** 2)))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--scenario", default=str(SCENARIO))
+    p.add_argument("--drones", type=int, default=8)
+    p.add_argument("--duration", type=float, default=40.0)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--att", type=int, default=None, help="ATT_CTRL (1 BELBIC, 0 PID); default: scenario")
+    p.add_argument("--dropout", type=float, default=None)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="extra run_batch override")
+    p.add_argument("--out", default=None, help="write the metrics JSON here")
+    p.add_argument("--save", default=None, help="also save the BatchResult run directory here")
+    a = p.parse_args(argv)
+    ov: dict[str, Any] = {}
+    if a.att is not None:
+        ov["autopilot.ATT_CTRL"] = a.att
+    if a.dropout is not None:
+        ov["fleet.dropout"] = a.dropout
+    for kv in a.set:
+        key, _, val = kv.partition("=")
+        try:
+            ov[key] = json.loads(val)
+        except json.JSONDecodeError:
+            ov[key] = val
+    res = run_flock(a.scenario, a.drones, a.duration, a.seed, ov)
+    m = flock_metrics(res)
+    m["overrides"] = ov
+    m["seed"] = a.seed
+    txt = json.dumps(m, indent=2)
+    print(txt)
+    if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(txt + "\n", encoding="utf-8")
+    if a.save:
+        res.save(a.save)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,140 @@
+"""Autopilot logic on the in-process Simulation (no sockets): modes, offboard rules, failsafes."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from simulator.autopilot.api import MavResult
+from simulator.autopilot.modes import FlightMode, decode, decode_custom_mode, encode
+from simulator.sim import Simulation
+
+LEVEL = (1.0, 0.0, 0.0, 0.0)
+
+
+def airborne(n: int = 1, alt_m: float = 5.0) -> Simulation:
+    s = Simulation(n)
+    for i in range(n):
+        assert s.autopilot.arm(i).ok
+        assert s.autopilot.takeoff(i, alt_m).ok
+    s.run_for(alt_m / 1.5 + 3.0)
+    assert np.all(s.autopilot.mode == FlightMode.HOLD)
+    return s
+
+
+def stream(s: Simulation, seconds: float, q=LEVEL, thrust: float | None = None) -> None:
+    ap = s.autopilot
+    thrust = ap.airframe.hover_thrust_01 if thrust is None else thrust
+    for _ in range(int(seconds / 0.02)):
+        for i in range(s.n):
+            ap.set_attitude_target(i, s.t_s, 7, q, (0, 0, 0), thrust)
+        s.run_for(0.02)
+
+
+def test_px4_mode_encoding_round_trip():
+    for m in FlightMode:
+        cm = encode(m)
+        assert decode_custom_mode(cm) == m
+    assert encode(FlightMode.OFFBOARD) == 6 << 16
+    assert decode(4, 0) == FlightMode.HOLD  # AUTO with no sub mode is Hold, as on PX4
+    assert decode(5, 0) is None  # ACRO: not flown here
+
+
+def test_arming_checks_and_takeoff_needs_arming():
+    s = Simulation(1)
+    ap = s.autopilot
+    r = ap.takeoff(0, 5.0)
+    assert r.result == MavResult.DENIED and "not armed" in r.reason
+    assert ap.arm(0).ok
+    assert ap.takeoff(0, float("nan")).ok  # NaN altitude: MIS_TAKEOFF_ALT
+    assert ap.takeoff(0, 1000.0).result == MavResult.DENIED
+
+
+def test_offboard_needs_a_setpoint_stream_first():
+    s = airborne()
+    ap = s.autopilot
+    assert ap.set_mode(0, 6, 0).result == MavResult.TEMPORARILY_REJECTED
+    stream(s, 0.1)
+    assert ap.set_mode(0, 6, 0).result == MavResult.TEMPORARILY_REJECTED  # streamed 0.1 s < COM_OF_STRM_T
+    stream(s, 0.4)
+    assert ap.set_mode(0, 6, 0).ok
+    assert ap.mode[0] == FlightMode.OFFBOARD
+
+
+def test_bad_setpoints_are_refused_counted_and_never_applied():
+    s = airborne()
+    ap = s.autopilot
+    for bad in (dict(q=(math.nan, 0, 0, 0), thrust=0.5), dict(q=(2.0, 0, 0, 0), thrust=0.5),
+                dict(q=LEVEL, thrust=1.5), dict(q=LEVEL, thrust=math.inf)):
+        r = ap.set_attitude_target(0, s.t_s, 7, bad["q"], (0, 0, 0), bad["thrust"])
+        assert r.result == MavResult.DENIED
+    r = ap.set_attitude_target(0, s.t_s, 0, LEVEL, (math.nan, 0, 0), 0.5)
+    assert r.result == MavResult.DENIED
+    assert ap.rejected_setpoints[0] == 5
+    assert ap.sp_rx_t_s[0] == -np.inf  # nothing stored
+
+
+def test_setpoint_loss_holds_then_lands_then_disarms():
+    s = airborne()
+    ap = s.autopilot
+    stream(s, 0.5)
+    assert ap.set_mode(0, 6, 0).ok
+    stream(s, 1.0)
+    t_stop = s.t_s
+    s.run_for(0.7)
+    assert ap.mode[0] == FlightMode.HOLD and ap.in_air_hold_failsafe[0]
+    hold_pos = s.physics.pos_ned_m[0].copy()
+    s.run_for(2.0)
+    assert np.linalg.norm(s.physics.pos_ned_m[0] - hold_pos) < 0.5  # it held
+    s.run_for(1.5)
+    assert ap.mode[0] == FlightMode.LAND
+    assert s.t_s - t_stop > 3.0
+    s.run_for(15.0)
+    assert s.physics.landed[0] and not ap.armed[0]
+    texts = [t for (_, _, t) in ap.events]
+    assert any("offboard lost" in t for t in texts) and any("auto-disarmed" in t for t in texts)
+
+
+def test_offboard_attitude_setpoint_is_tracked_and_tilt_clamped():
+    s = airborne()
+    ap = s.autopilot
+    stream(s, 0.5)
+    assert ap.set_mode(0, 6, 0).ok
+    roll = 0.2
+    q = (math.cos(roll / 2), math.sin(roll / 2), 0.0, 0.0)
+    stream(s, 1.0, q=q)
+    from simulator.physics import quaternion as quat
+
+    r, _, _ = quat.to_euler(s.physics.quat_wxyz[0])
+    assert abs(r - roll) < 0.02
+    big = 1.4  # 80 deg: clamped to OFFB_TILT_MAX (60 deg)
+    stream(s, 0.3, q=(math.cos(big / 2), math.sin(big / 2), 0.0, 0.0))
+    assert quat.tilt_rad(ap.q_sp[0]) <= math.radians(60.0) + 1e-9
+
+
+def test_low_battery_returns_home_and_critical_lands():
+    s = airborne()
+    ap = s.autopilot
+    ap.pos_sp[0] = [20.0, 0.0, -5.0]
+    s.run_for(10.0)
+    cap = ap.params[0]["BAT_CAP_MAH"]
+    ap.battery.consumed_mah[0] = 0.86 * cap
+    s.run_for(0.5)
+    assert ap.mode[0] == FlightMode.RTL
+    ap.battery.consumed_mah[0] = 0.95 * cap
+    s.run_for(0.5)
+    assert ap.mode[0] == FlightMode.LAND
+
+
+def test_drone_collision_crashes_both_and_is_counted():
+    s = Simulation(2)
+    for i in range(2):
+        s.autopilot.arm(i)
+        s.autopilot.takeoff(i, 5.0)
+    s.run_for(5.0)
+    s.autopilot.pos_sp[0] = s.physics.pos_ned_m[1]  # fly drone 0 into drone 1
+    s.run_for(8.0)
+    m = s.metrics()
+    assert m["collisions"] >= 1 and m["collision_events"][0]["kind"] == "drone"
+    assert s.physics.crashed.all() and not s.autopilot.armed.any()
