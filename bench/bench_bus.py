@@ -2,6 +2,7 @@
 
     python bench/bench_bus.py [--base-port 27450] [--phase-s 3]
     python bench/bench_bus.py --receive-only [--drones 50] [--sim-s 10] [--mode both|ingest|shared] [--ideal]
+                              [--receivers K]
 
 Process A (drone 0) publishes state messages (block = [send monotonic time, phase]) through
 NeighbourBus; process B (drone 1) polls its NeighbourBus in a loop and records, for every
@@ -101,14 +102,17 @@ def run_sub(base: int, phase_s: float) -> None:
     print(json.dumps(out), flush=True)
 
 
-def run_receive_only(n: int, sim_s: float, mode: str, ideal: bool, block_len: int = 9) -> dict:
-    """One in-process receive-path run; returns timings (s) per section and a counter digest."""
+def run_receive_only(n: int, sim_s: float, mode: str, ideal: bool, n_rx: int | None = None, block_len: int = 9) -> dict:
+    """One in-process receive-path run; returns timings (s) per section and a counter digest.
+
+    n_rx: simulate only receivers 0 .. n_rx - 1 (1 = one companion process), default all n.
+    """
     if ideal:
         link = LinkParams(seed=7)
     else:
         link = LinkParams(range_m=60.0, p_loss=0.05, latency_s=0.02, jitter_s=0.01, seed=7)
     fleet = "rx"
-    rxs = [BusReceiver(i, n, fleet, link) for i in range(n)]
+    rxs = [BusReceiver(i, n, fleet, link) for i in range(n if n_rx is None else n_rx)]
     side = int(np.ceil(np.sqrt(n)))
     pos0 = np.array([[15.0 * (i % side), 15.0 * (i // side), -10.0] for i in range(n)])
     vel = np.random.default_rng(0).normal(0.0, 1.0, (n, 3)) * [1.0, 1.0, 0.0]
@@ -145,7 +149,7 @@ def run_receive_only(n: int, sim_s: float, mode: str, ideal: bool, block_len: in
                         if rx.drone_id != i:
                             rx.ingest(key, buf, t)
             t_ingest += clock() - c0
-            n_pairs += n * (n - 1)
+            n_pairs += len(rxs) * (n - 1)
         if k % 2 == 0:
             c0 = clock()
             for rx in rxs:
@@ -183,7 +187,7 @@ def receive_only(a: argparse.Namespace) -> None:
     if "shared" in modes and not hasattr(BusReceiver, "ingest_msg"):
         modes.remove("shared")
     print(
-        f"receive-only: {a.drones} receivers x {a.drones} senders x 20 Hz x {a.sim_s:g} s sim, "
+        f"receive-only: {a.receivers or a.drones} receivers x {a.drones} senders x 20 Hz x {a.sim_s:g} s sim, "
         f"{'ideal link' if a.ideal else 'range 60 m, p_loss 0.05, latency 20 ms, jitter 10 ms'}"
     )
     print(
@@ -191,7 +195,7 @@ def receive_only(a: argparse.Namespace) -> None:
         f"{'nbs':>6} {'truth':>6} {'%core@1k/s':>10}  digest"
     )
     for m in modes:
-        r = run_receive_only(a.drones, a.sim_s, m, a.ideal)
+        r = run_receive_only(a.drones, a.sim_s, m, a.ideal, a.receivers)
         tot = r["truth_s"] + r["ingest_s"] + r["deliver_s"] + r["neighbours_s"]
         us = 1e6 * tot / r["pairs"]
         parts = [1e6 * r[f"{p}_s"] / r["pairs"] for p in ("ingest", "deliver", "neighbours", "truth")]
@@ -215,6 +219,7 @@ def main() -> None:
     ap.add_argument("--sim-s", type=float, default=10.0)
     ap.add_argument("--mode", choices=["both", "ingest", "shared"], default="both")
     ap.add_argument("--ideal", action="store_true", help="receive-only: infinite range, no loss, no latency")
+    ap.add_argument("--receivers", type=int, default=None, help="receive-only: simulate only this many receivers")
     ap.add_argument("--verbose", action="store_true")
     a = ap.parse_args()
     if a.receive_only:

@@ -11,6 +11,7 @@ asks for OFFBOARD, on stop or exit it puts the drone in HOLD (a safe state).
 from __future__ import annotations
 
 import json
+import os
 import signal
 import sys
 import time
@@ -46,7 +47,8 @@ class CompanionConfig:
     link: dict[str, Any] = field(default_factory=dict)  # LinkParams fields
     seed: int = 0
     signing_key: bytes | None = None
-    connect_timeout_s: float = 20.0
+    connect_timeout_s: float = field(default_factory=lambda: float(os.environ.get("SWARM_COMPANION_CONNECT_TIMEOUT_S",
+                                                                                 "20")))
     autostart: bool = False  # start the mission without waiting for the GCS
     zenoh_connect: list[str] = field(default_factory=list)
     zenoh_listen: list[str] = field(default_factory=list)
@@ -65,6 +67,8 @@ class Companion:
         self.mission_active = False
         self.mission_id = ""
         self._next_tick_t = -1.0
+        self._answered_t = -1.0  # sim time of the last state answered with a setpoint
+        self._last_sp = None
         self._last_mode_req = 0.0
         self.ticks = 0
         self.late_ticks = 0
@@ -176,8 +180,7 @@ class Companion:
             self.ctrl_time_s.append(time.perf_counter() - w0)
             del self.ctrl_time_s[:-1000]
             if np.all(np.isfinite(sp.quat_wxyz)) and np.isfinite(sp.thrust_01):
-                link.send_attitude_target(t, sp.quat_wxyz, float(np.clip(sp.thrust_01, 0.0, 1.0)),
-                                          sp.body_rates_radps)
+                self._last_sp = sp
             self.ticks += 1
             if self._record is not None and t + 1e-9 >= self._next_record_t:
                 self._next_record_t = t + 1.0 / self.cfg.record_rate_hz
@@ -186,6 +189,12 @@ class Companion:
                 bus.publish(t, obs.pos_ned_m, obs.vel_ned_mps, self.controller.block())
             except ValueError:
                 pass  # a non-finite local state is not put on the air
+        if t > self._answered_t and self._last_sp is not None:
+            # every new state is answered (the latest setpoint, stamped with that state's time):
+            # the lockstep barrier waits for exactly this, whatever the control rate
+            self._answered_t = t
+            sp = self._last_sp
+            link.send_attitude_target(t, sp.quat_wxyz, float(np.clip(sp.thrust_01, 0.0, 1.0)), sp.body_rates_radps)
         s = link.state
         now = time.monotonic()
         if self.mission_active and s.armed and not s.offboard and now - self._last_mode_req > MODE_RETRY_S:

@@ -4,9 +4,10 @@ Clocks:
 - real time (default): sim time follows wall time times `speed`. Under overload the simulation
   slows down (the achieved real-time factor drops and is reported); physics steps and control
   ticks are never skipped.
-- lockstep: the simulator advances one control tick (LOCKSTEP_TICK_S of sim time), sends that
-  tick's telemetry, then waits until every armed drone whose companion is attached has answered
-  the tick (a SET_ATTITUDE_TARGET stamped with time_boot_ms >= the tick), or LOCKSTEP_TIMEOUT_S of
+- lockstep: the simulator advances to the next control tick (multiples of LOCKSTEP_TICK_S of sim
+  time), sends that tick's telemetry, then waits until every armed drone whose companion is
+  attached has answered the latest state it was sent (a SET_ATTITUDE_TARGET stamped with
+  time_boot_ms >= that LOCAL_POSITION_NED's), or LOCKSTEP_TIMEOUT_S of
   wall time passes (counted). With no attached companion it paces at `speed` like real time, so a
   GCS can still arm and take off at a human pace.
 """
@@ -25,7 +26,7 @@ from simulator.sim import Simulation
 LOCKSTEP_TICK_S = 0.02
 LOCKSTEP_TIMEOUT_S = 1.0
 TELEMETRY_PERIOD_S = 0.004  # how often the runner offers the endpoints a chance to send (sim s)
-RTF_WINDOW_S = 2.0
+RTF_WINDOW_S = 1.0
 
 
 @dataclass
@@ -67,6 +68,7 @@ class SitlRunner:
         self._next_send_t = 0.0
         self._next_truth_t = 0.0
         self._next_sensor_t = 0.0
+        self._next_rtf_t = 0.0
         self._sensors: dict = {}
         self._fds = endpoints.filenos() if endpoints is not None else []
         # drones whose companion missed a tick: not waited for until it answers again (a dead
@@ -102,6 +104,9 @@ class SitlRunner:
             else:
                 self._sensors = {}
             if self.endpoints is not None:
+                if t + 1e-9 >= self._next_rtf_t:  # the achieved real-time factor, visible to any GCS
+                    self._next_rtf_t = t + 1.0
+                    self.endpoints.send_named_float("RTF", self.stats.rtf, t)
                 self.endpoints.send_due(t, self._sensors)
         if t + 1e-9 >= self._next_truth_t:
             self._next_truth_t = t + self.truth_period_s
@@ -121,12 +126,11 @@ class SitlRunner:
             self.sim.step()
             self._after_step()
 
-    def _waiting_for(self, tick_t_s: float) -> list[int]:
-        """Armed drones with an attached companion that have not answered the tick yet."""
+    def _waiting_for(self) -> list[int]:
+        """Armed drones with an attached companion that have not answered their latest state yet."""
         ep = self.endpoints
         if ep is None:
             return []
-        tick_ms = int(round(tick_t_s * 1000))
         out = []
         ap = self.sim.autopilot
         for i in np.flatnonzero(ap.armed & ~self.sim.physics.crashed):
@@ -136,7 +140,7 @@ class SitlRunner:
                 if ans == self._detached[i]:
                     continue
                 del self._detached[i]  # it answered again: wait for it from now on
-            if ans is not None and int(round(ans * 1000)) < tick_ms - 1:
+            if ans is not None and int(round(ans * 1000)) < int(round(ep.state_sent_t_s(i) * 1000)):
                 out.append(i)
         return out
 
@@ -152,8 +156,10 @@ class SitlRunner:
             self.stats.update_rtf(now, self.sim.t_s)
             attached = self.lockstep and self._any_attached()
             if attached:
-                self._advance(tick)
-                self._lockstep_wait(self.sim.t_s)
+                # to the next multiple of the tick, so ticks and 50 Hz streams share one grid
+                nxt = (np.floor(self.sim.t_s / tick + 1e-6) + 1.0) * tick
+                self._advance(nxt - self.sim.t_s)
+                self._lockstep_wait()
                 wall0, sim0 = time.monotonic(), self.sim.t_s  # re-anchor real-time pacing
             else:
                 target = sim0 + (now - wall0) * self.speed
@@ -176,12 +182,12 @@ class SitlRunner:
         ap = self.sim.autopilot
         return any(ep.companion_answer_t_s(int(i)) is not None for i in np.flatnonzero(ap.armed))
 
-    def _lockstep_wait(self, tick_t_s: float) -> None:
+    def _lockstep_wait(self) -> None:
         deadline = time.monotonic() + LOCKSTEP_TIMEOUT_S
         self._io(0.0)
         self.stats.lockstep_waits += 1
         while not self.stopped:
-            waiting = self._waiting_for(tick_t_s)
+            waiting = self._waiting_for()
             if not waiting:
                 return
             left = deadline - time.monotonic()

@@ -10,7 +10,7 @@ from .bus import NeighbourBus, RateLimiter, collect_stats, link_matrix
 from .codec import REJECT_REASONS, StateMsg, decode_state, encode_state, state_key, stats_key, truth_key
 from .link_emulation import GilbertElliott, LinkParams
 from .neighbours import NeighbourTable
-from .receiver import LINK_FIELDS, BusCounters, BusReceiver
+from .receiver import LINK_FIELDS, BusCounters, BusReceiver, ingest_many
 from .truth import TruthCache, TruthPublisher, decode_truth, encode_truth
 from .zenoh_session import ZenohConfig, drone_slot, open_session
 
@@ -34,6 +34,7 @@ __all__ = [
     "drone_slot",
     "encode_state",
     "encode_truth",
+    "ingest_many",
     "link_matrix",
     "open_session",
     "state_key",

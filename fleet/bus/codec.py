@@ -98,6 +98,7 @@ def encode_state(
 
 _F8 = np.dtype("<f8")
 _new = object.__new__
+_frombuffer = np.frombuffer
 _NO_BLOCK = np.zeros(0)
 _NO_BLOCK.flags.writeable = False
 _BLOCK_STRUCTS: dict[int, struct.Struct] = {}  # k -> "<kd", compiled on first use
@@ -161,8 +162,8 @@ def decode_state(
             return None, "future"
         if not isinstance(buf, bytes):
             buf = bytes(buf)  # views must not alias a mutable buffer
-        tpv = np.frombuffer(buf, dtype=_F8, count=7, offset=8)
-        block = np.frombuffer(buf, dtype=_F8, count=k, offset=HEADER_SIZE) if k else _NO_BLOCK
+        tpv = _frombuffer(buf, _F8, 7, 8)  # positional args: ~2x faster than keywords
+        block = _frombuffer(buf, _F8, k, HEADER_SIZE) if k else _NO_BLOCK
         msg = _new(StateMsg)  # frozen-dataclass __init__ costs ~2x; same fields, same object
         msg.__dict__.update(
             drone_id=drone_id, seq=seq, t_s=t_s, pos_ned_m=tpv[1:4], vel_ned_mps=tpv[4:7], block=block, size_bytes=size

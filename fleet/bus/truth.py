@@ -25,6 +25,7 @@ from .codec import check_fleet_name, truth_key
 TRUTH_MAGIC = 0x54
 TRUTH_VERSION = 1
 _HEAD = struct.Struct("<BBHd")
+_F8 = np.dtype("<f8")
 
 TRUTH_REJECT_REASONS: tuple[str, ...] = (
     "truncated",
@@ -58,7 +59,7 @@ def decode_truth(buf: bytes, n_drones: int) -> tuple[tuple[float, np.ndarray] | 
         return None, "bad_n"
     if len(buf) != _HEAD.size + 24 * n:
         return None, "truncated" if len(buf) < _HEAD.size + 24 * n else "bad_length"
-    pos = np.frombuffer(buf, dtype="<f8", offset=_HEAD.size).reshape(n, 3).astype(np.float64)
+    pos = np.frombuffer(buf, _F8, 3 * n, _HEAD.size).reshape(n, 3).astype(np.float64)
     if not (math.isfinite(t_s) and np.all(np.isfinite(pos))):
         return None, "non_finite"
     return (float(t_s), pos), None

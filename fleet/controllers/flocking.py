@@ -48,6 +48,7 @@ class FlockingParams:
     near_ratio: float = 1.2
     coupling_dt_s: float = 0.0  # > 0: cap velocity coupling for this control period (variant)
     coupling_cap: float = 0.5
+    interaction_tau_s: float = 0.0  # > 0: scale u_alpha + u_beta for an inner loop of this lag (6-DOF variant)
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -123,6 +124,11 @@ def flocking_terms(
         s_i = np.minimum(1.0, prm.coupling_cap / (prm.coupling_dt_s * np.maximum(g_i, 1e-12)))
         u_alpha = u_alpha * s_i[:, None]
         u_beta = u_damp * s_i[:, None] + (u_beta - u_damp)
+    if prm.interaction_tau_s > 0:
+        g_i = prm.k1 * w_align.sum(axis=1) + prm.k2 * prm.sigma1 / 2.0 * a_ij.sum(axis=1)
+        s_i = np.minimum(1.0, prm.coupling_cap / (prm.interaction_tau_s * np.maximum(g_i, 1e-12)))
+        u_alpha = u_alpha * s_i[:, None]
+        u_beta = u_beta * s_i[:, None]
 
     u_gamma = np.zeros((n, 3))
     if leader_q is not None and leader_p is not None:
@@ -207,6 +213,10 @@ def flocking_accel_one(
             s_i = min(1.0, prm.coupling_cap / (prm.coupling_dt_s * max(g_i, 1e-12)))
             w = w * s_i
             c1 = c1 * s_i
+        if prm.interaction_tau_s > 0:
+            g_i = prm.k1 * w.sum() + prm.k2 * prm.sigma1 / 2.0 * a_ij.sum()
+            s_i = min(1.0, prm.coupling_cap / (prm.interaction_tau_s * max(g_i, 1e-12)))
+            w, c1, c2 = w * s_i, c1 * s_i, c2 * s_i
         u = prm.k1 * (w @ dp) + prm.k2 * ((c1 + c2) @ dq)
     if gamma and np.isfinite(leader_q).all() and np.isfinite(leader_p).all() and np.isfinite(leader_u).all():
         u = u + gamma * (leader_u - prm.k3 * (q_i - leader_q) - prm.k4 * (p_i - leader_p))

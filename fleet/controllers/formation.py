@@ -299,6 +299,7 @@ class FormationController(Controller):
         self._hold: tuple[float, float, float] | None = None  # (t start, path time, tau) while replanning
         self._mask = np.zeros(self.grid.shape, dtype=bool)  # cells of the replan in progress
         self._recheck = False
+        self._retrains = 0
         self.replan_episodes = 0
         self.max_update_wall_s = 0.0
         m = int(math.ceil(self.p["replan_inflate_m"] / self.grid.cell_m)) + 1
@@ -424,11 +425,13 @@ class FormationController(Controller):
         self.replan_wall_s += res.wall_s
         self.replan_episodes += res.episodes
         self.known_new &= ~self._mask  # cells sensed during training stay pending
-        if res.path is not None and self.known_new.any():
-            cells = self.known_new[tuple(res.path.T)]
-            if np.any(cells):  # the new path crosses cells sensed meanwhile: train again, still holding
+        self.known_new[tuple(self.planner.start)] = False
+        if res.path is not None and self.known_new.any() and self._retrains < 3:
+            if np.any(self.known_new[tuple(res.path[1:].T)]):  # crosses cells sensed meanwhile: train again
                 self._recheck = True
+                self._retrains += 1
                 return
+        self._retrains = 0
         p0, v0, _ = self.leader_ref(t_s)
         self._hold = None
         self._last_replan_t = t_s

@@ -43,6 +43,7 @@ KCF_SCHEMA: dict[str, Field] = {
     "a_max_mps2": Field("float", 10.0, 0.0, 100.0, doc="norm limit of u_i (0 = none)"),
     "coupling_dt_s": Field("float", 0.0, 0.0, 1.0, doc="variant: velocity-coupling cap period (0 = off)"),
     "coupling_cap": Field("float", 0.5, 1e-3, 1.99),
+    "interaction_tau_s": Field("float", 0.0, 0.0, 5.0, doc="variant: inner-loop lag for u_alpha+u_beta scaling (0 = off)"),
     "mu": Field("float", 1.0, 0.0, 1e6, doc="KCF consensus gain"),
     "R_max_m": Field("float", 60.0, 0.0, 1e6, doc="leader tracking radius"),
     "q_psd": Field("float", 1.0, 0.0, 1e6, doc="leader jerk PSD Q (m^2/s^5)"),

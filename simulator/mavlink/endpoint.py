@@ -206,6 +206,8 @@ class MavlinkEndpoints:
         self._override_us = np.zeros((self.n, ns), dtype=np.int64)
         self._interval_s = np.full((self.n, ns), np.inf)
         self._next_due = np.zeros((self.n, ns))
+        self._local_pos_col = [s.msg_id for s in STREAMS].index(M.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
+        self._local_pos_sent_t = np.full(self.n, -np.inf)
         self._std = np.tile(np.array(STD_DEFAULTS), (self.n, 1))
         self._sensor_cols = {s.sensor: k for k, s in enumerate(STREAMS) if s.sensor}
         self._last_refresh_t = -math.inf
@@ -244,6 +246,10 @@ class MavlinkEndpoints:
     def clients(self, i: int) -> list[tuple[str, int]]:
         """Addresses currently receiving drone i's telemetry (clients and outputs)."""
         return list(self._drones[i].dests)
+
+    def state_sent_t_s(self, i: int) -> float:
+        """Sim time of the last LOCAL_POSITION_NED sent for drone i (what a companion answers in lockstep)."""
+        return float(self._local_pos_sent_t[i])
 
     def companion_answer_t_s(self, i: int) -> float | None:
         """Sim time (time_boot_ms / 1000) of the last accepted SET_ATTITUDE_TARGET for drone i."""
@@ -305,10 +311,11 @@ class MavlinkEndpoints:
             due[:, ~STATE_COLS] = False
         if due.any():
             n_frames += self._send_streams(t_s, due, sensors or {})
+            self._local_pos_sent_t[due[:, self._local_pos_col]] = t_s
             nd = self._next_due
             nd[due] += self._interval_s[due]
-            lag = due & (nd <= t_s)
-            nd[lag] = t_s + self._interval_s[lag]
+            lag = due & (nd <= t_s + 1e-6)
+            nd[lag] = _next_on_grid(t_s, self._interval_s[lag])
         self._flush_all()
         self._maintain(time.monotonic())
         return n_frames
@@ -646,7 +653,7 @@ class MavlinkEndpoints:
             self._next_due[i, k] = 0.0 if math.isfinite(iv) else math.inf
         elif iv != old:
             self._interval_s[i, k] = iv
-            self._next_due[i, k] = t_s + iv if math.isfinite(iv) else math.inf
+            self._next_due[i, k] = float(_next_on_grid(t_s, np.float64(iv))) if math.isfinite(iv) else math.inf
 
     # ------------------------------------------------------------------ sending
 
@@ -709,6 +716,13 @@ class MavlinkEndpoints:
             n += self._emit_values(d, M.MAVLink_statustext_message, (severity, chunk, d.statustext_id, seq), t_s)
         return n
 
+    def send_named_float(self, name: str, value: float, t_s: float) -> None:
+        """NAMED_VALUE_FLOAT from every drone (e.g. "RTF", the achieved real-time factor)."""
+        raw = name.encode("ascii", errors="replace")[:10]
+        for d in self._drones:
+            self._emit_values(d, M.MAVLink_named_value_float_message, (int(t_s * 1000) & 0xFFFFFFFF, float(value),
+                                                                       raw), t_s)
+
     def _emit_values(self, d: _Drone, cls: Any, values: tuple, t_s: float) -> bool:
         try:
             frame = d.enc.pack(cls, values)
@@ -769,6 +783,13 @@ class MavlinkEndpoints:
                 d.rebuild_dests()
             if d.tlog is not None:
                 d.tlog.flush()
+
+
+def _next_on_grid(t_s: float, interval_s: np.ndarray) -> np.ndarray:
+    """Next multiple of the interval after t_s: streams stay phase-locked to the sim-time grid, so
+    a 50 Hz stream goes out at every 20 ms lockstep tick whatever time its rate was set."""
+    with np.errstate(invalid="ignore"):
+        return (np.floor(t_s / interval_s + 1e-6) + 1.0) * interval_s
 
 
 def _allow_unsigned(mav: Any, msg_id: int) -> bool:

@@ -92,6 +92,7 @@ def test_consensus_fleet_lockstep_kill_and_batch_agreement(procs, mav_base_port,
     rows = wait_status(base, fleet, env, lambda rows: rows[2]["mode"] in ("HOLD", "LAND"), 30, "drone 2 failsafe")
     rows = wait_status(base, fleet, env, lambda rows: rows[2]["mode"] == "LAND" or not rows[2]["armed"], 60,
                        "drone 2 landing")
+    procs.wait_log(up, "companion 2 exited with code -9", 10)  # the supervisor reports the crash
     others = [r for r in rows if r["id"] != 2]
     assert all(r["mode"] == "OFFBOARD" and r["armed"] for r in others)
     assert all(r["alt_m"] > 4.0 for r in others)
@@ -109,3 +110,20 @@ def test_consensus_fleet_lockstep_kill_and_batch_agreement(procs, mav_base_port,
     sitl_centroid = (pos - slot_offsets(N, 5.0, "grid")).mean(axis=0)
     batch_centroid = (res.pos[-1] - slot_offsets(N, 5.0, "grid")).mean(axis=0)
     assert np.linalg.norm(sitl_centroid - batch_centroid) < 1.0, (sitl_centroid, batch_centroid)
+
+
+def test_companion_without_drone_times_out_clearly(mav_base_port, zenoh_env):
+    r = subprocess.run([sys.executable, "-m", "fleet.cli", "companion", "--id", "0", "--controller", "hover",
+                        "--base-port", str(mav_base_port)], capture_output=True, text=True, timeout=120,
+                       env={**zenoh_env, "SWARM_COMPANION_CONNECT_TIMEOUT_S": "3"})
+    assert r.returncode == 3
+    assert f"no heartbeat from drone 0 on udp 127.0.0.1:{mav_base_port}" in r.stderr
+
+
+def test_fleet_rejects_bad_arguments():
+    r = subprocess.run([sys.executable, "-m", "fleet.cli", "up", "--drones", "2", "--controller", "nosuch"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0 and "unknown controller 'nosuch'" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "fleet.cli", "up", "--drones", "2", "--controller", "hover",
+                        "--dropout", "1.5"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--dropout" in r.stderr
