@@ -37,10 +37,10 @@ from typing import Any
 
 import numpy as np
 
-from fleet.bus.codec import encode_state
+from fleet.bus.codec import decode_state, encode_state
 from fleet.bus.link_emulation import LinkParams
 from fleet.bus.receiver import BusReceiver
-from fleet.bus.truth import encode_truth
+from fleet.bus.truth import decode_truth, encode_truth
 from fleet.controllers import load_all, make_controller
 from fleet.controllers.base import Controller, Observation, VehicleInfo
 from fleet.scenario import CONTROLLER_SCHEMAS, Field, Scenario, load_scenario, parse_scenario
@@ -353,18 +353,25 @@ class BatchRunner:
                 continue  # a non-finite local state is not put on the air
             self._seq[i] = (self._seq[i] + 1) % (2**32)
             self.receivers[i].counters.published += 1
+            msg, reason = decode_state(payload, self.n)  # decode once, shared by every receiver
             for j, rx in enumerate(self.receivers):
                 if j != i:
-                    rx.ingest(None, payload, t)
+                    if msg is not None:
+                        rx.ingest_msg(msg, t)
+                    else:
+                        rx.reject(reason)
 
     def _after_step(self) -> None:
         sim = self.sim
         t = sim.t_s
         if self.need_truth and t + 1e-9 >= self._next_truth:
             self._next_truth = t + self.truth_period_s
-            payload = encode_truth(t, sim.physics.pos_ned_m)
+            snap, reason = decode_truth(encode_truth(t, sim.physics.pos_ned_m), self.n)
             for rx in self.receivers:
-                rx.ingest_truth(payload)
+                if snap is None:
+                    rx.counters.truth_invalid[reason] += 1
+                else:
+                    rx.ingest_truth_snapshot(*snap)
         if t + 1e-9 >= self._next_sensor:
             self._next_sensor = t + self.sensor_period_s
             for kind, per in sim.sensors().items():

@@ -216,8 +216,6 @@ class Demo:
         if o.lockstep:
             args.append("--lockstep")
         for name, val in self.sc.autopilot.items():
-            if name == "ATT_CTRL":
-                continue  # cannot change in the air (air starts); the world/airframe default applies
             args += ["--param", f"{name}={val:g}"]
         self.children.append(start_child("sitl", args, self.run_dir / "logs" / "sitl.log"))
 

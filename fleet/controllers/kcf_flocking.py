@@ -2,7 +2,9 @@
 
 Per tick: (1) the drone's KCF predicts to obs.t_s, fuses the neighbours' published estimates
 (Neighbour.block = their x_hat, propagated by their age) and its own leader measurement
-obs.sensors["leader"] when present; (2) the flocking law uses the drone's own position and
+obs.sensors["leader"] when present and new (the runtime offers one sensor sample for up to
+0.25 s, i.e. on ~25 ticks at 100 Hz; fusing it every tick would shrink R by that factor, so a
+sample equal to the last fused one is skipped); (2) the flocking law uses the drone's own position and
 velocity, the neighbours' (extrapolated by age: q_j + p_j age), and the KCF estimate; (3)
 accel_to_attitude turns u_i into thrust_01 and a quaternion (desired yaw ``yaw_rad``).
 
@@ -43,7 +45,7 @@ KCF_SCHEMA: dict[str, Field] = {
     "a_max_mps2": Field("float", 10.0, 0.0, 100.0, doc="norm limit of u_i (0 = none)"),
     "coupling_dt_s": Field("float", 0.0, 0.0, 1.0, doc="variant: velocity-coupling cap period (0 = off)"),
     "coupling_cap": Field("float", 0.5, 1e-3, 1.99),
-    "interaction_tau_s": Field("float", 0.0, 0.0, 5.0, doc="variant: inner-loop lag for u_alpha+u_beta scaling (0 = off)"),
+    "interaction_tau_s": Field("float", 0.0, 0.0, 5.0, doc="inner-loop lag for scaling u_alpha+u_beta (0 = off)"),
     "mu": Field("float", 1.0, 0.0, 1e6, doc="KCF consensus gain"),
     "R_max_m": Field("float", 60.0, 0.0, 1e6, doc="leader tracking radius"),
     "q_psd": Field("float", 1.0, 0.0, 1e6, doc="leader jerk PSD Q (m^2/s^5)"),
@@ -142,11 +144,13 @@ class KcfFlockingController(Controller):
         z = obs.sensors.get("leader")
         if z is not None:
             z = np.asarray(z, dtype=float)
-            if z.shape == (9,) and np.all(np.isfinite(z)):
+            if z.shape != (9,) or not np.all(np.isfinite(z)):
+                z = None
+            elif self.last_z is not None and np.array_equal(z, self.last_z):
+                z = None  # the same sample offered again (sensors are held ~0.25 s): fuse it once only
+            else:
                 self._t_sensed = t
                 self.last_z = z
-            else:
-                z = None
 
         max_age = self.p["neighbour_max_age_s"]
         nbs = [nb for nb in neighbours if nb.drone_id != self.drone_id]
