@@ -6,23 +6,21 @@
 Metrics (pure numpy on the BatchResult arrays, `flock_metrics`):
   collisions, min_distance_m (simulator's min over every physics step), mean_nn_distance_m (mean
   nearest-neighbour distance over the last 20 s), consensus_time_s (first time after mission start
-  after which max_i ||v_i - v_leader|| < 0.5 m/s stays true), velocity_error_final_mps (max_i at
-  the end), kcf_error_final_m (mean_i ||q_hat_i - q_leader|| at the end, truth from world_truth),
-  order (mean cosine between the velocities of neighbour pairs r_ij < d_max, last 20 s),
-  algebraic_connectivity_min (min over time of lambda2 of the graph with edges r_ij < d_max),
+  after which max_i ||v_i - v_leader|| < 0.5 m/s stays true), consensus_time_mean_s (the same with
+  mean_i), velocity_error_final_mps (mean_i at the end; _max_mps: max_i), kcf_error_final_m
+  (mean_i ||q_hat_i - q_leader|| at the end, truth from world_truth), order (mean cosine between
+  the velocities of neighbour pairs r_ij < d_max, last 20 s), algebraic_connectivity_min (min over
+  time of lambda2 of the graph with edges r_ij < d_max),
   att_rms_rad (RMS of the angle between the autopilot's attitude setpoint and the attitude).
 
-ATT_CTRL workaround: the LeaderWorld air-starts drones armed, and Autopilot.set_param refuses an
-ATT_CTRL change in the air, so `run_batch` with the scenario's ATT_CTRL = 1 raises ParamError.
-`run_flock` builds the same BatchRunner with ATT_CTRL removed from the parameter list and sets it
-in the parameter store right after construction, before the first physics step (reported as a
-blocker; the fix belongs in fleet/batch.py or simulator/sim.py).
+The runner is fleet.batch.BatchRunner (the same as run_batch) plus a record of the attitude
+tracking error. (Until commit 461e55f the autopilot refused ATT_CTRL for the air-started drones of
+the leader world, so run_batch on flock50.toml raised ParamError; now fixed there.)
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -57,17 +55,14 @@ class _AttRecordingRunner(BatchRunner):
 
 def run_flock(scenario: str | Path = SCENARIO, n_drones: int = 8, duration_s: float = 40.0, seed: int = 1,
               overrides: Mapping[str, Any] | None = None, record_every_s: float = 0.1) -> BatchResult:
-    """run_batch equivalent that honours autopilot.ATT_CTRL with air-started drones (see module doc)."""
+    """run_batch equivalent (same runner and phases) that also records the attitude tracking error."""
     sc, runner = apply_overrides(_as_scenario(scenario), overrides)
     att = sc.autopilot.get("ATT_CTRL")
-    sc2 = dataclasses.replace(sc, autopilot={k: v for k, v in sc.autopilot.items() if k != "ATT_CTRL"})
     w0 = time.perf_counter()
-    br = _AttRecordingRunner(sc2, n_drones, seed, runner, 10.0, record_every_s)
+    br = _AttRecordingRunner(sc, n_drones, seed, runner, 10.0, record_every_s)
     ap = br.sim.autopilot
-    if att is not None:
-        for i in range(n_drones):
-            ap.params[i].set("ATT_CTRL", float(att))
-        ap.p.invalidate("ATT_CTRL")
+    if att is not None and any(int(ap.params[i]["ATT_CTRL"]) != int(att) for i in range(n_drones)):
+        raise RuntimeError("ATT_CTRL not applied")
     br.takeoff()
     br.start_mission()
     t0 = br.run_mission(duration_s)
@@ -119,7 +114,7 @@ def flock_metrics(res: BatchResult, tail_s: float = 20.0) -> dict[str, Any]:
     kcf_err = np.linalg.norm(qhat - leader[:, None, :3], axis=2)
     phat = np.stack([res.ctrl_metrics[f"kcf_p_hat_{a}_mps"] for a in "ned"], axis=-1)
     kcf_verr = np.linalg.norm(phat - leader[:, None, 3:6], axis=2)
-    lam = np.array([lambda2(pos[k], d_max) for k in range(0, len(t), 10)])
+    lam = np.array([lambda2(pos[k], d_max) for k in range(len(t))])
     att = res.extra.get("att_err_rad")
     out: dict[str, Any] = {
         "n_drones": n,
@@ -131,7 +126,9 @@ def flock_metrics(res: BatchResult, tail_s: float = 20.0) -> dict[str, Any]:
         "min_distance_sampled_m": float(d[:, iu[0], iu[1]].min()),
         "mean_nn_distance_m": float(nn[tail].mean()),
         "consensus_time_s": consensus_time(t, vmax),
-        "velocity_error_final_mps": float(vmax[-1]),
+        "consensus_time_mean_s": consensus_time(t, verr.mean(axis=1)),
+        "velocity_error_final_mps": float(verr[-1].mean()),
+        "velocity_error_final_max_mps": float(vmax[-1]),
         "velocity_error_mean_tail_mps": float(verr[tail].mean()),
         "kcf_error_final_m": float(np.nanmean(kcf_err[-1])),
         "kcf_error_tail_mean_m": float(np.nanmean(kcf_err[tail])),
@@ -149,6 +146,36 @@ def flock_metrics(res: BatchResult, tail_s: float = 20.0) -> dict[str, Any]:
     return out
 
 
+def load_run(run_dir: str | Path, metrics_json: str | Path | None = None) -> BatchResult:
+    """A BatchResult rebuilt from a run directory written by BatchResult.save (plus our metrics JSON)."""
+    d = Path(run_dir)
+    z = np.load(d / "series.npz")
+    m = json.loads((d / "metrics.json").read_text(encoding="utf-8"))
+    old = json.loads(Path(metrics_json).read_text(encoding="utf-8")) if metrics_json else {}
+    times = z["times"]
+    return BatchResult(
+        scenario=m["scenario"], n_drones=m["n_drones"], seed=m["seed"], duration_s=m["duration_s"],
+        mission_start_t_s=float(times[0]), times=times, pos=z["pos"], vel=z["vel"],
+        ctrl_metrics={k[5:]: z[k] for k in z.files if k.startswith("ctrl_")},
+        world_truth={k[6:]: z[k] for k in z.files if k.startswith("truth_")},
+        sim_metrics={"collisions": m["collisions"], "crashed": m["crashed"], "min_distance_m": m["min_distance_m"]},
+        bus={"totals": m["bus"]}, wall_time_s=m["wall_time_s"], real_time_factor=m["real_time_factor"],
+        extra={"ATT_CTRL": old.get("ATT_CTRL"), "d_max_m": 60.0},
+    )
+
+
+def compare_with_gcs(res: BatchResult, mine: dict[str, Any]) -> dict[str, Any]:
+    """The same run through gcs.analysis.flocking.flocking_metrics; returns {key: (mine, gcs)}."""
+    from gcs.analysis import flocking as gf
+
+    qhat = np.stack([res.ctrl_metrics[f"kcf_q_hat_{a}_m"] for a in "ned"], axis=-1)
+    g = gf.flocking_metrics(res.times, res.pos, res.vel, res.world_truth["leader_state"], qhat,
+                            d_max=float(res.extra.get("d_max_m", 60.0)), t0=res.mission_start_t_s)
+    keys = ("consensus_time_s", "velocity_error_final_mps", "velocity_error_final_max_mps", "kcf_error_final_m",
+            "algebraic_connectivity_min", "min_distance_sampled_m")
+    return {k: (mine.get(k), g.get(k)) for k in keys}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scenario", default=str(SCENARIO))
@@ -160,6 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="extra run_batch override")
     p.add_argument("--out", default=None, help="write the metrics JSON here")
     p.add_argument("--save", default=None, help="also save the BatchResult run directory here")
+    p.add_argument("--compare", action="store_true", help="also compute gcs.analysis.flocking's figures")
     a = p.parse_args(argv)
     ov: dict[str, Any] = {}
     if a.att is not None:
@@ -176,6 +204,8 @@ def main(argv: list[str] | None = None) -> int:
     m = flock_metrics(res)
     m["overrides"] = ov
     m["seed"] = a.seed
+    if a.compare:
+        m["gcs_analysis_compare"] = compare_with_gcs(res, m)
     txt = json.dumps(m, indent=2)
     print(txt)
     if a.out:

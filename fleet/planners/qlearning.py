@@ -10,8 +10,9 @@ d(s') is the Euclidean distance (m) from the cell centre to the nearest blocked 
 Update (the paper's Bellman rule): Q(s,a) += alpha [r + zeta max_a' Q(s',a') - Q(s,a)], with
 alpha = 0.1, zeta = 0.8, epsilon-greedy exploration epsilon = 0.1 by default (paper table 2).
 
-Vectorisation: `n_walkers` independent episode walkers advance in lock-step and update one shared
-table (numpy fancy indexing; when two walkers hit the same (s,a) in one step, one update wins).
+Walkers: `n_walkers` independent episode walkers advance in lock-step and update one shared table
+(a numba kernel `_iterate` per lock-step iteration; the walkers' updates are applied in order, so two
+walkers on the same (s,a) in one step both update; the earlier numpy fancy-indexing version kept one).
 A fraction `start_fraction` of episodes start at the start cell, the rest at random free cells
 (exploring starts). This is still sample-based Q-learning, not a model sweep. Training stops when the
 greedy path from the start reaches the goal and is unchanged for `converge_k` consecutive evaluations
@@ -30,6 +31,8 @@ from typing import Any
 
 import numpy as np
 from scipy.ndimage import distance_transform_edt, label
+
+from simulator.physics._numba import jit
 
 ACTIONS: np.ndarray = np.array(
     [d for d in itertools.product((-1, 0, 1), repeat=3) if d != (0, 0, 0)], dtype=np.int64
@@ -93,6 +96,49 @@ class TrainResult:
 def action_set() -> np.ndarray:
     """The 26 actions (26, 3) int: every 3-D neighbour move."""
     return ACTIONS.copy()
+
+
+@jit
+def _iterate(q: np.ndarray, nxt: np.ndarray, rew: np.ndarray, term: np.ndarray, s: np.ndarray, steps: np.ndarray,
+             free_flat: np.ndarray, start_flat: int, start_fraction: float, epsilon: float, alpha: float,
+             gamma: float, max_steps: int, seed: int) -> int:  # fmt: skip
+    """One lock-step iteration of all walkers (sequential in-place Q updates); returns finished episodes.
+
+    Reseeds numba's generator with `seed` on every call, so results depend only on the arguments."""
+    np.random.seed(seed)
+    n_a = q.shape[1]
+    episodes = 0
+    for b in range(s.shape[0]):
+        st = s[b]
+        if np.random.random() < epsilon:
+            a = np.random.randint(0, n_a)
+        else:
+            a = 0
+            best = q[st, 0]
+            for k in range(1, n_a):
+                if q[st, k] > best:
+                    best = q[st, k]
+                    a = k
+        s2 = nxt[st, a]
+        if term[s2]:
+            v2 = 0.0
+        else:
+            v2 = q[s2, 0]
+            for k in range(1, n_a):
+                if q[s2, k] > v2:
+                    v2 = q[s2, k]
+        q[st, a] += alpha * (rew[st, a] + gamma * v2 - q[st, a])
+        steps[b] += 1
+        if term[s2] or steps[b] >= max_steps:
+            episodes += 1
+            steps[b] = 0
+            if np.random.random() < start_fraction:
+                s[b] = start_flat
+            else:
+                s[b] = free_flat[np.random.randint(0, free_flat.shape[0])]
+        else:
+            s[b] = s2
+    return episodes
 
 
 class QLearningPlanner:
@@ -204,7 +250,6 @@ class QLearningPlanner:
         start_flat = self.flat(self.start)
         s = self._respawn(B, start_flat)
         steps = np.zeros(B, dtype=np.int64)
-        rows = np.arange(B)
         episodes = 0
         last: np.ndarray | None = None
         same = 0
@@ -212,23 +257,10 @@ class QLearningPlanner:
         converged = False
         it = 0
         path = None
+        base_seed = int(self.rng.integers(2**31 - 1))
         for it in range(1, cfg.max_iterations + 1):
-            qs = q[s]  # (B, 26)
-            a = qs.argmax(axis=1)
-            explore = self.rng.random(B) < cfg.epsilon
-            a = np.where(explore, self.rng.integers(26, size=B), a)
-            s2 = nxt[s, a]
-            done = term[s2]
-            target = rew[s, a] + cfg.gamma * np.where(done, 0.0, q[s2].max(axis=1))
-            q[s, a] = qs[rows, a] + cfg.alpha * (target - qs[rows, a])
-            steps += 1
-            end = done | (steps >= max_steps)
-            s = s2
-            n_end = int(end.sum())
-            if n_end:
-                episodes += n_end
-                s[end] = self._respawn(n_end, start_flat)
-                steps[end] = 0
+            episodes += _iterate(q, nxt, rew, term, s, steps, self.free_flat, start_flat, cfg.start_fraction,
+                                 cfg.epsilon, cfg.alpha, cfg.gamma, max_steps, (base_seed + 7919 * it) % (2**31 - 1))
             if it % cfg.eval_every == 0:
                 path = self.greedy_path()
                 history.append(-1 if path is None else len(path))

@@ -8,6 +8,7 @@ World NED, body FRD, quaternions wxyz body->world, simulation seconds.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Sequence
 
@@ -240,28 +241,40 @@ class Autopilot:
 
     def set_attitude_target(self, i: int, t_s: float, type_mask: int, q_wxyz: Sequence[float],
                             body_rates_radps: Sequence[float], thrust_01: float) -> CommandResult:
-        """Validate and store an offboard setpoint; rejected ones are counted, never applied."""
-        q = np.asarray(q_wxyz, dtype=float)
-        rates = np.asarray(body_rates_radps, dtype=float)
+        """Validate and store an offboard setpoint; rejected ones are counted, never applied.
+
+        Plain float math: this runs for every setpoint of every drone (50 x 50 Hz).
+        """
         reason = ""
-        if not type_mask & IGNORE_ATTITUDE:
-            norm = float(np.linalg.norm(q)) if q.shape == (4,) and np.all(np.isfinite(q)) else np.nan
-            if not np.isfinite(norm):
+        q = None
+        try:
+            rates = [float(r) for r in body_rates_radps]
+            if not type_mask & IGNORE_ATTITUDE:
+                q = [float(x) for x in q_wxyz]
+        except (TypeError, ValueError):
+            rates, reason = [], "setpoint fields are not numbers"
+        if not reason and q is not None:
+            norm = math.sqrt(sum(x * x for x in q)) if len(q) == 4 else math.nan
+            if not math.isfinite(norm):
                 reason = "attitude quaternion not finite"
             elif abs(norm - 1.0) > 0.05:
                 reason = f"quaternion norm {norm:.3f} is not 1"
             else:
-                q = q / norm
+                q = [x / norm for x in q]
         if not reason and not type_mask & IGNORE_THRUST:
-            if not np.isfinite(thrust_01) or not 0.0 <= thrust_01 <= 1.0:
+            if not math.isfinite(thrust_01) or not 0.0 <= thrust_01 <= 1.0:
                 reason = f"thrust {thrust_01} outside 0..1"
         if not reason:
-            ignored = [type_mask & b for b in (IGNORE_ROLL_RATE, IGNORE_PITCH_RATE, IGNORE_YAW_RATE)]
-            used = np.array([not b for b in ignored])
-            if rates.shape != (3,) or not np.all(np.isfinite(rates[used])):
+            if len(rates) != 3:
                 reason = "body rates not finite"
-            elif np.any(np.abs(rates[used]) > _MAX_RATE_SP_RADPS):
-                reason = f"body rate above {_MAX_RATE_SP_RADPS} rad/s"
+            else:
+                for bit, r in zip((IGNORE_ROLL_RATE, IGNORE_PITCH_RATE, IGNORE_YAW_RATE), rates, strict=True):
+                    if type_mask & bit:
+                        continue
+                    if not math.isfinite(r):
+                        reason = "body rates not finite"
+                    elif abs(r) > _MAX_RATE_SP_RADPS:
+                        reason = f"body rate above {_MAX_RATE_SP_RADPS} rad/s"
         if reason:
             self.rejected_setpoints[i] += 1
             return denied(reason)
@@ -269,9 +282,9 @@ class Autopilot:
             self.sp_stream_start_t_s[i] = self.t_s
         self.sp_rx_t_s[i] = self.t_s
         self.sp_mask[i] = type_mask
-        if not type_mask & IGNORE_ATTITUDE:
+        if q is not None:
             self.sp_q[i] = q
-        self.sp_rates[i] = np.where(np.isfinite(rates), rates, 0.0)
+        self.sp_rates[i] = [r if math.isfinite(r) else 0.0 for r in rates]
         if not type_mask & IGNORE_THRUST:
             self.sp_thrust_01[i] = thrust_01
         return ACCEPTED

@@ -98,3 +98,22 @@ def test_bad_input():
         accel_to_attitude(np.zeros(3), 0.0, M, TMAX, max_tilt_rad=2.0)
     c = accel_to_attitude(np.array([np.nan, 0, 0]), 0.0, M, TMAX)
     assert np.all(np.isfinite(c.quat_wxyz)) and c.thrust_N == pytest.approx(M * G)
+
+
+def test_single_drone_fast_path_equals_vectorised_path():
+    import numpy as np
+
+    from fleet.control.accel_to_attitude import accel_to_attitude
+
+    rng = np.random.default_rng(5)
+    u = rng.normal(0.0, 8.0, (300, 3))
+    u[::7, 2] = 30.0  # free fall demanded: thrust floor
+    u[::11] = np.nan
+    yaw = rng.uniform(-3, 3, 300)
+    vec = accel_to_attitude(u, yaw, 1.3, 25.6, min_thrust_N=1.0)
+    for k in range(300):
+        one = accel_to_attitude(u[k], float(yaw[k]), 1.3, 25.6, min_thrust_N=1.0)
+        np.testing.assert_allclose(one.quat_wxyz, vec.quat_wxyz[k], atol=1e-12)
+        np.testing.assert_allclose(one.thrust_N, vec.thrust_N[k], rtol=1e-12)
+        np.testing.assert_allclose(one.accel_limited_ned_mps2, vec.accel_limited_ned_mps2[k], atol=1e-12)
+        assert bool(one.saturated) == bool(vec.saturated[k])
