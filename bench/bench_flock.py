@@ -4,13 +4,13 @@
     python bench/bench_flock.py --drones 50 --duration 120 --att 0 --dropout 0.2 --out bench/results/flocking/x.json
 
 Metrics (pure numpy on the BatchResult arrays, `flock_metrics`):
-  collisions, min_distance_m (simulator's min over every physics step), mean_nn_distance_m (mean
-  nearest-neighbour distance over the last 20 s), consensus_time_s (first time after mission start
-  after which max_i ||v_i - v_leader|| < 0.5 m/s stays true), consensus_time_mean_s (the same with
-  mean_i), velocity_error_final_mps (mean_i at the end; _max_mps: max_i), kcf_error_final_m
-  (mean_i ||q_hat_i - q_leader|| at the end, truth from world_truth), order (mean cosine between
-  the velocities of neighbour pairs r_ij < d_max, last 20 s), algebraic_connectivity_min (min over
-  time of lambda2 of the graph with edges r_ij < d_max),
+  collisions; min_distance_m (simulator's min over every physics step); mean_nn_distance_m (mean
+  nearest-neighbour distance over the last 20 s); consensus_time_s (first time after mission start
+  after which max_i ||v_i - v_leader|| < 0.5 m/s stays true); consensus_time_mean_s (same, mean_i);
+  consensus_time_1mps_s (max_i, 1 m/s); velocity_error_final_mps (mean_i at the end; _max_mps:
+  max_i); kcf_error_final_m (mean_i ||q_hat_i - q_leader|| at the end, truth from world_truth);
+  order (mean cosine between the velocities of neighbour pairs r_ij < d_max, last 20 s);
+  algebraic_connectivity_min (min over time of lambda2 of the graph with edges r_ij < d_max);
   att_rms_rad (RMS of the angle between the autopilot's attitude setpoint and the attitude).
 
 The runner is fleet.batch.BatchRunner (the same as run_batch) plus a record of the attitude
@@ -127,6 +127,7 @@ def flock_metrics(res: BatchResult, tail_s: float = 20.0) -> dict[str, Any]:
         "mean_nn_distance_m": float(nn[tail].mean()),
         "consensus_time_s": consensus_time(t, vmax),
         "consensus_time_mean_s": consensus_time(t, verr.mean(axis=1)),
+        "consensus_time_1mps_s": consensus_time(t, vmax, 1.0),
         "velocity_error_final_mps": float(verr[-1].mean()),
         "velocity_error_final_max_mps": float(vmax[-1]),
         "velocity_error_mean_tail_mps": float(verr[tail].mean()),

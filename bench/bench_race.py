@@ -122,7 +122,7 @@ def cmd_plot(a: argparse.Namespace) -> None:
             x = np.asarray(x, dtype=float)
             fig, ax = plt.subplots(figsize=(5, 3))
             if "compute" in label and x.size:
-                cpu = np.asarray(smp["compute_cpu_us"], dtype=float)
+                cpu = np.asarray(smp["compute_cpu_us"] if "compute_cpu_us" in smp else [], dtype=float)
                 edges = np.logspace(1.5, np.log10(max(x.max(), 1e3)), bins)
                 ax.hist(x, bins=edges, color="C0", alpha=0.7, label="wall (perf_counter)")
                 if cpu.size:
@@ -177,6 +177,11 @@ def cmd_summary(a: argparse.Namespace) -> None:
             lines.append(f"| {cs} | {b['runs']} | {b['completions']} | {100 * b['completion_rate']:.1f} % | "
                          f"{_f(b['mean_time_s'])} |")
         cu, oe, te, cc = agg["compute_us"], agg["obs_err_m"], agg["track_err_m"], agg.get("compute_cpu_us", {})
+        cpu_rows = [r["compute_cpu_us"] for r in rows if (r.get("compute_cpu_us") or {}).get("n")]
+        if not cc.get("n") and cpu_rows:  # older results file: only per-trial CPU stats were saved
+            cc = {"n": f"{sum(c['n'] for c in cpu_rows)} steps in {len(cpu_rows)} trials; per-trial values, "
+                       f"median p99 {np.median([c['p99'] for c in cpu_rows]):.0f} us",
+                  "p50": float(np.median([c["p50"] for c in cpu_rows])), "p99": max(c["p99"] for c in cpu_rows)}
         lines += ["", f"- all drones: completion rate {100 * agg['completion_rate']:.1f} % "
                   f"({agg['completions']}/{agg['drone_runs']}); trials with every drone finished "
                   f"{100 * agg['all_finished_rate']:.1f} %",
@@ -188,7 +193,7 @@ def cmd_summary(a: argparse.Namespace) -> None:
                   f"- controller compute per step: p50 {_f(cu.get('p50'), '{:.0f}')} us, "
                   f"p99 {_f(cu.get('p99'), '{:.0f}')}"
                   f" us, max {_f(cu.get('max'), '{:.0f}')} us (wall, n = {cu.get('n')}); thread CPU p50 "
-                  f"{_f(cc.get('p50'), '{:.0f}')} us, p99 {_f(cc.get('p99'), '{:.0f}')} us (n = {cc.get('n')})",
+                  f"{_f(cc.get('p50'), '{:.0f}')} us, p99 {_f(cc.get('p99'), '{:.0f}')} us (worst; n = {cc.get('n')})",
                   f"- observer position error: mean {_f(oe.get('mean'), '{:.3f}')} m, "
                   f"p95 {_f(oe.get('p95'), '{:.3f}')} m;"
                   f" distance from the reference line: mean {_f(te.get('mean'), '{:.3f}')} m, p95 "

@@ -81,7 +81,7 @@ class Autopilot:
         self.p = FleetParams(self.params)
         self.events: deque[tuple[int, int, str]] = deque(maxlen=1000)
         self.mixer = Mixer(airframe)
-        self.battery = battery_mod.Battery(n, self.params)
+        self.battery = battery_mod.Battery(n, self.p)
         self.pos_ctrl = position_mod.PositionController(n, airframe.mass_kg, airframe.gravity_mps2,
                                                         airframe.max_thrust_N, self.p)
         self.att_ctrls: dict[int, AttitudeController] = {}

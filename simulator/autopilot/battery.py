@@ -25,17 +25,16 @@ _AVIONICS_W = 5.0
 
 
 class Battery:
-    def __init__(self, n: int, params: list) -> None:
+    """Per-drone pack state; `params` is the autopilot's FleetParams view (cached per-drone arrays)."""
+
+    def __init__(self, n: int, params) -> None:  # noqa: ANN001 - FleetParams
         self.params = params
         self.consumed_mah = np.zeros(n)
         self.current_a = np.zeros(n)
-        self.voltage_v = np.array([self._cells(i) * 4.2 for i in range(n)])
-
-    def _cells(self, i: int) -> int:
-        return self.params[i].get_int("BAT_N_CELLS")
+        self.voltage_v = params.per_drone("BAT_N_CELLS") * 4.2
 
     def capacity_mah(self) -> np.ndarray:
-        return np.array([p["BAT_CAP_MAH"] for p in self.params])
+        return self.params.per_drone("BAT_CAP_MAH")
 
     def remaining(self) -> np.ndarray:
         """State of charge, 0..1."""
@@ -44,11 +43,9 @@ class Battery:
     def update(self, dt_s: float, thrust_N: np.ndarray, powered: np.ndarray) -> None:
         """Drain for dt_s seconds at the given total thrust (N) where powered (armed)."""
         soc = self.remaining()
-        cells = np.array([self._cells(i) for i in range(len(soc))])
-        r_int = np.array([p["BAT_R_INT"] for p in self.params])
-        v_oc = cells * (3.5 + 0.7 * soc)
+        v_oc = self.params.per_drone("BAT_N_CELLS") * (3.5 + 0.7 * soc)
         p_w = np.where(powered, np.maximum(thrust_N, 0.0) ** 1.5 / np.sqrt(2 * _RHO_AIR * _ROTOR_DISC_M2)
                        / _EFFICIENCY + _AVIONICS_W, 0.5)
         self.current_a = p_w / v_oc
-        self.voltage_v = v_oc - self.current_a * r_int
+        self.voltage_v = v_oc - self.current_a * self.params.per_drone("BAT_R_INT")
         self.consumed_mah += self.current_a * dt_s / 3.6

@@ -105,8 +105,12 @@ class FleetParams(Mapping[str, "float | np.ndarray"]):
         return v
 
     def per_drone(self, name: str) -> np.ndarray:
-        """Always an (n,) array."""
-        return np.broadcast_to(np.asarray(self[name], dtype=float), (len(self.stores),))
+        """Always an (n,) array (read-only, cached)."""
+        key = "\0" + name
+        v = self._cache.get(key)
+        if v is None:
+            v = self._cache[key] = np.broadcast_to(np.asarray(self[name], dtype=float), (len(self.stores),))
+        return v
 
     def __iter__(self) -> Iterator[str]:
         return iter(self.stores[0])
@@ -120,3 +124,4 @@ class FleetParams(Mapping[str, "float | np.ndarray"]):
             self._cache.clear()
         else:
             self._cache.pop(name, None)
+            self._cache.pop("\0" + name, None)

@@ -42,6 +42,8 @@ class PositionController:
         self.max_thrust_N = max_thrust_N
         self.params = params
         self.vel_int = np.zeros((n, 3))
+        self._gains: tuple | None = None
+        self._gains_version: int | None = None
 
     def reset(self, mask: np.ndarray) -> None:
         self.vel_int[mask] = 0.0
@@ -62,7 +64,14 @@ class PositionController:
         commanded down velocity (landing). climb_limit_mps: per-drone climb limit (takeoff speed).
         """
         p = self.params
-        kp = per_axis(p["MPC_XY_P"], p["MPC_XY_P"], p["MPC_Z_P"])
+        version = getattr(p, "version", None)
+        if self._gains is None or version != self._gains_version:
+            self._gains = (per_axis(p["MPC_XY_P"], p["MPC_XY_P"], p["MPC_Z_P"]),
+                           per_axis(p["MPC_XY_VEL_P"], p["MPC_XY_VEL_P"], p["MPC_Z_VEL_P"]),
+                           per_axis(p["MPC_XY_VEL_I"], p["MPC_XY_VEL_I"], p["MPC_Z_VEL_I"]),
+                           np.radians(p["MPC_TILTMAX_DEG"]))
+            self._gains_version = version
+        kp, kv, ki, tilt_max = self._gains
         vel_sp = kp * (pos_sp_ned_m - pos_ned_m)
         # horizontal speed limit (keep direction)
         vxy_max = p["MPC_XY_VEL_MAX"]
@@ -73,13 +82,10 @@ class PositionController:
         vel_sp[:, 2] = np.clip(vel_sp[:, 2], -up_max, p["MPC_Z_VEL_MAX_DN"])
         vel_sp[:, 2] = np.where(np.isnan(vz_override_mps), vel_sp[:, 2], vz_override_mps)
 
-        kv = per_axis(p["MPC_XY_VEL_P"], p["MPC_XY_VEL_P"], p["MPC_Z_VEL_P"])
-        ki = per_axis(p["MPC_XY_VEL_I"], p["MPC_XY_VEL_I"], p["MPC_Z_VEL_I"])
         vel_err = vel_sp - vel_ned_mps
         self.vel_int = np.clip(self.vel_int + ki * vel_err * dt_s, -3.0, 3.0)
         acc_sp = kv * vel_err + self.vel_int
-        return thrust_attitude_from_accel(acc_sp, yaw_sp_rad, self.mass_kg, self.g, self.max_thrust_N,
-                                          np.radians(p["MPC_TILTMAX_DEG"]))
+        return thrust_attitude_from_accel(acc_sp, yaw_sp_rad, self.mass_kg, self.g, self.max_thrust_N, tilt_max)
 
 
 def thrust_attitude_from_accel(
