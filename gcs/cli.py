@@ -192,7 +192,9 @@ def _add_run_commands(sub: argparse._SubParsersAction, common: argparse.Argument
                    help="mission length in sim seconds (default: the scenario's)")
     p.add_argument("--out", type=Path, default=None, help="run directory (default runs/demo-<mission>-<time>)")
     p.add_argument("--dropout", type=_probability, default=None, help="radio loss probability (default: scenario's)")
-    p.add_argument("--lockstep", action="store_true", help="run the simulator in lockstep with the companions")
+    p.add_argument("--realtime", action="store_true",
+                   help="run in real time instead of lockstep (the default: the simulator waits for every "
+                        "companion each 20 ms tick, so results do not depend on how fast this machine is)")
     p.add_argument("--base-port", type=_port, default=DEFAULT_BASE_PORT, help="MAVLink base port (default 14540)")
     p.add_argument("--fleet", default=DEFAULT_FLEET, help="fleet name (default 'default')")
     p.add_argument("--seed", type=int, default=None, help="seed for spawn, noise and radio (default: scenario's)")
@@ -384,7 +386,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from gcs.demo import DemoError, DemoOptions, run_demo
 
     opt = DemoOptions(mission=args.mission, drones=args.drones, duration_s=args.duration, out=args.out,
-                      dropout=args.dropout, lockstep=args.lockstep, base_port=args.base_port, fleet=args.fleet,
+                      dropout=args.dropout, lockstep=not args.realtime, base_port=args.base_port, fleet=args.fleet,
                       seed=args.seed, scenario=args.scenario, takeoff_alt_m=args.takeoff_alt,
                       report=not args.no_report)
     try:

@@ -156,7 +156,7 @@ class DemoOptions:
     duration_s: float | None = None
     out: Path | None = None
     dropout: float | None = None
-    lockstep: bool = False
+    lockstep: bool = True
     base_port: int = 14540
     fleet: str = "default"
     seed: int | None = None
