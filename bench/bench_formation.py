@@ -21,7 +21,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from fleet.batch import BatchRunner, apply_overrides, _as_scenario  # noqa: E402
+from fleet.batch import BatchRunner, _as_scenario, apply_overrides  # noqa: E402
 from fleet.controllers import load_all  # noqa: E402
 from fleet.controllers.base import Neighbour, Observation, VehicleInfo, make  # noqa: E402
 from gcs.analysis import formation as fa  # noqa: E402
@@ -67,7 +67,8 @@ def run_mission(overrides: dict[str, Any], duration_s: float | None, seed: int |
            "offsets_ned_m": c0.offsets[:n], "obstacles": br.sim.world.obstacles,
            "raw_path_ned_m": c0.grid.centers(c0.initial_train.path),
            "spline_ned_m": c0.traj.sample(np.arange(0.0, c0.traj.duration_s, 0.5))[0],
-           "wall_s": res.wall_time_s, "rtf": res.real_time_factor, "sim_min_distance_m": res.sim_metrics["min_distance_m"]}
+           "wall_s": res.wall_time_s, "rtf": res.real_time_factor,
+           "sim_min_distance_m": res.sim_metrics["min_distance_m"]}
     return run, br
 
 
@@ -127,7 +128,8 @@ def cmd_mission(args: argparse.Namespace) -> dict[str, Any]:
         ov[k] = json.loads(v)
     run, br = run_mission(ov, args.duration)
     m = fa.metrics(run)
-    m.update(att_ctrl=args.att_ctrl, wall_s=round(run["wall_s"], 1), rtf=round(run["rtf"], 3),
+    m.update(att_ctrl=args.att_ctrl, t_mission_s=run["t_mission_s"],
+             wall_s=round(run["wall_s"], 1), rtf=round(run["rtf"], 3),
              sim_min_distance_m=run["sim_min_distance_m"],
              max_update_wall_s=float(np.nanmax(run["ctrl"]["max_update_wall_s"])),
              goal_dist_m=float(np.linalg.norm(run["pos"][-1, 0] - br.sim.world.goal_ned_m)))

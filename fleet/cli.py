@@ -10,46 +10,23 @@ from pathlib import Path
 from typing import Any
 
 from fleet.ports import DEFAULT_FLEET, DEFAULT_MAVLINK_BASE_PORT
-
-
-def _int_at_least(lo: int):  # noqa: ANN202
-    def parse(s: str) -> int:
-        try:
-            v = int(s)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a whole number, got {s!r}") from None
-        if v < lo:
-            raise argparse.ArgumentTypeError(f"must be at least {lo}, got {v}")
-        return v
-    return parse
-
-
-def _float_in(lo: float, hi: float):  # noqa: ANN202
-    def parse(s: str) -> float:
-        try:
-            v = float(s)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
-        if not lo <= v <= hi:
-            raise argparse.ArgumentTypeError(f"must be in [{lo}, {hi}], got {v}")
-        return v
-    return parse
+from simulator.argtypes import float_in, int_at_least
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--drones", type=_int_at_least(1), help="number of drones (default: scenario's, else 1)")
+    p.add_argument("--drones", type=int_at_least(1), help="number of drones (default: scenario's, else 1)")
     p.add_argument("--controller", help="controller name (hover, consensus, kcf, lqr_race, formation)")
     p.add_argument("--scenario", type=Path, help="scenario TOML (controller, its parameters, radio)")
-    p.add_argument("--base-port", type=_int_at_least(1024), default=DEFAULT_MAVLINK_BASE_PORT,
+    p.add_argument("--base-port", type=int_at_least(1024), default=DEFAULT_MAVLINK_BASE_PORT,
                    help=f"drone i's MAVLink endpoint is UDP base+i (default {DEFAULT_MAVLINK_BASE_PORT})")
     p.add_argument("--host", default="127.0.0.1", help="simulator host (default 127.0.0.1)")
     p.add_argument("--fleet", default=DEFAULT_FLEET, help=f"fleet name, the Zenoh key prefix (default {DEFAULT_FLEET})")
-    p.add_argument("--range", dest="range_m", type=_float_in(0.0, 1e9), help="radio range (m)")
-    p.add_argument("--dropout", type=_float_in(0.0, 1.0), help="Bernoulli message loss probability")
-    p.add_argument("--latency-ms", type=_float_in(0.0, 1e5), help="radio latency (ms of sim time)")
-    p.add_argument("--jitter-ms", type=_float_in(0.0, 1e5), help="radio latency jitter (ms)")
+    p.add_argument("--range", dest="range_m", type=float_in(0.0, 1e9), help="radio range (m)")
+    p.add_argument("--dropout", type=float_in(0.0, 1.0), help="Bernoulli message loss probability")
+    p.add_argument("--latency-ms", type=float_in(0.0, 1e5), help="radio latency (ms of sim time)")
+    p.add_argument("--jitter-ms", type=float_in(0.0, 1e5), help="radio latency jitter (ms)")
     p.add_argument("--seed", type=int, help="seed for the radio emulation (default: scenario's, else 0)")
-    p.add_argument("--control-hz", type=_float_in(1.0, 1000.0), help="control rate (default: scenario's, else 50)")
+    p.add_argument("--control-hz", type=float_in(1.0, 1000.0), help="control rate (default: scenario's, else 50)")
     p.add_argument("--autostart", action="store_true", help="start the mission without waiting for the GCS")
     p.add_argument("--signing-key", type=Path, help="MAVLink 2 signing key file (same as sitl's)")
     p.add_argument("--zenoh-connect", action="append", default=[], help="Zenoh endpoint to connect to")
@@ -62,12 +39,12 @@ def build_parser() -> argparse.ArgumentParser:
     up = sub.add_parser("up", help="start one companion process per drone and supervise them")
     _common(up)
     up.add_argument("--run-dir", type=Path, help="where per-companion logs go (default runs/fleet-<fleet>-<time>)")
-    up.add_argument("--timeout", type=_float_in(1.0, 3600.0), default=60.0, help="startup timeout (s)")
+    up.add_argument("--timeout", type=float_in(1.0, 3600.0), default=60.0, help="startup timeout (s)")
     down = sub.add_parser("down", help="stop the companions started by `fleet up`")
     down.add_argument("--fleet", default=DEFAULT_FLEET)
-    down.add_argument("--base-port", type=_int_at_least(1024), default=DEFAULT_MAVLINK_BASE_PORT)
+    down.add_argument("--base-port", type=int_at_least(1024), default=DEFAULT_MAVLINK_BASE_PORT)
     comp = sub.add_parser("companion", help="run one companion (what `fleet up` starts)")
-    comp.add_argument("--id", type=_int_at_least(0), required=True, help="drone index (sysid - 1)")
+    comp.add_argument("--id", type=int_at_least(0), required=True, help="drone index (sysid - 1)")
     comp.add_argument("--record", type=Path, help="write controller metrics as JSON lines to this file")
     _common(comp)
     return ap

@@ -16,6 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from gcs.link import GcsError, LinkSet
+from simulator.argtypes import finite_float, port, positive_float, positive_int
 
 DEFAULT_BASE_PORT = 14540
 DEFAULT_FLEET = "default"
@@ -23,43 +24,6 @@ HEARTBEAT_TIMEOUT_S = 5.0
 
 
 # ---- argument types ----------------------------------------------------------------------
-def _positive_int(s: str) -> int:
-    try:
-        v = int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {s!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {v}")
-    return v
-
-
-def _port(s: str) -> int:
-    v = _positive_int(s)
-    if not 1024 <= v <= 65535:
-        raise argparse.ArgumentTypeError(f"port must be in 1024..65535, got {v}")
-    return v
-
-
-def _positive_float(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {s}")
-    return v
-
-
-def _finite_float(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"must be finite, got {s}")
-    return v
-
-
 def parse_selection(spec: str, n: int) -> list[int]:
     """`all`, `ID`, `A-B` or a comma list of those -> sorted drone ids, each in 0..n-1."""
     ids: set[int] = set()
@@ -88,9 +52,9 @@ def parse_selection(spec: str, n: int) -> list[int]:
 def _common() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(add_help=False)
     g = p.add_argument_group("fleet selection")
-    g.add_argument("--base-port", type=_port, default=DEFAULT_BASE_PORT,
+    g.add_argument("--base-port", type=port, default=DEFAULT_BASE_PORT,
                    help=f"MAVLink base port: drone i on UDP base+i (default {DEFAULT_BASE_PORT})")
-    g.add_argument("--drones", type=_positive_int, default=1, help="number of drones in the fleet (default 1)")
+    g.add_argument("--drones", type=positive_int, default=1, help="number of drones in the fleet (default 1)")
     g.add_argument("--fleet", default=DEFAULT_FLEET, help=f"fleet name on the Zenoh bus (default {DEFAULT_FLEET!r})")
     return p
 
@@ -101,7 +65,7 @@ def _select(p: argparse.ArgumentParser) -> None:
 
 
 def _timeout(p: argparse.ArgumentParser, default: float, what: str) -> None:
-    p.add_argument("--timeout", type=_positive_float, default=default,
+    p.add_argument("--timeout", type=positive_float, default=default,
                    help=f"seconds to wait for {what} (default {default:g})")
 
 
@@ -116,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_status)
 
     p = sub.add_parser("watch", parents=[common], help="live status table with swarm figures (Ctrl-C exits)")
-    p.add_argument("--rate", type=_positive_float, default=2.0, help="refresh rate in Hz (default 2)")
+    p.add_argument("--rate", type=positive_float, default=2.0, help="refresh rate in Hz (default 2)")
     _select(p)
     p.set_defaults(func=cmd_watch)
 
@@ -130,7 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.set_defaults(func=cmd_vehicle)
 
     p = sub.add_parser("takeoff", parents=[common], help="take off to ALT metres above home")
-    p.add_argument("alt", type=_positive_float, nargs="?", default=None, metavar="ALT",
+    p.add_argument("alt", type=positive_float, nargs="?", default=None, metavar="ALT",
                    help="altitude in m (default: the autopilot's takeoff altitude)")
     _select(p)
     _timeout(p, 5.0, "the COMMAND_ACKs")
@@ -153,7 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.set_defaults(func=cmd_param)
     s = psub.add_parser("set", parents=[common], help="PARAM_SET; non-zero exit when the drone keeps another value")
     s.add_argument("name", metavar="NAME")
-    s.add_argument("value", type=_finite_float, metavar="VALUE")
+    s.add_argument("value", type=finite_float, metavar="VALUE")
     _select(s)
     _timeout(s, 3.0, "PARAM_VALUE")
     s.set_defaults(func=cmd_param)
@@ -174,7 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _probability(s: str) -> float:
-    v = _finite_float(s)
+    v = finite_float(s)
     if not 0.0 <= v <= 1.0:
         raise argparse.ArgumentTypeError(f"must be in [0, 1], got {v}")
     return v
@@ -187,25 +151,25 @@ def _add_run_commands(sub: argparse._SubParsersAction, common: argparse.Argument
     p = sub.add_parser("demo", help="simulator + fleet + mission + report in one command")
     p.add_argument("mission", nargs="?", default="flock", choices=sorted(MISSIONS),
                    help="which paper's mission (default flock: the 50-drone experiment)")
-    p.add_argument("--drones", type=_positive_int, default=None, help="number of drones (default: the scenario's)")
-    p.add_argument("--duration", type=_positive_float, default=None,
+    p.add_argument("--drones", type=positive_int, default=None, help="number of drones (default: the scenario's)")
+    p.add_argument("--duration", type=positive_float, default=None,
                    help="mission length in sim seconds (default: the scenario's)")
     p.add_argument("--out", type=Path, default=None, help="run directory (default runs/demo-<mission>-<time>)")
     p.add_argument("--dropout", type=_probability, default=None, help="radio loss probability (default: scenario's)")
     p.add_argument("--realtime", action="store_true",
                    help="run in real time instead of lockstep (the default: the simulator waits for every "
                         "companion each 20 ms tick, so results do not depend on how fast this machine is)")
-    p.add_argument("--base-port", type=_port, default=DEFAULT_BASE_PORT, help="MAVLink base port (default 14540)")
+    p.add_argument("--base-port", type=port, default=DEFAULT_BASE_PORT, help="MAVLink base port (default 14540)")
     p.add_argument("--fleet", default=DEFAULT_FLEET, help="fleet name (default 'default')")
     p.add_argument("--seed", type=int, default=None, help="seed for spawn, noise and radio (default: scenario's)")
     p.add_argument("--scenario", default=None, help="scenario file or name instead of the mission's own")
-    p.add_argument("--takeoff-alt", type=_positive_float, default=None, help="takeoff altitude in m")
+    p.add_argument("--takeoff-alt", type=positive_float, default=None, help="takeoff altitude in m")
     p.add_argument("--no-report", action="store_true", help="do not write the report at the end")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("record", parents=[common], help="record a tlog per drone (GCS side) and the bus counters")
     p.add_argument("run_dir", type=Path, metavar="RUN_DIR")
-    p.add_argument("--duration", type=_positive_float, default=None, help="wall seconds (default: until Ctrl-C)")
+    p.add_argument("--duration", type=positive_float, default=None, help="wall seconds (default: until Ctrl-C)")
     _select(p)
     p.set_defaults(func=cmd_record)
 
@@ -216,17 +180,17 @@ def _add_run_commands(sub: argparse._SubParsersAction, common: argparse.Argument
 
     p = sub.add_parser("trials", help="Monte Carlo trials of a scenario (batch runner by default)")
     p.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file or name (e.g. flock50)")
-    p.add_argument("--trials", type=_positive_int, default=10, help="number of trials (default 10)")
+    p.add_argument("--trials", type=positive_int, default=10, help="number of trials (default 10)")
     p.add_argument("--seed", type=int, default=0, help="trial k uses seed S+k (default 0)")
-    p.add_argument("--workers", type=_positive_int, default=None, help="parallel workers (default: CPU count)")
+    p.add_argument("--workers", type=positive_int, default=None, help="parallel workers (default: CPU count)")
     p.add_argument("--out", type=Path, default=None, help="output directory (default runs/trials-<name>-<time>)")
-    p.add_argument("--drones", type=_positive_int, default=None, help="drones per trial (default: scenario's)")
-    p.add_argument("--duration", type=_positive_float, default=None, help="mission sim seconds (default: scenario's)")
+    p.add_argument("--drones", type=positive_int, default=None, help="drones per trial (default: scenario's)")
+    p.add_argument("--duration", type=positive_float, default=None, help="mission sim seconds (default: scenario's)")
     p.add_argument("--dropout", type=_probability, default=None, help="radio loss probability override")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="batch override (fleet.X, world.X, controller.params.X, autopilot.X), repeatable")
     p.add_argument("--sitl", action="store_true", help="full SITL in lockstep per trial (sequential)")
-    p.add_argument("--base-port", type=_port, default=DEFAULT_BASE_PORT, help="MAVLink base port for --sitl")
+    p.add_argument("--base-port", type=port, default=DEFAULT_BASE_PORT, help="MAVLink base port for --sitl")
     p.add_argument("--fleet", default=DEFAULT_FLEET, help="fleet name for --sitl")
     p.set_defaults(func=cmd_trials)
 

@@ -12,52 +12,27 @@ from pathlib import Path
 
 import numpy as np
 
+from simulator.argtypes import port, positive_float, positive_int
+
 DEFAULT_BASE_PORT = 14540
 DEFAULT_FLEET = "default"
-
-
-def _positive_int(s: str) -> int:
-    try:
-        v = int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {s!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {v}")
-    return v
-
-
-def _positive_float(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
-    if not (v > 0 and np.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {s}")
-    return v
-
-
-def _port(s: str) -> int:
-    v = _positive_int(s)
-    if not 1024 <= v <= 65535:
-        raise argparse.ArgumentTypeError(f"port must be in 1024..65535, got {v}")
-    return v
 
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="sitl", description="swarm-sitl simulator")
     sub = ap.add_subparsers(dest="cmd", required=True)
     run = sub.add_parser("run", help="run the simulator with one MAVLink endpoint per drone")
-    run.add_argument("--drones", type=_positive_int, default=1, help="number of drones (default 1)")
+    run.add_argument("--drones", type=positive_int, default=1, help="number of drones (default 1)")
     run.add_argument("--world", default="empty", help="built-in world (empty, flock, race, formation) or TOML file")
     run.add_argument("--lockstep", action="store_true", help="advance only when companions answered each tick")
-    run.add_argument("--speed", type=_positive_float, default=1.0, help="real-time factor target (default 1)")
-    run.add_argument("--base-port", type=_port, default=DEFAULT_BASE_PORT,
+    run.add_argument("--speed", type=positive_float, default=1.0, help="real-time factor target (default 1)")
+    run.add_argument("--base-port", type=port, default=DEFAULT_BASE_PORT,
                      help=f"drone i listens on UDP base+i (default {DEFAULT_BASE_PORT})")
     run.add_argument("--host", default="127.0.0.1", help="address to bind the endpoints (default 127.0.0.1)")
     run.add_argument("--seed", type=int, default=0, help="seed for spawn, noise and wind (default 0)")
     run.add_argument("--signing-key", type=Path, help="file with a 32-byte MAVLink 2 signing key (hex or raw)")
     run.add_argument("--airframe", help="airframe TOML file (default: the formation paper's airframe)")
-    run.add_argument("--physics-hz", type=_positive_float, default=500.0, help="physics rate (default 500)")
+    run.add_argument("--physics-hz", type=positive_float, default=500.0, help="physics rate (default 500)")
     run.add_argument("--output", action="append", default=[],
                      help="also push telemetry to HOST:PORT (may use {i} or {port}, e.g. 127.0.0.1:{15000+i})")
     run.add_argument("--fleet", default=DEFAULT_FLEET, help="fleet name for the Zenoh ground-truth key")
@@ -65,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--zenoh-connect", action="append", default=[], help="Zenoh endpoint to connect to")
     run.add_argument("--zenoh-listen", action="append", default=[], help="Zenoh endpoint to listen on")
     run.add_argument("--out", type=Path, help="run directory: tlog per drone and sim_metrics.json")
-    run.add_argument("--duration", type=_positive_float, help="stop after this many simulated seconds")
+    run.add_argument("--duration", type=positive_float, help="stop after this many simulated seconds")
     run.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                      help="set an autopilot parameter on every drone at start (repeatable)")
     return ap

@@ -23,7 +23,8 @@ metrics(run) -> dict with collisions, min_obstacle_clearance_m, min_distance_m, 
 tracking_error_rms_m, eso_error_rms, planner_episodes, planner_time_s (+ a few extras).
 formation error: per drone |(P_i - o_i) - mean_j (P_j - o_j)| (shape only); tracking error: per drone
 |P_i - P_0(t) - o_i| against the virtual leader reference P_0 (leader_ref_*_m of the planner drone 0).
-eso_error_rms: RMS over samples and drones of |D_hat - D| (N m).
+eso_error_rms: RMS over samples and drones of |D_hat - D| (N m); eso_error_rms_lowpass_0p5s the same after
+a 0.5 s moving average of D_hat - D (the raw estimate carries high-frequency model mismatch).
 plots(run, out_dir) writes small PNGs and returns their paths.
 """
 
@@ -92,6 +93,20 @@ def eso_error(run: dict[str, Any]) -> np.ndarray | None:
                                                                                    float), axis=-1)  # fmt: skip
 
 
+def eso_error_lowpass(run: dict[str, Any], window_s: float = 0.5) -> np.ndarray | None:
+    """(k, n) |lp(D_hat) - lp(D)| (N m) with a centred moving average of window_s on both series."""
+    tr = run.get("truth") or {}
+    if "eso_disturbance_Nm" not in tr or "torque_disturbance_body_Nm" not in tr:
+        return None
+    t = np.asarray(run["times"], float)
+    dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
+    w = max(1, int(round(window_s / dt)))
+    ker = np.ones(w) / w
+    diff = np.asarray(tr["eso_disturbance_Nm"], float) - np.asarray(tr["torque_disturbance_body_Nm"], float)
+    lp = np.apply_along_axis(lambda x: np.convolve(x, ker, mode="same"), 0, diff)
+    return np.linalg.norm(lp, axis=-1)
+
+
 def _rms(x: np.ndarray | None, m: np.ndarray) -> float | None:
     if x is None:
         return None
@@ -137,6 +152,9 @@ def metrics(run: dict[str, Any]) -> dict[str, Any]:
         "formation_error_max_m": float(fe[m].max()) if m.any() else None,
         "tracking_error_rms_m": _rms(te, m),
         "eso_error_rms": _rms(ee, m),
+        "eso_error_rms_lowpass_0p5s": _rms(eso_error_lowpass(run), m),
+        "disturbance_rms_Nm": _rms(None if "torque_disturbance_body_Nm" not in tr else
+                                   np.linalg.norm(np.asarray(tr["torque_disturbance_body_Nm"], float), axis=-1), m),
         "attitude_error_rms_rad": _rms(None if att is None else np.asarray(att, float), m),
         "planner_episodes": int(episodes),
         "planner_time_s": round(ptime, 3),
