@@ -37,6 +37,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from simulator.physics import quaternion as quat
+
 G_MPS2 = 9.81
 
 
@@ -54,45 +56,10 @@ class AttitudeCommand:
     saturated: np.ndarray  # (...,) bool, any limit active
 
 
-def euler_zyx_to_quat_wxyz(roll_rad: np.ndarray, pitch_rad: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
-    """ZYX Euler (rad) -> quaternion wxyz, q = qz(yaw) * qy(pitch) * qx(roll). Broadcasts."""
-    cr, sr = np.cos(np.asarray(roll_rad) / 2), np.sin(np.asarray(roll_rad) / 2)
-    cp, sp = np.cos(np.asarray(pitch_rad) / 2), np.sin(np.asarray(pitch_rad) / 2)
-    cy, sy = np.cos(np.asarray(yaw_rad) / 2), np.sin(np.asarray(yaw_rad) / 2)
-    w = cr * cp * cy + sr * sp * sy
-    x = sr * cp * cy - cr * sp * sy
-    y = cr * sp * cy + sr * cp * sy
-    z = cr * cp * sy - sr * sp * cy
-    return np.stack(np.broadcast_arrays(w, x, y, z), axis=-1)
-
-
-def quat_wxyz_to_rotmat(q_wxyz: np.ndarray) -> np.ndarray:
-    """Quaternion wxyz (..., 4) -> rotation matrix (..., 3, 3), body -> world. Normalises."""
-    q = np.asarray(q_wxyz, dtype=float)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    r = np.empty(q.shape[:-1] + (3, 3))
-    r[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    r[..., 0, 1] = 2 * (x * y - w * z)
-    r[..., 0, 2] = 2 * (x * z + w * y)
-    r[..., 1, 0] = 2 * (x * y + w * z)
-    r[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    r[..., 1, 2] = 2 * (y * z - w * x)
-    r[..., 2, 0] = 2 * (x * z - w * y)
-    r[..., 2, 1] = 2 * (y * z + w * x)
-    r[..., 2, 2] = 1 - 2 * (x * x + y * y)
-    return r
-
-
-def quat_wxyz_to_euler_zyx(q_wxyz: np.ndarray) -> np.ndarray:
-    """Quaternion wxyz (..., 4) -> ZYX Euler (..., 3) as [roll, pitch, yaw] in rad."""
-    q = np.asarray(q_wxyz, dtype=float)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2 * (w * y - x * z), -1.0, 1.0))
-    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return np.stack([roll, pitch, yaw], axis=-1)
+# quaternion helpers under the names this module's callers use (one implementation: physics.quaternion)
+euler_zyx_to_quat_wxyz = quat.from_euler
+quat_wxyz_to_rotmat = quat.to_rotation_matrix
+quat_wxyz_to_euler_zyx = quat.to_euler
 
 
 def accel_to_attitude(
@@ -143,10 +110,10 @@ def accel_to_attitude(
     safe = np.where(spec > 0, spec, 1.0)
     roll = np.where(spec > 0, np.arcsin(np.clip((uy * cy - ux * sy) / safe, -1.0, 1.0)), 0.0)
     pitch = np.where(spec > 0, np.arctan2(-(ux * cy + uy * sy), a_v), 0.0)
-    quat = euler_zyx_to_quat_wxyz(roll, pitch, yaw)
+    q_wxyz = euler_zyx_to_quat_wxyz(roll, pitch, yaw)
     u_lim = np.stack([ux, uy, g_mps2 - a_v], axis=-1)
     return AttitudeCommand(
-        quat_wxyz=quat,
+        quat_wxyz=q_wxyz,
         thrust_N=thrust,
         thrust_01=np.clip(thrust / max_thrust_N, 0.0, 1.0),
         roll_rad=roll,
@@ -178,11 +145,11 @@ def _accel_to_attitude_one(u: np.ndarray, yaw: float, mass_kg: float, max_thrust
     cr, sr = math.cos(roll / 2), math.sin(roll / 2)
     cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
     cyh, syh = math.cos(yaw / 2), math.sin(yaw / 2)
-    quat = np.array([cr * cp * cyh + sr * sp * syh, sr * cp * cyh - cr * sp * syh,
+    q_wxyz = np.array([cr * cp * cyh + sr * sp * syh, sr * cp * cyh - cr * sp * syh,
                      cr * sp * cyh + sr * cp * syh, cr * cp * syh - sr * sp * cyh])
     thrust = mass_kg * spec
     return AttitudeCommand(
-        quat_wxyz=quat, thrust_N=np.float64(thrust), thrust_01=np.float64(min(max(thrust / max_thrust_N, 0.0), 1.0)),
+        quat_wxyz=q_wxyz, thrust_N=np.float64(thrust), thrust_01=np.float64(min(max(thrust / max_thrust_N, 0.0), 1.0)),
         roll_rad=np.float64(roll), pitch_rad=np.float64(pitch), yaw_rad=np.array(yaw, dtype=float),
         accel_limited_ned_mps2=np.array([ux, uy, g_mps2 - a_v]),
         saturated=np.bool_(a_v != a_v_raw or scale < 1.0))

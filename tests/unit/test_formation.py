@@ -65,3 +65,47 @@ def test_closed_loop_point_mass_keeps_formation_without_collisions() -> None:
     assert np.linalg.norm(pos[0] - world.goal_ned_m) < 2.0
     assert ctrls[0].replans >= 1  # the hidden obstacle forced a replan
     assert len({c.block()[7] for c in ctrls}) == 1  # everybody on the same plan version
+
+
+def test_scenario_files_load_with_flat_keys_and_wind() -> None:
+    from pathlib import Path
+
+    from fleet.scenario import CONTROLLER_SCHEMAS, ScenarioError, load_scenario, parse_scenario
+
+    root = Path(__file__).resolve().parents[2] / "scenarios"
+    sc = load_scenario(root / "formation.toml")
+    assert sc.controller.name == "formation" and "formation" in CONTROLLER_SCHEMAS
+    assert sc.world.kind == "grid" and sc.world.params["wind"]["torque_std_Nm"] == [0.01, 0.01, 0.002]
+    assert sc.autopilot["ATT_CTRL"] == 2.0
+    p = validate_params({k: v for k, v in sc.controller.params.items() if v is not None})
+    assert p["planner"]["gamma"] == 0.8 and p["world"]["shape_cells"] == [40, 30, 15]
+    assert p["offsets_ned_m"].shape == (5, 3) and p["planner_id"] == 0
+    load_scenario(root / "formation_short.toml")
+    with pytest.raises(ScenarioError, match="world"):
+        parse_scenario({"world": {"kind": "grid", "cell_m": -1.0}, "controller": {"name": "formation"}})
+    with pytest.raises(ScenarioError, match="planner_alpha"):
+        parse_scenario({"controller": {"name": "formation", "params": {"planner_alpha": "x"}}})
+
+
+def test_budgeted_replan_spreads_training_and_matches_direct_replan() -> None:
+    from fleet.planners.qlearning import QLearningConfig, QLearningPlanner
+
+    blocked = np.zeros((10, 10, 4), dtype=bool)
+    cfg = QLearningConfig(n_walkers=64, seed=3, max_iterations=4000)
+    a = QLearningPlanner(blocked, (0, 0, 1), (9, 9, 1), cfg)
+    b = QLearningPlanner(blocked, (0, 0, 1), (9, 9, 1), cfg)
+    a.train()
+    b.train()
+    wall = [[5, j, k] for j in range(0, 9) for k in range(4)]
+    direct = a.replan(np.array(wall))
+    gen = b.replan_steps(np.array(wall))
+    n = 0
+    while True:
+        try:
+            next(gen)
+            n += 1
+        except StopIteration as stop:
+            stepped = stop.value
+            break
+    assert n == stepped.iterations - 1 or n == stepped.iterations  # one yield per iteration
+    assert np.array_equal(direct.path, stepped.path) and np.array_equal(a.q_flat, b.q_flat)
