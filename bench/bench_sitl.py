@@ -120,8 +120,8 @@ def bench_loop(a: argparse.Namespace, env: dict, tmp: Path) -> dict:
             if time.monotonic() > deadline or up.poll() is not None:
                 raise RuntimeError("fleet did not come up: " + (tmp / "fleet.log").read_text()[-2000:])
             time.sleep(0.5)
-        gcs(["arm"], a.base_port, a.drones, fleet, env)
-        gcs(["takeoff", "5"], a.base_port, a.drones, fleet, env)
+        gcs(["arm", "--timeout", "30"], a.base_port, a.drones, fleet, env)
+        gcs(["takeoff", "5", "--timeout", "30"], a.base_port, a.drones, fleet, env)
         time.sleep(12)
         gcs(["mission", "start", a.controller, "--timeout", "30"], a.base_port, a.drones, fleet, env)
         cs = clients(a.base_port, 1)

@@ -26,6 +26,7 @@ REPO = Path(__file__).resolve().parents[2]
 N = 3
 FLEET = "itest"
 RUN_S = 6.0
+STARTUP_S = 10.0  # generous: a loaded 2-core machine needs seconds to import numpy + zenoh per process
 POS = [[0.0, 0.0, -10.0], [20.0, 0.0, -10.0], [1000.0, 0.0, -10.0]]
 
 DRONE = r"""
@@ -39,6 +40,8 @@ link = LinkParams(range_m=100.0, latency_s=0.05, jitter_s=0.01, seed=1)
 seen, bad_block = set(), 0
 with NeighbourBus(i, n, fleet=fleet, link=link, zenoh_config=ZenohConfig.loopback(base, drone_slot(i)),
                   stats_period_s=0.5) as bus:
+    while time.time() < epoch:  # every process starts the shared clock together, however slow its start-up
+        time.sleep(0.01)
     while time.time() < epoch + run_s:
         t = time.time() - epoch          # shared sim clock: wall time since the common epoch
         bus.poll(t)
@@ -60,6 +63,8 @@ from fleet.bus import TruthPublisher, ZenohConfig
 n, fleet, base, epoch, run_s = int(sys.argv[1]), sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), float(sys.argv[5])
 pos = np.array(json.loads(sys.argv[6]))
 with TruthPublisher(fleet, n, zenoh_config=ZenohConfig.loopback(base, 0)) as tp:
+    while time.time() < epoch - 0.5:
+        time.sleep(0.01)
     while time.time() < epoch + run_s + 0.5:
         tp.publish(time.time() - epoch, pos)
         time.sleep(0.02)
@@ -85,7 +90,7 @@ def _free_base_port(n_slots: int) -> int:
 @pytest.mark.timeout(40)
 def test_three_processes_hear_each_other_and_range_drops_the_far_one():
     base = _free_base_port(N + 2)
-    epoch = time.time()
+    epoch = time.time() + STARTUP_S  # the run window starts once every process has imported
     env = dict(os.environ, PYTHONPATH=str(REPO))
     procs: list[subprocess.Popen] = []
     gcs = None
@@ -128,7 +133,7 @@ def test_three_processes_hear_each_other_and_range_drops_the_far_one():
         live = collect_stats(gcs, FLEET, N, timeout_s=1.5)
         results = []
         for p in procs:
-            out, err = p.communicate(timeout=RUN_S + 15)
+            out, err = p.communicate(timeout=STARTUP_S + RUN_S + 15)
             assert p.returncode == 0, err[-2000:]
             results.append(json.loads(out.strip().splitlines()[-1]))
     finally:
