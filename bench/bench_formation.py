@@ -3,6 +3,7 @@
     python bench/bench_formation.py mission [--att-ctrl 2] [--out DIR]   # 6-DOF batch run + metrics + figures
     python bench/bench_formation.py maps --n 20 [--model pm|6dof]          # random maps: collisions, clearances
     python bench/bench_formation.py pointmass [--out DIR]                  # point-mass closed loop, default map
+    python bench/bench_formation.py stall                                  # drone 0 update wall time: sync vs budget
 
 Results: JSON on stdout and in --out (metrics.json, series.npz, PNGs).
 """
@@ -160,7 +161,7 @@ def cmd_pointmass(args: argparse.Namespace) -> dict[str, Any]:
 
 def cmd_maps(args: argparse.Namespace) -> dict[str, Any]:
     rows = []
-    for k in range(args.n):
+    for k in range(args.first, args.first + args.n):
         gen = {"seed": 1000 + k, "n_columns": 8, "n_boxes": 3, "n_spheres": 3}
         wcfg = {"generate": gen}
         params = {"world": {"generate": gen}, "replan": False}  # prior = truth: every obstacle known
@@ -196,8 +197,42 @@ def cmd_maps(args: argparse.Namespace) -> dict[str, Any]:
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / f"maps_{args.model}.json").write_text(json.dumps(summary, indent=2, default=_json) + "\n")
+        tag = "" if args.first == 0 else f"_from{args.first}"
+        (out / f"maps_{args.model}{tag}.json").write_text(json.dumps(summary, indent=2, default=_json) + "\n")
     return summary
+
+
+def cmd_stall(args: argparse.Namespace) -> dict[str, Any]:
+    """Per-update wall time of the planner drone in the point-mass loop: synchronous vs budgeted replans."""
+    from fleet.controllers.formation import FormationController
+
+    orig = FormationController.update
+    log: list[tuple[float, float, bool]] = []
+
+    def timed(self: FormationController, obs: Observation, nbs: list[Neighbour]) -> Any:
+        w = time.perf_counter()
+        sp = orig(self, obs, nbs)
+        if self.drone_id == 0:
+            log.append((obs.t_s, time.perf_counter() - w, self._session is not None))
+        return sp
+
+    FormationController.update = timed  # type: ignore[method-assign]
+    out: dict[str, Any] = {}
+    try:
+        for rate in (0.0, 3000.0):
+            log.clear()
+            run = point_mass({}, {"replan_iters_per_s": rate})
+            a = np.array([x[1] for x in log])
+            m = fa.metrics(run)
+            out[f"iters_per_s_{rate:g}"] = {
+                "updates": len(a), "p50_ms": 1e3 * float(np.median(a)), "p99_ms": 1e3 * float(np.percentile(a, 99)),
+                "max_ms": 1e3 * float(a.max()), "replans": m["replans"], "planner_time_s": m["planner_time_s"],
+                "collisions": m["collisions"], "min_obstacle_clearance_m": m["min_obstacle_clearance_m"],
+            }  # fmt: skip
+            print(json.dumps(out[f"iters_per_s_{rate:g}"]), flush=True)
+    finally:
+        FormationController.update = orig  # type: ignore[method-assign]
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -211,13 +246,15 @@ def main(argv: list[str] | None = None) -> int:
     a.add_argument("--out")
     b = sub.add_parser("maps")
     b.add_argument("--n", type=int, default=20)
+    b.add_argument("--first", type=int, default=0, help="first map index (seed 1000 + index)")
     b.add_argument("--model", choices=("pm", "6dof"), default="pm")
     b.add_argument("--duration", type=float, default=None)
     b.add_argument("--out")
     c = sub.add_parser("pointmass")
     c.add_argument("--out")
+    sub.add_parser("stall")
     args = p.parse_args(argv)
-    fn = {"mission": cmd_mission, "maps": cmd_maps, "pointmass": cmd_pointmass}[args.cmd]
+    fn = {"mission": cmd_mission, "maps": cmd_maps, "pointmass": cmd_pointmass, "stall": cmd_stall}[args.cmd]
     res = fn(args)
     print(json.dumps({k: v for k, v in res.items() if k != "rows"}, indent=2, default=_json))
     return 0

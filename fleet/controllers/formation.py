@@ -1,5 +1,8 @@
 """Consensus formation controller with a Q-learning + B-spline virtual leader (paper 002).
 
+Scenario files: the schema is registered with fleet.scenario at import (`scenario_fields`: the tuples
+below as Field objects, nested tables as flat world_*/planner_*/spline_* keys; see docs/formation.md).
+
 Law (NED, per follower i, the paper's U^P_i):
     U_i = -sum_j a_ij [g1 (P~_i - P~_j) + g2 (V~_i - V~_j)] - a_i0 (g1 P~_i + g2 V~_i) + F_i  (+ a_0 if
     leader_accel_ff), with P~_i = P_i - P_0(t) - offset_i, V~_i = V_i - V_0(t)
@@ -10,8 +13,10 @@ Virtual leader: every drone plans the same leader path at construction from the 
 map (obstacles with known = true), by seeded Q-learning (deterministic: same map, parameters and
 seed -> same table and path) and the B-spline fit; version 0 of the plan departs at t_start_s.
 Only the planner drone (`planner_id`, default 0) replans: it adds cells around sensed obstacle points
-to its map, and when they block the rest of the path it warm-starts Q-learning from the current
-leader cell, fits a new spline from the current leader position and bumps the plan version.
+to its map, and when they block the rest of the path it slows the leader reference to a stop along the
+old path (version bump), warm-starts Q-learning from the stop cell with `replan_iters_per_s` x dt
+iterations per update() call (deterministic, no thread: the control loop never stalls for a whole
+training; 0 = train in one call), then fits a new spline from the held position and bumps the version.
 Every drone publishes its current leader reference with the version in its block; a drone that hears
 a higher version (directly or relayed) switches to that broadcast reference, extrapolated to its own
 time with p + v dt + a dt^2 / 2, and relays it. a_ij = 1 for every neighbour whose message is younger
