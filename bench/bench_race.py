@@ -97,10 +97,12 @@ def cmd_plot(a: argparse.Namespace) -> None:
                 if o["controller.params.rho"] == rho and r.get("finish_time_s") is not None:
                     grid[ETAS.index(o["controller.params.eta"]), ZETAS.index(o["controller.params.zeta"])] = \
                         r["finish_time_s"]
-            im = ax.imshow(grid, origin="lower", cmap="viridis", vmin=40, vmax=120)
+            cmap = matplotlib.colormaps["viridis"].copy()
+            cmap.set_bad("lightgrey")
+            im = ax.imshow(np.ma.masked_invalid(grid), origin="lower", cmap=cmap, vmin=40, vmax=120)
             for i, j in itertools.product(range(3), range(3)):
                 ax.text(j, i, "DNF" if np.isnan(grid[i, j]) else f"{grid[i, j]:.0f}", ha="center", va="center",
-                        color="w" if np.isnan(grid[i, j]) or grid[i, j] < 90 else "k", fontsize=8)
+                        color="k" if np.isnan(grid[i, j]) or grid[i, j] >= 90 else "w", fontsize=8)
             ax.set_xticks(range(3), [str(z) for z in ZETAS])
             ax.set_yticks(range(3), [str(e) for e in ETAS])
             ax.set_xlabel("zeta (attitude weight)")

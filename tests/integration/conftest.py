@@ -31,7 +31,7 @@ def _free_udp(port: int) -> bool:
 @pytest.fixture
 def mav_base_port() -> int:
     """A block of 60 free UDP ports for drone endpoints."""
-    base = int(os.environ.get("SWARM_TEST_PORT_BASE", 33000 + (os.getpid() % 150) * 100))
+    base = int(os.environ.get("SWARM_TEST_PORT_BASE", 20000 + (os.getpid() % 100) * 100))
     for _ in range(20):
         if all(_free_udp(base + k) for k in range(60)):
             return base
@@ -43,7 +43,7 @@ def mav_base_port() -> int:
 def zenoh_env(tmp_path: Path) -> dict[str, str]:
     """Environment for children: a private Zenoh port range."""
     env = dict(os.environ)
-    env.setdefault("SWARM_ZENOH_BASE_PORT", str(46000 + (os.getpid() % 12) * 1500))
+    env.setdefault("SWARM_ZENOH_BASE_PORT", str(10000 + (os.getpid() % 8) * 1200))
     env["PYTHONUNBUFFERED"] = "1"
     return env
 

@@ -74,7 +74,7 @@ with TruthPublisher(fleet, n, zenoh_config=ZenohConfig.loopback(base, 0)) as tp:
 
 def _free_base_port(n_slots: int) -> int:
     env = os.environ.get("SWARM_TEST_ZENOH_BASE_PORT")
-    candidates = [int(env)] if env else [random.randint(20000, 40000) for _ in range(50)]
+    candidates = [int(env)] if env else [random.randint(20000, 31000) for _ in range(50)]
     for base in candidates:
         try:
             for p in range(base, base + n_slots):

@@ -26,7 +26,7 @@ FIELDS = {"id", "online", "mode", "custom_mode", "armed", "pos_ned_m", "alt_m", 
 
 def _base_port() -> int:
     env = os.environ.get("SWARM_TEST_PORT_BASE")
-    base = int(env) if env else 31000 + (os.getpid() % 200) * 20
+    base = int(env) if env else 30000 + (os.getpid() % 130) * 20
     for p in range(base, base + N):
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             try:

@@ -33,7 +33,7 @@ from simulator.autopilot.params import ParamDef, ParamStore  # noqa: E402
 from simulator.mavlink import PARAM_DEFS, MavlinkEndpoints  # noqa: E402
 from simulator.sensors.noise import SensorModel  # noqa: E402
 
-PORT_BASE = int(os.environ.get("SWARM_TEST_PORT_BASE", 24000 + (os.getpid() % 500) * 20))
+PORT_BASE = int(os.environ.get("SWARM_TEST_PORT_BASE", 12000 + (os.getpid() % 400) * 20))
 FUZZ_FRAMES = int(os.environ.get("SWARM_FUZZ_FRAMES", "20000"))
 KEY = bytes(range(32))
 
