@@ -181,7 +181,7 @@ def cmd_summary(a: argparse.Namespace) -> None:
         cu, oe, te, cc = agg["compute_us"], agg["obs_err_m"], agg["track_err_m"], agg.get("compute_cpu_us", {})
         cpu_rows = [r["compute_cpu_us"] for r in rows if (r.get("compute_cpu_us") or {}).get("n")]
         if not cc.get("n") and cpu_rows:  # older results file: only per-trial CPU stats were saved
-            cc = {"n": f"{sum(c['n'] for c in cpu_rows)} steps in {len(cpu_rows)} trials; per-trial values, "
+            cc = {"n": f"{sum(c['n'] for c in cpu_rows)} steps in {len(cpu_rows)} trials; worst per-trial p99, "
                        f"median p99 {np.median([c['p99'] for c in cpu_rows]):.0f} us",
                   "p50": float(np.median([c["p50"] for c in cpu_rows])), "p99": max(c["p99"] for c in cpu_rows)}
         lines += ["", f"- all drones: completion rate {100 * agg['completion_rate']:.1f} % "
@@ -195,7 +195,7 @@ def cmd_summary(a: argparse.Namespace) -> None:
                   f"- controller compute per step: p50 {_f(cu.get('p50'), '{:.0f}')} us, "
                   f"p99 {_f(cu.get('p99'), '{:.0f}')}"
                   f" us, max {_f(cu.get('max'), '{:.0f}')} us (wall, n = {cu.get('n')}); thread CPU p50 "
-                  f"{_f(cc.get('p50'), '{:.0f}')} us, p99 {_f(cc.get('p99'), '{:.0f}')} us (worst; n = {cc.get('n')})",
+                  f"{_f(cc.get('p50'), '{:.0f}')} us, p99 {_f(cc.get('p99'), '{:.0f}')} us (n = {cc.get('n')})",
                   f"- observer position error: mean {_f(oe.get('mean'), '{:.3f}')} m, "
                   f"p95 {_f(oe.get('p95'), '{:.3f}')} m;"
                   f" distance from the reference line: mean {_f(te.get('mean'), '{:.3f}')} m, p95 "

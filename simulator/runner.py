@@ -69,6 +69,7 @@ class SitlRunner:
         self._next_truth_t = 0.0
         self._next_sensor_t = 0.0
         self._next_rtf_t = 0.0
+        self._mission_started = False
         self._sensors: dict = {}
         self._fds = endpoints.filenos() if endpoints is not None else []
         # drones whose companion missed a tick: not waited for until it answers again (a dead
@@ -111,8 +112,20 @@ class SitlRunner:
         if t + 1e-9 >= self._next_truth_t:
             self._next_truth_t = t + self.truth_period_s
             self._sample_setpoint_age()
+            self._check_mission_start(t)
             if self.truth_publisher is not None:
                 self.truth_publisher.publish(t, self.sim.physics.pos_ned_m)
+
+    def _check_mission_start(self, t: float) -> None:
+        """The world's mission clock (e.g. the race timer) starts when every flying drone is OFFBOARD,
+        the same instant the batch runner uses."""
+        if self._mission_started:
+            return
+        ap, ph = self.sim.autopilot, self.sim.physics
+        live = ~ph.crashed
+        if live.any() and np.all(ap.armed[live] & (ap.mode[live] == 5)):  # FlightMode.OFFBOARD
+            self._mission_started = True
+            self.sim.world.on_mission_start(t)
 
     def _sample_setpoint_age(self) -> None:
         ap = self.sim.autopilot
