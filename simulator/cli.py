@@ -80,7 +80,13 @@ def run(args: argparse.Namespace) -> int:
     from simulator.recorder import TruthRecorder
     from simulator.runner import SitlRunner
     from simulator.sim import Simulation
-    from simulator.worlds.registry import WorldError, load_world_config, make_world, wind_config
+    from simulator.worlds.registry import (
+        WorldError,
+        load_world_config,
+        make_world,
+        scenario_autopilot_params,
+        wind_config,
+    )
 
     def fail(msg: str) -> int:
         print(f"sitl: error: {msg}", file=sys.stderr)
@@ -99,7 +105,9 @@ def run(args: argparse.Namespace) -> int:
                          extra_param_defs=MAV_PARAM_DEFS, wind=wind)
     except ValueError as exc:
         return fail(str(exc))
-    for item in args.param:
+    # a scenario file used as the world brings its [autopilot] table (e.g. ATT_CTRL); --param wins
+    scenario_params = [f"{k}={v}" for k, v in scenario_autopilot_params(args.world).items()]
+    for item in scenario_params + args.param:
         name, _, value = item.partition("=")
         try:
             for i in range(args.drones):

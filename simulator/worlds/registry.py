@@ -51,6 +51,20 @@ def load_world_config(name_or_path: str) -> tuple[dict[str, Any], str]:
     return data, str(p)
 
 
+def scenario_autopilot_params(name_or_path: str) -> dict[str, float]:
+    """The [autopilot] table of a scenario file used as a world (empty for world files and names)."""
+    p = Path(name_or_path)
+    if name_or_path in BUILTIN or not p.is_file():
+        return {}
+    try:
+        with p.open("rb") as fh:
+            data = tomllib.load(fh)
+    except (OSError, tomllib.TOMLDecodeError):
+        return {}
+    ap = data.get("autopilot") if "kind" not in data else None
+    return {str(k): v for k, v in ap.items()} if isinstance(ap, dict) else {}
+
+
 def make_world(config: dict[str, Any], n: int, seed: int, source: str = "<config>") -> World:
     cfg = dict(config)
     kind = cfg.pop("kind", "empty")

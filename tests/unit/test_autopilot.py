@@ -138,3 +138,15 @@ def test_drone_collision_crashes_both_and_is_counted():
     m = s.metrics()
     assert m["collisions"] >= 1 and m["collision_events"][0]["kind"] == "drone"
     assert s.physics.crashed.all() and not s.autopilot.armed.any()
+
+
+def test_scenario_used_as_world_brings_its_autopilot_table():
+    from pathlib import Path
+
+    from simulator.worlds.registry import load_world_config, scenario_autopilot_params
+
+    root = Path(__file__).resolve().parents[2]
+    cfg, source = load_world_config(str(root / "scenarios" / "flock50.toml"))
+    assert cfg["kind"] == "leader" and "[world]" in source
+    assert scenario_autopilot_params(str(root / "scenarios" / "flock50.toml"))["ATT_CTRL"] == 1
+    assert scenario_autopilot_params("flock") == {}
