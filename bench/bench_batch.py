@@ -15,13 +15,12 @@ import pstats
 import statistics
 import time
 
-from fleet.batch import RUNNER_DEFAULTS, BatchRunner, apply_overrides, ensure_controller_schemas
+from fleet.batch import RUNNER_DEFAULTS, BatchRunner, apply_overrides
 from fleet.scenario import parse_scenario
 
 
 def one_run(n: int, duration_s: float, seed: int) -> tuple[float, float, float]:
     """(mission RTF, whole-run RTF, mission CPU-time RTF) of one batch run with n hover drones."""
-    ensure_controller_schemas()
     sc = parse_scenario({"fleet": {"n_drones": n, "duration_s": duration_s, "seed": seed, "rate_hz": 50.0},
                          "world": {"kind": "empty"}, "controller": {"name": "hover"}})
     sc, runner = apply_overrides(sc, {"physics_hz": 500.0})

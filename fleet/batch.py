@@ -41,9 +41,9 @@ from fleet.bus.codec import decode_state, encode_state
 from fleet.bus.link_emulation import LinkParams
 from fleet.bus.receiver import BusReceiver
 from fleet.bus.truth import decode_truth, encode_truth
-from fleet.controllers import load_all, make_controller
+from fleet.controllers import make_controller
 from fleet.controllers.base import Controller, Observation, VehicleInfo
-from fleet.scenario import CONTROLLER_SCHEMAS, Field, Scenario, load_scenario, parse_scenario
+from fleet.scenario import Scenario, load_scenario, parse_scenario
 from simulator.autopilot.modes import FlightMode
 from simulator.sensors.noise import STD_DEFAULTS, STD_NAMES, SensorModel, Truth
 from simulator.sim import Simulation
@@ -64,41 +64,9 @@ class BatchError(RuntimeError):
 
 # ---- scenario helpers --------------------------------------------------------------------------
 
-_PY_KIND = {float: "float", int: "int", str: "str", list: "floats", bool: "bool"}
-
-
-def ensure_controller_schemas() -> None:
-    """Register scenario schemas for shipped controllers that only declare a tuple SCENARIO_SCHEMA.
-
-    fleet.scenario knows only the controllers that call register_controller_schema (kcf); hover
-    and consensus declare `{key: (python_type, min, max)}`. Those are converted here (all keys
-    optional, default None, dropped before the controller sees them). Existing schemas are kept.
-    """
-    import importlib
-
-    reg = load_all()
-    for name, cls in reg.items():
-        if name in CONTROLLER_SCHEMAS:
-            continue
-        schema = getattr(importlib.import_module(cls.__module__), "SCENARIO_SCHEMA", None)
-        if not isinstance(schema, Mapping):
-            continue
-        out: dict[str, Field] = {}
-        for key, spec in schema.items():
-            if not (isinstance(spec, tuple) and spec and isinstance(spec[0], type) and spec[0] in _PY_KIND):
-                out = {}
-                break
-            lo = spec[1] if len(spec) > 1 else None
-            hi = spec[2] if len(spec) > 2 else None
-            out[key] = Field(_PY_KIND[spec[0]], None, lo, hi)
-        if out:
-            CONTROLLER_SCHEMAS[name] = out
-
-
 def _as_scenario(src: Scenario | Mapping[str, Any] | str | Path) -> Scenario:
     if isinstance(src, Scenario):
         return src
-    ensure_controller_schemas()
     if isinstance(src, Mapping):
         return parse_scenario(src)
     return load_scenario(src)

@@ -7,7 +7,7 @@ body->world. Times are simulation seconds.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -107,5 +107,3 @@ def make(name: str, drone_id: int, n_drones: int, params: Mapping[str, Any], veh
         raise ValueError(f"unknown controller {name!r}; known: {', '.join(sorted(REGISTRY))}") from None
     return cls(drone_id, n_drones, params, vehicle)
 
-
-Factory = Callable[..., Controller]

@@ -13,9 +13,6 @@ from fleet.scenario import parse_scenario
 
 
 def _scenario(n: int, duration_s: float, radius_m: float = 6.0, dropout: float = 0.0, seed: int = 0):
-    from fleet.batch import ensure_controller_schemas
-
-    ensure_controller_schemas()
     return parse_scenario({
         "fleet": {"n_drones": n, "duration_s": duration_s, "seed": seed, "dropout": dropout},
         "world": {"kind": "empty"},

@@ -8,7 +8,7 @@ Quaternions are wxyz, body FRD -> world NED.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from typing import ClassVar
 
 import numpy as np
@@ -67,8 +67,6 @@ def make(param_id: int, n: int, airframe: Airframe, params: Mapping[str, float])
         raise ValueError(f"unknown ATT_CTRL {param_id}; known: {known}") from None
     return cls(n, airframe, params)
 
-
-Factory = Callable[[int, Airframe, Mapping[str, float]], AttitudeController]
 
 
 def per_axis(roll: float | np.ndarray, pitch: float | np.ndarray, yaw: float | np.ndarray) -> np.ndarray:
