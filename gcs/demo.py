@@ -66,19 +66,18 @@ def find_scenario(name_or_path: str | Path) -> Path:
     raise ValueError(f"scenario {str(name_or_path)!r} not found (looked in {where})")
 
 
-def world_arg(builtin: str, scenario: Any, run_dir: Path) -> str:
-    """The `sitl run --world` value: the built-in world if named and shipped, else the scenario's [world]."""
+def world_arg(builtin: str, scenario: Any) -> str:
+    """The `sitl run --world` value: the built-in world if named and shipped, else the scenario file itself
+    (`sitl run` takes a scenario's [world] table and its [autopilot] parameters)."""
     from importlib import resources
 
     from simulator.worlds.registry import BUILTIN
 
     if builtin and builtin in BUILTIN and resources.files("simulator.worlds.data").joinpath(BUILTIN[builtin]).is_file():
         return builtin
-    import tomli_w
-
-    path = run_dir / "world.toml"
-    path.write_bytes(tomli_w.dumps(dict(scenario.world.params)).encode())
-    return str(path)
+    if not Path(scenario.source).is_file():
+        raise ValueError(f"scenario {scenario.name!r} has no file to give `sitl run --world`")
+    return str(scenario.source)
 
 
 # ---- processes ---------------------------------------------------------------------------
@@ -210,7 +209,7 @@ class Demo:
     # -- steps -------------------------------------------------------------------------------
     def start_sim(self) -> None:
         o = self.opt
-        world = world_arg("" if o.scenario else self.world_name, self.sc, self.run_dir)
+        world = world_arg("" if o.scenario else self.world_name, self.sc)
         args = ["-m", "simulator.cli", "run", "--drones", str(self.n), "--world", world, "--out", str(self.run_dir),
                 "--base-port", str(o.base_port), "--fleet", o.fleet, "--seed", str(self.seed)]
         if o.lockstep:
