@@ -67,17 +67,15 @@ def find_scenario(name_or_path: str | Path) -> Path:
 
 
 def world_arg(builtin: str, scenario: Any) -> str:
-    """The `sitl run --world` value: the built-in world if named and shipped, else the scenario file itself
-    (`sitl run` takes a scenario's [world] table and its [autopilot] parameters)."""
-    from importlib import resources
-
+    """The `sitl run --world` value: the scenario file itself (`sitl run` takes its [world] table, wind
+    included, and its [autopilot] parameters), else the built-in world of that name."""
+    if Path(scenario.source).is_file():
+        return str(scenario.source)
     from simulator.worlds.registry import BUILTIN
 
-    if builtin and builtin in BUILTIN and resources.files("simulator.worlds.data").joinpath(BUILTIN[builtin]).is_file():
+    if builtin in BUILTIN:
         return builtin
-    if not Path(scenario.source).is_file():
-        raise ValueError(f"scenario {scenario.name!r} has no file to give `sitl run --world`")
-    return str(scenario.source)
+    raise ValueError(f"scenario {scenario.name!r} has no file and {builtin!r} is no built-in world")
 
 
 # ---- processes ---------------------------------------------------------------------------

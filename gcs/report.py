@@ -172,6 +172,9 @@ def load_run(run_dir: str | Path) -> RunData:
             z = np.load(d / "truth.npz")
             times, pos, vel = z["t_s"], z["pos_ned_m"], z["vel_ned_mps"]
             world = {k[6:]: z[k] for k in z.files if k.startswith("world_")}
+            for k in ("torque_disturbance_body_Nm", "eso_disturbance_Nm"):  # physics truth and the ESO estimate
+                if k in z.files:
+                    world[k] = z[k]
         else:
             tl = _tlog_series(d)
             if tl is None:

@@ -244,3 +244,29 @@ def _draw_obstacles(ax: Any, obs: Any) -> None:
     sel = np.abs(d) < 0.4
     p = pts[sel]
     ax.scatter(p[:, 1], p[:, 0], -p[:, 2], s=0.3, c="0.5", alpha=0.4)
+
+
+def analyse(run: Any, out_dir: str | Path) -> tuple[dict[str, Any], list[tuple[str, str]]]:
+    """`gcs report` entry point: gcs.analysis.RunData (SITL or batch run) -> (metrics, figures)."""
+    params = run.meta.get("controller_params") or {}
+    d: dict[str, Any] = {"times": run.times, "pos": run.pos, "vel": run.vel, "ctrl": dict(run.ctrl),
+                         "truth": dict(run.world), "t_mission_s": run.t0}
+    flat = params.get("offsets_ned_m")
+    if flat and len(flat) % 3 == 0 and len(flat) // 3 >= run.pos.shape[1]:
+        d["offsets_ned_m"] = np.asarray(flat, float).reshape(-1, 3)[: run.pos.shape[1]]
+    if params:  # the version-0 plan is deterministic: recompute it for the 3-D figure (obstacles, path, spline)
+        try:
+            from fleet.controllers.formation import plan_leader, validate_params
+
+            _, res, traj, _, world = plan_leader(validate_params(params), run.pos.shape[1])
+            d["obstacles"] = world.obstacles
+            d["raw_path_ned_m"] = world.grid.centers(res.path)
+            d["spline_ned_m"] = traj.sample(np.arange(0.0, traj.duration_s, 0.5))[0]
+        except (KeyError, ValueError, RuntimeError) as exc:
+            run.notes.append(f"formation plan not recomputed for the 3-D figure: {exc}")
+    collisions = (run.meta.get("sim_metrics") or {}).get("collisions")
+    if collisions is not None:
+        d["collisions"] = int(collisions)
+    m = metrics(d)
+    figures = [(p.name, p.stem.replace("_", " ")) for p in plots(d, out_dir)]
+    return m, figures
