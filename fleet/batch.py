@@ -489,6 +489,21 @@ def run_batch(
     return br.result(dur, t0, time.perf_counter() - w0)
 
 
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """`--set KEY=VALUE` items -> overrides; VALUE is JSON when it parses (numbers, lists), else a string."""
+    overrides: dict[str, Any] = {}
+    for kv in items:
+        key, sep, val = kv.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"--set {kv!r}: expected KEY=VALUE")
+        try:
+            overrides[key] = json.loads(val)
+        except json.JSONDecodeError:
+            overrides[key] = val
+    return overrides
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m fleet.batch", description="in-process batch run of a scenario")
     p.add_argument("scenario", help="scenario TOML file")
@@ -499,15 +514,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override, e.g. fleet.dropout=0.2 or physics_hz=1000 (repeatable)")
     args = p.parse_args(argv)
-    overrides: dict[str, Any] = {}
-    for kv in args.set:
-        key, sep, val = kv.partition("=")
-        if not sep:
-            p.error(f"--set {kv!r}: expected KEY=VALUE")
-        try:
-            overrides[key] = json.loads(val)
-        except json.JSONDecodeError:
-            overrides[key] = val
+    try:
+        overrides = parse_overrides(args.set)
+    except ValueError as exc:
+        p.error(str(exc))
     try:
         res = run_batch(args.scenario, n_drones=args.drones, duration_s=args.duration, seed=args.seed,
                         overrides=overrides)

@@ -326,6 +326,8 @@ def write_results(out_dir: str | Path, results: Sequence[Mapping[str, Any]], agg
 
 
 def main(argv: list[str] | None = None) -> int:
+    from fleet.batch import parse_overrides
+
     p = argparse.ArgumentParser(prog="python -m fleet.trials", description="randomised trials of a scenario")
     p.add_argument("scenario")
     p.add_argument("--trials", type=int, default=10)
@@ -334,15 +336,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None, help="directory for trials.jsonl, samples.npz, aggregate.json")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override (fleet.batch --set)")
     args = p.parse_args(argv)
-    overrides: dict[str, Any] = {}
-    for kv in args.set:
-        key, sep, val = kv.partition("=")
-        if not sep:
-            p.error(f"--set {kv!r}: expected KEY=VALUE")
-        try:
-            overrides[key] = json.loads(val)
-        except json.JSONDecodeError:
-            overrides[key] = val
+    try:
+        overrides = parse_overrides(args.set)
+    except ValueError as exc:
+        p.error(str(exc))
 
     def prog(done: int, total: int, r: Mapping[str, Any]) -> None:
         ft = r.get("finish_time_s")

@@ -397,19 +397,6 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
-def _parse_sets(items: list[str]) -> dict:
-    out: dict = {}
-    for kv in items:
-        key, sep, val = kv.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--set {kv!r}: expected KEY=VALUE")
-        try:
-            out[key.strip()] = json.loads(val)
-        except json.JSONDecodeError:
-            out[key.strip()] = val
-    return out
-
-
 def cmd_trials(args: argparse.Namespace) -> int:
     import os
 
@@ -419,10 +406,10 @@ def cmd_trials(args: argparse.Namespace) -> int:
     from gcs.trials import TrialJob, run_trials, write_aggregate
 
     path = find_scenario(args.scenario).resolve()
-    from fleet.batch import _as_scenario
+    from fleet.batch import _as_scenario, parse_overrides
 
     sc = _as_scenario(path)  # validate before starting workers (ScenarioError is a ValueError)
-    overrides = _parse_sets(args.set)
+    overrides = parse_overrides(args.set)
     if args.dropout is not None:
         overrides["fleet.dropout"] = args.dropout
     out = args.out or Path("runs") / f"trials-{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}"
