@@ -15,35 +15,11 @@ import pytest
 
 from fleet.batch import run_batch
 from fleet.controllers.consensus import slot_offsets
+from tests.integration.fleetflow import Swarm, start_mission
 
 pytestmark = pytest.mark.integration
 SCENARIO = Path(__file__).resolve().parents[2] / "scenarios" / "consensus5.toml"
 N = 5
-
-
-def gcs(base: int, fleet: str, env: dict, *args: str, timeout: float = 60) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "gcs.cli", *args, "--drones", str(N), "--base-port", str(base),
-                           "--fleet", fleet], capture_output=True, text=True, timeout=timeout, env=env)
-
-
-def status(base: int, fleet: str, env: dict) -> list[dict]:
-    r = gcs(base, fleet, env, "status", "--json")
-    try:
-        return json.loads(r.stdout)
-    except json.JSONDecodeError:
-        msg = f"gcs status --json gave no JSON (exit {r.returncode}): {r.stdout!r} {r.stderr!r}"
-        raise AssertionError(msg) from None
-
-
-def wait_status(base, fleet, env, pred, timeout_s, what):
-    deadline = time.monotonic() + timeout_s
-    rows = []
-    while time.monotonic() < deadline:
-        rows = status(base, fleet, env)
-        if len(rows) == N and all(r.get("online") for r in rows) and pred(rows):
-            return rows
-        time.sleep(0.5)
-    raise AssertionError(f"timed out waiting for {what}: {rows}")
 
 
 def ring_error(pos: np.ndarray) -> np.ndarray:
@@ -54,22 +30,8 @@ def ring_error(pos: np.ndarray) -> np.ndarray:
 
 
 def test_consensus_fleet_lockstep_kill_and_batch_agreement(procs, mav_base_port, tmp_path):
-    fleet = f"t{os.getpid()}"
-    base = mav_base_port
-    env = procs.env
-    sim = procs.start("sitl", "-m", "simulator.cli", "run", "--drones", str(N), "--base-port", str(base),
-                      "--lockstep", "--fleet", fleet, "--out", str(tmp_path), "--seed", "3")
-    procs.wait_log(sim, "sitl:", 30)
-    up = procs.start("fleet", "-m", "fleet.cli", "up", "--scenario", str(SCENARIO), "--base-port", str(base),
-                     "--fleet", fleet, "--run-dir", str(tmp_path))
-    procs.wait_log(up, "companions up", 90)
-    assert gcs(base, fleet, env, "arm").returncode == 0
-    assert gcs(base, fleet, env, "takeoff", "5").returncode == 0
-    wait_status(base, fleet, env, lambda rows: all(r["mode"] == "HOLD" and r["alt_m"] > 4.5 for r in rows), 90,
-                "all holding at 5 m")
-    r = gcs(base, fleet, env, "mission", "start", str(SCENARIO))
-    assert r.returncode == 0, r.stdout + r.stderr
-    rows = wait_status(base, fleet, env, lambda rows: all(r["mode"] == "OFFBOARD" for r in rows), 30, "OFFBOARD")
+    swarm = Swarm(mav_base_port, f"t{os.getpid()}", N, procs.env)
+    sim, up = start_mission(procs, swarm, SCENARIO, tmp_path, "--seed", "3")
     # fly 20 s of sim time in formation
     t_start = json.loads((tmp_path / "companions" / "drone_0.jsonl").read_text().splitlines()[-1])["t_s"]
 
@@ -79,7 +41,7 @@ def test_consensus_fleet_lockstep_kill_and_batch_agreement(procs, mav_base_port,
     deadline = time.monotonic() + 120
     while sim_time() < t_start + 20 and time.monotonic() < deadline:
         time.sleep(0.5)
-    rows = status(base, fleet, env)
+    rows = swarm.status()
     pos = np.array([r["pos_ned_m"] for r in rows])
     err = ring_error(pos)
     assert np.all(err < 0.7), f"ring error per drone {err}"
@@ -87,10 +49,10 @@ def test_consensus_fleet_lockstep_kill_and_batch_agreement(procs, mav_base_port,
     assert all(r["companion"] and r["neighbours"] == N - 1 for r in rows)
 
     # kill -9 companion 2: its drone holds, then lands; the others keep their slots
-    state = json.loads(next(Path("/tmp").glob(f"swarm-sitl-fleet-{fleet}-{base}.json")).read_text())
+    state = json.loads(next(Path("/tmp").glob(f"swarm-sitl-fleet-{swarm.fleet}-{swarm.base}.json")).read_text())
     os.killpg(int(state["companions"]["2"]), signal.SIGKILL)
-    rows = wait_status(base, fleet, env, lambda rows: rows[2]["mode"] in ("HOLD", "LAND"), 30, "drone 2 failsafe")
-    rows = wait_status(base, fleet, env, lambda rows: rows[2]["mode"] == "LAND" or not rows[2]["armed"], 60,
+    rows = swarm.wait_status(lambda rows: rows[2]["mode"] in ("HOLD", "LAND"), 30, "drone 2 failsafe")
+    rows = swarm.wait_status(lambda rows: rows[2]["mode"] == "LAND" or not rows[2]["armed"], 60,
                        "drone 2 landing")
     procs.wait_log(up, "companion 2 exited with code -9", 10)  # the supervisor reports the crash
     others = [r for r in rows if r["id"] != 2]

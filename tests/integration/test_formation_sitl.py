@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from gcs.analysis.formation import formation_error
-from tests.integration.test_fleet_consensus import gcs, status, wait_status
+from tests.integration.fleetflow import Swarm, start_mission
 
 pytestmark = pytest.mark.integration
 SCENARIO = Path(__file__).resolve().parents[2] / "scenarios" / "formation_short.toml"
@@ -33,28 +33,14 @@ def _records(run_dir: Path, i: int) -> list[dict]:
 
 
 def test_formation_short_lockstep_sitl_keeps_shape(procs, mav_base_port, tmp_path):
-    fleet = f"f{os.getpid()}"
-    base = mav_base_port
-    env = procs.env
-    sim = procs.start("sitl", "-m", "simulator.cli", "run", "--drones", str(N), "--base-port", str(base),
-                      "--world", str(SCENARIO), "--lockstep", "--param", "ATT_CTRL=2", "--fleet", fleet,
-                      "--out", str(tmp_path), "--seed", "0")
-    procs.wait_log(sim, "sitl:", 30)
-    up = procs.start("fleet", "-m", "fleet.cli", "up", "--scenario", str(SCENARIO), "--base-port", str(base),
-                     "--fleet", fleet, "--run-dir", str(tmp_path))
-    procs.wait_log(up, "companions up", 90)
-    assert gcs(base, fleet, env, "arm").returncode == 0
-    assert gcs(base, fleet, env, "takeoff", "5").returncode == 0
-    wait_status(base, fleet, env, lambda rows: all(r["mode"] == "HOLD" and r["alt_m"] > 4.5 for r in rows), 90,
-                "all holding at 5 m")
-    r = gcs(base, fleet, env, "mission", "start", str(SCENARIO))
-    assert r.returncode == 0, r.stdout + r.stderr
-    wait_status(base, fleet, env, lambda rows: all(r["mode"] == "OFFBOARD" for r in rows), 30, "OFFBOARD")
+    swarm = Swarm(mav_base_port, f"f{os.getpid()}", N, procs.env)
+    sim, up = start_mission(procs, swarm, SCENARIO, tmp_path, "--world", str(SCENARIO), "--param", "ATT_CTRL=2",
+                            "--seed", "0")
     t0 = _records(tmp_path, 0)[-1]["t_s"]
     deadline = time.monotonic() + 90
     while _records(tmp_path, 0)[-1]["t_s"] < t0 + FLY_S and time.monotonic() < deadline:
         time.sleep(0.5)
-    rows = status(base, fleet, env)
+    rows = swarm.status()
     assert all(r["mode"] == "OFFBOARD" and r["armed"] for r in rows), rows
     sim.send_signal(signal.SIGINT)
     sim.wait(timeout=30)
