@@ -70,6 +70,7 @@ class SitlRunner:
         self._next_sensor_t = 0.0
         self._next_rtf_t = 0.0
         self._mission_started = False
+        self._next_eso_t = 0.0
         self._sensors: dict = {}
         self._fds = endpoints.filenos() if endpoints is not None else []
         # drones whose companion missed a tick: not waited for until it answers again (a dead
@@ -108,6 +109,9 @@ class SitlRunner:
                 if t + 1e-9 >= self._next_rtf_t:  # the achieved real-time factor, visible to any GCS
                     self._next_rtf_t = t + 1.0
                     self.endpoints.send_named_float("RTF", self.stats.rtf, t)
+                if t + 1e-9 >= self._next_eso_t:
+                    self._next_eso_t = t + 0.1
+                    self._send_eso(t)
                 self.endpoints.send_due(t, self._sensors)
         if t + 1e-9 >= self._next_truth_t:
             self._next_truth_t = t + self.truth_period_s
@@ -115,6 +119,17 @@ class SitlRunner:
             self._check_mission_start(t)
             if self.truth_publisher is not None:
                 self.truth_publisher.publish(t, self.sim.physics.pos_ned_m)
+
+    def _send_eso(self, t: float) -> None:
+        """The ESO's disturbance estimate (N m, body FRD) as DEBUG_VECT "ESO_D" at 10 Hz, for the drones
+        that fly the ESO attitude loop (ATT_CTRL 2)."""
+        ap = self.sim.autopilot
+        eso = ap.att_ctrls.get(2)
+        if eso is None:
+            return
+        est = eso.telemetry()["eso_disturbance"]
+        for i in np.flatnonzero(ap.p.per_drone("ATT_CTRL") == 2):
+            self.endpoints.send_debug_vect(int(i), "ESO_D", est[i], t)
 
     def _check_mission_start(self, t: float) -> None:
         """The world's mission clock (e.g. the race timer) starts when every flying drone is OFFBOARD,

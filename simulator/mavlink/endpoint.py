@@ -723,6 +723,12 @@ class MavlinkEndpoints:
             self._emit_values(d, M.MAVLink_named_value_float_message, (int(t_s * 1000) & 0xFFFFFFFF, float(value),
                                                                        raw), t_s)
 
+    def send_debug_vect(self, i: int, name: str, xyz: np.ndarray, t_s: float) -> None:
+        """DEBUG_VECT from drone i (e.g. "ESO_D", the ESO's disturbance estimate, N m body FRD)."""
+        raw = name.encode("ascii", errors="replace")[:10]
+        x, y, z = (float(v) for v in xyz)
+        self._emit_values(self._drones[i], M.MAVLink_debug_vect_message, (int(t_s * 1e6), x, y, z, raw), t_s)
+
     def _emit_values(self, d: _Drone, cls: Any, values: tuple, t_s: float) -> bool:
         try:
             frame = d.enc.pack(cls, values)

@@ -72,3 +72,19 @@ def test_bad_arguments_and_port_in_use(procs, mav_base_port):
     r = subprocess.run([sys.executable, "-m", "simulator.cli", "run", "--base-port", str(mav_base_port), "--no-truth"],
                        capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and str(mav_base_port) in r.stderr
+
+
+def test_eso_disturbance_estimate_and_rtf_in_telemetry(procs, mav_base_port):
+    start_sitl(procs, mav_base_port, 1, "--param", "ATT_CTRL=2", "--no-truth")
+    g = Gcs(mav_base_port, 1)
+    try:
+        g.hello()
+        assert g.command(ARM, 1) == 0
+        assert g.command(TAKEOFF, 0, 0, 0, float("nan"), 0, 0, 3.0) == 0
+        g.wait(lambda c: "DEBUG_VECT" in c.last and c.last["DEBUG_VECT"].name == "ESO_D", 20, "ESO_D")
+        g.wait(lambda c: "NAMED_VALUE_FLOAT" in c.last and c.last["NAMED_VALUE_FLOAT"].name == "RTF"
+               and c.last["NAMED_VALUE_FLOAT"].value > 0, 20, "RTF > 0")
+        dv = g.last["DEBUG_VECT"]
+        assert all(abs(v) < 1.0 for v in (dv.x, dv.y, dv.z))  # N m: a hover has no large disturbance
+    finally:
+        g.close()
