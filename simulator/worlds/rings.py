@@ -196,7 +196,8 @@ class RingWorld(World):
     kind: ClassVar[str] = "rings"
 
     def __init__(self, config: Mapping[str, Any], n: int, seed: int) -> None:
-        cfg = validate_ring_config(config)
+        cfg = resolve_ring_config(config)  # a scenario's [world] may name its course with `file`
+        cfg.pop("wind", None)
         super().__init__(cfg, n, seed)
         self.cfg = cfg
         rings = cfg["rings"]
