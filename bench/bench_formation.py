@@ -25,6 +25,7 @@ sys.path.insert(0, str(ROOT))
 from fleet.batch import BatchRunner, _as_scenario, apply_overrides  # noqa: E402
 from fleet.controllers import load_all  # noqa: E402
 from fleet.controllers.base import Neighbour, Observation, VehicleInfo, make  # noqa: E402
+from fleet.controllers.formation_pointmass import point_mass_step  # noqa: E402
 from gcs.analysis import formation as fa  # noqa: E402
 from simulator.physics.quaternion import angle_between  # noqa: E402
 from simulator.worlds.grid import GridWorld  # noqa: E402
@@ -75,7 +76,7 @@ def run_mission(overrides: dict[str, Any], duration_s: float | None, seed: int |
 
 def point_mass(world_cfg: dict[str, Any], params: dict[str, Any], dt: float = 0.05, seed: int = 1,
                t_margin_s: float = 20.0) -> dict[str, Any]:  # fmt: skip
-    """The unit test's double-integrator closed loop (true sensor, all-to-all neighbours)."""
+    """The unit test's double-integrator closed loop (`point_mass_step`: true sensor, all-to-all neighbours)."""
     n = 5
     vi = VehicleInfo(1.3, 25.0)
     ctrls = [make("formation", i, n, params, vi) for i in range(n)]
@@ -87,21 +88,11 @@ def point_mass(world_cfg: dict[str, Any], params: dict[str, Any], dt: float = 0.
     t = 0.0
     rec: dict[str, list] = {"times": [], "pos": [], "clear": [], "ref": []}
     while t < ctrls[0].traj_t0 + ctrls[0].traj.duration_s + t_margin_s and t < 600.0:
-        world.step(t, dt, pos, vel)
-        sens = world.sensors(t, pos, vel, rng).get("obstacles", {})
-        blocks = [c.block() for c in ctrls]
-        acc = np.zeros((n, 3))
-        for i, c in enumerate(ctrls):
-            obs = Observation(t, i, pos[i].copy(), vel[i].copy(), np.array([1.0, 0, 0, 0]), np.zeros(3),
-                              sensors={"obstacles": sens[i]} if i in sens else {})
-            nbs = [Neighbour(j, t, pos[j].copy(), vel[j].copy(), blocks[j]) for j in range(n) if j != i]
-            acc[i] = c.update(obs, nbs).accel_cmd_ned_mps2
         rec["times"].append(t)
-        rec["pos"].append(pos.copy())
+        rec["pos"].append(pos.copy())  # the state the controllers see at t (before the step)
         rec["clear"].append(world.obstacles.min_distance(pos))
-        rec["ref"].append(ctrls[0].block()[9:12].copy())
-        vel += acc * dt
-        pos += vel * dt
+        point_mass_step(ctrls, world, t, dt, pos, vel, rng)
+        rec["ref"].append(ctrls[0].block()[9:12].copy())  # leader reference of the update at t
         t += dt
     ref = np.array(rec["ref"])
     ctrl = {f"leader_ref_{a}_m": np.repeat(ref[:, k : k + 1], n, axis=1) for k, a in enumerate("ned")}

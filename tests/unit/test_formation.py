@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fleet.controllers.base import Neighbour, Observation, VehicleInfo, make
+from fleet.controllers.base import VehicleInfo, make
 from fleet.controllers.formation import BLOCK_SIZE, repulsion, repulsion_magnitude, validate_params
+from fleet.controllers.formation_pointmass import point_mass_step
 from simulator.worlds.grid import GridWorld
 
 
@@ -41,17 +42,7 @@ def test_closed_loop_point_mass_keeps_formation_without_collisions() -> None:
     t_end = ctrls[0].traj.duration_s + ctrls[0].traj_t0 + 20.0
     min_pair, max_err, t = np.inf, 0.0, 0.0
     while t < t_end and max(c.traj_t0 + c.traj.duration_s for c in ctrls[:1]) + 20.0 > t:
-        world.step(t, dt, pos, vel)
-        sens = world.sensors(t, pos, vel, rng).get("obstacles", {})
-        blocks = [c.block() for c in ctrls]
-        acc = np.zeros((n, 3))
-        for i, c in enumerate(ctrls):
-            obs = Observation(t, i, pos[i].copy(), vel[i].copy(), np.array([1.0, 0, 0, 0]), np.zeros(3),
-                              sensors={"obstacles": sens[i]} if i in sens else {})
-            nbs = [Neighbour(j, t, pos[j].copy(), vel[j].copy(), blocks[j]) for j in range(n) if j != i]
-            acc[i] = c.update(obs, nbs).accel_cmd_ned_mps2
-        vel += acc * dt
-        pos += vel * dt
+        point_mass_step(ctrls, world, t, dt, pos, vel, rng)
         t += dt
         d = np.linalg.norm(pos[:, None] - pos[None], axis=-1) + 1e9 * np.eye(n)
         min_pair = min(min_pair, d.min())
