@@ -89,8 +89,9 @@ class Companion:
     def start(self) -> None:
         c = self.cfg
         self.link.connect(c.control_rate_hz, timeout_s=c.connect_timeout_s)
-        self.vehicle = VehicleInfo(mass_kg=self.link.get_param("VEH_MASS_KG"),
-                                   max_thrust_N=self.link.get_param("THR_MAX_N"))
+        # same patience as the heartbeat: 50 simulated drones starting on 2 cores answer slowly
+        self.vehicle = VehicleInfo(mass_kg=self.link.get_param("VEH_MASS_KG", timeout_s=c.connect_timeout_s),
+                                   max_thrust_N=self.link.get_param("THR_MAX_N", timeout_s=c.connect_timeout_s))
         self.controller = make_controller(c.controller, c.drone_id, c.n_drones, c.controller_params, self.vehicle)
         link = LinkParams.from_dict({"seed": c.seed, **c.link})
         zcfg = zenoh_config(c.base_port, drone_slot(c.drone_id), c.zenoh_connect, c.zenoh_listen)

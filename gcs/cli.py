@@ -190,6 +190,10 @@ def _add_run_commands(sub: argparse._SubParsersAction, common: argparse.Argument
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="batch override (fleet.X, world.X, controller.params.X, autopilot.X), repeatable")
     p.add_argument("--sitl", action="store_true", help="full SITL in lockstep per trial (sequential)")
+    p.add_argument("--sweep", action="store_true",
+                   help="race scenarios: the paper's Fig. 1 sweep, one trial per (eta, zeta, rho) on seed S")
+    p.add_argument("--compare", action="store_true",
+                   help="race scenarios with --sitl: also fly the same seeds in the batch runner, write compare.json")
     p.add_argument("--base-port", type=port, default=DEFAULT_BASE_PORT, help="MAVLink base port for --sitl")
     p.add_argument("--fleet", default=DEFAULT_FLEET, help="fleet name for --sitl")
     p.set_defaults(func=cmd_trials)
@@ -417,26 +421,42 @@ def cmd_trials(args: argparse.Namespace) -> int:
             "mode": "sitl" if args.sitl else "batch",
             "drones": args.drones or sc.fleet.n_drones, "duration_s": args.duration or sc.fleet.duration_s,
             "overrides": overrides}
+    race = sc.world.kind == "rings"
+    if (args.sweep or args.compare) and not race:
+        raise ValueError("--sweep and --compare apply to race scenarios (world kind 'rings') only")
+    if args.compare and not args.sitl:
+        raise ValueError("--compare needs --sitl (it compares the SITL trials with the batch runner)")
+    workers = min(args.workers or os.cpu_count() or 1, args.trials)
     con = _console()
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=con) as prog:
-        task = prog.add_task(f"trials {sc.name}", total=args.trials)
+        task = prog.add_task(f"trials {sc.name}", total=45 if args.sweep else args.trials)
         failed = [0]
 
         def tick(row: dict) -> None:
-            failed[0] += not row.get("ok")
+            failed[0] += (not row.get("ok", True)) or bool(row.get("error"))
             prog.update(task, advance=1, description=f"trials {sc.name} ({failed[0]} failed)")
 
-        if args.sitl:
+        if race:
+            from gcs.trials import run_race_trials
+
+            agg = run_race_trials(path, args, out, overrides, workers, tick)
+        elif args.sitl:
             from gcs.trials import run_sitl_trials
 
             rows = run_sitl_trials(path, args, out, overrides, tick)
         else:
-            workers = min(args.workers or os.cpu_count() or 1, args.trials)
             info["workers"] = workers
             jobs = [TrialJob(k, str(path), args.seed + k, args.drones, args.duration, overrides)
                     for k in range(args.trials)]
             rows = run_trials(jobs, workers, out, tick)
+    if race:
+        rate = agg["completion_rate"]
+        con.print(f"trials: {agg['trials']} race(s), {agg['errors']} error(s); drone completion rate "
+                  f"{'-' if rate is None else f'{100 * rate:.1f} %'}, drone-drone collisions "
+                  f"{agg['collisions']['drone_drone']}; {out / 'summary.md'}, {out / 'aggregate.json'}, "
+                  f"{len(agg['figures'])} figure(s)")
+        return 0 if agg["errors"] == 0 else 1
     agg = write_aggregate(rows, out, info)
     con.print(f"trials: {agg['succeeded']}/{agg['trials']} ran; completion rate {agg['completion_rate']}; "
               f"{out / 'trials.jsonl'}, {out / 'aggregate.json'}, {len(agg['histograms'])} histogram(s)")

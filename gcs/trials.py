@@ -222,3 +222,93 @@ def run_sitl_trials(scenario: Path, args: Any, out: Path, overrides: dict[str, A
         if progress is not None:
             progress(row)
     return rows
+
+
+# ---- race scenarios (ring world): fleet.trials and the paper's figures ---------------------------
+
+
+def _call_signs(scenario: Path, n: int) -> list[str]:
+    """Per-drone lqr_race call signs (drone_presets), '' where none is set."""
+    from fleet.batch import _as_scenario
+    from fleet.controllers.lqr_race import params_for_drone
+
+    params = _as_scenario(scenario).controller.params
+    return [str(params_for_drone(params, i).get("name") or f"drone{i}") for i in range(n)]
+
+
+def _sitl_race_trials(path: Path, args: Any, out: Path, progress: Any = None) -> list[dict[str, Any]]:
+    """Trial k = a lockstep `gcs demo race` with seed S+k in out/trial_<k>; fleet.trials-shaped rows."""
+    from gcs.analysis.racing import sitl_trial
+    from gcs.demo import DemoOptions, run_demo
+
+    rows: list[dict[str, Any]] = []
+    for k in range(args.trials):
+        seed, d = args.seed + k, out / f"trial_{k}"
+        try:
+            run_demo(DemoOptions(mission="race", scenario=str(path), drones=args.drones, duration_s=args.duration,
+                                 out=d, lockstep=True, base_port=args.base_port, fleet=args.fleet, seed=seed,
+                                 quiet=True))
+            sm = json.loads((d / "sim_metrics.json").read_text(encoding="utf-8"))
+            row = sitl_trial(k, seed, d, sm, _call_signs(path, int(sm.get("n_drones") or args.drones or 1)))
+        except Exception as exc:  # noqa: BLE001 - report and go on with the next trial
+            row = {"trial": k, "seed": seed, "source": "sitl", "n_drones": 0, "drones": [],
+                   "error": f"{type(exc).__name__}: {exc}"}
+        rows.append(row)
+        if progress is not None:
+            progress(row)
+    return rows
+
+
+def run_race_trials(path: Path, args: Any, out: Path, overrides: dict[str, Any], workers: int,
+                    progress: Any = None) -> dict[str, Any]:
+    """`gcs trials` for a ring-world scenario: fleet.trials rows, aggregate, figures and summary.md in out.
+
+    Default: `args.trials` batch-runner trials, seed S+k. `args.sweep`: one trial per (eta, zeta, rho)
+    of the paper's Fig. 1 grid, all on seed S. `args.sitl`: each trial a lockstep `gcs demo race`;
+    with `args.compare` the batch runner also flies those seeds and compare.json holds the agreement.
+    Returns the aggregate (fleet.trials.aggregate keys, plus figures and compare when made).
+    """
+    from fleet import trials as ft
+    from gcs.analysis import racing
+
+    def tick(_done: int, _total: int, row: dict[str, Any]) -> None:
+        if progress is not None:
+            progress(row)
+
+    if args.sitl and (overrides or args.sweep):
+        raise ValueError("--sitl races take no --set/--dropout/--sweep (the SITL path has no generic override)")
+    if args.sweep:
+        ovs = racing.sweep_overrides(overrides)
+        rows = ft.run_trials(path, len(ovs), args.seed, workers, ovs, tick, seeds=[args.seed] * len(ovs),
+                             keep_samples=False)
+    elif args.sitl:
+        rows = _sitl_race_trials(path, args, out, progress)
+    else:
+        if args.drones or args.duration:
+            overrides = {**overrides, **({"fleet.n_drones": args.drones} if args.drones else {}),
+                         **({"fleet.duration_s": args.duration} if args.duration else {})}
+        rows = ft.run_trials(path, args.trials, args.seed, workers, overrides or None, tick)
+    agg = ft.aggregate(rows)
+    ft.write_results(out, rows, agg)
+    samples = {k: np.asarray([v for r in rows for v in r.get("samples", {}).get(k, [])], dtype=float)
+               for k in ft.SAMPLE_KEYS}
+    figs = racing.trial_figures(rows, samples, out)
+    text = [f"# gcs trials {path.name}", ""]
+    if args.sweep:
+        racing.sweep_figure(rows, out / "fig1_sweep_grid.png")
+        figs.append("fig1_sweep_grid.png")
+        text.append(racing.sweep_markdown(rows))
+    else:
+        text.append(racing.summary_markdown(rows, agg, "SITL (lockstep)" if args.sitl else "batch runner"))
+    if args.sitl and args.compare:
+        batch = ft.run_trials(path, args.trials, args.seed, workers, None, None, keep_samples=False)
+        cmp = racing.compare_paths(batch, rows)
+        (out / "compare.json").write_text(json.dumps(cmp, indent=2) + "\n", encoding="utf-8")
+        agg["compare"] = cmp
+        text += ["## SITL vs batch runner on the same seeds", "",
+                 f"completion agreement {cmp['completion_agreement']}; finish time SITL - batch: mean "
+                 f"{cmp.get('mean_diff_s')} s, max |diff| {cmp.get('max_abs_diff_s')} s, paired t p = "
+                 f"{cmp.get('paired_p')} (n = {len(cmp['pairs'])} drone runs)", ""]
+    (out / "summary.md").write_text("\n".join(text), encoding="utf-8")
+    agg["figures"] = figs
+    return agg
