@@ -11,7 +11,9 @@ Metrics (pure numpy on the BatchResult arrays, `flock_metrics`):
   max_i); kcf_error_final_m (mean_i ||q_hat_i - q_leader|| at the end, truth from world_truth);
   order (mean cosine between the velocities of neighbour pairs r_ij < d_max, last 20 s);
   algebraic_connectivity_min (min over time of lambda2 of the graph with edges r_ij < d_max);
-  att_rms_rad (RMS of the angle between the autopilot's attitude setpoint and the attitude).
+  att_rms_rad (RMS of the angle between the autopilot's attitude setpoint and the attitude);
+  after 20 s: consensus_fraction (share of samples with max_i error < 0.5 m/s), velocity_error_common
+  (||mean_i v_i - v_leader||), velocity_spread_max (max_i ||v_i - mean_j v_j||), kcf_vel_error (mean_i).
 
 The runner is fleet.batch.BatchRunner (the same as run_batch) plus a record of the attitude
 tracking error. (Until commit 461e55f the autopilot refused ATT_CTRL for the air-started drones of
@@ -115,6 +117,10 @@ def flock_metrics(res: BatchResult, tail_s: float = 20.0) -> dict[str, Any]:
     phat = np.stack([res.ctrl_metrics[f"kcf_p_hat_{a}_mps"] for a in "ned"], axis=-1)
     kcf_verr = np.linalg.norm(phat - leader[:, None, 3:6], axis=2)
     lam = np.array([lambda2(pos[k], d_max) for k in range(len(t))])
+    steady = t >= 20.0
+    vmean = vel.mean(axis=1)  # (k, 3)
+    common = np.linalg.norm(vmean - leader[:, 3:6], axis=1)
+    spread = np.linalg.norm(vel - vmean[:, None, :], axis=2).max(axis=1)
     att = res.extra.get("att_err_rad")
     out: dict[str, Any] = {
         "n_drones": n,
@@ -138,6 +144,12 @@ def flock_metrics(res: BatchResult, tail_s: float = 20.0) -> dict[str, Any]:
         "algebraic_connectivity_min": float(lam.min()),
         "centroid_leader_offset_final_m": float(np.linalg.norm(pos[-1].mean(axis=0) - leader[-1, :3])),
         "u_norm_mean_tail_mps2": float(np.nanmean(res.ctrl_metrics["u_norm_mps2"][tail])),
+        # where the velocity error comes from, after the gathering transient (t >= 20 s): the flock's
+        # common error against the leader vs the spread inside the flock, and the KCF's own error
+        "consensus_fraction_after_20s": float(np.mean(vmax[steady] < CONSENSUS_MPS)) if steady.any() else None,
+        "velocity_error_common_after_20s_mps": float(np.mean(common[steady])) if steady.any() else None,
+        "velocity_spread_max_after_20s_mps": float(np.mean(spread[steady])) if steady.any() else None,
+        "kcf_vel_error_after_20s_mps": float(np.nanmean(kcf_verr[steady])) if steady.any() else None,
         "delivery_ratio": res.delivery_ratio,
         "wall_time_s": round(res.wall_time_s, 1),
     }

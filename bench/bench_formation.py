@@ -22,7 +22,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from fleet.batch import BatchRunner, _as_scenario, apply_overrides  # noqa: E402
+from fleet.batch import BatchRunner, _as_scenario, apply_overrides, json_default  # noqa: E402
 from fleet.controllers import load_all  # noqa: E402
 from fleet.controllers.base import Neighbour, Observation, VehicleInfo, make  # noqa: E402
 from fleet.controllers.formation_pointmass import point_mass_step  # noqa: E402
@@ -105,14 +105,6 @@ def point_mass(world_cfg: dict[str, Any], params: dict[str, Any], dt: float = 0.
             "max_update_wall_s": max(c.max_update_wall_s for c in ctrls), "world": world}
 
 
-def _json(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
-
-
 def cmd_mission(args: argparse.Namespace) -> dict[str, Any]:
     ov: dict[str, Any] = {"autopilot.ATT_CTRL": args.att_ctrl}
     for kv in args.set:
@@ -128,7 +120,7 @@ def cmd_mission(args: argparse.Namespace) -> dict[str, Any]:
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "metrics.json").write_text(json.dumps(m, indent=2, default=_json) + "\n")
+        (out / "metrics.json").write_text(json.dumps(m, indent=2, default=json_default) + "\n")
         arrays = {"times": run["times"], "pos": run["pos"]}
         arrays.update({f"truth_{k}": v for k, v in run["truth"].items()})
         arrays.update({f"ctrl_{k}": v for k, v in run["ctrl"].items()})
@@ -145,7 +137,7 @@ def cmd_pointmass(args: argparse.Namespace) -> dict[str, Any]:
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "metrics_pointmass.json").write_text(json.dumps(m, indent=2, default=_json) + "\n")
+        (out / "metrics_pointmass.json").write_text(json.dumps(m, indent=2, default=json_default) + "\n")
         np.savez_compressed(out / "series_pointmass.npz", times=run["times"], pos=run["pos"])
     return m
 
@@ -173,7 +165,7 @@ def cmd_maps(args: argparse.Namespace) -> dict[str, Any]:
             m = {"error": repr(exc)}
         m.update(seed=gen["seed"], wall_s=round(time.perf_counter() - w0, 1))
         rows.append(m)
-        print(json.dumps(m, default=_json), flush=True)
+        print(json.dumps(m, default=json_default), flush=True)
     ok = [r for r in rows if "error" not in r]
     summary = {
         "model": args.model, "maps": args.n, "failed": len(rows) - len(ok),
@@ -189,7 +181,7 @@ def cmd_maps(args: argparse.Namespace) -> dict[str, Any]:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         tag = "" if args.first == 0 else f"_from{args.first}"
-        (out / f"maps_{args.model}{tag}.json").write_text(json.dumps(summary, indent=2, default=_json) + "\n")
+        (out / f"maps_{args.model}{tag}.json").write_text(json.dumps(summary, indent=2, default=json_default) + "\n")
     return summary
 
 
@@ -247,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     fn = {"mission": cmd_mission, "maps": cmd_maps, "pointmass": cmd_pointmass, "stall": cmd_stall}[args.cmd]
     res = fn(args)
-    print(json.dumps({k: v for k, v in res.items() if k != "rows"}, indent=2, default=_json))
+    print(json.dumps({k: v for k, v in res.items() if k != "rows"}, indent=2, default=json_default))
     return 0
 
 

@@ -181,7 +181,7 @@ class BatchResult:
         d.mkdir(parents=True, exist_ok=True)
         m = self.to_metrics()
         m["collision_events"] = self.sim_metrics.get("collision_events", [])
-        (d / "metrics.json").write_text(json.dumps(m, indent=2, default=_json_default) + "\n", encoding="utf-8")
+        (d / "metrics.json").write_text(json.dumps(m, indent=2, default=json_default) + "\n", encoding="utf-8")
         arrays: dict[str, np.ndarray] = {"times": self.times, "pos": self.pos, "vel": self.vel}
         arrays.update({f"ctrl_{k}": v for k, v in self.ctrl_metrics.items()})
         arrays.update({f"truth_{k}": v for k, v in self.world_truth.items()})
@@ -189,12 +189,13 @@ class BatchResult:
         return d
 
 
-def _json_default(o: Any) -> Any:
+def json_default(o: Any) -> Any:
+    """`json.dumps(default=...)` for result files: numpy scalars and arrays as Python, anything else as str."""
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):
         return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+    return str(o)
 
 
 # ---- runner ------------------------------------------------------------------------------------
@@ -526,7 +527,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.out:
         res.save(args.out)
-    print(json.dumps(res.to_metrics(), indent=2, default=_json_default))
+    print(json.dumps(res.to_metrics(), indent=2, default=json_default))
     return 0
 
 

@@ -303,25 +303,19 @@ def aggregate(results: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 # ---- CLI -----------------------------------------------------------------------------------
 
 
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
 def write_results(out_dir: str | Path, results: Sequence[Mapping[str, Any]], agg: Mapping[str, Any]) -> Path:
     """DIR/trials.jsonl (without samples), DIR/samples.npz, DIR/aggregate.json."""
+    from fleet.batch import json_default
+
     d = Path(out_dir)
     d.mkdir(parents=True, exist_ok=True)
     with (d / "trials.jsonl").open("w", encoding="utf-8") as fh:
         for r in results:
-            fh.write(json.dumps({k: v for k, v in r.items() if k != "samples"}, default=_json_default) + "\n")
+            fh.write(json.dumps({k: v for k, v in r.items() if k != "samples"}, default=json_default) + "\n")
     arrays = {k: np.asarray([v for r in results for v in r.get("samples", {}).get(k, [])], dtype=float)
               for k in SAMPLE_KEYS}
     np.savez_compressed(d / "samples.npz", **arrays)
-    (d / "aggregate.json").write_text(json.dumps(agg, indent=2, default=_json_default) + "\n", encoding="utf-8")
+    (d / "aggregate.json").write_text(json.dumps(agg, indent=2, default=json_default) + "\n", encoding="utf-8")
     return d
 
 
@@ -352,10 +346,12 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, KeyError, OSError) as exc:
         print(f"fleet.trials: error: {exc}", file=sys.stderr)
         return 2
+    from fleet.batch import json_default
+
     agg = aggregate(res)
     if args.out:
         write_results(args.out, res, agg)
-    print(json.dumps(agg, indent=2, default=_json_default))
+    print(json.dumps(agg, indent=2, default=json_default))
     return 0
 
 

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from fleet.batch import json_default
 from gcs.analysis import ANALYSERS, RunData
 
 JSONL_MAX_AGE_S = 0.25  # a grid time this far from every companion sample counts as missing
@@ -416,14 +417,6 @@ def analyse(run: RunData, out: Path) -> tuple[dict[str, Any], list[tuple[str, st
     return metrics, figs
 
 
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
-
-
 def _fmt(v: Any) -> str:
     if v is None:
         return "n/a"
@@ -454,7 +447,7 @@ def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> dict
     elif run.meta.get("bus"):
         metrics["bus_stats_file"] = "bus_stats.json"
     metrics["figures"] = [f for f, _ in figs]
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=_json_default) + "\n", encoding="utf-8")
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=json_default) + "\n", encoding="utf-8")
     lines = [f"# Run report: {run.scenario or run.run_dir.name}", "",
              f"{run.source} run, {run.n_drones} drone(s), mission kind `{run.kind}`, "
              f"{metrics['duration_s']:g} s of sim time from t = {run.t0:.2f} s.", "", "## Key metrics", "",

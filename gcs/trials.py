@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from fleet.batch import json_default
+
 HIST_METRICS = ("consensus_time_s", "min_distance_m", "mean_nn_distance_m", "velocity_error_final_mps",
                 "kcf_error_final_m", "order", "algebraic_connectivity_min", "collisions", "real_time_factor")
 
@@ -154,7 +156,7 @@ def run_trials(jobs: list[TrialJob], workers: int, out: Path, progress: Any = No
     def keep(row: dict[str, Any]) -> None:
         rows.append(row)
         with path.open("a", encoding="utf-8") as fh:
-            fh.write(json.dumps({k: v for k, v in row.items() if k != "traceback"}, default=_default) + "\n")
+            fh.write(json.dumps({k: v for k, v in row.items() if k != "traceback"}, default=json_default) + "\n")
         if progress is not None:
             progress(row)
 
@@ -171,18 +173,10 @@ def run_trials(jobs: list[TrialJob], workers: int, out: Path, progress: Any = No
     return rows
 
 
-def _default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
-
-
 def write_aggregate(rows: list[dict[str, Any]], out: Path, info: dict[str, Any]) -> dict[str, Any]:
     agg = {**info, **aggregate(rows)}
     agg["histograms"] = histograms(rows, out)
-    (out / "aggregate.json").write_text(json.dumps(agg, indent=2, default=_default) + "\n", encoding="utf-8")
+    (out / "aggregate.json").write_text(json.dumps(agg, indent=2, default=json_default) + "\n", encoding="utf-8")
     return agg
 
 
@@ -218,7 +212,7 @@ def run_sitl_trials(scenario: Path, args: Any, out: Path, overrides: dict[str, A
             row.update(ok=False, error=f"{type(exc).__name__}: {exc}")
         rows.append(row)
         with path.open("a", encoding="utf-8") as fh:
-            fh.write(json.dumps(row, default=_default) + "\n")
+            fh.write(json.dumps(row, default=json_default) + "\n")
         if progress is not None:
             progress(row)
     return rows

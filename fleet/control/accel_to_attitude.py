@@ -124,9 +124,9 @@ def accel_to_attitude(
     )
 
 
-def _accel_to_attitude_one(u: np.ndarray, yaw: float, mass_kg: float, max_thrust_N: float, g_mps2: float,
-                           max_tilt_rad: float, min_thrust_N: float) -> AttitudeCommand:
-    """The same conversion for one drone in plain float math (a companion's hot path: ~10x faster)."""
+def _one(u: np.ndarray, yaw: float, mass_kg: float, max_thrust_N: float, g_mps2: float, max_tilt_rad: float,
+         min_thrust_N: float) -> tuple[np.ndarray, float, float, float, np.ndarray, bool]:
+    """The conversion for one drone in plain float math: (quat_wxyz, thrust_N, roll, pitch, u_lim, saturated)."""
     ux, uy, uz = (float(x) if math.isfinite(x) else 0.0 for x in u)
     a_min, a_max = min_thrust_N / mass_kg, max_thrust_N / mass_kg
     a_v_raw = g_mps2 - uz
@@ -146,13 +146,29 @@ def _accel_to_attitude_one(u: np.ndarray, yaw: float, mass_kg: float, max_thrust
     cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
     cyh, syh = math.cos(yaw / 2), math.sin(yaw / 2)
     q_wxyz = np.array([cr * cp * cyh + sr * sp * syh, sr * cp * cyh - cr * sp * syh,
-                     cr * sp * cyh + sr * cp * syh, cr * cp * syh - sr * sp * cyh])
-    thrust = mass_kg * spec
+                       cr * sp * cyh + sr * cp * syh, cr * cp * syh - sr * sp * cyh])
+    return q_wxyz, mass_kg * spec, roll, pitch, np.array([ux, uy, g_mps2 - a_v]), a_v != a_v_raw or scale < 1.0
+
+
+def _accel_to_attitude_one(u: np.ndarray, yaw: float, mass_kg: float, max_thrust_N: float, g_mps2: float,
+                           max_tilt_rad: float, min_thrust_N: float) -> AttitudeCommand:
+    """accel_to_attitude for one (3,) demand, as an AttitudeCommand of numpy scalars."""
+    q_wxyz, thrust, roll, pitch, u_lim, saturated = _one(u, yaw, mass_kg, max_thrust_N, g_mps2, max_tilt_rad,
+                                                         min_thrust_N)
     return AttitudeCommand(
         quat_wxyz=q_wxyz, thrust_N=np.float64(thrust), thrust_01=np.float64(min(max(thrust / max_thrust_N, 0.0), 1.0)),
         roll_rad=np.float64(roll), pitch_rad=np.float64(pitch), yaw_rad=np.array(yaw, dtype=float),
-        accel_limited_ned_mps2=np.array([ux, uy, g_mps2 - a_v]),
-        saturated=np.bool_(a_v != a_v_raw or scale < 1.0))
+        accel_limited_ned_mps2=u_lim, saturated=np.bool_(saturated))
+
+
+def attitude_fast(u: np.ndarray, yaw: float, mass_kg: float, max_thrust_N: float, g_mps2: float,
+                  max_tilt_rad: float, min_thrust_N: float) -> tuple[np.ndarray, float, np.ndarray]:
+    """One drone's (quat_wxyz, thrust_01, accel_limited_ned_mps2) without building an AttitudeCommand.
+
+    A companion's per-tick path (~10x faster than the array form; same limits and formulas, tested equal).
+    """
+    q_wxyz, thrust, _, _, u_lim, _ = _one(u, yaw, mass_kg, max_thrust_N, g_mps2, max_tilt_rad, min_thrust_N)
+    return q_wxyz, min(max(thrust / max_thrust_N, 0.0), 1.0), u_lim
 
 
 def thrust_attitude_to_accel(

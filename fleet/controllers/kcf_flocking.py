@@ -24,6 +24,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from fleet.control.accel_to_attitude import attitude_fast
 from fleet.controllers.base import Controller, Neighbour, Observation, Setpoint, VehicleInfo, register
 from fleet.controllers.flocking import FlockingParams, flocking_accel_one
 from fleet.estimators.kcf import KalmanConsensusFilter
@@ -65,37 +66,6 @@ KCF_SCHEMA: dict[str, Field] = {
     "dt_s": Field("float", 0.02, 1e-4, 1.0, doc="step assumed at the first tick"),
 }
 register_controller_schema("kcf", KCF_SCHEMA)
-
-
-def attitude_fast(
-    u: np.ndarray, yaw: float, mass_kg: float, max_thrust_N: float, g_mps2: float, max_tilt_rad: float,
-    min_thrust_N: float,
-) -> tuple[np.ndarray, float, np.ndarray]:
-    """Scalar :func:`fleet.control.accel_to_attitude.accel_to_attitude` for one (3,) demand.
-
-    Same limits and formulas (tested equal); returns (quat_wxyz, thrust_01, accel_limited).
-    """
-    ux, uy, uz = (float(c) if math.isfinite(c) else 0.0 for c in u)
-    a_v = min(max(g_mps2 - uz, min_thrust_N / mass_kg), max_thrust_N / mass_kg)
-    a_max = max_thrust_N / mass_kg
-    h = math.hypot(ux, uy)
-    h_max = min(a_v * math.tan(max_tilt_rad), math.sqrt(max(a_max * a_max - a_v * a_v, 0.0)))
-    if h > h_max:
-        ux, uy = ux * h_max / h, uy * h_max / h
-    spec = math.sqrt(ux * ux + uy * uy + a_v * a_v)
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    if spec > 0:
-        roll = math.asin(min(1.0, max(-1.0, (uy * cy - ux * sy) / spec)))
-        pitch = math.atan2(-(ux * cy + uy * sy), a_v)
-    else:
-        roll = pitch = 0.0
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cz, sz = math.cos(yaw / 2), math.sin(yaw / 2)
-    quat = np.array([cr * cp * cz + sr * sp * sz, sr * cp * cz - cr * sp * sz,
-                     cr * sp * cz + sr * cp * sz, cr * cp * sz - sr * sp * cz])  # ZYX, as euler_zyx_to_quat_wxyz
-    thrust_01 = min(1.0, max(0.0, mass_kg * spec / max_thrust_N))
-    return quat, thrust_01, np.array([ux, uy, g_mps2 - a_v])
 
 
 @register

@@ -47,9 +47,8 @@ def test_fast_paths_equal_reference() -> None:
     """flocking_accel_one / attitude_fast (the per-tick paths) equal flocking_accel / accel_to_attitude."""
     import math
 
-    from fleet.control.accel_to_attitude import accel_to_attitude
+    from fleet.control.accel_to_attitude import accel_to_attitude, attitude_fast
     from fleet.controllers.flocking import FlockingParams, flocking_accel, flocking_accel_one
-    from fleet.controllers.kcf_flocking import attitude_fast
 
     rng = np.random.default_rng(0)
     for prm in (FlockingParams(), FlockingParams(potential="near"), FlockingParams(coupling_dt_s=0.02),
@@ -64,7 +63,8 @@ def test_fast_paths_equal_reference() -> None:
             assert np.allclose(flocking_accel_one(qi, pi, qj, pj, lq, lp, lu, g, prm), ref, atol=1e-9)
     for _ in range(200):
         u, yaw = rng.normal(0, 12, 3), float(rng.uniform(-3, 3))
-        c = accel_to_attitude(u, yaw, 1.3, 25.7, max_tilt_rad=math.radians(35), min_thrust_N=1.0)
+        # the (N, 3) numpy path is the reference for the scalar one
+        c = accel_to_attitude(u[None, :], np.array([yaw]), 1.3, 25.7, max_tilt_rad=math.radians(35), min_thrust_N=1.0)
         q, thr, ul = attitude_fast(u, yaw, 1.3, 25.7, 9.81, math.radians(35), 1.0)
-        assert np.allclose(c.quat_wxyz, q, atol=1e-12) and abs(float(c.thrust_01) - thr) < 1e-12
-        assert np.allclose(c.accel_limited_ned_mps2, ul, atol=1e-12)
+        assert np.allclose(c.quat_wxyz[0], q, atol=1e-12) and abs(float(c.thrust_01[0]) - thr) < 1e-12
+        assert np.allclose(c.accel_limited_ned_mps2[0], ul, atol=1e-12)
