@@ -265,7 +265,13 @@ def run_race_trials(path: Path, args: Any, out: Path, overrides: dict[str, Any],
     from fleet import trials as ft
     from gcs.analysis import racing
 
+    out.mkdir(parents=True, exist_ok=True)
+    partial = out / "trials.jsonl"  # appended as trials finish (kept if the run is interrupted), rewritten sorted
+    partial.write_text("", encoding="utf-8")
+
     def tick(_done: int, _total: int, row: dict[str, Any]) -> None:
+        with partial.open("a", encoding="utf-8") as fh:
+            fh.write(json.dumps({k: v for k, v in row.items() if k != "samples"}, default=json_default) + "\n")
         if progress is not None:
             progress(row)
 
@@ -276,7 +282,7 @@ def run_race_trials(path: Path, args: Any, out: Path, overrides: dict[str, Any],
         rows = ft.run_trials(path, len(ovs), args.seed, workers, ovs, tick, seeds=[args.seed] * len(ovs),
                              keep_samples=False)
     elif args.sitl:
-        rows = _sitl_race_trials(path, args, out, progress)
+        rows = _sitl_race_trials(path, args, out, lambda row: tick(0, 0, row))
     else:
         if args.drones or args.duration:
             overrides = {**overrides, **({"fleet.n_drones": args.drones} if args.drones else {}),
