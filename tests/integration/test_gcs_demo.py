@@ -48,20 +48,23 @@ def test_demo_flock_end_to_end(tmp_path: Path, mav_base_port: int, zenoh_env: di
     out = tmp_path / "run"
     fleet = f"demo{mav_base_port}"
     try:
-        p = subprocess.run(_demo(out, mav_base_port, fleet, "--drones", "4", "--duration", "8"), env=zenoh_env,
-                           capture_output=True, text=True, timeout=170)
+        # the short lockstep version of the paper's experiment: 8 drones, 40 m spawn cube, 15 s of sim
+        p = subprocess.run(_demo(out, mav_base_port, fleet, "--scenario", "flock8", "--duration", "15"),
+                           env=zenoh_env, capture_output=True, text=True, timeout=240)
         assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
         m = json.loads((out / "metrics.json").read_text())
         for k in ("n_drones", "duration_s", "collisions", "min_distance_m", "mean_nn_distance_m", "consensus_time_s",
                   "velocity_error_final_mps", "kcf_error_final_m", "order", "algebraic_connectivity_min", "dropout",
                   "range_m"):
             assert k in m, k
-        assert m["n_drones"] == 4 and m["kind"] == "flock"
-        assert m["duration_s"] >= 7.0
+        assert m["n_drones"] == 8 and m["kind"] == "flock"
+        assert m["duration_s"] >= 14.0
+        assert m["collisions"] == 0 and m["min_distance_m"] > 1.0
+        assert m["velocity_error_final_mps"] < 1.0 and m["kcf_error_final_m"] < 1.0 and m["order"] > 0.9
         for f in ("trajectories_3d.png", "velocity.png", "min_distance.png", "kcf_error.png", "lambda2.png"):
             assert (out / f).stat().st_size > 1000, f
         assert (out / "report.md").is_file() and (out / "bus_stats.json").is_file()
-        assert len(list(out.glob("drone_*.tlog"))) == 4
+        assert len(list(out.glob("drone_*.tlog"))) == 8
         assert "report.md" in p.stdout
         time.sleep(0.5)
         assert _procs_with(f"--base-port {mav_base_port}") == []
