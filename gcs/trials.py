@@ -305,10 +305,14 @@ def run_race_trials(path: Path, args: Any, out: Path, overrides: dict[str, Any],
         cmp = racing.compare_paths(batch, rows)
         (out / "compare.json").write_text(json.dumps(cmp, indent=2) + "\n", encoding="utf-8")
         agg["compare"] = cmp
+        def f3(v: Any) -> str:
+            return "-" if v is None else f"{v:.3f}"
+
         text += ["## SITL vs batch runner on the same seeds", "",
-                 f"completion agreement {cmp['completion_agreement']}; finish time SITL - batch: mean "
-                 f"{cmp.get('mean_diff_s')} s, max |diff| {cmp.get('max_abs_diff_s')} s, paired t p = "
-                 f"{cmp.get('paired_p')} (n = {len(cmp['pairs'])} drone runs)", ""]
+                 f"completion agreement {f3(cmp['completion_agreement'])} ({cmp['drone_runs']} drone runs); finish "
+                 f"time SITL - batch over {len(cmp['pairs'])} drones that finished in both: mean "
+                 f"{f3(cmp.get('mean_diff_s'))} s, max |diff| {f3(cmp.get('max_abs_diff_s'))} s, paired t-test "
+                 f"p = {f3(cmp.get('paired_p'))}", ""]
     (out / "summary.md").write_text("\n".join(text), encoding="utf-8")
     agg["figures"] = figs
     return agg
