@@ -222,7 +222,7 @@ def run_sitl_trials(scenario: Path, args: Any, out: Path, overrides: dict[str, A
 
 
 def _call_signs(scenario: Path, n: int) -> list[str]:
-    """Per-drone lqr_race call signs (drone_presets), '' where none is set."""
+    """Per-drone lqr_race call signs (drone_presets), drone<i> where none is set."""
     from fleet.batch import _as_scenario
     from fleet.controllers.lqr_race import params_for_drone
 
@@ -301,18 +301,12 @@ def run_race_trials(path: Path, args: Any, out: Path, overrides: dict[str, Any],
     else:
         text.append(racing.summary_markdown(rows, agg, "SITL (lockstep)" if args.sitl else "batch runner"))
     if args.sitl and args.compare:
-        batch = ft.run_trials(path, args.trials, args.seed, workers, None, None, keep_samples=False)
+        same = {"fleet.n_drones": args.drones} if args.drones else None
+        batch = ft.run_trials(path, args.trials, args.seed, workers, same, None, keep_samples=False)
         cmp = racing.compare_paths(batch, rows)
         (out / "compare.json").write_text(json.dumps(cmp, indent=2) + "\n", encoding="utf-8")
         agg["compare"] = cmp
-        def f3(v: Any) -> str:
-            return "-" if v is None else f"{v:.3f}"
-
-        text += ["## SITL vs batch runner on the same seeds", "",
-                 f"completion agreement {f3(cmp['completion_agreement'])} ({cmp['drone_runs']} drone runs); finish "
-                 f"time SITL - batch over {len(cmp['pairs'])} drones that finished in both: mean "
-                 f"{f3(cmp.get('mean_diff_s'))} s, max |diff| {f3(cmp.get('max_abs_diff_s'))} s, paired t-test "
-                 f"p = {f3(cmp.get('paired_p'))}", ""]
+        text.append(racing.compare_markdown(cmp))
     (out / "summary.md").write_text("\n".join(text), encoding="utf-8")
     agg["figures"] = figs
     return agg

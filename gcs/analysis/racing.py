@@ -137,6 +137,15 @@ def compare_paths(batch: Sequence[Mapping[str, Any]], sitl: Sequence[Mapping[str
     return out
 
 
+def compare_markdown(cmp: Mapping[str, Any]) -> str:
+    """compare_paths' result as a short section of summary.md."""
+    return ("## SITL vs batch runner on the same seeds\n\n"
+            f"completion agreement {_f(cmp['completion_agreement'], '{:.3f}')} ({cmp['drone_runs']} drone runs); "
+            f"finish time SITL - batch over {len(cmp['pairs'])} drones that finished in both: mean "
+            f"{_f(cmp.get('mean_diff_s'), '{:.3f}')} s, max |diff| {_f(cmp.get('max_abs_diff_s'), '{:.3f}')} s, "
+            f"paired t-test p = {_f(cmp.get('paired_p'), '{:.3f}')}\n")
+
+
 # ---- many trials (`gcs trials`) ---------------------------------------------------------------
 
 

@@ -56,6 +56,8 @@ def test_compare_paths_pairs_by_seed_and_drone() -> None:
     assert c["mean_diff_s"] == pytest.approx((0.2 + 0.1 + 0.3) / 3)
     assert c["max_abs_diff_s"] == pytest.approx(0.3)
     assert 0.0 < c["paired_p"] < 1.0
+    md = racing.compare_markdown(c)
+    assert "completion agreement 1.000 (4 drone runs)" in md and "over 3 drones" in md and "max |diff| 0.300" in md
     c2 = racing.compare_paths(batch, [_trial(1, [65.0, 70.0])])
     assert c2["completion_agreement"] == 0.5
 
