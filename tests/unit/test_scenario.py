@@ -24,6 +24,24 @@ def test_flock50_loads_with_paper_table():
     assert (ap["BEL_ALPHA_V"], ap["BEL_ALPHA_W"]) == (0.0025, 0.015)
 
 
+SCENARIO_FILES = [p for p in sorted((ROOT / "scenarios").glob("*.toml")) if "[scenario]" in p.read_text()]  # not maps
+
+
+@pytest.mark.parametrize("path", SCENARIO_FILES, ids=lambda p: p.name)
+def test_every_shipped_scenario_loads(path: Path) -> None:
+    s = load_scenario(path)
+    assert s.name == path.stem and s.fleet.n_drones >= 1
+
+
+def test_nominal_leader_scenario_differs_from_flock50_only_in_the_leader_noise() -> None:
+    a, b = load_scenario(ROOT / "scenarios" / "flock50.toml"), load_scenario(ROOT / "scenarios" /
+                                                                             "flock50_nominal_leader.toml")
+    assert b.world.params["noise_mode"] == "none" and a.world.params["noise_mode"] == "tracked"
+    assert {k: v for k, v in a.world.params.items() if k != "noise_mode"} == \
+        {k: v for k, v in b.world.params.items() if k != "noise_mode"}
+    assert (a.fleet, a.controller, a.autopilot) == (b.fleet, b.controller, b.autopilot)
+
+
 BASE = {"controller": {"name": "kcf"}}
 
 
