@@ -155,7 +155,10 @@ def cmd_up(args: argparse.Namespace) -> int:
     try:
         with Progress(console=console, transient=True) as prog:
             task = prog.add_task(f"starting {n} companions ({s['controller']})", total=n)
-            failed = launcher.up(args.timeout, lambda done, tot: prog.update(task, completed=done))
+            failed = launcher.up(args.timeout, lambda done, tot: prog.update(task, completed=done),
+                                 should_stop=lambda: stop["flag"])
+        if stop["flag"]:
+            return 130
         if failed:
             for msg in launcher.check():
                 console.print(f"[red]{msg}")

@@ -240,14 +240,18 @@ class Companion:
 
 def run_companion(cfg: CompanionConfig) -> int:
     comp = Companion(cfg)
+    phase = {"running": False}
 
     def on_signal(signum, frame):  # noqa: ANN001, ARG001
         comp.stopped = True
+        if not phase["running"]:  # still waiting for the drone (connect, startup params): leave now
+            raise SystemExit(128 + signum)
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     try:
         comp.start()
+        phase["running"] = True
         comp.run()
     except LinkTimeout as exc:
         print(f"fleet companion {cfg.drone_id}: error: {exc}", file=sys.stderr, flush=True)

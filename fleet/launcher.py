@@ -49,8 +49,12 @@ class FleetLauncher:
     def log_path(self, i: int) -> Path:
         return self.log_dir / f"companion_{i}.log"
 
-    def up(self, timeout_s: float = 60.0, progress: Callable[[int, int], None] | None = None) -> list[int]:
-        """Start all companions; returns the ids that did not become ready (empty on success)."""
+    def up(self, timeout_s: float = 60.0, progress: Callable[[int, int], None] | None = None,
+           should_stop: Callable[[], bool] | None = None) -> list[int]:
+        """Start all companions; returns the ids that did not become ready (empty on success).
+
+        Stops waiting early when should_stop() turns true (a Ctrl-C during start-up).
+        """
         self.log_dir.mkdir(parents=True, exist_ok=True)
         for i in range(self.n_drones):
             log = self.log_path(i).open("w")
@@ -63,7 +67,7 @@ class FleetLauncher:
         self.write_state()
         deadline = time.monotonic() + timeout_s
         pending = set(self.procs)
-        while pending and time.monotonic() < deadline:
+        while pending and time.monotonic() < deadline and not (should_stop is not None and should_stop()):
             for i in sorted(pending):
                 if "READY" in tail(self.log_path(i), 50) or self.procs[i].poll() is not None:
                     pending.discard(i)
