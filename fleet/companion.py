@@ -72,6 +72,7 @@ class Companion:
         self._last_mode_req = 0.0
         self.ticks = 0
         self.late_ticks = 0
+        self._warned_no_truth = False
         self.ctrl_time_s: list[float] = []
         self._next_log = time.monotonic() + cfg.log_every_s
         self._next_record_t = 0.0
@@ -203,8 +204,13 @@ class Companion:
             link.mav.command_long_send(link.sysid, 1, 176, 0, 1, PX4_MAIN_OFFBOARD, 0, 0, 0, 0, 0)
         if now >= self._next_log:
             self._next_log = now + self.cfg.log_every_s
+            truth = bus.counters.truth_received
+            if truth == 0 and self.ticks > 250 and not self._warned_no_truth:  # ~5 s of ticks at 50 Hz
+                self._warned_no_truth = True
+                self.log("WARNING: no ground truth from the simulator over Zenoh yet: the radio emulation drops "
+                         "every neighbour message (dropped_no_truth) until it arrives")
             self.log(json.dumps({"t_s": round(t, 2), "ticks": self.ticks, "late": self.late_ticks,
-                                 "neighbours": len(bus.neighbours(t)), "offboard": s.offboard,
+                                 "neighbours": len(bus.neighbours(t)), "truth_received": truth, "offboard": s.offboard,
                                  "ctrl_ms_p50": round(1e3 * float(np.median(self.ctrl_time_s or [0])), 3),
                                  **{k: round(v, 3) for k, v in self.controller.metrics().items()}}))
 

@@ -401,11 +401,15 @@ class Demo:
                         range_m=self.sc.fleet.range_m, lockstep=o.lockstep, base_port=o.base_port, fleet=o.fleet,
                         mission_start_t_s=None, mission_end_t_s=None, started=time.strftime("%Y-%m-%dT%H:%M:%S"))
         old = signal.getsignal(signal.SIGTERM)
+        old_int = signal.getsignal(signal.SIGINT)
 
         def on_term(signum, frame):  # noqa: ANN001, ARG001
             raise _Terminated()
 
         signal.signal(signal.SIGTERM, on_term)
+        # Ctrl-C must stop the demo even when it was started with SIGINT ignored (a background job of a
+        # non-interactive shell inherits SIG_IGN, and Python then never raises KeyboardInterrupt)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         try:
             self.console.print(f"demo: {o.mission} with {self.n} drones, {self.duration_s:g} s sim, "
                                f"run directory {self.run_dir}")
@@ -418,6 +422,7 @@ class Demo:
             with contextlib.suppress(_Terminated, KeyboardInterrupt):
                 self.stop_all()
             signal.signal(signal.SIGTERM, old)
+            signal.signal(signal.SIGINT, old_int)
         return self.run_dir
 
 

@@ -407,9 +407,21 @@ def _analyser(kind: str):  # noqa: ANN202
         return getattr(importlib.import_module(mod), fn)
 
 
+def bus_notes(bus: dict[str, Any] | None) -> list[str]:
+    """Warnings from bus_stats.json: companions whose radio emulation never got ground truth."""
+    drones = (bus or {}).get("drones") or {}
+    starved = sorted(int(k) for k, v in drones.items() if isinstance(v, dict) and v.get("truth_received") == 0)
+    if not starved:
+        return []
+    dropped = ((bus or {}).get("totals") or {}).get("dropped_no_truth")
+    return [f"drone(s) {starved} received no ground truth from the simulator over Zenoh, so their radio emulation "
+            f"dropped every neighbour message (dropped_no_truth = {dropped}): they flew without neighbours"]
+
+
 def analyse(run: RunData, out: Path) -> tuple[dict[str, Any], list[tuple[str, str]]]:
     """Base metrics + the mission kind's analyser."""
     out.mkdir(parents=True, exist_ok=True)
+    run.notes.extend(bus_notes(run.meta.get("bus")))
     metrics = _base_metrics(run)
     extra, figs = _analyser(run.kind)(run, out)
     metrics.update(extra)

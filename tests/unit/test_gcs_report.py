@@ -114,3 +114,14 @@ def test_trials_batch_consensus(tmp_path: Path) -> None:
     assert agg["metrics"]["n_drones"]["mean"] == 2.0
     assert "min_distance_m" in agg["metrics"]
     assert any((out / h).stat().st_size > 0 for h in agg["histograms"])
+
+
+def test_bus_notes_name_companions_without_ground_truth(tmp_path: Path) -> None:
+    from gcs.report import bus_notes
+
+    d = _sitl_dir(tmp_path)
+    bus = {"totals": {"dropped_no_truth": 1234}, "drones": {"0": {"truth_received": 50}, "3": {"truth_received": 0}}}
+    (d / "bus_stats.json").write_text(json.dumps(bus))
+    m = write_report(d)
+    assert any("drone(s) [3] received no ground truth" in n and "1234" in n for n in m["notes"])
+    assert bus_notes({"drones": {"0": {"truth_received": 5}}}) == [] and bus_notes(None) == []
