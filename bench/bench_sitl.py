@@ -130,12 +130,14 @@ def bench_loop(a: argparse.Namespace, env: dict, tmp: Path) -> dict:
                                                      f"{a.base_port}.json").read_text())["companions"].values()]
         c0 = {p: cpu_s(p) for p in comp_pids}
         s0, w0 = cpu_s(sim.pid), time.monotonic()
-        last0 = pump(cs, 0.5)
+        last0 = pump(cs, 1.0)
         last = pump(cs, a.seconds)
         w1 = time.monotonic()
         sim_cpu = (cpu_s(sim.pid) - s0) / (w1 - w0)
         comp_cpu = sorted((cpu_s(p) - c0[p]) / (w1 - w0) for p in comp_pids)
-        rtf = (last[0] - last0[0]) / (w1 - w0)
+        if 0 not in last0 or 0 not in last:
+            raise RuntimeError("no LOCAL_POSITION_NED from drone 0 in the measuring windows")
+        rtf = (last[0] - last0[0]) / (w1 - w0 - 1.0)  # sim time between the two windows' last samples
     finally:
         if up is not None:
             stop(up)
