@@ -79,6 +79,19 @@ def stats(x: Sequence[float] | np.ndarray) -> dict[str, float | int | None]:
             "max": float(a.max())}
 
 
+def collision_counts(events: Sequence[Mapping[str, Any]]) -> dict[str, int]:
+    """{drone, world, ground, total} event counts of a simulator's collision_events ("drone" = drone-drone)."""
+    kinds = [e.get("kind") for e in events]
+    return {"drone": kinds.count("drone"), "world": kinds.count("world"), "ground": kinds.count("ground"),
+            "total": len(events)}
+
+
+def pooled_samples(results: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarray]:
+    """SAMPLE_KEYS -> every trial's per-step samples concatenated (empty arrays without samples)."""
+    return {k: np.asarray([v for r in results for v in r.get("samples", {}).get(k, [])], dtype=float)
+            for k in SAMPLE_KEYS}
+
+
 # ---- one trial (runs in a worker) --------------------------------------------------------------
 
 
@@ -184,15 +197,13 @@ def run_one(scenario_path: str, trial: int, seed: int, overrides: Mapping[str, A
         })
     cat = {k: np.concatenate(v) if v else np.array([]) for k, v in pooled.items()}
     times = [d["time_s"] for d in drones if d["finished"]]
-    kinds = [e["kind"] for e in events]
     sim_t = float(res.extra.get("sim_time_s", br.sim.t_s))
     base.update(
         mission_start_t_s=round(t0, 3), sim_time_s=round(sim_t, 3), wall_time_s=round(res.wall_time_s, 2),
         real_time_factor=round(res.real_time_factor, 3),
         n_finished=len(times), completion=len(times) / n, all_finished=len(times) == n,
         finish_time_s=float(np.mean(times)) if times else None,
-        collisions={"drone": kinds.count("drone"), "world": kinds.count("world"), "ground": kinds.count("ground"),
-                    "total": len(events)},
+        collisions=collision_counts(events),
         collision_events=events, min_distance_m=sm.get("min_distance_m"),
         **{k: stats(cat[k]) for k in SAMPLE_KEYS}, drones=drones,
     )
@@ -312,9 +323,7 @@ def write_results(out_dir: str | Path, results: Sequence[Mapping[str, Any]], agg
     with (d / "trials.jsonl").open("w", encoding="utf-8") as fh:
         for r in results:
             fh.write(json.dumps({k: v for k, v in r.items() if k != "samples"}, default=json_default) + "\n")
-    arrays = {k: np.asarray([v for r in results for v in r.get("samples", {}).get(k, [])], dtype=float)
-              for k in SAMPLE_KEYS}
-    np.savez_compressed(d / "samples.npz", **arrays)
+    np.savez_compressed(d / "samples.npz", **pooled_samples(results))
     (d / "aggregate.json").write_text(json.dumps(agg, indent=2, default=json_default) + "\n", encoding="utf-8")
     return d
 

@@ -421,6 +421,8 @@ def cmd_trials(args: argparse.Namespace) -> int:
             "mode": "sitl" if args.sitl else "batch",
             "drones": args.drones or sc.fleet.n_drones, "duration_s": args.duration or sc.fleet.duration_s,
             "overrides": overrides}
+    from gcs.analysis.racing import SWEEP_SIZE
+
     race = sc.world.kind == "rings"
     if (args.sweep or args.compare) and not race:
         raise ValueError("--sweep and --compare apply to race scenarios (world kind 'rings') only")
@@ -430,7 +432,7 @@ def cmd_trials(args: argparse.Namespace) -> int:
     con = _console()
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=con) as prog:
-        task = prog.add_task(f"trials {sc.name}", total=45 if args.sweep else args.trials)
+        task = prog.add_task(f"trials {sc.name}", total=SWEEP_SIZE if args.sweep else args.trials)
         failed = [0]
 
         def tick(row: dict) -> None:

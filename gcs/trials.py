@@ -290,9 +290,7 @@ def run_race_trials(path: Path, args: Any, out: Path, overrides: dict[str, Any],
         rows = ft.run_trials(path, args.trials, args.seed, workers, overrides or None, tick)
     agg = ft.aggregate(rows)
     ft.write_results(out, rows, agg)
-    samples = {k: np.asarray([v for r in rows for v in r.get("samples", {}).get(k, [])], dtype=float)
-               for k in ft.SAMPLE_KEYS}
-    figs = racing.trial_figures(rows, samples, out)
+    figs = racing.trial_figures(rows, ft.pooled_samples(rows), out)
     text = [f"# gcs trials {path.name}", ""]
     if args.sweep:
         racing.sweep_figure(rows, out / "fig1_sweep_grid.png")

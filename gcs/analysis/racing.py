@@ -20,6 +20,7 @@ ZETAS: tuple[float, ...] = (0.1, 1.0, 10.0)
 RHOS: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 5.0)
 COMPUTE_GOAL_US = 500.0
 SWEEP_KEYS = ("controller.params.eta", "controller.params.zeta", "controller.params.rho")
+SWEEP_SIZE = len(ETAS) * len(ZETAS) * len(RHOS)
 
 
 def _plt():  # noqa: ANN202
@@ -88,8 +89,8 @@ def sitl_trial(trial: int, seed: int, run_dir: Path, sim_metrics: Mapping[str, A
                names: Sequence[str]) -> dict[str, Any]:
     """A `fleet.trials`-shaped trial dict from one SITL race run (no compute or error samples)."""
     world = sim_metrics.get("world") or {}
-    events = sim_metrics.get("collision_events") or []
-    kinds = [e.get("kind") for e in events]
+    from fleet.trials import collision_counts
+
     drones = []
     for d in world.get("drones") or []:
         i = int(d["drone"])
@@ -102,8 +103,7 @@ def sitl_trial(trial: int, seed: int, run_dir: Path, sim_metrics: Mapping[str, A
     return {"trial": trial, "seed": seed, "source": "sitl", "run_dir": str(run_dir), "n_drones": n, "error": None,
             "n_finished": len(times), "completion": len(times) / n if n else 0.0, "all_finished": n > 0 and
             len(times) == n, "finish_time_s": float(np.mean(times)) if times else None,
-            "collisions": {"drone": kinds.count("drone"), "world": kinds.count("world"),
-                           "ground": kinds.count("ground"), "total": len(events)},
+            "collisions": collision_counts(sim_metrics.get("collision_events") or []),
             "min_distance_m": sim_metrics.get("min_distance_m"), "drones": drones}
 
 
