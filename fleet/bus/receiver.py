@@ -20,6 +20,8 @@ from .link_emulation import LinkChannel, LinkParams
 from .neighbours import NeighbourTable
 from .truth import TRUTH_REJECT_REASONS, TruthCache, decode_truth
 
+_nextafter = math.nextafter
+
 LINK_FIELDS: tuple[str, ...] = (
     "sent",  # valid messages from this sender seen by this receiver (before emulation)
     "delivered",  # applied to the neighbour table
@@ -73,8 +75,11 @@ class BusCounters:
         }
 
 
-# A queued message: (t_deliver_s, sender, seq, uid, msg, lost, over_bandwidth). Plain tuples in
+# A queued message: (t_due_s, sender, seq, uid, msg, lost, over_bandwidth). Plain tuples in
 # heapq; uid (a per-receiver counter) breaks exact ties so msg is never compared.
+# t_due_s = t_deliver = t_send + latency + jitter draw, or the next float after t_send when that
+# is not later than t_send (zero delay): `t_due <= t_now` is then exactly "t_deliver <= t_now
+# AND t_send < t_now", the delivery rule (a message is never visible in the tick it was sent in).
 _Pending = tuple[float, int, int, int, StateMsg, bool, bool]
 
 
@@ -200,12 +205,19 @@ class BusReceiver:
                 self.counters.links["gaps"][j] += seq - last - 1
         self.counters.links["sent"][j] += 1
         lost, over, t_deliver = ch.decide_tuple(seq, msg.t_s, msg.size_bytes)
+        if not t_deliver > msg.t_s:
+            t_deliver = _nextafter(msg.t_s, math.inf)  # never visible in the tick it was sent in
         self._uid += 1
         heapq.heappush(self._pending, (t_deliver, j, seq, self._uid, msg, lost, over))
         return None
 
     def deliver(self, t_now_s: float) -> int:
-        """Resolve every queued message due at t_now_s; returns how many were applied."""
+        """Resolve every queued message due at t_now_s; returns how many were applied.
+
+        Due: t_deliver <= t_now_s AND t_send < t_now_s (strictly), so a message published in the
+        current control tick is never visible in that tick, whatever the order in which the
+        companions of a tick run or how they are grouped into processes.
+        """
         pending = self._pending
         if not pending or pending[0][0] > t_now_s:
             return 0

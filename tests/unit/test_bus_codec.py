@@ -97,9 +97,10 @@ def test_every_reject_reason_is_counted_never_raised_never_applied():
     assert rx.counters.invalid == expected
     assert all(expected[r] > 0 for r in REJECT_REASONS), "a reason is not exercised"
     # only the one good message was queued and delivered
-    assert rx.deliver(1.0) == 1
+    assert rx.deliver(1.0) == 0  # never delivered in the tick it was sent in
+    assert rx.deliver(1.02) == 1
     assert rx.counters.links["sent"].tolist() == [0, 1, 0]
-    assert [nb.drone_id for nb in rx.neighbours(1.0)] == [1]
+    assert [nb.drone_id for nb in rx.neighbours(1.02)] == [1]
 
 
 def test_future_tolerance_accepts_small_skew():

@@ -21,12 +21,13 @@ def _send(rx, sender, seq, t, pos=(0.0, 0.0, 0.0)):
 
 
 def _loss_pattern(rx, sender, n_msgs):
-    """Send n_msgs at 20 Hz, deliver each at its send time; per-message True = lost."""
+    """Send n_msgs at 20 Hz, deliver each half a period later (a message is never delivered in the
+    tick it was sent in); per-message True = lost."""
     lost = np.zeros(n_msgs, dtype=bool)
     for k in range(n_msgs):
         before = int(rx.counters.links["dropped_loss"][sender])
         _send(rx, sender, k, k * DT)
-        rx.deliver(k * DT)
+        rx.deliver(k * DT + 0.5 * DT)
         lost[k] = rx.counters.links["dropped_loss"][sender] > before
     return lost
 
@@ -106,11 +107,11 @@ def test_far_away_drone_is_never_delivered():
         rx.ingest_truth(encode_truth(t, pos))
         _send(rx, 1, k, t)
         _send(rx, 2, k, t)
-        rx.deliver(t)
+        rx.deliver(t + 0.5 * DT)
     c = rx.counters.links
     assert c["delivered"][2] == 0 and c["dropped_range"][2] == 200
     assert c["delivered"][1] == 200
-    assert [nb.drone_id for nb in rx.neighbours(199 * DT)] == [1]
+    assert [nb.drone_id for nb in rx.neighbours(199.5 * DT)] == [1]
 
 
 def test_no_truth_with_finite_range_is_counted_not_delivered():
@@ -130,6 +131,23 @@ def test_latency_shows_up_in_sim_time():
     assert rx.deliver(1.3) == 1
     (nb,) = rx.neighbours(1.3)
     assert nb.t_s == 1.0 and nb.drone_id == 1
+
+
+def test_never_delivered_in_the_tick_it_was_sent_in():
+    """Delivery rule: t_deliver <= t_now AND t_send < t_now (strictly)."""
+    rx = BusReceiver(0, 2, FLEET)  # zero latency, no jitter
+    _send(rx, 1, 0, 1.0)
+    assert rx.deliver(1.0) == 0 and rx.neighbours(1.0) == [] and rx.n_pending == 1
+    assert rx.deliver(1.02) == 1
+    (nb,) = rx.neighbours(1.02)
+    assert nb.t_s == 1.0
+    # a message stamped ahead of the receiver's clock (within future_tol_s) waits for t > t_send
+    _send(rx, 1, 1, 1.5)
+    assert rx.deliver(1.04) == 0 and rx.deliver(1.5) == 0 and rx.deliver(1.5 + 1e-9) == 1
+    # with latency > 0 the rule changes nothing: due exactly at t_send + latency
+    rx = BusReceiver(0, 2, FLEET, LinkParams(latency_s=0.02))
+    _send(rx, 1, 0, 1.0)
+    assert rx.deliver(1.0) == 0 and rx.deliver(1.02) == 1
 
 
 def test_jitter_bounds_and_reordering_counted_late():
@@ -173,7 +191,7 @@ def test_bandwidth_cap_per_sender():
     n = 2000
     for k in range(n):
         _send(rx, 1, k, k * DT)
-        rx.deliver(k * DT)
+        rx.deliver(k * DT + 0.5 * DT)
     c = rx.counters.links
     size = len(encode_state(1, 0, 0.0, np.zeros(3), np.zeros(3), np.zeros(1)))
     expected = 800.0 * n * DT / size
@@ -187,8 +205,8 @@ def test_gaps_and_sender_restart():
     _send(rx, 1, 5, 1.25)  # seq 1..4 never arrived
     assert rx.counters.links["gaps"][1] == 4
     _send(rx, 1, 0, 3.0)  # seq back to 0 with newer time: restart, accepted
-    rx.deliver(3.0)
-    (nb,) = rx.neighbours(3.0)
+    rx.deliver(3.01)
+    (nb,) = rx.neighbours(3.01)
     assert nb.t_s == 3.0
 
 
