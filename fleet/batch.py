@@ -25,12 +25,14 @@ are not bit-identical to the endpoint's (the endpoint draws for other messages t
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import gc
 import json
 import math
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -40,7 +42,7 @@ import numpy as np
 from fleet.bus.codec import decode_state, encode_state
 from fleet.bus.link_emulation import LinkParams
 from fleet.bus.receiver import BusReceiver
-from fleet.bus.truth import decode_truth, encode_truth
+from fleet.bus.truth import TruthCache, decode_truth, encode_truth
 from fleet.controllers import make_controller
 from fleet.controllers.base import Controller, Observation, VehicleInfo
 from fleet.scenario import Scenario, load_scenario, parse_scenario
@@ -233,6 +235,17 @@ class BatchRunner:
             self.controllers.append(make_controller(sc.controller.name, i, n, params, veh))
         self.link = link_params(sc, seed)
         self.receivers = [BusReceiver(i, n, "batch", self.link) for i in range(n)]
+        # Every receiver gets the same truth snapshots at the same sim times, so one TruthCache
+        # serves them all (same interpolation, same decisions): one add and one row copy per
+        # snapshot instead of n (the per-receiver copies were most of the runner's GC pressure).
+        self.truth = TruthCache(n, self.receivers[0].truth.capacity)
+        for rx in self.receivers:
+            rx.truth = self.truth
+        # controllers of one class are stepped together (Controller.update_batch), in drone order
+        groups: dict[type[Controller], list[int]] = {}
+        for i, c in enumerate(self.controllers):
+            groups.setdefault(type(c), []).append(i)
+        self.groups = [(cls, idx, [self.controllers[i] for i in idx]) for cls, idx in groups.items()]
         self.need_truth = math.isfinite(self.link.range_m)
         self.period_s = 1.0 / sc.fleet.rate_hz
         self.bus_period_s = 1.0 / runner["bus_rate_hz"]
@@ -289,8 +302,13 @@ class BatchRunner:
         for rx in self.receivers:
             rx.deliver(t)
         obs = self._observations(t)
-        for i, (c, o) in enumerate(zip(self.controllers, obs, strict=True)):
-            sp = c.update(o, self.receivers[i].neighbours(t))
+        nbs = [rx.neighbours(t) for rx in self.receivers]
+        sps: list[Any] = [None] * self.n
+        for cls, idx, ctrls in self.groups:
+            out = cls.update_batch(ctrls, [obs[i] for i in idx], [nbs[i] for i in idx])
+            for i, sp in zip(idx, out, strict=True):
+                sps[i] = sp
+        for i, sp in enumerate(sps):
             q = np.asarray(sp.quat_wxyz, dtype=float)
             if np.all(np.isfinite(q)) and np.isfinite(sp.thrust_01):
                 thr = float(np.float32(np.clip(sp.thrust_01, 0.0, 1.0)))
@@ -336,11 +354,16 @@ class BatchRunner:
         if self.need_truth and t + 1e-9 >= self._next_truth:
             self._next_truth = t + self.truth_period_s
             snap, reason = decode_truth(encode_truth(t, sim.physics.pos_ned_m), self.n)
-            for rx in self.receivers:
-                if snap is None:
-                    rx.counters.truth_invalid[reason] += 1
+            if snap is not None:  # what rx.ingest_truth_snapshot does, with the cache shared
+                if self.truth.add(*snap):
+                    reason = None
+                    for rx in self.receivers:
+                        rx.counters.truth_received += 1
                 else:
-                    rx.ingest_truth_snapshot(*snap)
+                    reason = "not_monotonic"
+            if reason is not None:
+                for rx in self.receivers:
+                    rx.counters.truth_invalid[reason] += 1
         if t + 1e-9 >= self._next_sensor:
             self._next_sensor = t + self.sensor_period_s
             for kind, per in sim.sensors().items():
@@ -460,6 +483,25 @@ def bus_summary(receivers: list[BusReceiver]) -> dict[str, Any]:
     return {"totals": totals, "links": links}
 
 
+@contextlib.contextmanager
+def quiet_gc(gen0_threshold: int = 50_000) -> Iterator[None]:
+    """Less cyclic-GC work during a run: freeze what exists after setup, collect gen 0 less often.
+
+    The runner's per-tick objects are freed by reference counting; the cyclic collector only
+    re-walked the long-lived ones (controllers, receivers, the recording). Changes no result.
+    The previous thresholds are restored and the frozen objects unfrozen on exit.
+    """
+    old = gc.get_threshold()
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(max(gen0_threshold, old[0]), *old[1:])
+    try:
+        yield
+    finally:
+        gc.set_threshold(*old)
+        gc.unfreeze()
+
+
 def run_batch(
     scenario_or_path: Scenario | Mapping[str, Any] | str | Path,
     *,
@@ -484,9 +526,10 @@ def run_batch(
         takeoff_alt_m = float(sc.world.params.get("takeoff_alt_m", DEFAULT_TAKEOFF_ALT_M))
     w0 = time.perf_counter()
     br = BatchRunner(sc, n, sd, runner, float(takeoff_alt_m), record_every_s)
-    br.takeoff()
-    br.start_mission()
-    t0 = br.run_mission(dur)
+    with quiet_gc():
+        br.takeoff()
+        br.start_mission()
+        t0 = br.run_mission(dur)
     return br.result(dur, t0, time.perf_counter() - w0)
 
 

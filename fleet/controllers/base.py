@@ -7,7 +7,7 @@ body->world. Times are simulation seconds.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -80,6 +80,22 @@ class Controller:
 
     def update(self, obs: Observation, neighbours: list[Neighbour]) -> Setpoint:
         raise NotImplementedError
+
+    @classmethod
+    def update_batch(cls, ctrls: Sequence[Controller], obs: Sequence[Observation],
+                     neighbours: Sequence[list[Neighbour]]) -> list[Setpoint]:
+        """One tick of many instances of this class at once: ``[c.update(o, nb) ...]`` in order.
+
+        Call it as ``type(c).update_batch(group, ...)`` on a group of controllers of one class
+        (e.g. the drones one companion host or the batch runner steps together). Each instance
+        keeps its own state; a subclass may override this to compute the group's steps
+        vectorised, with results equal to this loop (the scalar ``update`` is the reference).
+        The three sequences have one entry per controller, in the same order.
+        """
+        if not (len(ctrls) == len(obs) == len(neighbours)):
+            raise ValueError(f"update_batch: {len(ctrls)} controllers, {len(obs)} observations, "
+                             f"{len(neighbours)} neighbour lists")
+        return [c.update(o, nb) for c, o, nb in zip(ctrls, obs, neighbours, strict=True)]
 
     def block(self) -> np.ndarray:
         """Controller-specific state to publish on the bus (float64, length block_size)."""
