@@ -1,0 +1,492 @@
+"""Receive path of a companion HOST: the radio emulation for K hosted receivers at once.
+
+One process hosts K companions (K drones) with ONE Zenoh subscription. Every state message is
+decoded once, validated once, and the radio emulation is decided for all hosted receivers at
+once with numpy (a message x receivers block), instead of K `BusReceiver`s each doing the same
+decode and a per-link scalar emulation.
+
+Exactness: the counters, drop decisions and neighbour tables are IDENTICAL to running one
+`BusReceiver` per hosted drone on the same inputs (tests/unit/test_host_receiver.py checks it
+message by message). That holds because everything a BusReceiver keeps per link splits into
+  - per SENDER state, identical for every receiver of that sender (all hosted receivers see the
+    same stream): last seq / time (replay, restart, gaps), the bandwidth token bucket, `sent`;
+  - per LINK state, kept as (n_senders, R) arrays: the Gilbert-Elliott chain; and the counter-
+    based draws, which are pure functions of (link key, seq, stream) and are computed for all R
+    receivers of a sender at once (link keys precomputed as an (n, R) uint64 array, blocks of
+    `DRAW_BLOCK` seq numbers ahead);
+  - per (receiver, sender) slot: the neighbour table ((R, n) arrays of the held send time and seq
+    and an object array of the held `Neighbour`).
+Delivery resolves every due (message, receiver) pair of a `deliver` call at once: bandwidth,
+range (true distance at the send time from one shared `TruthCache`, interpolated for all due
+pairs with one gather, same floating-point expression as `TruthCache.distance_m`), loss, then the
+table's "newer and still fresh" rule; when several messages of one link are due in the same call
+the per-link processing order of BusReceiver's heap (due time, seq, arrival) is reproduced with a
+sort and a running maximum.
+
+Neighbour objects are built once per message (not once per receiver) and shared, read-only.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from fleet.controllers.base import Neighbour
+
+from .codec import StateMsg, decode_state, parse_state_key
+from .link_emulation import (
+    MAX_GE_GAP,
+    STREAM_GE_INIT,
+    STREAM_GE_LOSS,
+    STREAM_GE_TRANSITION,
+    STREAM_JITTER,
+    STREAM_LOSS,
+    LinkParams,
+    link_key,
+)
+from .neighbours import _readonly
+from .receiver import LINK_FIELDS, BusCounters
+from .truth import TruthCache, decode_truth
+
+_U64 = np.uint64
+_C0 = _U64(0x9E3779B97F4A7C15)
+_C1 = _U64(0xBF58476D1CE4E5B9)
+_C2 = _U64(0x94D049BB133111EB)
+_S8, _S11, _S27, _S30, _S31 = _U64(8), _U64(11), _U64(27), _U64(30), _U64(31)
+_INV_2_53 = 1.0 / (1 << 53)
+DRAW_BLOCK = 64  # seq numbers of draws computed ahead per (sender, stream), for all receivers
+
+_F = {f: k for k, f in enumerate(LINK_FIELDS)}
+_SENT, _GAPS = _F["sent"], _F["gaps"]
+_DELIVERED, _RANGE, _LOSS = _F["delivered"], _F["dropped_range"], _F["dropped_loss"]
+_BW, _NO_TRUTH, _LATE = _F["dropped_bandwidth"], _F["dropped_no_truth"], _F["late"]
+_INF = math.inf
+
+
+def uniform_grid(keys: np.ndarray, seq0: int, count: int, stream: int) -> np.ndarray:
+    """(count, R) array: [s - seq0, r] = link_emulation.uniform(keys[r], s, stream), bit-identical."""
+    x = ((np.arange(seq0, seq0 + count, dtype=_U64) << _S8) ^ _U64(stream)) + _C0
+    x = (x ^ (x >> _S30)) * _C1
+    x = (x ^ (x >> _S27)) * _C2
+    x = x ^ (x >> _S31)
+    y = (keys[None, :] ^ x[:, None]) + _C0
+    y = (y ^ (y >> _S30)) * _C1
+    y = (y ^ (y >> _S27)) * _C2
+    return ((y ^ (y >> _S31)) >> _S11).astype(np.float64) * _INV_2_53
+
+
+class HostReceiver:
+    """The radio emulation for a set of hosted receivers at once (one process hosting many companions).
+
+    Same inputs as a `BusReceiver` (raw samples with `ingest`, shared decodes with `ingest_msg`,
+    truth with `ingest_truth`), but each is processed once for all hosted receivers; a message is
+    queued for every hosted receiver except its sender. `counters(i)` / `neighbours(i, t)` are
+    exactly what a `BusReceiver(i, ...)` fed the same calls would have.
+    """
+
+    def __init__(
+        self,
+        receiver_ids: Sequence[int],
+        n_drones: int,
+        fleet: str,
+        link: LinkParams | None = None,
+        staleness_s: float = 0.5,
+        future_tol_s: float = 1.0,
+        truth_wait_s: float = 0.25,
+        truth_capacity: int = 256,
+    ) -> None:
+        ids = tuple(int(i) for i in receiver_ids)
+        if not ids:
+            raise ValueError("HostReceiver needs at least one receiver")
+        if len(set(ids)) != len(ids) or not all(0 <= i < n_drones for i in ids):
+            raise ValueError(f"receiver ids must be distinct and in [0, {n_drones}): {ids}")
+        if not staleness_s > 0:
+            raise ValueError("staleness_s must be > 0")
+        self.receiver_ids: tuple[int, ...] = ids
+        self.n = n = n_drones
+        self.fleet = fleet
+        self.link = p = link or LinkParams()
+        self.staleness_s = staleness_s
+        self.future_tol_s = future_tol_s
+        self.truth_wait_s = truth_wait_s
+        self.truth = TruthCache(n, truth_capacity)
+        R = self._R = len(ids)
+        self._rid = np.array(ids, dtype=np.int64)
+        self._index = {d: r for r, d in enumerate(ids)}
+        self._ri_of = np.full(n, -1, dtype=np.int64)  # drone id -> hosted index or -1
+        self._ri_of[self._rid] = np.arange(R)
+        self._others = np.ones((n, R), dtype=np.int64)  # [j, r] = 1 if receiver r is not sender j
+        self._others[self._rid, np.arange(R)] = 0
+        self._n_others = self._others.sum(axis=1).tolist()
+        self._keys = np.array([[link_key(p.seed, j, d) for d in ids] for j in range(n)], dtype=_U64)
+        # counters: (field, receiver, sender), BusCounters arrays are live views of it
+        self._cnt = np.zeros((len(LINK_FIELDS), R, n), dtype=np.int64)
+        self._counters = []
+        for r, d in enumerate(ids):
+            c = BusCounters(n, d)
+            for f, k in _F.items():
+                c.links[f] = self._cnt[k, r]
+            self._counters.append(c)
+        # per-sender state (identical for all receivers of that sender)
+        self._depth = p.bucket_depth_bytes
+        self._last_seq = [-1] * n
+        self._last_t = [-_INF] * n
+        self._tokens = [self._depth] * n
+        self._bucket_t = [-_INF] * n
+        self._ge_bad = np.zeros((n, R), dtype=bool)
+        self._draws: dict[tuple[int, int], tuple[int, np.ndarray]] = {}
+        self._key_ids: dict[str, int] = {}
+        # neighbour tables: (receiver, sender)
+        self._ht = np.full((R, n), -_INF)  # send time of the held entry, -inf none
+        self._hs = np.full((R, n), -1, dtype=np.int64)
+        self._hv = np.zeros((R, n), dtype=bool)
+        self._hnb = np.full((R, n), None, dtype=object)
+        self._dirty = [True] * R
+        self._c_from = [_INF] * R
+        self._c_min = [_INF] * R
+        self._c_list: list[list[Neighbour]] = [[] for _ in range(R)]
+        # pending (message row, receiver) pairs; rows in arrival order
+        self._M = 0
+        self._alloc(64)
+
+    # --- storage ---------------------------------------------------------------------------
+    def _alloc(self, cap: int) -> None:
+        R, M = self._R, self._M
+        old = getattr(self, "_tk", None)
+        tk = np.full((cap, R), _INF)
+        lost = np.zeros((cap, R), dtype=bool)
+        snd = np.zeros(cap, dtype=np.int64)
+        seq = np.zeros(cap, dtype=np.int64)
+        ts = np.zeros(cap)
+        over = np.zeros(cap, dtype=bool)
+        nb = np.full(cap, None, dtype=object)
+        if old is not None and M:
+            tk[:M], lost[:M], snd[:M], seq[:M] = self._tk[:M], self._lost[:M], self._snd[:M], self._seq[:M]
+            ts[:M], over[:M], nb[:M] = self._ts[:M], self._over[:M], self._nb[:M]
+        self._tk, self._lost, self._snd, self._seq, self._ts, self._over, self._nb = tk, lost, snd, seq, ts, over, nb
+        self._cap = cap
+
+    def _compact(self) -> None:
+        M = self._M
+        keep = np.flatnonzero((self._tk[:M] != _INF).any(axis=1))
+        k = keep.size
+        if k == M:
+            return
+        for a in (self._tk, self._lost, self._snd, self._seq, self._ts, self._over, self._nb):
+            a[:k] = a[keep]
+        self._tk[k:M] = _INF
+        self._nb[k:M] = None
+        self._M = k
+
+    # --- public API ------------------------------------------------------------------------
+    def counters(self, receiver_id: int) -> BusCounters:
+        """Live counters of one hosted receiver (the same object every call)."""
+        return self._counters[self._index[receiver_id]]
+
+    def pending(self, receiver_id: int) -> int:
+        """Messages queued for this receiver, not resolved yet (== BusReceiver.n_pending)."""
+        r = self._index[receiver_id]
+        return int(np.count_nonzero(self._tk[: self._M, r] != _INF))
+
+    @property
+    def n_pending(self) -> int:
+        """(message, receiver) pairs not resolved yet, over all hosted receivers."""
+        return int(np.count_nonzero(self._tk[: self._M] != _INF))
+
+    def ingest_truth(self, payload: bytes) -> bool:
+        """Add a truth snapshot, decoded once and shared by all hosted receivers."""
+        res, reason = decode_truth(payload, self.n)
+        if res is None:
+            for c in self._counters:
+                c.truth_invalid[reason] += 1
+            return False
+        return self.ingest_truth_snapshot(*res)
+
+    def ingest_truth_snapshot(self, t_s: float, pos_ned_m: np.ndarray) -> bool:
+        """Add an already decoded (`decode_truth`) snapshot."""
+        if not self.truth.add(t_s, pos_ned_m):
+            for c in self._counters:
+                c.truth_invalid["not_monotonic"] += 1
+            return False
+        for c in self._counters:
+            c.truth_received += 1
+        return True
+
+    def reject(self, reason: str) -> str:
+        """Count one invalid message on every hosted receiver; returns reason."""
+        for c in self._counters:
+            c.invalid[reason] += 1
+        return reason
+
+    def ingest(self, key: str | None, payload: bytes, t_now_s: float) -> str | None:
+        """One raw Zenoh sample: decoded once, queued for every hosted receiver except its sender.
+
+        Returns the reject reason (counted on the hosted receivers, as BusReceiver.ingest would
+        count it on each) or None. key None skips the key check.
+        """
+        key_id = None
+        if key is not None:
+            key_id = self._key_ids.get(key)
+            if key_id is None:
+                key_id = parse_state_key(key, self.fleet)
+                if key_id is None:
+                    return self.reject("bad_key")
+                if key_id < self.n:
+                    self._key_ids[key] = key_id
+        msg, reason = decode_state(payload, self.n, t_now_s, self.future_tol_s)
+        if msg is None:
+            return self.reject(reason)
+        if key_id is not None and key_id != msg.drone_id:
+            return self.reject("key_mismatch")
+        return self._accept(msg)
+
+    def ingest_msg(self, msg: StateMsg, t_now_s: float) -> str | None:
+        """A message already decoded by `decode_state(payload, n)` (no t_now_s); see BusReceiver."""
+        if msg.drone_id < 0 or msg.drone_id >= self.n:
+            return self.reject("unknown_id")
+        if msg.t_s > t_now_s + self.future_tol_s:
+            return self.reject("future")
+        return self._accept(msg)
+
+    # --- ingest ----------------------------------------------------------------------------
+    def _draw(self, j: int, seq: int, stream: int) -> np.ndarray:
+        """(R,) uniform(key[j, r], seq, stream), from a block computed ahead for all receivers."""
+        blk = self._draws.get((j, stream))
+        if blk is not None:
+            i = seq - blk[0]
+            if 0 <= i < DRAW_BLOCK:
+                return blk[1][i]
+        vals = uniform_grid(self._keys[j], seq, DRAW_BLOCK, stream)
+        self._draws[(j, stream)] = (seq, vals)
+        return vals[0]
+
+    def _restart(self, j: int) -> None:
+        self._last_seq[j] = -1
+        self._last_t[j] = -_INF
+        self._tokens[j] = self._depth
+        self._bucket_t[j] = -_INF
+        self._ge_bad[j] = False
+        self._ht[:, j] = -_INF
+        self._hs[:, j] = -1
+        self._hv[:, j] = False
+        self._hnb[:, j] = None
+        self._dirty = [True] * self._R
+
+    def _accept(self, msg: StateMsg) -> str | None:
+        j = msg.drone_id
+        if self._n_others[j] == 0:
+            return None  # the only hosted receiver is the sender itself
+        seq = msg.seq
+        t_s = msg.t_s
+        last = self._last_seq[j]
+        if last >= 0:
+            if seq <= last:
+                if t_s > self._last_t[j]:  # sender restarted: its seq starts again from 0
+                    self._restart(j)
+                    last = -1
+                else:
+                    rj = self._ri_of[j]
+                    for r, c in enumerate(self._counters):
+                        if r != rj:
+                            c.invalid["replay"] += 1
+                    return "replay"
+            elif seq - last > 1:
+                self._cnt[_GAPS, :, j] += (seq - last - 1) * self._others[j]
+        self._cnt[_SENT, :, j] += self._others[j]
+        p = self.link
+        lost = None
+        if p.p_loss > 0:
+            lost = self._draw(j, seq, STREAM_LOSS) < p.p_loss
+        ge = p.burst
+        if ge is not None:
+            if last < 0 or seq - last > MAX_GE_GAP:
+                self._ge_bad[j] = uniform_grid(self._keys[j], seq, 1, STREAM_GE_INIT)[0] < ge.stationary_p_bad
+            else:
+                bad = self._ge_bad[j]
+                for m in range(last + 1, seq + 1):
+                    u = self._draw(j, m, STREAM_GE_TRANSITION)
+                    bad = np.where(bad, u >= ge.p_bad_to_good, u < ge.p_good_to_bad)
+                self._ge_bad[j] = bad
+            q = np.where(self._ge_bad[j], ge.loss_bad, ge.loss_good)
+            gl = self._draw(j, seq, STREAM_GE_LOSS) < q
+            lost = gl if lost is None else (gl | lost)
+        over = False
+        if p.bandwidth_Bps is not None:
+            bt = self._bucket_t[j]
+            if bt > -_INF:
+                dt = max(0.0, t_s - bt)
+                self._tokens[j] = min(self._depth, self._tokens[j] + dt * p.bandwidth_Bps)
+            self._bucket_t[j] = max(bt, t_s)
+            if self._tokens[j] >= msg.size_bytes:
+                self._tokens[j] -= msg.size_bytes
+            else:
+                over = True
+        self._last_seq[j] = seq
+        self._last_t[j] = t_s
+        if p.jitter_s > 0:
+            t_del = t_s + p.latency_s + p.jitter_s * self._draw(j, seq, STREAM_JITTER)
+            tk = np.where(t_del > t_s, t_del, math.nextafter(t_s, _INF))
+        else:
+            t_del = t_s + p.latency_s + 0.0
+            tk = t_del if t_del > t_s else math.nextafter(t_s, _INF)
+        m = self._M
+        if m == self._cap:
+            self._alloc(2 * self._cap)
+        row = self._tk[m]
+        row[:] = tk
+        rj = self._ri_of[j]
+        if rj >= 0:
+            row[rj] = _INF  # own messages are ignored
+        if lost is not None:
+            self._lost[m] = lost
+        else:
+            self._lost[m] = False
+        self._snd[m] = j
+        self._seq[m] = seq
+        self._ts[m] = t_s
+        self._over[m] = over
+        self._nb[m] = Neighbour(
+            drone_id=j,
+            t_s=t_s,
+            pos_ned_m=_readonly(msg.pos_ned_m),
+            vel_ned_mps=_readonly(msg.vel_ned_mps),
+            block=_readonly(msg.block),
+        )
+        self._M = m + 1
+        return None
+
+    # --- deliver ---------------------------------------------------------------------------
+    def deliver(self, t_now_s: float) -> int:
+        """Resolve every (message, receiver) pair due at t_now_s; returns how many were applied.
+
+        Due: t_deliver <= t_now_s AND t_send < t_now_s (the same rule as BusReceiver.deliver).
+        """
+        M = self._M
+        if M == 0:
+            return 0
+        tk = self._tk[:M]
+        mi, ri = np.nonzero(tk <= t_now_s)
+        if mi.size == 0:
+            return 0
+        n, R = self.n, self._R
+        js = self._snd[mi]
+        code = np.full(mi.size, -1, dtype=np.int64)  # outcome field per pair, -1 undecided
+        over = self._over[mi]
+        code[over] = _BW
+        resolved = np.ones(mi.size, dtype=bool)
+        range_m = self.link.range_m
+        if not math.isinf(range_m):
+            todo = np.flatnonzero(~over)
+            if todo.size:
+                mt = mi[todo]
+                rows, inv = np.unique(mt, return_inverse=True)
+                truth = self.truth
+                wait_s = self.truth_wait_s
+                nr = rows.size
+                k0 = np.zeros(nr, dtype=np.int64)
+                k1 = np.zeros(nr, dtype=np.int64)
+                w = np.zeros(nr)
+                status = np.zeros(nr, dtype=np.int8)  # 0 bracket, 1 wait, 2 no truth
+                for a, t_send in enumerate(self._ts[rows].tolist()):
+                    waited = t_now_s >= t_send + wait_s
+                    br = truth._bracket(t_send, waited)
+                    if br is None:
+                        status[a] = 2 if waited else 1
+                    else:
+                        k0[a], k1[a], w[a] = br
+                st = status[inv]
+                wait = st == 1
+                resolved[todo[wait]] = False
+                code[todo[st == 2]] = _RANGE if len(truth) else _NO_TRUTH
+                ok = np.flatnonzero(st == 0)
+                if ok.size:
+                    pidx = todo[ok]
+                    g = inv[ok]
+                    a_ = js[pidx]
+                    b_ = self._rid[ri[pidx]]
+                    P = truth._pos
+                    kk0, kk1 = k0[g], k1[g]
+                    ww = w[g][:, None]
+                    uu = 1.0 - ww
+                    d3 = (uu * P[kk0, a_] + ww * P[kk1, a_]) - (uu * P[kk0, b_] + ww * P[kk1, b_])
+                    dx, dy, dz = d3[:, 0], d3[:, 1], d3[:, 2]
+                    d = np.sqrt(dx * dx + dy * dy + dz * dz)
+                    far = ~(d < range_m)
+                    code[pidx[far]] = _RANGE
+        und = (code < 0) & resolved
+        lost = self._lost[mi, ri]
+        code[und & lost] = _LOSS
+        cand = np.flatnonzero(und & ~lost)
+        n_applied = 0
+        if cand.size:
+            cm, cr, cj = mi[cand], ri[cand], js[cand]
+            ct = self._ts[cm]
+            cs = self._seq[cm]
+            ht, hs, hv = self._ht[cr, cj], self._hs[cr, cj], self._hv[cr, cj]
+            acc = ~(t_now_s - ct > self.staleness_s) & (~hv | (ct > ht) | ((ct == ht) & (cs > hs)))
+            grp = cr * n + cj
+            if np.unique(grp).size == grp.size:
+                sel = np.flatnonzero(acc)
+            else:  # several messages of one link due at once: BusReceiver's heap order per link
+                order = np.lexsort((cm, cs, tk[cm, cr], grp))
+                o_ct, o_cs, o_g = ct[order], cs[order], grp[order]
+                vo = np.lexsort((o_cs, o_ct))  # dense rank of (t_s, seq)
+                sv_t, sv_s = o_ct[vo], o_cs[vo]
+                newv = np.ones(vo.size, dtype=np.int64)
+                newv[1:] = (sv_t[1:] != sv_t[:-1]) | (sv_s[1:] != sv_s[:-1])
+                rank = np.empty(vo.size, dtype=np.int64)
+                rank[vo] = np.cumsum(newv)
+                v = o_g * (vo.size + 2) + rank
+                inc = np.maximum.accumulate(v)
+                exc = np.empty_like(inc)
+                exc[0] = -1
+                exc[1:] = inc[:-1]
+                first = np.ones(v.size, dtype=bool)
+                first[1:] = o_g[1:] != o_g[:-1]
+                exc[first] = -1
+                o_acc = acc[order] & (v > exc)
+                acc = np.zeros_like(acc)
+                acc[order] = o_acc
+                # the held entry after this call: the last accepted message of each link
+                a_sorted = order[o_acc]
+                ga = grp[a_sorted]
+                last = np.ones(a_sorted.size, dtype=bool)
+                last[:-1] = ga[1:] != ga[:-1]
+                sel = a_sorted[last]
+            code[cand] = np.where(acc, _DELIVERED, _LATE)
+            n_applied = int(np.count_nonzero(acc))
+            if sel.size:
+                sr, sj, sm = cr[sel], cj[sel], cm[sel]
+                self._ht[sr, sj] = ct[sel]
+                self._hs[sr, sj] = cs[sel]
+                self._hv[sr, sj] = True
+                self._hnb[sr, sj] = self._nb[sm]
+                dirty = self._dirty
+                for r in np.unique(sr).tolist():
+                    dirty[r] = True
+        done = np.flatnonzero(resolved)
+        if done.size:
+            flat = (code[done] * R + ri[done]) * n + js[done]
+            self._cnt.reshape(-1)[:] += np.bincount(flat, minlength=self._cnt.size)
+            tk[mi[done], ri[done]] = _INF
+            self._compact()
+        return n_applied
+
+    def neighbours(self, receiver_id: int, t_now_s: float) -> list[Neighbour]:
+        """Fresh neighbours of one hosted receiver (== BusReceiver.neighbours); shared, read-only."""
+        r = self._index[receiver_id]
+        st = self.staleness_s
+        lst = self._c_list[r]
+        if not self._dirty[r] and t_now_s >= self._c_from[r] and (not lst or t_now_s - self._c_min[r] <= st):
+            return list(lst)
+        ht = self._ht[r]
+        idx = np.flatnonzero(t_now_s - ht <= st)
+        out = self._hnb[r, idx].tolist()
+        t_min = float(ht[idx].min()) if idx.size else _INF
+        self._dirty[r] = False
+        self._c_from[r] = t_now_s
+        self._c_min[r] = t_min
+        self._c_list[r] = out
+        return list(out)
