@@ -31,21 +31,47 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--signing-key", type=Path, help="MAVLink 2 signing key file (same as sitl's)")
     p.add_argument("--zenoh-connect", action="append", default=[], help="Zenoh endpoint to connect to")
     p.add_argument("--zenoh-listen", action="append", default=[], help="Zenoh endpoint to listen on")
+    p.add_argument("--peer-wait-ms", type=float_in(0.0, 60000.0), default=None,
+                   help="how long a control tick waits for a lagging companion host's previous tick (wall ms, "
+                        "default 1000; 0 = never wait, for real-time runs that must not stall)")
+
+
+def drone_ids(text: str) -> list[int]:
+    """argparse type for --ids: "3", "0-24" or "0,2,5-7"."""
+    out: list[int] = []
+    try:
+        for part in text.split(","):
+            a, _, b = part.strip().partition("-")
+            lo, hi = int(a), int(b) if b else int(a)
+            if lo < 0 or hi < lo:
+                raise ValueError
+            out.extend(range(lo, hi + 1))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"bad drone id list {text!r}: use e.g. 3, 0-24 or 0,2,5-7") from None
+    return sorted(set(out))
 
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="fleet", description="swarm-sitl companion computers")
     sub = ap.add_subparsers(dest="cmd", required=True)
-    up = sub.add_parser("up", help="start one companion process per drone and supervise them")
+    up = sub.add_parser("up", help="start the companions (in K host processes) and supervise them")
     _common(up)
     up.add_argument("--run-dir", type=Path, help="where per-companion logs go (default runs/fleet-<fleet>-<time>)")
     up.add_argument("--timeout", type=float_in(1.0, 3600.0), default=60.0, help="startup timeout (s)")
+    up.add_argument("--procs", type=int_at_least(1), default=None,
+                    help="companion host processes K (default: one per CPU core, at most N); each hosts N/K "
+                         "companions with their own MAVLink link and controller; --procs N = one process per drone")
     down = sub.add_parser("down", help="stop the companions started by `fleet up`")
     down.add_argument("--fleet", default=DEFAULT_FLEET)
     down.add_argument("--base-port", type=int_at_least(1024), default=DEFAULT_MAVLINK_BASE_PORT)
-    comp = sub.add_parser("companion", help="run one companion (what `fleet up` starts)")
+    host = sub.add_parser("host", help="run the companions of several drones in one process (what `fleet up` starts)")
+    host.add_argument("--ids", type=drone_ids, required=True, help="hosted drone indices, e.g. 0-24")
+    host.add_argument("--record-dir", type=Path, help="write each drone's controller metrics to DIR/drone_<i>.jsonl")
+    host.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)  # supervisor: die with it
+    _common(host)
+    comp = sub.add_parser("companion", help="run one drone's companion alone (a host of one)")
     comp.add_argument("--id", type=int_at_least(0), required=True, help="drone index (sysid - 1)")
-    comp.add_argument("--record", type=Path, help="write controller metrics as JSON lines to this file")
+    comp.add_argument("--record-dir", type=Path, help="write controller metrics to DIR/drone_<id>.jsonl")
     _common(comp)
     return ap
 
@@ -101,7 +127,7 @@ def _forward_args(args: argparse.Namespace) -> list[str]:
                       ("--base-port", args.base_port), ("--host", args.host), ("--fleet", args.fleet),
                       ("--range", args.range_m), ("--dropout", args.dropout), ("--latency-ms", args.latency_ms),
                       ("--jitter-ms", args.jitter_ms), ("--seed", args.seed), ("--control-hz", args.control_hz),
-                      ("--signing-key", args.signing_key)):
+                      ("--signing-key", args.signing_key), ("--peer-wait-ms", args.peer_wait_ms)):
         if val is not None:
             out += [flag, str(val)]
     for ep in args.zenoh_connect:
@@ -113,28 +139,31 @@ def _forward_args(args: argparse.Namespace) -> list[str]:
     return out
 
 
-def cmd_companion(args: argparse.Namespace) -> int:
-    from fleet.companion import CompanionConfig, run_companion
+def cmd_host(args: argparse.Namespace) -> int:
+    from fleet.host import HostConfig, run_host
 
     s = companion_settings(args)
-    if args.id >= s["n_drones"]:
-        raise SystemExit(f"fleet: error: --id {args.id} but the fleet has {s['n_drones']} drone(s)")
+    ids = [args.id] if args.cmd == "companion" else args.ids
+    if max(ids) >= s["n_drones"]:
+        raise SystemExit(f"fleet: error: drone {max(ids)} but the fleet has {s['n_drones']} drone(s)")
     key = None
     if args.signing_key:
         from simulator.cli import _read_key
 
         key = _read_key(args.signing_key)
-    cfg = CompanionConfig(drone_id=args.id, host=args.host, base_port=args.base_port, fleet=args.fleet,
-                          signing_key=key, autostart=args.autostart, zenoh_connect=args.zenoh_connect,
-                          zenoh_listen=args.zenoh_listen, record_path=str(args.record) if args.record else None, **s)
-    return run_companion(cfg)
+    extra = {} if args.peer_wait_ms is None else {"peer_wait_s": args.peer_wait_ms / 1000.0}
+    cfg = HostConfig(drone_ids=ids, host=args.host, base_port=args.base_port, fleet=args.fleet,
+                     signing_key=key, autostart=args.autostart, zenoh_connect=args.zenoh_connect,
+                     zenoh_listen=args.zenoh_listen, record_dir=str(args.record_dir) if args.record_dir else None,
+                     **extra, **s)
+    return run_host(cfg, getattr(args, "parent_pid", None))
 
 
 def cmd_up(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.progress import Progress
 
-    from fleet.launcher import FleetLauncher, state_file
+    from fleet.launcher import FleetLauncher, default_procs, state_file
 
     s = companion_settings(args)  # validate once here, before starting N processes
     n = s["n_drones"]
@@ -143,7 +172,7 @@ def cmd_up(args: argparse.Namespace) -> int:
               f"({state_file(args.fleet, args.base_port)}); run `fleet down` first", file=sys.stderr)
         return 2
     run_dir = args.run_dir or Path("runs") / f"fleet-{args.fleet}-{time.strftime('%Y%m%d-%H%M%S')}"
-    launcher = FleetLauncher(n, _forward_args(args), run_dir, args.fleet, args.base_port)
+    launcher = FleetLauncher(n, _forward_args(args), run_dir, args.fleet, args.base_port, args.procs)
     console = Console(stderr=True)
     stop = {"flag": False}
 
@@ -154,7 +183,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, on_signal)
     try:
         with Progress(console=console, transient=True) as prog:
-            task = prog.add_task(f"starting {n} companions ({s['controller']})", total=n)
+            task = prog.add_task(f"starting {n} companions ({s['controller']}) in "
+                                 f"{min(n, args.procs or default_procs(n))} host process(es)", total=n)
             failed = launcher.up(args.timeout, lambda done, tot: prog.update(task, completed=done),
                                  should_stop=lambda: stop["flag"])
         if stop["flag"]:
@@ -164,13 +194,14 @@ def cmd_up(args: argparse.Namespace) -> int:
                 console.print(f"[red]{msg}")
             console.print(f"[red]fleet: {len(failed)} companion(s) not ready: {failed} (logs in {launcher.log_dir})")
             return 1
-        console.print(f"fleet: {n} companions up ({s['controller']}), logs in {launcher.log_dir}; "
+        console.print(f"fleet: {n} companions up ({s['controller']}) in {len(launcher.groups)} host process(es), "
+                      f"logs in {launcher.log_dir}; "
                       "`fleet down` or Ctrl-C stops them")
         while not stop["flag"]:
             for msg in launcher.check():
                 console.print(f"[red]fleet: {msg}")
             if not launcher.alive():
-                console.print("[red]fleet: every companion has exited")
+                console.print("[red]fleet: every companion host has exited")
                 return 1
             time.sleep(0.5)
         return 0
@@ -191,7 +222,7 @@ def cmd_down(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return {"up": cmd_up, "down": cmd_down, "companion": cmd_companion}[args.cmd](args)
+    return {"up": cmd_up, "down": cmd_down, "host": cmd_host, "companion": cmd_host}[args.cmd](args)
 
 
 if __name__ == "__main__":

@@ -6,13 +6,17 @@ Keys: the GCS puts a command on `swarm/<fleet>/mission`; every companion answers
 acknowledge within the GCS's timeout is an error there, not silence.
 
 command: {"v": 1, "id": str, "action": "start"|"stop", "mission": str,
-          "controller": str|null, "params": {...}|null}
+          "controller": str|null, "params": {...}|null, "start_t_s": float|null}
+start_t_s schedules the start on sim time (the companions start at their first control tick at or
+after it; null: at once). With the simulator's clock held (`sitl run --hold`) this makes a
+mission start at the same sim time run after run (docs/gcs.md).
 ack:     {"v": 1, "id": str, "drone": int, "ok": bool, "reason": str}
 """
 
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -35,6 +39,7 @@ class MissionCommand:
     mission: str = ""
     controller: str | None = None
     params: dict[str, Any] | None = None
+    start_t_s: float | None = None
     v: int = VERSION
 
     def encode(self) -> bytes:
@@ -80,7 +85,12 @@ def decode_command(payload: bytes) -> MissionCommand:
     ctrl = d.get("controller")
     if ctrl is not None and not isinstance(ctrl, str):
         raise MissionError("controller must be a string")
-    return MissionCommand(d["id"], d["action"], str(d.get("mission", "")), ctrl, params)
+    start = d.get("start_t_s")
+    if start is not None and (isinstance(start, bool) or not isinstance(start, int | float)
+                              or not math.isfinite(start) or start < 0):
+        raise MissionError(f"start_t_s must be a finite sim time >= 0 or null, got {start!r}")
+    return MissionCommand(d["id"], d["action"], str(d.get("mission", "")), ctrl, params,
+                          None if start is None else float(start))
 
 
 def decode_ack(payload: bytes) -> MissionAck:

@@ -128,6 +128,9 @@ def build_parser() -> argparse.ArgumentParser:
     msub = p.add_subparsers(dest="mission_cmd", required=True, metavar="start|stop")
     m = msub.add_parser("start", parents=[common], help="start a mission; every companion must acknowledge")
     m.add_argument("mission", metavar="NAME|FILE", help=f"built-in ({', '.join(BUILTIN_MISSIONS)}) or scenario TOML")
+    m.add_argument("--at", dest="start_t_s", type=_sim_time, default=None, metavar="T",
+                   help="start at sim time T (s) instead of at once: with `sitl run --hold` the same seed then "
+                        "flies the same mission run after run")
     _timeout(m, 10.0, "every drone's ack")
     m.set_defaults(func=cmd_mission)
     m = msub.add_parser("stop", parents=[common], help="stop the mission (drones hold)")
@@ -328,7 +331,7 @@ def cmd_watch(args: argparse.Namespace) -> int:
 def cmd_mission(args: argparse.Namespace) -> int:
     from gcs.mission import build_command, send_mission
 
-    cmd = build_command(args.mission_cmd, getattr(args, "mission", ""))
+    cmd = build_command(args.mission_cmd, getattr(args, "mission", ""), getattr(args, "start_t_s", None))
     acks = send_mission(cmd, args.fleet, args.drones, args.base_port, args.timeout)
     con = _console()
     what = f"mission {args.mission_cmd}" + (f" {cmd.mission}" if cmd.mission else "")
@@ -348,6 +351,16 @@ def cmd_mission(args: argparse.Namespace) -> int:
         _err(f"{what}: {len(bad)} of {args.drones} drone(s) refused or did not answer")
         return 1
     return 0
+
+
+def _sim_time(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"sim time must be >= 0, got {text!r}")
+    return v
 
 
 def cmd_demo(args: argparse.Namespace) -> int:

@@ -161,6 +161,7 @@ class DemoOptions:
     takeoff_alt_m: float | None = None
     report: bool = True
     quiet: bool = False
+    procs: int | None = None  # companion host processes (None: fleet up's default)
 
 
 @dataclass
@@ -169,6 +170,7 @@ class Demo:
     children: list[Child] = field(default_factory=list)
     companion_pids: list[int] = field(default_factory=list)
     run: dict[str, Any] = field(default_factory=dict)
+    clock: Any = None  # gcs.clock.SimClock while a lockstep demo runs (the simulator's clock is held)
 
     def __post_init__(self) -> None:
         from rich.console import Console
@@ -211,7 +213,7 @@ class Demo:
         args = ["-m", "simulator.cli", "run", "--drones", str(self.n), "--world", world, "--out", str(self.run_dir),
                 "--base-port", str(o.base_port), "--fleet", o.fleet, "--seed", str(self.seed)]
         if o.lockstep:
-            args.append("--lockstep")
+            args += ["--lockstep", "--hold"]  # the clock starts held: every phase change at a defined sim time
         for name, val in self.sc.autopilot.items():
             args += ["--param", f"{name}={val:g}"]
         self.children.append(start_child("sitl", args, self.run_dir / "logs" / "sitl.log"))
@@ -227,13 +229,15 @@ class Demo:
                 "--seed", str(self.seed), "--timeout", str(60.0 + 2.0 * self.n)]
         if o.dropout is not None:
             args += ["--dropout", str(o.dropout)]
+        if o.procs is not None:
+            args += ["--procs", str(o.procs)]
         self.children.append(start_child("fleet", args, self.run_dir / "logs" / "fleet.log"))
 
     def wait_startup(self) -> None:
+        from fleet.launcher import ready_drones
         from gcs.link import LinkSet
 
         n = self.n
-        logs = [self.run_dir / "logs" / f"companion_{i}.log" for i in range(n)]
         with self._progress() as prog:
             t_sim = prog.add_task("simulator: heartbeats", total=n)
             with LinkSet(range(n), self.opt.base_port) as links:
@@ -257,11 +261,7 @@ class Demo:
             ready: set[int] = set()
             while len(ready) < n:
                 self._check_children()
-                for i in range(n):
-                    if i not in ready:
-                        with contextlib.suppress(OSError):
-                            if "READY" in logs[i].read_text(errors="replace"):
-                                ready.add(i)
+                ready = ready_drones(self.run_dir / "logs") & set(range(n))
                 prog.update(t_fl, completed=len(ready))
                 if time.monotonic() > deadline:
                     missing = sorted(set(range(n)) - ready)
@@ -270,7 +270,9 @@ class Demo:
                 time.sleep(0.2)
         with contextlib.suppress(OSError, ValueError, KeyError):
             st = json.loads(_fleet_state_file(self.opt.fleet, self.opt.base_port).read_text())
-            self.companion_pids = [int(p) for p in st.get("companions", {}).values()]
+            from fleet.launcher import host_pids
+
+            self.companion_pids = host_pids(st)
 
     def _command(self, links: Any, cmd: int, params: tuple[float, ...], what: str) -> None:
         from gcs.commands import run_command
@@ -282,6 +284,11 @@ class Demo:
             raise DemoError(f"{what} failed on drone(s) {why}")
 
     def takeoff(self) -> None:
+        """Arm and take off every landed drone, wait until all hold at altitude.
+
+        Lockstep: the simulator's clock is held (`sitl run --hold`), so arm and takeoff take effect
+        at t = 0; the clock then runs in 1 s slices (released with hold_at_t_s) and the check is
+        made while it is held: the takeoff ends at the same sim time run after run."""
         from gcs import commands as c
         from gcs.link import LinkSet
         from simulator.autopilot import modes
@@ -308,21 +315,41 @@ class Demo:
             sub = links.subset(ground)
             self._command(sub, c.MAV_CMD_NAV_TAKEOFF, (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, alt), "takeoff")
             hold = modes.MODE_NAMES["HOLD"]
+
+            def done() -> int:
+                return sum(1 for ln in sub if ln.state.pos_ned_m is not None and -ln.state.pos_ned_m[2] >= 0.9 * alt
+                           and modes.decode_custom_mode(ln.state.custom_mode) == hold)
+
             with self._progress() as prog:
                 task = prog.add_task(f"takeoff to {alt:g} m", total=len(ground))
-                deadline = time.monotonic() + 60.0 + alt * 3.0
+                limit_s = 60.0 + alt * 3.0  # sim s (lockstep) or wall s
+                if self.clock is not None:
+                    t0 = self.clock.status().t_s
+                    while True:
+                        t_held = self.clock.run_until(self.clock.status().t_s + 1.0, self._check_children)
+                        links.poll(0.3)  # the held state, streamed again while held
+                        prog.update(task, completed=done())
+                        if done() == len(ground):
+                            break
+                        if t_held - t0 > limit_s:
+                            raise DemoError(f"takeoff: only {done()} of {len(ground)} drones at {alt:g} m in HOLD "
+                                            f"after {t_held - t0:.0f} s of sim time")
+                    return
+                deadline = time.monotonic() + limit_s
                 while True:
                     self._check_children()
                     links.poll(0.05)
-                    done = sum(1 for ln in sub if ln.state.pos_ned_m is not None and -ln.state.pos_ned_m[2] >= 0.9 * alt
-                               and modes.decode_custom_mode(ln.state.custom_mode) == hold)
-                    prog.update(task, completed=done)
-                    if done == len(ground):
+                    prog.update(task, completed=done())
+                    if done() == len(ground):
                         break
                     if time.monotonic() > deadline:
-                        raise DemoError(f"takeoff: only {done} of {len(ground)} drones at {alt:g} m in HOLD")
+                        raise DemoError(f"takeoff: only {done()} of {len(ground)} drones at {alt:g} m in HOLD")
 
     def mission(self) -> None:
+        """Start the mission (acknowledged by every drone), fly duration_s of sim time.
+
+        Lockstep: sent while the clock is held at t, scheduled to start at the next tick t + 0.02 s,
+        and the clock is released to hold again at exactly start + duration_s."""
         from gcs.link import LinkSet
         from gcs.mission import build_command, send_mission
 
@@ -336,27 +363,42 @@ class Demo:
         with LinkSet([0], o.base_port) as links:  # drone 0's sim clock only (others would cost CPU)
             links.links[0].handlers.append(on_msg)
             links.wait_until(lambda: clock["t"] >= 0, 5.0)
-            cmd = build_command("start", self.mission_name)
+            start_t = None
+            if self.clock is not None:
+                from simulator.runner import LOCKSTEP_TICK_S
+
+                start_t = round(self.clock.status().t_s + LOCKSTEP_TICK_S, 6)
+            cmd = build_command("start", self.mission_name, start_t_s=start_t)
             acks = send_mission(cmd, o.fleet, self.n, o.base_port, timeout_s=15.0)
             bad = [i for i in range(self.n) if i not in acks or not acks[i].ok]
             if bad:
                 why = "; ".join(f"{i}: {acks[i].reason if i in acks else 'no ack'}" for i in bad[:10])
                 raise DemoError(f"mission start not acknowledged by drone(s) {bad}: {why}")
             links.poll(0.05)
-            t0 = clock["t"]
+            t0 = clock["t"] if start_t is None else start_t
             self._write_run(mission_start_t_s=round(t0, 3))
             self.console.print(f"demo: mission {self.mission_name!r} started at t = {t0:.2f} s (sim), {self.n} drones")
             with self._progress() as prog:
                 task = prog.add_task(f"mission ({self.duration_s:g} s sim)", total=round(self.duration_s))
+
+                def show() -> None:
+                    self._check_children()
+                    links.poll(0.0)
+                    prog.update(task, completed=max(0, min(round(self.duration_s), int(clock["t"] - t0))))
+
+                if self.clock is not None:
+                    t_end = self.clock.run_until(t0 + self.duration_s, show, stall_s=STALL_TIMEOUT_S)
+                    prog.update(task, completed=round(self.duration_s))
+                    self._write_run(mission_end_t_s=round(t_end, 3))
+                    return
                 last_t, last_wall = clock["t"], time.monotonic()
                 while clock["t"] - t0 < self.duration_s:
-                    self._check_children()
                     links.poll(0.1)
+                    show()
                     if clock["t"] > last_t:
                         last_t, last_wall = clock["t"], time.monotonic()
                     elif time.monotonic() - last_wall > STALL_TIMEOUT_S:
                         raise DemoError(f"sim time stuck at {last_t:.2f} s for {STALL_TIMEOUT_S:g} s")
-                    prog.update(task, completed=min(round(self.duration_s), int(clock["t"] - t0)))
             self._write_run(mission_end_t_s=round(clock["t"], 3))
 
     def finish(self) -> None:
@@ -415,10 +457,18 @@ class Demo:
                                f"run directory {self.run_dir}")
             self.start_sim()
             self.wait_startup()
+            if o.lockstep:
+                from gcs.clock import SimClock
+
+                self.clock = SimClock(o.base_port, o.fleet, on_error=DemoError)
             self.takeoff()
             self.mission()
             self.finish()
         finally:
+            if self.clock is not None:
+                with contextlib.suppress(Exception):
+                    self.clock.close()
+                self.clock = None
             with contextlib.suppress(_Terminated, KeyboardInterrupt):
                 self.stop_all()
             signal.signal(signal.SIGTERM, old)

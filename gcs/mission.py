@@ -13,13 +13,14 @@ BUILTIN_MISSIONS = ("flock", "race", "formation", "hover", "consensus")
 REPUBLISH_S = 0.5
 
 
-def build_command(action: str, name: str = "") -> MissionCommand:
-    """The command for a built-in mission name (fleet's own controller) or a scenario TOML path."""
+def build_command(action: str, name: str = "", start_t_s: float | None = None) -> MissionCommand:
+    """The command for a built-in mission name (fleet's own controller) or a scenario TOML path;
+    start_t_s schedules the start on sim time (None: at once)."""
     mid = uuid.uuid4().hex[:12]
     if action == "stop":
         return MissionCommand(mid, "stop")
     if name in BUILTIN_MISSIONS:
-        return MissionCommand(mid, "start", mission=name)
+        return MissionCommand(mid, "start", mission=name, start_t_s=start_t_s)
     path = Path(name)
     if not path.is_file():
         raise ValueError(f"mission {name!r} is neither a built-in ({', '.join(BUILTIN_MISSIONS)}) "
@@ -28,7 +29,7 @@ def build_command(action: str, name: str = "") -> MissionCommand:
 
     sc = load_scenario(path)  # ScenarioError (a ValueError) names the bad key
     return MissionCommand(mid, "start", mission=sc.name or path.stem, controller=sc.controller.name,
-                          params=dict(sc.controller.params))
+                          params=dict(sc.controller.params), start_t_s=start_t_s)
 
 
 def send_mission(cmd: MissionCommand, fleet: str, n: int, base_port: int,

@@ -1,0 +1,440 @@
+"""A companion host: K companions in one process, each with its own MAVLink link, controller and
+bus identity; one Zenoh session, one receive path and one event loop for all of them.
+
+Every hosted drone keeps what made a companion real: its own UDP MAVLink connection to its own
+drone's endpoint (sysid = drone + 1, compid 191), its own controller instance, its own state and
+stats keys and its own radio-emulation counters. What is shared is what used to cost N^2:
+the Zenoh session (K + 2 sessions in a fleet instead of N + 2), the decoding of each bus sample,
+and the event loop (it wakes on a datagram or a control sample; no fixed-period polling).
+
+The control loop is clocked by telemetry, on sim time: a LOCAL_POSITION_NED that reaches a
+drone's next control tick (the 20 ms grid the lockstep barrier uses) runs that drone's
+controller on the freshest state. Drones whose tick is due together run as one batch
+(`Controller.update_batch`). Per tick, in this order: wait for the peers' marks of the previous
+tick (HostBus.wait_peers), drain and deliver the bus, start scheduled missions, run the
+controllers, publish the states that are due, put this host's tick mark, then per drone: an
+OFFBOARD request if due, then the setpoint stamped with the state's time (the request goes
+first so the simulator has applied it before its lockstep barrier sees the setpoint).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import sys
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from fleet.agent import Agent
+from fleet.bus.host_bus import HostBus
+from fleet.bus.link_emulation import LinkParams
+from fleet.controllers import make_controller
+from fleet.controllers.base import Controller, Observation, Setpoint, VehicleInfo
+from fleet.mavlink_client import (
+    CONTROL_STREAMS,
+    PX4_MAIN_AUTO,
+    PX4_MAIN_OFFBOARD,
+    PX4_SUB_LOITER,
+    QUIET_RATE_HZ,
+    QUIET_STREAMS,
+    LinkTimeout,
+    VehicleLink,
+    mavlink2,
+)
+from fleet.mission import MissionAck, MissionError, ack_key, decode_command, mission_key
+from fleet.ports import zenoh_config
+
+STARTUP_PARAMS = ("VEH_MASS_KG", "THR_MAX_N", "COM_OF_STRM_T")
+MAV_CMD_DO_SET_MODE = 176
+
+
+@dataclass
+class HostConfig:
+    drone_ids: list[int]
+    n_drones: int
+    controller: str
+    controller_params: dict[str, Any] = field(default_factory=dict)
+    host: str = "127.0.0.1"
+    base_port: int = 14540
+    fleet: str = "default"
+    control_rate_hz: float = 50.0
+    bus_rate_hz: float = 20.0
+    link: dict[str, Any] = field(default_factory=dict)  # LinkParams fields
+    seed: int = 0
+    signing_key: bytes | None = None
+    connect_timeout_s: float = field(default_factory=lambda: float(os.environ.get("SWARM_COMPANION_CONNECT_TIMEOUT_S",
+                                                                                 "20")))
+    autostart: bool = False  # start the mission without waiting for the GCS
+    zenoh_connect: list[str] = field(default_factory=list)
+    zenoh_listen: list[str] = field(default_factory=list)
+    peer_wait_s: float = 1.0  # how long a tick waits for a lagging peer host's previous tick (wall s)
+    log_every_s: float = 5.0
+    record_dir: str | None = None  # companions/drone_<i>.jsonl: controller metrics at record_rate_hz (sim time)
+    record_rate_hz: float = 10.0
+
+    @property
+    def host_id(self) -> int:
+        return min(self.drone_ids)
+
+
+class HostedCompanion:
+    """One drone's companion inside a host: its link, its agent (controller + decisions), its record."""
+
+    def __init__(self, cfg: HostConfig, drone_id: int) -> None:
+        self.cfg = cfg
+        self.drone_id = drone_id
+        self.link = VehicleLink(drone_id, cfg.host, cfg.base_port, cfg.signing_key)
+        self.agent: Agent | None = None
+        self.vehicle: VehicleInfo | None = None
+        self.answered_t_s = -1.0
+        self.ctrl_time_s: list[float] = []
+        self.next_record_t_s = 0.0
+        self.warned_no_truth = False
+        self._record = None
+        if cfg.record_dir:
+            from pathlib import Path
+
+            Path(cfg.record_dir).mkdir(parents=True, exist_ok=True)
+            self._record = open(Path(cfg.record_dir) / f"drone_{drone_id}.jsonl", "a", buffering=1)  # noqa: SIM115
+
+    @property
+    def controller(self) -> Controller:
+        return self.agent.controller
+
+    def log(self, msg: str) -> None:
+        print(f"[companion {self.drone_id}] {msg}", flush=True)
+
+    def observation(self, t_s: float) -> Observation:
+        s = self.link.state
+        return Observation(t_s=t_s, drone_id=self.drone_id, pos_ned_m=s.pos_ned_m.copy(),
+                           vel_ned_mps=s.vel_ned_mps.copy(), quat_wxyz=s.quat_wxyz.copy(),
+                           omega_body_radps=s.omega_body_radps.copy(), armed=s.armed,
+                           mode="OFFBOARD" if s.offboard else "OTHER", sensors=self.link.sensors_at(t_s))
+
+    def write_record(self, t: float, sp: Setpoint) -> None:
+        if self._record is None or t + 1e-9 < self.next_record_t_s:
+            return
+        self.next_record_t_s = t + 1.0 / self.cfg.record_rate_hz
+
+        def num(v: float) -> float | None:
+            return round(float(v), 6) if np.isfinite(v) else None
+
+        ctrl = self.controller
+        rec = {"t_s": round(t, 4), "mission": self.agent.mission_active, "offboard": self.link.state.offboard,
+               "ctrl_s": num(self.ctrl_time_s[-1]) if self.ctrl_time_s else None,
+               "metrics": {k: num(v) for k, v in ctrl.metrics().items()},
+               "block": [num(x) for x in np.asarray(ctrl.block(), dtype=float).ravel()]}
+        if sp.accel_cmd_ned_mps2 is not None:
+            rec["accel_cmd_ned_mps2"] = [num(x) for x in np.ravel(sp.accel_cmd_ned_mps2)]
+        self._record.write(json.dumps(rec, separators=(",", ":")) + "\n")
+
+    def close_record(self) -> None:
+        if self._record is not None:
+            self._record.close()
+            self._record = None
+
+
+class CompanionHost:
+    """K hosted companions, one Zenoh session, one event loop. See the module docstring."""
+
+    def __init__(self, cfg: HostConfig) -> None:
+        if not cfg.drone_ids:
+            raise ValueError("a host needs at least one drone")
+        self.cfg = cfg
+        self.stopped = False
+        self.comps = [HostedCompanion(cfg, i) for i in sorted(cfg.drone_ids)]
+        self.by_fd = {c.link.fileno(): c for c in self.comps}
+        self.bus: HostBus | None = None
+        self.detached_peers: dict[int, float] = {}
+        self.peer_timeouts = 0
+        self.bad_mission_commands = 0
+        self._last_tick_t = -1.0  # sim time of this host's previous control tick
+        self._handled: dict[int, tuple[str, bool, str]] = {}  # drone -> (last command id, ok, reason)
+        self._next_log = time.monotonic() + cfg.log_every_s
+
+    def log(self, msg: str) -> None:
+        print(f"[host {self.cfg.host_id}] {msg}", flush=True)
+
+    # ---- setup ---------------------------------------------------------------------------
+    def _wait_all(self, pending: set[int], what: str, timeout_s: float, resend: Any, done: Any) -> None:
+        """Poll every hosted link until done(comp) for all pending drones; resend(comp) every 0.25 s."""
+        by_id = {c.drone_id: c for c in self.comps}
+        deadline = time.monotonic() + timeout_s
+        next_send = 0.0
+        while pending:
+            now = time.monotonic()
+            if self.stopped:
+                raise SystemExit(130)
+            if now > deadline:
+                c = by_id[min(pending)]
+                raise LinkTimeout(f"drone(s) {sorted(pending)}: no {what} after {timeout_s:g} s (first: udp "
+                                  f"{c.link.address}) - is `sitl run` running with enough drones on that base port?")
+            if now >= next_send:
+                next_send = now + 0.25
+                for i in pending:
+                    resend(by_id[i])
+            try:
+                select.select(list(self.by_fd), [], [], 0.05)
+            except (InterruptedError, ValueError):
+                pass
+            for i in list(pending):
+                c = by_id[i]
+                c.link.poll()
+                if done(c):
+                    pending.discard(i)
+
+    def start(self) -> None:
+        """Bring up every hosted link before any drone flies, then the bus and the controllers."""
+        c0, cfg = self.comps, self.cfg
+        hb = (mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, mavlink2.MAV_STATE_ACTIVE)
+        self._wait_all({c.drone_id for c in c0}, "heartbeat", cfg.connect_timeout_s,
+                       lambda c: c.link.mav.heartbeat_send(*hb), lambda c: c.link.state.heartbeat_wall_s > 0)
+        for c in c0:
+            for msg_id, rate in CONTROL_STREAMS.items():
+                c.link.set_message_interval(msg_id, cfg.control_rate_hz if rate is None else rate)
+            for msg_id in QUIET_STREAMS:
+                c.link.set_message_interval(msg_id, QUIET_RATE_HZ)
+            c.link.mav.command_long_send(c.link.sysid, 1, mavlink2.MAV_CMD_REQUEST_MESSAGE, 0,
+                                         mavlink2.MAVLINK_MSG_ID_HOME_POSITION, 0, 0, 0, 0, 0, 0)
+
+        def ask(c: HostedCompanion) -> None:
+            for name in STARTUP_PARAMS:
+                if name not in c.link.params:
+                    c.link.mav.param_request_read_send(c.link.sysid, 1, name.encode(), -1)
+
+        self._wait_all({c.drone_id for c in c0}, "startup parameters " + ", ".join(STARTUP_PARAMS),
+                       cfg.connect_timeout_s, ask, lambda c: all(p in c.link.params for p in STARTUP_PARAMS))
+        link = LinkParams.from_dict({"seed": cfg.seed, **cfg.link})
+        zcfg = zenoh_config(cfg.base_port, 1 + cfg.host_id, cfg.zenoh_connect, cfg.zenoh_listen)
+        self.bus = HostBus([c.drone_id for c in c0], cfg.n_drones, host_id=cfg.host_id, fleet=cfg.fleet, link=link,
+                           zenoh_config=zcfg)
+        self._missions = self.bus.control_queue(mission_key(cfg.fleet))
+        self._ack_pub = {c.drone_id: self.bus.publisher(ack_key(cfg.fleet, c.drone_id)) for c in c0}
+        for c in c0:
+            p = c.link.params
+            c.vehicle = VehicleInfo(mass_kg=p["VEH_MASS_KG"], max_thrust_N=p["THR_MAX_N"])
+            ctrl = make_controller(cfg.controller, c.drone_id, cfg.n_drones, cfg.controller_params, c.vehicle)
+            c.agent = Agent(c.drone_id, ctrl, cfg.control_rate_hz, cfg.bus_rate_hz, float(p["COM_OF_STRM_T"]))
+            c.log(f"READY controller={cfg.controller} mass={c.vehicle.mass_kg:.3f}kg "
+                  f"thr_max={c.vehicle.max_thrust_N:.2f}N link={c.link.address} host={cfg.host_id}")
+            if cfg.autostart:
+                c.agent.schedule_mission("autostart", None)
+
+    # ---- mission -------------------------------------------------------------------------
+    def _handle_missions(self) -> None:
+        while self._missions:
+            payload = self._missions.popleft()
+            try:
+                cmd = decode_command(payload)
+            except MissionError as exc:
+                self.bad_mission_commands += 1
+                if self.bad_mission_commands in (1, 10, 100) or self.bad_mission_commands % 1000 == 0:
+                    self.log(f"dropped bad mission command ({self.bad_mission_commands} so far): {exc}")
+                continue
+            for c in self.comps:
+                done = self._handled.get(c.drone_id)
+                if done is not None and done[0] == cmd.id:  # the GCS re-publishes until acked: answer again
+                    ok, reason = done[1], done[2]
+                else:
+                    ok, reason = self._start(c, cmd) if cmd.action == "start" else self._stop(c)
+                    self._handled[c.drone_id] = (cmd.id, ok, reason)
+                self._ack_pub[c.drone_id].put(MissionAck(cmd.id, c.drone_id, ok, reason).encode())
+
+    def _start(self, c: HostedCompanion, cmd: Any) -> tuple[bool, str]:
+        cfg = self.cfg
+        if cmd.controller is not None and (cmd.controller != cfg.controller or cmd.params is not None):
+            try:
+                ctrl = make_controller(cmd.controller, c.drone_id, cfg.n_drones,
+                                       cmd.params if cmd.params is not None else cfg.controller_params, c.vehicle)
+            except (ValueError, KeyError, TypeError) as exc:
+                return False, f"controller {cmd.controller!r}: {exc}"
+            c.agent.controller = ctrl
+        if not c.link.state.armed:
+            return False, "drone not armed"
+        c.agent.schedule_mission(cmd.id, cmd.start_t_s)
+        when = "now" if cmd.start_t_s is None else f"at t = {cmd.start_t_s:g} s"
+        c.log(f"mission {cmd.id} accepted, starts {when}")
+        return True, ""
+
+    def _stop(self, c: HostedCompanion) -> tuple[bool, str]:
+        c.agent.stop_mission()
+        if c.link.state.offboard:
+            c.link.mav.command_long_send(c.link.sysid, 1, MAV_CMD_DO_SET_MODE, 0,
+                                         mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_MAIN_AUTO, PX4_SUB_LOITER,
+                                         0, 0, 0, 0)
+        return True, ""
+
+    # ---- loop ----------------------------------------------------------------------------
+    def _due(self) -> list[HostedCompanion]:
+        return [c for c in self.comps if c.link.state.t_s >= 0 and c.agent.tick_due(c.link.state.t_s)]
+
+    def _tick(self, due: list[HostedCompanion]) -> None:
+        bus = self.bus
+        t = min(c.link.state.t_s for c in due)
+        # every peer must have finished this host's previous tick (in lockstep: t - 20 ms); waiting
+        # only for times this host has itself passed can never wait in a circle
+        late = bus.wait_peers(self._last_tick_t, self.cfg.peer_wait_s, self.detached_peers)
+        if late:
+            self.peer_timeouts += len(late)
+            self.log(f"peer host(s) {late} did not mark t = {self._last_tick_t:.2f} s within "
+                     f"{self.cfg.peer_wait_s:g} s: not waited for until they mark again")
+        self._last_tick_t = t
+        bus.poll(t)
+        self._handle_missions()
+        obs = []
+        for c in due:
+            tc = c.link.state.t_s
+            c.agent.begin_tick(tc)
+            o = c.observation(tc)
+            if c.agent.mission_due(tc):
+                c.agent.start_mission(o)
+                c.log(f"mission {c.agent.mission_id} started at t = {tc:.2f} s")
+            obs.append(o)
+        groups: dict[type, list[int]] = defaultdict(list)
+        for k, c in enumerate(due):
+            groups[type(c.controller)].append(k)
+        sps: list[Setpoint | None] = [None] * len(due)
+        for cls, ks in groups.items():
+            w0 = time.perf_counter()
+            out = cls.update_batch([due[k].controller for k in ks], [obs[k] for k in ks],
+                                   [bus.neighbours(due[k].drone_id, obs[k].t_s) for k in ks])
+            dt = (time.perf_counter() - w0) / len(ks)
+            for k, sp in zip(ks, out, strict=True):
+                sps[k] = sp
+                due[k].ctrl_time_s.append(dt)
+        for c, o, sp in zip(due, obs, sps, strict=True):
+            del c.ctrl_time_s[:-1000]
+            c.agent.accept(o.t_s, sp)
+            c.write_record(o.t_s, sp)
+            if c.agent.publish_due(o.t_s):
+                try:
+                    bus.publish(c.drone_id, o.t_s, o.pos_ned_m, o.vel_ned_mps, c.controller.block())
+                except ValueError:
+                    pass  # a non-finite local state is not put on the air
+        bus.publish_tick(t)
+
+    def _answer(self) -> None:
+        for c in self.comps:
+            s, a = c.link.state, c.agent
+            if s.t_s <= c.answered_t_s or a is None or a.last_command is None:
+                continue
+            c.answered_t_s = s.t_s
+            if a.offboard_request_due(s.t_s, s.armed, s.offboard):
+                c.link.mav.command_long_send(c.link.sysid, 1, MAV_CMD_DO_SET_MODE, 0,
+                                             mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_MAIN_OFFBOARD, 0,
+                                             0, 0, 0, 0)
+            cmd = a.last_command
+            c.link.mav.set_attitude_target_send(int(round(s.t_s * 1000)), c.link.sysid, 1, cmd.type_mask,
+                                                cmd.q_wxyz.tolist(), *cmd.rates_body_radps.tolist(), cmd.thrust_01)
+
+    def step(self, timeout_s: float = 0.5) -> None:
+        """One pass of the event loop: wait for a datagram or a control sample, then do what is due."""
+        fds = [*self.by_fd, self.bus.wake_fd]
+        try:
+            readable, _, _ = select.select(fds, [], [], timeout_s)
+        except (InterruptedError, ValueError):
+            readable = []
+        self.bus.drain_wake()
+        for fd in readable:
+            c = self.by_fd.get(fd)
+            if c is not None:
+                c.link.poll()
+        self._handle_missions()
+        due = self._due()
+        if due:
+            self._tick(due)
+        self._answer()
+        self.bus.service()
+        now = time.monotonic()
+        if now >= self._next_log:
+            self._next_log = now + self.cfg.log_every_s
+            self._log_status()
+
+    def _log_status(self) -> None:
+        for c in self.comps:
+            cnt = self.bus.counters(c.drone_id)
+            s = c.link.state
+            if cnt.truth_received == 0 and c.agent.ticks > 250 and not c.warned_no_truth:  # ~5 s of ticks
+                c.warned_no_truth = True
+                c.log("WARNING: no ground truth from the simulator over Zenoh yet: the radio emulation drops "
+                      "every neighbour message (dropped_no_truth) until it arrives")
+            c.log(json.dumps({"t_s": round(s.t_s, 2), "ticks": c.agent.ticks, "late": c.agent.late_ticks,
+                              "neighbours": len(self.bus.neighbours(c.drone_id, s.t_s)),
+                              "truth_received": cnt.truth_received, "offboard": s.offboard,
+                              "ctrl_ms_p50": round(1e3 * float(np.median(c.ctrl_time_s or [0])), 3),
+                              **{k: round(v, 3) for k, v in c.controller.metrics().items()}}))
+        if self.peer_timeouts or self.bad_mission_commands:
+            self.log(json.dumps({"peer_timeouts": self.peer_timeouts, "bad_mission_commands": self.bad_mission_commands,
+                                 "bad_tick_marks": self.bus.bad_ticks}))
+
+    def run(self) -> None:
+        while not self.stopped:
+            self.step()
+
+    def close(self) -> None:
+        """Leave every hosted drone safe: out of OFFBOARD into HOLD (the autopilot would fail safe anyway)."""
+        pending = {c.drone_id for c in self.comps if c.link.state.offboard and c.link.state.armed}
+        deadline = time.monotonic() + 1.0
+        for c in self.comps:
+            if c.drone_id in pending:
+                c.link.acks.pop(MAV_CMD_DO_SET_MODE, None)
+                self._stop(c)
+        while pending and time.monotonic() < deadline:
+            try:
+                select.select(list(self.by_fd), [], [], 0.05)
+            except (InterruptedError, ValueError):
+                pass
+            for c in self.comps:
+                c.link.poll()
+                if MAV_CMD_DO_SET_MODE in c.link.acks:
+                    pending.discard(c.drone_id)
+        if self.bus is not None:
+            self.bus.close()
+        for c in self.comps:
+            c.link.close()
+            c.close_record()
+
+
+def set_parent_death_signal(sig: int = signal.SIGTERM) -> None:
+    """Linux: deliver sig to this process when its parent (the `fleet up` supervisor) dies."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, int(sig), 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def run_host(cfg: HostConfig, parent_pid: int | None = None) -> int:
+    """Run a host until SIGTERM/SIGINT; exit code 3 when a drone never answered at start-up."""
+    host = CompanionHost(cfg)
+    phase = {"running": False}
+
+    def on_signal(signum, frame):  # noqa: ANN001, ARG001
+        host.stopped = True
+        if not phase["running"]:  # still waiting for the drones (connect, startup params): leave now
+            raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    if parent_pid is not None:
+        set_parent_death_signal()
+        if os.getppid() != parent_pid:  # the supervisor died before prctl took effect
+            return 1
+    try:
+        host.start()
+        phase["running"] = True
+        host.run()
+    except LinkTimeout as exc:
+        print(f"fleet host {cfg.host_id}: error: {exc}", file=sys.stderr, flush=True)
+        return 3
+    finally:
+        host.close()
+    return 0
