@@ -1,8 +1,8 @@
 """Benchmark (not a test): neighbour-bus throughput and wall-clock latency between two processes.
 
     python bench/bench_bus.py [--base-port 27450] [--phase-s 3]
-    python bench/bench_bus.py --receive-only [--drones 50] [--sim-s 10] [--mode both|ingest|shared] [--ideal]
-                              [--receivers K]
+    python bench/bench_bus.py --receive-only [--drones 50] [--sim-s 10] [--mode both|all|ingest|shared|host]
+                              [--ideal | --full] [--receivers K]
 
 Process A (drone 0) publishes state messages (block = [send monotonic time, phase]) through
 NeighbourBus; process B (drone 1) polls its NeighbourBus in a loop and records, for every
@@ -14,11 +14,14 @@ publish rates, then "max" (publish as fast as Python can).
 --receive-only: pure in-process receive path, no Zenoh. N receivers x N senders at 20 Hz for
 sim-s of sim time, truth at 50 Hz, polls (deliver + neighbours) at 50 Hz, range 60 m on a 15 m
 grid, p_loss 0.05, latency 20 ms, jitter 10 ms, seed 7 (--ideal: infinite range, no loss, no
-latency). Mode "ingest" feeds every receiver the raw payload (the companion path), "shared"
-decodes once and calls BusReceiver.ingest_msg on every receiver (the batch path). Prints
-receiver-messages per CPU second, CPU us per receiver-message (all receive work divided by the number of
-(message, receiver) pairs), the implied share of one core at 1000 msg/s, and a digest of all
-counters (same seed -> same digest, in every mode and before/after an optimisation).
+latency; --full: also Gilbert-Elliott bursts (0.05, 0.3) and a 2 kB/s per-sender bandwidth
+cap). Mode "ingest" feeds every receiver the raw payload (the companion path), "shared" decodes
+once and calls BusReceiver.ingest_msg on every receiver (the batch path), "host" feeds each raw
+payload once to one HostReceiver hosting all the receivers (a companion host: one decode, the
+emulation vectorised across the hosted receivers). Prints receiver-messages per CPU second, CPU
+us per receiver-message (all receive work divided by the number of (message, receiver) pairs),
+the implied share of one core at 1000 msg/s, and a digest of all counters (same seed -> same
+digest, in every mode and before/after an optimisation).
 """
 
 from __future__ import annotations
@@ -37,7 +40,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fleet.bus import NeighbourBus, ZenohConfig, drone_slot  # noqa: E402
 from fleet.bus.codec import decode_state, encode_state, state_key  # noqa: E402
-from fleet.bus.link_emulation import LinkParams  # noqa: E402
+from fleet.bus.host_receiver import HostReceiver  # noqa: E402
+from fleet.bus.link_emulation import GilbertElliott, LinkParams  # noqa: E402
 from fleet.bus.receiver import BusReceiver  # noqa: E402
 from fleet.bus.truth import encode_truth  # noqa: E402
 
@@ -102,17 +106,31 @@ def run_sub(base: int, phase_s: float) -> None:
     print(json.dumps(out), flush=True)
 
 
-def run_receive_only(n: int, sim_s: float, mode: str, ideal: bool, n_rx: int | None = None, block_len: int = 9) -> dict:
+def run_receive_only(
+    n: int, sim_s: float, mode: str, ideal: bool, n_rx: int | None = None, block_len: int = 9, full: bool = False
+) -> dict:
     """One in-process receive-path run; returns timings (s) per section and a counter digest.
 
     n_rx: simulate only receivers 0 .. n_rx - 1 (1 = one companion process), default all n.
     """
     if ideal:
         link = LinkParams(seed=7)
+    elif full:
+        link = LinkParams(
+            range_m=60.0,
+            p_loss=0.05,
+            burst=GilbertElliott(0.05, 0.3),
+            latency_s=0.02,
+            jitter_s=0.01,
+            bandwidth_Bps=2000.0,
+            seed=7,
+        )
     else:
         link = LinkParams(range_m=60.0, p_loss=0.05, latency_s=0.02, jitter_s=0.01, seed=7)
     fleet = "rx"
-    rxs = [BusReceiver(i, n, fleet, link) for i in range(n if n_rx is None else n_rx)]
+    ids = list(range(n if n_rx is None else n_rx))
+    host = HostReceiver(ids, n, fleet, link) if mode == "host" else None
+    rxs = [] if host else [BusReceiver(i, n, fleet, link) for i in ids]
     side = int(np.ceil(np.sqrt(n)))
     pos0 = np.array([[15.0 * (i % side), 15.0 * (i // side), -10.0] for i in range(n)])
     vel = np.random.default_rng(0).normal(0.0, 1.0, (n, 3)) * [1.0, 1.0, 0.0]
@@ -128,6 +146,8 @@ def run_receive_only(n: int, sim_s: float, mode: str, ideal: bool, n_rx: int | N
         if k % 2 == 0 and not ideal:
             tp = encode_truth(t, pos)
             c0 = clock()
+            if host:
+                host.ingest_truth(tp)
             for rx in rxs:
                 rx.ingest_truth(tp)
             t_truth += clock() - c0
@@ -137,7 +157,10 @@ def run_receive_only(n: int, sim_s: float, mode: str, ideal: bool, n_rx: int | N
                 payloads.append(encode_state(i, seqs[i], t, pos[i], vel[i], np.full(block_len, 0.5 * i)))
                 seqs[i] += 1
             c0 = clock()
-            if mode == "shared":
+            if host:
+                for i, buf in enumerate(payloads):
+                    host.ingest(keys[i], buf, t)
+            elif mode == "shared":
                 for buf in payloads:
                     msg, _ = decode_state(buf, n)
                     for rx in rxs:
@@ -149,25 +172,31 @@ def run_receive_only(n: int, sim_s: float, mode: str, ideal: bool, n_rx: int | N
                         if rx.drone_id != i:
                             rx.ingest(key, buf, t)
             t_ingest += clock() - c0
-            n_pairs += len(rxs) * (n - 1)
+            n_pairs += len(ids) * (n - 1)
         if k % 2 == 0:
             c0 = clock()
+            if host:
+                host.deliver(t)
             for rx in rxs:
                 rx.deliver(t)
             c1 = clock()
+            if host:
+                for i in ids:
+                    n_nb += len(host.neighbours(i, t))
             for rx in rxs:
                 n_nb += len(rx.neighbours(t))
             c2 = clock()
             t_deliver += c1 - c0
             t_nbs += c2 - c1
     h = hashlib.sha256()
-    for rx in rxs:
-        for f in sorted(rx.counters.links):
-            h.update(rx.counters.links[f].tobytes())
-        h.update(json.dumps(rx.counters.invalid, sort_keys=True).encode())
+    counters = [host.counters(i) for i in ids] if host else [rx.counters for rx in rxs]
+    for c in counters:
+        for f in sorted(c.links):
+            h.update(c.links[f].tobytes())
+        h.update(json.dumps(c.invalid, sort_keys=True).encode())
     totals: dict[str, int] = {}
-    for rx in rxs:
-        for f, v in rx.counters.totals().items():
+    for c in counters:
+        for f, v in c.totals().items():
             totals[f] = totals.get(f, 0) + int(v)
     return {
         "mode": mode,
@@ -183,19 +212,20 @@ def run_receive_only(n: int, sim_s: float, mode: str, ideal: bool, n_rx: int | N
 
 
 def receive_only(a: argparse.Namespace) -> None:
-    modes = ["ingest", "shared"] if a.mode == "both" else [a.mode]
+    modes = {"both": ["ingest", "shared"], "all": ["ingest", "shared", "host"]}.get(a.mode, [a.mode])
     if "shared" in modes and not hasattr(BusReceiver, "ingest_msg"):
         modes.remove("shared")
     print(
         f"receive-only: {a.receivers or a.drones} receivers x {a.drones} senders x 20 Hz x {a.sim_s:g} s sim, "
         f"{'ideal link' if a.ideal else 'range 60 m, p_loss 0.05, latency 20 ms, jitter 10 ms'}"
+        f"{', GE bursts (0.05, 0.3), 2 kB/s per sender' if a.full and not a.ideal else ''}"
     )
     print(
         f"{'mode':>7} {'pairs':>8} {'total s':>8} {'msgs/s':>9} {'us/msg':>7} {'ingest':>7} {'deliver':>7} "
         f"{'nbs':>6} {'truth':>6} {'%core@1k/s':>10}  digest"
     )
     for m in modes:
-        r = run_receive_only(a.drones, a.sim_s, m, a.ideal, a.receivers)
+        r = run_receive_only(a.drones, a.sim_s, m, a.ideal, a.receivers, full=a.full)
         tot = r["truth_s"] + r["ingest_s"] + r["deliver_s"] + r["neighbours_s"]
         us = 1e6 * tot / r["pairs"]
         parts = [1e6 * r[f"{p}_s"] / r["pairs"] for p in ("ingest", "deliver", "neighbours", "truth")]
@@ -217,8 +247,9 @@ def main() -> None:
     ap.add_argument("--receive-only", action="store_true", help="in-process receive path only, no Zenoh")
     ap.add_argument("--drones", type=int, default=50)
     ap.add_argument("--sim-s", type=float, default=10.0)
-    ap.add_argument("--mode", choices=["both", "ingest", "shared"], default="both")
+    ap.add_argument("--mode", choices=["both", "all", "ingest", "shared", "host"], default="both")
     ap.add_argument("--ideal", action="store_true", help="receive-only: infinite range, no loss, no latency")
+    ap.add_argument("--full", action="store_true", help="receive-only: add GE bursts and a bandwidth cap")
     ap.add_argument("--receivers", type=int, default=None, help="receive-only: simulate only this many receivers")
     ap.add_argument("--verbose", action="store_true")
     a = ap.parse_args()

@@ -136,7 +136,7 @@ class HostReceiver:
         self._tokens = [self._depth] * n
         self._bucket_t = [-_INF] * n
         self._ge_bad = np.zeros((n, R), dtype=bool)
-        self._draws: dict[tuple[int, int], tuple[int, np.ndarray]] = {}
+        self._draws: dict[tuple[int, int], tuple[int, tuple[np.ndarray, ...]]] = {}
         self._key_ids: dict[str, int] = {}
         # neighbour tables: (receiver, sender)
         self._ht = np.full((R, n), -_INF)  # send time of the held entry, -inf none
@@ -251,16 +251,32 @@ class HostReceiver:
         return self._accept(msg)
 
     # --- ingest ----------------------------------------------------------------------------
-    def _draw(self, j: int, seq: int, stream: int) -> np.ndarray:
-        """(R,) uniform(key[j, r], seq, stream), from a block computed ahead for all receivers."""
+    def _block(self, j: int, seq: int, stream: int) -> tuple[int, tuple[np.ndarray, ...]]:
+        """(row index, derived arrays) of the draws block of (sender j, stream) that holds seq.
+
+        A block is uniform_grid(keys[j], seq0, DRAW_BLOCK, stream) for all receivers, kept in the
+        form its use needs (compared once per block, not once per message): loss -> (u < p_loss,),
+        GE transition -> (u >= p_bad_to_good, u < p_good_to_bad), GE loss -> (u < loss_bad,
+        u < loss_good), jitter -> (t offset = latency + jitter * u,) (same float expression).
+        """
         blk = self._draws.get((j, stream))
         if blk is not None:
             i = seq - blk[0]
             if 0 <= i < DRAW_BLOCK:
-                return blk[1][i]
-        vals = uniform_grid(self._keys[j], seq, DRAW_BLOCK, stream)
-        self._draws[(j, stream)] = (seq, vals)
-        return vals[0]
+                return i, blk[1]
+        u = uniform_grid(self._keys[j], seq, DRAW_BLOCK, stream)
+        p = self.link
+        ge = p.burst
+        if stream == STREAM_LOSS:
+            arrs: tuple[np.ndarray, ...] = (u < p.p_loss,)
+        elif stream == STREAM_GE_TRANSITION:
+            arrs = (u >= ge.p_bad_to_good, u < ge.p_good_to_bad)
+        elif stream == STREAM_GE_LOSS:
+            arrs = (u < ge.loss_bad, u < ge.loss_good)
+        else:
+            arrs = (p.jitter_s * u,)
+        self._draws[(j, stream)] = (seq, arrs)
+        return 0, arrs
 
     def _restart(self, j: int) -> None:
         self._last_seq[j] = -1
@@ -298,19 +314,20 @@ class HostReceiver:
         p = self.link
         lost = None
         if p.p_loss > 0:
-            lost = self._draw(j, seq, STREAM_LOSS) < p.p_loss
+            i, (lb,) = self._block(j, seq, STREAM_LOSS)
+            lost = lb[i]
         ge = p.burst
         if ge is not None:
             if last < 0 or seq - last > MAX_GE_GAP:
-                self._ge_bad[j] = uniform_grid(self._keys[j], seq, 1, STREAM_GE_INIT)[0] < ge.stationary_p_bad
+                bad = uniform_grid(self._keys[j], seq, 1, STREAM_GE_INIT)[0] < ge.stationary_p_bad
             else:
                 bad = self._ge_bad[j]
                 for m in range(last + 1, seq + 1):
-                    u = self._draw(j, m, STREAM_GE_TRANSITION)
-                    bad = np.where(bad, u >= ge.p_bad_to_good, u < ge.p_good_to_bad)
-                self._ge_bad[j] = bad
-            q = np.where(self._ge_bad[j], ge.loss_bad, ge.loss_good)
-            gl = self._draw(j, seq, STREAM_GE_LOSS) < q
+                    i, (stay_bad, go_bad) = self._block(j, m, STREAM_GE_TRANSITION)
+                    bad = np.where(bad, stay_bad[i], go_bad[i])
+            self._ge_bad[j] = bad
+            i, (lose_bad, lose_good) = self._block(j, seq, STREAM_GE_LOSS)
+            gl = np.where(bad, lose_bad[i], lose_good[i])
             lost = gl if lost is None else (gl | lost)
         over = False
         if p.bandwidth_Bps is not None:
@@ -326,7 +343,8 @@ class HostReceiver:
         self._last_seq[j] = seq
         self._last_t[j] = t_s
         if p.jitter_s > 0:
-            t_del = t_s + p.latency_s + p.jitter_s * self._draw(j, seq, STREAM_JITTER)
+            i, (jit,) = self._block(j, seq, STREAM_JITTER)
+            t_del = t_s + p.latency_s + jit[i]
             tk = np.where(t_del > t_s, t_del, math.nextafter(t_s, _INF))
         else:
             t_del = t_s + p.latency_s + 0.0
