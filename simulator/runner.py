@@ -27,6 +27,7 @@ LOCKSTEP_TICK_S = 0.02
 LOCKSTEP_TIMEOUT_S = 1.0
 TELEMETRY_PERIOD_S = 0.004  # how often the runner offers the endpoints a chance to send (sim s)
 RTF_WINDOW_S = 1.0
+_NOT_DETACHED = np.iinfo(np.int64).min
 
 
 @dataclass
@@ -74,8 +75,10 @@ class SitlRunner:
         self._sensors: dict = {}
         self._fds = endpoints.filenos() if endpoints is not None else []
         # drones whose companion missed a tick: not waited for until it answers again (a dead
-        # companion must not slow the whole fleet down to one tick per timeout)
-        self._detached: dict[int, float | None] = {}
+        # companion must not slow the whole fleet down to one tick per timeout). Per drone the
+        # answer (time_boot_ms) it was detached at, _NOT_DETACHED otherwise; compared with the
+        # endpoint's answer/sent arrays in a few numpy operations per poll, whatever N.
+        self._detached_ms = np.full(sim.n, _NOT_DETACHED, dtype=np.int64)
 
     def stop(self) -> None:
         self.stopped = True
@@ -154,23 +157,20 @@ class SitlRunner:
             self.sim.step()
             self._after_step()
 
+    def _waiting_mask(self) -> np.ndarray:
+        """(n,) bool: armed drones with an attached companion that have not answered their latest state yet."""
+        ap = self.sim.autopilot
+        ans = self.endpoints.answer_ms()
+        cand = ap.armed & ~self.sim.physics.crashed
+        det = self._detached_ms
+        det[cand & (det != _NOT_DETACHED) & (ans != det)] = _NOT_DETACHED  # answered again: wait for it
+        return cand & (det == _NOT_DETACHED) & (ans >= 0) & (ans < self.endpoints.state_sent_ms())
+
     def _waiting_for(self) -> list[int]:
         """Armed drones with an attached companion that have not answered their latest state yet."""
-        ep = self.endpoints
-        if ep is None:
+        if self.endpoints is None:
             return []
-        out = []
-        ap = self.sim.autopilot
-        for i in np.flatnonzero(ap.armed & ~self.sim.physics.crashed):
-            i = int(i)
-            ans = ep.companion_answer_t_s(i)
-            if i in self._detached:
-                if ans == self._detached[i]:
-                    continue
-                del self._detached[i]  # it answered again: wait for it from now on
-            if ans is not None and int(round(ans * 1000)) < int(round(ep.state_sent_t_s(i) * 1000)):
-                out.append(i)
-        return out
+        return np.flatnonzero(self._waiting_mask()).tolist()
 
     # ---- loops ---------------------------------------------------------------------------
     def run(self, duration_s: float | None = None) -> None:
@@ -207,21 +207,19 @@ class SitlRunner:
         ep = self.endpoints
         if ep is None:
             return False
-        ap = self.sim.autopilot
-        return any(ep.companion_answer_t_s(int(i)) is not None for i in np.flatnonzero(ap.armed))
+        return bool(np.any((ep.answer_ms() >= 0) & self.sim.autopilot.armed))
 
     def _lockstep_wait(self) -> None:
         deadline = time.monotonic() + LOCKSTEP_TIMEOUT_S
         self._io(0.0)
         self.stats.lockstep_waits += 1
         while not self.stopped:
-            waiting = self._waiting_for()
-            if not waiting:
+            waiting = self._waiting_mask()
+            if not waiting.any():
                 return
             left = deadline - time.monotonic()
             if left <= 0:
                 self.stats.lockstep_timeouts += 1
-                for i in waiting:
-                    self._detached[i] = self.endpoints.companion_answer_t_s(i)
+                self._detached_ms[waiting] = self.endpoints.answer_ms()[waiting]
                 return
             self._io(min(left, 0.005))

@@ -5,8 +5,10 @@ Frames: world NED, body FRD, quaternions wxyz body->world (see docs/architecture
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import IntEnum
+from typing import Any
 
 
 class MavResult(IntEnum):
@@ -93,3 +95,53 @@ class VehicleSnapshot:
     setpoint_age_s: float  # age of the last valid offboard setpoint (inf if none)
     prearm_ok: bool
     extra: dict[str, tuple[float, ...]]  # controller telemetry, e.g. {"eso_disturbance": (x, y, z)}
+
+
+@dataclass
+class SnapshotRows:
+    """The telemetry fields of `VehicleSnapshot` for several drones at once, as columns.
+
+    `rows` are drone indices; the (k, 3)/(k, 4) arrays are float64 ground truth, the lists are
+    Python scalars (one per row), so payload builders index them without numpy overhead. Built by
+    `Autopilot.snapshot_rows` in one vectorised pass (the per-drone `snapshot(i)` stays the
+    reference; tests/unit/test_autopilot.py keeps the two equal).
+    """
+
+    rows: list[int]
+    armed: list[bool]
+    mode: list[int]
+    custom_mode: list[int]
+    landed_state: list[int]
+    crashed: list[bool]
+    pos_ned_m: Any
+    vel_ned_mps: Any
+    quat_wxyz: Any
+    omega_body_radps: Any
+    specific_force_body_mps2: Any
+    home_ned_m: Any
+    thrust_01: list[float]
+    battery_voltage_v: list[float]
+    battery_current_a: list[float]
+    battery_remaining_pct: list[float]
+    battery_consumed_mah: list[float]
+    prearm_ok: list[bool]
+
+    @classmethod
+    def from_snapshots(cls, snaps: Sequence[VehicleSnapshot]) -> SnapshotRows:
+        """Columns from per-drone snapshots (any object with `snapshot(i)` can feed telemetry)."""
+        import numpy as np
+
+        def arr(name: str, width: int) -> Any:
+            return np.array([getattr(s, name) for s in snaps], dtype=float).reshape(-1, width)
+
+        return cls(
+            rows=[s.index for s in snaps], armed=[bool(s.armed) for s in snaps], mode=[int(s.mode) for s in snaps],
+            custom_mode=[int(s.custom_mode) for s in snaps], landed_state=[int(s.landed_state) for s in snaps],
+            crashed=[bool(s.crashed) for s in snaps], pos_ned_m=arr("pos_ned_m", 3), vel_ned_mps=arr("vel_ned_mps", 3),
+            quat_wxyz=arr("quat_wxyz", 4), omega_body_radps=arr("omega_body_radps", 3),
+            specific_force_body_mps2=arr("specific_force_body_mps2", 3), home_ned_m=arr("home_ned_m", 3),
+            thrust_01=[s.thrust_01 for s in snaps], battery_voltage_v=[s.battery_voltage_v for s in snaps],
+            battery_current_a=[s.battery_current_a for s in snaps],
+            battery_remaining_pct=[s.battery_remaining_pct for s in snaps],
+            battery_consumed_mah=[s.battery_consumed_mah for s in snaps], prearm_ok=[bool(s.prearm_ok) for s in snaps],
+        )

@@ -27,6 +27,7 @@ from simulator.autopilot.api import (
     CommandResult,
     LandedState,
     MavResult,
+    SnapshotRows,
     VehicleSnapshot,
     denied,
     temporarily_rejected,
@@ -56,6 +57,8 @@ PARAM_DEFS = [
 # Read-only vehicle constants (min == max, so a set to another value is refused).
 _INFO_DEFS = ("VEH_MASS_KG", "THR_MAX_N", "HOVER_THR")
 _MAX_RATE_SP_RADPS = 20.0
+_CUSTOM_MODE = np.array([modes.encode(m) for m in sorted(FlightMode)], dtype=np.int64)  # by FlightMode value
+_TILT_PREARM_RAD = float(np.radians(30))
 
 
 class Autopilot:
@@ -459,6 +462,55 @@ class Autopilot:
         if self.mode[i] == FlightMode.LAND or (self.mode[i] == FlightMode.RTL and self.rtl_phase[i] == 2):
             return LandedState.LANDING
         return LandedState.IN_AIR
+
+    def landed_states(self, rows: np.ndarray) -> np.ndarray:
+        """`landed_state(i)` for each drone in rows, vectorised (int MAV_LANDED_STATE values)."""
+        mode = self.mode[rows]
+        out = np.full(len(rows), int(LandedState.IN_AIR), dtype=np.int64)
+        landing = (mode == FlightMode.LAND) | ((mode == FlightMode.RTL) & (self.rtl_phase[rows] == 2))
+        out[landing] = int(LandedState.LANDING)
+        out[mode == FlightMode.TAKEOFF] = int(LandedState.TAKEOFF)
+        out[self.physics.landed[rows] | ~self.armed[rows]] = int(LandedState.ON_GROUND)
+        return out
+
+    def prearm_ok_rows(self, rows: np.ndarray, soc: np.ndarray | None = None) -> np.ndarray:
+        """`prearm_ok(i)` for each drone in rows, vectorised (bool)."""
+        ph = self.physics
+        soc = self.battery.remaining()[rows] if soc is None else soc
+        crit = self.p.per_drone("BAT_CRIT_THR")[rows]
+        tilt = quat.tilt_rad(ph.quat_wxyz[rows])
+        return ~ph.crashed[rows] & ~(soc <= crit) & ~(tilt > _TILT_PREARM_RAD) & ph.landed[rows]
+
+    def snapshot_rows(self, rows: np.ndarray) -> SnapshotRows:
+        """The telemetry fields of `snapshot(i)` for all drones in rows at once (no `extra`)."""
+        ph = self.physics
+        rows = np.asarray(rows, dtype=np.intp)
+        soc = self.battery.remaining()[rows]
+        mode = self.mode[rows]
+        return SnapshotRows(
+            rows=rows.tolist(),
+            armed=self.armed[rows].tolist(),
+            mode=mode.tolist(),
+            custom_mode=_CUSTOM_MODE[mode].tolist(),
+            landed_state=self.landed_states(rows).tolist(),
+            crashed=ph.crashed[rows].tolist(),
+            pos_ned_m=ph.pos_ned_m[rows],
+            vel_ned_mps=ph.vel_ned_mps[rows],
+            quat_wxyz=ph.quat_wxyz[rows],
+            omega_body_radps=ph.omega_body_radps[rows],
+            specific_force_body_mps2=ph.specific_force_body_mps2[rows],
+            home_ned_m=self.home_ned_m[rows],
+            thrust_01=(self.thrust_sp_N[rows] / self.airframe.max_thrust_N).tolist(),
+            battery_voltage_v=self.battery.voltage_v[rows].tolist(),
+            battery_current_a=self.battery.current_a[rows].tolist(),
+            battery_remaining_pct=(100.0 * soc).tolist(),
+            battery_consumed_mah=self.battery.consumed_mah[rows].tolist(),
+            prearm_ok=self.prearm_ok_rows(rows, soc).tolist(),
+        )
+
+    def heartbeat_fields(self, i: int) -> tuple[int, bool, bool]:
+        """(custom_mode, armed, crashed) of drone i: all a HEARTBEAT needs."""
+        return int(_CUSTOM_MODE[self.mode[i]]), bool(self.armed[i]), bool(self.physics.crashed[i])
 
     def snapshot(self, i: int) -> VehicleSnapshot:
         ph = self.physics

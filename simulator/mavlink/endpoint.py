@@ -36,6 +36,7 @@ from simulator.mavlink.telemetry import (
     STREAMS,
     Origin,
     StateBatch,
+    heartbeat_values,
     sensor_payloads,
 )
 from simulator.mavlink.tlog import TlogWriter
@@ -75,6 +76,8 @@ _SEV_INFO = M.MAV_SEVERITY_INFO
 _CMD_PARAMS = struct.Struct("<7f")
 _OUTPUT_RE = re.compile(r"\{\s*(?:(\d+)\s*\+\s*)?(i|sysid)\s*\}")
 MAX_DATAGRAMS_PER_POLL = 2000  # per socket per poll() call
+KEEPALIVE_CHECK_S = 0.05  # wall: how often poll() looks for drones whose keep-alive heartbeat is due
+NO_ANSWER_MS = -1  # answer_ms(): no accepted SET_ATTITUDE_TARGET yet
 _SAT = M.MAVLink_set_attitude_target_message
 _SAT_ID = bytes((M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET & 0xFF, M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET >> 8, 0))
 _SAT_EXTRA = bytes((_SAT.crc_extra,))
@@ -168,6 +171,8 @@ class MavlinkEndpoints:
         self._closed = False
         out_templates = list(outputs)
         self._drones: list[_Drone] = []
+        self._dirty: list[_Drone] = []  # drones with queued frames (flushed once per poll/send_due)
+        self._param_streaming: dict[int, _Drone] = {}  # drones in a paced PARAM_REQUEST_LIST answer
         self._by_fd: dict[int, _Drone] = {}
         self._poller = select.poll()
         try:
@@ -208,6 +213,11 @@ class MavlinkEndpoints:
         self._next_due = np.zeros((self.n, ns))
         self._local_pos_col = [s.msg_id for s in STREAMS].index(M.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
         self._local_pos_sent_t = np.full(self.n, -np.inf)
+        # lockstep bookkeeping for the runner, as arrays (O(1) numpy per poll instead of a loop over drones)
+        self._local_pos_sent_ms = np.full(self.n, np.iinfo(np.int64).min, dtype=np.int64)
+        self._answer_ms = np.full(self.n, NO_ANSWER_MS, dtype=np.int64)
+        self._last_hb_wall = np.full(self.n, -np.inf)
+        self._next_keepalive_check = -math.inf
         self._std = np.tile(np.array(STD_DEFAULTS), (self.n, 1))
         self._sensor_cols = {s.sensor: k for k, s in enumerate(STREAMS) if s.sensor}
         self._last_refresh_t = -math.inf
@@ -255,6 +265,17 @@ class MavlinkEndpoints:
         """Sim time (time_boot_ms / 1000) of the last accepted SET_ATTITUDE_TARGET for drone i."""
         return self._drones[i].last_sp_t
 
+    def answer_ms(self) -> np.ndarray:
+        """(n,) int64 time_boot_ms of each drone's last accepted SET_ATTITUDE_TARGET (NO_ANSWER_MS if none).
+
+        The live array (read it, do not write it): what the lockstep barrier compares per poll.
+        """
+        return self._answer_ms
+
+    def state_sent_ms(self) -> np.ndarray:
+        """(n,) int64 round(1000 * sim time) of the last LOCAL_POSITION_NED sent per drone (live array)."""
+        return self._local_pos_sent_ms
+
     def poll(self, t_s: float) -> int:
         """Read and handle all pending datagrams at sim time t_s; returns the number of valid frames."""
         if self._closed:
@@ -274,12 +295,17 @@ class MavlinkEndpoints:
                     continue
                 handled += self._on_datagram(d, data, addr, t_s)
         wall = time.monotonic()
-        for d in self._drones:
-            if d.param_next is not None:
+        if self._param_streaming:
+            for d in list(self._param_streaming.values()):
                 self._stream_params(d)
-            if wall - d.last_hb_wall >= 1.0 and self._rate_hz[d.i, 0] > 0 and self._override_us[d.i, 0] >= 0:
-                # keep-alive: stock GCSs drop a vehicle after ~3.5 s without heartbeat (wall clock)
-                self.send_message(d.i, M.MAVLINK_MSG_ID_HEARTBEAT, t_s)
+        if wall >= self._next_keepalive_check:
+            # keep-alive: stock GCSs drop a vehicle after ~3.5 s without heartbeat (wall clock); the
+            # HEARTBEAT needs three fields, no state batch (at RTF 0.1 this runs for every drone each
+            # wall second)
+            self._next_keepalive_check = wall + KEEPALIVE_CHECK_S
+            due = (wall - self._last_hb_wall >= 1.0) & (self._rate_hz[:, 0] > 0) & (self._override_us[:, 0] >= 0)
+            for i in np.flatnonzero(due).tolist():
+                self._keepalive_heartbeat(self._drones[i], t_s, wall)
         self._flush_all()
         self._maintain(wall)
         return handled
@@ -311,7 +337,9 @@ class MavlinkEndpoints:
             due[:, ~STATE_COLS] = False
         if due.any():
             n_frames += self._send_streams(t_s, due, sensors or {})
-            self._local_pos_sent_t[due[:, self._local_pos_col]] = t_s
+            lp = due[:, self._local_pos_col]
+            self._local_pos_sent_t[lp] = t_s
+            self._local_pos_sent_ms[lp] = int(round(t_s * 1000))
             nd = self._next_due
             nd[due] += self._interval_s[due]
             lag = due & (nd <= t_s + 1e-6)
@@ -375,7 +403,7 @@ class MavlinkEndpoints:
             batch = self._batch(np.array([i]), t_s, self._aux_model)
             ok = self._emit_values(d, MSG_CLASS[msg_id], STATE_BUILDERS[msg_id](batch, 0), t_s)
             if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT and ok:
-                d.last_hb_wall = time.monotonic()
+                self._mark_heartbeat(d, time.monotonic())
             return ok
         if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             z8 = (0,) * 8
@@ -552,6 +580,7 @@ class MavlinkEndpoints:
         r = self.autopilot.set_attitude_target(d.i, t_sp, int(type_mask), tuple(q), tuple(rates), thrust)
         if r.ok:
             d.last_sp_t = t_sp
+            self._answer_ms[d.i] = int(round(t_sp * 1000))
         else:
             d.counters["rejected_setpoints"] += 1
 
@@ -574,6 +603,7 @@ class MavlinkEndpoints:
 
     def _on_param_request_list(self, d: _Drone, m: Any, t_s: float) -> None:
         d.param_next = 0  # (re)start the paced list; see _stream_params
+        self._param_streaming[d.i] = d
 
     def _on_param_request_read(self, d: _Drone, m: Any, t_s: float) -> None:
         table = d.params
@@ -620,6 +650,8 @@ class MavlinkEndpoints:
         for idx in range(k, end):
             self._emit_param(d, idx, self._t_s)
         d.param_next = end if end < count else None
+        if d.param_next is None:
+            self._param_streaming.pop(d.i, None)
 
     def _emit_param(self, d: _Drone, index: int, t_s: float) -> None:
         self._emit(d, d.enc.pack_raw(M.MAVLink_param_value_message, d.params.payload(index)), t_s)
@@ -658,8 +690,27 @@ class MavlinkEndpoints:
     # ------------------------------------------------------------------ sending
 
     def _batch(self, rows: np.ndarray, t_s: float, model: SensorModel) -> StateBatch:
-        snaps = [self.autopilot.snapshot(int(i)) for i in rows]
+        many = getattr(self.autopilot, "snapshot_rows", None)
+        if many is not None:  # one vectorised pass over the autopilot's arrays
+            snaps = many(rows)
+        else:
+            snaps = [self.autopilot.snapshot(int(i)) for i in rows]
         return StateBatch(t_s, rows, snaps, model, self._std, self.origin, self.wall0_s)
+
+    def _mark_heartbeat(self, d: _Drone, wall: float) -> None:
+        d.last_hb_wall = wall
+        self._last_hb_wall[d.i] = wall
+
+    def _keepalive_heartbeat(self, d: _Drone, t_s: float, wall: float) -> None:
+        ap = self.autopilot
+        fields = getattr(ap, "heartbeat_fields", None)
+        if fields is not None:
+            values = heartbeat_values(*fields(d.i))
+        else:
+            s = ap.snapshot(d.i)
+            values = heartbeat_values(int(s.custom_mode), bool(s.armed), bool(s.crashed))
+        if self._emit_values(d, MSG_CLASS[M.MAVLINK_MSG_ID_HEARTBEAT], values, t_s):
+            self._mark_heartbeat(d, wall)
 
     def _send_streams(self, t_s: float, due: np.ndarray, sensors: Mapping[str, Mapping[int, Any]]) -> int:
         rows = np.flatnonzero(due[:, STATE_COLS].any(axis=1))
@@ -687,7 +738,7 @@ class MavlinkEndpoints:
             if self._emit_values(d, MSG_CLASS[s.msg_id], STATE_BUILDERS[s.msg_id](batch, pos_of[i]), t_s):
                 n_frames += 1
                 if k == 0:
-                    d.last_hb_wall = wall
+                    self._mark_heartbeat(d, wall)
         return n_frames
 
     def _pop_events(self, t_s: float) -> int:
@@ -739,12 +790,18 @@ class MavlinkEndpoints:
         return True
 
     def _emit(self, d: _Drone, frame: bytes, t_s: float) -> None:
+        if not d.out:
+            self._dirty.append(d)
         d.out.append(frame)
         if d.tlog is not None:
             d.tlog.write(t_s, frame)
 
     def _flush_all(self) -> None:
-        for d in self._drones:
+        dirty = self._dirty
+        if not dirty:
+            return
+        self._dirty = []
+        for d in dirty:
             if d.out:
                 self._flush(d)
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from simulator.autopilot.api import LandedState, VehicleSnapshot
+from simulator.autopilot.api import LandedState, SnapshotRows, VehicleSnapshot
 from simulator.autopilot.params import ParamDef
 from simulator.sensors.noise import Measured, SensorModel, Truth
 
@@ -133,26 +133,36 @@ def pressure_hpa(alt_amsl_m: np.ndarray) -> np.ndarray:
 
 
 class StateBatch:
-    """Noisy telemetry quantities for a set of drones at one sim time, as Python lists per row."""
+    """Noisy telemetry quantities for a set of drones at one sim time, as Python lists per row.
+
+    `snaps` is either per-drone `VehicleSnapshot`s or their columns (`SnapshotRows`, what
+    `Autopilot.snapshot_rows` builds in one pass); the payloads are the same bytes either way.
+    """
 
     def __init__(
-        self, t_s: float, rows: np.ndarray, snaps: Sequence[VehicleSnapshot], model: SensorModel,
+        self, t_s: float, rows: np.ndarray, snaps: Sequence[VehicleSnapshot] | SnapshotRows, model: SensorModel,
         std: np.ndarray, origin: Origin, wall0_s: float,
     ) -> None:
         self.t_s = t_s
         self.t_ms = int(t_s * 1000.0) & 0xFFFFFFFF
         self.t_us = max(int(t_s * 1e6), 0)
         self.unix_us = int((wall0_s + t_s) * 1e6)
-        self.snaps = snaps
-        truth = Truth(
-            np.array([s.pos_ned_m for s in snaps], dtype=float).reshape(-1, 3),
-            np.array([s.vel_ned_mps for s in snaps], dtype=float).reshape(-1, 3),
-            np.array([s.quat_wxyz for s in snaps], dtype=float).reshape(-1, 4),
-            np.array([s.omega_body_radps for s in snaps], dtype=float).reshape(-1, 3),
-            np.array([s.specific_force_body_mps2 for s in snaps], dtype=float).reshape(-1, 3),
-        )
+        cols = snaps if isinstance(snaps, SnapshotRows) else SnapshotRows.from_snapshots(snaps)
+        self.snaps = cols
+        self.armed = cols.armed
+        self.custom_mode = cols.custom_mode
+        self.landed_state = cols.landed_state
+        self.crashed = cols.crashed
+        self.prearm_ok = cols.prearm_ok
+        self.thrust_01 = cols.thrust_01
+        self.battery_voltage_v = cols.battery_voltage_v
+        self.battery_current_a = cols.battery_current_a
+        self.battery_remaining_pct = cols.battery_remaining_pct
+        self.battery_consumed_mah = cols.battery_consumed_mah
+        truth = Truth(cols.pos_ned_m, cols.vel_ned_mps, cols.quat_wxyz, cols.omega_body_radps,
+                      cols.specific_force_body_mps2)
         me: Measured = model.measure(rows, truth, std)
-        home = np.array([s.home_ned_m for s in snaps], dtype=float).reshape(-1, 3)
+        home = cols.home_ned_m
         lat, lon, alt = origin.to_global(me.pos_ned_m)
         hlat, hlon, halt = origin.to_global(home)
         baro_amsl = origin.alt_m + me.baro_alt_m
@@ -193,28 +203,32 @@ class StateBatch:
 # --- builders: (batch, row) -> payload tuple in wire order ---------------------------------------
 
 
-def b_heartbeat(b: StateBatch, r: int) -> tuple:
-    s = b.snaps[r]
-    if s.crashed:
+def heartbeat_values(custom_mode: int, armed: bool, crashed: bool) -> tuple:
+    """HEARTBEAT payload from the three fields it needs (the wall-clock keep-alive uses it directly)."""
+    if crashed:
         status = M.MAV_STATE_CRITICAL
-    elif s.armed:
+    elif armed:
         status = M.MAV_STATE_ACTIVE
     else:
         status = M.MAV_STATE_STANDBY
-    return (s.custom_mode & 0xFFFFFFFF, M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4,
-            base_mode_for(s.custom_mode, s.armed), status, 3)
+    return (custom_mode & 0xFFFFFFFF, M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4,
+            base_mode_for(custom_mode, armed), status, 3)
+
+
+def b_heartbeat(b: StateBatch, r: int) -> tuple:
+    return heartbeat_values(b.custom_mode[r], b.armed[r], b.crashed[r])
 
 
 def b_sys_status(b: StateBatch, r: int) -> tuple:
-    s = b.snaps[r]
     health = SENSORS_PRESENT
-    if not s.prearm_ok:
+    if not b.prearm_ok[r]:
         health &= ~M.MAV_SYS_STATUS_PREARM_CHECK
-    if s.crashed:
+    if b.crashed[r]:
         health &= ~_UNHEALTHY_WHEN_CRASHED
     return (SENSORS_PRESENT, SENSORS_PRESENT, health, 0,
-            _clamp_int(s.battery_voltage_v * 1000.0, 0, 65534), _clamp_int(s.battery_current_a * 100.0, -1, 32767),
-            0, 0, 0, 0, 0, 0, _clamp_int(s.battery_remaining_pct, -1, 100), 0, 0, 0)
+            _clamp_int(b.battery_voltage_v[r] * 1000.0, 0, 65534),
+            _clamp_int(b.battery_current_a[r] * 100.0, -1, 32767),
+            0, 0, 0, 0, 0, 0, _clamp_int(b.battery_remaining_pct[r], -1, 100), 0, 0, 0)
 
 
 def b_attitude(b: StateBatch, r: int) -> tuple:
@@ -247,13 +261,12 @@ def b_gps_raw(b: StateBatch, r: int) -> tuple:
 
 
 def b_vfr_hud(b: StateBatch, r: int) -> tuple:
-    s = b.snaps[r]
     return (b.gs[r], b.gs[r], b.baro_amsl[r], -b.vel[r][2], b.hdg[r] // 100,
-            _clamp_int(s.thrust_01 * 100.0, 0, 100))
+            _clamp_int(b.thrust_01[r] * 100.0, 0, 100))
 
 
 def b_extended_sys_state(b: StateBatch, r: int) -> tuple:
-    return (M.MAV_VTOL_STATE_UNDEFINED, int(b.snaps[r].landed_state))
+    return (M.MAV_VTOL_STATE_UNDEFINED, b.landed_state[r])
 
 
 def b_home_position(b: StateBatch, r: int) -> tuple:
@@ -266,17 +279,16 @@ _U16MAX = 65535
 
 
 def b_battery_status(b: StateBatch, r: int) -> tuple:
-    s = b.snaps[r]
-    pct = s.battery_remaining_pct
+    pct = b.battery_remaining_pct[r]
     if pct <= 10.0:
         charge = M.MAV_BATTERY_CHARGE_STATE_CRITICAL
     elif pct <= 20.0:
         charge = M.MAV_BATTERY_CHARGE_STATE_LOW
     else:
         charge = M.MAV_BATTERY_CHARGE_STATE_OK
-    cells = (_clamp_int(s.battery_voltage_v * 1000.0, 0, 65534),) + (_U16MAX,) * 9
-    return (_clamp_int(s.battery_consumed_mah, -1, 2**31 - 1), -1, 32767, *cells,
-            _clamp_int(s.battery_current_a * 100.0, -1, 32767), 0, M.MAV_BATTERY_FUNCTION_ALL,
+    cells = (_clamp_int(b.battery_voltage_v[r] * 1000.0, 0, 65534),) + (_U16MAX,) * 9
+    return (_clamp_int(b.battery_consumed_mah[r], -1, 2**31 - 1), -1, 32767, *cells,
+            _clamp_int(b.battery_current_a[r] * 100.0, -1, 32767), 0, M.MAV_BATTERY_FUNCTION_ALL,
             M.MAV_BATTERY_TYPE_LIPO, _clamp_int(pct, -1, 100), 0, charge, 0, 0, 0, 0, 0, 0)
 
 
