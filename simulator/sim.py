@@ -103,10 +103,11 @@ class Simulation:
     def _check_drone_collisions(self) -> None:
         ph = self.physics
         active = ~ph.crashed & ~ph.landed
-        if active.sum() >= 2:
-            self.min_distance_m = min(self.min_distance_m, collisions.min_pairwise_distance(ph.pos_ned_m, active))
-        pairs = collisions.colliding_pairs(ph.pos_ned_m, self.airframe.collision_radius_m, active)
-        for i, j in np.asarray(pairs).reshape(-1, 2):
+        # one compiled pass, equal to min_pairwise_distance + colliding_pairs (tested)
+        dmin, pairs = collisions.min_distance_and_pairs(ph.pos_ned_m, self.airframe.collision_radius_m, active)
+        if dmin < self.min_distance_m:
+            self.min_distance_m = dmin
+        for i, j in pairs.tolist():
             key = (int(min(i, j)), int(max(i, j)))
             if key in self._pair_seen:
                 continue

@@ -9,6 +9,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from simulator.physics._numba import jit
+
 BRUTE_FORCE_MAX_N = 128
 
 
@@ -98,3 +100,65 @@ def spheres_hit_boxes(
     hit = np.sum((closest - pos[:, None, :]) ** 2, axis=-1) <= radius_m * radius_m
     first = np.argmax(hit, axis=1)
     return np.where(hit.any(axis=1), first, -1)
+
+
+# ---- compiled fast path for the simulator's per-10-ms check -----------------------------------
+
+@jit
+def _sweep_kernel(pos, order, dist2, dist, sqrt_rule, pairs_out):  # noqa: ANN001, ANN202
+    """Sort-and-sweep over x: (min squared distance over all pairs, number of close pairs).
+
+    `order` lists the candidate drones by ascending x. A pair is close when d2 < dist2
+    (sqrt_rule False, the dense rule of pairs_within) or sqrt(d2) < dist (sqrt_rule True, the
+    cKDTree rule). d2 = (dx*dx + dy*dy) + dz*dz, the same operations in the same order as the
+    numpy reference, and d2 >= dx*dx in floating point, so stopping the sweep once dx*dx exceeds
+    both the best d2 and dist2 misses nothing. Pairs beyond len(pairs_out) are counted, not stored.
+    """
+    m = order.shape[0]
+    best = np.inf
+    count = 0
+    cap = pairs_out.shape[0]
+    for a in range(m):
+        i = order[a]
+        xi, yi, zi = pos[i, 0], pos[i, 1], pos[i, 2]
+        for b in range(a + 1, m):
+            j = order[b]
+            dx = xi - pos[j, 0]
+            dxx = dx * dx
+            if dxx > best and dxx > dist2:
+                break
+            dy = yi - pos[j, 1]
+            dz = zi - pos[j, 2]
+            d2 = (dxx + dy * dy) + dz * dz
+            if d2 < best:
+                best = d2
+            close = np.sqrt(d2) < dist if sqrt_rule else d2 < dist2
+            if close:
+                if count < cap:
+                    pairs_out[count, 0] = min(i, j)
+                    pairs_out[count, 1] = max(i, j)
+                count += 1
+    return best, count
+
+
+def min_distance_and_pairs(pos_m: np.ndarray, radius_m: float,
+                           active: np.ndarray | None = None) -> tuple[float, np.ndarray]:
+    """(min_pairwise_distance(pos, active), colliding_pairs(pos, radius, active)) in one compiled pass.
+
+    Bit-identical to the two reference functions (tests/unit/test_physics_collisions.py), and
+    O(n k) instead of O(n^2) numpy temporaries or two cKDTree builds.
+    """
+    pos = np.ascontiguousarray(np.asarray(pos_m, dtype=np.float64).reshape(-1, 3))
+    idx = np.arange(pos.shape[0]) if active is None else np.flatnonzero(np.asarray(active, dtype=bool))
+    if idx.size < 2:
+        return float(np.inf), np.zeros((0, 2), dtype=np.intp)
+    order = idx[np.argsort(pos[idx, 0], kind="stable")].astype(np.intp)
+    dist = 2.0 * radius_m
+    buf = np.empty((4 * idx.size + 16, 2), dtype=np.intp)
+    best, count = _sweep_kernel(pos, order, dist * dist, dist, idx.size > BRUTE_FORCE_MAX_N, buf)
+    if count > buf.shape[0]:  # a pile-up: let the reference build the list
+        return float(np.sqrt(best)), colliding_pairs(pos, radius_m, active)
+    pairs = buf[:count]
+    if count > 1:
+        pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+    return float(np.sqrt(best)), pairs

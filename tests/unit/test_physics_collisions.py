@@ -59,3 +59,22 @@ def test_ground_and_boxes():
     hi = np.array([[6, 6, -4.0], [1, 1, -0.3]])
     assert C.spheres_hit_boxes(pos, 0.25, lo, hi).tolist() == [-1, 1, 0, -1]
     assert C.spheres_hit_boxes(pos, 0.25, np.zeros((0, 3)), np.zeros((0, 3))).tolist() == [-1] * 4
+
+
+@pytest.mark.parametrize("n", [0, 1, 2, 7, 50, 128, 129, 400])
+@pytest.mark.parametrize("spread", [3.0, 30.0])
+def test_compiled_scan_equals_reference(n, spread):
+    """min_distance_and_pairs (compiled sweep, the simulator's hot path) is bit-identical to
+    min_pairwise_distance + colliding_pairs (numpy dense below BRUTE_FORCE_MAX_N, cKDTree above)."""
+    rng = np.random.default_rng(n + int(spread))
+    for trial in range(5):
+        pos = rng.uniform(-spread, spread, (n, 3))
+        if n > 3 and trial == 1:
+            pos[:, 0] = np.round(pos[:, 0])  # many equal x: the sweep's ties
+        active = rng.random(n) > 0.2 if trial % 2 else None
+        dmin, pairs = C.min_distance_and_pairs(pos, 0.4, active)
+        want_min = C.min_pairwise_distance(pos, active)
+        want_pairs = C.colliding_pairs(pos, 0.4, active)
+        assert dmin == want_min or (np.isinf(dmin) and np.isinf(want_min))
+        assert pairs.dtype == want_pairs.dtype
+        np.testing.assert_array_equal(pairs, want_pairs)
