@@ -117,6 +117,7 @@ class HostReceiver:
         self._index = {d: r for r, d in enumerate(ids)}
         self._ri_of = np.full(n, -1, dtype=np.int64)  # drone id -> hosted index or -1
         self._ri_of[self._rid] = np.arange(R)
+        self._ri_list = self._ri_of.tolist()
         self._others = np.ones((n, R), dtype=np.int64)  # [j, r] = 1 if receiver r is not sender j
         self._others[self._rid, np.arange(R)] = 0
         self._n_others = self._others.sum(axis=1).tolist()
@@ -138,6 +139,8 @@ class HostReceiver:
         self._ge_bad = np.zeros((n, R), dtype=bool)
         self._draws: dict[tuple[int, int], tuple[int, tuple[np.ndarray, ...]]] = {}
         self._key_ids: dict[str, int] = {}
+        self._sent_pend = [0] * n
+        self._sent_dirty = False
         # neighbour tables: (receiver, sender)
         self._ht = np.full((R, n), -_INF)  # send time of the held entry, -inf none
         self._hs = np.full((R, n), -1, dtype=np.int64)
@@ -182,8 +185,16 @@ class HostReceiver:
 
     # --- public API ------------------------------------------------------------------------
     def counters(self, receiver_id: int) -> BusCounters:
-        """Live counters of one hosted receiver (the same object every call)."""
+        """Counters of one hosted receiver: the same object every call, up to date after every
+        `counters()` or `deliver()` call (the `sent` counts of the ingests since are added then)."""
+        if self._sent_dirty:
+            self._flush_sent()
         return self._counters[self._index[receiver_id]]
+
+    def _flush_sent(self) -> None:
+        self._cnt[_SENT] += np.array(self._sent_pend, dtype=np.int64)[None, :] * self._others.T
+        self._sent_pend = [0] * self.n
+        self._sent_dirty = False
 
     def pending(self, receiver_id: int) -> int:
         """Messages queued for this receiver, not resolved yet (== BusReceiver.n_pending)."""
@@ -310,7 +321,8 @@ class HostReceiver:
                     return "replay"
             elif seq - last > 1:
                 self._cnt[_GAPS, :, j] += (seq - last - 1) * self._others[j]
-        self._cnt[_SENT, :, j] += self._others[j]
+        self._sent_pend[j] += 1  # added to the (R, n) counters by _flush_sent
+        self._sent_dirty = True
         p = self.link
         lost = None
         if p.p_loss > 0:
@@ -342,19 +354,22 @@ class HostReceiver:
                 over = True
         self._last_seq[j] = seq
         self._last_t[j] = t_s
-        if p.jitter_s > 0:
-            i, (jit,) = self._block(j, seq, STREAM_JITTER)
-            t_del = t_s + p.latency_s + jit[i]
-            tk = np.where(t_del > t_s, t_del, math.nextafter(t_s, _INF))
-        else:
-            t_del = t_s + p.latency_s + 0.0
-            tk = t_del if t_del > t_s else math.nextafter(t_s, _INF)
         m = self._M
         if m == self._cap:
             self._alloc(2 * self._cap)
         row = self._tk[m]
-        row[:] = tk
-        rj = self._ri_of[j]
+        base = t_s + p.latency_s
+        if p.jitter_s > 0:
+            i, (jit,) = self._block(j, seq, STREAM_JITTER)
+            if base > t_s:  # then every t_deliver > t_send
+                np.add(base, jit[i], out=row)
+            else:
+                t_del = base + jit[i]
+                row[:] = np.where(t_del > t_s, t_del, math.nextafter(t_s, _INF))
+        else:
+            t_del = base + 0.0
+            row[:] = t_del if t_del > t_s else math.nextafter(t_s, _INF)
+        rj = self._ri_list[j]
         if rj >= 0:
             row[rj] = _INF  # own messages are ignored
         if lost is not None:
@@ -381,6 +396,8 @@ class HostReceiver:
 
         Due: t_deliver <= t_now_s AND t_send < t_now_s (the same rule as BusReceiver.deliver).
         """
+        if self._sent_dirty:
+            self._flush_sent()
         M = self._M
         if M == 0:
             return 0
