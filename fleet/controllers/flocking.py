@@ -245,3 +245,82 @@ def flocking_accel_all(
     valid = ~np.eye(n, dtype=bool)
     ua, ub, ug = flocking_terms(q, p, qj, pj, valid, leader_q, leader_p, leader_u, gamma, prm)
     return limit_norm(ua + ub + ug, prm.a_max_mps2)
+
+
+def flocking_accel_batch(
+    q_i: np.ndarray,
+    p_i: np.ndarray,
+    q_j: np.ndarray,
+    p_j: np.ndarray,
+    counts: np.ndarray,
+    leader_q: np.ndarray,
+    leader_p: np.ndarray,
+    leader_u: np.ndarray,
+    gamma: np.ndarray,
+    prm: FlockingParams,
+) -> np.ndarray:
+    """Many agents' :func:`flocking_accel_one` at once: (B, 3) out, bit-identical row by row.
+
+    Row b is ``flocking_accel_one(q_i[b], p_i[b], q_j[b, :counts[b]], p_j[b, :counts[b]],
+    leader_q[b], leader_p[b], leader_u[b], gamma[b], prm)``: q_j, p_j (B, K, 3) hold each agent's
+    neighbours left-aligned (all finite; padding ignored). Agents with the same neighbour count
+    are computed together with the same numpy operations as the one-agent function (a reduction
+    over k sums exactly the same K numbers in the same kernel), so the result does not depend on
+    how agents are grouped; an agent with a coincident neighbour (r <= 1e-9) takes the scalar path.
+    """
+    q_i = np.asarray(q_i, dtype=float)
+    p_i = np.asarray(p_i, dtype=float)
+    nb = q_i.shape[0]
+    counts = np.asarray(counts, dtype=np.int64).reshape(nb)
+    u = np.zeros((nb, 3))
+    scalar: list[int] = []
+    for k in np.unique(counts):
+        k = int(k)
+        if k == 0:
+            continue
+        rows = np.flatnonzero(counts == k)
+        dq = q_j[rows, :k] - q_i[rows, None, :]
+        dp = p_j[rows, :k] - p_i[rows, None, :]
+        r = np.sqrt(np.einsum("bkd,bkd->bk", dq, dq))
+        good = (r > 1e-9).all(axis=1)
+        if not good.all():
+            scalar.extend(rows[~good].tolist())
+            rows, dq, dp, r = rows[good], dq[good], dp[good], r[good]
+            if not rows.size:
+                continue
+        m = rows.size
+        inside = r <= prm.d_max_m
+        w = np.where(inside, ((1.0 + r * r) ** -prm.beta - (1.0 + prm.d_max_m**2) ** -prm.beta) / prm.alpha, 0.0)
+        a_ij = r < prm.d_max_m
+        inner = np.einsum("bkd,bkd->bk", dp, dq)
+        c1 = np.where(a_ij, prm.sigma1 / (2.0 * r * r) * inner, 0.0)
+        spring = a_ij if prm.potential == "paper" else a_ij & (r < prm.near_ratio * prm.R0_m)
+        c2 = np.where(spring, prm.sigma2 / (2.0 * r) * (r - prm.R0_m), 0.0)
+        if prm.coupling_dt_s > 0:
+            g_i = prm.k1 * w.sum(axis=1) + prm.k2 * prm.sigma1 / 2.0 * a_ij.sum(axis=1)
+            s_i = np.minimum(1.0, prm.coupling_cap / (prm.coupling_dt_s * np.maximum(g_i, 1e-12)))[:, None]
+            w = w * s_i
+            c1 = c1 * s_i
+        if prm.interaction_tau_s > 0:
+            g_i = prm.k1 * w.sum(axis=1) + prm.k2 * prm.sigma1 / 2.0 * a_ij.sum(axis=1)
+            s_i = np.minimum(1.0, prm.coupling_cap / (prm.interaction_tau_s * np.maximum(g_i, 1e-12)))[:, None]
+            w, c1, c2 = w * s_i, c1 * s_i, c2 * s_i
+        u[rows] = (prm.k1 * np.matmul(w.reshape(m, 1, k), dp)[:, 0]
+                   + prm.k2 * np.matmul((c1 + c2).reshape(m, 1, k), dq)[:, 0])
+    lq = np.asarray(leader_q, dtype=float)
+    lp = np.asarray(leader_p, dtype=float)
+    lu = np.asarray(leader_u, dtype=float)
+    g = np.asarray(gamma, dtype=float).reshape(nb)
+    lead = (g != 0) & np.isfinite(lq).all(axis=1) & np.isfinite(lp).all(axis=1) & np.isfinite(lu).all(axis=1)
+    if lead.any():
+        li = np.flatnonzero(lead)
+        u[li] = u[li] + g[li, None] * (lu[li] - prm.k3 * (q_i[li] - lq[li]) - prm.k4 * (p_i[li] - lp[li]))
+    if prm.a_max_mps2 > 0:
+        nrm = np.sqrt(np.matmul(u[:, None, :], u[:, :, None])[:, 0, 0])
+        over = nrm > prm.a_max_mps2
+        if over.any():
+            u[over] = u[over] * (prm.a_max_mps2 / nrm[over])[:, None]
+    for b in scalar:
+        k = int(counts[b])
+        u[b] = flocking_accel_one(q_i[b], p_i[b], q_j[b, :k], p_j[b, :k], lq[b], lp[b], lu[b], float(g[b]), prm)
+    return u

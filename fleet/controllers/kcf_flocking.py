@@ -19,15 +19,16 @@ block(): x_hat (9,) [q, p, u] NED, NaN while uninitialised (neighbours ignore Na
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from operator import attrgetter
 from typing import Any, ClassVar
 
 import numpy as np
 
 from fleet.control.accel_to_attitude import attitude_fast
 from fleet.controllers.base import Controller, Neighbour, Observation, Setpoint, VehicleInfo, register
-from fleet.controllers.flocking import FlockingParams, flocking_accel_one
-from fleet.estimators.kcf import KalmanConsensusFilter
+from fleet.controllers.flocking import FlockingParams, flocking_accel_batch, flocking_accel_one
+from fleet.estimators.kcf import KalmanConsensusFilter, pack_rows, step_arrays_batch
 from fleet.scenario import Field, ScenarioError, register_controller_schema, validate_section
 
 KCF_SCHEMA: dict[str, Field] = {
@@ -66,6 +67,34 @@ KCF_SCHEMA: dict[str, Field] = {
     "dt_s": Field("float", 0.02, 1e-4, 1.0, doc="step assumed at the first tick"),
 }
 register_controller_schema("kcf", KCF_SCHEMA)
+
+
+_DRONE_ID, _T_S = attrgetter("drone_id"), attrgetter("t_s")
+_POS, _VEL, _BLOCK = attrgetter("pos_ned_m"), attrgetter("vel_ned_mps"), attrgetter("block")
+
+
+def _vec3_row(a: Any) -> tuple[np.ndarray, bool]:
+    v = np.asarray(a, dtype=float).ravel()
+    return (v, True) if v.shape == (3,) else (np.full(3, np.nan), False)
+
+
+def _block_row(a: Any) -> tuple[np.ndarray, bool]:
+    v = np.asarray(a, dtype=float).ravel()
+    return (v[:9], True) if v.size >= 9 else (np.full(9, np.nan), False)
+
+
+def _gather(objs: list[Any], conv: Any, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rows conv(obj) for every obj, converting each distinct object (by identity) once."""
+    if not objs:
+        return np.zeros((0, width)), np.zeros(0, dtype=bool)
+    ids = list(map(id, objs))
+    uniq = dict(zip(ids, objs, strict=True))  # first-seen order; one object per id
+    index = {k: i for i, k in enumerate(uniq)}
+    rows = [conv(o) for o in uniq.values()]
+    vals = np.array([r[0] for r in rows])
+    flags = np.array([r[1] for r in rows])
+    sel = np.fromiter(map(index.__getitem__, ids), dtype=np.int64, count=len(ids))
+    return vals[sel], flags[sel]
 
 
 @register
@@ -107,7 +136,8 @@ class KcfFlockingController(Controller):
             return 1.0 if t_s - self._t_sensed <= self.p["sensed_hold_s"] else 0.0
         return 1.0 if np.linalg.norm(pos - x_hat[:3]) <= self.p["R_max_m"] else 0.0
 
-    def update(self, obs: Observation, neighbours: list[Neighbour]) -> Setpoint:
+    def _prelude(self, obs: Observation) -> tuple[float, float, np.ndarray | None]:
+        """Per-tick bookkeeping before the filter: (t, dt, the leader sample to fuse or None)."""
         t = float(obs.t_s)
         dt = self.p["dt_s"] if self._t_last is None else max(0.0, t - self._t_last)
         self._t_last = t
@@ -121,6 +151,19 @@ class KcfFlockingController(Controller):
             else:
                 self._t_sensed = t
                 self.last_z = z
+        return t, dt, z
+
+    def _attitude(self, u: np.ndarray) -> Setpoint:
+        v = self.vehicle
+        quat, thrust_01, u_lim = attitude_fast(
+            u, self.p["yaw_rad"], v.mass_kg, v.max_thrust_N, v.g_mps2,
+            math.radians(self.p["max_tilt_deg"]), self.p["min_thrust_01"] * v.max_thrust_N,
+        )
+        self.last_u = u_lim
+        return Setpoint(quat_wxyz=quat, thrust_01=thrust_01, body_rates_radps=None, accel_cmd_ned_mps2=u_lim.copy())
+
+    def update(self, obs: Observation, neighbours: list[Neighbour]) -> Setpoint:
+        t, dt, z = self._prelude(obs)
 
         max_age = self.p["neighbour_max_age_s"]
         nbs = [nb for nb in neighbours if nb.drone_id != self.drone_id]
@@ -151,13 +194,82 @@ class KcfFlockingController(Controller):
         vel = np.asarray(obs.vel_ned_mps, dtype=float)
         self.gamma = self._gamma(t, pos, x_hat)
         u = flocking_accel_one(pos, vel, qj, pj, x_hat[:3], x_hat[3:6], x_hat[6:9], self.gamma, self.flock)
-        v = self.vehicle
-        quat, thrust_01, u_lim = attitude_fast(
-            u, self.p["yaw_rad"], v.mass_kg, v.max_thrust_N, v.g_mps2,
-            math.radians(self.p["max_tilt_deg"]), self.p["min_thrust_01"] * v.max_thrust_N,
-        )
-        self.last_u = u_lim
-        return Setpoint(quat_wxyz=quat, thrust_01=thrust_01, body_rates_radps=None, accel_cmd_ned_mps2=u_lim.copy())
+        return self._attitude(u)
+
+    @classmethod
+    def update_batch(cls, ctrls: Sequence[Controller], obs: Sequence[Observation],
+                     neighbours: Sequence[list[Neighbour]]) -> list[Setpoint]:
+        """``[c.update(o, nb) ...]`` computed for the whole group at once, bit-identical to that loop.
+
+        The neighbour lists are read into flat arrays once (each distinct payload array converted
+        once: receivers of one batch share the decoded messages), the KCFs step as one stacked
+        filter (`step_arrays_batch`), the flocking law runs on (B, K) padded arrays
+        (`flocking_accel_batch`). Groups whose parameters differ, and subclasses that override
+        `update`, fall back to the loop.
+        """
+        nb = len(ctrls)
+        if not (nb == len(obs) == len(neighbours)):
+            raise ValueError(f"update_batch: {nb} controllers, {len(obs)} observations, {len(neighbours)} lists")
+        c0 = ctrls[0] if nb else None
+        if (nb < 2 or cls.update is not KcfFlockingController.update
+                or any(type(c) is not cls or c.p != c0.p for c in ctrls)):
+            return super().update_batch(ctrls, obs, neighbours)
+        p = c0.p
+        max_age = p["neighbour_max_age_s"]
+        t = np.empty(nb)
+        dt = np.empty(nb)
+        zs: list[np.ndarray | None] = []
+        flat: list[Neighbour] = []
+        cnt = np.empty(nb, dtype=np.int64)
+        me = np.empty(nb, dtype=np.int64)
+        for b, (c, o, nbs) in enumerate(zip(ctrls, obs, neighbours, strict=True)):
+            t[b], dt[b], z = c._prelude(o)
+            zs.append(z)
+            flat.extend(nbs)
+            cnt[b] = len(nbs)
+            me[b] = c.drone_id
+        owner = np.repeat(np.arange(nb), cnt)
+        m = len(flat)
+        ids = np.fromiter(map(_DRONE_ID, flat), dtype=np.int64, count=m)
+        keep = ids != me[owner]
+        if not keep.all():
+            flat = [flat[k] for k in np.flatnonzero(keep)]
+            owner = owner[keep]
+            m = len(flat)
+        age = t[owner] - np.fromiter(map(_T_S, flat), dtype=float, count=m)
+        fresh = np.isfinite(age) & (age <= max_age) & (age >= -1e-6)
+        age = np.maximum(age, 0.0)
+        blk, has_blk = _gather(list(map(_BLOCK, flat)), _block_row, 9)
+        qa, q_ok = _gather(list(map(_POS, flat)), _vec3_row, 3)
+        pa, p_ok = _gather(list(map(_VEL, flat)), _vec3_row, 3)
+        sel = has_blk & fresh
+        ests, k_est = pack_rows(owner, sel, blk, nb)
+        ages, _ = pack_rows(owner, sel, age, nb)
+        x_hat = step_arrays_batch([c.kcf for c in ctrls], dt, zs, ests, ages, k_est)
+
+        ok = fresh & q_ok & p_ok & np.isfinite(qa).all(axis=1) & np.isfinite(pa).all(axis=1)
+        with np.errstate(invalid="ignore"):  # rows with NaN are not selected
+            qj, k_fl = pack_rows(owner, ok, qa + pa * age[:, None], nb)  # extrapolate by age: q_j + p_j age
+        pj, _ = pack_rows(owner, ok, pa, nb)
+        pos = np.stack([np.asarray(o.pos_ned_m, dtype=float) for o in obs])
+        vel = np.stack([np.asarray(o.vel_ned_mps, dtype=float) for o in obs])
+        init = np.array([c.kcf.initialised for c in ctrls])
+        mode = p["gamma_mode"]
+        if mode == "always":
+            gamma = init.astype(float)
+        elif mode == "sensed":
+            gamma = np.array([1.0 if c.kcf.initialised and t[b] - c._t_sensed <= p["sensed_hold_s"] else 0.0
+                              for b, c in enumerate(ctrls)])
+        else:
+            d = pos - x_hat[:, :3]
+            dist = np.sqrt(np.matmul(d[:, None, :], d[:, :, None])[:, 0, 0])
+            gamma = np.where(init & (dist <= p["R_max_m"]), 1.0, 0.0)
+        u = flocking_accel_batch(pos, vel, qj, pj, k_fl, x_hat[:, :3], x_hat[:, 3:6], x_hat[:, 6:9], gamma, c0.flock)
+        out = []
+        for b, c in enumerate(ctrls):
+            c.gamma = float(gamma[b])
+            out.append(c._attitude(u[b]))
+        return out
 
     @staticmethod
     def _states_slow(nbs: list[Neighbour], fresh: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -184,3 +184,137 @@ class KalmanConsensusFilter:
                 self.kf.P *= self.p_max / lam
         self.kf.P = 0.5 * (self.kf.P + self.kf.P.T)
         return self.x
+
+
+def _config_key(f: KalmanConsensusFilter) -> tuple:
+    """What must be equal for filters to be stepped in one batch (model, noise, gains, limits)."""
+    return (f.H.tobytes(), f.H.shape, f.R.tobytes(), f.Q.tobytes(), f.mu, f.consensus_cap, f.max_age_s, f.p_max,
+            getattr(f.kf, "_alpha_sq", 1.0), f.kf.inv, f.kf.R.tobytes(), f.kf.H.tobytes())
+
+
+def pack_rows(owner: np.ndarray, sel: np.ndarray, vals: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rows vals[sel] grouped by owner (ascending) into (n, K, ...) left-aligned, zero padded; counts (n,)."""
+    o = owner[sel]
+    v = vals[sel]
+    cnt = np.bincount(o, minlength=n) if o.size else np.zeros(n, dtype=np.int64)
+    k = int(cnt.max()) if n else 0
+    out = np.zeros((n, k) + v.shape[1:])
+    if o.size:
+        start = np.cumsum(cnt) - cnt
+        out[o, np.arange(o.size) - start[o]] = v
+    return out, cnt
+
+
+def step_arrays_batch(filters: list[KalmanConsensusFilter], dt_s: np.ndarray, zs: list[np.ndarray | None],
+                      ests: np.ndarray, ages_s: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Many filters' :meth:`KalmanConsensusFilter.step_arrays` at once; returns their x (B, 9).
+
+    Row b is ``filters[b].step_arrays(dt_s[b], zs[b], ests[b, :counts[b]], ages_s[b, :counts[b]])``
+    and the result is bit-identical to that call: the same numpy operations on stacked arrays
+    (stacked matmul/inv/eigvalsh run the same BLAS/LAPACK kernel per matrix, the neighbour sum
+    accumulates rows in the same order). Filters with a different configuration than the first,
+    uninitialised ones and (B < 2) groups go through the scalar method. Each filter keeps its own
+    x and P; filterpy's diagnostics (x_prior, S, K, ...) are not kept on the batched path.
+    """
+    nb = len(filters)
+    out = np.full((nb, DIM), np.nan)
+    if nb == 0:
+        return out
+    ests = np.asarray(ests, dtype=float).reshape(nb, -1, DIM)
+    ages_s = np.asarray(ages_s, dtype=float).reshape(nb, -1)
+    counts = np.asarray(counts)
+    dt_s = np.asarray(dt_s, dtype=float).reshape(nb)
+    f0 = filters[0]
+    key0 = _config_key(f0)
+    m = f0.H.shape[0]
+    zv: list[np.ndarray | None] = []
+    for z in zs:
+        v = None
+        if z is not None:
+            v = np.asarray(z, dtype=float).ravel()
+            if v.shape != (m,) or not np.all(np.isfinite(v)):
+                v = None
+        zv.append(v)
+    col = np.arange(ests.shape[1])
+    ok = (col[None, :] < counts[:, None]) & np.isfinite(ests).all(axis=2) & np.isfinite(ages_s)
+    ok &= (ages_s <= f0.max_age_s) & (ages_s >= -1e-6)
+    owner = np.repeat(np.arange(nb), ests.shape[1])
+    xs, k_nb = pack_rows(owner, ok.ravel(), ests.reshape(-1, DIM), nb)
+    ag, _ = pack_rows(owner, ok.ravel(), ages_s.reshape(-1), nb)
+    a = np.where(ag > 1e-9, ag, 0.0)[:, :, None]
+    if xs.shape[1]:  # propagate to now, as step_arrays (padding rows stay 0)
+        q, p, u = xs[:, :, :3], xs[:, :, 3:6], xs[:, :, 6:]
+        xs = np.concatenate([q + p * a + 0.5 * u * a * a, p + u * a, u], axis=2)
+
+    vec = []
+    for b, f in enumerate(filters):
+        if nb < 2 or not f.initialised or (f is not f0 and _config_key(f) != key0):
+            out[b] = f.step_arrays(dt_s[b], zv[b], ests[b, :counts[b]], ages_s[b, :counts[b]])
+        else:
+            vec.append(b)
+    if not vec:
+        return out
+    idx = np.array(vec)
+    fl = [filters[b] for b in vec]
+    x = np.stack([f.kf.x for f in fl])  # (V, 9, 1)
+    P = np.stack([f.kf.P for f in fl])  # (V, 9, 9)
+    dt = dt_s[idx]
+    pr = np.flatnonzero(dt > 0)
+    if pr.size:
+        trans = [fl[k]._transition(float(dt[k])) for k in pr]
+        # C-ordered cores: np.dot of the (Fortran-ordered) F equals a C-ordered matmul, not an F-ordered one
+        F = np.ascontiguousarray(np.stack([tr[0] for tr in trans]))
+        Qd = np.stack([tr[1] for tr in trans])
+        for k, tr in zip(pr, trans, strict=True):
+            fl[k].kf.F, fl[k].kf.Q = tr
+        x[pr] = np.matmul(F, x[pr])
+        P[pr] = np.matmul(np.matmul(F, P[pr]), F.transpose(0, 2, 1)) + Qd
+
+    kv = k_nb[idx]
+    gains = np.zeros(len(vec))
+    cs = np.flatnonzero(kv > 0) if f0.mu > 0 else np.zeros(0, dtype=np.int64)
+    if cs.size:
+        xc = x[cs, :, 0]
+        kc = kv[cs]
+        disagreement = np.sum(xs[idx[cs]], axis=1) - kc[:, None] * xc
+        lam = np.linalg.eigvalsh(P[cs])[:, -1]
+        g = np.minimum(f0.mu * np.maximum(dt[cs], 0.0), f0.consensus_cap / (kc * np.maximum(lam, 1e-12)))
+        gains[cs] = g
+        x[cs, :, 0] = xc + g[:, None] * np.matmul(P[cs], disagreement[:, :, None])[:, :, 0]
+
+    up = [k for k, b in enumerate(vec) if zv[b] is not None]
+    innov = None
+    if up:
+        H, R = f0.kf.H, f0.kf.R
+        ui = np.array(up)
+        z = np.stack([zv[vec[k]] for k in up])[:, :, None]
+        xu, Pu = x[ui], P[ui]
+        y = z - np.matmul(H, xu)
+        PHT = np.matmul(Pu, H.T)
+        S = np.matmul(H, PHT) + R
+        SI = np.linalg.inv(S)
+        K = np.matmul(PHT, SI)
+        x[ui] = xu + np.matmul(K, y)
+        I_KH = f0.kf._I - np.matmul(K, H)
+        P[ui] = np.matmul(np.matmul(I_KH, Pu), I_KH.transpose(0, 2, 1)) + np.matmul(np.matmul(K, R),
+                                                                                   K.transpose(0, 2, 1))
+        innov = y[:, :, 0]
+
+    big = np.flatnonzero(np.trace(P, axis1=1, axis2=2) > f0.p_max)
+    if big.size:
+        lam = np.linalg.eigvalsh(P[big])[:, -1]
+        for k, lk in zip(big, lam, strict=True):
+            if lk > f0.p_max:
+                P[k] *= f0.p_max / float(lk)
+    P = 0.5 * (P + P.transpose(0, 2, 1))
+    for k, f in enumerate(fl):
+        f.kf.x = x[k]
+        f.kf.P = P[k]
+        f.last_n_neighbours = int(kv[k])
+        f.last_consensus_gain = gains[k]
+    if innov is not None:
+        for j, k in enumerate(up):
+            fl[k].kf.y = innov[j][:, None]
+            fl[k].last_innovation = innov[j].copy()
+    out[idx] = x[:, :, 0]
+    return out

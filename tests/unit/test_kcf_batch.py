@@ -1,0 +1,188 @@
+"""KcfFlockingController.update_batch equals the per-drone update loop (the scalar reference)."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+
+from fleet.controllers import make_controller
+from fleet.controllers.base import Controller, Neighbour, Observation, VehicleInfo
+from fleet.controllers.flocking import FlockingParams, flocking_accel_batch, flocking_accel_one
+from fleet.estimators.kcf import KalmanConsensusFilter, pack_rows, step_arrays_batch
+
+VEH = VehicleInfo(mass_kg=1.5, max_thrust_N=30.0)
+PARAMS = {"interaction_tau_s": 0.125, "coupling_cap": 0.5}
+
+
+def _leader(t: float) -> np.ndarray:
+    return np.array([10 * np.cos(0.1 * t), 10 * np.sin(0.1 * t), -20.0 - t, -np.sin(0.1 * t), np.cos(0.1 * t), -1.0,
+                     -0.1 * np.cos(0.1 * t), -0.1 * np.sin(0.1 * t), 0.0])
+
+
+def _scenario(rng: np.random.Generator, n: int, ticks: int, dt: float = 0.02):
+    """Per tick: observations and neighbour lists (shared arrays across receivers, like a batch run)."""
+    pos = rng.uniform(-40, 40, (n, 3))
+    vel = rng.uniform(-2, 2, (n, 3))
+    blocks = [np.full(9, np.nan) for _ in range(n)]
+    for k in range(ticks):
+        t = 1.0 + k * dt
+        pos = pos + vel * dt
+        obs = []
+        for i in range(n):
+            sensors = {}
+            if rng.random() < 0.5 and i % 3 != 0:  # some drones never see the leader
+                z = _leader(t) + rng.normal(0, 0.5, 9)
+                if rng.random() < 0.05:
+                    z[2] = np.nan  # a bad sample
+                sensors["leader"] = z
+            obs.append(Observation(t_s=t, drone_id=i, pos_ned_m=pos[i] + rng.normal(0, 0.1, 3),
+                                   vel_ned_mps=vel[i] + rng.normal(0, 0.05, 3), quat_wxyz=np.array([1.0, 0, 0, 0]),
+                                   omega_body_radps=np.zeros(3), sensors=sensors))
+        msgs = []
+        for j in range(n):
+            age = rng.choice([0.0, 0.02, 0.3, 0.9, 1.5, -0.5]) if rng.random() < 0.3 else rng.uniform(0, 0.1)
+            blk = blocks[j] if rng.random() < 0.8 else _leader(t) + rng.normal(0, 1, 9)
+            if rng.random() < 0.05:
+                blk = np.zeros(4)  # wrong-sized block
+            p_j = pos[j].copy()
+            if rng.random() < 0.03:
+                p_j[1] = np.nan
+            for a in (p_j, vel[j], blk):
+                a.flags.writeable = False
+            msgs.append(Neighbour(j, t - age, p_j, vel[j].copy(), blk))
+        nbs = []
+        for i in range(n):
+            m = rng.random(n) < rng.uniform(0.2, 1.0)
+            lst = [msgs[j] for j in np.flatnonzero(m) if j != i]
+            if rng.random() < 0.05:
+                lst.append(msgs[i])  # own message in the list: ignored
+            if rng.random() < 0.05 and n > 1:
+                lst = lst + [Neighbour(lst[0].drone_id if lst else 0, t, pos[i].copy(), vel[i].copy(), np.zeros(9))]
+            nbs.append(lst)
+        yield obs, nbs
+        for j in range(n):  # what they would publish next
+            blocks[j] = _leader(t) + rng.normal(0, 2, 9) if rng.random() < 0.7 else np.full(9, np.nan)
+
+
+def _assert_same(a: Controller, b: Controller) -> None:
+    ma, mb = a.metrics(), b.metrics()
+    assert ma.keys() == mb.keys()
+    for k in ma:
+        assert ma[k] == mb[k] or (np.isnan(ma[k]) and np.isnan(mb[k])), k
+    np.testing.assert_array_equal(a.block(), b.block())
+    np.testing.assert_array_equal(a.kcf.P, b.kcf.P)
+    assert a.kcf.initialised == b.kcf.initialised and a.gamma == b.gamma
+    assert a.kcf.last_consensus_gain == b.kcf.last_consensus_gain
+    np.testing.assert_array_equal(a.kcf.last_innovation, b.kcf.last_innovation)
+
+
+@pytest.mark.parametrize("seed,n,params", [(0, 12, PARAMS), (1, 7, {}), (2, 20, {"potential": "near"}),
+                                            (3, 9, {"coupling_dt_s": 0.02, "gamma_mode": "sensed"}),
+                                            (4, 5, {"gamma_mode": "always", "mu": 0.0})])
+def test_update_batch_equals_update_loop(seed: int, n: int, params: dict) -> None:
+    rng = np.random.default_rng(seed)
+    ref = [make_controller("kcf", i, n, {**PARAMS, **params}, VEH) for i in range(n)]
+    bat = copy.deepcopy(ref)
+    for obs, nbs in _scenario(rng, n, 60):
+        sa = [c.update(o, nb) for c, o, nb in zip(ref, obs, nbs, strict=True)]
+        sb = type(bat[0]).update_batch(bat, obs, nbs)
+        for x, y, a, b in zip(sa, sb, ref, bat, strict=True):
+            # the contract is allclose(atol=1e-12); the implementation is exact, so check that
+            np.testing.assert_array_equal(x.quat_wxyz, y.quat_wxyz)
+            assert x.thrust_01 == y.thrust_01
+            np.testing.assert_array_equal(x.accel_cmd_ned_mps2, y.accel_cmd_ned_mps2)
+            assert np.allclose(x.quat_wxyz, y.quat_wxyz, rtol=0, atol=1e-12)
+            _assert_same(a, b)
+
+
+def test_update_batch_edge_groups() -> None:
+    """Empty group, one controller, mismatched lengths, mixed parameters (loop fallback)."""
+    cls = type(make_controller("kcf", 0, 2, {}, VEH))
+    assert cls.update_batch([], [], []) == []
+    a = [make_controller("kcf", 0, 2, {}, VEH), make_controller("kcf", 1, 2, {"k1": 1.0}, VEH)]
+    o = [Observation(1.0, i, np.zeros(3) + i, np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3)) for i in range(2)]
+    sp = cls.update_batch(a, o, [[], []])
+    assert len(sp) == 2 and np.isfinite(sp[0].thrust_01)
+    with pytest.raises(ValueError):
+        cls.update_batch(a, o[:1], [[], []])
+    with pytest.raises(ValueError):
+        Controller.update_batch(a, o[:1], [[], []])
+
+
+def test_default_update_batch_is_the_loop() -> None:
+    n = 3
+    ref = [make_controller("hover", i, n, {}, VEH) for i in range(n)]
+    bat = copy.deepcopy(ref)
+    obs = [Observation(0.5, i, np.array([i, 0.0, -2.0]), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3))
+           for i in range(n)]
+    sa = [c.update(o, []) for c, o in zip(ref, obs, strict=True)]
+    sb = type(bat[0]).update_batch(bat, obs, [[]] * n)
+    for x, y in zip(sa, sb, strict=True):
+        np.testing.assert_array_equal(x.quat_wxyz, y.quat_wxyz)
+        assert x.thrust_01 == y.thrust_01
+
+
+def test_flocking_accel_batch_rows_equal_one() -> None:
+    rng = np.random.default_rng(5)
+    prm = FlockingParams(interaction_tau_s=0.125)
+    b, k = 30, 12
+    qi, pi = rng.normal(0, 20, (b, 3)), rng.normal(0, 2, (b, 3))
+    qj, pj = rng.normal(0, 20, (b, k, 3)), rng.normal(0, 2, (b, k, 3))
+    cnt = rng.integers(0, k + 1, b)
+    qj[3, 0] = qi[3]  # a coincident neighbour: scalar path
+    cnt[3] = max(cnt[3], 1)
+    lq, lp, lu = rng.normal(0, 20, (b, 3)), rng.normal(0, 2, (b, 3)), rng.normal(0, 0.2, (b, 3))
+    lq[4] = np.nan
+    g = (rng.random(b) < 0.7).astype(float)
+    u = flocking_accel_batch(qi, pi, qj, pj, cnt, lq, lp, lu, g, prm)
+    for r in range(b):
+        one = flocking_accel_one(qi[r], pi[r], qj[r, :cnt[r]], pj[r, :cnt[r]], lq[r], lp[r], lu[r], g[r], prm)
+        np.testing.assert_array_equal(u[r], one)
+
+
+def test_kcf_step_arrays_batch_equals_step_arrays() -> None:
+    rng = np.random.default_rng(6)
+    mk = lambda: KalmanConsensusFilter(q_psd=1.0, r_meas=0.5, mu=1.0)  # noqa: E731
+    ref = [mk() for _ in range(15)]
+    bat = copy.deepcopy(ref)
+    for tick in range(40):
+        n = len(ref)
+        k = 10
+        ests = rng.normal(0, 5, (n * k, 9))
+        ests[rng.random(n * k) < 0.1, 3] = np.nan
+        ages = rng.uniform(-0.1, 1.2, n * k)
+        owner = np.repeat(np.arange(n), k)
+        sel = rng.random(n * k) < 0.6
+        if tick < 3:
+            sel[:] = False
+        e, cnt = pack_rows(owner, sel, ests, n)
+        a, _ = pack_rows(owner, sel, ages, n)
+        zs = [rng.normal(0, 3, 9) if rng.random() < 0.3 else None for _ in range(n)]
+        dt = np.full(n, 0.02) if tick % 7 else np.zeros(n)
+        xr = np.array([f.step_arrays(dt[i], zs[i], e[i, :cnt[i]], a[i, :cnt[i]]) for i, f in enumerate(ref)])
+        xb = step_arrays_batch(bat, dt, zs, e, a, cnt)
+        np.testing.assert_array_equal(xr, xb)
+        for f, g in zip(ref, bat, strict=True):
+            np.testing.assert_array_equal(f.P, g.P)
+            assert f.last_n_neighbours == g.last_n_neighbours
+
+
+def test_batch_runner_trajectories_do_not_depend_on_batching(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Same seed, same trajectories: the batched KCF step gives bit-identical runs to the per-drone loop."""
+    from pathlib import Path
+
+    from fleet.batch import run_batch
+    from fleet.controllers.kcf_flocking import KcfFlockingController
+
+    scen = Path(__file__).resolve().parents[2] / "scenarios" / "flock8.toml"
+    a = run_batch(scen, n_drones=6, duration_s=3.0, seed=4)
+    monkeypatch.setattr(KcfFlockingController, "update_batch", classmethod(Controller.update_batch.__func__))
+    b = run_batch(scen, n_drones=6, duration_s=3.0, seed=4)
+    np.testing.assert_array_equal(a.pos, b.pos)
+    np.testing.assert_array_equal(a.vel, b.vel)
+    assert a.ctrl_metrics.keys() == b.ctrl_metrics.keys()
+    for k in a.ctrl_metrics:
+        np.testing.assert_array_equal(a.ctrl_metrics[k], b.ctrl_metrics[k])
+    assert a.bus["totals"] == b.bus["totals"]
