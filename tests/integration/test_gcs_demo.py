@@ -79,10 +79,10 @@ def test_demo_ctrl_c_leaves_no_process(tmp_path: Path, mav_base_port: int, zenoh
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     try:
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and not (out / "logs" / "companion_0.log").exists():
+        while time.monotonic() < deadline and not (out / "logs" / "host_0.log").exists():
             assert p.poll() is None, p.stdout.read()
             time.sleep(0.2)
-        assert (out / "logs" / "companion_0.log").exists(), "fleet never started"
+        assert (out / "logs" / "host_0.log").exists(), "fleet never started"
         time.sleep(2.0)  # sitl and fleet (and some companions) are up now
         assert len(_procs_with(f"--base-port {port}")) >= 2
         os.kill(p.pid, signal.SIGINT)
