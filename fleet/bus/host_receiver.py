@@ -146,7 +146,7 @@ class HostReceiver:
         self._hs = np.full((R, n), -1, dtype=np.int64)
         self._hv = np.zeros((R, n), dtype=bool)
         self._hnb = np.full((R, n), None, dtype=object)
-        self._dirty = [True] * R
+        self._dirty = np.ones(R, dtype=bool)  # neighbours() cache of receiver r is invalid
         self._c_from = [_INF] * R
         self._c_min = [_INF] * R
         self._c_list: list[list[Neighbour]] = [[] for _ in range(R)]
@@ -299,7 +299,7 @@ class HostReceiver:
         self._hs[:, j] = -1
         self._hv[:, j] = False
         self._hnb[:, j] = None
-        self._dirty = [True] * self._R
+        self._dirty[:] = True
 
     def _accept(self, msg: StateMsg) -> str | None:
         j = msg.drone_id
@@ -407,7 +407,8 @@ class HostReceiver:
             return 0
         n, R = self.n, self._R
         js = self._snd[mi]
-        code = np.full(mi.size, -1, dtype=np.int64)  # outcome field per pair, -1 undecided
+        code = np.empty(mi.size, dtype=np.int64)  # outcome field per pair, -1 undecided
+        code.fill(-1)
         over = self._over[mi]
         code[over] = _BW
         resolved = np.ones(mi.size, dtype=bool)
@@ -416,7 +417,11 @@ class HostReceiver:
             todo = np.flatnonzero(~over)
             if todo.size:
                 mt = mi[todo]
-                rows, inv = np.unique(mt, return_inverse=True)
+                new_row = np.empty(mt.size, dtype=bool)  # mt is sorted (nonzero is row-major)
+                new_row[0] = True
+                np.not_equal(mt[1:], mt[:-1], out=new_row[1:])
+                rows = mt[new_row]
+                inv = np.cumsum(new_row) - 1
                 truth = self.truth
                 wait_s = self.truth_wait_s
                 nr = rows.size
@@ -462,7 +467,7 @@ class HostReceiver:
             ht, hs, hv = self._ht[cr, cj], self._hs[cr, cj], self._hv[cr, cj]
             acc = ~(t_now_s - ct > self.staleness_s) & (~hv | (ct > ht) | ((ct == ht) & (cs > hs)))
             grp = cr * n + cj
-            if np.unique(grp).size == grp.size:
+            if np.bincount(grp).max() == 1:
                 sel = np.flatnonzero(acc)
             else:  # several messages of one link due at once: BusReceiver's heap order per link
                 order = np.lexsort((cm, cs, tk[cm, cr], grp))
@@ -498,9 +503,7 @@ class HostReceiver:
                 self._hs[sr, sj] = cs[sel]
                 self._hv[sr, sj] = True
                 self._hnb[sr, sj] = self._nb[sm]
-                dirty = self._dirty
-                for r in np.unique(sr).tolist():
-                    dirty[r] = True
+                self._dirty[sr] = True
         done = np.flatnonzero(resolved)
         if done.size:
             flat = (code[done] * R + ri[done]) * n + js[done]

@@ -186,3 +186,46 @@ def test_bad_receiver_ids_rejected():
         HostReceiver([3], 3, FLEET)
     with pytest.raises(ValueError):
         HostReceiver([], 3, FLEET)
+
+
+@pytest.mark.parametrize("latency_s", [0.0, 0.02])
+def test_results_do_not_depend_on_run_order_or_grouping(latency_s):
+    """The delivery rule (never in the tick it was sent in) makes what each drone sees at tick t
+    independent of the order in which companions run within the tick and of how they are grouped
+    into hosts: one BusReceiver per companion, run in a random order per tick (each delivers, reads
+    its neighbours, then publishes), equals hosts of any size that deliver once per tick."""
+    n = 9
+    link = LinkParams(range_m=30.0, p_loss=0.2, latency_s=latency_s, seed=4)
+    solo = [BusReceiver(i, n, FLEET, link) for i in range(n)]
+    groupings = [[list(range(n))], [[0, 1, 2, 3], [4, 5, 6, 7], [8]], [[i] for i in range(n)]]
+    hosts = [[HostReceiver(g, n, FLEET, link) for g in grouping] for grouping in groupings]
+    rng = np.random.default_rng(7)
+    for k in range(300):
+        t = k * 0.02
+        pos = _positions(t)[:n]
+        tp = encode_truth(t, pos)
+        for rx in solo:
+            rx.ingest_truth(tp)
+        for grouping in hosts:
+            for h in grouping:
+                h.ingest_truth(tp)
+        payloads = [encode_state(i, k, t, pos[i], np.zeros(3), np.array([float(k)])) for i in range(n)]
+        seen = {}
+        for i in rng.permutation(n).tolist():  # companions of one tick, in a random order
+            solo[i].deliver(t)
+            seen[i] = _nb_view(solo[i].neighbours(t))
+            for rx in solo:
+                rx.ingest(state_key(FLEET, i), payloads[i], t)
+        for grouping in hosts:
+            for h in grouping:
+                h.deliver(t)
+                for i in h.receiver_ids:
+                    assert _nb_view(h.neighbours(i, t)) == seen[i], (k, i)
+            for h in grouping:
+                for i, buf in enumerate(payloads):
+                    h.ingest(state_key(FLEET, i), buf, t)
+    for grouping in hosts:
+        for h in grouping:
+            for i in h.receiver_ids:
+                assert h.counters(i).to_dict() == solo[i].counters.to_dict()
+    assert sum(rx.counters.totals()["delivered"] for rx in solo) > 500
