@@ -14,6 +14,7 @@ import numpy as np
 from simulator.autopilot.attitude.base import per_axis
 from simulator.autopilot.params import ParamDef
 from simulator.physics import quaternion as quat
+from simulator.physics._numba import jit
 
 PARAM_DEFS = [
     ParamDef("MPC_XY_P", 0.95, 0.0, 10.0, doc="horizontal position P gain (1/s)"),
@@ -44,6 +45,9 @@ class PositionController:
         self.vel_int = np.zeros((n, 3))
         self._gains: tuple | None = None
         self._gains_version: int | None = None
+        self._kernel_gains: np.ndarray | None = None
+        self._kernel_version: int | None = None
+        self.compiled = True  # False: the numpy reference (tests compare the two)
 
     def reset(self, mask: np.ndarray) -> None:
         self.vel_int[mask] = 0.0
@@ -72,6 +76,37 @@ class PositionController:
                            np.radians(p["MPC_TILTMAX_DEG"]))
             self._gains_version = version
         kp, kv, ki, tilt_max = self._gains
+        if not self.compiled:
+            return self._update_reference(dt_s, pos_ned_m, vel_ned_mps, pos_sp_ned_m, vz_override_mps,
+                                          climb_limit_mps, yaw_sp_rad, kp, kv, ki, tilt_max)
+        n = self.n
+        if self._kernel_gains is None or self._kernel_version != self._gains_version:
+            self._kernel_gains = np.ascontiguousarray(np.concatenate(
+                [np.broadcast_to(g, (n, 3)) for g in (kp, kv, ki)], axis=1))
+            self._kernel_version = self._gains_version
+        per = p.per_drone if hasattr(p, "per_drone") else (lambda k: np.broadcast_to(np.asarray(p[k], float), (n,)))
+        up_max = np.minimum(np.asarray(p["MPC_Z_VEL_MAX_UP"]), climb_limit_mps)
+        tan_tilt = np.tan(tilt_max)  # numpy's tan, as the reference computes it
+        q = np.empty((n, 4))
+        thrust = np.empty(n)
+        _pos_kernel(float(dt_s), np.ascontiguousarray(pos_ned_m, dtype=np.float64),
+                    np.ascontiguousarray(vel_ned_mps, dtype=np.float64),
+                    np.ascontiguousarray(pos_sp_ned_m, dtype=np.float64),
+                    np.ascontiguousarray(np.broadcast_to(vz_override_mps, (n,)), dtype=np.float64),
+                    np.ascontiguousarray(np.broadcast_to(up_max, (n,)), dtype=np.float64),
+                    np.ascontiguousarray(per("MPC_Z_VEL_MAX_DN"), dtype=np.float64),
+                    np.ascontiguousarray(per("MPC_XY_VEL_MAX"), dtype=np.float64),
+                    np.ascontiguousarray(np.broadcast_to(tan_tilt, (n,)), dtype=np.float64),
+                    np.ascontiguousarray(np.cos(yaw_sp_rad), dtype=np.float64),
+                    np.ascontiguousarray(np.sin(yaw_sp_rad), dtype=np.float64),
+                    self._kernel_gains, float(self.mass_kg), float(self.g), float(self.max_thrust_N),
+                    self.vel_int, q, thrust)
+        return q, thrust
+
+    def _update_reference(self, dt_s, pos_ned_m, vel_ned_mps, pos_sp_ned_m, vz_override_mps,  # noqa: ANN001, PLR0913
+                          climb_limit_mps, yaw_sp_rad, kp, kv, ki, tilt_max) -> tuple[np.ndarray, np.ndarray]:
+        """The numpy cascade; the compiled `_pos_kernel` is tested bit-identical to it."""
+        p = self.params
         vel_sp = kp * (pos_sp_ned_m - pos_ned_m)
         # horizontal speed limit (keep direction)
         vxy_max = p["MPC_XY_VEL_MAX"]
@@ -86,6 +121,115 @@ class PositionController:
         self.vel_int = np.clip(self.vel_int + ki * vel_err * dt_s, -3.0, 3.0)
         acc_sp = kv * vel_err + self.vel_int
         return thrust_attitude_from_accel(acc_sp, yaw_sp_rad, self.mass_kg, self.g, self.max_thrust_N, tilt_max)
+
+
+@jit
+def _mn(a, b):  # noqa: ANN001, ANN202
+    """np.minimum for two floats (NaN propagates)."""
+    if a != a:
+        return a
+    if b != b:
+        return b
+    return a if a <= b else b
+
+
+@jit
+def _mx(a, b):  # noqa: ANN001, ANN202
+    """np.maximum for two floats (NaN propagates)."""
+    if a != a:
+        return a
+    if b != b:
+        return b
+    return a if a >= b else b
+
+
+@jit
+def _pos_kernel(dt, pos, vel, pos_sp, vz_ovr, up_max, dn_max, vxy_max, tan_tilt, cy, sy, gains,  # noqa: ANN001, ANN202, PLR0913
+                mass, g, max_thrust, vel_int, q_out, thrust_out):
+    """Per drone, PositionController._update_reference + thrust_attitude_from_accel with the same
+    floating-point operations in the same order (cos/sin/tan come from numpy)."""
+    for i in range(pos.shape[0]):
+        v0 = gains[i, 0] * (pos_sp[i, 0] - pos[i, 0])
+        v1 = gains[i, 1] * (pos_sp[i, 1] - pos[i, 1])
+        v2 = gains[i, 2] * (pos_sp[i, 2] - pos[i, 2])
+        hs = np.sqrt(v0 * v0 + v1 * v1)
+        sc = _mn(1.0, vxy_max[i] / _mx(hs, 1e-9))
+        v0 *= sc
+        v1 *= sc
+        v2 = _mn(_mx(v2, -up_max[i]), dn_max[i])
+        if not np.isnan(vz_ovr[i]):
+            v2 = vz_ovr[i]
+        e0 = v0 - vel[i, 0]
+        e1 = v1 - vel[i, 1]
+        e2 = v2 - vel[i, 2]
+        vel_int[i, 0] = _mn(_mx(vel_int[i, 0] + gains[i, 6] * e0 * dt, -3.0), 3.0)
+        vel_int[i, 1] = _mn(_mx(vel_int[i, 1] + gains[i, 7] * e1 * dt, -3.0), 3.0)
+        vel_int[i, 2] = _mn(_mx(vel_int[i, 2] + gains[i, 8] * e2 * dt, -3.0), 3.0)
+        a0 = gains[i, 3] * e0 + vel_int[i, 0]
+        a1 = gains[i, 4] * e1 + vel_int[i, 1]
+        a2 = gains[i, 5] * e2 + vel_int[i, 2]
+        # thrust_attitude_from_accel
+        f0 = mass * (a0 - 0.0)
+        f1 = mass * (a1 - 0.0)
+        f2 = mass * (a2 - g)
+        f2 = _mn(f2, -0.1 * mass * g)
+        up = -f2
+        hor = np.sqrt(f0 * f0 + f1 * f1)
+        max_hor = up * tan_tilt[i]
+        s = _mn(1.0, max_hor / _mx(hor, 1e-9))
+        f0 *= s
+        f1 *= s
+        nf = np.sqrt((f0 * f0 + f1 * f1) + f2 * f2)
+        thrust_out[i] = _mn(nf, max_thrust)
+        z0 = -f0 / nf
+        z1 = -f1 / nf
+        z2 = -f2 / nf
+        c0, c1, c2 = cy[i], sy[i], 0.0
+        y0 = z1 * c2 - z2 * c1
+        y1 = z2 * c0 - z0 * c2
+        y2 = z0 * c1 - z1 * c0
+        ny = _mx(np.sqrt((y0 * y0 + y1 * y1) + y2 * y2), 1e-9)
+        y0 /= ny
+        y1 /= ny
+        y2 /= ny
+        x0 = y1 * z2 - y2 * z1
+        x1 = y2 * z0 - y0 * z2
+        x2 = y0 * z1 - y1 * z0
+        # from_rotation_matrix: columns x_b, y_b, z_b -> r[row, col]
+        m00, m01, m02 = x0, y0, z0
+        m10, m11, m12 = x1, y1, z1
+        m20, m21, m22 = x2, y2, z2
+        tr = m00 + m11 + m22
+        # argmax over (tr, m00, m11, m22), first maximum wins, a NaN wins at once (numpy argmax)
+        k = 0
+        best = tr
+        if best == best:
+            for kk, val in ((1, m00), (2, m11), (3, m22)):
+                if val != val:
+                    k = kk
+                    break
+                if val > best:
+                    best = val
+                    k = kk
+        if k == 0:
+            qw, qx, qy, qz = 1 + tr, m21 - m12, m02 - m20, m10 - m01
+        elif k == 1:
+            qw, qx, qy, qz = m21 - m12, 1 + m00 - m11 - m22, m01 + m10, m02 + m20
+        elif k == 2:
+            qw, qx, qy, qz = m02 - m20, m01 + m10, 1 - m00 + m11 - m22, m12 + m21
+        else:
+            qw, qx, qy, qz = m10 - m01, m02 + m20, m12 + m21, 1 - m00 - m11 + m22
+        nq = np.sqrt(((qw * qw + qx * qx) + qy * qy) + qz * qz)
+        if nq > 1e-12:
+            qw, qx, qy, qz = qw / nq, qx / nq, qy / nq, qz / nq
+        else:
+            qw, qx, qy, qz = 1.0, 0.0, 0.0, 0.0
+        if qw < 0.0:
+            qw, qx, qy, qz = -qw, -qx, -qy, -qz
+        q_out[i, 0] = qw
+        q_out[i, 1] = qx
+        q_out[i, 2] = qy
+        q_out[i, 3] = qz
 
 
 def thrust_attitude_from_accel(

@@ -121,8 +121,73 @@ class Mixer:
 
 
 @jit
+def _nanmax4(a, b, c, d):  # noqa: ANN001, ANN202
+    """max of four floats like ndarray.max (a NaN is returned as soon as it is met)."""
+    m = a
+    if m != m:
+        return m
+    for v in (b, c, d):
+        if v != v:
+            return v
+        if v > m:
+            m = v
+    return m
+
+
+@jit
+def _nanmin4(a, b, c, d):  # noqa: ANN001, ANN202
+    """min of four floats like ndarray.min (a NaN is returned as soon as it is met)."""
+    m = a
+    if m != m:
+        return m
+    for v in (b, c, d):
+        if v != v:
+            return v
+        if v < m:
+            m = v
+    return m
+
+
+@jit
 def _mix_kernel(thrust, torque, ainv, lo, hi, out):  # noqa: ANN001, ANN202
-    """Per drone, the three saturation steps of Mixer.wrench_to_rotor_cmd."""
+    """Per drone, the three saturation steps of Mixer.wrench_to_rotor_cmd (scalar locals, no
+    per-drone temporaries; the same operations as _mix_kernel_reference, tested equal)."""
+    for i in range(thrust.shape[0]):
+        base = thrust[i] * ainv[0, 0]
+        t0, t1, t2 = torque[i, 0], torque[i, 1], torque[i, 2]
+        r0 = t0 * ainv[0, 1] + t1 * ainv[0, 2]
+        r1 = t0 * ainv[1, 1] + t1 * ainv[1, 2]
+        r2 = t0 * ainv[2, 1] + t1 * ainv[2, 2]
+        r3 = t0 * ainv[3, 1] + t1 * ainv[3, 2]
+        y0 = t2 * ainv[0, 3]
+        y1 = t2 * ainv[1, 3]
+        y2 = t2 * ainv[2, 3]
+        y3 = t2 * ainv[3, 3]
+        spread = _nanmax4(r0, r1, r2, r3) - _nanmin4(r0, r1, r2, r3)
+        if spread > hi - lo:
+            f = (hi - lo) / spread
+            r0 *= f
+            r1 *= f
+            r2 *= f
+            r3 *= f
+        b = min(max(base, lo - _nanmin4(r0, r1, r2, r3)), hi - _nanmax4(r0, r1, r2, r3))
+        alpha = 1.0
+        for rk, yk in ((r0, y0), (r1, y1), (r2, y2), (r3, y3)):
+            s0 = b + rk
+            if yk > 0:
+                alpha = min(alpha, (hi - s0) / yk)
+            elif yk < 0:
+                alpha = min(alpha, (lo - s0) / yk)
+        alpha = max(alpha, 0.0)
+        out[i, 0] = np.sqrt(min(max(b + r0 + alpha * y0, lo), hi))
+        out[i, 1] = np.sqrt(min(max(b + r1 + alpha * y1, lo), hi))
+        out[i, 2] = np.sqrt(min(max(b + r2 + alpha * y2, lo), hi))
+        out[i, 3] = np.sqrt(min(max(b + r3 + alpha * y3, lo), hi))
+
+
+@jit
+def _mix_kernel_reference(thrust, torque, ainv, lo, hi, out):  # noqa: ANN001, ANN202
+    """The first compiled mixer (per-drone temporaries); kept as the reference of _mix_kernel."""
     for i in range(thrust.shape[0]):
         base = thrust[i] * ainv[0, 0]
         d_rp = np.empty(4)

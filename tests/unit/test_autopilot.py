@@ -150,3 +150,37 @@ def test_scenario_used_as_world_brings_its_autopilot_table():
     assert cfg["kind"] == "leader" and "[world]" in source
     assert scenario_autopilot_params(str(root / "scenarios" / "flock50.toml"))["ATT_CTRL"] == 1
     assert scenario_autopilot_params("flock") == {}
+
+
+def test_position_kernel_equals_numpy_reference():
+    """The compiled position cascade is bit-identical to the numpy reference (same seed, same
+    states, per-drone parameters, landing overrides, climb limits, saturated tilts)."""
+    from simulator.autopilot import position as position_mod
+    from simulator.autopilot.params import FleetParams, ParamStore
+    from simulator.autopilot.position import PositionController
+
+    n = 300
+    stores = [ParamStore(position_mod.PARAM_DEFS) for _ in range(n)]
+    for i in range(0, n, 7):
+        stores[i].set("MPC_XY_VEL_MAX", 3.0)
+        stores[i].set("MPC_TILTMAX_DEG", 20.0)
+    outs = []
+    for compiled in (True, False):
+        pc = PositionController(n, 1.5, 9.81, 40.0, FleetParams(stores))
+        pc.compiled = compiled
+        r = np.random.default_rng(5)
+        res = []
+        for _ in range(20):
+            pos = r.normal(0, 20, (n, 3))
+            vel = r.normal(0, 3, (n, 3))
+            sp = pos + r.normal(0, 1, (n, 3)) * r.choice([0.1, 5.0, 100.0], (n, 1))
+            vz = np.where(r.random(n) < 0.2, 0.7, np.nan)
+            climb = np.where(r.random(n) < 0.3, 1.5, np.inf)
+            yaw = r.uniform(-4, 4, n)
+            q, thr = pc.update(0.02, pos, vel, sp, vz, climb, yaw)
+            res.append((q.copy(), thr.copy(), pc.vel_int.copy()))
+        outs.append(res)
+    for (qa, ta, ia), (qb, tb, ib) in zip(*outs, strict=True):
+        np.testing.assert_array_equal(qa, qb)
+        np.testing.assert_array_equal(ta, tb)
+        np.testing.assert_array_equal(ia, ib)

@@ -99,3 +99,22 @@ def test_compiled_mixer_matches_numpy_mixer():
     torque = rng.normal(0, 1.0, (500, 3))
     np.testing.assert_allclose(m.wrench_to_rotor_cmd_fast(thrust, torque), m.wrench_to_rotor_cmd(thrust, torque),
                                rtol=1e-12, atol=1e-9)
+
+
+def test_scalar_kernel_equals_reference_kernel(mixer):
+    """The scalar-locals mixer kernel (the autopilot's hot path) is bit-identical to the first
+    compiled version with per-drone temporaries, saturated or not, NaN included."""
+    from simulator.physics.mixer import _mix_kernel, _mix_kernel_reference
+
+    rng = np.random.default_rng(3)
+    n = 4000
+    thrust = rng.uniform(-5, 2.5 * mixer.airframe.max_thrust_N, n)
+    torque = rng.normal(0, 1, (n, 3)) * rng.choice([0.01, 0.3, 5.0], (n, 1))
+    torque[:10] = 0.0
+    torque[10, 1] = np.nan
+    thrust[11] = np.nan
+    args = (mixer.allocation_inv, mixer.omega_min_radps**2, mixer.omega_max_radps**2)
+    a, b = np.empty((n, 4)), np.empty((n, 4))
+    _mix_kernel(thrust, torque, *args, a)
+    _mix_kernel_reference(thrust, torque, *args, b)
+    np.testing.assert_array_equal(a, b)
