@@ -73,28 +73,60 @@ _DRONE_ID, _T_S = attrgetter("drone_id"), attrgetter("t_s")
 _POS, _VEL, _BLOCK = attrgetter("pos_ned_m"), attrgetter("vel_ned_mps"), attrgetter("block")
 
 
-def _vec3_row(a: Any) -> tuple[np.ndarray, bool]:
+def _vec_row(a: Any, width: int, exact: bool) -> tuple[np.ndarray, bool]:
+    """(the first `width` floats of a, usable); exact: a must hold exactly width values."""
+    if type(a) is np.ndarray and a.dtype == np.float64 and a.shape == (width,):
+        return a, True
     v = np.asarray(a, dtype=float).ravel()
-    return (v, True) if v.shape == (3,) else (np.full(3, np.nan), False)
+    if v.size == width or (not exact and v.size > width):
+        return v[:width], True
+    return np.full(width, np.nan), False
 
 
-def _block_row(a: Any) -> tuple[np.ndarray, bool]:
-    v = np.asarray(a, dtype=float).ravel()
-    return (v[:9], True) if v.size >= 9 else (np.full(9, np.nan), False)
+class _NeighbourRows:
+    """Neighbour -> numeric row [pos(3), vel(3), block(9)] + usable flags, converted once per message.
 
+    Receivers of one batch share the decoded payload arrays, so the distinct (pos, vel, block)
+    array triples in a tick are about one per sender, and each lives for a few ticks. Rows are
+    cached by the triple's identities; the cache holds a reference to the Neighbour, so those ids
+    cannot be reused while cached, and entries not seen in a tick are dropped.
+    """
 
-def _gather(objs: list[Any], conv: Any, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """Rows conv(obj) for every obj, converting each distinct object (by identity) once."""
-    if not objs:
-        return np.zeros((0, width)), np.zeros(0, dtype=bool)
-    ids = list(map(id, objs))
-    uniq = dict(zip(ids, objs, strict=True))  # first-seen order; one object per id
-    index = {k: i for i, k in enumerate(uniq)}
-    rows = [conv(o) for o in uniq.values()]
-    vals = np.array([r[0] for r in rows])
-    flags = np.array([r[1] for r in rows])
-    sel = np.fromiter(map(index.__getitem__, ids), dtype=np.int64, count=len(ids))
-    return vals[sel], flags[sel]
+    def __init__(self) -> None:
+        self._cache: dict[tuple[int, int, int], tuple[Neighbour, np.ndarray, tuple[bool, bool, bool]]] = {}
+
+    def rows(self, flat: list[Neighbour]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(M, 15) rows and the (M,) flags pos_ok, vel_ok, block_ok for the flat neighbour list."""
+        m = len(flat)
+        if not m:
+            self._cache = {}
+            return np.zeros((0, 15)), np.zeros(0, bool), np.zeros(0, bool), np.zeros(0, bool)
+        keys = list(zip(map(id, map(_POS, flat)), map(id, map(_VEL, flat)), map(id, map(_BLOCK, flat)),
+                        strict=True))
+        uniq = dict(zip(keys, flat, strict=True))  # first-seen order
+        old = self._cache
+        new = {}
+        cur = []
+        for k, nb in uniq.items():
+            hit = old.get(k)
+            if hit is None:
+                arrs = (nb.pos_ned_m, nb.vel_ned_mps, nb.block)
+                q, fq = _vec_row(arrs[0], 3, True)
+                v, fv = _vec_row(arrs[1], 3, True)
+                blk, fb = _vec_row(arrs[2], 9, False)
+                hit = (nb, np.concatenate([q, v, blk]), (fq, fv, fb))
+                if not all(type(a) is np.ndarray and not a.flags.writeable for a in arrs):
+                    cur.append(hit)  # a writeable array may change in place: not cached
+                    continue
+            new[k] = hit
+            cur.append(hit)
+        self._cache = new
+        index = {k: i for i, k in enumerate(uniq)}
+        vals = np.array([h[1] for h in cur])
+        flags = np.array([h[2] for h in cur], dtype=bool)
+        sel = np.fromiter(map(index.__getitem__, keys), dtype=np.int64, count=m)
+        f = flags[sel]
+        return vals[sel], f[:, 0], f[:, 1], f[:, 2]
 
 
 @register
@@ -125,6 +157,7 @@ class KcfFlockingController(Controller):
         self.gamma = 0.0
         self.last_u = np.zeros(3)
         self.last_z: np.ndarray | None = None
+        self._rows = _NeighbourRows()  # update_batch's conversion cache (used on the group's first controller)
 
     def _gamma(self, t_s: float, pos: np.ndarray, x_hat: np.ndarray) -> float:
         if not self.kcf.initialised:
@@ -239,9 +272,8 @@ class KcfFlockingController(Controller):
         age = t[owner] - np.fromiter(map(_T_S, flat), dtype=float, count=m)
         fresh = np.isfinite(age) & (age <= max_age) & (age >= -1e-6)
         age = np.maximum(age, 0.0)
-        blk, has_blk = _gather(list(map(_BLOCK, flat)), _block_row, 9)
-        qa, q_ok = _gather(list(map(_POS, flat)), _vec3_row, 3)
-        pa, p_ok = _gather(list(map(_VEL, flat)), _vec3_row, 3)
+        rows, q_ok, p_ok, has_blk = c0._rows.rows(flat)
+        qa, pa, blk = rows[:, :3], rows[:, 3:6], rows[:, 6:]
         sel = has_blk & fresh
         ests, k_est = pack_rows(owner, sel, blk, nb)
         ages, _ = pack_rows(owner, sel, age, nb)

@@ -187,7 +187,17 @@ class KalmanConsensusFilter:
 
 
 def _config_key(f: KalmanConsensusFilter) -> tuple:
-    """What must be equal for filters to be stepped in one batch (model, noise, gains, limits)."""
+    """What must be equal for filters to be stepped in one batch (model, noise, gains, limits).
+
+    Computed once per filter (the configuration is fixed at construction).
+    """
+    key = f.__dict__.get("_batch_key")
+    if key is None:
+        key = f._batch_key = _make_key(f)
+    return key
+
+
+def _make_key(f: KalmanConsensusFilter) -> tuple:
     return (f.H.tobytes(), f.H.shape, f.R.tobytes(), f.Q.tobytes(), f.mu, f.consensus_cap, f.max_age_s, f.p_max,
             getattr(f.kf, "_alpha_sq", 1.0), f.kf.inv, f.kf.R.tobytes(), f.kf.H.tobytes())
 
@@ -261,7 +271,8 @@ def step_arrays_batch(filters: list[KalmanConsensusFilter], dt_s: np.ndarray, zs
     dt = dt_s[idx]
     pr = np.flatnonzero(dt > 0)
     if pr.size:
-        trans = [fl[k]._transition(float(dt[k])) for k in pr]
+        # each filter's own cache (it keeps the first dt of a rounded key, as the scalar step does)
+        trans = [fl[k]._transition(d) for k, d in zip(pr.tolist(), dt[pr].tolist(), strict=True)]
         # C-ordered cores: np.dot of the (Fortran-ordered) F equals a C-ordered matmul, not an F-ordered one
         F = np.ascontiguousarray(np.stack([tr[0] for tr in trans]))
         Qd = np.stack([tr[1] for tr in trans])
