@@ -36,7 +36,7 @@ def rss_mb(pid: int) -> float:
 
 
 def fleet_run(drones: int, lockstep: bool, procs: int | None, scenario: str | None, seconds: float,
-              base_port: int, env: dict, tmp: Path) -> dict:
+              base_port: int, env: dict, tmp: Path, fleet_args: tuple[str, ...] = ()) -> dict:
     from gcs.demo import find_scenario
 
     fleet = f"bench{os.getpid()}"
@@ -54,6 +54,7 @@ def fleet_run(drones: int, lockstep: bool, procs: int | None, scenario: str | No
                 str(base_port), "--fleet", fleet, "--run-dir", str(tmp), "--timeout", "300"]
         if procs:
             fcmd += ["--procs", str(procs)]
+        fcmd += list(fleet_args)
         w_up = time.monotonic()
         up = start(fcmd, tmp / "fleet.log", env)
         deadline = time.monotonic() + 300
@@ -126,18 +127,21 @@ def main() -> int:
     ap.add_argument("--scenario", default=None, help="scenario name/file (its world and controller); default hover")
     ap.add_argument("--base-port", type=int, default=39500)
     ap.add_argument("--out", type=Path, default=None, help="curve: also write the rows as JSON here")
+    ap.add_argument("--fleet-arg", action="append", default=[], help="extra `fleet up` argument (repeatable)")
     a = ap.parse_args()
     env = dict(os.environ)
     env.setdefault("SWARM_ZENOH_BASE_PORT", "57000")
     rows = []
     if a.what == "run":
         with tempfile.TemporaryDirectory() as d:
-            rows.append(fleet_run(a.drones, a.lockstep, a.procs, a.scenario, a.seconds, a.base_port, env, Path(d)))
+            rows.append(fleet_run(a.drones, a.lockstep, a.procs, a.scenario, a.seconds, a.base_port, env, Path(d),
+                                  tuple(a.fleet_arg)))
     else:
         for n in a.sizes:
             for lockstep in (True, False):
                 with tempfile.TemporaryDirectory() as d:
-                    rows.append(fleet_run(n, lockstep, a.procs, a.scenario, a.seconds, a.base_port, env, Path(d)))
+                    rows.append(fleet_run(n, lockstep, a.procs, a.scenario, a.seconds, a.base_port, env, Path(d),
+                                          tuple(a.fleet_arg)))
                 print(json.dumps(rows[-1]), flush=True)
             rows.append(batch_run(n, min(a.seconds, 10.0)))
             print(json.dumps(rows[-1]), flush=True)

@@ -59,8 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--run-dir", type=Path, help="where per-companion logs go (default runs/fleet-<fleet>-<time>)")
     up.add_argument("--timeout", type=float_in(1.0, 3600.0), default=60.0, help="startup timeout (s)")
     up.add_argument("--procs", type=int_at_least(1), default=None,
-                    help="companion host processes K (default: one per CPU core, at most N); each hosts N/K "
-                         "companions with their own MAVLink link and controller; --procs N = one process per drone")
+                    help="companion host processes K (default: one per CPU core beside the simulator's, at "
+                         "most N); each hosts N/K companions with their own MAVLink link and controller; "
+                         "--procs N = one process per drone")
     down = sub.add_parser("down", help="stop the companions started by `fleet up`")
     down.add_argument("--fleet", default=DEFAULT_FLEET)
     down.add_argument("--base-port", type=int_at_least(1024), default=DEFAULT_MAVLINK_BASE_PORT)

@@ -40,9 +40,11 @@ def tail(path: Path, lines: int = 10) -> str:
 
 
 def default_procs(n_drones: int) -> int:
-    """Companion hosts for n drones on this machine: one per core (measured best on 2 cores:
-    BENCHMARKS.md, "Companion hosts"), never more than the drones."""
-    return max(1, min(n_drones, os.cpu_count() or 1))
+    """Companion hosts for n drones on this machine: one per core beside the simulator's, never
+    more than the drones. On 2 cores that is one host, measured faster than two (lockstep flock50:
+    RTF 1.00 vs 0.81, BENCHMARKS.md "Companion hosts"): in lockstep the simulator and the hosts
+    take turns, and one host batches all 50 controllers and waits for no peer."""
+    return max(1, min(n_drones, (os.cpu_count() or 2) - 1))
 
 
 def split_drones(n_drones: int, procs: int) -> list[list[int]]:
