@@ -147,8 +147,8 @@ class HostReceiver:
         self._hv = np.zeros((R, n), dtype=bool)
         self._hnb = np.full((R, n), None, dtype=object)
         self._dirty = np.ones(R, dtype=bool)  # neighbours() cache of receiver r is invalid
-        self._c_from = [_INF] * R
-        self._c_min = [_INF] * R
+        self._c_from_a = np.full(R, _INF)  # neighbours() cache: computed at this time ...
+        self._c_min_a = np.full(R, _INF)  # ... oldest send time in it (inf: empty list)
         self._c_list: list[list[Neighbour]] = [[] for _ in range(R)]
         # pending (message row, receiver) pairs; rows in arrival order
         self._M = 0
@@ -424,33 +424,35 @@ class HostReceiver:
                 inv = np.cumsum(new_row) - 1
                 truth = self.truth
                 wait_s = self.truth_wait_s
-                nr = rows.size
-                k0 = np.zeros(nr, dtype=np.int64)
-                k1 = np.zeros(nr, dtype=np.int64)
-                w = np.zeros(nr)
-                status = np.zeros(nr, dtype=np.int8)  # 0 bracket, 1 wait, 2 no truth
-                for a, t_send in enumerate(self._ts[rows].tolist()):
-                    waited = t_now_s >= t_send + wait_s
-                    br = truth._bracket(t_send, waited)
-                    if br is None:
-                        status[a] = 2 if waited else 1
-                    else:
-                        k0[a], k1[a], w[a] = br
-                st = status[inv]
-                wait = st == 1
-                resolved[todo[wait]] = False
-                code[todo[st == 2]] = _RANGE if len(truth) else _NO_TRUTH
-                ok = np.flatnonzero(st == 0)
+                P = truth._pos
+                # one truth bracket per distinct send time (all messages of a tick share it), the
+                # positions of all drones interpolated at it: the same float expression as
+                # TruthCache.distance_m, (1 - w) * pos[k0] + w * pos[k1] per coordinate
+                gid: dict[float, int] = {}
+                qs: list[np.ndarray] = []
+                status = []  # per row: bracket index >= 0, -1 wait, -2 no truth
+                for t_send in self._ts[rows].tolist():
+                    g = gid.get(t_send)
+                    if g is None:
+                        waited = t_now_s >= t_send + wait_s
+                        br = truth._bracket(t_send, waited)
+                        if br is None:
+                            g = -2 if waited else -1
+                        else:
+                            k0, k1, w = br
+                            g = len(qs)
+                            qs.append(P[k0] if k0 == k1 else (1.0 - w) * P[k0] + w * P[k1])
+                        gid[t_send] = g
+                    status.append(g)
+                st = np.array(status, dtype=np.int64)[inv]
+                resolved[todo[st == -1]] = False
+                code[todo[st == -2]] = _RANGE if len(truth) else _NO_TRUTH
+                ok = np.flatnonzero(st >= 0)
                 if ok.size:
                     pidx = todo[ok]
-                    g = inv[ok]
-                    a_ = js[pidx]
-                    b_ = self._rid[ri[pidx]]
-                    P = truth._pos
-                    kk0, kk1 = k0[g], k1[g]
-                    ww = w[g][:, None]
-                    uu = 1.0 - ww
-                    d3 = (uu * P[kk0, a_] + ww * P[kk1, a_]) - (uu * P[kk0, b_] + ww * P[kk1, b_])
+                    Q = qs[0][None] if len(qs) == 1 else np.stack(qs)
+                    g = st[ok]
+                    d3 = Q[g, js[pidx]] - Q[g, self._rid[ri[pidx]]]
                     dx, dy, dz = d3[:, 0], d3[:, 1], d3[:, 2]
                     d = np.sqrt(dx * dx + dy * dy + dz * dz)
                     far = ~(d < range_m)
@@ -517,14 +519,22 @@ class HostReceiver:
         r = self._index[receiver_id]
         st = self.staleness_s
         lst = self._c_list[r]
-        if not self._dirty[r] and t_now_s >= self._c_from[r] and (not lst or t_now_s - self._c_min[r] <= st):
+        if not self._dirty[r] and t_now_s >= self._c_from_a[r] and (not lst or t_now_s - self._c_min_a[r] <= st):
             return list(lst)
-        ht = self._ht[r]
-        idx = np.flatnonzero(t_now_s - ht <= st)
-        out = self._hnb[r, idx].tolist()
-        t_min = float(ht[idx].min()) if idx.size else _INF
-        self._dirty[r] = False
-        self._c_from[r] = t_now_s
-        self._c_min[r] = t_min
-        self._c_list[r] = out
+        # rebuild the lists of every receiver whose cache is invalid, at once (exact: entries
+        # change only in deliver, which marks the receivers dirty, and only go stale with time)
+        rs = np.flatnonzero(self._dirty | (t_now_s < self._c_from_a) | (t_now_s - self._c_min_a > st))
+        ht = self._ht[rs]
+        fresh = t_now_s - ht <= st
+        flat = self._hnb[rs][fresh].tolist()
+        ends = np.cumsum(fresh.sum(axis=1)).tolist()
+        t_min = np.where(fresh, ht, _INF).min(axis=1)
+        self._dirty[rs] = False
+        self._c_from_a[rs] = t_now_s
+        self._c_min_a[rs] = t_min
+        start = 0
+        for q, end in zip(rs.tolist(), ends, strict=True):
+            self._c_list[q] = flat[start:end]
+            start = end
+        out = self._c_list[r]
         return list(out)
