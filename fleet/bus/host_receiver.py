@@ -47,7 +47,7 @@ from .link_emulation import (
     link_key,
 )
 from .neighbours import _readonly
-from .receiver import LINK_FIELDS, BusCounters
+from .receiver import LINK_FIELDS, BusCounters, BusReceiver
 from .truth import TruthCache, decode_truth
 
 _U64 = np.uint64
@@ -83,8 +83,13 @@ class HostReceiver:
     Same inputs as a `BusReceiver` (raw samples with `ingest`, shared decodes with `ingest_msg`,
     truth with `ingest_truth`), but each is processed once for all hosted receivers; a message is
     queued for every hosted receiver except its sender. `counters(i)` / `neighbours(i, t)` are
-    exactly what a `BusReceiver(i, ...)` fed the same calls would have.
+    exactly what a `BusReceiver(i, ...)` fed the same calls would have. With a single hosted
+    receiver it simply delegates to a BusReceiver (DELEGATE_SINGLE; tests turn it off to check the
+    vectorised path at K = 1 too).
     """
+
+    DELEGATE_SINGLE = True
+    _single: BusReceiver | None = None
 
     def __init__(
         self,
@@ -111,10 +116,13 @@ class HostReceiver:
         self.staleness_s = staleness_s
         self.future_tol_s = future_tol_s
         self.truth_wait_s = truth_wait_s
+        self._index = {d: r for r, d in enumerate(ids)}
+        if len(ids) == 1 and self.DELEGATE_SINGLE:
+            self._delegate(BusReceiver(ids[0], n, fleet, p, staleness_s, future_tol_s, truth_wait_s, truth_capacity))
+            return
         self.truth = TruthCache(n, truth_capacity)
         R = self._R = len(ids)
         self._rid = np.array(ids, dtype=np.int64)
-        self._index = {d: r for r, d in enumerate(ids)}
         self._ri_of = np.full(n, -1, dtype=np.int64)  # drone id -> hosted index or -1
         self._ri_of[self._rid] = np.arange(R)
         self._ri_list = self._ri_of.tolist()
@@ -154,6 +162,18 @@ class HostReceiver:
         self._M = 0
         self._alloc(64)
 
+    def _delegate(self, rx: BusReceiver) -> None:
+        """K = 1: nothing to vectorise across, and BusReceiver's scalar path has no per-call numpy
+        overhead (about half the cost per message at K = 1); same API, same results."""
+        self._single = rx
+        self.truth = rx.truth
+        self.ingest = rx.ingest
+        self.ingest_msg = rx.ingest_msg
+        self.ingest_truth = rx.ingest_truth
+        self.ingest_truth_snapshot = rx.ingest_truth_snapshot
+        self.reject = rx.reject
+        self.deliver = rx.deliver
+
     # --- storage ---------------------------------------------------------------------------
     def _alloc(self, cap: int) -> None:
         R, M = self._R, self._M
@@ -187,9 +207,12 @@ class HostReceiver:
     def counters(self, receiver_id: int) -> BusCounters:
         """Counters of one hosted receiver: the same object every call, up to date after every
         `counters()` or `deliver()` call (the `sent` counts of the ingests since are added then)."""
+        r = self._index[receiver_id]
+        if self._single is not None:
+            return self._single.counters
         if self._sent_dirty:
             self._flush_sent()
-        return self._counters[self._index[receiver_id]]
+        return self._counters[r]
 
     def _flush_sent(self) -> None:
         self._cnt[_SENT] += np.array(self._sent_pend, dtype=np.int64)[None, :] * self._others.T
@@ -199,11 +222,15 @@ class HostReceiver:
     def pending(self, receiver_id: int) -> int:
         """Messages queued for this receiver, not resolved yet (== BusReceiver.n_pending)."""
         r = self._index[receiver_id]
+        if self._single is not None:
+            return self._single.n_pending
         return int(np.count_nonzero(self._tk[: self._M, r] != _INF))
 
     @property
     def n_pending(self) -> int:
         """(message, receiver) pairs not resolved yet, over all hosted receivers."""
+        if self._single is not None:
+            return self._single.n_pending
         return int(np.count_nonzero(self._tk[: self._M] != _INF))
 
     def ingest_truth(self, payload: bytes) -> bool:
@@ -517,6 +544,8 @@ class HostReceiver:
     def neighbours(self, receiver_id: int, t_now_s: float) -> list[Neighbour]:
         """Fresh neighbours of one hosted receiver (== BusReceiver.neighbours); shared, read-only."""
         r = self._index[receiver_id]
+        if self._single is not None:
+            return self._single.neighbours(t_now_s)
         st = self.staleness_s
         lst = self._c_list[r]
         if not self._dirty[r] and t_now_s >= self._c_from_a[r] and (not lst or t_now_s - self._c_min_a[r] <= st):

@@ -70,11 +70,30 @@ def _assert_same(host: HostReceiver, per: list[BusReceiver], t: float) -> None:
 @pytest.mark.parametrize("name", sorted(CONFIGS))
 @pytest.mark.parametrize("seed", [0, 1])
 def test_host_equals_one_bus_receiver_per_hosted_drone(name, seed):
+    _check_host_equals_bus_receivers(name, seed, HOSTED)
+
+
+@pytest.mark.parametrize("hosted", [(4,), (7,), (2, 7)])
+def test_vectorised_path_with_one_or_two_hosted(hosted, monkeypatch):
+    monkeypatch.setattr(HostReceiver, "DELEGATE_SINGLE", False)
+    _check_host_equals_bus_receivers("lossy", 3, hosted)
+    assert HostReceiver(hosted, N, FLEET)._single is None
+
+
+def test_single_hosted_receiver_delegates():
+    host = HostReceiver([4], N, FLEET)
+    assert isinstance(host._single, BusReceiver)
+    with pytest.raises(KeyError):
+        host.neighbours(3, 0.0)
+    _check_host_equals_bus_receivers("lossy", 4, (4,))
+
+
+def _check_host_equals_bus_receivers(name, seed, hosted):
     cfg = CONFIGS[name]
     kw = dict(link=cfg["link"], staleness_s=cfg["staleness_s"], truth_capacity=cfg["truth_capacity"], truth_wait_s=0.1)
-    host = HostReceiver(HOSTED, N, FLEET, **kw)
-    assert host.receiver_ids == HOSTED
-    per = [BusReceiver(i, N, FLEET, **kw) for i in HOSTED]
+    host = HostReceiver(hosted, N, FLEET, **kw)
+    assert host.receiver_ids == hosted
+    per = [BusReceiver(i, N, FLEET, **kw) for i in hosted]
     rng = np.random.default_rng(seed)
     seqs = [0] * N
     sent: list[tuple[str, bytes]] = []
@@ -144,9 +163,9 @@ def test_host_equals_one_bus_receiver_per_hosted_drone(name, seed):
     t_end = t + 5.0
     assert host.deliver(t_end) == sum(rx.deliver(t_end) for rx in per)
     _assert_same(host, per, t_end)
-    assert sum(host.pending(i) for i in HOSTED) == 0
+    assert sum(host.pending(i) for i in hosted) == 0 and host.n_pending == 0
     tot = {f: sum(rx.counters.totals()[f] for rx in per) for f in per[0].counters.totals()}
-    assert tot["delivered"] > 1000 and tot["dropped_invalid"] > 0 and tot["gaps"] > 0
+    assert tot["delivered"] > 200 * len(hosted) and tot["dropped_invalid"] > 0 and tot["gaps"] > 0
     link = cfg["link"]
     if name.startswith("lossy"):
         for f in ("dropped_range", "dropped_loss", "dropped_bandwidth", "late"):
@@ -188,12 +207,14 @@ def test_bad_receiver_ids_rejected():
         HostReceiver([], 3, FLEET)
 
 
+@pytest.mark.parametrize("delegate_single", [True, False])
 @pytest.mark.parametrize("latency_s", [0.0, 0.02])
-def test_results_do_not_depend_on_run_order_or_grouping(latency_s):
+def test_results_do_not_depend_on_run_order_or_grouping(latency_s, delegate_single, monkeypatch):
     """The delivery rule (never in the tick it was sent in) makes what each drone sees at tick t
     independent of the order in which companions run within the tick and of how they are grouped
     into hosts: one BusReceiver per companion, run in a random order per tick (each delivers, reads
     its neighbours, then publishes), equals hosts of any size that deliver once per tick."""
+    monkeypatch.setattr(HostReceiver, "DELEGATE_SINGLE", delegate_single)  # K = 1 hosts: both paths
     n = 9
     link = LinkParams(range_m=30.0, p_loss=0.2, latency_s=latency_s, seed=4)
     solo = [BusReceiver(i, n, FLEET, link) for i in range(n)]
