@@ -45,8 +45,11 @@ def cpu_s(pid: int) -> float:
 
 # ---- step ----------------------------------------------------------------------------------------
 
-def hover_sim(n: int, att: int, seed: int = 0):
-    """N drones airborne in OFFBOARD with hover setpoints streaming; returns (sim, tick function)."""
+def hover_sim(n: int, att: int, seed: int = 0, batch: bool = False):
+    """N drones airborne in OFFBOARD with hover setpoints streaming; returns (sim, tick function).
+
+    batch: setpoints through Autopilot.set_attitude_targets (one vectorised call per tick) instead
+    of one set_attitude_target call per drone."""
     from simulator.sim import Simulation
 
     sim = Simulation(n, seed=seed)
@@ -57,11 +60,17 @@ def hover_sim(n: int, att: int, seed: int = 0):
         ap.takeoff(i, 5.0)
     thr = float(sim.airframe.hover_thrust_01)
     q = (1.0, 0.0, 0.0, 0.0)
+    idx = np.arange(n)
+    qs = np.tile(np.array(q), (n, 1))
+    rates = np.zeros((n, 3))
 
     def tick() -> None:
         t = sim.t_s
-        for i in range(n):
-            ap.set_attitude_target(i, t, 7, q, (0.0, 0.0, 0.0), thr)
+        if batch:
+            ap.set_attitude_targets(idx, t, 7, qs, rates, thr)
+        else:
+            for i in range(n):
+                ap.set_attitude_target(i, t, 7, q, (0.0, 0.0, 0.0), thr)
         for _ in range(10):
             sim.step()
 
@@ -77,7 +86,7 @@ def hover_sim(n: int, att: int, seed: int = 0):
 def bench_step(a: argparse.Namespace) -> list[dict]:
     out = []
     for n in a.drones:
-        sim, tick = hover_sim(n, ATT[a.att])
+        sim, tick = hover_sim(n, ATT[a.att], batch=a.batch_setpoints)
         if a.profile:
             prof = cProfile.Profile()
             prof.runcall(lambda f=tick: [f() for _ in range(int(a.seconds * 50))])
@@ -89,7 +98,8 @@ def bench_step(a: argparse.Namespace) -> list[dict]:
             for _ in range(int(a.seconds * 50)):
                 tick()
             per_s.append((time.perf_counter() - w0) / a.seconds * 1e3)
-        out.append({"bench": "sim_step", "drones": n, "att": a.att, "ms_per_sim_s": round(statistics.median(per_s), 2),
+        out.append({"bench": "sim_step", "drones": n, "att": a.att, "batch_setpoints": a.batch_setpoints,
+                    "ms_per_sim_s": round(statistics.median(per_s), 2),
                     "runs": [round(x, 2) for x in per_s], "ceiling_rtf": round(1e3 / statistics.median(per_s), 1)})
     return out
 
@@ -213,6 +223,8 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--batch-setpoints", action="store_true",
+                    help="step: setpoints through Autopilot.set_attitude_targets (one call per tick)")
     ap.add_argument("--base-port", type=int, default=39300)
     a = ap.parse_args()
     if a.what == "step":

@@ -292,6 +292,49 @@ class Autopilot:
             self.sp_thrust_01[i] = thrust_01
         return ACCEPTED
 
+    def set_attitude_targets(self, idx: Sequence[int] | np.ndarray, t_s: float, type_mask: int | np.ndarray,
+                             q_wxyz: np.ndarray, body_rates_radps: np.ndarray,
+                             thrust_01: float | np.ndarray) -> np.ndarray:
+        """`set_attitude_target` for several distinct drones at once (the batch runner's path).
+
+        idx (k,) distinct drone indices; type_mask scalar or (k,); q_wxyz (k, 4); body_rates (k, 3);
+        thrust_01 scalar or (k,). Same validation, same stored state and counters as k scalar calls
+        (tests/unit/test_autopilot.py keeps them equal). Returns (k,) MAV_RESULT values.
+        """
+        idx = np.asarray(idx, dtype=np.intp).reshape(-1)
+        k = idx.size
+        if k == 0:
+            return np.zeros(0, dtype=np.int64)
+        if np.unique(idx).size != k:
+            raise ValueError("set_attitude_targets: drone indices must be distinct")
+        mask = np.broadcast_to(np.asarray(type_mask, dtype=np.int64), (k,))
+        q = np.asarray(q_wxyz, dtype=float).reshape(k, 4)
+        rates = np.asarray(body_rates_radps, dtype=float).reshape(k, 3)
+        thr = np.broadcast_to(np.asarray(thrust_01, dtype=float), (k,))
+        use_att = (mask & IGNORE_ATTITUDE) == 0
+        use_thr = (mask & IGNORE_THRUST) == 0
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            norm = np.sqrt(((q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1]) + q[:, 2] * q[:, 2]) + q[:, 3] * q[:, 3])
+            bad = use_att & ~(np.isfinite(norm) & ~(np.abs(norm - 1.0) > 0.05))
+            bad |= use_thr & ~(np.isfinite(thr) & (thr >= 0.0) & (thr <= 1.0))
+            for col, bit in enumerate((IGNORE_ROLL_RATE, IGNORE_PITCH_RATE, IGNORE_YAW_RATE)):
+                r = rates[:, col]
+                bad |= ((mask & bit) == 0) & ~(np.isfinite(r) & ~(np.abs(r) > _MAX_RATE_SP_RADPS))
+            qn = q / norm[:, None]
+        ok = ~bad
+        np.add.at(self.rejected_setpoints, idx[bad], 1)
+        i_ok = idx[ok]
+        restart = self.t_s - self.sp_rx_t_s[i_ok] > self.p.per_drone("COM_OF_LOSS_T")[i_ok]
+        self.sp_stream_start_t_s[i_ok[restart]] = self.t_s
+        self.sp_rx_t_s[i_ok] = self.t_s
+        self.sp_mask[i_ok] = mask[ok]
+        sel = ok & use_att
+        self.sp_q[idx[sel]] = qn[sel]
+        self.sp_rates[i_ok] = np.where(np.isfinite(rates[ok]), rates[ok], 0.0)
+        sel = ok & use_thr
+        self.sp_thrust_01[idx[sel]] = thr[sel]
+        return np.where(ok, int(MavResult.ACCEPTED), int(MavResult.DENIED)).astype(np.int64)
+
     def _stream_ok(self, i: int) -> bool:
         p = self.params[i]
         age = self.t_s - self.sp_rx_t_s[i]

@@ -103,3 +103,35 @@ def test_yaw_error_wraps():
     q = euler_zyx_to_quat_wxyz(0.0, 0.0, -math.pi + 0.05)[None]
     ctl.update(0.002, q_sp, np.zeros((1, 3)), np.zeros((1, 3), bool), q, np.zeros((1, 3)))
     assert ctl.last_error[0, 2] == pytest.approx(-0.1)
+
+
+@pytest.mark.parametrize("rule", [0, 1])
+def test_compiled_update_equals_numpy_reference(rule):
+    """The compiled BELBIC loop (euler arithmetic and the whole learning law in numba, numpy's
+    arctan2/arcsin) is bit-identical to the numpy reference over many steps, with rate-only axes,
+    large errors that wrap, and non-finite inputs."""
+    n = 200
+    rng = np.random.default_rng(rule)
+    store = _defaults(BEL_W_RULE=rule)
+    ctls = [BelbicAttitude(n, _Airframe(), store) for _ in range(2)]
+    ctls[1].compiled = False
+    for step in range(60):
+        q_sp = rng.normal(size=(n, 4))
+        q = rng.normal(size=(n, 4))
+        q_sp[0] = (1.0, 0.0, 0.0, 0.0)
+        q[0] = (1.0, 0.0, 0.0, 0.0)
+        rate_sp = rng.normal(0, 2, (n, 3))
+        omega = rng.normal(0, 2, (n, 3))
+        rate_only = rng.random((n, 3)) < 0.2
+        if step == 7:
+            q[3, 1] = np.nan
+            rate_sp[4, 2] = np.inf
+        outs = [c.update(0.002, q_sp, rate_sp, rate_only, q, omega) for c in ctls]
+        np.testing.assert_array_equal(outs[0], outs[1])
+        np.testing.assert_array_equal(ctls[0].last_error, ctls[1].last_error)
+        np.testing.assert_array_equal(ctls[0].last_output, ctls[1].last_output)
+        if step == 30:
+            for c in ctls:
+                c.reset(np.arange(n) % 3 == 0)
+    for name in ("V", "W", "integ", "u_prev"):
+        np.testing.assert_array_equal(getattr(ctls[0].core, name), getattr(ctls[1].core, name))

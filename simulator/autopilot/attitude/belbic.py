@@ -33,6 +33,7 @@ The Euler error is applied per body axis (small-angle approximation of Euler rat
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
@@ -40,6 +41,7 @@ import numpy as np
 
 from simulator.autopilot.attitude.base import AttitudeController, register
 from simulator.autopilot.params import ParamDef
+from simulator.physics._numba import jit
 
 PARAM_DEFS: list[ParamDef] = [
     ParamDef("BEL_KS1", 156.25, 0.0, 1e4, doc="SI gain on the attitude error"),
@@ -152,6 +154,10 @@ class BelbicAttitude(AttitudeController):
         self.core = BelbicCore((n, 3), params)
         self.last_error = np.zeros((n, 3))
         self.last_output = np.zeros((n, 3))
+        self._euler_buf = (np.empty((4, n)), np.empty((4, n)), np.empty((2, n)))
+        self.compiled = True  # False: the numpy reference (tests compare the two)
+        self._gain_cache: np.ndarray | None = None
+        self._gain_version: int | None = None
 
     def reset(self, mask: np.ndarray) -> None:
         self.core.reset(np.asarray(mask, dtype=bool))
@@ -166,6 +172,41 @@ class BelbicAttitude(AttitudeController):
         omega_body_radps: np.ndarray,
     ) -> np.ndarray:
         """Body torque (n, 3) N m from the attitude setpoint (Euler error per axis)."""
+        if not self.compiled:
+            return self._update_reference(dt_s, q_sp_wxyz, rate_sp_body_radps, rate_only, q_wxyz, omega_body_radps)
+        n = self.n
+        rate_only = np.ascontiguousarray(np.asarray(rate_only, dtype=np.bool_).reshape(n, 3))
+        omega = np.ascontiguousarray(np.asarray(omega_body_radps, dtype=np.float64).reshape(n, 3))
+        rate_sp = np.ascontiguousarray(np.asarray(rate_sp_body_radps, dtype=np.float64).reshape(n, 3))
+        # Euler angles: the arithmetic compiled, the arctan2/arcsin from numpy (its SIMD versions
+        # differ from libm's in the last bit, and the reference uses numpy's)
+        num, den, sarg = self._euler_buf
+        _euler_args(np.ascontiguousarray(q_sp_wxyz, dtype=np.float64), np.ascontiguousarray(q_wxyz, dtype=np.float64),
+                    num, den, sarg)
+        ang = np.arctan2(num, den)  # (4, n): roll_sp, yaw_sp, roll, yaw
+        pitch = np.arcsin(sarg)  # (2, n): pitch_sp, pitch
+        c = self.core
+        g = self._gains()
+        e = np.empty((n, 3))
+        eb = np.empty((n, 3))
+        torque = np.empty((n, 3))
+        _belbic_kernel(float(dt_s), ang, pitch, rate_only, omega, rate_sp, g, self.J, c.V, c.W, c.integ, c.u_prev,
+                       e, eb, torque)
+        self.last_error = e
+        self.last_output = eb
+        return torque
+
+    def _gains(self) -> np.ndarray:
+        version = getattr(self.params, "version", None)
+        if self._gain_cache is None or version is None or version != self._gain_version:
+            c = self.core
+            self._gain_cache = np.array([c.p(k) for k in _KERNEL_PARAMS], dtype=np.float64)
+            self._gain_version = version
+        return self._gain_cache
+
+    def _update_reference(self, dt_s: float, q_sp_wxyz: np.ndarray, rate_sp_body_radps: np.ndarray,
+                          rate_only: np.ndarray, q_wxyz: np.ndarray, omega_body_radps: np.ndarray) -> np.ndarray:
+        """The numpy law (BelbicCore.step); the compiled path is tested bit-identical to it."""
         rate_only = np.asarray(rate_only, dtype=bool).reshape(self.n, 3)
         omega = np.asarray(omega_body_radps, dtype=float).reshape(self.n, 3)
         rate_sp = np.asarray(rate_sp_body_radps, dtype=float).reshape(self.n, 3)
@@ -183,3 +224,119 @@ class BelbicAttitude(AttitudeController):
 
     def telemetry(self) -> dict[str, np.ndarray]:
         return {"belbic_error_rad": self.last_error.copy(), "belbic_output": self.last_output.copy()}
+
+
+_KERNEL_PARAMS = ("BEL_I_MAX", "BEL_KS1", "BEL_KS2", "BEL_KR1", "BEL_KR2", "BEL_KR3", "BEL_LR_FRAC",
+                  "BEL_ALPHA_V", "BEL_ALPHA_W", "BEL_W_RULE", "BEL_KD", "BEL_OUT_K", "BEL_RATE_P")
+
+
+@jit
+def _euler_args(q_sp, q, num, den, sarg):  # noqa: ANN001, ANN202
+    """quat_to_euler's arguments of arctan2 (roll, yaw) and arcsin (pitch) for q_sp and q, rows
+    [roll_sp, yaw_sp, roll, yaw] and [pitch_sp, pitch]; the same operations as the reference."""
+    for i in range(q.shape[0]):
+        for src, r in ((q_sp, 0), (q, 2)):
+            w0, x0, y0, z0 = src[i, 0], src[i, 1], src[i, 2], src[i, 3]
+            nrm = np.sqrt(((w0 * w0 + x0 * x0) + y0 * y0) + z0 * z0)
+            w, x, y, z = w0 / nrm, x0 / nrm, y0 / nrm, z0 / nrm
+            num[r, i] = 2 * (w * x + y * z)
+            den[r, i] = 1 - 2 * (x * x + y * y)
+            num[r + 1, i] = 2 * (w * z + x * y)
+            den[r + 1, i] = 1 - 2 * (y * y + z * z)
+            a = 2 * (w * y - x * z)
+            if a != a:
+                pass
+            elif a < -1.0:
+                a = -1.0
+            elif a > 1.0:
+                a = 1.0
+            sarg[r // 2, i] = a
+
+
+@jit
+def _npmin(a, b):  # noqa: ANN001, ANN202
+    if a != a:
+        return a
+    if b != b:
+        return b
+    return a if a <= b else b
+
+
+@jit
+def _npmax(a, b):  # noqa: ANN001, ANN202
+    if a != a:
+        return a
+    if b != b:
+        return b
+    return a if a >= b else b
+
+
+@jit
+def _wrap_pi(a):  # noqa: ANN001, ANN202
+    """wrap_pi for one float: -((-a + pi) % (2 pi) - pi) with numpy's float remainder."""
+    x = -a + np.pi
+    b = 2 * np.pi
+    m = np.fmod(x, b)
+    if m != 0.0:
+        if (b < 0) != (m < 0):
+            m += b
+    else:
+        m = math.copysign(0.0, b)
+    return -(m - np.pi)
+
+
+@jit
+def _belbic_kernel(dt, ang, pitch, rate_only, omega, rate_sp, g, J, V, W, integ, u_prev, e_out, eb_out,  # noqa: ANN001, ANN202, PLR0913
+                   torque):
+    """BelbicAttitude._update_reference for all drones and axes in one loop (tested equal)."""
+    imax, ks1, ks2, kr1, kr2, kr3, lrf, alpha_v, alpha_w, rule, kd, out_k, rate_p = (
+        g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8], g[9], g[10], g[11], g[12])
+    paper_rule = int(rule) == 1
+    for i in range(omega.shape[0]):
+        for k in range(3):
+            if k == 0:
+                sp, cur = ang[0, i], ang[2, i]
+            elif k == 1:
+                sp, cur = pitch[0, i], pitch[1, i]
+            else:
+                sp, cur = ang[1, i], ang[3, i]
+            ro = rate_only[i, k]
+            e = 0.0 if ro else _wrap_pi(sp - cur)
+            e_out[i, k] = e
+            if not np.isfinite(e):
+                e = 0.0
+            act = not ro
+            if act:
+                integ[i, k] = _npmin(_npmax(integ[i, k] + e * dt, -imax), imax)
+            else:
+                integ[i, k] = 0.0
+            si0 = ks1 * e
+            si1 = ks2 * integ[i, k]
+            a = V[i, k, 0] * si0 + V[i, k, 1] * si1
+            o = W[i, k, 0] * si0 + W[i, k, 1] * si1
+            rew = kr1 * e + kr2 * integ[i, k] + kr3 * u_prev[i, k]
+            s2 = si0 * si0 + si1 * si1
+            bound = lrf * 2.0 / s2 if s2 > 0 else np.inf
+            av = _npmin(alpha_v, bound)
+            aw = _npmin(alpha_w, bound)
+            cv = av * _npmax(0.0, rew - a)
+            err_w = (rew - a + o) if paper_rule else (a - o - rew)
+            cw = aw * err_w
+            if act:
+                V[i, k, 0] = V[i, k, 0] + cv * si0
+                V[i, k, 1] = V[i, k, 1] + cv * si1
+                W[i, k, 0] = W[i, k, 0] + cw * si0
+                W[i, k, 1] = W[i, k, 1] + cw * si1
+            out = (V[i, k, 0] - W[i, k, 0]) * si0 + (V[i, k, 1] - W[i, k, 1]) * si1
+            if not (act and np.isfinite(out)):
+                out = 0.0
+            u_prev[i, k] = out
+            eb_out[i, k] = out
+            rs = rate_sp[i, k]
+            if not np.isfinite(rs):
+                rs = 0.0
+            if ro:
+                acc = rate_p * (rs - omega[i, k])
+            else:
+                acc = out_k * out + kd * (rs - omega[i, k])
+            torque[i, k] = J[k] * acc
