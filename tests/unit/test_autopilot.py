@@ -184,3 +184,34 @@ def test_position_kernel_equals_numpy_reference():
         np.testing.assert_array_equal(qa, qb)
         np.testing.assert_array_equal(ta, tb)
         np.testing.assert_array_equal(ia, ib)
+
+
+def test_set_attitude_targets_equals_scalar_calls():
+    """The vectorised setpoint path stores exactly what k scalar set_attitude_target calls store,
+    with the same rejections counted (bad norms, thrust, rates, NaN, ignored fields)."""
+    n = 60
+    sims = [airborne(n), airborne(n)]
+    r = np.random.default_rng(2)
+    for step in range(6):
+        idx = r.permutation(n)[: 40]
+        masks = r.choice([0, 7, 128, 128 | 7, 64, 1, 4], 40)
+        q = r.normal(0, 1, (40, 4))
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        q[:5] *= r.uniform(0.9, 1.1, (5, 1))
+        q[5, 2] = np.nan
+        rates = r.normal(0, 8, (40, 3))
+        rates[6, 0] = np.inf
+        thr = r.uniform(-0.1, 1.1, 40)
+        thr[7] = np.nan
+        a = sims[0].autopilot
+        want = [a.set_attitude_target(int(i), a.t_s, int(m), qq, rr, float(tt)).result
+                for i, m, qq, rr, tt in zip(idx, masks, q, rates, thr, strict=True)]
+        got = sims[1].autopilot.set_attitude_targets(idx, sims[1].autopilot.t_s, masks, q, rates, thr)
+        assert got.tolist() == [int(w) for w in want]
+        for s in sims:
+            s.run_for(0.02 * (step + 1))
+    a, b = sims[0].autopilot, sims[1].autopilot
+    for name in ("sp_q", "sp_rates", "sp_thrust_01", "sp_mask", "sp_rx_t_s", "sp_stream_start_t_s",
+                 "rejected_setpoints"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    np.testing.assert_array_equal(sims[0].physics.pos_ned_m, sims[1].physics.pos_ned_m)
