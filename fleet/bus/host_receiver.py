@@ -13,7 +13,7 @@ message by message). That holds because everything a BusReceiver keeps per link 
   - per LINK state, kept as (n_senders, R) arrays: the Gilbert-Elliott chain; and the counter-
     based draws, which are pure functions of (link key, seq, stream) and are computed for all R
     receivers of a sender at once (link keys precomputed as an (n, R) uint64 array, blocks of
-    `DRAW_BLOCK` seq numbers ahead);
+    `draw_block` seq numbers ahead);
   - per (receiver, sender) slot: the neighbour table ((R, n) arrays of the held send time and seq
     and an object array of the held `Neighbour`).
 Delivery resolves every due (message, receiver) pair of a `deliver` call at once: bandwidth,
@@ -56,7 +56,8 @@ _C1 = _U64(0xBF58476D1CE4E5B9)
 _C2 = _U64(0x94D049BB133111EB)
 _S8, _S11, _S27, _S30, _S31 = _U64(8), _U64(11), _U64(27), _U64(30), _U64(31)
 _INV_2_53 = 1.0 / (1 << 53)
-DRAW_BLOCK = 64  # seq numbers of draws computed ahead per (sender, stream), for all receivers
+DRAW_BLOCK = 64  # seq numbers of draws computed ahead per (sender, stream), for all receivers ...
+DRAW_BLOCK_ELEMENTS = 8192  # ... at most this many (seq, receiver) values per block (memory at large K)
 
 _F = {f: k for k, f in enumerate(LINK_FIELDS)}
 _SENT, _GAPS = _F["sent"], _F["gaps"]
@@ -146,6 +147,7 @@ class HostReceiver:
         self._bucket_t = [-_INF] * n
         self._ge_bad = np.zeros((n, R), dtype=bool)
         self._draws: dict[tuple[int, int], tuple[int, tuple[np.ndarray, ...]]] = {}
+        self._draw_block = max(4, min(DRAW_BLOCK, DRAW_BLOCK_ELEMENTS // R))
         self._key_ids: dict[str, int] = {}
         self._sent_pend = [0] * n
         self._sent_dirty = False
@@ -292,7 +294,7 @@ class HostReceiver:
     def _block(self, j: int, seq: int, stream: int) -> tuple[int, tuple[np.ndarray, ...]]:
         """(row index, derived arrays) of the draws block of (sender j, stream) that holds seq.
 
-        A block is uniform_grid(keys[j], seq0, DRAW_BLOCK, stream) for all receivers, kept in the
+        A block is uniform_grid(keys[j], seq0, draw_block, stream) for all receivers, kept in the
         form its use needs (compared once per block, not once per message): loss -> (u < p_loss,),
         GE transition -> (u >= p_bad_to_good, u < p_good_to_bad), GE loss -> (u < loss_bad,
         u < loss_good), jitter -> (t offset = latency + jitter * u,) (same float expression).
@@ -300,9 +302,9 @@ class HostReceiver:
         blk = self._draws.get((j, stream))
         if blk is not None:
             i = seq - blk[0]
-            if 0 <= i < DRAW_BLOCK:
+            if 0 <= i < self._draw_block:
                 return i, blk[1]
-        u = uniform_grid(self._keys[j], seq, DRAW_BLOCK, stream)
+        u = uniform_grid(self._keys[j], seq, self._draw_block, stream)
         p = self.link
         ge = p.burst
         if stream == STREAM_LOSS:
@@ -496,7 +498,10 @@ class HostReceiver:
             ht, hs, hv = self._ht[cr, cj], self._hs[cr, cj], self._hv[cr, cj]
             acc = ~(t_now_s - ct > self.staleness_s) & (~hv | (ct > ht) | ((ct == ht) & (cs > hs)))
             grp = cr * n + cj
-            if np.bincount(grp).max() == 1:
+            crow = np.empty(cm.size, dtype=bool)  # cm is sorted: its distinct rows from a diff
+            crow[0] = True
+            np.not_equal(cm[1:], cm[:-1], out=crow[1:])
+            if np.bincount(self._snd[cm[crow]], minlength=1).max() == 1:  # no sender in two rows
                 sel = np.flatnonzero(acc)
             else:  # several messages of one link due at once: BusReceiver's heap order per link
                 order = np.lexsort((cm, cs, tk[cm, cr], grp))
@@ -536,7 +541,7 @@ class HostReceiver:
         done = np.flatnonzero(resolved)
         if done.size:
             flat = (code[done] * R + ri[done]) * n + js[done]
-            self._cnt.reshape(-1)[:] += np.bincount(flat, minlength=self._cnt.size)
+            np.add.at(self._cnt.reshape(-1), flat, 1)
             tk[mi[done], ri[done]] = _INF
             self._compact()
         return n_applied
