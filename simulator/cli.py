@@ -25,6 +25,12 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--drones", type=positive_int, default=1, help="number of drones (default 1)")
     run.add_argument("--world", default="empty", help="built-in world (empty, flock, race, formation) or TOML file")
     run.add_argument("--lockstep", action="store_true", help="advance only when companions answered each tick")
+    run.add_argument("--hold", action="store_true",
+                     help="start with the clock held at t = 0: no physics steps, endpoints keep serving "
+                          "(commands take effect at the held time, the t = 0 telemetry is repeated so "
+                          "companions attach) until a release on Zenoh key swarm/<fleet>/sim/clock "
+                          '({"v": 1, "action": "release"|"hold", "hold_at_t_s": T|null}); status on '
+                          "swarm/<fleet>/sim/clock_status (simulator/clock_control.py)")
     run.add_argument("--speed", type=positive_float, default=1.0, help="real-time factor target (default 1)")
     run.add_argument("--base-port", type=port, default=DEFAULT_BASE_PORT,
                      help=f"drone i listens on UDP base+i (default {DEFAULT_BASE_PORT})")
@@ -122,15 +128,28 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         return fail(str(exc))
     truth = None
-    if not args.no_truth:
-        from fleet.bus.truth import TruthPublisher
+    session = None
+    clock_link = None
+    if not args.no_truth or args.hold:
+        # one Zenoh session for the process: ground truth (unless --no-truth) and clock control
+        from fleet.bus.zenoh_session import open_session
         from fleet.ports import zenoh_config
+        from simulator.clock_control import ZenohClockLink
 
         zcfg = zenoh_config(args.base_port, 0, args.zenoh_connect, args.zenoh_listen)
-        truth = TruthPublisher(args.fleet, args.drones, zenoh_config=zcfg)
+        try:
+            session = open_session(zcfg)
+        except Exception as exc:  # noqa: BLE001 - zenoh raises its own error types
+            endpoints.close()
+            return fail(f"cannot open the Zenoh session: {exc}")
+        if not args.no_truth:
+            from fleet.bus.truth import TruthPublisher
+
+            truth = TruthPublisher(args.fleet, args.drones, session=session)
+        clock_link = ZenohClockLink(session, args.fleet)
     recorder = TruthRecorder(sim, args.out / "truth.npz") if args.out else None
     runner = SitlRunner(sim, endpoints, lockstep=args.lockstep, speed=args.speed, truth_publisher=truth,
-                        recorder=recorder)
+                        recorder=recorder, hold=args.hold, clock_link=clock_link)
 
     def on_signal(signum, frame):  # noqa: ANN001, ARG001
         runner.stop()
@@ -152,10 +171,15 @@ def run(args: argparse.Namespace) -> int:
         endpoints.close()
         if truth is not None:
             truth.close()
+        if clock_link is not None:
+            clock_link.close()
+        if session is not None:
+            session.close()
         wall = time.monotonic() - wall0
         metrics = sim.metrics()
         metrics.update({"wall_time_s": round(wall, 3), "real_time_factor": round(sim.t_s / max(wall, 1e-9), 3),
                         "lockstep_timeouts": runner.stats.lockstep_timeouts,
+                        "clock_commands_dropped": runner.clock_drops,
                         "setpoint_age_ms": _percentiles(runner.stats.setpoint_age_s),
                         "mavlink": {i + 1: endpoints.counters(i) for i in range(args.drones)}})
         if recorder is not None:

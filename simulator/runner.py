@@ -10,6 +10,11 @@ Clocks:
   time_boot_ms >= that LOCAL_POSITION_NED's), or LOCKSTEP_TIMEOUT_S of
   wall time passes (counted). With no attached companion it paces at `speed` like real time, so a
   GCS can still arm and take off at a human pace.
+
+Clock hold (`hold=True`, `sitl run --hold`; control over Zenoh, simulator/clock_control.py): while
+held no physics step runs, the endpoints keep serving (commands take effect at the held time), the
+held tick's telemetry is repeated every HELD_REPEAT_S of wall time so companions can attach, and
+the lockstep barrier neither waits nor times out nor detaches anyone. Holds happen on the tick grid.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from simulator import clock_control as cc
 from simulator.sim import Simulation
 
 LOCKSTEP_TICK_S = 0.02
@@ -53,7 +59,8 @@ class SitlRunner:
 
     def __init__(self, sim: Simulation, endpoints, lockstep: bool = False, speed: float = 1.0,
                  truth_publisher=None, truth_period_s: float = 0.02, recorder=None,
-                 on_tick: Callable[[SitlRunner], None] | None = None) -> None:
+                 on_tick: Callable[[SitlRunner], None] | None = None, hold: bool = False,
+                 clock_link=None, log: Callable[[str], None] | None = None) -> None:
         if not (speed > 0 and np.isfinite(speed)):
             raise ValueError(f"speed must be a positive number, got {speed}")
         self.sim = sim
@@ -79,6 +86,15 @@ class SitlRunner:
         # answer (time_boot_ms) it was detached at, _NOT_DETACHED otherwise; compared with the
         # endpoint's answer/sent arrays in a few numpy operations per poll, whatever N.
         self._detached_ms = np.full(sim.n, _NOT_DETACHED, dtype=np.int64)
+        # clock hold (see the module docstring); clock_link: a ZenohClockLink-like object or None
+        self.held = bool(hold)
+        self.hold_at_t_s: float | None = None
+        self.clock_link = clock_link
+        self.clock_drops = 0  # malformed clock commands, dropped
+        self._log = log if log is not None else (lambda text: print(text, flush=True))
+        self._status_next_wall = 0.0
+        self._held_repeat_wall = 0.0
+        self._held_tick_sent = False
 
     def stop(self) -> None:
         self.stopped = True
@@ -102,26 +118,120 @@ class SitlRunner:
         if self.recorder is not None:
             self.recorder.sample()
         if t + 1e-9 >= self._next_send_t:
-            self._next_send_t = t + TELEMETRY_PERIOD_S
-            if t + 1e-9 >= self._next_sensor_t:
-                self._next_sensor_t = t + 0.1
-                self._sensors = self.sim.sensors()
-            else:
-                self._sensors = {}
-            if self.endpoints is not None:
-                if t + 1e-9 >= self._next_rtf_t:  # the achieved real-time factor, visible to any GCS
-                    self._next_rtf_t = t + 1.0
-                    self.endpoints.send_named_float("RTF", self.stats.rtf, t)
-                if t + 1e-9 >= self._next_eso_t:
-                    self._next_eso_t = t + 0.1
-                    self._send_eso(t)
-                self.endpoints.send_due(t, self._sensors)
+            self._send_telemetry(t)
         if t + 1e-9 >= self._next_truth_t:
             self._next_truth_t = t + self.truth_period_s
             self._sample_setpoint_age()
             self._check_mission_start(t)
             if self.truth_publisher is not None:
                 self.truth_publisher.publish(t, self.sim.physics.pos_ned_m)
+
+    def _send_telemetry(self, t: float) -> None:
+        self._next_send_t = t + TELEMETRY_PERIOD_S
+        if t + 1e-9 >= self._next_sensor_t:
+            self._next_sensor_t = t + 0.1
+            self._sensors = self.sim.sensors()
+        else:
+            self._sensors = {}
+        if self.endpoints is not None:
+            if t + 1e-9 >= self._next_rtf_t:  # the achieved real-time factor, visible to any GCS
+                self._next_rtf_t = t + 1.0
+                self.endpoints.send_named_float("RTF", self.stats.rtf, t)
+            if t + 1e-9 >= self._next_eso_t:
+                self._next_eso_t = t + 0.1
+                self._send_eso(t)
+            self.endpoints.send_due(t, self._sensors)
+
+    # ---- clock hold ------------------------------------------------------------------------
+    def clock_status(self) -> cc.ClockStatus:
+        return cc.ClockStatus(round(self.sim.t_s, 6), self.held, self.hold_at_t_s)
+
+    def _publish_status(self) -> None:
+        self._status_next_wall = time.monotonic() + cc.STATUS_PERIOD_S
+        if self.clock_link is not None:
+            try:
+                self.clock_link.publish(self.clock_status())
+            except Exception as exc:  # noqa: BLE001 - the clock status is best effort
+                self._log(f"sitl: clock status not published: {exc!r}")
+
+    def hold(self) -> None:
+        """Hold the clock now (at the current sim time)."""
+        if not self.held:
+            self.held = True
+            self.hold_at_t_s = None
+            self._held_repeat_wall = time.monotonic() + cc.HELD_REPEAT_S
+            self._log(f"sitl: clock held at t = {self.sim.t_s:.3f} s")
+        self._publish_status()
+
+    def release(self, hold_at_t_s: float | None = None) -> None:
+        """Run the clock; with hold_at_t_s, hold again when sim time reaches it (tick grid)."""
+        t = self.sim.t_s
+        target = None if hold_at_t_s is None else cc.on_grid(hold_at_t_s)
+        if target is not None and target <= t + 1e-9:  # already there (or past it): stay held here
+            self.hold_at_t_s = None
+            self.hold()
+            return
+        self.hold_at_t_s = target
+        if self.held:
+            self.held = False
+            self._log(f"sitl: clock released at t = {t:.3f} s"
+                      + (f", to hold at t = {target:.3f} s" if target is not None else ""))
+        self._publish_status()
+
+    def apply_clock_command(self, payload: bytes) -> bool:
+        """Apply one clock command payload; malformed ones are dropped and counted (False)."""
+        try:
+            cmd = cc.parse_command(payload)
+        except cc.ClockPayloadError as exc:
+            self.clock_drops += 1
+            if self.clock_drops % 100 == 1:
+                self._log(f"sitl: dropped malformed clock command ({exc}); {self.clock_drops} dropped so far")
+            return False
+        if cmd.action == "release":
+            self.release(cmd.hold_at_t_s)
+        else:
+            nxt = cc.next_tick_at_or_after(self.sim.t_s)
+            if nxt <= self.sim.t_s + 1e-9:
+                self.hold()
+            else:
+                self.hold_at_t_s = nxt
+                self._publish_status()
+        return True
+
+    def _clock_io(self) -> None:
+        link = self.clock_link
+        if link is None:
+            return
+        try:
+            payloads = link.poll()
+        except Exception:  # noqa: BLE001 - a broken link must not stop the simulator
+            payloads = []
+        for payload in payloads:
+            self.apply_clock_command(payload)
+        if time.monotonic() >= self._status_next_wall:
+            self._publish_status()
+        try:
+            link.answer_queries(self.clock_status())
+        except Exception:  # noqa: BLE001
+            pass
+
+    def _check_hold_at(self) -> None:
+        if self.hold_at_t_s is not None and self.sim.t_s >= self.hold_at_t_s - 1e-9:
+            self.hold()
+
+    def _serve_held(self) -> None:
+        """One pass while held: serve the endpoints, repeat the held tick's telemetry."""
+        t = self.sim.t_s
+        if not self._held_tick_sent:  # the held time's own telemetry tick, once (e.g. t = 0 at start)
+            self._held_tick_sent = True
+            if t + 1e-9 >= self._next_send_t:
+                self._send_telemetry(t)
+            self._held_repeat_wall = time.monotonic() + cc.HELD_REPEAT_S
+        now = time.monotonic()
+        if now >= self._held_repeat_wall and self.endpoints is not None:
+            self._held_repeat_wall = now + cc.HELD_REPEAT_S
+            self.endpoints.resend_tick(t)  # the same bytes again: nothing random is drawn
+        self._io(min(0.005, max(0.0, self._held_repeat_wall - time.monotonic())))
 
     def _send_eso(self, t: float) -> None:
         """The ESO's disturbance estimate (N m, body FRD) as DEBUG_VECT "ESO_D" at 10 Hz, for the drones
@@ -179,7 +289,18 @@ class SitlRunner:
         wall0 = time.monotonic()
         sim0 = self.sim.t_s
         tick = LOCKSTEP_TICK_S
+        if self.held:
+            self._log(f"sitl: clock held at t = {self.sim.t_s:.3f} s")
+            self._publish_status()
         while not self.stopped and self.sim.t_s < end_t - 1e-9:
+            self._clock_io()
+            if self.held:
+                self._serve_held()
+                wall0, sim0 = time.monotonic(), self.sim.t_s  # re-anchor real-time pacing on release
+                if self.on_tick is not None:
+                    self.on_tick(self)
+                continue
+            self._held_tick_sent = False
             now = time.monotonic()
             self.stats.update_rtf(now, self.sim.t_s)
             attached = self.lockstep and self._any_attached()
@@ -194,12 +315,16 @@ class SitlRunner:
                 behind = target - self.sim.t_s
                 if behind >= self.sim.dt_s:
                     chunk = min(behind, 0.05)  # never more than 50 ms of sim per pass: keeps I/O responsive
-                    self._advance(chunk)
+                    if self.hold_at_t_s is not None:  # stop exactly at a scheduled hold
+                        chunk = min(chunk, self.hold_at_t_s - self.sim.t_s)
+                    if chunk > 0.5 * self.sim.dt_s:
+                        self._advance(chunk)
                     if behind > 0.25:  # overloaded: slow down instead of skipping ticks
                         wall0, sim0 = time.monotonic(), self.sim.t_s
                     self._io(0.0)
                 else:
                     self._io(max(0.0, (self.sim.dt_s - behind) / self.speed))
+            self._check_hold_at()
             if self.on_tick is not None:
                 self.on_tick(self)
 

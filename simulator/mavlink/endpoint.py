@@ -121,6 +121,8 @@ class _Drone:
         self.last_hb_wall = -math.inf
         self.statustext_id = 0
         self.last_pos: list[float] | None = None
+        self.tick_frames: list[bytes] = []  # the frames of the last telemetry tick (resend_tick)
+        self.tick_t: float = -math.inf
 
     def rebuild_dests(self) -> None:
         seen = dict.fromkeys(self.outputs)
@@ -722,6 +724,7 @@ class MavlinkEndpoints:
         n_frames = 0
         wall = time.monotonic()
         ii, kk = np.nonzero(due)
+        marks = {i: len(self._drones[i].out) for i in set(ii.tolist())}
         for i, k in zip(ii.tolist(), kk.tolist(), strict=True):
             d = self._drones[i]
             s = STREAMS[k]
@@ -739,7 +742,27 @@ class MavlinkEndpoints:
                 n_frames += 1
                 if k == 0:
                     self._mark_heartbeat(d, wall)
+        for i, m in marks.items():
+            d = self._drones[i]
+            d.tick_frames = d.out[m:]
+            d.tick_t = t_s
         return n_frames
+
+    def resend_tick(self, t_s: float) -> int:
+        """Send again, to every current client, the frames of each drone's last telemetry tick if
+        it was at sim time t_s (the held clock's repeat): the same bytes, so no noise is drawn and
+        nothing goes to the tlogs twice. Returns the number of frames queued."""
+        if self._closed:
+            return 0
+        n = 0
+        for d in self._drones:
+            if d.tick_frames and abs(d.tick_t - t_s) < 1e-9:
+                if not d.out:
+                    self._dirty.append(d)
+                d.out.extend(d.tick_frames)
+                n += len(d.tick_frames)
+        self._flush_all()
+        return n
 
     def _pop_events(self, t_s: float) -> int:
         events = getattr(self.autopilot, "events", None)
