@@ -167,6 +167,8 @@ def _add_run_commands(sub: argparse._SubParsersAction, common: argparse.Argument
     p.add_argument("--seed", type=int, default=None, help="seed for spawn, noise and radio (default: scenario's)")
     p.add_argument("--scenario", default=None, help="scenario file or name instead of the mission's own")
     p.add_argument("--takeoff-alt", type=positive_float, default=None, help="takeoff altitude in m")
+    p.add_argument("--procs", type=positive_int, default=None,
+                   help="companion host processes (default: fleet up's, one per core beside the simulator's)")
     p.add_argument("--no-report", action="store_true", help="do not write the report at the end")
     p.set_defaults(func=cmd_demo)
 
@@ -369,7 +371,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     opt = DemoOptions(mission=args.mission, drones=args.drones, duration_s=args.duration, out=args.out,
                       dropout=args.dropout, lockstep=not args.realtime, base_port=args.base_port, fleet=args.fleet,
                       seed=args.seed, scenario=args.scenario, takeoff_alt_m=args.takeoff_alt,
-                      report=not args.no_report)
+                      report=not args.no_report, procs=args.procs)
     try:
         run_dir, metrics = run_demo(opt)
     except DemoError as exc:
