@@ -126,7 +126,6 @@ class HostReceiver:
         self._rid = np.array(ids, dtype=np.int64)
         self._ri_of = np.full(n, -1, dtype=np.int64)  # drone id -> hosted index or -1
         self._ri_of[self._rid] = np.arange(R)
-        self._ri_list = self._ri_of.tolist()
         self._others = np.ones((n, R), dtype=np.int64)  # [j, r] = 1 if receiver r is not sender j
         self._others[self._rid, np.arange(R)] = 0
         self._n_others = self._others.sum(axis=1).tolist()
@@ -147,7 +146,20 @@ class HostReceiver:
         self._bucket_t = [-_INF] * n
         self._ge_bad = np.zeros((n, R), dtype=bool)
         self._draws: dict[tuple[int, int], tuple[int, tuple[np.ndarray, ...]]] = {}
-        self._draw_block = max(4, min(DRAW_BLOCK, DRAW_BLOCK_ELEMENTS // R))
+        B = self._draw_block = max(4, min(DRAW_BLOCK, DRAW_BLOCK_ELEMENTS // R))
+        # loss and jitter draws of the current block of each sender, all receivers:
+        # (sender, seq - seq0, receiver), seq0 = self._b0[sender]; GE streams use self._draws
+        self._b0 = [-(1 << 62)] * n
+        self._lossb = np.zeros((n, B, R), dtype=bool) if p.p_loss > 0 else None
+        self._jitb = np.zeros((n, B, R)) if p.jitter_s > 0 else None
+        # accepted messages whose (message, receiver) rows are not written yet (_flush_new)
+        self._new_j: list[int] = []
+        self._new_i: list[int] = []
+        self._new_seq: list[int] = []
+        self._new_ts: list[float] = []
+        self._new_over: list[bool] = []
+        self._new_nb: list[Neighbour] = []
+        self._new_ge: list[np.ndarray] = []
         self._key_ids: dict[str, int] = {}
         self._sent_pend = [0] * n
         self._sent_dirty = False
@@ -226,6 +238,7 @@ class HostReceiver:
         r = self._index[receiver_id]
         if self._single is not None:
             return self._single.n_pending
+        self._flush_new()
         return int(np.count_nonzero(self._tk[: self._M, r] != _INF))
 
     @property
@@ -233,6 +246,7 @@ class HostReceiver:
         """(message, receiver) pairs not resolved yet, over all hosted receivers."""
         if self._single is not None:
             return self._single.n_pending
+        self._flush_new()
         return int(np.count_nonzero(self._tk[: self._M] != _INF))
 
     def ingest_truth(self, payload: bytes) -> bool:
@@ -295,9 +309,9 @@ class HostReceiver:
         """(row index, derived arrays) of the draws block of (sender j, stream) that holds seq.
 
         A block is uniform_grid(keys[j], seq0, draw_block, stream) for all receivers, kept in the
-        form its use needs (compared once per block, not once per message): loss -> (u < p_loss,),
-        GE transition -> (u >= p_bad_to_good, u < p_good_to_bad), GE loss -> (u < loss_bad,
-        u < loss_good), jitter -> (t offset = latency + jitter * u,) (same float expression).
+        form its use needs (compared once per block, not once per message): GE transition ->
+        (u >= p_bad_to_good, u < p_good_to_bad), GE loss -> (u < loss_bad, u < loss_good).
+        (The loss and jitter streams live in self._lossb / self._jitb, see _refill.)
         """
         blk = self._draws.get((j, stream))
         if blk is not None:
@@ -307,16 +321,70 @@ class HostReceiver:
         u = uniform_grid(self._keys[j], seq, self._draw_block, stream)
         p = self.link
         ge = p.burst
-        if stream == STREAM_LOSS:
-            arrs: tuple[np.ndarray, ...] = (u < p.p_loss,)
-        elif stream == STREAM_GE_TRANSITION:
-            arrs = (u >= ge.p_bad_to_good, u < ge.p_good_to_bad)
-        elif stream == STREAM_GE_LOSS:
-            arrs = (u < ge.loss_bad, u < ge.loss_good)
+        if stream == STREAM_GE_TRANSITION:
+            arrs: tuple[np.ndarray, ...] = (u >= ge.p_bad_to_good, u < ge.p_good_to_bad)
         else:
-            arrs = (p.jitter_s * u,)
+            arrs = (u < ge.loss_bad, u < ge.loss_good)
         self._draws[(j, stream)] = (seq, arrs)
         return 0, arrs
+
+    def _refill(self, j: int, seq: int) -> None:
+        """New loss/jitter block of sender j from seq: u < p_loss, and jitter_s * u (the term
+        BusReceiver adds to t_send + latency_s, same float expression)."""
+        self._flush_new()  # queued messages of j index the old block
+        p = self.link
+        if self._lossb is not None:
+            self._lossb[j] = uniform_grid(self._keys[j], seq, self._draw_block, STREAM_LOSS) < p.p_loss
+        if self._jitb is not None:
+            self._jitb[j] = p.jitter_s * uniform_grid(self._keys[j], seq, self._draw_block, STREAM_JITTER)
+        self._b0[j] = seq
+
+    def _flush_new(self) -> None:
+        """Write the (message, receiver) rows of the messages accepted since the last flush, all at
+        once: due times (t_send + latency_s + jitter draw, or the next float after t_send), loss
+        (Bernoulli draw OR the Gilbert-Elliott loss decided at ingest), own messages excluded."""
+        k = len(self._new_j)
+        if not k:
+            return
+        m0 = self._M
+        m1 = m0 + k
+        while m1 > self._cap:
+            self._alloc(2 * self._cap)
+        p = self.link
+        ja = np.array(self._new_j, dtype=np.int64)
+        ts = np.array(self._new_ts)
+        base = ts + p.latency_s
+        tk = self._tk[m0:m1]
+        if self._jitb is not None or self._lossb is not None:
+            ia = np.array(self._new_i, dtype=np.int64)
+        if self._jitb is not None:
+            np.add(base[:, None], self._jitb[ja, ia], out=tk)
+            if not (base > ts).all():  # zero latency: a zero jitter draw must wait for t > t_send
+                np.copyto(tk, np.nextafter(ts, _INF)[:, None], where=~(tk > ts[:, None]))
+        else:
+            t_del = base + 0.0
+            tk[:] = np.where(t_del > ts, t_del, np.nextafter(ts, _INF))[:, None]
+        rj = self._ri_of[ja]
+        own = np.flatnonzero(rj >= 0)
+        tk[own, rj[own]] = _INF  # own messages are ignored
+        lost = self._lost[m0:m1]
+        if self._lossb is not None:
+            lost[:] = self._lossb[ja, ia]
+        else:
+            lost[:] = False
+        if self._new_ge:
+            lost |= np.stack(self._new_ge)
+            self._new_ge = []
+        self._snd[m0:m1] = ja
+        self._seq[m0:m1] = self._new_seq
+        self._ts[m0:m1] = ts
+        self._over[m0:m1] = self._new_over
+        nb = self._nb[m0:m1]
+        for q, x in enumerate(self._new_nb):
+            nb[q] = x
+        self._M = m1
+        self._new_j, self._new_i, self._new_seq, self._new_ts = [], [], [], []
+        self._new_over, self._new_nb = [], []
 
     def _restart(self, j: int) -> None:
         self._last_seq[j] = -1
@@ -353,10 +421,12 @@ class HostReceiver:
         self._sent_pend[j] += 1  # added to the (R, n) counters by _flush_sent
         self._sent_dirty = True
         p = self.link
-        lost = None
-        if p.p_loss > 0:
-            i, (lb,) = self._block(j, seq, STREAM_LOSS)
-            lost = lb[i]
+        if self._lossb is not None or self._jitb is not None:
+            i = seq - self._b0[j]
+            if not 0 <= i < self._draw_block:
+                self._refill(j, seq)  # flushes the queued messages first
+                i = 0
+            self._new_i.append(i)
         ge = p.burst
         if ge is not None:
             if last < 0 or seq - last > MAX_GE_GAP:
@@ -368,8 +438,7 @@ class HostReceiver:
                     bad = np.where(bad, stay_bad[i], go_bad[i])
             self._ge_bad[j] = bad
             i, (lose_bad, lose_good) = self._block(j, seq, STREAM_GE_LOSS)
-            gl = np.where(bad, lose_bad[i], lose_good[i])
-            lost = gl if lost is None else (gl | lost)
+            self._new_ge.append(np.where(bad, lose_bad[i], lose_good[i]))
         over = False
         if p.bandwidth_Bps is not None:
             bt = self._bucket_t[j]
@@ -383,40 +452,19 @@ class HostReceiver:
                 over = True
         self._last_seq[j] = seq
         self._last_t[j] = t_s
-        m = self._M
-        if m == self._cap:
-            self._alloc(2 * self._cap)
-        row = self._tk[m]
-        base = t_s + p.latency_s
-        if p.jitter_s > 0:
-            i, (jit,) = self._block(j, seq, STREAM_JITTER)
-            if base > t_s:  # then every t_deliver > t_send
-                np.add(base, jit[i], out=row)
-            else:
-                t_del = base + jit[i]
-                row[:] = np.where(t_del > t_s, t_del, math.nextafter(t_s, _INF))
-        else:
-            t_del = base + 0.0
-            row[:] = t_del if t_del > t_s else math.nextafter(t_s, _INF)
-        rj = self._ri_list[j]
-        if rj >= 0:
-            row[rj] = _INF  # own messages are ignored
-        if lost is not None:
-            self._lost[m] = lost
-        else:
-            self._lost[m] = False
-        self._snd[m] = j
-        self._seq[m] = seq
-        self._ts[m] = t_s
-        self._over[m] = over
-        self._nb[m] = Neighbour(
-            drone_id=j,
-            t_s=t_s,
-            pos_ned_m=_readonly(msg.pos_ned_m),
-            vel_ned_mps=_readonly(msg.vel_ned_mps),
-            block=_readonly(msg.block),
+        self._new_j.append(j)
+        self._new_seq.append(seq)
+        self._new_ts.append(t_s)
+        self._new_over.append(over)
+        self._new_nb.append(
+            Neighbour(
+                drone_id=j,
+                t_s=t_s,
+                pos_ned_m=_readonly(msg.pos_ned_m),
+                vel_ned_mps=_readonly(msg.vel_ned_mps),
+                block=_readonly(msg.block),
+            )
         )
-        self._M = m + 1
         return None
 
     # --- deliver ---------------------------------------------------------------------------
@@ -427,6 +475,7 @@ class HostReceiver:
         """
         if self._sent_dirty:
             self._flush_sent()
+        self._flush_new()
         M = self._M
         if M == 0:
             return 0
