@@ -5,34 +5,111 @@ median of --reps runs per N. RTF = mission sim time / mission wall time (takeoff
 whole-run figure, takeoff included, and sim time / process CPU time, robust on a loaded machine, too).
 
     python bench/bench_batch.py [--sizes 1 10 50] [--reps 3] [--duration 10] [--profile N]
+    python bench/bench_batch.py --scenario scenarios/flock50.toml --sizes 50 --split   # the paper's mission
+
+--scenario runs a scenario file instead of hover (its own world, controller and rate; takeoff at
+the world's takeoff_alt_m or 2 m). --split also times the runner's parts during the mission and
+prints their cost in ms of wall time per sim second (median over the runs): the simulator
+(Simulation.step), the controllers (update_batch), the bus (deliver, neighbour lists, publish
+fan-out), telemetry (observations), the rest of the tick and of the step loop.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import cProfile
+import functools
 import pstats
 import statistics
 import time
+from collections.abc import Iterator
+from typing import Any
 
-from fleet.batch import RUNNER_DEFAULTS, BatchRunner, apply_overrides
-from fleet.scenario import parse_scenario
+from fleet.batch import RUNNER_DEFAULTS, BatchRunner, apply_overrides, quiet_gc
+from fleet.scenario import load_scenario, parse_scenario
+
+SPLIT_PARTS = ("simulator", "controllers", "bus_deliver", "bus_neighbours", "bus_publish", "telemetry",
+               "after_step", "tick_other", "loop_other")
 
 
-def one_run(n: int, duration_s: float, seed: int) -> tuple[float, float, float]:
-    """(mission RTF, whole-run RTF, mission CPU-time RTF) of one batch run with n hover drones."""
-    sc = parse_scenario({"fleet": {"n_drones": n, "duration_s": duration_s, "seed": seed, "rate_hz": 50.0},
-                         "world": {"kind": "empty"}, "controller": {"name": "hover"}})
+@contextlib.contextmanager
+def _split_timers(br: BatchRunner) -> Iterator[dict[str, float]]:
+    """Wall time of the runner's parts while the block runs (instance-level wrappers, removed after)."""
+    acc = dict.fromkeys(SPLIT_PARTS + ("tick", "advance"), 0.0)
+    pc = time.perf_counter
+
+    def timed(name: str, fn: Any) -> Any:
+        @functools.wraps(fn)
+        def w(*a: Any, **kw: Any) -> Any:
+            t0 = pc()
+            try:
+                return fn(*a, **kw)
+            finally:
+                acc[name] += pc() - t0
+        return w
+
+    saved: list[tuple[Any, str]] = []
+
+    def patch(obj: Any, attr: str, name: str) -> None:
+        saved.append((obj, attr))
+        setattr(obj, attr, timed(name, getattr(obj, attr)))
+
+    patch(br.sim, "step", "simulator")
+    patch(br, "_control_tick", "tick")
+    patch(br, "_observations", "telemetry")
+    patch(br, "_publish", "bus_publish")
+    patch(br, "_after_step", "after_step")
+    patch(br, "advance_to", "advance")
+    for rx in br.receivers:
+        patch(rx, "deliver", "bus_deliver")
+        patch(rx, "neighbours", "bus_neighbours")
+    classes = {cls for cls, _, _ in br.groups}
+    orig = {cls: cls.__dict__.get("update_batch") for cls in classes}
+    for cls in classes:
+        cls.update_batch = classmethod(timed("controllers", cls.update_batch.__func__))
+    try:
+        yield acc
+    finally:
+        for obj, attr in saved:
+            delattr(obj, attr)
+        for cls, fn in orig.items():
+            if fn is None:
+                del cls.update_batch
+            else:
+                cls.update_batch = fn
+        inner = acc["controllers"] + acc["bus_deliver"] + acc["bus_neighbours"] + acc["bus_publish"] + acc["telemetry"]
+        acc["tick_other"] = acc["tick"] - inner
+        acc["loop_other"] = acc["advance"] - acc["tick"] - acc["simulator"] - acc["after_step"]
+
+
+def one_run(n: int, duration_s: float, seed: int, scenario: str | None = None,
+            split: bool = False) -> tuple[float, float, float, dict[str, float]]:
+    """(mission RTF, whole-run RTF, mission CPU-time RTF, split ms per sim s) of one batch run.
+
+    Without a scenario: n hover drones in the empty world; with one: that scenario with n drones.
+    """
+    if scenario is None:
+        sc = parse_scenario({"fleet": {"n_drones": n, "duration_s": duration_s, "seed": seed, "rate_hz": 50.0},
+                             "world": {"kind": "empty"}, "controller": {"name": "hover"}})
+        alt = 2.0
+    else:
+        sc = load_scenario(scenario)
+        alt = float(sc.world.params.get("takeoff_alt_m", 2.0))
     sc, runner = apply_overrides(sc, {"physics_hz": 500.0})
     assert runner["physics_hz"] == 500.0 and RUNNER_DEFAULTS["bus_rate_hz"] == 20.0
     w0 = time.perf_counter()
-    br = BatchRunner(sc, n, seed, runner, 2.0, 0.1)
-    br.takeoff()
-    br.start_mission()
-    w1, c1, t1 = time.perf_counter(), time.process_time(), br.sim.t_s
-    br.run_mission(duration_s)
-    w2, c2 = time.perf_counter(), time.process_time()
-    return (br.sim.t_s - t1) / (w2 - w1), br.sim.t_s / (w2 - w0), (br.sim.t_s - t1) / (c2 - c1)
+    br = BatchRunner(sc, n, seed, runner, alt, 0.1)
+    with quiet_gc():
+        br.takeoff()
+        br.start_mission()
+        w1, c1, t1 = time.perf_counter(), time.process_time(), br.sim.t_s
+        with _split_timers(br) if split else contextlib.nullcontext(dict.fromkeys(SPLIT_PARTS, 0.0)) as acc:
+            br.run_mission(duration_s)
+        w2, c2 = time.perf_counter(), time.process_time()
+    sim_s = br.sim.t_s - t1
+    ms = {k: 1000.0 * acc[k] / sim_s for k in SPLIT_PARTS}
+    return sim_s / (w2 - w1), br.sim.t_s / (w2 - w0), sim_s / (c2 - c1), ms
 
 
 def main() -> None:
@@ -41,20 +118,25 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--duration", type=float, default=10.0)
     ap.add_argument("--profile", type=int, default=0, help="profile one run with N drones instead")
+    ap.add_argument("--scenario", default=None, help="scenario TOML instead of hover (e.g. scenarios/flock50.toml)")
+    ap.add_argument("--split", action="store_true", help="also print the parts' cost, ms wall per sim second")
     args = ap.parse_args()
     if args.profile:
         prof = cProfile.Profile()
-        prof.runcall(one_run, args.profile, args.duration, 0)
+        prof.runcall(one_run, args.profile, args.duration, 0, args.scenario)
         pstats.Stats(prof).sort_stats("tottime").print_stats(20)
         return
     print(f"{'N':>4} {'RTF mission (median)':>22} {'RTF whole run':>14} {'RTF mission CPU':>16} {'runs':>24}")
     for n in args.sizes:
-        runs = [one_run(n, args.duration, seed) for seed in range(args.reps)]
+        runs = [one_run(n, args.duration, seed, args.scenario, args.split) for seed in range(args.reps)]
         mission = [r[0] for r in runs]
         whole = [r[1] for r in runs]
         cpu = [r[2] for r in runs]
         print(f"{n:>4} {statistics.median(mission):>22.2f} {statistics.median(whole):>14.2f} "
               f"{statistics.median(cpu):>16.2f} {' '.join(f'{x:.2f}' for x in mission):>24}", flush=True)
+        if args.split:
+            parts = "  ".join(f"{k} {statistics.median(r[3][k] for r in runs):.1f}" for k in SPLIT_PARTS)
+            print(f"     ms per sim s (median): {parts}", flush=True)
 
 
 if __name__ == "__main__":

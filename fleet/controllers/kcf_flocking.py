@@ -19,6 +19,7 @@ block(): x_hat (9,) [q, p, u] NED, NaN while uninitialised (neighbours ignore Na
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Mapping, Sequence
 from operator import attrgetter
 from typing import Any, ClassVar
@@ -70,6 +71,7 @@ register_controller_schema("kcf", KCF_SCHEMA)
 
 
 _DRONE_ID, _T_S = attrgetter("drone_id"), attrgetter("t_s")
+_IS = operator.is_
 _POS, _VEL, _BLOCK = attrgetter("pos_ned_m"), attrgetter("vel_ned_mps"), attrgetter("block")
 
 
@@ -86,47 +88,138 @@ def _vec_row(a: Any, width: int, exact: bool) -> tuple[np.ndarray, bool]:
 class _NeighbourRows:
     """Neighbour -> numeric row [pos(3), vel(3), block(9)] + usable flags, converted once per message.
 
-    Receivers of one batch share the decoded payload arrays, so the distinct (pos, vel, block)
-    array triples in a tick are about one per sender, and each lives for a few ticks. Rows are
-    cached by the triple's identities; the cache holds a reference to the Neighbour, so those ids
-    cannot be reused while cached, and entries not seen in a tick are dropped.
+    A receiver's NeighbourTable hands out the same (read-only) Neighbour object for a sender
+    until a newer message replaces it, and the receivers of one batch share the decoded payload
+    arrays. So rows live in a slot store, found per Neighbour object (one C-level id lookup per
+    pair and tick) and, for a Neighbour not seen before, per (pos, vel, block) array triple (one
+    conversion per message, not per receiver). The slots hold references to the Neighbours they
+    came from, so cached ids cannot be reused while cached; slots not used in a tick are freed.
+    Neighbours are treated as immutable; ones with writeable arrays are converted every time.
     """
 
     def __init__(self) -> None:
-        self._cache: dict[tuple[int, int, int], tuple[Neighbour, np.ndarray, tuple[bool, bool, bool]]] = {}
+        self._by_nb: dict[int, int] = {}  # id(Neighbour) -> slot
+        self._by_arrays: dict[tuple[int, int, int], int] = {}  # (id pos, id vel, id block) -> slot
+        self._vals = np.zeros((0, 15))
+        self._flags = np.zeros((0, 3), dtype=bool)
+        self._frozen = np.zeros(0, dtype=bool)  # slot's arrays are read-only (cacheable)
+        self._live = np.zeros(0, dtype=bool)  # slot in use
+        self._per_rx: list[tuple[Any, list[Neighbour], np.ndarray, np.ndarray, np.ndarray, list[int]]] = []
+        self._last_ids: list[int] = []
+        self._owner: list[Any] = []  # slot -> the Neighbour it was converted from (keeps ids alive)
+        self._free: list[int] = []
 
-    def rows(self, flat: list[Neighbour]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(M, 15) rows and the (M,) flags pos_ok, vel_ok, block_ok for the flat neighbour list."""
-        m = len(flat)
-        if not m:
-            self._cache = {}
-            return np.zeros((0, 15)), np.zeros(0, bool), np.zeros(0, bool), np.zeros(0, bool)
-        keys = list(zip(map(id, map(_POS, flat)), map(id, map(_VEL, flat)), map(id, map(_BLOCK, flat)),
-                        strict=True))
-        uniq = dict(zip(keys, flat, strict=True))  # first-seen order
-        old = self._cache
-        new = {}
-        cur = []
-        for k, nb in uniq.items():
-            hit = old.get(k)
-            if hit is None:
-                arrs = (nb.pos_ned_m, nb.vel_ned_mps, nb.block)
-                q, fq = _vec_row(arrs[0], 3, True)
-                v, fv = _vec_row(arrs[1], 3, True)
-                blk, fb = _vec_row(arrs[2], 9, False)
-                hit = (nb, np.concatenate([q, v, blk]), (fq, fv, fb))
-                if not all(type(a) is np.ndarray and not a.flags.writeable for a in arrs):
-                    cur.append(hit)  # a writeable array may change in place: not cached
-                    continue
-            new[k] = hit
-            cur.append(hit)
-        self._cache = new
-        index = {k: i for i, k in enumerate(uniq)}
-        vals = np.array([h[1] for h in cur])
-        flags = np.array([h[2] for h in cur], dtype=bool)
-        sel = np.fromiter(map(index.__getitem__, keys), dtype=np.int64, count=m)
-        f = flags[sel]
-        return vals[sel], f[:, 0], f[:, 1], f[:, 2]
+    def _slot(self) -> int:
+        if not self._free:
+            cap = len(self._owner)
+            new = max(64, cap)
+            self._vals = np.concatenate([self._vals, np.zeros((new, 15))])
+            self._flags = np.concatenate([self._flags, np.zeros((new, 3), dtype=bool)])
+            self._frozen = np.concatenate([self._frozen, np.zeros(new, dtype=bool)])
+            self._live = np.concatenate([self._live, np.zeros(new, dtype=bool)])
+            self._owner.extend([None] * new)
+            self._free = list(range(cap + new - 1, cap - 1, -1))
+        slot = self._free.pop()
+        self._live[slot] = True
+        return slot
+
+    def _convert(self, nb: Neighbour, slot: int) -> None:
+        q, fq = _vec_row(nb.pos_ned_m, 3, True)
+        v, fv = _vec_row(nb.vel_ned_mps, 3, True)
+        blk, fb = _vec_row(nb.block, 9, False)
+        self._vals[slot, :3], self._vals[slot, 3:6], self._vals[slot, 6:] = q, v, blk
+        self._flags[slot] = (fq, fv, fb)
+        self._frozen[slot] = all(type(x) is np.ndarray and not x.flags.writeable
+                                 for x in (nb.pos_ned_m, nb.vel_ned_mps, nb.block))
+        self._owner[slot] = nb
+
+    def _slots(self, nbs: list[Neighbour]) -> np.ndarray:
+        """Slots of one receiver's Neighbours (converting the ones not seen before)."""
+        ids = list(map(id, nbs))
+        got = list(map(self._by_nb.get, ids))
+        if None in got:
+            miss = [j for j, g in enumerate(got) if g is None]
+            new = [nbs[j] for j in miss]
+            keys = list(zip(map(id, map(_POS, new)), map(id, map(_VEL, new)), map(id, map(_BLOCK, new)),
+                            strict=True))
+            by_arrays = self._by_arrays
+            found = list(map(by_arrays.get, keys))
+            if None in found:  # a message no receiver of this group has converted yet
+                for k, (nb, key) in enumerate(zip(new, keys, strict=True)):
+                    if found[k] is None:
+                        slot = by_arrays.get(key)
+                        if slot is None:
+                            slot = self._slot()
+                            self._convert(nb, slot)
+                            if self._frozen[slot]:
+                                by_arrays[key] = slot
+                        found[k] = slot
+            new_ids = [ids[j] for j in miss]
+            fz = self._frozen[found]
+            if fz.all():
+                self._by_nb.update(zip(new_ids, found, strict=True))
+            else:
+                self._by_nb.update((i, g) for i, g, f in zip(new_ids, found, fz.tolist(), strict=True) if f)
+            if len(miss) == len(got):
+                got = found
+            else:
+                for j, g in zip(miss, found, strict=True):
+                    got[j] = g
+        self._last_ids = ids
+        return np.fromiter(got, dtype=np.int64, count=len(got))
+
+    def gather(self, ctrls: Sequence[Controller], neighbours: Sequence[list[Neighbour]]
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(counts (B,), drone ids (M,), send times (M,), slots (M,)) of the group's neighbour lists.
+
+        A receiver whose list holds the same Neighbour objects as at the previous call (its table
+        did not change) reuses its arrays without touching the objects.
+        """
+        prev = self._per_rx
+        cur: list[tuple[Any, list[Neighbour], np.ndarray, np.ndarray, np.ndarray, list[int]]] = []
+        changed = len(prev) != len(ctrls)
+        for b, (c, nbs) in enumerate(zip(ctrls, neighbours, strict=True)):
+            p = prev[b] if b < len(prev) else None
+            if p is not None and p[0] is c and len(p[1]) == len(nbs) and all(map(_IS, nbs, p[1])):
+                cur.append(p)
+                continue
+            changed = True
+            nbs = list(nbs)
+            sl = self._slots(nbs)
+            cur.append((c, nbs, np.fromiter(map(_DRONE_ID, nbs), dtype=np.int64, count=len(nbs)),
+                        np.fromiter(map(_T_S, nbs), dtype=float, count=len(nbs)), sl, self._last_ids))
+        self._per_rx = cur
+        cnt = np.array([len(e[1]) for e in cur], dtype=np.int64)
+        if cur:
+            ids = np.concatenate([e[2] for e in cur])
+            ts = np.concatenate([e[3] for e in cur])
+            slots = np.concatenate([e[4] for e in cur])
+        else:
+            ids, ts, slots = np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64)
+        if changed:
+            # only Neighbours still held in self._per_rx stay in the id cache (no id reuse), and
+            # slots nobody refers to any more are freed
+            by_nb: dict[int, int] = {}
+            for e in cur:
+                by_nb.update(zip(e[5], e[4].tolist(), strict=True))
+            if not self._frozen[slots].all():
+                by_nb = {i: g for i, g in by_nb.items() if self._frozen[g]}
+            self._by_nb = by_nb
+            used = np.zeros(len(self._owner), dtype=bool)
+            used[slots] = True
+            stale = np.flatnonzero(~used & self._live)
+            if stale.size:
+                self._live[stale] = False
+                for g in stale.tolist():
+                    self._owner[g] = None
+                    self._free.append(g)
+                self._by_arrays = {k: g for k, g in self._by_arrays.items() if used[g]}
+        return cnt, ids, ts, slots
+
+    def values(self, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(M, 15) rows [pos, vel, block] and the (M,) flags pos_ok, vel_ok, block_ok of slots."""
+        f = self._flags[slots]
+        return self._vals[slots], f[:, 0], f[:, 1], f[:, 2]
 
 
 @register
@@ -177,9 +270,9 @@ class KcfFlockingController(Controller):
         z = obs.sensors.get("leader")
         if z is not None:
             z = np.asarray(z, dtype=float)
-            if z.shape != (9,) or not np.all(np.isfinite(z)):
+            if z.shape != (9,) or not np.isfinite(z).all():
                 z = None
-            elif self.last_z is not None and np.array_equal(z, self.last_z):
+            elif self.last_z is not None and z.tolist() == self.last_z.tolist():  # == np.array_equal here
                 z = None  # the same sample offered again (sensors are held ~0.25 s): fuse it once only
             else:
                 self._t_sensed = t
@@ -252,27 +345,20 @@ class KcfFlockingController(Controller):
         t = np.empty(nb)
         dt = np.empty(nb)
         zs: list[np.ndarray | None] = []
-        flat: list[Neighbour] = []
-        cnt = np.empty(nb, dtype=np.int64)
         me = np.empty(nb, dtype=np.int64)
-        for b, (c, o, nbs) in enumerate(zip(ctrls, obs, neighbours, strict=True)):
+        for b, (c, o) in enumerate(zip(ctrls, obs, strict=True)):
             t[b], dt[b], z = c._prelude(o)
             zs.append(z)
-            flat.extend(nbs)
-            cnt[b] = len(nbs)
             me[b] = c.drone_id
+        cnt, ids, ts, slots = c0._rows.gather(ctrls, neighbours)
         owner = np.repeat(np.arange(nb), cnt)
-        m = len(flat)
-        ids = np.fromiter(map(_DRONE_ID, flat), dtype=np.int64, count=m)
         keep = ids != me[owner]
         if not keep.all():
-            flat = [flat[k] for k in np.flatnonzero(keep)]
-            owner = owner[keep]
-            m = len(flat)
-        age = t[owner] - np.fromiter(map(_T_S, flat), dtype=float, count=m)
+            owner, ts, slots = owner[keep], ts[keep], slots[keep]
+        age = t[owner] - ts
         fresh = np.isfinite(age) & (age <= max_age) & (age >= -1e-6)
         age = np.maximum(age, 0.0)
-        rows, q_ok, p_ok, has_blk = c0._rows.rows(flat)
+        rows, q_ok, p_ok, has_blk = c0._rows.values(slots)
         qa, pa, blk = rows[:, :3], rows[:, 3:6], rows[:, 6:]
         sel = has_blk & fresh
         ests, k_est = pack_rows(owner, sel, blk, nb)
