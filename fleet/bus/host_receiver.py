@@ -145,13 +145,18 @@ class HostReceiver:
         self._tokens = [self._depth] * n
         self._bucket_t = [-_INF] * n
         self._ge_bad = np.zeros((n, R), dtype=bool)
-        self._draws: dict[tuple[int, int], tuple[int, tuple[np.ndarray, ...]]] = {}
         B = self._draw_block = max(4, min(DRAW_BLOCK, DRAW_BLOCK_ELEMENTS // R))
         # loss and jitter draws of the current block of each sender, all receivers:
-        # (sender, seq - seq0, receiver), seq0 = self._b0[sender]; GE streams use self._draws
+        # (sender, seq - seq0, receiver), seq0 = self._b0[sender], compared against the thresholds
         self._b0 = [-(1 << 62)] * n
         self._lossb = np.zeros((n, B, R), dtype=bool) if p.p_loss > 0 else None
         self._jitb = np.zeros((n, B, R)) if p.jitter_s > 0 else None
+        self._blocks = self._lossb is not None or self._jitb is not None or p.burst is not None
+        if p.burst is not None:  # GE transition draw u: stay bad = u >= p_bad_to_good, go bad = u < p_good_to_bad
+            self._ge_stay = np.zeros((n, B, R), dtype=bool)
+            self._ge_go = np.zeros((n, B, R), dtype=bool)
+            self._ge_lb = np.zeros((n, B, R), dtype=bool)  # GE loss draw u < loss_bad
+            self._ge_lg = np.zeros((n, B, R), dtype=bool)  # GE loss draw u < loss_good
         # accepted messages whose (message, receiver) rows are not written yet (_flush_new)
         self._new_j: list[int] = []
         self._new_i: list[int] = []
@@ -159,7 +164,9 @@ class HostReceiver:
         self._new_ts: list[float] = []
         self._new_over: list[bool] = []
         self._new_nb: list[Neighbour] = []
-        self._new_ge: list[np.ndarray] = []
+        self._new_ge: list[tuple[int, int]] = []  # per queued message: (GE mode, last seq)
+        self._new_occ: list[int] = []  # per queued message: earlier queued messages of its sender
+        self._occ: dict[int, int] = {}
         self._key_ids: dict[str, int] = {}
         self._sent_pend = [0] * n
         self._sent_dirty = False
@@ -305,29 +312,6 @@ class HostReceiver:
         return self._accept(msg)
 
     # --- ingest ----------------------------------------------------------------------------
-    def _block(self, j: int, seq: int, stream: int) -> tuple[int, tuple[np.ndarray, ...]]:
-        """(row index, derived arrays) of the draws block of (sender j, stream) that holds seq.
-
-        A block is uniform_grid(keys[j], seq0, draw_block, stream) for all receivers, kept in the
-        form its use needs (compared once per block, not once per message): GE transition ->
-        (u >= p_bad_to_good, u < p_good_to_bad), GE loss -> (u < loss_bad, u < loss_good).
-        (The loss and jitter streams live in self._lossb / self._jitb, see _refill.)
-        """
-        blk = self._draws.get((j, stream))
-        if blk is not None:
-            i = seq - blk[0]
-            if 0 <= i < self._draw_block:
-                return i, blk[1]
-        u = uniform_grid(self._keys[j], seq, self._draw_block, stream)
-        p = self.link
-        ge = p.burst
-        if stream == STREAM_GE_TRANSITION:
-            arrs: tuple[np.ndarray, ...] = (u >= ge.p_bad_to_good, u < ge.p_good_to_bad)
-        else:
-            arrs = (u < ge.loss_bad, u < ge.loss_good)
-        self._draws[(j, stream)] = (seq, arrs)
-        return 0, arrs
-
     def _refill(self, j: int, seq: int) -> None:
         """New loss/jitter block of sender j from seq: u < p_loss, and jitter_s * u (the term
         BusReceiver adds to t_send + latency_s, same float expression)."""
@@ -337,7 +321,58 @@ class HostReceiver:
             self._lossb[j] = uniform_grid(self._keys[j], seq, self._draw_block, STREAM_LOSS) < p.p_loss
         if self._jitb is not None:
             self._jitb[j] = p.jitter_s * uniform_grid(self._keys[j], seq, self._draw_block, STREAM_JITTER)
+        ge = p.burst
+        if ge is not None:
+            u = uniform_grid(self._keys[j], seq, self._draw_block, STREAM_GE_TRANSITION)
+            self._ge_stay[j] = u >= ge.p_bad_to_good
+            self._ge_go[j] = u < ge.p_good_to_bad
+            u = uniform_grid(self._keys[j], seq, self._draw_block, STREAM_GE_LOSS)
+            self._ge_lb[j] = u < ge.loss_bad
+            self._ge_lg[j] = u < ge.loss_good
         self._b0[j] = seq
+
+    def _step_ge(self, ja: np.ndarray, ia: np.ndarray) -> np.ndarray:
+        """Step the Gilbert-Elliott chains of the queued messages, (k, R) GE-lost.
+
+        As LinkChannel: a message's chain is stepped once per seq since the sender's previous
+        message (mode 0: one step, the common case, done for all senders of a wave at once; mode 2:
+        a gap, stepped through; mode 1: first message or gap > MAX_GE_GAP, re-drawn from the
+        stationary law). Waves: the w-th queued message of every sender, so each link's chain is
+        stepped in seq order."""
+        ge = self.link.burst
+        modes = self._new_ge
+        occ = np.array(self._new_occ, dtype=np.int64)
+        mode = np.array([m for m, _ in modes], dtype=np.int64)
+        out = np.empty((ja.size, self._R), dtype=bool)
+        n_waves = int(occ.max()) + 1
+        for w in range(n_waves):
+            idx = np.flatnonzero(occ == w) if n_waves > 1 else np.arange(ja.size)
+            jw, iw = ja[idx], ia[idx]
+            bad = self._ge_bad[jw]
+            one = mode[idx] == 0
+            if one.all():
+                bad = np.where(bad, self._ge_stay[jw, iw], self._ge_go[jw, iw])
+            else:
+                for q in range(idx.size):
+                    j, i = int(jw[q]), int(iw[q])
+                    m, last = modes[idx[q]]
+                    if m == 0:
+                        bad[q] = np.where(bad[q], self._ge_stay[j, i], self._ge_go[j, i])
+                    elif m == 1:
+                        seq = self._b0[j] + i
+                        bad[q] = uniform_grid(self._keys[j], seq, 1, STREAM_GE_INIT)[0] < ge.stationary_p_bad
+                    else:
+                        seq = self._b0[j] + i
+                        b = bad[q]
+                        for s0 in range(last + 1, seq + 1, 256):
+                            u = uniform_grid(self._keys[j], s0, min(256, seq + 1 - s0), STREAM_GE_TRANSITION)
+                            for row in u:
+                                b = np.where(b, row >= ge.p_bad_to_good, row < ge.p_good_to_bad)
+                        bad[q] = b
+            self._ge_bad[jw] = bad
+            out[idx] = np.where(bad, self._ge_lb[jw, iw], self._ge_lg[jw, iw])
+        self._new_ge, self._new_occ, self._occ = [], [], {}
+        return out
 
     def _flush_new(self) -> None:
         """Write the (message, receiver) rows of the messages accepted since the last flush, all at
@@ -355,7 +390,7 @@ class HostReceiver:
         ts = np.array(self._new_ts)
         base = ts + p.latency_s
         tk = self._tk[m0:m1]
-        if self._jitb is not None or self._lossb is not None:
+        if self._blocks:
             ia = np.array(self._new_i, dtype=np.int64)
         if self._jitb is not None:
             np.add(base[:, None], self._jitb[ja, ia], out=tk)
@@ -373,8 +408,7 @@ class HostReceiver:
         else:
             lost[:] = False
         if self._new_ge:
-            lost |= np.stack(self._new_ge)
-            self._new_ge = []
+            lost |= self._step_ge(ja, ia)
         self._snd[m0:m1] = ja
         self._seq[m0:m1] = self._new_seq
         self._ts[m0:m1] = ts
@@ -387,6 +421,7 @@ class HostReceiver:
         self._new_over, self._new_nb = [], []
 
     def _restart(self, j: int) -> None:
+        self._flush_new()  # queued messages of j step the chain it is about to reset
         self._last_seq[j] = -1
         self._last_t[j] = -_INF
         self._tokens[j] = self._depth
@@ -421,24 +456,17 @@ class HostReceiver:
         self._sent_pend[j] += 1  # added to the (R, n) counters by _flush_sent
         self._sent_dirty = True
         p = self.link
-        if self._lossb is not None or self._jitb is not None:
+        if self._blocks:
             i = seq - self._b0[j]
             if not 0 <= i < self._draw_block:
                 self._refill(j, seq)  # flushes the queued messages first
                 i = 0
             self._new_i.append(i)
-        ge = p.burst
-        if ge is not None:
-            if last < 0 or seq - last > MAX_GE_GAP:
-                bad = uniform_grid(self._keys[j], seq, 1, STREAM_GE_INIT)[0] < ge.stationary_p_bad
-            else:
-                bad = self._ge_bad[j]
-                for m in range(last + 1, seq + 1):
-                    i, (stay_bad, go_bad) = self._block(j, m, STREAM_GE_TRANSITION)
-                    bad = np.where(bad, stay_bad[i], go_bad[i])
-            self._ge_bad[j] = bad
-            i, (lose_bad, lose_good) = self._block(j, seq, STREAM_GE_LOSS)
-            self._new_ge.append(np.where(bad, lose_bad[i], lose_good[i]))
+        if p.burst is not None:  # stepped at the flush (_step_ge), in seq order per link
+            self._new_ge.append((1 if last < 0 or seq - last > MAX_GE_GAP else (0 if seq == last + 1 else 2), last))
+            o = self._occ.get(j, 0)
+            self._new_occ.append(o)
+            self._occ[j] = o + 1
         over = False
         if p.bandwidth_Bps is not None:
             bt = self._bucket_t[j]
