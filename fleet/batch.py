@@ -298,7 +298,6 @@ class BatchRunner:
                 for i in range(self.n)]
 
     def _control_tick(self, t: float) -> list[Observation]:
-        ap = self.sim.autopilot
         for rx in self.receivers:
             rx.deliver(t)
         obs = self._observations(t)
@@ -308,6 +307,46 @@ class BatchRunner:
             out = cls.update_batch(ctrls, [obs[i] for i in idx], [nbs[i] for i in idx])
             for i, sp in zip(idx, out, strict=True):
                 sps[i] = sp
+        self._apply_setpoints(t, sps)
+        self._publish(t, obs)
+        self.ticks += 1
+        return obs
+
+    def _apply_setpoints(self, t: float, sps: list[Any]) -> None:
+        """Each drone's setpoint as SET_ATTITUDE_TARGET would carry it (float32 fields, thrust clipped
+        to 0..1, mask 7 without body rates); non-finite ones are not sent. All drones in one
+        vectorised autopilot call (same validation and state as one call per drone)."""
+        ap = self.sim.autopilot
+        try:
+            q = np.array([sp.quat_wxyz for sp in sps], dtype=float)
+            thr = np.array([sp.thrust_01 for sp in sps], dtype=float)
+            odd = q.shape != (self.n, 4) or thr.shape != (self.n,) or any(
+                sp.body_rates_radps is not None and np.shape(sp.body_rates_radps) != (3,) for sp in sps)
+        except (TypeError, ValueError):
+            odd = True
+        if odd:  # not the usual shapes: one call per drone, the autopilot validates (and counts) each
+            return self._apply_setpoints_one_by_one(t, sps)
+        send = np.isfinite(q).all(axis=1) & np.isfinite(thr)
+        idx = np.flatnonzero(send)
+        if not idx.size:
+            return None
+        mask = np.full(self.n, 7, dtype=np.int64)
+        rates = np.zeros((self.n, 3))
+        for i in idx.tolist():
+            r = sps[i].body_rates_radps
+            if r is not None:
+                mask[i] = 0
+                rates[i] = np.asarray(r, dtype=float).astype(np.float32).astype(float)
+        q32 = q.astype(np.float32).astype(float)
+        thr32 = np.clip(thr, 0.0, 1.0).astype(np.float32).astype(float)
+        ap.set_attitude_targets(idx, t, mask[idx], q32[idx], rates[idx], thr32[idx])
+        self.setpoints_sent += int(idx.size)
+        first = self._first_sp_t[idx]
+        self._first_sp_t[idx] = np.where(first == math.inf, t, first)
+        return None
+
+    def _apply_setpoints_one_by_one(self, t: float, sps: list[Any]) -> None:
+        ap = self.sim.autopilot
         for i, sp in enumerate(sps):
             q = np.asarray(sp.quat_wxyz, dtype=float)
             if np.all(np.isfinite(q)) and np.isfinite(sp.thrust_01):
@@ -320,9 +359,6 @@ class BatchRunner:
                 self.setpoints_sent += 1
                 if self._first_sp_t[i] == math.inf:
                     self._first_sp_t[i] = t
-        self._publish(t, obs)
-        self.ticks += 1
-        return obs
 
     def _publish(self, t: float, obs: list[Observation]) -> None:
         """Bus publish (RateLimiter semantics per drone); payloads reach every other receiver."""
