@@ -16,9 +16,12 @@ message by message). That holds because everything a BusReceiver keeps per link 
     `draw_block` seq numbers ahead);
   - per (receiver, sender) slot: the neighbour table ((R, n) arrays of the held send time and seq
     and an object array of the held `Neighbour`).
-Delivery resolves every due (message, receiver) pair of a `deliver` call at once: bandwidth,
-range (true distance at the send time from one shared `TruthCache`, interpolated for all due
-pairs with one gather, same floating-point expression as `TruthCache.distance_m`), loss, then the
+`ingest` only validates and queues per-message scalars; the queued messages' (message x
+receiver) rows (due times, loss verdicts, GE steps) are written in one batch at the next
+`deliver`. Delivery resolves every due (message, receiver) pair of a `deliver` call at once:
+bandwidth, range (true distance at the send time from one shared `TruthCache`, positions
+interpolated once per distinct send time, same floating-point expression as
+`TruthCache.distance_m`), loss, then the
 table's "newer and still fresh" rule; when several messages of one link are due in the same call
 the per-link processing order of BusReceiver's heap (due time, seq, arrival) is reproduced with a
 sort and a running maximum.
