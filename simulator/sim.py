@@ -90,15 +90,17 @@ class Simulation:
         self.world.step(ph.t_s, ph.dt_s, ph.pos_ned_m, ph.vel_ned_mps)
         self.steps += 1
         hits = self.world.hits(ph.pos_ned_m, self._prev_pos, self.airframe.collision_radius_m)
-        for i in np.flatnonzero(hits.hit & ~ph.crashed):
-            self._crash(int(i), "world", hits.reasons.get(int(i), "hit world geometry"))
+        if hits.hit.any():
+            for i in np.flatnonzero(hits.hit & ~ph.crashed):
+                self._crash(int(i), "world", hits.reasons.get(int(i), "hit world geometry"))
         if self.steps % COLLISION_CHECK_DIV == 0:
             self._check_drone_collisions()
-        new_crash = ph.crashed & ~self._crashed_before
-        for i in np.flatnonzero(new_crash):
-            if not any(c.drone == i for c in self.collisions[-4:]):
-                self.collisions.append(CollisionEvent(ph.t_s, "ground", int(i), detail="hard touchdown"))
-        self._crashed_before[:] = ph.crashed
+        if not np.array_equal(ph.crashed, self._crashed_before):  # usually nothing new: skip the scan
+            new_crash = ph.crashed & ~self._crashed_before
+            for i in np.flatnonzero(new_crash):
+                if not any(c.drone == i for c in self.collisions[-4:]):
+                    self.collisions.append(CollisionEvent(ph.t_s, "ground", int(i), detail="hard touchdown"))
+            self._crashed_before[:] = ph.crashed
 
     def _check_drone_collisions(self) -> None:
         ph = self.physics

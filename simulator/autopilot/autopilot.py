@@ -37,6 +37,7 @@ from simulator.autopilot.attitude import AttitudeController, make
 from simulator.autopilot.modes import FlightMode
 from simulator.autopilot.params import FleetParams, ParamDef, ParamError, ParamStore
 from simulator.physics import quaternion as quat
+from simulator.physics._numba import jit
 from simulator.physics.airframe import Airframe
 from simulator.physics.mixer import Mixer
 
@@ -373,9 +374,9 @@ class Autopilot:
                 sel = att_ids == pid
                 torque[sel] = tq[sel]
         cmd = self.mixer.wrench_to_rotor_cmd_fast(self.thrust_sp_N, torque)
-        idle = self.armed & ph.landed & (self.thrust_sp_N < 0.5 * self.airframe.weight_N)
-        cmd[idle] = self.airframe.omega_min_radps
-        cmd[~self.armed | ph.crashed] = 0.0
+        # idle on the ground, off when disarmed or crashed (one compiled pass, as the masks did)
+        _gate_kernel(cmd, self.armed, ph.landed, ph.crashed, self.thrust_sp_N, 0.5 * self.airframe.weight_N,
+                     float(self.airframe.omega_min_radps))
         self.rotor_cmd = cmd
         return cmd
 
@@ -586,3 +587,16 @@ class Autopilot:
             prearm_ok=self.prearm_ok(i),
             extra=extra,
         )
+
+
+@jit
+def _gate_kernel(cmd, armed, landed, crashed, thrust_N, idle_below_N, omega_min):  # noqa: ANN001, ANN202
+    """In place: rotors at omega_min where armed, landed and thrust < idle_below_N; 0 where
+    disarmed or crashed (the second rule wins), as the two numpy mask assignments did."""
+    for i in range(cmd.shape[0]):
+        if not armed[i] or crashed[i]:
+            for k in range(4):
+                cmd[i, k] = 0.0
+        elif landed[i] and thrust_N[i] < idle_below_N:
+            for k in range(4):
+                cmd[i, k] = omega_min
