@@ -8,6 +8,7 @@ See docs/bus.md. Typical companion use::
 
 from .bus import NeighbourBus, RateLimiter, collect_stats, link_matrix
 from .codec import REJECT_REASONS, StateMsg, decode_state, encode_state, state_key, stats_key, truth_key
+from .host_receiver import HostReceiver
 from .link_emulation import GilbertElliott, LinkParams
 from .neighbours import NeighbourTable
 from .receiver import LINK_FIELDS, BusCounters, BusReceiver, ingest_many
@@ -20,6 +21,7 @@ __all__ = [
     "BusCounters",
     "BusReceiver",
     "GilbertElliott",
+    "HostReceiver",
     "LinkParams",
     "NeighbourBus",
     "NeighbourTable",
