@@ -17,6 +17,7 @@ import math
 import numpy as np
 import pytest
 
+from fleet.bus import host_receiver
 from fleet.bus.codec import decode_state, encode_state, state_key
 from fleet.bus.host_receiver import HostReceiver
 from fleet.bus.link_emulation import GilbertElliott, LinkParams
@@ -78,6 +79,15 @@ def test_vectorised_path_with_one_or_two_hosted(hosted, monkeypatch):
     monkeypatch.setattr(HostReceiver, "DELEGATE_SINGLE", False)
     _check_host_equals_bus_receivers("lossy", 3, hosted)
     assert HostReceiver(hosted, N, FLEET)._single is None
+
+
+@pytest.mark.parametrize("name", ["lossy", "burst_only_jitter"])
+def test_small_draw_blocks(name, monkeypatch):
+    """Blocks of 4 seq numbers (what a host of ~2000 receivers gets): refills, and the flushes of
+    queued messages they force, happen all the time."""
+    monkeypatch.setattr(host_receiver, "DRAW_BLOCK_ELEMENTS", 20)
+    assert HostReceiver(HOSTED, N, FLEET)._draw_block == 4
+    _check_host_equals_bus_receivers(name, 5, HOSTED)
 
 
 def test_single_hosted_receiver_delegates():
