@@ -63,3 +63,33 @@ def test_rate_only_axis_tracks_rate() -> None:
         q = quat.normalize(quat.multiply(q, quat.from_rotvec(om * 0.002)))
     assert abs(om[0, 2] - 0.5) < 0.01
     assert EsoAttitude.param_id == 2 and all(len(d.name) <= 16 for d in EsoAttitude.PARAM_DEFS)
+
+
+def test_compiled_update_equals_numpy_reference() -> None:
+    """The compiled ESO + backstepping loop is bit-identical to the numpy reference: random attitudes
+    and rates, rate-only axes, per-drone gains, saturated torques, a reset in the middle."""
+    from simulator.autopilot.params import FleetParams, ParamStore
+
+    n = 150
+    stores = [ParamStore(EsoAttitude.PARAM_DEFS) for _ in range(n)]
+    for i in range(0, n, 5):
+        stores[i].set("ESO_WO", 80.0)
+        stores[i].set("ESO_C1_Y", 2.0)
+        stores[i].set("ESO_TAU_RP", 0.2)
+    ctls = [EsoAttitude(n, Airframe(), FleetParams(stores)) for _ in range(2)]
+    ctls[1].compiled = False
+    rng = np.random.default_rng(4)
+    for step in range(50):
+        q_sp = quat.normalize(rng.normal(size=(n, 4)))
+        q = quat.normalize(rng.normal(size=(n, 4)))
+        q[:3] = q_sp[:3]  # zero error: the small-angle branch of the rotation vector
+        rate_sp = rng.normal(0, 2, (n, 3))
+        omega = rng.normal(0, 3, (n, 3))
+        rate_only = rng.random((n, 3)) < 0.25
+        outs = [c.update(0.002, q_sp, rate_sp, rate_only, q, omega) for c in ctls]
+        np.testing.assert_array_equal(outs[0], outs[1])
+        if step == 20:
+            for c in ctls:
+                c.reset(np.arange(n) % 4 == 1)
+    for name in ("w_hat", "d_hat", "u_prev", "started"):
+        np.testing.assert_array_equal(getattr(ctls[0], name), getattr(ctls[1], name))

@@ -31,6 +31,7 @@ import numpy as np
 from simulator.autopilot.attitude.base import AttitudeController, column, per_axis, register
 from simulator.autopilot.params import ParamDef
 from simulator.physics import quaternion as quat
+from simulator.physics._numba import jit
 from simulator.physics.airframe import Airframe
 
 
@@ -76,6 +77,26 @@ class EsoAttitude(AttitudeController):
         self.d_hat = np.zeros((n, 3))
         self.u_prev = np.zeros((n, 3))  # last torque (N m)
         self.started = np.zeros(n, dtype=bool)
+        self.compiled = True  # False: the numpy reference (tests compare the two)
+        self._qe = np.empty((n, 4))
+        self._s = np.empty(n)
+        self._gain_cache: np.ndarray | None = None
+        self._gain_version: int | None = None
+
+    def _gains(self) -> np.ndarray:
+        """(n, 16): w_o, c1 (3), c2 (3), rate_max, lim (3), spare; rebuilt when a parameter changes."""
+        p = self.params
+        version = getattr(p, "version", None)
+        if self._gain_cache is None or version is None or version != self._gain_version:
+            n = self.n
+            cols = [np.broadcast_to(column(p["ESO_WO"]), (n, 1)),
+                    np.broadcast_to(per_axis(p["ESO_C1_RP"], p["ESO_C1_RP"], p["ESO_C1_Y"]), (n, 3)),
+                    np.broadcast_to(per_axis(p["ESO_C2_RP"], p["ESO_C2_RP"], p["ESO_C2_Y"]), (n, 3)),
+                    np.broadcast_to(column(p["ESO_RATE_MAX"]), (n, 1)),
+                    np.broadcast_to(per_axis(p["ESO_TAU_RP"], p["ESO_TAU_RP"], p["ESO_TAU_Y"]), (n, 3))]
+            self._gain_cache = np.ascontiguousarray(np.concatenate(cols, axis=1), dtype=np.float64)
+            self._gain_version = version
+        return self._gain_cache
 
     def reset(self, mask: np.ndarray) -> None:
         self.w_hat[mask] = 0.0
@@ -92,6 +113,25 @@ class EsoAttitude(AttitudeController):
         q_wxyz: np.ndarray,
         omega_body_radps: np.ndarray,
     ) -> np.ndarray:
+        if not self.compiled:
+            return self._update_reference(dt_s, q_sp_wxyz, rate_sp_body_radps, rate_only, q_wxyz, omega_body_radps)
+        n = self.n
+        om = np.ascontiguousarray(omega_body_radps, dtype=np.float64).reshape(n, 3)
+        qe, sn = self._qe, self._s
+        _error_kernel(np.ascontiguousarray(q_wxyz, dtype=np.float64), np.ascontiguousarray(q_sp_wxyz, dtype=np.float64),
+                      qe, sn)
+        angle = 2.0 * np.arctan2(sn, qe[..., 0])  # numpy's arctan2 on the same views as quat.to_rotvec
+        tau = np.empty((n, 3))
+        rate_sp = np.ascontiguousarray(np.broadcast_to(rate_sp_body_radps, (n, 3)), dtype=np.float64)
+        _eso_kernel(float(dt_s), om, rate_sp,
+                    np.ascontiguousarray(np.broadcast_to(rate_only, (n, 3)), dtype=np.bool_), qe, sn, angle,
+                    self._gains(), self.J, self.w_hat, self.d_hat, self.u_prev, self.started, tau)
+        self.u_prev = tau
+        return tau
+
+    def _update_reference(self, dt_s: float, q_sp_wxyz: np.ndarray, rate_sp_body_radps: np.ndarray,
+                          rate_only: np.ndarray, q_wxyz: np.ndarray, omega_body_radps: np.ndarray) -> np.ndarray:
+        """The numpy law; the compiled path is tested bit-identical to it."""
         p = self.params
         J = self.J
         om = np.asarray(omega_body_radps, dtype=float)
@@ -116,3 +156,82 @@ class EsoAttitude(AttitudeController):
 
     def telemetry(self) -> dict[str, np.ndarray]:
         return {"eso_disturbance": self.d_hat * self.J}
+
+
+@jit
+def _error_kernel(q, q_sp, qe, sn):  # noqa: ANN001, ANN202
+    """quat.error(q, q_sp) (canonical conj(q) * q_sp) and the norm of its vector part, per drone."""
+    for i in range(q.shape[0]):
+        w1, x1, y1, z1 = q[i, 0] * 1.0, q[i, 1] * -1.0, q[i, 2] * -1.0, q[i, 3] * -1.0
+        w2, x2, y2, z2 = q_sp[i, 0], q_sp[i, 1], q_sp[i, 2], q_sp[i, 3]
+        w = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
+        x = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
+        y = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
+        z = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
+        if w < 0.0:
+            w, x, y, z = -w, -x, -y, -z
+        qe[i, 0] = w
+        qe[i, 1] = x
+        qe[i, 2] = y
+        qe[i, 3] = z
+        sn[i] = np.sqrt((x * x + y * y) + z * z)
+
+
+@jit
+def _mn(a, b):  # noqa: ANN001, ANN202
+    if a != a:
+        return a
+    if b != b:
+        return b
+    return a if a <= b else b
+
+
+@jit
+def _mx(a, b):  # noqa: ANN001, ANN202
+    if a != a:
+        return a
+    if b != b:
+        return b
+    return a if a >= b else b
+
+
+@jit
+def _eso_kernel(dt, om, rate_sp, rate_only, qe, sn, angle, g, J, w_hat, d_hat, u_prev, started, tau):  # noqa: ANN001, ANN202, PLR0913
+    """EsoAttitude._update_reference per drone (same operations, same order; tested equal)."""
+    for i in range(om.shape[0]):
+        if not started[i]:  # the observer starts at the measured rate
+            for k in range(3):
+                w_hat[i, k] = om[i, k]
+            started[i] = True
+        p, q, r = om[i, 0], om[i, 1], om[i, 2]
+        b0, b1, b2 = J[0] * p, J[1] * q, J[2] * r
+        f0 = -(q * b2 - r * b1) / J[0]
+        f1 = -(r * b0 - p * b2) / J[1]
+        f2 = -(p * b1 - q * b0) / J[2]
+        wo = g[i, 0]
+        s = sn[i]
+        w = qe[i, 0]
+        if s > 1e-9:
+            scale = angle[i] / s
+        else:
+            scale = 2.0 / _mx(w, 1e-12)
+        rmax = g[i, 7]
+        for k in range(3):
+            f = f0 if k == 0 else (f1 if k == 1 else f2)
+            e = w_hat[i, k] - om[i, k]
+            gu = u_prev[i, k] / J[k]
+            w_hat[i, k] = w_hat[i, k] + dt * (f + gu + d_hat[i, k] - 2.0 * wo * e)
+            d_hat[i, k] = d_hat[i, k] - dt * (wo * wo) * e
+            c1 = g[i, 1 + k]
+            c2 = g[i, 4 + k]
+            lim = g[i, 8 + k]
+            if rate_only[i, k]:
+                e_theta = 0.0
+                omega_d = rate_sp[i, k]
+                omega_d_dot = 0.0
+            else:
+                e_theta = -(qe[i, 1 + k] * scale)
+                omega_d = _mn(_mx(-c1 * e_theta, -rmax), rmax)
+                omega_d_dot = -c1 * om[i, k]
+            acc = -c2 * (om[i, k] - omega_d) - e_theta - f - d_hat[i, k] + omega_d_dot
+            tau[i, k] = _mn(_mx(J[k] * acc, -lim), lim)
