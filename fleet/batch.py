@@ -80,6 +80,7 @@ RUNNER_DEFAULTS: dict[str, float] = {
     "truth_period_s": TRUTH_PERIOD_S,
     "sensor_period_s": SENSOR_PERIOD_S,
     "takeoff_timeout_s": TAKEOFF_TIMEOUT_S,
+    "bus_mode": 0.0,  # 0 = auto: emulate the radio only if some controller reads neighbours; 1 = always
 }
 
 
@@ -87,7 +88,8 @@ def apply_overrides(sc: Scenario, overrides: Mapping[str, Any] | None) -> tuple[
     """Dotted overrides: fleet.X, world.X, controller.params.X, autopilot.NAME, or a runner key.
 
     Runner keys (RUNNER_DEFAULTS): physics_hz, bus_rate_hz, truth_period_s, sensor_period_s,
-    takeoff_timeout_s. Returns the new scenario and the runner settings.
+    takeoff_timeout_s, bus_mode (0 auto, 1 always emulate the radio). Returns the new scenario and
+    the runner settings.
     """
     runner = dict(RUNNER_DEFAULTS)
     fleet_kw: dict[str, Any] = {}
@@ -246,7 +248,11 @@ class BatchRunner:
         for i, c in enumerate(self.controllers):
             groups.setdefault(type(c), []).append(i)
         self.groups = [(cls, idx, [self.controllers[i] for i in idx]) for cls, idx in groups.items()]
-        self.need_truth = math.isfinite(self.link.range_m)
+        # bus_mode auto: a run whose controllers never read neighbours (hover) skips the radio
+        # emulation (publish, delivery, truth); trajectories are the same, the bus counters stay 0
+        self.bus_active = bool(runner.get("bus_mode", 0.0)) or any(cls.uses_neighbours for cls, _, _ in self.groups)
+        self.need_truth = math.isfinite(self.link.range_m) and self.bus_active
+        self._no_nbs: list[list[Any]] = [[] for _ in range(n)]
         self.period_s = 1.0 / sc.fleet.rate_hz
         self.bus_period_s = 1.0 / runner["bus_rate_hz"]
         self.truth_period_s = runner["truth_period_s"]
@@ -298,17 +304,19 @@ class BatchRunner:
                 for i in range(self.n)]
 
     def _control_tick(self, t: float) -> list[Observation]:
-        for rx in self.receivers:
-            rx.deliver(t)
+        if self.bus_active:
+            for rx in self.receivers:
+                rx.deliver(t)
         obs = self._observations(t)
-        nbs = [rx.neighbours(t) for rx in self.receivers]
+        nbs = [rx.neighbours(t) for rx in self.receivers] if self.bus_active else self._no_nbs
         sps: list[Any] = [None] * self.n
         for cls, idx, ctrls in self.groups:
             out = cls.update_batch(ctrls, [obs[i] for i in idx], [nbs[i] for i in idx])
             for i, sp in zip(idx, out, strict=True):
                 sps[i] = sp
         self._apply_setpoints(t, sps)
-        self._publish(t, obs)
+        if self.bus_active:
+            self._publish(t, obs)
         self.ticks += 1
         return obs
 
@@ -502,21 +510,24 @@ class BatchRunner:
             scenario=self.sc.name, n_drones=self.n, seed=self.seed, duration_s=duration_s, mission_start_t_s=t0,
             times=np.array(self.rec_t), pos=np.array(self.rec_pos).reshape(k, self.n, 3),
             vel=np.array(self.rec_vel).reshape(k, self.n, 3), ctrl_metrics=ctrl, world_truth=truth,
-            sim_metrics=self.sim.metrics(), bus=bus_summary(self.receivers), wall_time_s=wall_s,
+            sim_metrics=self.sim.metrics(), bus=bus_summary(self.receivers, self.bus_active), wall_time_s=wall_s,
             real_time_factor=sim_time / wall_s if wall_s > 0 else math.inf, ticks=self.ticks,
             rejected_setpoints=int(self.sim.autopilot.rejected_setpoints.sum()),
             extra={"sim_time_s": sim_time, "setpoints_sent": self.setpoints_sent},
         )
 
 
-def bus_summary(receivers: list[BusReceiver]) -> dict[str, Any]:
-    """Counters summed over receivers ("totals") plus the link matrices [receiver, sender]."""
+def bus_summary(receivers: list[BusReceiver], emulated: bool = True) -> dict[str, Any]:
+    """Counters summed over receivers ("totals") plus the link matrices [receiver, sender].
+
+    "emulated" False: the run skipped the radio (no controller reads neighbours), counters are 0.
+    """
     totals: dict[str, int] = {}
     for rx in receivers:
         for k, v in rx.counters.totals().items():
             totals[k] = totals.get(k, 0) + int(v)
     links = {f: np.stack([rx.counters.links[f] for rx in receivers]) for f in receivers[0].counters.links}
-    return {"totals": totals, "links": links}
+    return {"totals": totals, "links": links, "emulated": emulated}
 
 
 @contextlib.contextmanager

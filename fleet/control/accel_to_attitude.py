@@ -179,3 +179,78 @@ def thrust_attitude_to_accel(
     f_body = np.zeros(np.shape(thrust_N) + (3,))
     f_body[..., 2] = -np.asarray(thrust_N) / mass_kg
     return np.einsum("...ij,...j->...i", r, f_body) + np.array([0.0, 0.0, g_mps2])
+
+
+def _attitude_rows_py(u: np.ndarray, yaw: np.ndarray, mass: np.ndarray, tmax: np.ndarray, g: np.ndarray,
+                      tilt: np.ndarray, tmin: np.ndarray, q: np.ndarray, thr01: np.ndarray, ulim: np.ndarray,
+                      redo: np.ndarray) -> None:
+    """Kernel of :func:`attitude_fast_batch` (compiled with numba below): `_one`'s float math per row.
+
+    Every operation is the one `_one` does in Python (IEEE double, libm sin/cos/tan/asin/atan2),
+    except hypot: numba's and CPython's math.hypot may differ in the last bit, so a row whose
+    horizontal demand is within 1e-9 (relative) of its limit, or above it (where h itself scales
+    the demand), is flagged in `redo` and left to the Python path.
+    """
+    for i in range(u.shape[0]):
+        ux = u[i, 0] if math.isfinite(u[i, 0]) else 0.0
+        uy = u[i, 1] if math.isfinite(u[i, 1]) else 0.0
+        uz = u[i, 2] if math.isfinite(u[i, 2]) else 0.0
+        a_min, a_max = tmin[i] / mass[i], tmax[i] / mass[i]
+        a_v = min(max(g[i] - uz, a_min), a_max)
+        h = math.hypot(ux, uy)
+        h_max = min(a_v * math.tan(tilt[i]), math.sqrt(max(a_max * a_max - a_v * a_v, 0.0)))
+        if h > h_max * (1.0 - 1e-9) or not math.isfinite(h):
+            redo[i] = True
+            continue
+        redo[i] = False
+        spec = math.sqrt(ux * ux + uy * uy + a_v * a_v)
+        psi = yaw[i]
+        cy, sy = math.cos(psi), math.sin(psi)
+        if spec > 0:
+            roll = math.asin(min(max((uy * cy - ux * sy) / spec, -1.0), 1.0))
+            pitch = math.atan2(-(ux * cy + uy * sy), a_v)
+        else:
+            roll = pitch = 0.0
+        cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+        cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+        cyh, syh = math.cos(psi / 2), math.sin(psi / 2)
+        q[i, 0] = cr * cp * cyh + sr * sp * syh
+        q[i, 1] = sr * cp * cyh - cr * sp * syh
+        q[i, 2] = cr * sp * cyh + sr * cp * syh
+        q[i, 3] = cr * cp * syh - sr * sp * cyh
+        thr01[i] = min(max(mass[i] * spec / tmax[i], 0.0), 1.0)
+        ulim[i, 0], ulim[i, 1], ulim[i, 2] = ux, uy, g[i] - a_v
+
+
+try:
+    import numba as _numba
+
+    _attitude_rows = _numba.njit(cache=True, nogil=True)(_attitude_rows_py)
+except Exception:  # pragma: no cover - numba is a dependency; keep working without it
+    _attitude_rows = _attitude_rows_py
+
+
+def attitude_fast_batch(u: np.ndarray, yaw: np.ndarray, mass_kg: np.ndarray, max_thrust_N: np.ndarray,
+                        g_mps2: np.ndarray, max_tilt_rad: np.ndarray, min_thrust_N: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`attitude_fast` for B drones at once: (quat (B, 4), thrust_01 (B,), u_lim (B, 3)).
+
+    Row b equals ``attitude_fast(u[b], yaw[b], mass_kg[b], ...)`` bit for bit (compiled kernel with
+    the same float operations; rows at or over the horizontal limit go through `attitude_fast`).
+    """
+    u = np.ascontiguousarray(u, dtype=float).reshape(-1, 3)
+    nb = u.shape[0]
+
+    def col(x: np.ndarray | float) -> np.ndarray:
+        return np.ascontiguousarray(np.broadcast_to(np.asarray(x, dtype=float), (nb,)))
+
+    yaw, mass, tmax, g, tilt, tmin = (col(x) for x in (yaw, mass_kg, max_thrust_N, g_mps2, max_tilt_rad,
+                                                      min_thrust_N))
+    q = np.empty((nb, 4))
+    thr = np.empty(nb)
+    ulim = np.empty((nb, 3))
+    redo = np.empty(nb, dtype=np.bool_)
+    _attitude_rows(u, yaw, mass, tmax, g, tilt, tmin, q, thr, ulim, redo)
+    for b in np.flatnonzero(redo).tolist():
+        q[b], thr[b], ulim[b] = attitude_fast(u[b], yaw[b], mass[b], tmax[b], g[b], tilt[b], tmin[b])
+    return q, thr, ulim

@@ -7,12 +7,12 @@ default, where the drone was when the mission started. World NED.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
-from fleet.control.accel_to_attitude import accel_to_attitude
+from fleet.control.accel_to_attitude import accel_to_attitude, attitude_fast_batch
 from fleet.controllers.base import Controller, Neighbour, Observation, Setpoint, VehicleInfo, register
 from fleet.scenario import Field, register_controller_schema
 
@@ -40,6 +40,7 @@ def pd_setpoint(obs: Observation, target_ned_m: np.ndarray, target_vel_ned_mps: 
 class HoverController(Controller):
     name = "hover"
     block_size = 0
+    uses_neighbours = False
 
     def __init__(self, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo) -> None:
         super().__init__(drone_id, n_drones, params, vehicle)
@@ -59,3 +60,29 @@ class HoverController(Controller):
         target = obs.pos_ned_m if self.target is None else self.target
         return pd_setpoint(obs, target, np.zeros(3), self.kp, self.kd, np.zeros(3), self.yaw_rad, self.vehicle,
                            self.max_tilt_rad)
+
+    @classmethod
+    def update_batch(cls, ctrls: Sequence[Controller], obs: Sequence[Observation],
+                     neighbours: Sequence[list[Neighbour]]) -> list[Setpoint]:
+        """The group's `update` at once: the PD law on (B, 3) arrays and the compiled attitude
+        conversion (`attitude_fast_batch`); bit-identical to the loop (tests/unit/test_kcf_batch.py)."""
+        nb = len(ctrls)
+        if not (nb == len(obs) == len(neighbours)):
+            raise ValueError(f"update_batch: {nb} controllers, {len(obs)} observations, {len(neighbours)} lists")
+        veh = [c.vehicle for c in ctrls]
+        if (nb < 2 or cls.update is not HoverController.update or any(type(c) is not cls for c in ctrls)
+                or not all(v.mass_kg > 0 and v.max_thrust_N > 0 and v.g_mps2 > 0 for v in veh)
+                or not all(0.0 <= c.max_tilt_rad < math.pi / 2 for c in ctrls)):
+            return super().update_batch(ctrls, obs, neighbours)  # the scalar path (and its errors)
+        pos = np.array([o.pos_ned_m for o in obs], dtype=float).reshape(nb, 3)
+        vel = np.array([o.vel_ned_mps for o in obs], dtype=float).reshape(nb, 3)
+        tgt = np.array([o.pos_ned_m if c.target is None else c.target for c, o in zip(ctrls, obs, strict=True)],
+                       dtype=float).reshape(nb, 3)
+        kp = np.array([c.kp for c in ctrls])[:, None]
+        kd = np.array([c.kd for c in ctrls])[:, None]
+        zero = np.zeros((nb, 3))
+        u = kp * (tgt - pos) + kd * (zero - vel) + zero  # pd_setpoint's expression, row by row
+        q, thr, ulim = attitude_fast_batch(u, np.array([c.yaw_rad for c in ctrls]), np.array([v.mass_kg for v in veh]),
+                                           np.array([v.max_thrust_N for v in veh]), np.array([v.g_mps2 for v in veh]),
+                                           np.array([c.max_tilt_rad for c in ctrls]), np.zeros(nb))
+        return [Setpoint(q[b], float(thr[b]), None, ulim[b]) for b in range(nb)]

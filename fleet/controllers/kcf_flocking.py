@@ -26,7 +26,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from fleet.control.accel_to_attitude import attitude_fast
+from fleet.control.accel_to_attitude import attitude_fast, attitude_fast_batch
 from fleet.controllers.base import Controller, Neighbour, Observation, Setpoint, VehicleInfo, register
 from fleet.controllers.flocking import FlockingParams, flocking_accel_batch, flocking_accel_one
 from fleet.estimators.kcf import KalmanConsensusFilter, pack_rows, step_arrays_batch
@@ -383,10 +383,17 @@ class KcfFlockingController(Controller):
             dist = np.sqrt(np.matmul(d[:, None, :], d[:, :, None])[:, 0, 0])
             gamma = np.where(init & (dist <= p["R_max_m"]), 1.0, 0.0)
         u = flocking_accel_batch(pos, vel, qj, pj, k_fl, x_hat[:, :3], x_hat[:, 3:6], x_hat[:, 6:9], gamma, c0.flock)
+        veh = [c.vehicle for c in ctrls]
+        tmax = np.array([v.max_thrust_N for v in veh])
+        q, thr, ulim = attitude_fast_batch(u, p["yaw_rad"], np.array([v.mass_kg for v in veh]), tmax,
+                                           np.array([v.g_mps2 for v in veh]), math.radians(p["max_tilt_deg"]),
+                                           p["min_thrust_01"] * tmax)
         out = []
         for b, c in enumerate(ctrls):
             c.gamma = float(gamma[b])
-            out.append(c._attitude(u[b]))
+            c.last_u = ulim[b]
+            out.append(Setpoint(quat_wxyz=q[b], thrust_01=float(thr[b]), body_rates_radps=None,
+                                accel_cmd_ned_mps2=ulim[b].copy()))
         return out
 
     @staticmethod

@@ -112,16 +112,44 @@ def test_update_batch_edge_groups() -> None:
 
 
 def test_default_update_batch_is_the_loop() -> None:
-    n = 3
-    ref = [make_controller("hover", i, n, {}, VEH) for i in range(n)]
+    """Controller.update_batch is the update loop; hover's override equals it bit for bit."""
+    n = 40
+    rng = np.random.default_rng(9)
+    ref = [make_controller("hover", i, n, {"kp": 1.0 + i % 3, "max_tilt_deg": 20.0 + i}, VEH) for i in range(n)]
+    for c in ref[::2]:
+        c.target = rng.normal(0, 5, 3)
     bat = copy.deepcopy(ref)
-    obs = [Observation(0.5, i, np.array([i, 0.0, -2.0]), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3))
-           for i in range(n)]
-    sa = [c.update(o, []) for c, o in zip(ref, obs, strict=True)]
-    sb = type(bat[0]).update_batch(bat, obs, [[]] * n)
-    for x, y in zip(sa, sb, strict=True):
-        np.testing.assert_array_equal(x.quat_wxyz, y.quat_wxyz)
-        assert x.thrust_01 == y.thrust_01
+    for _ in range(5):
+        obs = [Observation(0.5, i, rng.normal(0, 30, 3), rng.normal(0, 3, 3), np.array([1.0, 0, 0, 0]), np.zeros(3))
+               for i in range(n)]
+        sa = [c.update(o, []) for c, o in zip(ref, obs, strict=True)]
+        sb = type(bat[0]).update_batch(bat, obs, [[]] * n)
+        sc = Controller.update_batch.__func__(type(bat[0]), bat, obs, [[]] * n)
+        for x, y, z in zip(sa, sb, sc, strict=True):
+            for other in (y, z):
+                np.testing.assert_array_equal(x.quat_wxyz, other.quat_wxyz)
+                assert x.thrust_01 == other.thrust_01
+                np.testing.assert_array_equal(x.accel_cmd_ned_mps2, other.accel_cmd_ned_mps2)
+
+
+def test_attitude_fast_batch_rows_equal_attitude_fast() -> None:
+    import math
+
+    from fleet.control.accel_to_attitude import attitude_fast, attitude_fast_batch
+
+    rng = np.random.default_rng(10)
+    b = 5000
+    u = rng.normal(0, 6, (b, 3))
+    u[::50, 0] = np.nan
+    u[::77] = 0.0
+    yaw = rng.uniform(-3, 3, b)
+    tmax = rng.uniform(15, 40, b)
+    q, thr, ulim = attitude_fast_batch(u, yaw, 1.5, tmax, 9.81, math.radians(40.0), 0.05 * tmax)
+    for r in range(b):
+        qr, tr, ur = attitude_fast(u[r], yaw[r], 1.5, tmax[r], 9.81, math.radians(40.0), 0.05 * tmax[r])
+        np.testing.assert_array_equal(q[r], qr)
+        assert thr[r] == tr
+        np.testing.assert_array_equal(ulim[r], ur)
 
 
 def test_flocking_accel_batch_rows_equal_one() -> None:
