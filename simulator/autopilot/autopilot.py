@@ -252,19 +252,30 @@ class Autopilot:
         reason = ""
         q = None
         try:
-            rates = [float(r) for r in body_rates_radps]
+            if type(body_rates_radps) is np.ndarray and body_rates_radps.dtype == np.float64 \
+                    and body_rates_radps.ndim == 1:
+                rates = body_rates_radps.tolist()  # the same Python floats as float(r), faster
+            else:
+                rates = [float(r) for r in body_rates_radps]
             if not type_mask & IGNORE_ATTITUDE:
-                q = [float(x) for x in q_wxyz]
+                if type(q_wxyz) is np.ndarray and q_wxyz.dtype == np.float64 and q_wxyz.ndim == 1:
+                    q = q_wxyz.tolist()
+                else:
+                    q = [float(x) for x in q_wxyz]
         except (TypeError, ValueError):
             rates, reason = [], "setpoint fields are not numbers"
         if not reason and q is not None:
-            norm = math.sqrt(sum(x * x for x in q)) if len(q) == 4 else math.nan
+            if len(q) == 4:
+                q0, q1, q2, q3 = q
+                norm = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)  # = sum(x * x for x in q)
+            else:
+                norm = math.nan
             if not math.isfinite(norm):
                 reason = "attitude quaternion not finite"
             elif abs(norm - 1.0) > 0.05:
                 reason = f"quaternion norm {norm:.3f} is not 1"
             else:
-                q = [x / norm for x in q]
+                q = [q0 / norm, q1 / norm, q2 / norm, q3 / norm]
         if not reason and not type_mask & IGNORE_THRUST:
             if not math.isfinite(thrust_01) or not 0.0 <= thrust_01 <= 1.0:
                 reason = f"thrust {thrust_01} outside 0..1"
@@ -282,13 +293,19 @@ class Autopilot:
         if reason:
             self.rejected_setpoints[i] += 1
             return denied(reason)
-        if self.t_s - self.sp_rx_t_s[i] > self.params[i]["COM_OF_LOSS_T"]:
-            self.sp_stream_start_t_s[i] = self.t_s
-        self.sp_rx_t_s[i] = self.t_s
+        t = self.t_s
+        if t - self.sp_rx_t_s[i] > self.params[i]["COM_OF_LOSS_T"]:
+            self.sp_stream_start_t_s[i] = t
+        self.sp_rx_t_s[i] = t
         self.sp_mask[i] = type_mask
         if q is not None:
-            self.sp_q[i] = q
-        self.sp_rates[i] = [r if math.isfinite(r) else 0.0 for r in rates]
+            row = self.sp_q[i]
+            row[0], row[1], row[2], row[3] = q
+        r0, r1, r2 = rates
+        row = self.sp_rates[i]
+        row[0] = r0 if math.isfinite(r0) else 0.0
+        row[1] = r1 if math.isfinite(r1) else 0.0
+        row[2] = r2 if math.isfinite(r2) else 0.0
         if not type_mask & IGNORE_THRUST:
             self.sp_thrust_01[i] = thrust_01
         return ACCEPTED
