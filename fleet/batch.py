@@ -236,21 +236,22 @@ class BatchRunner:
             veh = VehicleInfo(mass_kg=float(ap.params[i]["VEH_MASS_KG"]), max_thrust_N=float(ap.params[i]["THR_MAX_N"]))
             self.controllers.append(make_controller(sc.controller.name, i, n, params, veh))
         self.link = link_params(sc, seed)
-        self.receivers = [BusReceiver(i, n, "batch", self.link) for i in range(n)]
-        # Every receiver gets the same truth snapshots at the same sim times, so one TruthCache
-        # serves them all (same interpolation, same decisions): one add and one row copy per
-        # snapshot instead of n (the per-receiver copies were most of the runner's GC pressure).
-        self.truth = TruthCache(n, self.receivers[0].truth.capacity)
-        for rx in self.receivers:
-            rx.truth = self.truth
         # controllers of one class are stepped together (Controller.update_batch), in drone order
         groups: dict[type[Controller], list[int]] = {}
         for i, c in enumerate(self.controllers):
             groups.setdefault(type(c), []).append(i)
         self.groups = [(cls, idx, [self.controllers[i] for i in idx]) for cls, idx in groups.items()]
         # bus_mode auto: a run whose controllers never read neighbours (hover) skips the radio
-        # emulation (publish, delivery, truth); trajectories are the same, the bus counters stay 0
+        # emulation (no receivers, publish, delivery, truth); trajectories are the same, the bus
+        # counters are 0 and bus["emulated"] is False
         self.bus_active = bool(runner.get("bus_mode", 0.0)) or any(cls.uses_neighbours for cls, _, _ in self.groups)
+        self.receivers = [BusReceiver(i, n, "batch", self.link) for i in range(n)] if self.bus_active else []
+        # Every receiver gets the same truth snapshots at the same sim times, so one TruthCache
+        # serves them all (same interpolation, same decisions): one add and one row copy per
+        # snapshot instead of n (the per-receiver copies were most of the runner's GC pressure).
+        self.truth = TruthCache(n, self.receivers[0].truth.capacity if self.receivers else 256)
+        for rx in self.receivers:
+            rx.truth = self.truth
         self.need_truth = math.isfinite(self.link.range_m) and self.bus_active
         self._no_nbs: list[list[Any]] = [[] for _ in range(n)]
         self.period_s = 1.0 / sc.fleet.rate_hz
@@ -297,11 +298,13 @@ class BatchRunner:
     def _observations(self, t: float) -> list[Observation]:
         pos, vel, q, w = self._telemetry()
         ap = self.sim.autopilot
-        off = int(FlightMode.OFFBOARD)
-        return [Observation(t_s=t, drone_id=i, pos_ned_m=pos[i], vel_ned_mps=vel[i], quat_wxyz=q[i],
-                            omega_body_radps=w[i], armed=bool(ap.armed[i]),
-                            mode="OFFBOARD" if int(ap.mode[i]) == off else "OTHER", sensors=self._sensors_for(i, t))
-                for i in range(self.n)]
+        armed = np.asarray(ap.armed, dtype=bool).tolist()
+        mode = np.where(np.asarray(ap.mode) == int(FlightMode.OFFBOARD), "OFFBOARD", "OTHER").tolist()
+        live = [kind for kind in self._sensors if t - self._sensor_t[kind] <= SENSOR_MAX_AGE_S]
+        sensors = [self._sensors_for(i, t) for i in range(self.n)] if live else [{} for _ in range(self.n)]
+        return [Observation(t, i, p_i, v_i, q_i, w_i, a_i, m_i, s_i)
+                for i, (p_i, v_i, q_i, w_i, a_i, m_i, s_i) in enumerate(zip(pos, vel, q, w, armed, mode, sensors,
+                                                                             strict=True))]
 
     def _control_tick(self, t: float) -> list[Observation]:
         if self.bus_active:
@@ -510,18 +513,26 @@ class BatchRunner:
             scenario=self.sc.name, n_drones=self.n, seed=self.seed, duration_s=duration_s, mission_start_t_s=t0,
             times=np.array(self.rec_t), pos=np.array(self.rec_pos).reshape(k, self.n, 3),
             vel=np.array(self.rec_vel).reshape(k, self.n, 3), ctrl_metrics=ctrl, world_truth=truth,
-            sim_metrics=self.sim.metrics(), bus=bus_summary(self.receivers, self.bus_active), wall_time_s=wall_s,
+            sim_metrics=self.sim.metrics(), bus=bus_summary(self.receivers, self.bus_active, self.n),
+            wall_time_s=wall_s,
             real_time_factor=sim_time / wall_s if wall_s > 0 else math.inf, ticks=self.ticks,
             rejected_setpoints=int(self.sim.autopilot.rejected_setpoints.sum()),
             extra={"sim_time_s": sim_time, "setpoints_sent": self.setpoints_sent},
         )
 
 
-def bus_summary(receivers: list[BusReceiver], emulated: bool = True) -> dict[str, Any]:
+def bus_summary(receivers: list[BusReceiver], emulated: bool = True, n: int | None = None) -> dict[str, Any]:
     """Counters summed over receivers ("totals") plus the link matrices [receiver, sender].
 
-    "emulated" False: the run skipped the radio (no controller reads neighbours), counters are 0.
+    "emulated" False: the run skipped the radio (no controller reads neighbours, no receivers),
+    counters are 0 (n drones gives the link matrices' shape).
     """
+    if not receivers:
+        from fleet.bus.receiver import BusCounters
+
+        c = BusCounters(n or 0, 0)
+        return {"totals": {k: 0 for k in c.totals()}, "links": {f: np.zeros((n or 0, n or 0), dtype=np.int64)
+                                                               for f in c.links}, "emulated": emulated}
     totals: dict[str, int] = {}
     for rx in receivers:
         for k, v in rx.counters.totals().items():

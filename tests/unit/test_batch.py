@@ -68,3 +68,15 @@ def test_full_dropout_delivers_nothing() -> None:
     assert t["dropped_loss"] == t["sent"]
     assert res.delivery_ratio == 0.0
     assert int(res.bus["links"]["delivered"].sum()) == 0
+
+
+def test_bus_auto_skips_the_radio_for_hover_without_changing_trajectories() -> None:
+    sc = parse_scenario({"fleet": {"n_drones": 4, "duration_s": 2.0, "seed": 3}, "world": {"kind": "empty"},
+                         "controller": {"name": "hover"}})
+    a = run_batch(sc, takeoff_alt_m=2.0)
+    b = run_batch(sc, takeoff_alt_m=2.0, overrides={"bus_mode": 1})
+    np.testing.assert_array_equal(a.pos, b.pos)
+    np.testing.assert_array_equal(a.vel, b.vel)
+    assert a.bus["emulated"] is False and a.bus["totals"]["sent"] == 0 and a.delivery_ratio is None
+    assert a.bus["links"]["delivered"].shape == (4, 4)
+    assert b.bus["emulated"] is True and b.bus["totals"]["sent"] > 0
