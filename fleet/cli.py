@@ -69,6 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
     host.add_argument("--ids", type=drone_ids, required=True, help="hosted drone indices, e.g. 0-24")
     host.add_argument("--record-dir", type=Path, help="write each drone's controller metrics to DIR/drone_<i>.jsonl")
     host.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)  # supervisor: die with it
+    host.add_argument("--fleet-wait", type=float_in(0.0, 3600.0), default=0.0, metavar="S",
+                      help="before flying, wait up to S s until the hosts of every other drone are heard "
+                           "(fleet up sets it)")
     _common(host)
     comp = sub.add_parser("companion", help="run one drone's companion alone (a host of one)")
     comp.add_argument("--id", type=int_at_least(0), required=True, help="drone index (sysid - 1)")
@@ -153,6 +156,7 @@ def cmd_host(args: argparse.Namespace) -> int:
 
         key = _read_key(args.signing_key)
     extra = {} if args.peer_wait_ms is None else {"peer_wait_s": args.peer_wait_ms / 1000.0}
+    extra["fleet_wait_s"] = getattr(args, "fleet_wait", 0.0)
     cfg = HostConfig(drone_ids=ids, host=args.host, base_port=args.base_port, fleet=args.fleet,
                      signing_key=key, autostart=args.autostart, zenoh_connect=args.zenoh_connect,
                      zenoh_listen=args.zenoh_listen, record_dir=str(args.record_dir) if args.record_dir else None,

@@ -20,6 +20,7 @@ first so the simulator has applied it before its lockstep barrier sees the setpo
 from __future__ import annotations
 
 import json
+import math
 import os
 import select
 import signal
@@ -52,6 +53,7 @@ from fleet.ports import zenoh_config
 
 STARTUP_PARAMS = ("VEH_MASS_KG", "THR_MAX_N", "COM_OF_STRM_T")
 MAV_CMD_DO_SET_MODE = 176
+GATHER_S = 0.02  # wall s a tick waits for the rest of its hosted drones' telemetry
 
 
 @dataclass
@@ -74,6 +76,7 @@ class HostConfig:
     zenoh_connect: list[str] = field(default_factory=list)
     zenoh_listen: list[str] = field(default_factory=list)
     peer_wait_s: float = 1.0  # how long a tick waits for a lagging peer host's previous tick (wall s)
+    fleet_wait_s: float = 0.0  # before the first tick, wait this long for every other host of the fleet
     log_every_s: float = 5.0
     record_dir: str | None = None  # companions/drone_<i>.jsonl: controller metrics at record_rate_hz (sim time)
     record_rate_hz: float = 10.0
@@ -154,7 +157,11 @@ class CompanionHost:
         self.detached_peers: dict[int, float] = {}
         self.peer_timeouts = 0
         self.bad_mission_commands = 0
-        self._last_tick_t = -1.0  # sim time of this host's previous control tick
+        self._tick_t = -1.0  # sim time of this host's current control tick
+        self._prev_tick_t = -1.0  # ... and of the one before it (what peers and truth must have reached)
+        self._gather_since: float | None = None  # wall time the first drone of a tick became due
+        self._truth_absent = False
+        self.truth_timeouts = 0
         self._handled: dict[int, tuple[str, bool, str]] = {}  # drone -> (last command id, ok, reason)
         self._next_log = time.monotonic() + cfg.log_every_s
 
@@ -221,6 +228,16 @@ class CompanionHost:
             c.vehicle = VehicleInfo(mass_kg=p["VEH_MASS_KG"], max_thrust_N=p["THR_MAX_N"])
             ctrl = make_controller(cfg.controller, c.drone_id, cfg.n_drones, cfg.controller_params, c.vehicle)
             c.agent = Agent(c.drone_id, ctrl, cfg.control_rate_hz, cfg.bus_rate_hz, float(p["COM_OF_STRM_T"]))
+        if cfg.fleet_wait_s > 0 and not self.bus.wait_fleet(cfg.fleet_wait_s):
+            self.log(f"WARNING: not every drone's host was heard within {cfg.fleet_wait_s:g} s: flying without "
+                     "them (their first messages may reach some drones and not others)")
+        # attach before READY: every drone's current state answered with a setpoint, so a GCS that
+        # releases a held clock once the fleet is READY finds every companion in the lockstep barrier
+        self._wait_all({c.drone_id for c in c0}, "LOCAL_POSITION_NED", cfg.connect_timeout_s,
+                       lambda c: None, lambda c: c.link.state.t_s >= 0)
+        self._tick(self._due())
+        self._answer()
+        for c in c0:
             c.log(f"READY controller={cfg.controller} mass={c.vehicle.mass_kg:.3f}kg "
                   f"thr_max={c.vehicle.max_thrust_N:.2f}N link={c.link.address} host={cfg.host_id}")
             if cfg.autostart:
@@ -279,12 +296,15 @@ class CompanionHost:
         t = min(c.link.state.t_s for c in due)
         # every peer must have finished this host's previous tick (in lockstep: t - 20 ms); waiting
         # only for times this host has itself passed can never wait in a circle
-        late = bus.wait_peers(self._last_tick_t, self.cfg.peer_wait_s, self.detached_peers)
+        if t > self._tick_t + 1e-9:
+            self._prev_tick_t, self._tick_t = self._tick_t, t
+        prev = self._prev_tick_t
+        late = bus.wait_peers(prev, self.cfg.peer_wait_s, self.detached_peers)
         if late:
             self.peer_timeouts += len(late)
-            self.log(f"peer host(s) {late} did not mark t = {self._last_tick_t:.2f} s within "
+            self.log(f"peer host(s) {late} did not mark t = {prev:.2f} s within "
                      f"{self.cfg.peer_wait_s:g} s: not waited for until they mark again")
-        self._last_tick_t = t
+        self._wait_truth(prev)
         bus.poll(t)
         self._handle_missions()
         obs = []
@@ -319,11 +339,27 @@ class CompanionHost:
                     pass  # a non-finite local state is not put on the air
         bus.publish_tick(t)
 
+    def _wait_truth(self, t_send_s: float) -> None:
+        """Range decisions need the truth at the send time of what is delivered now (at most the
+        previous tick): wait for it (infinite range needs none). A simulator that publishes no truth
+        (`sitl run --no-truth`) is waited for once, then the radio drops what needs it (counted)."""
+        bus = self.bus
+        if t_send_s < 0 or math.isinf(bus.link.range_m) or self._truth_absent:
+            return
+        first = bus.receiver.truth.latest_t_s is None
+        if bus.wait_truth(t_send_s, 2.0 if first else self.cfg.peer_wait_s):
+            return
+        self.truth_timeouts += 1
+        if first:
+            self._truth_absent = True
+            self.log("WARNING: no ground truth from the simulator over Zenoh: not waiting for it (the radio "
+                     "emulation drops every message it needs truth for, counted as dropped_no_truth)")
+
     def _answer(self) -> None:
         for c in self.comps:
             s, a = c.link.state, c.agent
-            if s.t_s <= c.answered_t_s or a is None or a.last_command is None:
-                continue
+            if s.t_s <= c.answered_t_s or a is None or a.last_command is None or a.tick_due(s.t_s):
+                continue  # nothing new, or its tick is still gathering: answer with that tick's setpoint
             c.answered_t_s = s.t_s
             if a.offboard_request_due(s.t_s, s.armed, s.offboard):
                 c.link.mav.command_long_send(c.link.sysid, 1, MAV_CMD_DO_SET_MODE, 0,
@@ -333,9 +369,27 @@ class CompanionHost:
             c.link.mav.set_attitude_target_send(int(round(s.t_s * 1000)), c.link.sysid, 1, cmd.type_mask,
                                                 cmd.q_wxyz.tolist(), *cmd.rates_body_radps.tolist(), cmd.thrust_01)
 
+    def _gathering(self, due: list[HostedCompanion]) -> bool:
+        """True while a tick should wait for the rest of its drones' telemetry (up to GATHER_S of wall
+        time): the simulator sends a tick's telemetry for all drones at once, so one batch per tick is
+        the rule, and the tick mark is put only when every hosted drone has run the tick."""
+        live = sum(1 for c in self.comps if c.link.state.t_s >= 0)
+        if len(due) >= live:
+            self._gather_since = None
+            return False
+        now = time.monotonic()
+        if self._gather_since is None:
+            self._gather_since = now
+        if now - self._gather_since < GATHER_S:
+            return True
+        self._gather_since = None
+        return False
+
     def step(self, timeout_s: float = 0.5) -> None:
         """One pass of the event loop: wait for a datagram or a control sample, then do what is due."""
         fds = [*self.by_fd, self.bus.wake_fd]
+        if self._gather_since is not None:
+            timeout_s = max(0.0, min(timeout_s, self._gather_since + GATHER_S - time.monotonic()))
         try:
             readable, _, _ = select.select(fds, [], [], timeout_s)
         except (InterruptedError, ValueError):
@@ -347,6 +401,8 @@ class CompanionHost:
                 c.link.poll()
         self._handle_missions()
         due = self._due()
+        if due and self._gathering(due):
+            due = []
         if due:
             self._tick(due)
         self._answer()
@@ -369,8 +425,9 @@ class CompanionHost:
                               "truth_received": cnt.truth_received, "offboard": s.offboard,
                               "ctrl_ms_p50": round(1e3 * float(np.median(c.ctrl_time_s or [0])), 3),
                               **{k: round(v, 3) for k, v in c.controller.metrics().items()}}))
-        if self.peer_timeouts or self.bad_mission_commands:
-            self.log(json.dumps({"peer_timeouts": self.peer_timeouts, "bad_mission_commands": self.bad_mission_commands,
+        if self.peer_timeouts or self.bad_mission_commands or self.truth_timeouts:
+            self.log(json.dumps({"peer_timeouts": self.peer_timeouts, "truth_timeouts": self.truth_timeouts,
+                                 "bad_mission_commands": self.bad_mission_commands,
                                  "bad_tick_marks": self.bus.bad_ticks}))
 
     def run(self) -> None:

@@ -107,6 +107,7 @@ class FleetLauncher:
             log = self.log_path(h).open("w")
             cmd = [sys.executable, "-u", "-m", "fleet.cli", "host", "--ids", ids_arg(ids),
                    "--record-dir", str(self.run_dir / "companions"), "--parent-pid", str(os.getpid()),
+                   "--fleet-wait", str(max(5.0, timeout_s - 5.0)),
                    *self.companion_args]
             self.procs[h] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                              process_group=0)

@@ -10,6 +10,9 @@ commands, peer tick marks) whose callbacks append to a deque and write one byte 
 the host's event loop selects on its MAVLink sockets plus `wake_fd`, so it wakes on a datagram or
 a control sample, never on a timer.
 
+Before its first tick a host waits until every host of the fleet hears every other
+(`swarm/<fleet>/host/<host_id>/hello`: its drones and the peers it hears, JSON, every 0.5 s).
+
 Peer tick marks (`swarm/<fleet>/host/<host_id>/tick`, 12 bytes: u8 'K', u8 version, u16 host id,
 f64 t_s): each host puts one after it has put every state message of a control tick. Zenoh
 keeps a session's puts in order on a link, so a host that has seen peer P's mark for tick t has
@@ -47,6 +50,10 @@ _TICK = struct.Struct("<BBHd")
 
 def tick_key(fleet: str, host_id: int | str = "*") -> str:
     return f"swarm/{fleet}/host/{host_id}/tick"
+
+
+def hello_key(fleet: str, host_id: int | str = "*") -> str:
+    return f"swarm/{fleet}/host/{host_id}/hello"
 
 
 def encode_tick(host_id: int, t_s: float) -> bytes:
@@ -108,7 +115,11 @@ class HostBus:
         self._pub_tick = s.declare_publisher(tick_key(self.fleet, host_id))
         self.peer_ticks: dict[int, float] = {}  # host id -> latest tick mark (sim s)
         self.bad_ticks = 0
-        self._control_subs = [s.declare_subscriber(tick_key(self.fleet), self._on_tick)]
+        self.peer_hello: dict[int, tuple[frozenset[int], frozenset[int]]] = {}  # host -> (its drones, hosts it hears)
+        self._pub_hello = s.declare_publisher(hello_key(self.fleet, host_id))
+        self._hello_next_wall = 0.0
+        self._control_subs = [s.declare_subscriber(tick_key(self.fleet), self._on_tick),
+                              s.declare_subscriber(hello_key(self.fleet), self._on_hello)]
 
     # --- wake-ups ------------------------------------------------------------------------------
     @property
@@ -138,6 +149,50 @@ class HostBus:
         if host != self.host_id and t_s > self.peer_ticks.get(host, -math.inf):
             self.peer_ticks[host] = t_s
             self._wake()
+
+    def _on_hello(self, sample: zenoh.Sample) -> None:  # Zenoh thread
+        try:
+            d = json.loads(sample.payload.to_bytes())
+            host, drones, heard = int(d["host"]), frozenset(map(int, d["drones"])), frozenset(map(int, d["heard"]))
+        except (ValueError, KeyError, TypeError):
+            self.bad_ticks += 1
+            return
+        if host == self.host_id or d.get("v") != 1:
+            return
+        self.peer_hello[host] = (drones, heard)
+        self.peer_ticks.setdefault(host, -math.inf)  # a known peer is waited for from its first tick on
+        self._wake()
+
+    def say_hello(self) -> None:
+        """Announce this host (its drones, and the peers it hears); repeated every 0.5 s by service()."""
+        self._hello_next_wall = time.monotonic() + 0.5
+        self._pub_hello.put(json.dumps({"v": 1, "host": self.host_id, "drones": list(self.drone_ids),
+                                        "heard": sorted(self.peer_hello)}).encode())
+
+    def fleet_complete(self) -> bool:
+        """Every drone of the fleet is hosted by this host or a peer it hears, and every such peer hears it."""
+        peers = dict(self.peer_hello)
+        covered = set(self.drone_ids).union(*(d for d, _ in peers.values()))
+        return len(covered) >= self.n and all(self.host_id in heard for _, heard in peers.values())
+
+    def wait_fleet(self, timeout_s: float) -> bool:
+        """Before the first tick: wait until every host of the fleet hears every other (so no state is
+        put before all its subscribers exist: such a message would reach some receivers and not
+        others, and a run's result would depend on start-up timing). False after timeout_s."""
+        import select
+
+        deadline = time.monotonic() + timeout_s
+        while not self.fleet_complete():
+            if time.monotonic() > deadline:
+                return False
+            self.say_hello()
+            try:
+                select.select([self._wake_r], [], [], 0.1)
+            except (InterruptedError, ValueError):
+                pass
+            self.drain_wake()
+        self.say_hello()
+        return True
 
     def control_queue(self, key: str, maxlen: int = 256) -> deque:
         """Subscribe to a low-rate control key: samples' payload bytes land in the returned deque
@@ -201,6 +256,31 @@ class HostBus:
             if on_wait is not None:
                 on_wait(left)
 
+    def _drain_truth(self) -> None:
+        rx = self.receiver
+        for _ in range(self.truth_ring_capacity):
+            s = self._sub_truth.try_recv()
+            if s is None:
+                return
+            rx.ingest_truth(s.payload.to_bytes())
+
+    def wait_truth(self, t_s: float, timeout_s: float) -> bool:
+        """Block (briefly) until the simulator's truth covers sim time t_s; False after timeout_s.
+
+        The range decision for a message sent at t_s needs the truth at t_s. The simulator puts that
+        snapshot before it sends the next tick's telemetry, but Zenoh and UDP race, so a host that
+        delivered without it would decide some messages a tick later than another run would."""
+        deadline = time.monotonic() + timeout_s
+        truth = self.receiver.truth
+        while True:
+            self._drain_truth()
+            latest = truth.latest_t_s
+            if latest is not None and latest >= t_s - 1e-9:
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.0002)
+
     # --- receive -------------------------------------------------------------------------------
     def poll(self, t_now_s: float) -> int:
         """Drain truth and states (decoded once), run the emulation for every hosted receiver,
@@ -208,11 +288,7 @@ class HostBus:
         stats_period_s of wall time. Returns the number of (message, receiver) deliveries."""
         self._t_last_s = t_now_s
         rx = self.receiver
-        for _ in range(self.truth_ring_capacity):
-            s = self._sub_truth.try_recv()
-            if s is None:
-                break
-            rx.ingest_truth(s.payload.to_bytes())
+        self._drain_truth()
         for _ in range(self.ring_capacity):
             s = self._sub_state.try_recv()
             if s is None:
@@ -227,6 +303,8 @@ class HostBus:
         for i, q in self._queryables.items():
             self._answer_queries(i, q)
         now = time.monotonic()
+        if now >= self._hello_next_wall:
+            self.say_hello()
         if now >= self._stats_next_wall:
             self._stats_next_wall = now + self.stats_period_s
             for i in self.drone_ids:
@@ -270,6 +348,7 @@ class HostBus:
             return
         self._closed = True
         ents = [*self._control_subs, *self._queryables.values(), self._sub_state, self._sub_truth, self._pub_tick,
+                self._pub_hello,
                 *self._pub_state.values(), *self._pub_stats.values()]
         try:
             for ent in ents:
