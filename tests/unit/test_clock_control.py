@@ -143,3 +143,55 @@ def test_release_to_a_past_time_stays_held():
     r.release(0.0)
     assert r.held and r.hold_at_t_s is None
     assert np.isfinite(r.sim.t_s)
+
+
+def test_held_lockstep_never_times_out_or_detaches():
+    """A companion attached at the held t = 0 and then silent: while the clock is held the barrier
+    neither waits nor times out nor detaches it; once released, the barrier does wait for it."""
+    import socket
+    import time
+
+    from pymavlink.dialects.v20 import ardupilotmega as M
+
+    from simulator.mavlink.endpoint import MavlinkEndpoints
+    from simulator.mavlink.framing import Encoder, Parser
+
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind(("127.0.0.1", 0))
+    port = probe.getsockname()[1]
+    probe.close()
+    sim = Simulation(1, seed=0)
+    ep = MavlinkEndpoints(sim.autopilot, base_port=port)
+    client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    client.connect(("127.0.0.1", port))
+    enc = Encoder(Parser(None, srcSystem=200, srcComponent=191))
+    lines: list[str] = []
+    link = FakeLink()
+    r = SitlRunner(sim, ep, lockstep=True, hold=True, clock_link=link, log=lines.append)
+    assert sim.autopilot.arm(0).ok
+    state = {"t0": None, "answered": False, "released_wall": None}
+
+    def on_tick(run: SitlRunner) -> None:
+        now = time.monotonic()
+        if state["t0"] is None:
+            state["t0"] = now
+        if not state["answered"] and now - state["t0"] > 0.3:  # answer the held t = 0 tick once
+            client.send(enc.pack(M.MAVLink_set_attitude_target_message, (0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                                                                         0.5, 1, 1, 7)))
+            state["answered"] = True
+        if state["answered"] and state["released_wall"] is None and now - state["t0"] > 1.8:
+            assert run.held and run.sim.t_s == 0.0
+            assert run._any_attached() and run.stats.lockstep_timeouts == 0 and run.stats.lockstep_waits == 0
+            link.inbox.append(cc.encode_command("release", 0.04))
+            state["released_wall"] = now
+        if run.held and run.sim.t_s > 0:
+            run.stop()
+
+    r.on_tick = on_tick
+    try:
+        r.run(duration_s=5.0)
+    finally:
+        ep.close()
+        client.close()
+    assert r.sim.t_s == pytest.approx(0.04)
+    assert r.stats.lockstep_waits >= 1 and r.stats.lockstep_timeouts == 1  # waited for the silent companion once
