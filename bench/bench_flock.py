@@ -34,7 +34,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fleet.batch import BatchResult, BatchRunner, _as_scenario, apply_overrides  # noqa: E402
+from fleet.batch import BatchResult, BatchRunner, _as_scenario, apply_overrides, quiet_gc  # noqa: E402
 
 SCENARIO = Path(__file__).resolve().parents[1] / "scenarios" / "flock50.toml"
 CONSENSUS_MPS = 0.5
@@ -65,9 +65,10 @@ def run_flock(scenario: str | Path = SCENARIO, n_drones: int = 8, duration_s: fl
     ap = br.sim.autopilot
     if att is not None and any(int(ap.params[i]["ATT_CTRL"]) != int(att) for i in range(n_drones)):
         raise RuntimeError("ATT_CTRL not applied")
-    br.takeoff()
-    br.start_mission()
-    t0 = br.run_mission(duration_s)
+    with quiet_gc():
+        br.takeoff()
+        br.start_mission()
+        t0 = br.run_mission(duration_s)
     res = br.result(duration_s, t0, time.perf_counter() - w0)
     res.extra["att_err_rad"] = np.array(br.rec_att_err)
     res.extra["ATT_CTRL"] = att
