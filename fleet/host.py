@@ -180,8 +180,9 @@ class CompanionHost:
                 raise SystemExit(130)
             if now > deadline:
                 c = by_id[min(pending)]
-                raise LinkTimeout(f"drone(s) {sorted(pending)}: no {what} after {timeout_s:g} s (first: udp "
-                                  f"{c.link.address}) - is `sitl run` running with enough drones on that base port?")
+                more = f" (nor from drones {sorted(pending - {c.drone_id})})" if len(pending) > 1 else ""
+                raise LinkTimeout(f"no {what} from drone {c.drone_id} on udp {c.link.address} after {timeout_s:g} s"
+                                  f"{more} - is `sitl run` running with enough drones on that base port?")
             if now >= next_send:
                 next_send = now + 0.25
                 for i in pending:

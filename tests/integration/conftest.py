@@ -28,6 +28,15 @@ def _free_udp(port: int) -> bool:
         s.close()
 
 
+@pytest.fixture(scope="session", autouse=True)
+def numba_cache() -> None:
+    """Compile the simulator's numba kernels once, before any test starts a simulator process under a
+    timeout (a fresh checkout has no cache; the child processes load what this writes)."""
+    from simulator.warmup import warm_numba_cache
+
+    warm_numba_cache()
+
+
 @pytest.fixture
 def mav_base_port() -> int:
     """A block of 60 free UDP ports for drone endpoints."""

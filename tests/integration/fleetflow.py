@@ -44,7 +44,8 @@ class Swarm:
         raise AssertionError(f"timed out waiting for {what}: {rows}")
 
 
-def start_mission(procs, swarm: Swarm, scenario: Path, run_dir: Path, *sim_args: str, alt_m: float = 5.0):
+def start_mission(procs, swarm: Swarm, scenario: Path, run_dir: Path, *sim_args: str, alt_m: float = 5.0,
+                  fleet_args: tuple[str, ...] = ()):
     """Lockstep `sitl run` + `fleet up --scenario`, arm, take off to alt_m, mission start, all OFFBOARD.
 
     Returns the simulator and fleet processes (procs stops them at teardown)."""
@@ -52,7 +53,7 @@ def start_mission(procs, swarm: Swarm, scenario: Path, run_dir: Path, *sim_args:
                       "--lockstep", "--fleet", swarm.fleet, "--out", str(run_dir), *sim_args)
     procs.wait_log(sim, "sitl:", 30)
     up = procs.start("fleet", "-m", "fleet.cli", "up", "--scenario", str(scenario), "--base-port", str(swarm.base),
-                     "--fleet", swarm.fleet, "--run-dir", str(run_dir))
+                     "--fleet", swarm.fleet, "--run-dir", str(run_dir), *fleet_args)
     procs.wait_log(up, "companions up", 90)
     assert swarm.gcs("arm").returncode == 0
     assert swarm.gcs("takeoff", f"{alt_m:g}").returncode == 0

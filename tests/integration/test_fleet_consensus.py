@@ -1,4 +1,5 @@
-"""Simulator + 5 real companions (consensus over Zenoh) in lockstep; kill -9 one; compare with batch."""
+"""Simulator + 5 real companions (consensus over Zenoh, one host process each) in lockstep; kill -9 one;
+compare with batch."""
 
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ def ring_error(pos: np.ndarray) -> np.ndarray:
 
 def test_consensus_fleet_lockstep_kill_and_batch_agreement(procs, mav_base_port, tmp_path):
     swarm = Swarm(mav_base_port, f"t{os.getpid()}", N, procs.env)
-    sim, up = start_mission(procs, swarm, SCENARIO, tmp_path, "--seed", "3")
+    sim, up = start_mission(procs, swarm, SCENARIO, tmp_path, "--seed", "3", fleet_args=("--procs", str(N)))
     # fly 20 s of sim time in formation
     t_start = json.loads((tmp_path / "companions" / "drone_0.jsonl").read_text().splitlines()[-1])["t_s"]
 
@@ -50,11 +51,12 @@ def test_consensus_fleet_lockstep_kill_and_batch_agreement(procs, mav_base_port,
 
     # kill -9 companion 2: its drone holds, then lands; the others keep their slots
     state = json.loads(next(Path("/tmp").glob(f"swarm-sitl-fleet-{swarm.fleet}-{swarm.base}.json")).read_text())
-    os.killpg(int(state["companions"]["2"]), signal.SIGKILL)
+    assert state["hosts"]["2"]["drones"] == [2]
+    os.killpg(int(state["hosts"]["2"]["pid"]), signal.SIGKILL)
     rows = swarm.wait_status(lambda rows: rows[2]["mode"] in ("HOLD", "LAND"), 30, "drone 2 failsafe")
     rows = swarm.wait_status(lambda rows: rows[2]["mode"] == "LAND" or not rows[2]["armed"], 60,
                        "drone 2 landing")
-    procs.wait_log(up, "companion 2 exited with code -9", 10)  # the supervisor reports the crash
+    procs.wait_log(up, "host of drones 2 exited with code -9", 10)  # the supervisor reports the crash
     others = [r for r in rows if r["id"] != 2]
     assert all(r["mode"] == "OFFBOARD" and r["armed"] for r in others)
     assert all(r["alt_m"] > 4.0 for r in others)

@@ -1,0 +1,39 @@
+"""Compile (and cache on disk) every numba kernel the simulator uses, in one short run.
+
+numba compiles a kernel on its first call and, with cache=True, writes it next to the module; a
+fresh checkout therefore pays seconds of compilation in the first `sitl run`, inside whatever
+timeout that process is under. `python -m simulator.warmup` (and the integration tests' session
+fixture) pays it once, up front: three drones, one per attitude loop (PID, BELBIC, ESO), armed,
+taken off and flown in OFFBOARD for a sim second.
+"""
+
+from __future__ import annotations
+
+import time
+
+
+def warm_numba_cache() -> float:
+    """Run the short flight; returns its wall time (s)."""
+    from simulator.sim import Simulation
+
+    w0 = time.perf_counter()
+    sim = Simulation(3, seed=0)
+    ap = sim.autopilot
+    for i, att in enumerate((0.0, 1.0, 2.0)):
+        ap.set_param(i, "ATT_CTRL", att)
+        ap.arm(i)
+        ap.takeoff(i, 2.0)
+    thr = float(sim.airframe.hover_thrust_01)
+    while sim.t_s < 1.0:
+        for i in range(3):
+            ap.set_attitude_target(i, sim.t_s, 7, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), thr)
+        if sim.t_s > 0.5:
+            for i in range(3):
+                ap.set_mode(i, 6, 0)
+        for _ in range(10):
+            sim.step()
+    return time.perf_counter() - w0
+
+
+if __name__ == "__main__":
+    print(f"simulator.warmup: numba kernels compiled and cached in {warm_numba_cache():.1f} s")
