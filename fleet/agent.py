@@ -71,13 +71,29 @@ class Agent:
         self.next_tick_t_s = -1.0
         self.ticks = 0
         self.late_ticks = 0
-        self.last_command: AttitudeCommand | None = None
+        self._cmd_table: CommandTable | None = None  # set by CommandTable (batch runner): commands live there
+        self._cmd_row = 0
+        self.last_command = None
         self.first_setpoint_t_s = math.inf
         self.mission_active = False
         self.mission_id = ""
         self.mission_start_t_s: float | None = None  # scheduled start (sim time), pending until reached
         self._pending_mission: str | None = None
         self._last_offboard_req_t_s = -math.inf
+
+    @property
+    def last_command(self) -> AttitudeCommand | None:
+        """The latest valid command (what keeps streaming); None before the first valid setpoint."""
+        if self._cmd_table is not None:
+            return self._cmd_table.command(self._cmd_row)
+        return self._last_command
+
+    @last_command.setter
+    def last_command(self, cmd: AttitudeCommand | None) -> None:
+        if self._cmd_table is not None:
+            self._cmd_table.set_command(self._cmd_row, cmd)
+        else:
+            self._last_command = cmd
 
     # ---- control tick ---------------------------------------------------------------------
     def tick_due(self, t_s: float) -> bool:
@@ -109,6 +125,11 @@ class Agent:
         self._pending_mission = mission_id
         self.mission_start_t_s = start_t_s
 
+    @property
+    def mission_pending(self) -> bool:
+        """A mission is scheduled and has not started yet."""
+        return self._pending_mission is not None
+
     def mission_due(self, t_s: float) -> bool:
         """True once, at the first tick at or after the scheduled start (then call `start_mission`)."""
         if self._pending_mission is None:
@@ -139,3 +160,97 @@ class Agent:
             return False
         self._last_offboard_req_t_s = t_s
         return True
+
+
+class CommandTable:
+    """The latest valid commands of many agents as arrays, and `accept` for all of them at once.
+
+    `CommandTable(agents)` attaches each agent (row = its position): its `last_command` then reads
+    and writes the table's row, so `Agent.accept` and `CommandTable.accept` can be mixed.
+    `accept(t_s, sps)` is exactly `[a.accept(t_s, sp) for a, sp in zip(agents, sps)]` (same
+    validation, clipping and float32 rounding as `wire_setpoint`, same `last_command` and
+    `first_setpoint_t_s`), vectorised: the batch runner's per-tick cost at N = 1000 drones would
+    otherwise be ~5 us of Python per drone. Rows: `has` (a valid command exists), `type_mask`,
+    `q_wxyz` (n, 4), `rates_body_radps` (n, 3), `thrust_01` (n,).
+    """
+
+    def __init__(self, agents: list[Agent]) -> None:
+        n = len(agents)
+        self.agents = agents
+        self.has = np.zeros(n, dtype=bool)
+        self.type_mask = np.zeros(n, dtype=np.int64)
+        self.q_wxyz = np.zeros((n, 4))
+        self.rates_body_radps = np.zeros((n, 3))
+        self.thrust_01 = np.zeros(n)
+        self._started = np.array([math.isfinite(a.first_setpoint_t_s) for a in agents], dtype=bool)
+        for r, a in enumerate(agents):
+            cmd = a.last_command
+            a._cmd_table, a._cmd_row = self, r
+            a.last_command = cmd
+
+    def command(self, r: int) -> AttitudeCommand | None:
+        if not self.has[r]:
+            return None
+        return AttitudeCommand(int(self.type_mask[r]), self.q_wxyz[r].copy(), self.rates_body_radps[r].copy(),
+                               float(self.thrust_01[r]))
+
+    def set_command(self, r: int, cmd: AttitudeCommand | None) -> None:
+        if cmd is None:
+            self.has[r] = False
+            return
+        self.has[r] = True
+        self.type_mask[r] = cmd.type_mask
+        self.q_wxyz[r] = cmd.q_wxyz
+        self.rates_body_radps[r] = cmd.rates_body_radps
+        self.thrust_01[r] = cmd.thrust_01
+
+    def accept(self, t_s: float, sps: list[Setpoint]) -> np.ndarray:
+        """Validate every agent's setpoint (== Agent.accept each); returns the rows accepted."""
+        n = len(self.agents)
+        ok = self._wire(sps) if len(sps) == n else None
+        if ok is None:  # not the usual shapes: the scalar path, one agent at a time
+            ok = np.array([a.accept(t_s, sp) is not None for a, sp in zip(self.agents, sps, strict=True)],
+                          dtype=bool).reshape(n)
+            self._started |= ok
+            return np.flatnonzero(ok)
+        idx = np.flatnonzero(ok)
+        new = idx[~self._started[idx]]
+        for r in new.tolist():
+            a = self.agents[r]
+            a.first_setpoint_t_s = min(a.first_setpoint_t_s, t_s)
+        self._started[new] = True
+        return idx
+
+    def _wire(self, sps: list[Setpoint]) -> np.ndarray | None:
+        """`wire_setpoint` for all rows at once, written into the table where valid; returns the valid
+        mask, or None (nothing written) when the inputs are not all of the usual shapes."""
+        n = len(sps)
+        try:
+            q = np.array([sp.quat_wxyz for sp in sps], dtype=float)
+            thr = np.array([sp.thrust_01 for sp in sps], dtype=float)
+        except (TypeError, ValueError, AttributeError):
+            return None
+        if q.shape != (n, 4) or thr.shape != (n,):
+            return None
+        ok = np.isfinite(q).all(axis=1) & np.isfinite(thr)
+        mask = np.full(n, TYPE_MASK_IGNORE_RATES, dtype=np.int64)
+        rates = np.zeros((n, 3))
+        for r, sp in enumerate(sps):
+            br = sp.body_rates_radps
+            if br is not None:
+                b = np.asarray(br, dtype=float)
+                if b.shape != (3,) or not np.all(np.isfinite(b)):
+                    ok[r] = False
+                else:
+                    mask[r] = 0
+                    rates[r] = _f32(b)
+        # min(max(x, 0.0), 1.0) as wire_setpoint writes it (Python's max/min keep x on ties, e.g. -0.0)
+        thr = np.where(thr < 0.0, 0.0, thr)
+        thr = np.where(thr > 1.0, 1.0, thr).astype(np.float32).astype(float)
+        idx = np.flatnonzero(ok)
+        self.has[idx] = True
+        self.type_mask[idx] = mask[idx]
+        self.q_wxyz[idx] = q[idx].astype(np.float32).astype(float)
+        self.rates_body_radps[idx] = rates[idx]
+        self.thrust_01[idx] = thr[idx]
+        return ok

@@ -7,14 +7,23 @@ What one SITL companion does per control tick (fleet/companion.py), reproduced f
   the MAVLink endpoint) and is rounded to float32 like the LOCAL_POSITION_NED / ATTITUDE_QUATERNION
   fields on the wire; world sensors come from `sim.sensors()` every 0.1 s of sim time (the SITL
   runner's cadence) and are offered while no older than 0.25 s (the companion's `sensors_at`);
-- bus: one `BusReceiver` per drone, fed with `encode_state` payloads (published at the bus rate,
-  20 Hz like the companion default) and `encode_truth` snapshots every 20 ms (the simulator's
-  truth period); the radio emulation (range, loss, latency, jitter) is the same code;
-- setpoints: `controller.update(obs, neighbours)` on the sim-time control grid, applied at the
-  tick's sim time through `autopilot.set_attitude_target` (as in lockstep SITL), mask 7 when the
-  controller gives no body rates; non-finite setpoints are not sent, thrust is clipped to 0..1;
+- companion logic: one `fleet.agent.Agent` per drone, the same object the companion host uses:
+  setpoint validation and clipping (`Agent.accept`, vectorised by `CommandTable.accept` with the
+  same results), the bus publish schedule (`Agent.publish_due`, 20 Hz like the companion
+  default), the mission-start hook (`Agent.start_mission` -> `on_mission_start`) and PX4's
+  OFFBOARD entry rule (`Agent.offboard_request_due`: setpoints streamed for COM_OF_STRM_T, retry
+  every MODE_RETRY_S);
+- bus: one `HostReceiver` for all drones (the companion host's radio emulation for many
+  receivers, decisions and counters identical to one `BusReceiver` per drone), fed each
+  published `encode_state` payload once and `encode_truth` snapshots every 20 ms (the
+  simulator's truth period); delivery is decided for all (message, receiver) pairs at once;
+- setpoints: `controller.update(obs, neighbours)` (batched per class, `update_batch`) on the
+  sim-time control grid; every drone's latest valid command is applied at the tick's sim time
+  through `autopilot.set_attitude_targets` (as in lockstep SITL, where the companion keeps
+  streaming its latest valid command);
 - mission: landed drones arm and take off (AUTO), setpoints stream from the start, and once
-  every drone holds, `on_mission_start` runs and OFFBOARD is requested (retried every 0.5 s).
+  every drone holds, the mission starts at that control tick (`on_mission_start` with the tick's
+  observation) and each drone asks for OFFBOARD by the Agent's rule.
 
 Differences from SITL (by design, see `run_batch`): all drones tick in lockstep with no transport
 delay between the setpoint and the autopilot; a bus message published at tick t is seen by
@@ -39,10 +48,12 @@ from typing import Any
 
 import numpy as np
 
-from fleet.bus.codec import decode_state, encode_state
+from fleet.agent import Agent, CommandTable, next_tick_after
+from fleet.bus.codec import encode_state
+from fleet.bus.host_receiver import HostReceiver
 from fleet.bus.link_emulation import LinkParams
-from fleet.bus.receiver import BusReceiver
-from fleet.bus.truth import TruthCache, decode_truth, encode_truth
+from fleet.bus.receiver import BusCounters
+from fleet.bus.truth import encode_truth
 from fleet.controllers import make_controller
 from fleet.controllers.base import Controller, Observation, VehicleInfo
 from fleet.scenario import Scenario, load_scenario, parse_scenario
@@ -50,7 +61,7 @@ from simulator.autopilot.modes import FlightMode
 from simulator.sensors.noise import STD_DEFAULTS, STD_NAMES, SensorModel, Truth
 from simulator.sim import Simulation
 
-MODE_RETRY_S = 0.5  # companion: OFFBOARD request retry period
+OFFBOARD_DEADLINE_S = 10.0  # sim seconds after the mission start for every drone to be in OFFBOARD
 SENSOR_PERIOD_S = 0.1  # SITL runner: world sensors every 0.1 s of sim time
 SENSOR_MAX_AGE_S = 0.25  # companion: sensors_at max_age_s
 TRUTH_PERIOD_S = 0.02  # SITL runner: truth snapshot period
@@ -206,7 +217,7 @@ def json_default(o: Any) -> Any:
 
 
 class BatchRunner:
-    """Steps one Simulation with n controllers and n bus receivers. `run_batch` is the usual entry."""
+    """Steps one Simulation with n agents (controllers) and one multi-receiver bus. `run_batch` is the usual entry."""
 
     def __init__(self, sc: Scenario, n: int, seed: int, runner: Mapping[str, float], takeoff_alt_m: float,
                  record_every_s: float) -> None:
@@ -245,29 +256,26 @@ class BatchRunner:
         # emulation (no receivers, publish, delivery, truth); trajectories are the same, the bus
         # counters are 0 and bus["emulated"] is False
         self.bus_active = bool(runner.get("bus_mode", 0.0)) or any(cls.uses_neighbours for cls, _, _ in self.groups)
-        self.receivers = [BusReceiver(i, n, "batch", self.link) for i in range(n)] if self.bus_active else []
-        # Every receiver gets the same truth snapshots at the same sim times, so one TruthCache
-        # serves them all (same interpolation, same decisions): one add and one row copy per
-        # snapshot instead of n (the per-receiver copies were most of the runner's GC pressure).
-        self.truth = TruthCache(n, self.receivers[0].truth.capacity if self.receivers else 256)
-        for rx in self.receivers:
-            rx.truth = self.truth
+        self.rx = HostReceiver(range(n), n, "batch", self.link) if self.bus_active else None
+        self.bus_counters: list[BusCounters] = [self.rx.counters(i) for i in range(n)] if self.rx else []
         self.need_truth = math.isfinite(self.link.range_m) and self.bus_active
         self._no_nbs: list[list[Any]] = [[] for _ in range(n)]
         self.period_s = 1.0 / sc.fleet.rate_hz
-        self.bus_period_s = 1.0 / runner["bus_rate_hz"]
+        self.agents = [Agent(i, c, sc.fleet.rate_hz, runner["bus_rate_hz"], float(ap.params[i]["COM_OF_STRM_T"]))
+                       for i, c in enumerate(self.controllers)]
+        self.commands = CommandTable(self.agents)
+        self._mission_pending = False
+        self._mission_active = False
         self.truth_period_s = runner["truth_period_s"]
         self.sensor_period_s = runner["sensor_period_s"]
         self.takeoff_timeout_s = runner["takeoff_timeout_s"]
         self.record_every_s = record_every_s
         self._next_tick = 0.0
-        self._bus_next = np.full(n, -math.inf)  # RateLimiter schedule per drone
         self._seq = np.zeros(n, dtype=np.int64)
         self._next_truth = 0.0
         self._next_sensor = 0.0
         self._sensors: dict[str, dict[int, np.ndarray]] = {}
         self._sensor_t: dict[str, float] = {}
-        self._first_sp_t = np.full(n, math.inf)
         self.ticks = 0
         self.setpoints_sent = 0
         self.recording = False
@@ -307,110 +315,75 @@ class BatchRunner:
                                                                              strict=True))]
 
     def _control_tick(self, t: float) -> list[Observation]:
-        if self.bus_active:
-            for rx in self.receivers:
-                rx.deliver(t)
+        """One control tick of every drone, as the companion host runs it (fleet/host.py `_tick`,
+        `_answer`): deliver, observe, mission start, controllers, accept, OFFBOARD rule, stream the
+        latest valid commands, publish."""
+        rx = self.rx
+        if rx is not None:
+            rx.deliver(t)
         obs = self._observations(t)
-        nbs = [rx.neighbours(t) for rx in self.receivers] if self.bus_active else self._no_nbs
+        if self._mission_pending:
+            for a, o in zip(self.agents, obs, strict=True):
+                if a.mission_due(t):
+                    a.start_mission(o)
+            self._mission_pending = any(a.mission_pending for a in self.agents)
+            self._mission_active = any(a.mission_active for a in self.agents)
+        nbs = [rx.neighbours(i, t) for i in range(self.n)] if rx is not None else self._no_nbs
         sps: list[Any] = [None] * self.n
         for cls, idx, ctrls in self.groups:
             out = cls.update_batch(ctrls, [obs[i] for i in idx], [nbs[i] for i in idx])
             for i, sp in zip(idx, out, strict=True):
                 sps[i] = sp
-        self._apply_setpoints(t, sps)
-        if self.bus_active:
+        self.commands.accept(t, sps)
+        if self._mission_active:
+            self._offboard_requests(t)
+        self._stream_commands(t)
+        if rx is not None:
             self._publish(t, obs)
         self.ticks += 1
         return obs
 
-    def _apply_setpoints(self, t: float, sps: list[Any]) -> None:
-        """Each drone's setpoint as SET_ATTITUDE_TARGET would carry it (float32 fields, thrust clipped
-        to 0..1, mask 7 without body rates); non-finite ones are not sent. All drones in one
-        vectorised autopilot call (same validation and state as one call per drone)."""
+    def _offboard_requests(self, t: float) -> None:
+        """`Agent.offboard_request_due` for every armed drone not in OFFBOARD (for the others it is
+        False and changes nothing), and the request as the companion sends it (DO_SET_MODE OFFBOARD)."""
         ap = self.sim.autopilot
-        try:
-            q = np.array([sp.quat_wxyz for sp in sps], dtype=float)
-            thr = np.array([sp.thrust_01 for sp in sps], dtype=float)
-            odd = q.shape != (self.n, 4) or thr.shape != (self.n,) or any(
-                sp.body_rates_radps is not None and np.shape(sp.body_rates_radps) != (3,) for sp in sps)
-        except (TypeError, ValueError):
-            odd = True
-        if odd:  # not the usual shapes: one call per drone, the autopilot validates (and counts) each
-            return self._apply_setpoints_one_by_one(t, sps)
-        send = np.isfinite(q).all(axis=1) & np.isfinite(thr)
-        idx = np.flatnonzero(send)
-        if not idx.size:
-            return None
-        mask = np.full(self.n, 7, dtype=np.int64)
-        rates = np.zeros((self.n, 3))
-        for i in idx.tolist():
-            r = sps[i].body_rates_radps
-            if r is not None:
-                mask[i] = 0
-                rates[i] = np.asarray(r, dtype=float).astype(np.float32).astype(float)
-        q32 = q.astype(np.float32).astype(float)
-        thr32 = np.clip(thr, 0.0, 1.0).astype(np.float32).astype(float)
-        ap.set_attitude_targets(idx, t, mask[idx], q32[idx], rates[idx], thr32[idx])
-        self.setpoints_sent += int(idx.size)
-        first = self._first_sp_t[idx]
-        self._first_sp_t[idx] = np.where(first == math.inf, t, first)
-        return None
+        armed = np.asarray(ap.armed, dtype=bool)
+        for i in np.flatnonzero(armed & (np.asarray(ap.mode) != int(FlightMode.OFFBOARD))).tolist():
+            if self.agents[i].offboard_request_due(t, True, False):
+                ap.set_mode(i, 6, 0)
 
-    def _apply_setpoints_one_by_one(self, t: float, sps: list[Any]) -> None:
-        ap = self.sim.autopilot
-        for i, sp in enumerate(sps):
-            q = np.asarray(sp.quat_wxyz, dtype=float)
-            if np.all(np.isfinite(q)) and np.isfinite(sp.thrust_01):
-                thr = float(np.float32(np.clip(sp.thrust_01, 0.0, 1.0)))
-                if sp.body_rates_radps is None:
-                    mask, rates = 7, np.zeros(3)
-                else:
-                    mask, rates = 0, np.asarray(sp.body_rates_radps, dtype=float).astype(np.float32).astype(float)
-                ap.set_attitude_target(i, t, mask, q.astype(np.float32).astype(float), rates, thr)
-                self.setpoints_sent += 1
-                if self._first_sp_t[i] == math.inf:
-                    self._first_sp_t[i] = t
+    def _stream_commands(self, t: float) -> None:
+        """Every drone's latest valid command (CommandTable rows) in one vectorised autopilot call,
+        the SET_ATTITUDE_TARGET the companion streams (same validation and state as one call per drone)."""
+        cmd = self.commands
+        rows = np.flatnonzero(cmd.has)
+        if rows.size:
+            self.sim.autopilot.set_attitude_targets(rows, t, cmd.type_mask[rows], cmd.q_wxyz[rows],
+                                                    cmd.rates_body_radps[rows], cmd.thrust_01[rows])
+            self.setpoints_sent += int(rows.size)
 
     def _publish(self, t: float, obs: list[Observation]) -> None:
-        """Bus publish (RateLimiter semantics per drone); payloads reach every other receiver."""
-        for i, o in enumerate(obs):
-            nxt = self._bus_next[i]
-            if t < nxt - self.bus_period_s:
-                nxt = -math.inf
-            if t + 1e-12 < nxt:
+        """Bus publish on each Agent's schedule; each payload is ingested once for all receivers."""
+        rx = self.rx
+        assert rx is not None
+        for i, (a, o) in enumerate(zip(self.agents, obs, strict=True)):
+            if not a.publish_due(t):
                 continue
-            cand = nxt + self.bus_period_s
-            self._bus_next[i] = cand if t < cand else t + self.bus_period_s
             try:
                 payload = encode_state(i, int(self._seq[i]), t, o.pos_ned_m, o.vel_ned_mps, self.controllers[i].block())
             except ValueError:
                 continue  # a non-finite local state is not put on the air
             self._seq[i] = (self._seq[i] + 1) % (2**32)
-            self.receivers[i].counters.published += 1
-            msg, reason = decode_state(payload, self.n)  # decode once, shared by every receiver
-            for j, rx in enumerate(self.receivers):
-                if j != i:
-                    if msg is not None:
-                        rx.ingest_msg(msg, t)
-                    else:
-                        rx.reject(reason)
+            self.bus_counters[i].published += 1
+            rx.ingest(None, payload, t)
 
     def _after_step(self) -> None:
         sim = self.sim
         t = sim.t_s
         if self.need_truth and t + 1e-9 >= self._next_truth:
             self._next_truth = t + self.truth_period_s
-            snap, reason = decode_truth(encode_truth(t, sim.physics.pos_ned_m), self.n)
-            if snap is not None:  # what rx.ingest_truth_snapshot does, with the cache shared
-                if self.truth.add(*snap):
-                    reason = None
-                    for rx in self.receivers:
-                        rx.counters.truth_received += 1
-                else:
-                    reason = "not_monotonic"
-            if reason is not None:
-                for rx in self.receivers:
-                    rx.counters.truth_invalid[reason] += 1
+            assert self.rx is not None
+            self.rx.ingest_truth(encode_truth(t, sim.physics.pos_ned_m))
         if t + 1e-9 >= self._next_sensor:
             self._next_sensor = t + self.sensor_period_s
             for kind, per in sim.sensors().items():
@@ -428,13 +401,18 @@ class BatchRunner:
         self.rec_ctrl.append([c.metrics() for c in self.controllers])
         self.rec_truth.append({k: np.array(v, dtype=float) for k, v in self.sim.world.truth().items()})
 
-    def advance_to(self, t_end: float, until: Any = None) -> bool:
-        """Step physics (and control ticks on the sim-time grid) until t_end or until() is true."""
+    def advance_to(self, t_end: float, until: Any = None, before_tick: bool = False) -> bool:
+        """Step physics (and control ticks on the sim-time grid) until t_end or until() is true.
+
+        until() is checked after each control tick, or with before_tick just before it (the run
+        then stops at that tick's state, the tick not run yet)."""
         sim = self.sim
         while sim.t_s < t_end - 1e-9:
             t = sim.t_s
             if t + _EPS >= self._next_tick:
-                self._next_tick = (math.floor(t / self.period_s + _EPS) + 1) * self.period_s
+                if before_tick and until is not None and until():
+                    return True
+                self._next_tick = next_tick_after(t, self.period_s)
                 self._control_tick(t)
                 if until is not None and until():
                     return True
@@ -444,7 +422,8 @@ class BatchRunner:
 
     # -- phases ------------------------------------------------------------------------------
     def takeoff(self) -> None:
-        """Arm and take off every landed drone; run until all hold (air starts already do)."""
+        """Arm and take off every landed drone; run until all hold (air starts already do), stopping
+        at the control tick where they do, before it runs (the mission starts in that tick)."""
         ap, ph = self.sim.autopilot, self.sim.physics
         landed = np.flatnonzero(ph.landed & ~ph.crashed)
         for i in landed:
@@ -459,33 +438,26 @@ class BatchRunner:
         def all_hold() -> bool:
             return bool(np.all((ap.mode == hold) | ph.crashed))
 
-        if not self.advance_to(self.sim.t_s + self.takeoff_timeout_s, all_hold):
+        if not self.advance_to(self.sim.t_s + self.takeoff_timeout_s, all_hold, before_tick=True):
             raise BatchError(f"takeoff not finished after {self.takeoff_timeout_s} s: modes {ap.mode.tolist()}")
 
     def start_mission(self) -> None:
-        """on_mission_start, then OFFBOARD once setpoints streamed >= COM_OF_STRM_T (retried like the companion)."""
+        """Start every agent's mission at the next control tick (its `on_mission_start` hook with that
+        tick's observation) and run until all drones are in OFFBOARD, which each asks for by the
+        Agent's rule (setpoints streamed >= COM_OF_STRM_T, retried every MODE_RETRY_S); then the
+        world's mission-start hook. BatchError if not all are in OFFBOARD within OFFBOARD_DEADLINE_S."""
         ap, ph = self.sim.autopilot, self.sim.physics
-        t = self.sim.t_s
-        obs = self._observations(t)
-        for c, o in zip(self.controllers, obs, strict=True):
-            start = getattr(c, "on_mission_start", None)
-            if start is not None:
-                start(o)
-        strm = max(float(ap.params[i]["COM_OF_STRM_T"]) for i in range(self.n))
+        for a in self.agents:
+            a.schedule_mission("batch", None)
+        self._mission_pending = True
         off = int(FlightMode.OFFBOARD)
-        deadline = t + 10.0
-        while True:
-            t = self.sim.t_s
-            for i in range(self.n):
-                if int(ap.mode[i]) != off and not ph.crashed[i] and t - self._first_sp_t[i] >= strm - _EPS:
-                    ap.set_mode(i, 6, 0)
-            if bool(np.all((ap.mode == off) | ph.crashed)):
-                self.sim.world.on_mission_start(t)  # world hook: e.g. the ring race clock starts now
-                return
-            if t > deadline:
-                raise BatchError(f"OFFBOARD not entered by all drones: modes {ap.mode.tolist()}")
-            step = MODE_RETRY_S if np.all(np.isfinite(self._first_sp_t)) else self.period_s
-            self.advance_to(t + step)
+
+        def all_offboard() -> bool:
+            return bool(np.all((ap.mode == off) | ph.crashed))
+
+        if not self.advance_to(self.sim.t_s + OFFBOARD_DEADLINE_S, all_offboard):
+            raise BatchError(f"OFFBOARD not entered by all drones: modes {ap.mode.tolist()}")
+        self.sim.world.on_mission_start(self.sim.t_s)  # world hook: e.g. the ring race clock starts now
 
     def run_mission(self, duration_s: float) -> float:
         t0 = self.sim.t_s
@@ -509,11 +481,13 @@ class BatchRunner:
             except (KeyError, ValueError):
                 pass  # ragged or intermittent entries are left out of the arrays
         sim_time = self.sim.t_s
+        if self.rx is not None:
+            self.rx.counters(0)  # brings the `sent` counts of the last ingests into every receiver's counters
         return BatchResult(
             scenario=self.sc.name, n_drones=self.n, seed=self.seed, duration_s=duration_s, mission_start_t_s=t0,
             times=np.array(self.rec_t), pos=np.array(self.rec_pos).reshape(k, self.n, 3),
             vel=np.array(self.rec_vel).reshape(k, self.n, 3), ctrl_metrics=ctrl, world_truth=truth,
-            sim_metrics=self.sim.metrics(), bus=bus_summary(self.receivers, self.bus_active, self.n),
+            sim_metrics=self.sim.metrics(), bus=bus_summary(self.bus_counters, self.bus_active, self.n),
             wall_time_s=wall_s,
             real_time_factor=sim_time / wall_s if wall_s > 0 else math.inf, ticks=self.ticks,
             rejected_setpoints=int(self.sim.autopilot.rejected_setpoints.sum()),
@@ -521,23 +495,22 @@ class BatchRunner:
         )
 
 
-def bus_summary(receivers: list[BusReceiver], emulated: bool = True, n: int | None = None) -> dict[str, Any]:
+def bus_summary(counters: list[BusCounters], emulated: bool = True, n: int | None = None) -> dict[str, Any]:
     """Counters summed over receivers ("totals") plus the link matrices [receiver, sender].
 
-    "emulated" False: the run skipped the radio (no controller reads neighbours, no receivers),
-    counters are 0 (n drones gives the link matrices' shape).
+    counters: one `BusCounters` per receiver, in drone order. "emulated" False: the run skipped the
+    radio (no controller reads neighbours, no receivers), counters are 0 (n drones gives the link
+    matrices' shape).
     """
-    if not receivers:
-        from fleet.bus.receiver import BusCounters
-
+    if not counters:
         c = BusCounters(n or 0, 0)
         return {"totals": {k: 0 for k in c.totals()}, "links": {f: np.zeros((n or 0, n or 0), dtype=np.int64)
                                                                for f in c.links}, "emulated": emulated}
     totals: dict[str, int] = {}
-    for rx in receivers:
-        for k, v in rx.counters.totals().items():
+    for c in counters:
+        for k, v in c.totals().items():
             totals[k] = totals.get(k, 0) + int(v)
-    links = {f: np.stack([rx.counters.links[f] for rx in receivers]) for f in receivers[0].counters.links}
+    links = {f: np.stack([c.links[f] for c in counters]) for f in counters[0].links}
     return {"totals": totals, "links": links, "emulated": emulated}
 
 
