@@ -10,7 +10,7 @@ whole-run figure, takeoff included, and sim time / process CPU time, robust on a
 --scenario runs a scenario file instead of hover (its own world, controller and rate; takeoff at
 the world's takeoff_alt_m or 2 m). --split also times the runner's parts during the mission and
 prints their cost in ms of wall time per sim second (median over the runs): the simulator
-(Simulation.step), the controllers (update_batch), the bus (deliver, neighbour lists, publish
+(Simulation.step), the controllers (update_batch), the bus (HostReceiver deliver, neighbour lists, publish
 fan-out), telemetry (observations), the rest of the tick and of the step loop.
 """
 
@@ -49,10 +49,11 @@ def _split_timers(br: BatchRunner) -> Iterator[dict[str, float]]:
                 acc[name] += pc() - t0
         return w
 
-    saved: list[tuple[Any, str]] = []
+    saved: list[tuple[Any, str, Any]] = []
+    missing = object()
 
     def patch(obj: Any, attr: str, name: str) -> None:
-        saved.append((obj, attr))
+        saved.append((obj, attr, vars(obj).get(attr, missing)))
         setattr(obj, attr, timed(name, getattr(obj, attr)))
 
     patch(br.sim, "step", "simulator")
@@ -61,9 +62,9 @@ def _split_timers(br: BatchRunner) -> Iterator[dict[str, float]]:
     patch(br, "_publish", "bus_publish")
     patch(br, "_after_step", "after_step")
     patch(br, "advance_to", "advance")
-    for rx in br.receivers:
-        patch(rx, "deliver", "bus_deliver")
-        patch(rx, "neighbours", "bus_neighbours")
+    if br.rx is not None:
+        patch(br.rx, "deliver", "bus_deliver")
+        patch(br.rx, "neighbours", "bus_neighbours")
     classes = {cls for cls, _, _ in br.groups}
     orig = {cls: cls.__dict__.get("update_batch") for cls in classes}
     for cls in classes:
@@ -71,8 +72,11 @@ def _split_timers(br: BatchRunner) -> Iterator[dict[str, float]]:
     try:
         yield acc
     finally:
-        for obj, attr in saved:
-            delattr(obj, attr)
+        for obj, attr, old in reversed(saved):
+            if old is missing:
+                delattr(obj, attr)
+            else:
+                setattr(obj, attr, old)
         for cls, fn in orig.items():
             if fn is None:
                 del cls.update_batch
