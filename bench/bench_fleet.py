@@ -94,7 +94,8 @@ def fleet_run(drones: int, lockstep: bool, procs: int | None, scenario: str | No
             "scenario": scenario or "hover", "rtf": round(rtf, 3), "startup_s": round(startup_s, 1),
             "sim_cpu_pct_of_core": round(100 * sim_cpu, 1), "hosts_cpu_pct_of_core": round(100 * host_cpu, 1),
             "cpu_ms_per_drone_per_sim_s": round(per_drone_ms, 2), "rss_total_mb": round(rss, 0),
-            "setpoint_age_ms": m.get("setpoint_age_ms"), "lockstep_timeouts": m.get("lockstep_timeouts"),
+            "setpoint_age_ms": m.get("setpoint_age_ms"), "setpoint_age_mission_ms": m.get("setpoint_age_mission_ms"),
+            "lockstep_timeouts": m.get("lockstep_timeouts"),
             "collisions": m.get("collisions")}
 
 

@@ -164,6 +164,8 @@ class CompanionHost:
         self.truth_timeouts = 0
         self._handled: dict[int, tuple[str, bool, str]] = {}  # drone -> (last command id, ok, reason)
         self._next_log = time.monotonic() + cfg.log_every_s
+        self._log_rr = 0
+        self.tick_wall_s: list[float] = []  # wall time of each control tick (wait, bus, controllers, answers)
 
     def log(self, msg: str) -> None:
         print(f"[host {self.cfg.host_id}] {msg}", flush=True)
@@ -405,35 +407,46 @@ class CompanionHost:
         if due and self._gathering(due):
             due = []
         if due:
+            w0 = time.perf_counter()
             self._tick(due)
-        self._answer()
+            self._answer()
+            self.tick_wall_s.append(time.perf_counter() - w0)
+            del self.tick_wall_s[:-2000]
+        else:
+            self._answer()
         self.bus.service()
         now = time.monotonic()
-        if now >= self._next_log:
-            self._next_log = now + self.cfg.log_every_s
-            self._log_status()
+        if now >= self._next_log:  # one drone's status line per pass: every drone every log_every_s, no burst
+            self._next_log = now + self.cfg.log_every_s / len(self.comps)
+            self._log_status(self.comps[self._log_rr % len(self.comps)])
+            self._log_rr += 1
 
-    def _log_status(self) -> None:
-        for c in self.comps:
-            cnt = self.bus.counters(c.drone_id)
-            s = c.link.state
-            if cnt.truth_received == 0 and c.agent.ticks > 250 and not c.warned_no_truth:  # ~5 s of ticks
-                c.warned_no_truth = True
-                c.log("WARNING: no ground truth from the simulator over Zenoh yet: the radio emulation drops "
-                      "every neighbour message (dropped_no_truth) until it arrives")
-            c.log(json.dumps({"t_s": round(s.t_s, 2), "ticks": c.agent.ticks, "late": c.agent.late_ticks,
-                              "neighbours": len(self.bus.neighbours(c.drone_id, s.t_s)),
-                              "truth_received": cnt.truth_received, "offboard": s.offboard,
-                              "ctrl_ms_p50": round(1e3 * float(np.median(c.ctrl_time_s or [0])), 3),
-                              **{k: round(v, 3) for k, v in c.controller.metrics().items()}}))
-        if self.peer_timeouts or self.bad_mission_commands or self.truth_timeouts:
-            self.log(json.dumps({"peer_timeouts": self.peer_timeouts, "truth_timeouts": self.truth_timeouts,
+    def _log_status(self, c: HostedCompanion) -> None:
+        cnt = self.bus.counters(c.drone_id)
+        s = c.link.state
+        if cnt.truth_received == 0 and c.agent.ticks > 250 and not c.warned_no_truth:  # ~5 s of ticks
+            c.warned_no_truth = True
+            c.log("WARNING: no ground truth from the simulator over Zenoh yet: the radio emulation drops "
+                  "every neighbour message (dropped_no_truth) until it arrives")
+        c.log(json.dumps({"t_s": round(s.t_s, 2), "ticks": c.agent.ticks, "late": c.agent.late_ticks,
+                          "neighbours": len(self.bus.neighbours(c.drone_id, s.t_s)),
+                          "truth_received": cnt.truth_received, "offboard": s.offboard,
+                          "ctrl_ms_p50": round(1e3 * float(np.median(c.ctrl_time_s or [0])), 3),
+                          **{k: round(v, 3) for k, v in c.controller.metrics().items()}}))
+        if c is self.comps[-1]:
+            ticks = np.asarray(self.tick_wall_s or [0.0])
+            self.log(json.dumps({"tick_ms_p50": round(1e3 * float(np.median(ticks)), 2),
+                                 "tick_ms_p99": round(1e3 * float(np.percentile(ticks, 99)), 2),
+                                 "peer_timeouts": self.peer_timeouts, "truth_timeouts": self.truth_timeouts,
                                  "bad_mission_commands": self.bad_mission_commands,
                                  "bad_tick_marks": self.bus.bad_ticks}))
 
     def run(self) -> None:
-        while not self.stopped:
-            self.step()
+        from fleet.batch import quiet_gc
+
+        with quiet_gc():  # the per-tick objects die by reference counting; no gen-2 pauses mid-flight
+            while not self.stopped:
+                self.step()
 
     def close(self) -> None:
         """Leave every hosted drone safe: out of OFFBOARD into HOLD (the autopilot would fail safe anyway)."""

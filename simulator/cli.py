@@ -181,6 +181,9 @@ def run(args: argparse.Namespace) -> int:
                         "lockstep_timeouts": runner.stats.lockstep_timeouts,
                         "clock_commands_dropped": runner.clock_drops,
                         "setpoint_age_ms": _percentiles(runner.stats.setpoint_age_s),
+                        "setpoint_age_mission_ms": (None if runner.stats.steady_from is None else
+                                                    _percentiles(runner.stats.setpoint_age_s[
+                                                        runner.stats.steady_from:])),
                         "mavlink": {i + 1: endpoints.counters(i) for i in range(args.drones)}})
         if recorder is not None:
             recorder.save()

@@ -33,6 +33,7 @@ LOCKSTEP_TICK_S = 0.02
 LOCKSTEP_TIMEOUT_S = 1.0
 TELEMETRY_PERIOD_S = 0.004  # how often the runner offers the endpoints a chance to send (sim s)
 RTF_WINDOW_S = 1.0
+STEADY_AFTER_S = 2.0  # sim s after the mission clock starts from which setpoint ages count as steady state
 _NOT_DETACHED = np.iinfo(np.int64).min
 
 
@@ -43,6 +44,10 @@ class RunnerStats:
     lockstep_waits: int = 0
     rtf: float = 0.0
     setpoint_age_s: list[float] = field(default_factory=list)  # offboard drones, sampled each 20 ms tick
+    # index into setpoint_age_s from which the samples are the mission's steady state: taken from
+    # STEADY_AFTER_S after the mission clock started (every flying drone OFFBOARD), so the entry
+    # into OFFBOARD and the GCS commands around it are not counted; None until then
+    steady_from: int | None = None
     _rtf_mark: tuple[float, float] = (0.0, 0.0)  # (wall, sim)
 
     def update_rtf(self, wall_s: float, sim_s: float) -> None:
@@ -78,6 +83,7 @@ class SitlRunner:
         self._next_sensor_t = 0.0
         self._next_rtf_t = 0.0
         self._mission_started = False
+        self._mission_start_t_s = 0.0
         self._next_eso_t = 0.0
         self._sensors: dict = {}
         self._fds = endpoints.filenos() if endpoints is not None else []
@@ -253,10 +259,14 @@ class SitlRunner:
         live = ~ph.crashed
         if live.any() and np.all(ap.armed[live] & (ap.mode[live] == 5)):  # FlightMode.OFFBOARD
             self._mission_started = True
+            self._mission_start_t_s = t
             self.sim.world.on_mission_start(t)
 
     def _sample_setpoint_age(self) -> None:
         ap = self.sim.autopilot
+        if (self.stats.steady_from is None and self._mission_started
+                and ap.t_s >= self._mission_start_t_s + STEADY_AFTER_S - 1e-9):
+            self.stats.steady_from = len(self.stats.setpoint_age_s)
         off = (ap.mode == 5) & ap.armed  # FlightMode.OFFBOARD
         if np.any(off) and len(self.stats.setpoint_age_s) < 2_000_000:
             self.stats.setpoint_age_s.extend((ap.t_s - ap.sp_rx_t_s[off]).tolist())

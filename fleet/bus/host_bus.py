@@ -97,6 +97,7 @@ class HostBus:
         self._published = dict.fromkeys(self.drone_ids, 0)
         self._t_last_s = 0.0
         self._stats_next_wall = time.monotonic() + stats_period_s
+        self._stats_rr = 0
         self._own_session = session is None
         self.session = open_session(zenoh_config or ZenohConfig.isolated()) if session is None else session
         self._closed = False
@@ -299,16 +300,19 @@ class HostBus:
         return n
 
     def service(self) -> None:
-        """Stats queries and the periodic stats puts (cheap; call from any wake-up)."""
+        """Stats queries, the periodic stats puts (round robin) and hellos (cheap; call from any wake-up)."""
         for i, q in self._queryables.items():
             self._answer_queries(i, q)
         now = time.monotonic()
         if now >= self._hello_next_wall:
             self.say_hello()
         if now >= self._stats_next_wall:
-            self._stats_next_wall = now + self.stats_period_s
-            for i in self.drone_ids:
-                self._pub_stats[i].put(self.stats_bytes(i))
+            # one hosted drone's stats per wake-up, so each goes out every stats_period_s without a
+            # burst of K JSON encodings in one control tick (a latency spike for every hosted drone)
+            self._stats_next_wall = now + self.stats_period_s / len(self.drone_ids)
+            i = self.drone_ids[self._stats_rr % len(self.drone_ids)]
+            self._stats_rr += 1
+            self._pub_stats[i].put(self.stats_bytes(i))
 
     def neighbours(self, drone_id: int, t_now_s: float) -> list[Neighbour]:
         return self.receiver.neighbours(drone_id, t_now_s)

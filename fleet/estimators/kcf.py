@@ -35,6 +35,9 @@ from filterpy.kalman import KalmanFilter
 from simulator.worlds.leader import A_LEADER, B_LEADER, discretise
 
 DIM = 9
+DT_BUCKET_S = 1e-4  # transition-cache resolution (see KalmanConsensusFilter._transition)
+_TRANSITIONS: dict[tuple[bytes, int], tuple[np.ndarray, np.ndarray]] = {}
+_TRANSITIONS_MAX = 4096
 
 
 def measurement_matrix(kind: str = "full") -> np.ndarray:
@@ -81,7 +84,7 @@ class KalmanConsensusFilter:
         self.last_consensus_gain = 0.0
         self.last_n_neighbours = 0
         self.last_innovation = np.full(m, np.nan)
-        self._disc: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        self._q_key = np.asarray(self.Q, dtype=float).tobytes()
 
     # -- state -----------------------------------------------------------------------------
     @property
@@ -94,12 +97,20 @@ class KalmanConsensusFilter:
         return self.kf.P.copy()
 
     def _transition(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
-        key = round(dt_s, 9)
-        if key not in self._disc:
-            if len(self._disc) > 32:
-                self._disc.clear()
-            self._disc[key] = discretise(A_LEADER, B_LEADER, self.Q, dt_s)
-        return self._disc[key]
+        """(F, Qd) for a step of dt_s, from a cache shared by every filter with the same Q.
+
+        discretise() costs ~4 ms (Van Loan), so it must not run per drone and tick. In lockstep every
+        dt is a multiple of the control period and all filters see the same floats, so a handful of
+        entries serve the whole fleet (bit-identical to computing each). In real time dt jitters: it
+        is bucketed to DT_BUCKET_S (0.1 ms; the matrices of the bucket's first dt are used, a step
+        length error of at most 0.1 ms, a 0.2 mm leader position error at 2 m/s)."""
+        key = (self._q_key, round(dt_s / DT_BUCKET_S))
+        hit = _TRANSITIONS.get(key)
+        if hit is None:
+            if len(_TRANSITIONS) >= _TRANSITIONS_MAX:
+                _TRANSITIONS.clear()
+            hit = _TRANSITIONS[key] = discretise(A_LEADER, B_LEADER, self.Q, dt_s)
+        return hit
 
     def _init_from(self, x0: np.ndarray) -> None:
         self.kf.x = np.asarray(x0, dtype=float).reshape(DIM, 1).copy()
