@@ -29,7 +29,7 @@ import numpy as np
 from fleet.control.accel_to_attitude import attitude_fast, attitude_fast_batch
 from fleet.controllers.base import Controller, Neighbour, Observation, Setpoint, VehicleInfo, register
 from fleet.controllers.flocking import FlockingParams, flocking_accel_batch, flocking_accel_one
-from fleet.estimators.kcf import KalmanConsensusFilter, pack_rows, step_arrays_batch
+from fleet.estimators.kcf import KalmanConsensusFilter, pack_rows_many, step_arrays_batch
 from fleet.scenario import Field, ScenarioError, register_controller_schema, validate_section
 
 KCF_SCHEMA: dict[str, Field] = {
@@ -360,17 +360,20 @@ class KcfFlockingController(Controller):
         age = np.maximum(age, 0.0)
         rows, q_ok, p_ok, has_blk = c0._rows.values(slots)
         qa, pa, blk = rows[:, :3], rows[:, 3:6], rows[:, 6:]
-        sel = has_blk & fresh
-        ests, k_est = pack_rows(owner, sel, blk, nb)
-        ages, _ = pack_rows(owner, sel, age, nb)
-        x_hat = step_arrays_batch([c.kcf for c in ctrls], dt, zs, ests, ages, k_est)
+        # the rows every filter's own check keeps (finite estimate, fresh age; the clamped age is then
+        # in [0, max_age_s]), so step_arrays_batch uses them as packed (prepacked) when the filters'
+        # max age is the controller's
+        sel = has_blk & fresh & np.isfinite(blk).all(axis=1)
+        (ests, ages), k_est = pack_rows_many(owner, sel, (blk, age), nb)
+        kcfs = [c.kcf for c in ctrls]
+        x_hat = step_arrays_batch(kcfs, dt, zs, ests, ages, k_est, prepacked=kcfs[0].max_age_s == max_age)
 
         ok = fresh & q_ok & p_ok & np.isfinite(qa).all(axis=1) & np.isfinite(pa).all(axis=1)
         with np.errstate(invalid="ignore"):  # rows with NaN are not selected
-            qj, k_fl = pack_rows(owner, ok, qa + pa * age[:, None], nb)  # extrapolate by age: q_j + p_j age
-        pj, _ = pack_rows(owner, ok, pa, nb)
-        pos = np.stack([np.asarray(o.pos_ned_m, dtype=float) for o in obs])
-        vel = np.stack([np.asarray(o.vel_ned_mps, dtype=float) for o in obs])
+            # extrapolate by age: q_j + p_j age
+            (qj, pj), k_fl = pack_rows_many(owner, ok, (qa + pa * age[:, None], pa), nb)
+        pos = np.array([o.pos_ned_m for o in obs], dtype=float).reshape(nb, 3)
+        vel = np.array([o.vel_ned_mps for o in obs], dtype=float).reshape(nb, 3)
         init = np.array([c.kcf.initialised for c in ctrls])
         mode = p["gamma_mode"]
         if mode == "always":

@@ -27,7 +27,7 @@ estimate, the filter is uninitialised and :attr:`x` is NaN (neighbours ignore Na
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
@@ -215,19 +215,31 @@ def _make_key(f: KalmanConsensusFilter) -> tuple:
 
 def pack_rows(owner: np.ndarray, sel: np.ndarray, vals: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Rows vals[sel] grouped by owner (ascending) into (n, K, ...) left-aligned, zero padded; counts (n,)."""
+    outs, cnt = pack_rows_many(owner, sel, (vals,), n)
+    return outs[0], cnt
+
+
+def pack_rows_many(owner: np.ndarray, sel: np.ndarray, vals: Sequence[np.ndarray], n: int
+                   ) -> tuple[list[np.ndarray], np.ndarray]:
+    """`pack_rows` of several arrays with the same owner and selection (the index is computed once)."""
     o = owner[sel]
-    v = vals[sel]
     cnt = np.bincount(o, minlength=n) if o.size else np.zeros(n, dtype=np.int64)
     k = int(cnt.max()) if n else 0
-    out = np.zeros((n, k) + v.shape[1:])
+    dest = None
     if o.size:
         start = np.cumsum(cnt) - cnt
-        out[o, np.arange(o.size) - start[o]] = v
-    return out, cnt
+        dest = o * k + (np.arange(o.size) - start[o])  # flat row in the (n * k) padded layout
+    outs = []
+    for vals_ in vals:
+        out = np.zeros((n * k,) + vals_.shape[1:])
+        if dest is not None:
+            out[dest] = vals_[sel]
+        outs.append(out.reshape((n, k) + vals_.shape[1:]))
+    return outs, cnt
 
 
 def step_arrays_batch(filters: list[KalmanConsensusFilter], dt_s: np.ndarray, zs: list[np.ndarray | None],
-                      ests: np.ndarray, ages_s: np.ndarray, counts: np.ndarray) -> np.ndarray:
+                      ests: np.ndarray, ages_s: np.ndarray, counts: np.ndarray, prepacked: bool = False) -> np.ndarray:
     """Many filters' :meth:`KalmanConsensusFilter.step_arrays` at once; returns their x (B, 9).
 
     Row b is ``filters[b].step_arrays(dt_s[b], zs[b], ests[b, :counts[b]], ages_s[b, :counts[b]])``
@@ -236,6 +248,11 @@ def step_arrays_batch(filters: list[KalmanConsensusFilter], dt_s: np.ndarray, zs
     accumulates rows in the same order). Filters with a different configuration than the first,
     uninitialised ones and (B < 2) groups go through the scalar method. Each filter keeps its own
     x and P; filterpy's diagnostics (x_prior, S, K, ...) are not kept on the batched path.
+
+    prepacked: the caller guarantees that every row b, k < counts[b] passes the filters' own
+    neighbour check (finite estimate, finite age in [-1e-6, max_age_s] of filters[0]) and that
+    the rows are left-aligned with zero padding (what `pack_rows` gives): they are used as they are
+    instead of being checked and packed again (the same arrays result).
     """
     nb = len(filters)
     out = np.full((nb, DIM), np.nan)
@@ -256,16 +273,22 @@ def step_arrays_batch(filters: list[KalmanConsensusFilter], dt_s: np.ndarray, zs
             if v.shape != (m,) or not np.all(np.isfinite(v)):
                 v = None
         zv.append(v)
-    col = np.arange(ests.shape[1])
-    ok = (col[None, :] < counts[:, None]) & np.isfinite(ests).all(axis=2) & np.isfinite(ages_s)
-    ok &= (ages_s <= f0.max_age_s) & (ages_s >= -1e-6)
-    owner = np.repeat(np.arange(nb), ests.shape[1])
-    xs, k_nb = pack_rows(owner, ok.ravel(), ests.reshape(-1, DIM), nb)
-    ag, _ = pack_rows(owner, ok.ravel(), ages_s.reshape(-1), nb)
+    if prepacked:
+        xs, ag, k_nb = ests, ages_s, counts
+    else:
+        col = np.arange(ests.shape[1])
+        ok = (col[None, :] < counts[:, None]) & np.isfinite(ests).all(axis=2) & np.isfinite(ages_s)
+        ok &= (ages_s <= f0.max_age_s) & (ages_s >= -1e-6)
+        owner = np.repeat(np.arange(nb), ests.shape[1])
+        (xs, ag), k_nb = pack_rows_many(owner, ok.ravel(), (ests.reshape(-1, DIM), ages_s.reshape(-1)), nb)
     a = np.where(ag > 1e-9, ag, 0.0)[:, :, None]
     if xs.shape[1]:  # propagate to now, as step_arrays (padding rows stay 0)
         q, p, u = xs[:, :, :3], xs[:, :, 3:6], xs[:, :, 6:]
-        xs = np.concatenate([q + p * a + 0.5 * u * a * a, p + u * a, u], axis=2)
+        prop = np.empty(xs.shape)
+        prop[:, :, :3] = q + p * a + 0.5 * u * a * a
+        prop[:, :, 3:6] = p + u * a
+        prop[:, :, 6:] = u
+        xs = prop
 
     vec = []
     for b, f in enumerate(filters):
@@ -277,8 +300,8 @@ def step_arrays_batch(filters: list[KalmanConsensusFilter], dt_s: np.ndarray, zs
         return out
     idx = np.array(vec)
     fl = [filters[b] for b in vec]
-    x = np.stack([f.kf.x for f in fl])  # (V, 9, 1)
-    P = np.stack([f.kf.P for f in fl])  # (V, 9, 9)
+    x = np.array([f.kf.x for f in fl], dtype=float)  # (V, 9, 1)
+    P = np.array([f.kf.P for f in fl], dtype=float)  # (V, 9, 9)
     dt = dt_s[idx]
     pr = np.flatnonzero(dt > 0)
     if pr.size:
