@@ -101,7 +101,7 @@ class _NeighbourRows:
         self._by_nb: dict[int, int] = {}  # id(Neighbour) -> slot
         self._by_arrays: dict[tuple[int, int, int], int] = {}  # (id pos, id vel, id block) -> slot
         self._vals = np.zeros((0, 15))
-        self._flags = np.zeros((0, 3), dtype=bool)
+        self._flags = np.zeros((0, 6), dtype=bool)  # usable pos, vel, block; then usable and all finite
         self._frozen = np.zeros(0, dtype=bool)  # slot's arrays are read-only (cacheable)
         self._live = np.zeros(0, dtype=bool)  # slot in use
         self._per_rx: list[tuple[Any, list[Neighbour], np.ndarray, np.ndarray, np.ndarray, list[int]]] = []
@@ -114,7 +114,7 @@ class _NeighbourRows:
             cap = len(self._owner)
             new = max(64, cap)
             self._vals = np.concatenate([self._vals, np.zeros((new, 15))])
-            self._flags = np.concatenate([self._flags, np.zeros((new, 3), dtype=bool)])
+            self._flags = np.concatenate([self._flags, np.zeros((new, 6), dtype=bool)])
             self._frozen = np.concatenate([self._frozen, np.zeros(new, dtype=bool)])
             self._live = np.concatenate([self._live, np.zeros(new, dtype=bool)])
             self._owner.extend([None] * new)
@@ -128,7 +128,8 @@ class _NeighbourRows:
         v, fv = _vec_row(nb.vel_ned_mps, 3, True)
         blk, fb = _vec_row(nb.block, 9, False)
         self._vals[slot, :3], self._vals[slot, 3:6], self._vals[slot, 6:] = q, v, blk
-        self._flags[slot] = (fq, fv, fb)
+        fin = np.isfinite(self._vals[slot])
+        self._flags[slot] = (fq, fv, fb, fq and fin[:3].all(), fv and fin[3:6].all(), fb and fin[6:].all())
         self._frozen[slot] = all(type(x) is np.ndarray and not x.flags.writeable
                                  for x in (nb.pos_ned_m, nb.vel_ned_mps, nb.block))
         self._owner[slot] = nb
@@ -216,10 +217,12 @@ class _NeighbourRows:
                 self._by_arrays = {k: g for k, g in self._by_arrays.items() if used[g]}
         return cnt, ids, ts, slots
 
-    def values(self, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(M, 15) rows [pos, vel, block] and the (M,) flags pos_ok, vel_ok, block_ok of slots."""
+    def values(self, slots: np.ndarray, finite: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(M, 15) rows [pos, vel, block] and the (M,) flags pos_ok, vel_ok, block_ok of slots
+        (finite: ok also means all of that part's values are finite, e.g. np.isfinite(pos).all())."""
         f = self._flags[slots]
-        return self._vals[slots], f[:, 0], f[:, 1], f[:, 2]
+        c = 3 if finite else 0
+        return self._vals[slots], f[:, c], f[:, c + 1], f[:, c + 2]
 
 
 @register
@@ -358,17 +361,17 @@ class KcfFlockingController(Controller):
         age = t[owner] - ts
         fresh = np.isfinite(age) & (age <= max_age) & (age >= -1e-6)
         age = np.maximum(age, 0.0)
-        rows, q_ok, p_ok, has_blk = c0._rows.values(slots)
+        rows, q_ok, p_ok, has_blk = c0._rows.values(slots, finite=True)
         qa, pa, blk = rows[:, :3], rows[:, 3:6], rows[:, 6:]
-        # the rows every filter's own check keeps (finite estimate, fresh age; the clamped age is then
-        # in [0, max_age_s]), so step_arrays_batch uses them as packed (prepacked) when the filters'
-        # max age is the controller's
-        sel = has_blk & fresh & np.isfinite(blk).all(axis=1)
+        # the rows every filter's own check keeps (finite estimate, as values(finite=True) flags it;
+        # fresh age, the clamped age is then in [0, max_age_s]), so step_arrays_batch uses them as
+        # packed (prepacked) when the filters' max age is the controller's
+        sel = has_blk & fresh
         (ests, ages), k_est = pack_rows_many(owner, sel, (blk, age), nb)
         kcfs = [c.kcf for c in ctrls]
         x_hat = step_arrays_batch(kcfs, dt, zs, ests, ages, k_est, prepacked=kcfs[0].max_age_s == max_age)
 
-        ok = fresh & q_ok & p_ok & np.isfinite(qa).all(axis=1) & np.isfinite(pa).all(axis=1)
+        ok = fresh & q_ok & p_ok
         with np.errstate(invalid="ignore"):  # rows with NaN are not selected
             # extrapolate by age: q_j + p_j age
             (qj, pj), k_fl = pack_rows_many(owner, ok, (qa + pa * age[:, None], pa), nb)
