@@ -356,5 +356,9 @@ class SitlRunner:
             if left <= 0:
                 self.stats.lockstep_timeouts += 1
                 self._detached_ms[waiting] = self.endpoints.answer_ms()[waiting]
+                ids = np.flatnonzero(waiting)
+                print(f"sitl: lockstep timeout at t = {self.sim.t_s:.3f} s: no setpoint within "
+                      f"{LOCKSTEP_TIMEOUT_S:g} s from drone(s) {ids[:10].tolist()}{' ...' if len(ids) > 10 else ''} "
+                      "(not waited for until they answer again)", flush=True)
                 return
             self._io(min(left, 0.005))

@@ -38,6 +38,7 @@ from simulator.mavlink.telemetry import (
     StateBatch,
     heartbeat_values,
     sensor_payloads,
+    time_boot_ms,
 )
 from simulator.mavlink.tlog import TlogWriter
 from simulator.sensors.noise import STD_DEFAULTS, STD_NAMES, SensorModel
@@ -341,7 +342,7 @@ class MavlinkEndpoints:
             n_frames += self._send_streams(t_s, due, sensors or {})
             lp = due[:, self._local_pos_col]
             self._local_pos_sent_t[lp] = t_s
-            self._local_pos_sent_ms[lp] = int(round(t_s * 1000))
+            self._local_pos_sent_ms[lp] = time_boot_ms(t_s)
             nd = self._next_due
             nd[due] += self._interval_s[due]
             lag = due & (nd <= t_s + 1e-6)
@@ -794,7 +795,7 @@ class MavlinkEndpoints:
         """NAMED_VALUE_FLOAT from every drone (e.g. "RTF", the achieved real-time factor)."""
         raw = name.encode("ascii", errors="replace")[:10]
         for d in self._drones:
-            self._emit_values(d, M.MAVLink_named_value_float_message, (int(t_s * 1000) & 0xFFFFFFFF, float(value),
+            self._emit_values(d, M.MAVLink_named_value_float_message, (time_boot_ms(t_s), float(value),
                                                                        raw), t_s)
 
     def send_debug_vect(self, i: int, name: str, xyz: np.ndarray, t_s: float) -> None:

@@ -78,6 +78,13 @@ _UNHEALTHY_WHEN_CRASHED = _S.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | _S.MAV_SYS_ST
 _MODE_AUTO_FLAGS = M.MAV_MODE_FLAG_AUTO_ENABLED | M.MAV_MODE_FLAG_GUIDED_ENABLED
 
 
+
+def time_boot_ms(t_s: float) -> int:
+    """MAVLink time_boot_ms of sim time t_s: rounded, not truncated (t_s is a sum of physics steps, so
+    16.06 s may be 16.059999999999995; truncating it gave 16059 while the lockstep barrier, which
+    rounds, waited for 16060: a 1 s timeout at every such tick), wrapped to uint32."""
+    return int(round(t_s * 1000.0)) & 0xFFFFFFFF
+
 def base_mode_for(custom_mode: int, armed: bool) -> int:
     """HEARTBEAT.base_mode like PX4: custom + stabilize, auto/guided for AUTO and OFFBOARD modes."""
     bm = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
@@ -144,7 +151,7 @@ class StateBatch:
         std: np.ndarray, origin: Origin, wall0_s: float,
     ) -> None:
         self.t_s = t_s
-        self.t_ms = int(t_s * 1000.0) & 0xFFFFFFFF
+        self.t_ms = time_boot_ms(t_s)
         self.t_us = max(int(t_s * 1e6), 0)
         self.unix_us = int((wall0_s + t_s) * 1e6)
         cols = snaps if isinstance(snaps, SnapshotRows) else SnapshotRows.from_snapshots(snaps)
@@ -346,7 +353,7 @@ def sensor_payloads(
     Raises ValueError for a reading of the wrong shape or with non-finite values.
     """
     a = np.asarray(reading, dtype=float)
-    t_ms = int(t_s * 1000.0) & 0xFFFFFFFF
+    t_ms = time_boot_ms(t_s)
     t_us = max(int(t_s * 1e6), 0)
     if kind == "leader":
         if a.shape not in ((9,), (10,)) or not np.all(np.isfinite(a[:9])):
