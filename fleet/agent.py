@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from itertools import repeat
+from operator import is_not
 
 import numpy as np
 
@@ -183,6 +185,7 @@ class CommandTable:
         self.rates_body_radps = np.zeros((n, 3))
         self.thrust_01 = np.zeros(n)
         self._started = np.array([math.isfinite(a.first_setpoint_t_s) for a in agents], dtype=bool)
+        self._all_started = bool(self._started.all())
         for r, a in enumerate(agents):
             cmd = a.last_command
             a._cmd_table, a._cmd_row = self, r
@@ -212,13 +215,16 @@ class CommandTable:
             ok = np.array([a.accept(t_s, sp) is not None for a, sp in zip(self.agents, sps, strict=True)],
                           dtype=bool).reshape(n)
             self._started |= ok
+            self._all_started = bool(self._started.all())
             return np.flatnonzero(ok)
         idx = np.flatnonzero(ok)
-        new = idx[~self._started[idx]]
-        for r in new.tolist():
-            a = self.agents[r]
-            a.first_setpoint_t_s = min(a.first_setpoint_t_s, t_s)
-        self._started[new] = True
+        if not self._all_started:
+            new = idx[~self._started[idx]]
+            for r in new.tolist():
+                a = self.agents[r]
+                a.first_setpoint_t_s = min(a.first_setpoint_t_s, t_s)
+            self._started[new] = True
+            self._all_started = bool(self._started.all())
         return idx
 
     def _wire(self, sps: list[Setpoint]) -> np.ndarray | None:
@@ -235,22 +241,28 @@ class CommandTable:
         ok = np.isfinite(q).all(axis=1) & np.isfinite(thr)
         mask = np.full(n, TYPE_MASK_IGNORE_RATES, dtype=np.int64)
         rates = np.zeros((n, 3))
-        for r, sp in enumerate(sps):
-            br = sp.body_rates_radps
-            if br is not None:
-                b = np.asarray(br, dtype=float)
-                if b.shape != (3,) or not np.all(np.isfinite(b)):
-                    ok[r] = False
-                else:
-                    mask[r] = 0
-                    rates[r] = _f32(b)
+        body = [sp.body_rates_radps for sp in sps]
+        if any(map(is_not, body, repeat(None))):
+            for r, br in enumerate(body):
+                if br is not None:
+                    b = np.asarray(br, dtype=float)
+                    if b.shape != (3,) or not np.all(np.isfinite(b)):
+                        ok[r] = False
+                    else:
+                        mask[r] = 0
+                        rates[r] = _f32(b)
         # min(max(x, 0.0), 1.0) as wire_setpoint writes it (Python's max/min keep x on ties, e.g. -0.0)
         thr = np.where(thr < 0.0, 0.0, thr)
         thr = np.where(thr > 1.0, 1.0, thr).astype(np.float32).astype(float)
+        q = q.astype(np.float32).astype(float)
+        if ok.all():  # the usual case: the new arrays are the table
+            self.has[:] = True
+            self.type_mask, self.q_wxyz, self.rates_body_radps, self.thrust_01 = mask, q, rates, thr
+            return ok
         idx = np.flatnonzero(ok)
         self.has[idx] = True
         self.type_mask[idx] = mask[idx]
-        self.q_wxyz[idx] = q[idx].astype(np.float32).astype(float)
+        self.q_wxyz[idx] = q[idx]
         self.rates_body_radps[idx] = rates[idx]
         self.thrust_01[idx] = thr[idx]
         return ok

@@ -356,10 +356,15 @@ class BatchRunner:
         """Every drone's latest valid command (CommandTable rows) in one vectorised autopilot call,
         the SET_ATTITUDE_TARGET the companion streams (same validation and state as one call per drone)."""
         cmd = self.commands
+        ap = self.sim.autopilot
+        if cmd.has.all():  # the usual case: every drone, no row selection
+            ap.set_attitude_targets(self.rows, t, cmd.type_mask, cmd.q_wxyz, cmd.rates_body_radps, cmd.thrust_01)
+            self.setpoints_sent += self.n
+            return
         rows = np.flatnonzero(cmd.has)
         if rows.size:
-            self.sim.autopilot.set_attitude_targets(rows, t, cmd.type_mask[rows], cmd.q_wxyz[rows],
-                                                    cmd.rates_body_radps[rows], cmd.thrust_01[rows])
+            ap.set_attitude_targets(rows, t, cmd.type_mask[rows], cmd.q_wxyz[rows], cmd.rates_body_radps[rows],
+                                    cmd.thrust_01[rows])
             self.setpoints_sent += int(rows.size)
 
     def _publish(self, t: float, obs: list[Observation]) -> None:
