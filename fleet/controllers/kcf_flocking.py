@@ -273,10 +273,12 @@ class KcfFlockingController(Controller):
         z = obs.sensors.get("leader")
         if z is not None:
             z = np.asarray(z, dtype=float)
-            if z.shape != (9,) or not np.isfinite(z).all():
+            if z.shape == (9,) and self.last_z is not None and z.tolist() == self.last_z.tolist():
+                # == np.array_equal here; checked first: the same sample is offered again on most
+                # ticks (sensors are held ~0.25 s) and last_z is finite, so z is too: fuse it once only
                 z = None
-            elif self.last_z is not None and z.tolist() == self.last_z.tolist():  # == np.array_equal here
-                z = None  # the same sample offered again (sensors are held ~0.25 s): fuse it once only
+            elif z.shape != (9,) or not np.isfinite(z).all():
+                z = None
             else:
                 self._t_sensed = t
                 self.last_z = z
