@@ -14,7 +14,7 @@ import numpy as np
 from simulator.autopilot.attitude.base import per_axis
 from simulator.autopilot.params import ParamDef
 from simulator.physics import quaternion as quat
-from simulator.physics._numba import jit
+from simulator.physics._numba import jit, np_max, np_min
 
 PARAM_DEFS = [
     ParamDef("MPC_XY_P", 0.95, 0.0, 10.0, doc="horizontal position P gain (1/s)"),
@@ -123,24 +123,6 @@ class PositionController:
         return thrust_attitude_from_accel(acc_sp, yaw_sp_rad, self.mass_kg, self.g, self.max_thrust_N, tilt_max)
 
 
-@jit
-def _mn(a, b):  # noqa: ANN001, ANN202
-    """np.minimum for two floats (NaN propagates)."""
-    if a != a:
-        return a
-    if b != b:
-        return b
-    return a if a <= b else b
-
-
-@jit
-def _mx(a, b):  # noqa: ANN001, ANN202
-    """np.maximum for two floats (NaN propagates)."""
-    if a != a:
-        return a
-    if b != b:
-        return b
-    return a if a >= b else b
 
 
 @jit
@@ -153,18 +135,18 @@ def _pos_kernel(dt, pos, vel, pos_sp, vz_ovr, up_max, dn_max, vxy_max, tan_tilt,
         v1 = gains[i, 1] * (pos_sp[i, 1] - pos[i, 1])
         v2 = gains[i, 2] * (pos_sp[i, 2] - pos[i, 2])
         hs = np.sqrt(v0 * v0 + v1 * v1)
-        sc = _mn(1.0, vxy_max[i] / _mx(hs, 1e-9))
+        sc = np_min(1.0, vxy_max[i] / np_max(hs, 1e-9))
         v0 *= sc
         v1 *= sc
-        v2 = _mn(_mx(v2, -up_max[i]), dn_max[i])
+        v2 = np_min(np_max(v2, -up_max[i]), dn_max[i])
         if not np.isnan(vz_ovr[i]):
             v2 = vz_ovr[i]
         e0 = v0 - vel[i, 0]
         e1 = v1 - vel[i, 1]
         e2 = v2 - vel[i, 2]
-        vel_int[i, 0] = _mn(_mx(vel_int[i, 0] + gains[i, 6] * e0 * dt, -3.0), 3.0)
-        vel_int[i, 1] = _mn(_mx(vel_int[i, 1] + gains[i, 7] * e1 * dt, -3.0), 3.0)
-        vel_int[i, 2] = _mn(_mx(vel_int[i, 2] + gains[i, 8] * e2 * dt, -3.0), 3.0)
+        vel_int[i, 0] = np_min(np_max(vel_int[i, 0] + gains[i, 6] * e0 * dt, -3.0), 3.0)
+        vel_int[i, 1] = np_min(np_max(vel_int[i, 1] + gains[i, 7] * e1 * dt, -3.0), 3.0)
+        vel_int[i, 2] = np_min(np_max(vel_int[i, 2] + gains[i, 8] * e2 * dt, -3.0), 3.0)
         a0 = gains[i, 3] * e0 + vel_int[i, 0]
         a1 = gains[i, 4] * e1 + vel_int[i, 1]
         a2 = gains[i, 5] * e2 + vel_int[i, 2]
@@ -172,15 +154,15 @@ def _pos_kernel(dt, pos, vel, pos_sp, vz_ovr, up_max, dn_max, vxy_max, tan_tilt,
         f0 = mass * (a0 - 0.0)
         f1 = mass * (a1 - 0.0)
         f2 = mass * (a2 - g)
-        f2 = _mn(f2, -0.1 * mass * g)
+        f2 = np_min(f2, -0.1 * mass * g)
         up = -f2
         hor = np.sqrt(f0 * f0 + f1 * f1)
         max_hor = up * tan_tilt[i]
-        s = _mn(1.0, max_hor / _mx(hor, 1e-9))
+        s = np_min(1.0, max_hor / np_max(hor, 1e-9))
         f0 *= s
         f1 *= s
         nf = np.sqrt((f0 * f0 + f1 * f1) + f2 * f2)
-        thrust_out[i] = _mn(nf, max_thrust)
+        thrust_out[i] = np_min(nf, max_thrust)
         z0 = -f0 / nf
         z1 = -f1 / nf
         z2 = -f2 / nf
@@ -188,7 +170,7 @@ def _pos_kernel(dt, pos, vel, pos_sp, vz_ovr, up_max, dn_max, vxy_max, tan_tilt,
         y0 = z1 * c2 - z2 * c1
         y1 = z2 * c0 - z0 * c2
         y2 = z0 * c1 - z1 * c0
-        ny = _mx(np.sqrt((y0 * y0 + y1 * y1) + y2 * y2), 1e-9)
+        ny = np_max(np.sqrt((y0 * y0 + y1 * y1) + y2 * y2), 1e-9)
         y0 /= ny
         y1 /= ny
         y2 /= ny

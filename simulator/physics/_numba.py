@@ -1,4 +1,4 @@
-"""numba helper shared by the physics kernels."""
+"""numba helpers shared by the compiled kernels (physics, autopilot, attitude loops)."""
 
 from __future__ import annotations
 
@@ -20,3 +20,23 @@ def jit(fn: Any) -> Any:
     except RuntimeError as exc:  # "cannot cache function ...: no locator available for file ..."
         warnings.warn(f"numba cache unavailable ({exc}); compiling in memory", RuntimeWarning, stacklevel=2)
         return njit(cache=False, fastmath=False, error_model="numpy")(fn)
+
+
+@jit
+def np_min(a, b):  # noqa: ANN001, ANN202
+    """np.minimum for two floats inside a kernel (NaN propagates, the first NaN wins)."""
+    if a != a:
+        return a
+    if b != b:
+        return b
+    return a if a <= b else b
+
+
+@jit
+def np_max(a, b):  # noqa: ANN001, ANN202
+    """np.maximum for two floats inside a kernel (NaN propagates, the first NaN wins)."""
+    if a != a:
+        return a
+    if b != b:
+        return b
+    return a if a >= b else b

@@ -41,7 +41,7 @@ import numpy as np
 
 from simulator.autopilot.attitude.base import AttitudeController, register
 from simulator.autopilot.params import ParamDef
-from simulator.physics._numba import jit
+from simulator.physics._numba import jit, np_max, np_min
 
 PARAM_DEFS: list[ParamDef] = [
     ParamDef("BEL_KS1", 156.25, 0.0, 1e4, doc="SI gain on the attitude error"),
@@ -253,22 +253,6 @@ def _euler_args(q_sp, q, num, den, sarg):  # noqa: ANN001, ANN202
             sarg[r // 2, i] = a
 
 
-@jit
-def _npmin(a, b):  # noqa: ANN001, ANN202
-    if a != a:
-        return a
-    if b != b:
-        return b
-    return a if a <= b else b
-
-
-@jit
-def _npmax(a, b):  # noqa: ANN001, ANN202
-    if a != a:
-        return a
-    if b != b:
-        return b
-    return a if a >= b else b
 
 
 @jit
@@ -307,7 +291,7 @@ def _belbic_kernel(dt, ang, pitch, rate_only, omega, rate_sp, g, J, V, W, integ,
                 e = 0.0
             act = not ro
             if act:
-                integ[i, k] = _npmin(_npmax(integ[i, k] + e * dt, -imax), imax)
+                integ[i, k] = np_min(np_max(integ[i, k] + e * dt, -imax), imax)
             else:
                 integ[i, k] = 0.0
             si0 = ks1 * e
@@ -317,9 +301,9 @@ def _belbic_kernel(dt, ang, pitch, rate_only, omega, rate_sp, g, J, V, W, integ,
             rew = kr1 * e + kr2 * integ[i, k] + kr3 * u_prev[i, k]
             s2 = si0 * si0 + si1 * si1
             bound = lrf * 2.0 / s2 if s2 > 0 else np.inf
-            av = _npmin(alpha_v, bound)
-            aw = _npmin(alpha_w, bound)
-            cv = av * _npmax(0.0, rew - a)
+            av = np_min(alpha_v, bound)
+            aw = np_min(alpha_w, bound)
+            cv = av * np_max(0.0, rew - a)
             err_w = (rew - a + o) if paper_rule else (a - o - rew)
             cw = aw * err_w
             if act:

@@ -31,7 +31,7 @@ import numpy as np
 from simulator.autopilot.attitude.base import AttitudeController, column, per_axis, register
 from simulator.autopilot.params import ParamDef
 from simulator.physics import quaternion as quat
-from simulator.physics._numba import jit
+from simulator.physics._numba import jit, np_max, np_min
 from simulator.physics.airframe import Airframe
 
 
@@ -177,22 +177,6 @@ def _error_kernel(q, q_sp, qe, sn):  # noqa: ANN001, ANN202
         sn[i] = np.sqrt((x * x + y * y) + z * z)
 
 
-@jit
-def _mn(a, b):  # noqa: ANN001, ANN202
-    if a != a:
-        return a
-    if b != b:
-        return b
-    return a if a <= b else b
-
-
-@jit
-def _mx(a, b):  # noqa: ANN001, ANN202
-    if a != a:
-        return a
-    if b != b:
-        return b
-    return a if a >= b else b
 
 
 @jit
@@ -214,7 +198,7 @@ def _eso_kernel(dt, om, rate_sp, rate_only, qe, sn, angle, g, J, w_hat, d_hat, u
         if s > 1e-9:
             scale = angle[i] / s
         else:
-            scale = 2.0 / _mx(w, 1e-12)
+            scale = 2.0 / np_max(w, 1e-12)
         rmax = g[i, 7]
         for k in range(3):
             f = f0 if k == 0 else (f1 if k == 1 else f2)
@@ -231,7 +215,7 @@ def _eso_kernel(dt, om, rate_sp, rate_only, qe, sn, angle, g, J, w_hat, d_hat, u
                 omega_d_dot = 0.0
             else:
                 e_theta = -(qe[i, 1 + k] * scale)
-                omega_d = _mn(_mx(-c1 * e_theta, -rmax), rmax)
+                omega_d = np_min(np_max(-c1 * e_theta, -rmax), rmax)
                 omega_d_dot = -c1 * om[i, k]
             acc = -c2 * (om[i, k] - omega_d) - e_theta - f - d_hat[i, k] + omega_d_dot
-            tau[i, k] = _mn(_mx(J[k] * acc, -lim), lim)
+            tau[i, k] = np_min(np_max(J[k] * acc, -lim), lim)
