@@ -80,3 +80,86 @@ def test_bus_auto_skips_the_radio_for_hover_without_changing_trajectories() -> N
     assert a.bus["emulated"] is False and a.bus["totals"]["sent"] == 0 and a.delivery_ratio is None
     assert a.bus["links"]["delivered"].shape == (4, 4)
     assert b.bus["emulated"] is True and b.bus["totals"]["sent"] > 0
+
+
+def test_one_host_receiver_equals_one_bus_receiver_per_drone(monkeypatch) -> None:
+    """The runner's HostReceiver (all pairs at once) gives the same run as n BusReceivers."""
+    import fleet.batch as fb
+    from fleet.bus.codec import decode_state
+    from fleet.bus.receiver import BusReceiver
+
+    class PerDrone:  # the HostReceiver API the runner uses, on one BusReceiver per drone
+        def __init__(self, ids, n, fleet, link):
+            self.n, self.rxs = n, [BusReceiver(i, n, fleet, link) for i in ids]
+
+        def counters(self, i):
+            return self.rxs[i].counters
+
+        def deliver(self, t):
+            for rx in self.rxs:
+                rx.deliver(t)
+
+        def neighbours(self, i, t):
+            return self.rxs[i].neighbours(t)
+
+        def ingest(self, key, payload, t):
+            sender = decode_state(payload, self.n)[0].drone_id
+            for j, rx in enumerate(self.rxs):
+                if j != sender:
+                    rx.ingest(key, payload, t)
+
+        def ingest_truth(self, payload):
+            for rx in self.rxs:
+                rx.ingest_truth(payload)
+
+    sc = _scenario(4, 2.0, radius_m=4.0, dropout=0.3, seed=5)
+    a = run_batch(sc, takeoff_alt_m=2.0)
+    monkeypatch.setattr(fb, "HostReceiver", PerDrone)
+    b = run_batch(sc, takeoff_alt_m=2.0)
+    np.testing.assert_array_equal(a.pos, b.pos)
+    assert a.bus["totals"] == b.bus["totals"] and a.bus["totals"]["dropped_loss"] > 0
+    for f, m in a.bus["links"].items():
+        np.testing.assert_array_equal(m, b.bus["links"][f])
+
+
+def test_mission_start_and_offboard_follow_the_agent() -> None:
+    from fleet.batch import BatchRunner, apply_overrides
+    from simulator.autopilot.modes import FlightMode
+
+    sc, runner = apply_overrides(_scenario(3, 1.0, radius_m=4.0), None)
+    br = BatchRunner(sc, 3, 0, runner, 2.0, 0.1)
+    assert len(br.agents) == 3 and all(a.controller is c for a, c in zip(br.agents, br.controllers, strict=True))
+    br.takeoff()
+    t_hold = br.sim.t_s
+    assert not any(a.mission_active for a in br.agents)
+    br.start_mission()
+    # ground start: setpoints have streamed since t = 0, so OFFBOARD is asked for (and entered) at
+    # the first tick of the mission, the tick where every drone holds
+    assert br.sim.t_s == t_hold
+    assert all(a.mission_active for a in br.agents)
+    assert np.all(br.sim.autopilot.mode == int(FlightMode.OFFBOARD))
+    assert all(a.first_setpoint_t_s == 0.0 and a.last_command is not None for a in br.agents)
+
+
+def test_offboard_refused_raises_after_the_deadline() -> None:
+    from fleet.batch import OFFBOARD_DEADLINE_S, BatchError, BatchRunner, apply_overrides
+
+    sc, runner = apply_overrides(_scenario(2, 1.0, radius_m=4.0), None)
+    br = BatchRunner(sc, 2, 0, runner, 2.0, 0.1)
+    br.takeoff()
+    t0 = br.sim.t_s
+    asked: list[float] = []
+    ap = br.sim.autopilot
+    real = ap.set_mode
+
+    def refuse(i, main, sub):
+        asked.append(br.sim.t_s)
+        return real(i, 4, 3)  # stays in AUTO (LOITER) instead
+
+    ap.set_mode = refuse
+    with pytest.raises(BatchError, match="OFFBOARD"):
+        br.start_mission()
+    assert br.sim.t_s == pytest.approx(t0 + OFFBOARD_DEADLINE_S, abs=0.05)
+    # each drone asked again every MODE_RETRY_S (0.5 s) of sim time
+    assert len(asked) == 2 * len(np.unique(np.round(asked, 6)))
+    assert np.allclose(np.diff(np.unique(np.round(asked, 6))), 0.5)
