@@ -1,8 +1,8 @@
-"""NeighbourBus: one companion's view of the Zenoh neighbour bus.
+"""NeighbourBus (one drone's view of the Zenoh neighbour bus, over HostBus), RateLimiter, and the
+GCS helpers collect_stats / link_matrix.
 
-Zenoh threads only ever push samples into RingChannels (no Python callback runs on them); the
-control loop drains them with the non-blocking `poll(t_now_s)`, which is where decoding, radio
-emulation and delivery happen, on the caller's thread and on sim time.
+The control loop drains the bus with the non-blocking `poll(t_now_s)`, which is where decoding,
+radio emulation and delivery happen, on the caller's thread and on sim time (fleet/bus/host_bus.py).
 """
 
 from __future__ import annotations
@@ -16,12 +16,11 @@ import zenoh
 
 from fleet.controllers.base import Neighbour
 
-from .codec import check_fleet_name, encode_state, state_key, stats_key, truth_key
+from .codec import check_fleet_name
+from .host_bus import STATS_VERSION, HostBus
 from .link_emulation import LinkParams
-from .receiver import BusCounters, BusReceiver
-from .zenoh_session import ZenohConfig, drone_slot, open_session
-
-STATS_VERSION = 1
+from .receiver import BusCounters
+from .zenoh_session import ZenohConfig, drone_slot
 
 
 class RateLimiter:
@@ -48,9 +47,9 @@ class RateLimiter:
 
 
 class NeighbourBus:
-    """Publish this drone's state, receive the fleet's through the radio emulation.
+    """One drone's view of the bus: a HostBus hosting that drone alone, plus its publish schedule.
 
-    Usage (one per companion process; the session is the process's only Zenoh session)::
+    Usage (a companion alone in its process; the host of many is fleet/host.py over HostBus)::
 
         with NeighbourBus(drone_id=i, n_drones=n, fleet="f1", link=LinkParams(range_m=50)) as bus:
             while running:
@@ -85,143 +84,60 @@ class NeighbourBus:
             raise ValueError(f"drone_id {drone_id} not in [0, {n_drones})")
         self.drone_id = drone_id
         self.n = n_drones
-        self.fleet = check_fleet_name(fleet)
-        self.link = link or LinkParams()
-        self.receiver = BusReceiver(drone_id, n_drones, self.fleet, self.link, staleness_s, future_tol_s, truth_wait_s)
         self.rate = RateLimiter(rate_hz)
-        self.stats_period_s = stats_period_s
-        self.ring_capacity = ring_capacity or max(64, 8 * n_drones)
-        self.truth_ring_capacity = truth_ring_capacity
-        self._seq = 0
-        self._t_last_s = 0.0
-        self._stats_next_wall = time.monotonic() + stats_period_s
-        self._own_session = session is None
-        self.session = (
-            open_session(zenoh_config or ZenohConfig.loopback_default(drone_slot(drone_id)))
-            if session is None
-            else session
-        )
-        self._closed = False
-        prefix = f"swarm/{self.fleet}"
-        self._pub_state = self.session.declare_publisher(state_key(self.fleet, drone_id))
-        self._pub_stats = self.session.declare_publisher(stats_key(self.fleet, drone_id))
-        self._sub_state = self.session.declare_subscriber(
-            f"{prefix}/drone/*/state", zenoh.handlers.RingChannel(self.ring_capacity)
-        )
-        self._sub_truth = self.session.declare_subscriber(
-            truth_key(self.fleet), zenoh.handlers.RingChannel(truth_ring_capacity)
-        )
-        # GCS queries for the stats are queued here and answered from poll(), not on Zenoh's thread
-        self._queryable = self.session.declare_queryable(
-            stats_key(self.fleet, drone_id), zenoh.handlers.RingChannel(16)
-        )
+        if session is None and zenoh_config is None:
+            zenoh_config = ZenohConfig.loopback_default(drone_slot(drone_id))
+        self.host = HostBus([drone_id], n_drones, host_id=drone_id, fleet=fleet, link=link,
+                            zenoh_config=zenoh_config, session=session, staleness_s=staleness_s,
+                            future_tol_s=future_tol_s, truth_wait_s=truth_wait_s, ring_capacity=ring_capacity,
+                            truth_ring_capacity=truth_ring_capacity, stats_period_s=stats_period_s)
+        self.fleet = self.host.fleet
+        self.link = self.host.link
+        self.session = self.host.session
 
-    # --- publish -----------------------------------------------------------------------------
     def due(self, t_s: float) -> bool:
         """Rate limiter alone (True at most rate_hz per sim second); publish() calls it."""
         return self.rate.due(t_s)
 
-    def publish(
-        self,
-        t_s: float,
-        pos_ned_m: np.ndarray,
-        vel_ned_mps: np.ndarray,
-        block: np.ndarray | None = None,
-        *,
-        force: bool = False,
-    ) -> bool:
-        """Publish this drone's state at sim time t_s if the rate limiter allows (or force).
-
-        Returns True if a message was sent. Raises ValueError on non-finite local state (a bug
-        in the caller, never something to put on the air).
-        """
+    def publish(self, t_s: float, pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, block: np.ndarray | None = None,
+                *, force: bool = False) -> bool:
+        """Publish this drone's state at sim time t_s if the rate limiter allows (or force); True if sent.
+        ValueError on non-finite local state (a bug in the caller, never something to put on the air)."""
         if not force and not self.rate.due(t_s):
             return False
-        payload = encode_state(self.drone_id, self._seq, t_s, pos_ned_m, vel_ned_mps, block)
-        self._pub_state.put(payload)
-        self._seq = (self._seq + 1) % (2**32)
-        self.receiver.counters.published += 1
+        self.host.publish(self.drone_id, t_s, pos_ned_m, vel_ned_mps, block)
         return True
 
-    # --- receive -----------------------------------------------------------------------------
     def poll(self, t_now_s: float) -> int:
-        """Non-blocking: drain the ring channels, run the emulation, deliver what is due.
-
-        Returns the number of messages applied to the neighbour table. Also publishes the stats
-        every stats_period_s of WALL time (they are for humans at a GCS).
-        """
-        self._t_last_s = t_now_s
-        rx = self.receiver
-        for _ in range(self.truth_ring_capacity):
-            s = self._sub_truth.try_recv()
-            if s is None:
-                break
-            rx.ingest_truth(s.payload.to_bytes())
-        for _ in range(self.ring_capacity):
-            s = self._sub_state.try_recv()
-            if s is None:
-                break
-            rx.ingest(str(s.key_expr), s.payload.to_bytes(), t_now_s)
-        n = rx.deliver(t_now_s)
-        self._answer_queries()
-        now = time.monotonic()
-        if now >= self._stats_next_wall:
-            self._stats_next_wall = now + self.stats_period_s
-            self.publish_stats()
-        return n
+        """Non-blocking: drain, run the emulation, deliver what is due (see HostBus.poll)."""
+        return self.host.poll(t_now_s)
 
     def neighbours(self, t_now_s: float) -> list[Neighbour]:
         """Fresh neighbours at t_now_s (delivered, not older than staleness_s)."""
-        return self.receiver.neighbours(t_now_s)
+        return self.host.neighbours(self.drone_id, t_now_s)
 
     @property
     def counters(self) -> BusCounters:
-        return self.receiver.counters
+        return self.host.counters(self.drone_id)
 
     def stats(self) -> dict:
         """The stats payload as a dict (see docs/bus.md)."""
-        d = {"v": STATS_VERSION, "fleet": self.fleet, "t_s": self._t_last_s, "wall_time_s": time.time()}
-        d.update(self.counters.to_dict())
-        return d
+        return self.host.stats(self.drone_id)
 
     def stats_bytes(self) -> bytes:
-        """The stats payload: compact JSON, UTF-8."""
-        return json.dumps(self.stats(), separators=(",", ":")).encode()
+        return self.host.stats_bytes(self.drone_id)
 
     def publish_stats(self) -> None:
         """Publish the counters now on swarm/<fleet>/drone/<id>/stats."""
-        self._pub_stats.put(self.stats_bytes())
+        self.host.publish_stats(self.drone_id)
 
-    def _answer_queries(self) -> None:
-        q = self._queryable.try_recv()
-        if q is None:
-            return
-        payload, key = self.stats_bytes(), stats_key(self.fleet, self.drone_id)
-        while q is not None:
-            try:
-                q.reply(key, payload)
-            except zenoh.ZError:
-                pass
-            finally:
-                q.drop()
-            q = self._queryable.try_recv()
+    @property
+    def _closed(self) -> bool:
+        return self.host.closed
 
-    # --- lifecycle -----------------------------------------------------------------------------
     def close(self) -> None:
         """Undeclare everything and close the session if the bus opened it. Idempotent."""
-        if self._closed:
-            return
-        self._closed = True
-        try:
-            ents = (self._queryable, self._sub_state, self._sub_truth, self._pub_state, self._pub_stats)
-            for ent in ents:
-                try:
-                    ent.undeclare()
-                except zenoh.ZError:
-                    pass
-        finally:
-            if self._own_session:
-                self.session.close()
+        self.host.close()
 
     def __enter__(self) -> NeighbourBus:
         return self

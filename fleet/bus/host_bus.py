@@ -80,7 +80,8 @@ class HostBus:
     def __init__(self, drone_ids: Sequence[int], n_drones: int, *, host_id: int, fleet: str = "default",
                  link: LinkParams | None = None, zenoh_config: ZenohConfig | None = None,
                  session: zenoh.Session | None = None, staleness_s: float = 0.5, future_tol_s: float = 1.0,
-                 truth_wait_s: float = 0.25, stats_period_s: float = 1.0) -> None:
+                 truth_wait_s: float = 0.25, stats_period_s: float = 1.0, ring_capacity: int | None = None,
+                 truth_ring_capacity: int = 64) -> None:
         self.drone_ids = tuple(int(i) for i in drone_ids)
         if not self.drone_ids or any(not 0 <= i < n_drones for i in self.drone_ids):
             raise ValueError(f"drone ids {self.drone_ids} not in [0, {n_drones})")
@@ -91,8 +92,8 @@ class HostBus:
         self.receiver = HostReceiver(self.drone_ids, n_drones, self.fleet, self.link, staleness_s, future_tol_s,
                                      truth_wait_s)
         self.stats_period_s = stats_period_s
-        self.ring_capacity = max(256, 16 * n_drones)
-        self.truth_ring_capacity = 64
+        self.ring_capacity = ring_capacity or max(256, 16 * n_drones)
+        self.truth_ring_capacity = truth_ring_capacity
         self._seq = dict.fromkeys(self.drone_ids, 0)
         self._published = dict.fromkeys(self.drone_ids, 0)
         self._t_last_s = 0.0
@@ -310,9 +311,8 @@ class HostBus:
             # one hosted drone's stats per wake-up, so each goes out every stats_period_s without a
             # burst of K JSON encodings in one control tick (a latency spike for every hosted drone)
             self._stats_next_wall = now + self.stats_period_s / len(self.drone_ids)
-            i = self.drone_ids[self._stats_rr % len(self.drone_ids)]
+            self.publish_stats(self.drone_ids[self._stats_rr % len(self.drone_ids)])
             self._stats_rr += 1
-            self._pub_stats[i].put(self.stats_bytes(i))
 
     def neighbours(self, drone_id: int, t_now_s: float) -> list[Neighbour]:
         return self.receiver.neighbours(drone_id, t_now_s)
@@ -330,6 +330,14 @@ class HostBus:
 
     def stats_bytes(self, drone_id: int) -> bytes:
         return json.dumps(self.stats(drone_id), separators=(",", ":")).encode()
+
+    def publish_stats(self, drone_id: int) -> None:
+        """Put one hosted drone's counters now on swarm/<fleet>/drone/<id>/stats."""
+        self._pub_stats[drone_id].put(self.stats_bytes(drone_id))
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
 
     def _answer_queries(self, drone_id: int, queryable: zenoh.Queryable) -> None:
         q = queryable.try_recv()
