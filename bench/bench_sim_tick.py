@@ -22,7 +22,6 @@ import json
 import os
 import pstats
 import select
-import signal
 import socket
 import statistics
 import struct
@@ -34,13 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
-CLK = os.sysconf("SC_CLK_TCK")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_sitl import cpu_s, stop  # noqa: E402
+
 ATT = {"pid": 0, "belbic": 1, "eso": 2}
-
-
-def cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / CLK
 
 
 # ---- step ----------------------------------------------------------------------------------------
@@ -206,13 +202,7 @@ def bench_lockstep(a: argparse.Namespace, n: int) -> dict:
         finally:
             for s in socks:
                 s.close()
-            if sim.poll() is None:
-                os.killpg(sim.pid, signal.SIGINT)
-                try:
-                    sim.wait(timeout=20)
-                except subprocess.TimeoutExpired:
-                    os.killpg(sim.pid, signal.SIGKILL)
-                    sim.wait()
+            stop(sim)
 
 
 def main() -> int:
