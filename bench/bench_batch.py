@@ -26,7 +26,8 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
-from fleet.batch import RUNNER_DEFAULTS, BatchRunner, apply_overrides, quiet_gc
+from fleet.batch import RUNNER_DEFAULTS, BatchRunner, apply_overrides
+from fleet.gc_quiet import quiet_gc
 from fleet.scenario import load_scenario, parse_scenario
 
 SPLIT_PARTS = ("simulator", "controllers", "bus_deliver", "bus_neighbours", "bus_publish", "telemetry",

@@ -34,7 +34,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fleet.batch import BatchResult, BatchRunner, _as_scenario, apply_overrides, quiet_gc  # noqa: E402
+from fleet.batch import BatchResult, BatchRunner, _as_scenario, apply_overrides  # noqa: E402
+from fleet.gc_quiet import quiet_gc  # noqa: E402
 
 SCENARIO = Path(__file__).resolve().parents[1] / "scenarios" / "flock50.toml"
 CONSENSUS_MPS = 0.5

@@ -34,14 +34,12 @@ are not bit-identical to the endpoint's (the endpoint draws for other messages t
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
-import gc
 import json
 import math
 import sys
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -56,6 +54,7 @@ from fleet.bus.receiver import BusCounters
 from fleet.bus.truth import encode_truth
 from fleet.controllers import make_controller
 from fleet.controllers.base import Controller, Observation, VehicleInfo
+from fleet.gc_quiet import quiet_gc
 from fleet.scenario import Scenario, load_scenario, parse_scenario
 from simulator.autopilot.modes import FlightMode
 from simulator.sensors.noise import STD_DEFAULTS, STD_NAMES, SensorModel, Truth
@@ -517,25 +516,6 @@ def bus_summary(counters: list[BusCounters], emulated: bool = True, n: int | Non
             totals[k] = totals.get(k, 0) + int(v)
     links = {f: np.stack([c.links[f] for c in counters]) for f in counters[0].links}
     return {"totals": totals, "links": links, "emulated": emulated}
-
-
-@contextlib.contextmanager
-def quiet_gc(gen0_threshold: int = 50_000) -> Iterator[None]:
-    """Less cyclic-GC work during a run: freeze what exists after setup, collect gen 0 less often.
-
-    The runner's per-tick objects are freed by reference counting; the cyclic collector only
-    re-walked the long-lived ones (controllers, receivers, the recording). Changes no result.
-    The previous thresholds are restored and the frozen objects unfrozen on exit.
-    """
-    old = gc.get_threshold()
-    gc.collect()
-    gc.freeze()
-    gc.set_threshold(max(gen0_threshold, old[0]), *old[1:])
-    try:
-        yield
-    finally:
-        gc.set_threshold(*old)
-        gc.unfreeze()
 
 
 def run_batch(

@@ -37,6 +37,7 @@ from fleet.bus.host_bus import HostBus
 from fleet.bus.link_emulation import LinkParams
 from fleet.controllers import make_controller
 from fleet.controllers.base import Controller, Observation, Setpoint, VehicleInfo
+from fleet.gc_quiet import quiet_gc
 from fleet.mavlink_client import (
     CONTROL_STREAMS,
     PX4_MAIN_AUTO,
@@ -442,8 +443,6 @@ class CompanionHost:
                                  "bad_tick_marks": self.bus.bad_ticks}))
 
     def run(self) -> None:
-        from fleet.batch import quiet_gc
-
         with quiet_gc():  # the per-tick objects die by reference counting; no gen-2 pauses mid-flight
             while not self.stopped:
                 self.step()
