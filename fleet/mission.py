@@ -60,35 +60,40 @@ class MissionAck:
 
 
 class MissionError(ValueError):
-    pass
+    """A payload that is not a valid command or ack; `reason` is a short fixed category (for counting
+    and rate-limited logging: fleet/badinput.py), the message says what exactly was wrong."""
+
+    def __init__(self, message: str, reason: str = "invalid") -> None:
+        super().__init__(message)
+        self.reason = reason
 
 
 def _load(payload: bytes) -> dict[str, Any]:
     try:
         d = json.loads(payload.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise MissionError(f"not JSON: {exc}") from None
+    except (ValueError, RecursionError) as exc:  # bad UTF-8, bad JSON, a 5000-digit int, deep nesting
+        raise MissionError(f"not JSON: {exc}", "not_json") from None
     if not isinstance(d, dict):
-        raise MissionError("not a JSON object")
+        raise MissionError("not a JSON object", "not_object")
     if d.get("v") != VERSION:
-        raise MissionError(f"unsupported version {d.get('v')!r}")
+        raise MissionError(f"unsupported version {d.get('v')!r}", "bad_version")
     return d
 
 
 def decode_command(payload: bytes) -> MissionCommand:
     d = _load(payload)
     if d.get("action") not in ACTIONS or not isinstance(d.get("id"), str):
-        raise MissionError(f"bad mission command: action={d.get('action')!r} id={d.get('id')!r}")
+        raise MissionError(f"bad mission command: action={d.get('action')!r} id={d.get('id')!r}", "bad_fields")
     params = d.get("params")
     if params is not None and not isinstance(params, dict):
-        raise MissionError("params must be an object")
+        raise MissionError("params must be an object", "bad_fields")
     ctrl = d.get("controller")
     if ctrl is not None and not isinstance(ctrl, str):
-        raise MissionError("controller must be a string")
+        raise MissionError("controller must be a string", "bad_fields")
     start = d.get("start_t_s")
     if start is not None and (isinstance(start, bool) or not isinstance(start, int | float)
                               or not math.isfinite(start) or start < 0):
-        raise MissionError(f"start_t_s must be a finite sim time >= 0 or null, got {start!r}")
+        raise MissionError(f"start_t_s must be a finite sim time >= 0 or null, got {start!r}", "bad_fields")
     return MissionCommand(d["id"], d["action"], str(d.get("mission", "")), ctrl, params,
                           None if start is None else float(start))
 
@@ -99,4 +104,4 @@ def decode_ack(payload: bytes) -> MissionAck:
         return MissionAck(str(d["id"]), int(d["drone"]), bool(d["ok"]), str(d.get("reason", "")),
                           extra=dict(d.get("extra") or {}))
     except (KeyError, TypeError, ValueError) as exc:
-        raise MissionError(f"bad ack: {exc}") from None
+        raise MissionError(f"bad ack: {exc}", "bad_fields") from None

@@ -234,9 +234,15 @@ class SitlRunner:
                 self._send_telemetry(t)
             self._held_repeat_wall = time.monotonic() + cc.HELD_REPEAT_S
         now = time.monotonic()
-        if now >= self._held_repeat_wall and self.endpoints is not None:
+        if now >= self._held_repeat_wall:
             self._held_repeat_wall = now + cc.HELD_REPEAT_S
-            self.endpoints.resend_tick(t)  # the same bytes again: nothing random is drawn
+            if self.endpoints is not None:
+                self.endpoints.resend_tick(t)  # the same bytes again: nothing random is drawn
+            if self.truth_publisher is not None:
+                # the held time's truth too: a companion host that attaches while the clock is held
+                # (gcs demo starts held at t = 0) must hear the truth stream before it reports READY;
+                # receivers ignore a repeated snapshot
+                self.truth_publisher.publish(t, self.sim.physics.pos_ned_m)
         self._io(min(0.005, max(0.0, self._held_repeat_wall - time.monotonic())))
 
     def _send_eso(self, t: float) -> None:

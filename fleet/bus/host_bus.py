@@ -27,6 +27,7 @@ import json
 import math
 import os
 import struct
+import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
@@ -34,12 +35,14 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import zenoh
 
+from fleet.badinput import BadInput
 from fleet.controllers.base import Neighbour
 
 from .codec import check_fleet_name, encode_state, state_key, stats_key, truth_key
 from .host_receiver import HostReceiver
 from .link_emulation import LinkParams
 from .receiver import BusCounters
+from .truth import decode_truth
 from .zenoh_session import ZenohConfig, open_session
 
 STATS_VERSION = 1
@@ -75,13 +78,15 @@ class HostBus:
 
     host_id: this host's id on the tick-mark key (the launcher uses the first hosted drone id).
     session: an open zenoh.Session to share (not closed here), else one is opened from zenoh_config.
+    log: where bad-input summaries go (`bad_input`, at most one line per second per reason;
+    default: print with a `[host <id>]` prefix).
     """
 
     def __init__(self, drone_ids: Sequence[int], n_drones: int, *, host_id: int, fleet: str = "default",
                  link: LinkParams | None = None, zenoh_config: ZenohConfig | None = None,
                  session: zenoh.Session | None = None, staleness_s: float = 0.5, future_tol_s: float = 1.0,
                  truth_wait_s: float = 0.25, stats_period_s: float = 1.0, ring_capacity: int | None = None,
-                 truth_ring_capacity: int = 64) -> None:
+                 truth_ring_capacity: int = 64, log: Callable[[str], None] | None = None) -> None:
         self.drone_ids = tuple(int(i) for i in drone_ids)
         if not self.drone_ids or any(not 0 <= i < n_drones for i in self.drone_ids):
             raise ValueError(f"drone ids {self.drone_ids} not in [0, {n_drones})")
@@ -100,11 +105,25 @@ class HostBus:
         self._stats_next_wall = time.monotonic() + stats_period_s
         self._stats_rr = 0
         self._own_session = session is None
-        self.session = open_session(zenoh_config or ZenohConfig.isolated()) if session is None else session
+        self._zenoh_config = zenoh_config or ZenohConfig.isolated()
+        self.session = open_session(self._zenoh_config) if session is None else session
         self._closed = False
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
         os.set_blocking(self._wake_w, False)
+        self.bad_input = BadInput(log or (lambda text: print(f"[host {host_id}] {text}", flush=True)))
+        self._bad_lock = threading.Lock()
+        self._bad_async: dict[tuple[str, str], int] = {}  # counted on Zenoh threads, logged by service()
+        self.peer_ticks: dict[int, float] = {}  # host id -> latest tick mark (sim s)
+        self.bad_ticks = 0
+        self.peer_hello: dict[int, tuple[frozenset[int], frozenset[int]]] = {}  # host -> (its drones, hosts it hears)
+        self._hello_next_wall = 0.0
+        self._control_keys: list[tuple[str, Callable[[zenoh.Sample], None]]] = []  # control_queue() subscriptions
+        self.reconnects = 0
+        self._declare()
+
+    def _declare(self) -> None:
+        """Declare every publisher, subscriber and queryable on self.session."""
         s = self.session
         self._pub_state = {i: s.declare_publisher(state_key(self.fleet, i)) for i in self.drone_ids}
         self._pub_stats = {i: s.declare_publisher(stats_key(self.fleet, i)) for i in self.drone_ids}
@@ -114,14 +133,31 @@ class HostBus:
                                                zenoh.handlers.RingChannel(self.ring_capacity))
         self._sub_truth = s.declare_subscriber(truth_key(self.fleet),
                                                zenoh.handlers.RingChannel(self.truth_ring_capacity))
-        self._pub_tick = s.declare_publisher(tick_key(self.fleet, host_id))
-        self.peer_ticks: dict[int, float] = {}  # host id -> latest tick mark (sim s)
-        self.bad_ticks = 0
-        self.peer_hello: dict[int, tuple[frozenset[int], frozenset[int]]] = {}  # host -> (its drones, hosts it hears)
-        self._pub_hello = s.declare_publisher(hello_key(self.fleet, host_id))
-        self._hello_next_wall = 0.0
+        self._pub_tick = s.declare_publisher(tick_key(self.fleet, self.host_id))
+        self._pub_hello = s.declare_publisher(hello_key(self.fleet, self.host_id))
         self._control_subs = [s.declare_subscriber(tick_key(self.fleet), self._on_tick),
-                              s.declare_subscriber(hello_key(self.fleet), self._on_hello)]
+                              s.declare_subscriber(hello_key(self.fleet), self._on_hello),
+                              *(s.declare_subscriber(key, cb) for key, cb in self._control_keys)]
+
+    def reconnect(self) -> None:
+        """Retry the Zenoh link: undeclare everything, close the session and open a new one from the
+        same config (what a host does before READY when it hears neither the simulator's truth nor
+        any neighbour). Counters, sequence numbers and control queues are kept. Only for a bus that
+        opened its own session."""
+        if not self._own_session:
+            raise RuntimeError("reconnect() needs a bus that owns its Zenoh session")
+        self._undeclare()
+        try:
+            self.session.close()
+        except zenoh.ZError:
+            pass
+        self.session = open_session(self._zenoh_config)
+        self.reconnects += 1
+        self._declare()
+
+    def _count_async(self, source: str, reason: str) -> None:  # Zenoh threads
+        with self._bad_lock:
+            self._bad_async[(source, reason)] = self._bad_async.get((source, reason), 0) + 1
 
     # --- wake-ups ------------------------------------------------------------------------------
     @property
@@ -146,6 +182,7 @@ class HostBus:
         res = decode_tick(sample.payload.to_bytes())
         if res is None:
             self.bad_ticks += 1
+            self._count_async("tick", "malformed")
             return
         host, t_s = res
         if host != self.host_id and t_s > self.peer_ticks.get(host, -math.inf):
@@ -156,8 +193,9 @@ class HostBus:
         try:
             d = json.loads(sample.payload.to_bytes())
             host, drones, heard = int(d["host"]), frozenset(map(int, d["drones"])), frozenset(map(int, d["heard"]))
-        except (ValueError, KeyError, TypeError):
+        except (ValueError, KeyError, TypeError, RecursionError, AttributeError):
             self.bad_ticks += 1
+            self._count_async("hello", "malformed")
             return
         if host == self.host_id or d.get("v") != 1:
             return
@@ -205,6 +243,7 @@ class HostBus:
             q.append(sample.payload.to_bytes())
             self._wake()
 
+        self._control_keys.append((key, on_sample))
         self._control_subs.append(self.session.declare_subscriber(key, on_sample))
         return q
 
@@ -264,7 +303,9 @@ class HostBus:
             s = self._sub_truth.try_recv()
             if s is None:
                 return
-            rx.ingest_truth(s.payload.to_bytes())
+            payload = s.payload.to_bytes()
+            if not rx.ingest_truth(payload):
+                self.bad_input.note("truth", decode_truth(payload, self.n)[1] or "not_monotonic")
 
     def wait_truth(self, t_s: float, timeout_s: float) -> bool:
         """Block (briefly) until the simulator's truth covers sim time t_s; False after timeout_s.
@@ -295,7 +336,9 @@ class HostBus:
             s = self._sub_state.try_recv()
             if s is None:
                 break
-            rx.ingest(str(s.key_expr), s.payload.to_bytes(), t_now_s)
+            reason = rx.ingest(str(s.key_expr), s.payload.to_bytes(), t_now_s)
+            if reason is not None:
+                self.bad_input.note("state", reason)
         n = rx.deliver(t_now_s)
         self.service()
         return n
@@ -304,6 +347,12 @@ class HostBus:
         """Stats queries, the periodic stats puts (round robin) and hellos (cheap; call from any wake-up)."""
         for i, q in self._queryables.items():
             self._answer_queries(i, q)
+        if self._bad_async:
+            with self._bad_lock:
+                pending, self._bad_async = self._bad_async, {}
+            for (source, reason), n in pending.items():
+                self.bad_input.note(source, reason, n=n)
+        self.bad_input.flush()
         now = time.monotonic()
         if now >= self._hello_next_wall:
             self.say_hello()
@@ -326,6 +375,9 @@ class HostBus:
         """One hosted drone's stats payload as a dict (see docs/bus.md)."""
         d = {"v": STATS_VERSION, "fleet": self.fleet, "t_s": self._t_last_s, "wall_time_s": time.time()}
         d.update(self.counters(drone_id).to_dict())
+        # every bad input this drone's host dropped, by source (state, truth, mission, tick, hello) and reason
+        d["rejected"] = {src: dict(r) for src, r in self.bad_input.counts.items()}
+        d["rejected_total"] = self.bad_input.total()
         return d
 
     def stats_bytes(self, drone_id: int) -> bytes:
@@ -359,15 +411,8 @@ class HostBus:
         if self._closed:
             return
         self._closed = True
-        ents = [*self._control_subs, *self._queryables.values(), self._sub_state, self._sub_truth, self._pub_tick,
-                self._pub_hello,
-                *self._pub_state.values(), *self._pub_stats.values()]
         try:
-            for ent in ents:
-                try:
-                    ent.undeclare()
-                except zenoh.ZError:
-                    pass
+            self._undeclare()
         finally:
             if self._own_session:
                 self.session.close()
@@ -376,6 +421,16 @@ class HostBus:
                     os.close(fd)
                 except OSError:
                     pass
+
+    def _undeclare(self) -> None:
+        ents = [*self._control_subs, *self._queryables.values(), self._sub_state, self._sub_truth, self._pub_tick,
+                self._pub_hello,
+                *self._pub_state.values(), *self._pub_stats.values()]
+        for ent in ents:
+            try:
+                ent.undeclare()
+            except zenoh.ZError:
+                pass
 
     def __enter__(self) -> HostBus:
         return self

@@ -132,6 +132,8 @@ class BusReceiver:
     def ingest_truth_snapshot(self, t_s: float, pos_ned_m: np.ndarray) -> bool:
         """Add an already decoded (`decode_truth`) snapshot; shares one decode among receivers."""
         if not self.truth.add(t_s, pos_ned_m):
+            if t_s == self.truth.latest_t_s:  # the same snapshot again (a held clock repeats it): nothing new
+                return True
             self.counters.truth_invalid["not_monotonic"] += 1
             return False
         self.counters.truth_received += 1
