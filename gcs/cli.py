@@ -81,6 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("watch", parents=[common], help="live status table with swarm figures (Ctrl-C exits)")
     p.add_argument("--rate", type=positive_float, default=2.0, help="refresh rate in Hz (default 2)")
+    p.add_argument("--wait", action="store_true",
+                   help="keep watching when every link is lost (default: exit 1 once no drone has sent "
+                        "anything for 1.5 s, e.g. the simulator died)")
     _select(p)
     p.set_defaults(func=cmd_watch)
 
@@ -299,31 +302,58 @@ def cmd_watch(args: argparse.Namespace) -> int:
     from rich.live import Live
     from rich.text import Text
 
-    from gcs.status import StatsPoller, row, swarm_figures, table
+    from gcs.status import LINK_LOST_S, StatsPoller, link_lost, row, swarm_figures, table
 
     ids = parse_selection(args.drone, args.drones)
     poller = StatsPoller(args.base_port, args.fleet, args.drones)
     period = 1.0 / args.rate
+    title = f"fleet {args.fleet!r}, udp base {args.base_port}"
+
+    def f(v: float | None, unit: str) -> str:
+        return "-" if v is None else f"{v:.2f} {unit}"
+
+    def alerts_text(links: LinkSet, now: float) -> Text:
+        """The last 5 CRITICAL-or-worse STATUSTEXTs of all drones (a crash, as it happens)."""
+        items = sorted((t, ln.drone_id, text) for ln in links for (t, _sev, text) in ln.alerts)[-5:]
+        out = Text()
+        for t, i, text in items:
+            stamp = time.strftime("%H:%M:%S", time.localtime(time.time() - (now - t)))
+            out.append(f"\n{stamp} drone {i}: {text}", style="bold red")
+        return out
+
     try:
         with LinkSet(ids, args.base_port) as links, Live(console=_console(), auto_refresh=False) as live:
             for ln in links:
                 ln.send_heartbeat()
             while True:
                 t_end = time.monotonic() + period
-                while time.monotonic() < t_end:
+                n_alerts = sum(len(ln.alerts) for ln in links)
+                was_lost = {ln.drone_id for ln in links if link_lost(ln)}
+                while time.monotonic() < t_end:  # redraw early on a new alert or a newly lost link
                     links.poll(0.02)
-                rows = [row(ln, poller.stats) for ln in links]
+                    if (sum(len(ln.alerts) for ln in links) != n_alerts
+                            or {ln.drone_id for ln in links if link_lost(ln)} != was_lost):
+                        break
+                now = time.monotonic()
+                rows = [row(ln, poller.stats, now) for ln in links]
                 fig = swarm_figures(rows)
-                online = sum(r["online"] for r in rows)
-
-                def f(v: float | None, unit: str) -> str:
-                    return "-" if v is None else f"{v:.2f} {unit}"
-
-                summary = Text(f"{online}/{len(rows)} online, {sum(r['companion'] for r in rows)} companion(s); "
+                live_n = sum(r["state"] not in ("OFFLINE", "LOST") for r in rows)
+                lost = [r["id"] for r in rows if r["state"] == "LOST"]
+                crashed = [r["id"] for r in rows if r["state"] == "CRASHED"]
+                summary = Text(f"{live_n}/{len(rows)} online, {sum(r['companion'] for r in rows)} companion(s); "
                                f"min distance {f(fig['min_distance_m'], 'm')}, "
                                f"velocity spread {f(fig['velocity_spread_mps'], 'm/s')}   (Ctrl-C to exit)")
-                live.update(Group(table(rows, f"fleet {args.fleet!r}, udp base {args.base_port}"), summary),
-                            refresh=True)
+                if crashed:
+                    summary.append(f"\ncrashed: drone(s) {crashed}", style="bold red")
+                if lost:
+                    summary.append(f"\nlink lost: drone(s) {lost} (nothing received for {LINK_LOST_S:g} s)",
+                                   style="bold red")
+                live.update(Group(table(rows, title), summary, alerts_text(links, now)), refresh=True)
+                if lost and live_n == 0 and not args.wait:
+                    live.stop()
+                    _err(f"link lost to every drone that was online ({lost}): no MAVLink from udp "
+                         f"{args.base_port}.. for {LINK_LOST_S:g} s - did `sitl run` stop? (--wait keeps watching)")
+                    return 1
     except KeyboardInterrupt:
         return 0
     finally:

@@ -62,6 +62,7 @@ class DroneState:
     vel_ned_mps: tuple[float, float, float] | None = None
     battery_pct: float | None = None
     landed_state: int | None = None
+    last_rx_wall_s: float = 0.0  # monotonic wall time of the last message from this drone (any type)
 
     @property
     def armed(self) -> bool:
@@ -77,6 +78,8 @@ class DroneLink:
     host: str = DEFAULT_HOST
     state: DroneState = field(default_factory=DroneState)
     statustext: list[tuple[float, str]] = field(default_factory=list)  # (wall time, text)
+    # (wall time, severity, text) of STATUSTEXTs of severity CRITICAL or worse (e.g. a crash report)
+    alerts: list[tuple[float, int, str]] = field(default_factory=list)
     handlers: list[Callable[[DroneLink, object], None]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -120,8 +123,9 @@ class DroneLink:
             return
         t = msg.get_type()
         s = self.state
+        s.last_rx_wall_s = time.monotonic()
         if t == "HEARTBEAT":
-            s.heartbeat_wall_s = time.monotonic()
+            s.heartbeat_wall_s = s.last_rx_wall_s
             s.custom_mode, s.base_mode, s.system_status = msg.custom_mode, msg.base_mode, msg.system_status
         elif t == "LOCAL_POSITION_NED":
             s.pos_ned_m = (msg.x, msg.y, msg.z)
@@ -150,8 +154,13 @@ class DroneLink:
                 return
             text = "".join(parts[k] for k in sorted(parts))
             del self._chunks[sid]
-        self.statustext.append((time.monotonic(), text))
+        now = time.monotonic()
+        self.statustext.append((now, text))
         del self.statustext[:-50]
+        severity = getattr(msg, "severity", M.MAV_SEVERITY_INFO)
+        if severity <= M.MAV_SEVERITY_CRITICAL:
+            self.alerts.append((now, int(severity), text))
+            del self.alerts[:-20]
 
     def close(self) -> None:
         try:

@@ -11,12 +11,55 @@ import threading
 import time
 from typing import Any
 
-from gcs.link import DroneLink, LinkSet
+from gcs.link import DroneLink, LinkSet, M
 from simulator.autopilot import modes
 
-JSON_FIELDS = ("id", "online", "mode", "custom_mode", "armed", "pos_ned_m", "alt_m", "vel_ned_mps", "speed_mps",
-               "battery_pct", "heartbeat_age_s", "companion", "neighbours", "delivery_ratio")
+JSON_FIELDS = ("id", "online", "state", "mode", "custom_mode", "armed", "system_status", "pos_ned_m", "alt_m",
+               "vel_ned_mps", "speed_mps", "battery_pct", "heartbeat_age_s", "companion", "neighbours",
+               "delivery_ratio")
 LANDED = {0: "?", 1: "ground", 2: "air", 3: "takeoff", 4: "landing"}
+# wall seconds without any message after which a drone that was online counts as LOST: the
+# endpoint streams at 50 Hz and sends a keep-alive HEARTBEAT after 1 s without one (a held or
+# slow lockstep clock), so a healthy link never goes quiet for this long
+LINK_LOST_S = 1.5
+STATES = ("OFFLINE", "LOST", "CRASHED", "FAILSAFE", "DISARMED", "LANDED", "FLYING", "ARMED")
+STATE_STYLE = {"OFFLINE": "red", "LOST": "bold red", "CRASHED": "bold white on red", "FAILSAFE": "yellow",
+               "DISARMED": "dim", "LANDED": "cyan"}
+_CRASH_STATES = {M.MAV_STATE_EMERGENCY, M.MAV_STATE_FLIGHT_TERMINATION}
+
+
+def vehicle_state(online: bool, lost: bool, system_status: int | None, armed: bool | None,
+                  landed_state: int | None) -> str:
+    """One word for a drone (docs/gcs.md), from its HEARTBEAT and EXTENDED_SYS_STATE.
+
+    OFFLINE never heard, LOST heard but silent for LINK_LOST_S, CRASHED system_status EMERGENCY
+    (the simulator's crash) or FLIGHT_TERMINATION, FAILSAFE armed with system_status CRITICAL
+    (PX4's failsafe), DISARMED, LANDED armed on the ground (before takeoff or before the
+    auto-disarm), FLYING armed in the air (also taking off or landing), ARMED armed, landed
+    state not known yet.
+    """
+    if not online:
+        return "OFFLINE"
+    if lost:
+        return "LOST"
+    if system_status in _CRASH_STATES:
+        return "CRASHED"
+    if not armed:
+        return "DISARMED"
+    if system_status == M.MAV_STATE_CRITICAL:
+        return "FAILSAFE"
+    if landed_state == M.MAV_LANDED_STATE_ON_GROUND:
+        return "LANDED"
+    if landed_state in (M.MAV_LANDED_STATE_IN_AIR, M.MAV_LANDED_STATE_TAKEOFF, M.MAV_LANDED_STATE_LANDING):
+        return "FLYING"
+    return "ARMED"
+
+
+def link_lost(ln: DroneLink, now: float | None = None) -> bool:
+    """The drone was heard and has been silent (no message at all) for LINK_LOST_S."""
+    now = time.monotonic() if now is None else now
+    s = ln.state
+    return s.heartbeat_wall_s > 0 and now - max(s.last_rx_wall_s, s.heartbeat_wall_s) > LINK_LOST_S
 
 
 def mode_name(custom_mode: int) -> str:
@@ -70,12 +113,15 @@ def row(ln: DroneLink, stats: dict[int, dict], now: float | None = None) -> dict
     comp, nbrs, ratio = companion_figures(ln.drone_id, stats)
     pos = [round(v, 3) for v in s.pos_ned_m] if s.pos_ned_m else None
     vel = [round(v, 3) for v in s.vel_ned_mps] if s.vel_ned_mps else None
+    state = vehicle_state(online, link_lost(ln, now), s.system_status, s.armed, s.landed_state)
     return {
         "id": ln.drone_id,
         "online": online,
+        "state": state,
         "mode": mode_name(s.custom_mode) if online else None,
         "custom_mode": s.custom_mode if online else None,
         "armed": s.armed if online else None,
+        "system_status": s.system_status if online else None,
         "pos_ned_m": pos,
         "alt_m": round(-pos[2], 3) if pos else None,
         "vel_ned_mps": vel,
@@ -113,13 +159,15 @@ def _fmt(v: Any, spec: str = "") -> str:
 def table(rows: list[dict[str, Any]], title: str = "") -> Any:
     """A rich Table of status rows."""
     from rich.table import Table
+    from rich.text import Text
 
     t = Table(title=title or None)
-    for col in ("id", "mode", "armed", "pos NED (m)", "m/s", "batt%", "hb s", "comp", "nbrs", "dlv"):
-        t.add_column(col, justify="left" if col in ("mode", "pos NED (m)") else "right", no_wrap=True)
+    for col in ("id", "state", "mode", "armed", "pos NED (m)", "m/s", "batt%", "hb s", "comp", "nbrs", "dlv"):
+        t.add_column(col, justify="left" if col in ("state", "mode", "pos NED (m)") else "right", no_wrap=True)
     for r in rows:
         style = None if r["online"] else "red"
-        t.add_row(str(r["id"]), _fmt(r["mode"]) if r["online"] else "OFFLINE", _fmt(r["armed"]),
+        t.add_row(str(r["id"]), Text(r["state"], style=STATE_STYLE.get(r["state"], "")),
+                  _fmt(r["mode"]) if r["online"] else "-", _fmt(r["armed"]),
                   _fmt(r["pos_ned_m"]), _fmt(r["speed_mps"], ".2f"), _fmt(r["battery_pct"], ".0f"),
                   _fmt(r["heartbeat_age_s"], ".1f"), _fmt(r["companion"]), _fmt(r["neighbours"]),
                   _fmt(r["delivery_ratio"], ".1%"), style=style)
@@ -170,6 +218,7 @@ def gather(links: LinkSet, fleet: str, n: int, base_port: int, settle_s: float =
     th.start()
     # wait for position and battery (SYS_STATUS is 1 Hz) from every online drone, at most settle_s
     links.wait_until(lambda: all(ln.state.pos_ned_m and ln.state.battery_pct is not None
+                                 and ln.state.landed_state is not None
                                  for ln in links if ln.state.heartbeat_wall_s > 0), settle_s)
     th.join(stats_timeout_s + 2.5)
     return [row(ln, result) for ln in links]

@@ -34,6 +34,7 @@ LOCKSTEP_TIMEOUT_S = 1.0
 TELEMETRY_PERIOD_S = 0.004  # how often the runner offers the endpoints a chance to send (sim s)
 RTF_WINDOW_S = 1.0
 STEADY_AFTER_S = 2.0  # sim s after the mission clock starts from which setpoint ages count as steady state
+COLLISION_LOG_PER_S = 20  # collision log lines per second of sim time, at most
 _NOT_DETACHED = np.iinfo(np.int64).min
 
 
@@ -101,6 +102,8 @@ class SitlRunner:
         self._status_next_wall = 0.0
         self._held_repeat_wall = 0.0
         self._held_tick_sent = False
+        self._collisions_logged = 0
+        self._collision_log_sec, self._collision_log_n = -1, 0
 
     def stop(self) -> None:
         self.stopped = True
@@ -121,6 +124,8 @@ class SitlRunner:
 
     def _after_step(self) -> None:
         t = self.sim.t_s
+        if len(self.sim.collisions) != self._collisions_logged:
+            self._log_collisions()
         if self.recorder is not None:
             self.recorder.sample()
         if t + 1e-9 >= self._next_send_t:
@@ -131,6 +136,25 @@ class SitlRunner:
             self._check_mission_start(t)
             if self.truth_publisher is not None:
                 self.truth_publisher.publish(t, self.sim.physics.pos_ned_m)
+
+    def _log_collisions(self) -> None:
+        """Each new collision/crash as one log line at once, with its sim time (the STATUSTEXT goes
+        out from the drone's endpoint with the next telemetry). At most COLLISION_LOG_PER_S lines per
+        second of sim time (a drone grinding along an obstacle with CRASH_STOP 0 hits it every
+        step); the rest are counted in one line."""
+        events = self.sim.collisions
+        new = events[self._collisions_logged:]
+        self._collisions_logged = len(events)
+        sec = int(self.sim.t_s)
+        if sec != self._collision_log_sec:
+            self._collision_log_sec, self._collision_log_n = sec, 0
+        for e in new:
+            self._collision_log_n += 1
+            if self._collision_log_n <= COLLISION_LOG_PER_S:
+                self._log(f"sitl: t = {e.t_s:.3f} s: {'CRASH' if e.stopped else 'COLLISION'} {e.describe()}")
+            elif self._collision_log_n == COLLISION_LOG_PER_S + 1:
+                self._log(f"sitl: t = {e.t_s:.3f} s: more collisions this second, not logged "
+                          "(all in sim_metrics.json collision_events)")
 
     def _send_telemetry(self, t: float) -> None:
         self._next_send_t = t + TELEMETRY_PERIOD_S

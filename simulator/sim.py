@@ -30,10 +30,30 @@ class CollisionEvent:
     drone: int
     other: int = -1  # the other drone for kind "drone"
     detail: str = ""
+    speed_mps: float | None = None  # impact speed: relative speed for "drone", own speed otherwise
+    stopped: bool = True  # the drone(s) were marked crashed (CRASH_STOP)
 
     def as_dict(self) -> dict[str, Any]:
         return {"t_s": round(self.t_s, 4), "kind": self.kind, "drone": self.drone, "other": self.other,
-                "detail": self.detail}
+                "detail": self.detail, "speed_mps": None if self.speed_mps is None else round(self.speed_mps, 3)}
+
+    def describe(self) -> str:
+        """One log line, e.g. "drones 0 and 4 collided at 3.1 m/s, crashed" (0-based drone ids)."""
+        at = "" if self.speed_mps is None else f" at {self.speed_mps:.1f} m/s"
+        if self.kind == "drone":
+            text = f"drones {self.drone} and {self.other} collided{at}"
+        elif self.kind == "ground":
+            tilt = f" ({self.detail})" if self.detail.startswith("tilt") else ""
+            text = f"drone {self.drone} hit ground{at}{tilt}"
+        else:
+            text = f"drone {self.drone} {_hit_text(self.detail)}{at}"
+        return text + (", crashed" if self.stopped else ", not stopped (CRASH_STOP 0)")
+
+
+def _hit_text(reason: str) -> str:
+    """A world's hit reason as a verb phrase: "obstacle b3" -> "hit obstacle b3"."""
+    reason = reason or "world geometry"
+    return reason if reason.startswith("hit ") else f"hit {reason}"
 
 
 class Simulation:
@@ -71,6 +91,7 @@ class Simulation:
         self._pair_seen: set[tuple[int, int]] = set()
         self.min_distance_m = np.inf
         self._prev_pos = self.physics.pos_ned_m.copy()
+        self._prev_vel = self.physics.vel_ned_mps.copy()  # the impact speed of a ground crash (the step zeroes it)
         self._crashed_before = self.physics.crashed.copy()
         self.steps = 0
 
@@ -86,6 +107,7 @@ class Simulation:
         ph = self.physics
         cmd = self.autopilot.control(ph.dt_s)
         self._prev_pos[:] = ph.pos_ned_m
+        self._prev_vel[:] = ph.vel_ned_mps
         ph.step(cmd)
         self.world.step(ph.t_s, ph.dt_s, ph.pos_ned_m, ph.vel_ned_mps)
         self.steps += 1
@@ -98,8 +120,15 @@ class Simulation:
         if not np.array_equal(ph.crashed, self._crashed_before):  # usually nothing new: skip the scan
             new_crash = ph.crashed & ~self._crashed_before
             for i in np.flatnonzero(new_crash):
+                i = int(i)
+                speed = float(np.linalg.norm(self._prev_vel[i]))
+                tilt = _tilt_deg(ph.quat_wxyz[i])
+                tilted = tilt >= self.airframe.crash_tilt_deg
                 if not any(c.drone == i for c in self.collisions[-4:]):
-                    self.collisions.append(CollisionEvent(ph.t_s, "ground", int(i), detail="hard touchdown"))
+                    self.collisions.append(CollisionEvent(ph.t_s, "ground", i, detail=f"tilt {tilt:.0f} deg"
+                                                          if tilted else "hard touchdown", speed_mps=speed))
+                self.autopilot.crash_event(i, f"CRASH: hit ground at {speed:.1f} m/s"
+                                           + (f", tilt {tilt:.0f} deg" if tilted else ""))
             self._crashed_before[:] = ph.crashed
 
     def _check_drone_collisions(self) -> None:
@@ -114,19 +143,29 @@ class Simulation:
             if key in self._pair_seen:
                 continue
             self._pair_seen.add(key)
-            self.collisions.append(CollisionEvent(ph.t_s, "drone", key[0], key[1]))
+            rel = float(np.linalg.norm(ph.vel_ned_mps[key[0]] - ph.vel_ned_mps[key[1]]))  # before the freeze
+            stops = [bool(self.autopilot.params[k].get_int("CRASH_STOP")) for k in key]
+            self.collisions.append(CollisionEvent(ph.t_s, "drone", key[0], key[1], speed_mps=rel,
+                                                  stopped=all(stops)))
             for k in key:
-                self._crash(k, None, f"collision with drone {key[1] + 1 if k == key[0] else key[0] + 1}")
+                self._crash(k, None, f"collision with drone {key[1] if k == key[0] else key[0]} at {rel:.1f} m/s")
 
     def _crash(self, i: int, kind: str | None, detail: str) -> None:
+        """Drone i hit something (detail says what, e.g. "collision with drone 4 at 3.1 m/s"; drone ids
+        0-based): one CRITICAL STATUSTEXT from its endpoint, and with CRASH_STOP it is crashed and frozen."""
+        stop = bool(self.autopilot.params[i].get_int("CRASH_STOP"))
         if kind is not None:
-            self.collisions.append(CollisionEvent(self.t_s, kind, i, detail=detail))
-        self.autopilot._event(i, SEV_CRITICAL, f"Collision: {detail}")
-        if self.autopilot.params[i].get_int("CRASH_STOP"):
+            speed = float(np.linalg.norm(self.physics.vel_ned_mps[i]))
+            self.collisions.append(CollisionEvent(self.t_s, kind, i, detail=detail, speed_mps=speed, stopped=stop))
+            detail = f"{_hit_text(detail)} at {speed:.1f} m/s"
+        if stop:
+            self.autopilot.crash_event(i, f"CRASH: {detail}")
             mask = np.zeros(self.n, dtype=bool)
             mask[i] = True
             self.physics.set_crashed(mask)
             self._crashed_before[i] = True
+        else:
+            self.autopilot._event(i, SEV_CRITICAL, f"Collision: {detail}")
 
     def run_for(self, duration_s: float) -> None:
         for _ in range(int(round(duration_s / self.dt_s))):
@@ -146,3 +185,9 @@ class Simulation:
             "min_distance_m": None if not np.isfinite(self.min_distance_m) else round(float(self.min_distance_m), 3),
             "world": self.world.metrics(),
         }
+
+
+def _tilt_deg(q_wxyz: np.ndarray) -> float:
+    """Angle (deg) between body z and world z of one attitude quaternion."""
+    w, x, y, z = (float(v) for v in q_wxyz)
+    return float(np.degrees(np.arccos(np.clip(1.0 - 2.0 * (x * x + y * y), -1.0, 1.0))))

@@ -104,7 +104,8 @@ class Autopilot:
         self.in_air_hold_failsafe = np.zeros(n, dtype=bool)
         self.failsafe_t_s = np.full(n, np.nan)
         self.low_batt_stage = np.zeros(n, dtype=int)
-        self.crash_reported = np.zeros(n, dtype=bool)
+        self.crash_reported = np.zeros(n, dtype=bool)  # the crash has been handled (disarmed)
+        self.crash_announced = np.zeros(n, dtype=bool)  # its CRITICAL STATUSTEXT has gone out (crash_event)
         # offboard setpoint state
         self.sp_q = quat.identity(n)
         self.sp_rates = np.zeros((n, 3))
@@ -136,6 +137,14 @@ class Autopilot:
 
     def _event(self, i: int, sev: int, text: str) -> None:
         self.events.append((i, sev, text[:50]))
+
+    def crash_event(self, i: int, text: str) -> None:
+        """Announce drone i's crash once (CRITICAL), with what it hit and how fast (the simulation
+        knows; e.g. "CRASH: collision with drone 4 at 3.1 m/s"). A crash nobody announced gets the
+        generic "CRASH: vehicle stopped" when the autopilot notices it."""
+        if not self.crash_announced[i]:
+            self.crash_announced[i] = True
+            self._event(i, SEV_CRITICAL, text)
 
     # ---- commands --------------------------------------------------------------------------
     def _prearm_failures(self, i: int) -> list[str]:
@@ -473,7 +482,7 @@ class Autopilot:
         for i in np.flatnonzero(ph.crashed & ~self.crash_reported):
             self.crash_reported[i] = True
             self.armed[i] = False
-            self._event(int(i), SEV_CRITICAL, "CRASH: vehicle stopped")
+            self.crash_event(int(i), "CRASH: vehicle stopped")
         p = self.p
         loss_t = p.per_drone("COM_OF_LOSS_T")
         off = (self.mode == FlightMode.OFFBOARD) & self.armed

@@ -211,9 +211,13 @@ class StateBatch:
 
 
 def heartbeat_values(custom_mode: int, armed: bool, crashed: bool) -> tuple:
-    """HEARTBEAT payload from the three fields it needs (the wall-clock keep-alive uses it directly)."""
+    """HEARTBEAT payload from the three fields it needs (the wall-clock keep-alive uses it directly).
+
+    system_status: EMERGENCY for a crashed drone (lost control of the airframe: PX4 has no crash
+    state; its CRITICAL means an armed vehicle in failsafe that still navigates, see
+    docs/mavlink.md), else ACTIVE when armed, STANDBY when disarmed (landed or not yet flown)."""
     if crashed:
-        status = M.MAV_STATE_CRITICAL
+        status = M.MAV_STATE_EMERGENCY
     elif armed:
         status = M.MAV_STATE_ACTIVE
     else:

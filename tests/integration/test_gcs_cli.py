@@ -20,8 +20,8 @@ pytestmark = pytest.mark.integration
 
 REPO = Path(__file__).resolve().parents[2]
 N = 3
-FIELDS = {"id", "online", "mode", "custom_mode", "armed", "pos_ned_m", "alt_m", "vel_ned_mps", "speed_mps",
-          "battery_pct", "heartbeat_age_s", "companion", "neighbours", "delivery_ratio"}
+FIELDS = {"id", "online", "state", "mode", "custom_mode", "armed", "system_status", "pos_ned_m", "alt_m",
+          "vel_ned_mps", "speed_mps", "battery_pct", "heartbeat_age_s", "companion", "neighbours", "delivery_ratio"}
 
 
 def _base_port() -> int:
@@ -86,6 +86,7 @@ def test_status_commands_params(sitl: int) -> None:
     for r in rows:
         assert set(r) == FIELDS
         assert r["online"] and r["mode"] in ("HOLD", "POSCTL") and r["armed"] is False
+        assert r["state"] == "DISARMED" and r["system_status"] == 3  # MAV_STATE_STANDBY
         assert r["companion"] is False and len(r["pos_ned_m"]) == 3
 
     r = gcs(base, "takeoff", "5")  # disarmed: refused with the autopilot's reason
@@ -93,7 +94,8 @@ def test_status_commands_params(sitl: int) -> None:
 
     r = gcs(base, "arm", "--drone", "all")
     assert r.returncode == 0, r.stdout + r.stderr
-    assert all(row["armed"] for row in status(base))
+    rows = status(base)
+    assert all(row["armed"] and row["state"] == "LANDED" for row in rows), rows  # armed, still on the ground
 
     r = gcs(base, "takeoff", "5")
     assert r.returncode == 0, r.stdout + r.stderr
@@ -105,6 +107,7 @@ def test_status_commands_params(sitl: int) -> None:
             break
         time.sleep(0.5)
     assert all(a is not None and abs(a - 5.0) < 0.5 for a in alts), alts
+    assert {row["state"] for row in status(base)} == {"FLYING"}
 
     r = gcs(base, "param", "set", "MPC_XY_VEL_MAX", "5.0", "--drone", "0-2")
     assert r.returncode == 0, r.stdout + r.stderr
