@@ -16,6 +16,7 @@ class Gcs:
                                                dialect="ardupilotmega")
         self.last: dict[str, object] = {}
         self.texts: list[str] = []
+        self.statustexts: list[tuple[int, str]] = []  # (severity, text)
         self._hb_t = 0.0
 
     def pump(self, duration_s: float = 0.0):
@@ -31,6 +32,7 @@ class Gcs:
                 self.last[m.get_type()] = m
                 if m.get_type() == "STATUSTEXT":
                     self.texts.append(m.text)
+                    self.statustexts.append((m.severity, m.text))
             if m is None and left <= 0:
                 return
 
