@@ -168,13 +168,15 @@ def cmd_up(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.progress import Progress
 
-    from fleet.launcher import FleetLauncher, default_procs, state_file
+    from fleet.launcher import FleetLauncher, default_procs, take_over_stale
 
     s = companion_settings(args)  # validate once here, before starting N processes
     n = s["n_drones"]
-    if state_file(args.fleet, args.base_port).exists():
-        print(f"fleet: error: a fleet {args.fleet!r} on base port {args.base_port} is already up "
-              f"({state_file(args.fleet, args.base_port)}); run `fleet down` first", file=sys.stderr)
+    # a live fleet (supervisor pid + start time) refuses; a stale state file is taken over with a
+    # warning and the orphaned hosts it or /proc names are stopped first
+    err = take_over_stale(args.fleet, args.base_port)
+    if err is not None:
+        print(f"fleet: error: {err}", file=sys.stderr)
         return 2
     run_dir = args.run_dir or Path("runs") / f"fleet-{args.fleet}-{time.strftime('%Y%m%d-%H%M%S')}"
     launcher = FleetLauncher(n, _forward_args(args), run_dir, args.fleet, args.base_port, args.procs)
@@ -197,6 +199,8 @@ def cmd_up(args: argparse.Namespace) -> int:
         if failed:
             for msg in launcher.check():
                 console.print(f"[red]{msg}")
+            for i, why in sorted(launcher.failures.items()):
+                console.print(f"[red]fleet: companion {i} FAILED: {why}")
             console.print(f"[red]fleet: {len(failed)} companion(s) not ready: {failed} (logs in {launcher.log_dir})")
             return 1
         console.print(f"fleet: {n} companions up ({s['controller']}) in {len(launcher.groups)} host process(es), "

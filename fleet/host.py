@@ -81,10 +81,18 @@ class HostConfig:
     log_every_s: float = 5.0
     record_dir: str | None = None  # companions/drone_<i>.jsonl: controller metrics at record_rate_hz (sim time)
     record_rate_hz: float = 10.0
+    # before READY: how long to wait for the simulator's truth and a neighbour, and how many times to
+    # retry the Zenoh link after that (see CompanionHost._check_links)
+    link_check_s: float = field(default_factory=lambda: float(os.environ.get("SWARM_LINK_CHECK_S", "5")))
+    link_retries: int = 1
 
     @property
     def host_id(self) -> int:
         return min(self.drone_ids)
+
+
+class StartupFailed(RuntimeError):
+    """Hosted drones that never heard what they need to fly (the simulator's truth, any neighbour)."""
 
 
 class HostedCompanion:
@@ -224,7 +232,7 @@ class CompanionHost:
         link = LinkParams.from_dict({"seed": cfg.seed, **cfg.link})
         zcfg = zenoh_config(cfg.base_port, 1 + cfg.host_id, cfg.zenoh_connect, cfg.zenoh_listen)
         self.bus = HostBus([c.drone_id for c in c0], cfg.n_drones, host_id=cfg.host_id, fleet=cfg.fleet, link=link,
-                           zenoh_config=zcfg)
+                           zenoh_config=zcfg, log=self.log)
         self._missions = self.bus.control_queue(mission_key(cfg.fleet))
         self._ack_pub = {c.drone_id: self.bus.publisher(ack_key(cfg.fleet, c.drone_id)) for c in c0}
         for c in c0:
@@ -241,11 +249,73 @@ class CompanionHost:
                        lambda c: None, lambda c: c.link.state.t_s >= 0)
         self._tick(self._due())
         self._answer()
+        self._check_links()
         for c in c0:
             c.log(f"READY controller={cfg.controller} mass={c.vehicle.mass_kg:.3f}kg "
                   f"thr_max={c.vehicle.max_thrust_N:.2f}N link={c.link.address} host={cfg.host_id}")
             if cfg.autostart:
                 c.agent.schedule_mission("autostart", None)
+
+    def _missing(self) -> dict[int, str]:
+        """What each hosted drone still lacks to be READY ({} when none lacks anything):
+        - the simulator's truth stream, when the radio needs it (finite range: without truth every
+          neighbour message is dropped, dropped_no_truth);
+        - any neighbour, when the drone is one of a whole fleet (`fleet up`: fleet_wait_s > 0; a lone
+          `fleet companion` cannot know whether the other drones have companions), the fleet has
+          other drones and its controller reads neighbours (`uses_neighbours`; hover without its
+          separation layer does not). Heard = a state message from another drone reached this
+          host's receiver (before the radio emulation: range and loss may rightly drop all of them
+          at first), or this host hears a peer host of the fleet (the hello handshake: the same
+          Zenoh link as the states; in a held clock no states flow after the first tick)."""
+        bus, cfg = self.bus, self.cfg
+        no_truth = not math.isinf(bus.link.range_m) and bus.receiver.truth.latest_t_s is None
+        peer_heard = any(drones for drones, _ in bus.peer_hello.values())
+        out = {}
+        for c in self.comps:
+            lacks = ["the simulator's ground truth (the radio range needs it)"] if no_truth else []
+            if (cfg.fleet_wait_s > 0 and cfg.n_drones > 1 and c.controller.uses_neighbours and not peer_heard
+                    and not any(n for j, n in enumerate(bus.counters(c.drone_id).links["sent"]) if j != c.drone_id)):
+                lacks.append("any neighbour's state")
+            if lacks:
+                out[c.drone_id] = " nor ".join(lacks)
+        return out
+
+    def _check_links(self) -> None:
+        """Before READY: wait (link_check_s) until no hosted drone lacks truth or neighbours
+        (`_missing`), retry the Zenoh link (link_retries times), then report the drones that still
+        lack them as FAILED (StartupFailed) instead of letting them fly blind. Nothing is delivered
+        meanwhile: the bus is drained at the first tick's sim time."""
+        cfg, bus = self.cfg, self.bus
+        attempts = 1 + max(0, cfg.link_retries)
+        for k in range(attempts):
+            deadline = time.monotonic() + cfg.link_check_s
+            while True:
+                bus.poll(self._tick_t)
+                missing = self._missing()
+                if not missing:
+                    return
+                if self.stopped:
+                    raise SystemExit(130)
+                if time.monotonic() > deadline:
+                    break
+                try:
+                    select.select([*self.by_fd, bus.wake_fd], [], [], 0.05)
+                except (InterruptedError, ValueError):
+                    pass
+                bus.drain_wake()
+                for c in self.comps:
+                    c.link.poll()  # keeps each link's heartbeat going
+            if k + 1 < attempts:
+                self.log(f"WARNING: drone(s) {sorted(missing)} heard no {missing[min(missing)]} over Zenoh within "
+                         f"{cfg.link_check_s:g} s: retrying the Zenoh link")
+                bus.reconnect()
+                if cfg.fleet_wait_s > 0:
+                    bus.wait_fleet(cfg.link_check_s)
+        by_id = {c.drone_id: c for c in self.comps}
+        for i, what in sorted(missing.items()):
+            by_id[i].log(f"FAILED heard no {what} over Zenoh ({attempts} attempt(s) of {cfg.link_check_s:g} s): "
+                         "not flying blind")
+        raise StartupFailed(f"drone(s) {sorted(missing)} heard no {missing[min(missing)]} over Zenoh")
 
     # ---- mission -------------------------------------------------------------------------
     def _handle_missions(self) -> None:
@@ -255,8 +325,7 @@ class CompanionHost:
                 cmd = decode_command(payload)
             except MissionError as exc:
                 self.bad_mission_commands += 1
-                if self.bad_mission_commands in (1, 10, 100) or self.bad_mission_commands % 1000 == 0:
-                    self.log(f"dropped bad mission command ({self.bad_mission_commands} so far): {exc}")
+                self.bus.bad_input.note("mission", exc.reason, str(exc))  # rate-limited summary lines
                 continue
             for c in self.comps:
                 done = self._handled.get(c.drone_id)
@@ -483,7 +552,8 @@ def set_parent_death_signal(sig: int = signal.SIGTERM) -> None:
 
 
 def run_host(cfg: HostConfig, parent_pid: int | None = None) -> int:
-    """Run a host until SIGTERM/SIGINT; exit code 3 when a drone never answered at start-up."""
+    """Run a host until SIGTERM/SIGINT; exit code 3 when a drone never answered at start-up, 4 when
+    one never heard the simulator's truth or any neighbour over Zenoh (`CompanionHost._check_links`)."""
     host = CompanionHost(cfg)
     phase = {"running": False}
 
@@ -505,6 +575,9 @@ def run_host(cfg: HostConfig, parent_pid: int | None = None) -> int:
     except LinkTimeout as exc:
         print(f"fleet host {cfg.host_id}: error: {exc}", file=sys.stderr, flush=True)
         return 3
+    except StartupFailed as exc:
+        print(f"fleet host {cfg.host_id}: error: {exc}", file=sys.stderr, flush=True)
+        return 4
     finally:
         host.close()
     return 0

@@ -4,11 +4,19 @@
 process per group (K = N is one process per drone, full isolation; the default is chosen for the
 machine, `default_procs`). Each host logs to RUN_DIR/logs/host_<first id>.log, one
 `[companion i] ...` line prefix per hosted drone, and `up()` waits until every drone has printed
-READY (or its host died, or the timeout passed). Hosts share the supervisor's session (so one
-CFS autogroup with the simulator, not one each) but have their own process groups, and die with
-the supervisor (PR_SET_PDEATHSIG). `supervise()` reports a crashed host with its exit code and
-last log lines and keeps the others flying. `down()` stops them all (SIGTERM, then SIGKILL). A
-state file lets `fleet down` in another terminal find the supervisor.
+READY (a host prints READY only once each drone heard the simulator's truth and a neighbour, or
+FAILED with what it lacks: fleet/host.py `_check_links`), or its host died, or the timeout passed.
+Hosts share the supervisor's session (so one CFS autogroup with the simulator, not one each) but
+have their own process groups, and die with the supervisor (PR_SET_PDEATHSIG). `check()` reports
+a crashed host with its exit code and last log lines and keeps the others flying. `down()` stops
+them all (SIGTERM, then SIGKILL).
+
+The state file (/tmp/swarm-sitl-fleet-<fleet>-<base port>.json) lets `fleet down` in another
+terminal find the supervisor and its hosts. Every pid in it comes with its start time (field 22
+of /proc/<pid>/stat), so a pid the kernel has since given to another process is not mistaken for
+ours: a state file whose supervisor is gone is stale, and `fleet up` takes it over with a
+warning. `fleet down` also finds orphans without any state file: `fleet host` processes of that
+fleet and base port whose supervisor (`--parent-pid`) is no longer their parent (`find_orphans`).
 """
 
 from __future__ import annotations
@@ -26,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 _READY = re.compile(r"^\[companion (\d+)\] READY", re.MULTILINE)
+_FAILED = re.compile(r"^\[companion (\d+)\] FAILED (.*)$", re.MULTILINE)
 
 
 def state_file(fleet: str, base_port: int) -> Path:
@@ -74,6 +83,166 @@ def ready_drones(log_dir: Path) -> set[int]:
     return out
 
 
+def failed_drones(log_dir: Path) -> dict[int, str]:
+    """Drones whose companion printed FAILED (never heard truth or a neighbour), with the reason."""
+    out: dict[int, str] = {}
+    for p in log_dir.glob("host_*.log"):
+        try:
+            out.update((int(i), why) for i, why in _FAILED.findall(p.read_text(errors="replace")))
+        except OSError:
+            pass
+    return out
+
+
+# ---- processes: pids with their start times, orphans -------------------------------------------
+def proc_start_time(pid: int) -> int | None:
+    """Start time of a live (non-zombie) process in clock ticks since boot (/proc/<pid>/stat field
+    22), or None. A pid plus its start time names one process for good: pids are reused."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    if fields[0] in ("Z", "X"):
+        return None
+    return int(fields[19])  # fields[0] is field 3 (state)
+
+
+def proc_ppid(pid: int) -> int | None:
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def is_running(pid: int, start_time: int | None) -> bool:
+    """pid is alive and is still the process that started at start_time (None: any start time)."""
+    st = proc_start_time(pid)
+    return st is not None and (start_time is None or st == start_time)
+
+
+def _flag(argv: list[str], name: str, default: str | None = None) -> str | None:
+    for k, a in enumerate(argv):
+        if a == name and k + 1 < len(argv):
+            return argv[k + 1]
+        if a.startswith(name + "="):
+            return a.split("=", 1)[1]
+    return default
+
+
+def find_orphans(fleet: str, base_port: int) -> list[int]:
+    """This user's `fleet host` processes of that fleet and base port whose supervisor is gone: started
+    with `--parent-pid P` (by `fleet up`) but P is no longer their parent. Found by /proc cmdlines, so
+    it needs no state file."""
+    from fleet.ports import DEFAULT_FLEET, DEFAULT_MAVLINK_BASE_PORT
+
+    out = []
+    me = os.getpid()
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit() or int(d.name) == me:
+            continue
+        try:
+            if d.stat().st_uid != os.getuid():
+                continue
+            argv = (d / "cmdline").read_bytes().decode(errors="replace").split("\0")
+        except OSError:
+            continue
+        if "fleet.cli" not in argv or "host" not in argv[argv.index("fleet.cli") + 1:argv.index("fleet.cli") + 2]:
+            continue
+        parent = _flag(argv, "--parent-pid")
+        if parent is None or _flag(argv, "--fleet", DEFAULT_FLEET) != fleet:
+            continue
+        if _flag(argv, "--base-port", str(DEFAULT_MAVLINK_BASE_PORT)) != str(base_port):
+            continue
+        pid = int(d.name)
+        if proc_ppid(pid) != int(parent) and proc_start_time(pid) is not None:
+            out.append(pid)
+    return sorted(out)
+
+
+def stop_pids(pids: list[int], grace_s: float = 5.0) -> list[int]:
+    """SIGTERM each (its process group when it leads one, as hosts do), SIGKILL what is left after
+    grace_s; returns the pids that were signalled. Start times are taken first so a reused pid is
+    never waited for or killed."""
+    started = {p: proc_start_time(p) for p in pids}
+    started = {p: st for p, st in started.items() if st is not None}
+
+    def signal_(pid: int, sig: int) -> None:
+        if not is_running(pid, started[pid]):
+            return
+        try:
+            if os.getpgid(pid) == pid:
+                os.killpg(pid, sig)
+            else:
+                os.kill(pid, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+    for p in started:
+        signal_(p, signal.SIGTERM)
+    deadline = time.monotonic() + grace_s
+    while any(is_running(p, st) for p, st in started.items()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    for p in started:
+        signal_(p, signal.SIGKILL)
+    return sorted(started)
+
+
+def read_state(fleet: str, base_port: int) -> dict | None:
+    """The state file as a dict; None when missing; {} when unreadable (a stale, broken file)."""
+    path = state_file(fleet, base_port)
+    try:
+        d = json.loads(path.read_text())
+        return d if isinstance(d, dict) else {}
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError):
+        return {}
+
+
+def supervisor_running(state: dict) -> bool:
+    """The state file's supervisor is alive and the very process that wrote it (pid + start time;
+    a file from before start times were recorded matches on the pid alone)."""
+    try:
+        pid = int(state["supervisor_pid"])
+    except (KeyError, TypeError, ValueError):
+        return False
+    st = state.get("supervisor_start")
+    return is_running(pid, None if st is None else int(st))
+
+
+def recorded_hosts(state: dict) -> list[int]:
+    """Host pids of a state file that are still the processes it recorded."""
+    out = []
+    for h in (state.get("hosts") or {}).values():
+        try:
+            pid, st = int(h["pid"]), h.get("start")
+        except (KeyError, TypeError, ValueError):
+            continue
+        if is_running(pid, None if st is None else int(st)):
+            out.append(pid)
+    return out
+
+
+def take_over_stale(fleet: str, base_port: int) -> str | None:
+    """`fleet up`: None when no fleet holds the state file or it is stale (then it is removed and its
+    orphans stopped; a warning is printed), else the error text (a live fleet holds it)."""
+    state = read_state(fleet, base_port)
+    path = state_file(fleet, base_port)
+    if state is not None and supervisor_running(state):
+        return (f"a fleet {fleet!r} on base port {base_port} is already up (supervisor pid "
+                f"{state['supervisor_pid']}, {path}); run `fleet down` first")
+    orphans = sorted(set(find_orphans(fleet, base_port)) | set(recorded_hosts(state or {})))
+    if state is not None:
+        print(f"fleet: warning: taking over the stale state file {path} (its supervisor pid "
+              f"{state.get('supervisor_pid', '?')} is not running)", file=sys.stderr, flush=True)
+        path.unlink(missing_ok=True)
+    if orphans:
+        print(f"fleet: warning: stopping orphaned companion host(s) of fleet {fleet!r} on base port {base_port}: "
+              f"pid(s) {orphans}", file=sys.stderr, flush=True)
+        stop_pids(orphans)
+    return None
+
+
 @dataclass
 class FleetLauncher:
     n_drones: int
@@ -85,6 +254,7 @@ class FleetLauncher:
     procs: dict[int, subprocess.Popen] = field(default_factory=dict)  # host id (first drone) -> process
     groups: dict[int, list[int]] = field(default_factory=dict)  # host id -> hosted drone ids
     reported: set[int] = field(default_factory=set)
+    failures: dict[int, str] = field(default_factory=dict)  # drone -> why its companion FAILED
 
     @property
     def log_dir(self) -> Path:
@@ -117,6 +287,8 @@ class FleetLauncher:
         pending = set(range(self.n_drones))
         while pending and time.monotonic() < deadline and not (should_stop is not None and should_stop()):
             pending -= ready_drones(self.log_dir)
+            self.failures.update(failed_drones(self.log_dir))
+            pending -= set(self.failures)
             for h, p in self.procs.items():
                 if p.poll() is not None:
                     pending -= set(self.groups[h])
@@ -124,13 +296,19 @@ class FleetLauncher:
                 progress(self.n_drones - len(pending), self.n_drones)
             if pending:
                 time.sleep(0.2)
+        self.failures.update(failed_drones(self.log_dir))
         dead = {i for h, p in self.procs.items() if p.poll() is not None for i in self.groups[h]}
-        return sorted(pending | dead)
+        return sorted(pending | dead | set(self.failures))
 
     def write_state(self) -> None:
-        state_file(self.fleet, self.base_port).write_text(json.dumps(
-            {"supervisor_pid": os.getpid(), "run_dir": str(self.run_dir),
-             "hosts": {str(h): {"pid": p.pid, "drones": self.groups[h]} for h, p in self.procs.items()}}))
+        path = state_file(self.fleet, self.base_port)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(
+            {"supervisor_pid": os.getpid(), "supervisor_start": proc_start_time(os.getpid()),
+             "fleet": self.fleet, "base_port": self.base_port, "run_dir": str(self.run_dir),
+             "hosts": {str(h): {"pid": p.pid, "start": proc_start_time(p.pid), "drones": self.groups[h]}
+                       for h, p in self.procs.items()}}))
+        tmp.replace(path)  # atomic: a reader never sees half a file
 
     def check(self) -> list[str]:
         """Messages for hosts that died since the last check (exit code, drones, last log lines)."""
@@ -163,10 +341,9 @@ class FleetLauncher:
                 except ProcessLookupError:
                     pass
                 p.wait(timeout=5)
-        try:
-            state_file(self.fleet, self.base_port).unlink()
-        except FileNotFoundError:
-            pass
+        state = read_state(self.fleet, self.base_port)
+        if state is not None and state.get("supervisor_pid") == os.getpid():  # only our own file
+            state_file(self.fleet, self.base_port).unlink(missing_ok=True)
 
 
 def host_pids(state: dict) -> list[int]:
@@ -175,24 +352,35 @@ def host_pids(state: dict) -> list[int]:
 
 
 def stop_from_state(fleet: str, base_port: int, timeout_s: float = 10.0) -> str:
-    """`fleet down`: ask the supervisor of a running `fleet up` to stop; returns a status line."""
+    """`fleet down`: ask the supervisor of a running `fleet up` to stop, then stop any orphaned host
+    of that fleet and base port (with no state file, a stale one, or one the supervisor left
+    behind); returns a status line. FileNotFoundError when there was nothing to stop."""
     path = state_file(fleet, base_port)
-    if not path.exists():
-        raise FileNotFoundError(f"no running fleet {fleet!r} on base port {base_port} ({path} not found)")
-    state = json.loads(path.read_text())
-    pid = int(state["supervisor_pid"])
-    try:
-        os.kill(pid, signal.SIGTERM)
-    except ProcessLookupError:
-        # supervisor gone: stop orphans directly
-        for cpid in host_pids(state):
-            try:
-                os.killpg(cpid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
+    state = read_state(fleet, base_port)
+    parts = []
+    if state is not None and supervisor_running(state):
+        pid = int(state["supervisor_pid"])
+        st = proc_start_time(pid)
+        try:
+            os.kill(pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+        deadline = time.monotonic() + timeout_s
+        while is_running(pid, st) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        if is_running(pid, st):
+            return f"supervisor {pid} did not stop within {timeout_s:g} s"
+        parts.append(f"fleet {fleet!r} stopped")
+    elif state is not None:
+        parts.append(f"supervisor {state.get('supervisor_pid', '?')} was not running; removed its stale state file")
+    orphans = sorted(set(find_orphans(fleet, base_port)) | set(recorded_hosts(state or {})))
+    if orphans:
+        stop_pids(orphans)
+        parts.append(f"stopped {len(orphans)} orphaned companion host(s) (pid(s) {orphans})")
+    read_after = read_state(fleet, base_port)
+    if read_after is not None and not supervisor_running(read_after):
         path.unlink(missing_ok=True)
-        return f"supervisor {pid} was not running; stopped its companion hosts"
-    deadline = time.monotonic() + timeout_s
-    while path.exists() and time.monotonic() < deadline:
-        time.sleep(0.1)
-    return f"fleet {fleet!r} stopped" if not path.exists() else f"supervisor {pid} did not stop within {timeout_s} s"
+    if not parts:
+        raise FileNotFoundError(f"no running fleet {fleet!r} on base port {base_port} ({path} not found, "
+                                "no orphaned companion host)")
+    return "; ".join(parts)
