@@ -251,10 +251,10 @@ class BatchRunner:
         for i, c in enumerate(self.controllers):
             groups.setdefault(type(c), []).append(i)
         self.groups = [(cls, idx, [self.controllers[i] for i in idx]) for cls, idx in groups.items()]
-        # bus_mode auto: a run whose controllers never read neighbours (hover) skips the radio
+        # bus_mode auto: a run whose controllers never read neighbours (hover with separation off) skips the radio
         # emulation (no receivers, publish, delivery, truth); trajectories are the same, the bus
         # counters are 0 and bus["emulated"] is False
-        self.bus_active = bool(runner.get("bus_mode", 0.0)) or any(cls.uses_neighbours for cls, _, _ in self.groups)
+        self.bus_active = bool(runner.get("bus_mode", 0.0)) or any(c.uses_neighbours for c in self.controllers)
         self.rx = HostReceiver(range(n), n, "batch", self.link) if self.bus_active else None
         self.bus_counters: list[BusCounters] = [self.rx.counters(i) for i in range(n)] if self.rx else []
         self.need_truth = math.isfinite(self.link.range_m) and self.bus_active

@@ -71,8 +71,9 @@ class Controller:
 
     name: ClassVar[str] = ""
     block_size: ClassVar[int] = 0
-    # False for a law that never reads its neighbour list (e.g. hover): the batch runner then
-    # need not emulate the radio for it (bus_mode "auto"); the companion still publishes.
+    # False for a law that never reads its neighbour list (e.g. hover with its separation layer
+    # off; an instance may override the class's value): the batch runner then need not emulate the
+    # radio for it (bus_mode "auto"); the companion still publishes.
     uses_neighbours: ClassVar[bool] = True
 
     def __init__(self, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo) -> None:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from fleet.batch import BatchResult, run_batch
-from fleet.controllers.consensus import slot_offsets
+from fleet.controllers.consensus import drone_slots
 from fleet.scenario import parse_scenario
 
 
@@ -31,7 +31,7 @@ def test_consensus_ring_converges(ring5: BatchResult) -> None:
     assert res.times[-1] == pytest.approx(res.mission_start_t_s + 20.0, abs=0.05)
     assert res.sim_metrics["collisions"] == 0
     p = res.pos[-1]
-    err = np.linalg.norm(p - p.mean(axis=0) - slot_offsets(5, 6.0), axis=1)
+    err = np.linalg.norm(p - p.mean(axis=0) - drone_slots(5, {"radius_m": 6.0}), axis=1)
     assert np.all(err < 0.5), err
     m = res.to_metrics()
     assert m["n_drones"] == 5 and m["collisions"] == 0
@@ -71,8 +71,9 @@ def test_full_dropout_delivers_nothing() -> None:
 
 
 def test_bus_auto_skips_the_radio_for_hover_without_changing_trajectories() -> None:
+    """hover with the separation layer off never reads neighbours: bus_mode auto skips the radio."""
     sc = parse_scenario({"fleet": {"n_drones": 4, "duration_s": 2.0, "seed": 3}, "world": {"kind": "empty"},
-                         "controller": {"name": "hover"}})
+                         "controller": {"name": "hover", "params": {"separation": False}}})
     a = run_batch(sc, takeoff_alt_m=2.0)
     b = run_batch(sc, takeoff_alt_m=2.0, overrides={"bus_mode": 1})
     np.testing.assert_array_equal(a.pos, b.pos)
