@@ -439,8 +439,7 @@ class CompanionHost:
                                              mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_MAIN_OFFBOARD, 0,
                                              0, 0, 0, 0)
             cmd = a.last_command
-            c.link.mav.set_attitude_target_send(int(round(s.t_s * 1000)), c.link.sysid, 1, cmd.type_mask,
-                                                cmd.q_wxyz.tolist(), *cmd.rates_body_radps.tolist(), cmd.thrust_01)
+            c.link.send_attitude_target(s.t_s, cmd.q_wxyz, cmd.thrust_01, cmd.rates_body_radps, cmd.type_mask)
 
     def _gathering(self, due: list[HostedCompanion]) -> bool:
         """True while a tick should wait for the rest of its drones' telemetry (up to GATHER_S of wall

@@ -18,6 +18,8 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
+from simulator.mavlink.framing import Encoder, FrameFilter, reset_parse_buffer  # noqa: E402 - pure MAVLink framing
+
 EARTH_RADIUS_M = 6378137.0  # same flat-earth model as the simulator's GLOBAL_POSITION_INT
 MAV_COMP_ID_ONBOARD_COMPUTER = 191
 PX4_MAIN_OFFBOARD, PX4_MAIN_AUTO, PX4_SUB_LOITER = 6, 4, 3
@@ -34,6 +36,14 @@ QUIET_STREAMS = (  # telemetry a companion does not use: slowed (not stopped: a 
     mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU, mavlink2.MAVLINK_MSG_ID_GPS_RAW_INT, mavlink2.MAVLINK_MSG_ID_VFR_HUD,
     mavlink2.MAVLINK_MSG_ID_ALTITUDE,
 )
+
+
+_LPN_ID = mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+_AQ_ID = mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+# the two messages that arrive every control tick: decoded with struct (a third of a host's CPU in pymavlink)
+_TELEMETRY_FILTER = FrameFilter((mavlink2.MAVLink_local_position_ned_message,
+                                 mavlink2.MAVLink_attitude_quaternion_message))
+_SAT = mavlink2.MAVLink_set_attitude_target_message
 
 
 class LinkTimeout(RuntimeError):
@@ -79,7 +89,10 @@ class VehicleLink:
         if signing_key is not None:
             self.conn.setup_signing(signing_key, sign_outgoing=True)
         self.mav = self.conn.mav
+        self.encoder = Encoder(self.mav)  # shares pymavlink's sequence numbers (and signing, if set up)
         self.state = VehicleState()
+        self.rx_parse_errors = 0  # corrupt or truncated datagrams (dropped)
+        self._fast_rx = signing_key is None  # a signed link leaves every frame to pymavlink's signature check
         self.acks: dict[int, int] = {}
         self.params: dict[str, float] = {}
         self.statustext: list[str] = []
@@ -91,17 +104,50 @@ class VehicleLink:
         return self.conn.port.fileno()
 
     def poll(self) -> int:
-        """Drain every pending message; returns how many were handled."""
+        """Drain every pending datagram; returns how many messages were handled.
+
+        Unsigned LOCAL_POSITION_NED and ATTITUDE_QUATERNION frames are decoded with struct
+        (`FrameFilter`), everything else (and every frame of a signed link) by pymavlink.
+        """
         n = 0
+        sock, mav = self.conn.port, self.mav
+        sysid = self.sysid
+        s = self.state
         while True:
             try:
-                msg = self.conn.recv_match(blocking=False)
-            except Exception:  # noqa: BLE001 - a corrupt datagram must not stop the companion
-                continue
-            if msg is None:
+                data = sock.recv(65535)
+            except BlockingIOError:
                 break
-            n += 1
-            self._handle(msg)
+            except OSError:  # e.g. ECONNREFUSED from an ICMP port-unreachable: nothing to read
+                break
+            if not data:
+                break
+            fast, rest = _TELEMETRY_FILTER.split(data) if self._fast_rx else ((), data)
+            for msg_id, src_sys, src_comp, v in fast:
+                if src_sys != sysid or src_comp != 1:
+                    continue
+                n += 1
+                if msg_id == _LPN_ID:
+                    s.t_s = v[0] / 1000.0
+                    s.pos_ned_m = np.array(v[1:4])
+                    s.vel_ned_mps = np.array(v[4:7])
+                else:
+                    s.quat_wxyz = np.array(v[1:5])
+                    s.omega_body_radps = np.array(v[5:8])
+            if rest:
+                try:
+                    msgs = mav.parse_buffer(rest) or []
+                except Exception:  # noqa: BLE001 - a corrupt datagram must not stop the companion
+                    msgs = [None]
+                if mav.buf_len() > 0:  # a truncated frame: counted, never glued to the next datagram
+                    self.rx_parse_errors += 1
+                    reset_parse_buffer(mav)
+                for msg in msgs:
+                    if msg is None or msg.get_type() == "BAD_DATA":
+                        self.rx_parse_errors += 1
+                        continue
+                    n += 1
+                    self._handle(msg)
         now = time.monotonic()
         if now - self._last_hb_sent >= 1.0:
             self._last_hb_sent = now
@@ -173,16 +219,12 @@ class VehicleLink:
         return out
 
     # ---- sending -------------------------------------------------------------------------
-    def send_attitude_target(self, t_s: float, q_wxyz: np.ndarray, thrust_01: float,
-                             body_rates_radps: np.ndarray | None = None) -> None:
-        mask = 0
-        rates = body_rates_radps
-        if rates is None:
-            mask |= 1 | 2 | 4
-            rates = np.zeros(3)
-        self.mav.set_attitude_target_send(int(round(t_s * 1000)), self.sysid, 1, mask,
-                                          [float(x) for x in q_wxyz], float(rates[0]), float(rates[1]),
-                                          float(rates[2]), float(thrust_01))
+    def send_attitude_target(self, t_s: float, q_wxyz: np.ndarray, thrust_01: float, rates_body_radps: np.ndarray,
+                             type_mask: int) -> None:
+        """SET_ATTITUDE_TARGET stamped with sim time t_s (the lockstep barrier matches it to its tick)."""
+        # wire order: time_boot_ms, q[4], body roll/pitch/yaw rate, thrust, target system/component, type_mask
+        self.conn.write(self.encoder.pack(_SAT, (int(round(t_s * 1000)), *q_wxyz.tolist(), *rates_body_radps.tolist(),
+                                                 float(thrust_01), self.sysid, 1, int(type_mask))))
 
     def set_message_interval(self, msg_id: int, rate_hz: float | None) -> None:
         interval = -1 if rate_hz is None or rate_hz <= 0 else int(1e6 / rate_hz)

@@ -26,7 +26,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from simulator.autopilot.api import MavResult
 from simulator.mavlink import commands
 from simulator.mavlink.commands import CommandRequest, Outcome
-from simulator.mavlink.framing import Encoder, Parser, crc16, payload_of
+from simulator.mavlink.framing import Encoder, FrameFilter, Parser, payload_of
 from simulator.mavlink.params_protocol import ParamTable, decode_name, decode_set_value
 from simulator.mavlink.telemetry import (
     MSG_CLASS,
@@ -80,9 +80,7 @@ MAX_DATAGRAMS_PER_POLL = 2000  # per socket per poll() call
 KEEPALIVE_CHECK_S = 0.05  # wall: how often poll() looks for drones whose keep-alive heartbeat is due
 NO_ANSWER_MS = -1  # answer_ms(): no accepted SET_ATTITUDE_TARGET yet
 _SAT = M.MAVLink_set_attitude_target_message
-_SAT_ID = bytes((M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET & 0xFF, M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET >> 8, 0))
-_SAT_EXTRA = bytes((_SAT.crc_extra,))
-_SAT_SIZE = _SAT.unpacker.size
+_SAT_FILTER = FrameFilter((_SAT,))
 
 
 def expand_output(template: str, i: int) -> tuple[str, int]:
@@ -430,12 +428,10 @@ class MavlinkEndpoints:
 
         Returns False (caller falls back to pymavlink) for anything else or a bad CRC.
         """
-        plen = data[1]
-        if len(data) != plen + 12 or data[2] != 0 or data[7:10] != _SAT_ID:
+        fast, rest = _SAT_FILTER.split(data)
+        if rest or len(fast) != 1:
             return False
-        if crc16(data[1 : 10 + plen] + _SAT_EXTRA) != int.from_bytes(data[10 + plen : 12 + plen], "little"):
-            return False
-        v = _SAT.unpacker.unpack(data[10 : 10 + plen].ljust(_SAT_SIZE, b"\x00")[:_SAT_SIZE])
+        v = fast[0][3]
         c = d.counters
         c["rx_frames"] += 1
         self._register(d, addr)

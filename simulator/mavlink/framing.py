@@ -4,6 +4,9 @@ Dialect: ardupilotmega (includes common). `Link` is a pymavlink `MAVLink` object
 parse incoming bytes and as the sequence/signing state for outgoing frames. `Encoder.pack()`
 builds a frame from a message class and a tuple of payload values in wire order (struct order
 of `cls.unpacker`), which is ~3x cheaper than building a pymavlink message object and packing it.
+`FrameFilter` is the receiving twin: it takes the unsigned MAVLink 2 frames of a few hot message
+types out of a datagram (CRC checked, decoded with struct) and leaves the rest to pymavlink. Both
+the simulator's endpoints and the companions use them (pure MAVLink, no simulator state).
 """
 
 from __future__ import annotations
@@ -67,10 +70,15 @@ class Parser(mavlink2.MAVLink):
 
     def reset_buffer(self) -> None:
         """Drop any partial frame (each UDP datagram is parsed on its own)."""
-        self.buf = bytearray()
-        self.buf_index = 0
-        self.expected_length = mavlink2.HEADER_LEN_V1 + 2
-        self.have_prefix_error = False
+        reset_parse_buffer(self)
+
+
+def reset_parse_buffer(mav: mavlink2.MAVLink) -> None:
+    """Drop a pymavlink parser's partial frame: a UDP datagram never continues in the next one."""
+    mav.buf = bytearray()
+    mav.buf_index = 0
+    mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+    mav.have_prefix_error = False
 
 
 class Encoder:
@@ -115,6 +123,42 @@ class Encoder:
     def pack_raw(self, cls: type[mavlink2.MAVLink_message], payload: bytes) -> bytes:
         """Frame for an already packed payload (e.g. PARAM_VALUE with a byte-wise int32)."""
         return self._frame(cls.id, cls.crc_extra, payload)
+
+
+class FrameFilter:
+    """Decodes the unsigned MAVLink 2 frames of a few message types with struct, skipping pymavlink.
+
+    `split(data)` walks one datagram frame by frame and returns ``(fast, rest)``: `fast` lists
+    ``(msg_id, sysid, compid, values)`` for every CRC-valid unsigned frame of a wanted type, values
+    in `cls.unpacker` order (the payload's MAVLink 2 zero truncation undone); `rest` is the bytes of
+    every other frame, in order, for pymavlink (signed frames, other types, bad CRCs, MAVLink 1,
+    garbage, a truncated tail), so nothing is lost and nothing invalid is decoded here.
+    """
+
+    def __init__(self, classes: tuple[type[mavlink2.MAVLink_message], ...]) -> None:
+        self._types = {cls.id: (bytes((cls.crc_extra,)), cls.unpacker, cls.unpacker.size) for cls in classes}
+
+    def split(self, data: bytes) -> tuple[list[tuple[int, int, int, tuple[Any, ...]]], bytes]:
+        fast: list[tuple[int, int, int, tuple[Any, ...]]] = []
+        rest: list[bytes] = []
+        i, n, types = 0, len(data), self._types
+        while i < n:
+            if data[i] != 253 or n - i < 12:  # MAVLink 1, garbage or a truncated header: pymavlink's job
+                rest.append(data[i:])
+                break
+            plen, incompat = data[i + 1], data[i + 2]
+            end = i + 12 + plen + (13 if incompat & 1 else 0)
+            msg_id = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
+            t = types.get(msg_id) if incompat == 0 and end <= n else None
+            if t is not None and crc16(data[i + 1 : i + 10 + plen] + t[0]) == (data[end - 2] | data[end - 1] << 8):
+                size = t[2]
+                body = data[i + 10 : i + 10 + plen]
+                fast.append((msg_id, data[i + 5], data[i + 6],
+                             t[1].unpack(body.ljust(size, b"\x00") if plen < size else body[:size])))
+            else:
+                rest.append(data[i : min(end, n)])
+            i = end
+        return fast, b"".join(rest)
 
 
 def payload_of(msg: mavlink2.MAVLink_message) -> bytes:

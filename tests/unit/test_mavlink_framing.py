@@ -12,7 +12,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from simulator.autopilot.api import LandedState, VehicleSnapshot
 from simulator.autopilot.params import ParamDef, ParamStore
 from simulator.mavlink.endpoint import expand_output
-from simulator.mavlink.framing import Encoder, Parser
+from simulator.mavlink.framing import Encoder, FrameFilter, Parser
 from simulator.mavlink.params_protocol import ParamTable, decode_set_value
 from simulator.mavlink.telemetry import MSG_CLASS, STATE_BUILDERS, Origin, StateBatch, sensor_payloads
 from simulator.sensors.noise import SensorModel
@@ -111,3 +111,39 @@ def test_expand_output_and_sensor_validation():
         sensor_payloads("next_ring", np.full(8, np.inf), 0.0, o, None)
     (cls, vals), = sensor_payloads("next_ring", np.array([3.0, 4.0, 0, 1, 0, 0, 0, 0.8]), 0.0, o, [0.0, 0.0, 0.0])
     assert cls is M.MAVLink_landing_target_message and vals[3] == pytest.approx(5.0)
+
+
+def _frames_of_mixed_datagram() -> tuple[bytes, list]:
+    """A datagram as the simulator sends one: hot and other frames, a bad CRC, a signed frame, garbage."""
+    tx = Parser(None, 3, 1)
+    lpn = tx.local_position_ned_encode(1234, 1.5, -2.0, -10.0, 0.1, 0.0, -0.2).pack(tx)
+    aq = tx.attitude_quaternion_encode(1234, 0.9, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0).pack(tx)  # zero-truncated
+    hb = tx.heartbeat_encode(2, 12, 0, 0, 4).pack(tx)
+    bad = bytearray(tx.local_position_ned_encode(1, 9.0, 9.0, 9.0, 0, 0, 0).pack(tx))
+    bad[-1] ^= 0xFF
+    signer = Parser(None, 3, 1)
+    signer.signing.secret_key, signer.signing.sign_outgoing = bytes(32), True
+    signed = signer.local_position_ned_encode(7, 7.0, 7.0, 7.0, 0, 0, 0).pack(signer)
+    return bytes(lpn + hb + aq + bad + signed + b"\x01\x02garbage"), [lpn, aq, hb, bytes(bad), signed]
+
+
+def test_frame_filter_decodes_hot_frames_like_pymavlink_and_leaves_the_rest():
+    data, (lpn, aq, hb, bad, signed) = _frames_of_mixed_datagram()
+    filt = FrameFilter((M.MAVLink_local_position_ned_message, M.MAVLink_attitude_quaternion_message))
+    fast, rest = filt.split(data)
+    assert [f[:3] for f in fast] == [(M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 3, 1),
+                                     (M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 3, 1)]
+    rx = Parser(None, 1, 1)
+    ref_lpn, ref_aq = rx.parse_buffer(lpn)[0], rx.parse_buffer(aq)[0]
+    assert fast[0][3] == tuple(getattr(ref_lpn, k) for k in ref_lpn.ordered_fieldnames)
+    assert fast[1][3][:8] == tuple(getattr(ref_aq, k) for k in ref_aq.ordered_fieldnames[:8])
+    assert rest == hb + bad + signed + b"\x01\x02garbage"  # in order, nothing dropped
+
+
+@pytest.mark.parametrize("cut", [1, 5, 11, 20])
+def test_frame_filter_never_decodes_a_truncated_frame(cut):
+    tx = Parser(None, 3, 1)
+    frame = tx.local_position_ned_encode(1, 1.0, 2.0, 3.0, 0, 0, 0).pack(tx)
+    filt = FrameFilter((M.MAVLink_local_position_ned_message,))
+    fast, rest = filt.split(frame[:-cut])
+    assert fast == [] and rest == frame[:-cut]
