@@ -75,7 +75,9 @@ def slot_offsets(n: int, radius_m: float, layout: str = "ring", min_spacing_m: f
         return np.stack([np.zeros(n), east, np.zeros(n)], axis=1)
     if layout != "ring":
         raise ValueError(f"consensus: layout must be 'ring', 'grid' or 'line', got {layout!r}")
-    r = radius_m if n < 2 else max(radius_m, min_spacing_m / (2.0 * math.sin(math.pi / n)))
+    if n < 2:  # one slot: the centre
+        return np.zeros((n, 3))
+    r = max(radius_m, min_spacing_m / (2.0 * math.sin(math.pi / n)))
     ang = 2 * np.pi * np.arange(n) / n
     return np.stack([r * np.cos(ang), r * np.sin(ang), np.zeros(n)], axis=1)
 

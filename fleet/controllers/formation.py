@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from fleet.control.accel_to_attitude import accel_to_attitude
+from fleet.control.separation import SeparationParams, separation_fields, separation_for
 from fleet.controllers.base import Controller, Neighbour, Observation, Setpoint, VehicleInfo, register
 from fleet.planners.bspline import FitReport, LeaderTrajectory, SplineConfig, fit_trajectory
 from fleet.planners.qlearning import QLearningConfig, QLearningPlanner, TrainResult
@@ -78,6 +79,11 @@ SCENARIO_SCHEMA: dict[str, tuple[str, tuple[float, float] | None, Any, str]] = {
                            "Q-learning iterations per second of sim time while replanning (0: all in one call)"),
     "replan_hold_tau_s": ("float", (0.1, 60.0), 1.0, "the leader reference slows with this time constant while "
                           "a replan is in progress (s)"),
+    # the shared short-range separation layer (fleet/control/separation.py), off by default: the
+    # paper's inter-drone repulsion (kappa_drone, R_s/R_p_drone_m) is the law's own
+    "separation": ("bool", None, False, "short-range separation layer (fleet/control/separation.py)"),
+    **{k: ("float", (f.min, f.max), f.default, f.doc) for k, f in separation_fields(False).items()
+       if k != "separation"},
     "world": ("table", None, {}, "grid world config (GridWorld keys; its `map` is the prior map)"),
     "planner": ("table", None, {}, "Q-learning parameters (QLearningConfig fields)"),
     "spline": ("table", None, {}, "B-spline/timing parameters (SplineConfig fields)"),
@@ -314,6 +320,7 @@ class FormationController(Controller):
         self._err = np.zeros(3)
         self._min_obs = math.inf
         self._gain = {k: self._per_drone(self.p[k]) for k in ("gamma1", "gamma2", "a_i0")}
+        self.sep = SeparationParams.from_params(self.p, default_on=False)
 
     def _per_drone(self, v: float | np.ndarray) -> float:
         a = np.atleast_1d(np.asarray(v, dtype=float))
@@ -507,6 +514,8 @@ class FormationController(Controller):
         if fn > pr["repulsion_max_mps2"]:
             f *= pr["repulsion_max_mps2"] / fn
         u = u + f
+        if self.sep.active and neighbours:
+            u = u + separation_for(t, self.drone_id, pos, vel, neighbours, self.sep)
         if pr["leader_accel_ff"]:
             u = u + a0
         un = np.linalg.norm(u)

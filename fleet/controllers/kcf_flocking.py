@@ -27,6 +27,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from fleet.control.accel_to_attitude import attitude_fast, attitude_fast_batch
+from fleet.control.separation import SeparationParams, separation_accel, separation_fields
 from fleet.controllers.base import Controller, Neighbour, Observation, Setpoint, VehicleInfo, register
 from fleet.controllers.flocking import FlockingParams, flocking_accel_batch, flocking_accel_one
 from fleet.estimators.kcf import KalmanConsensusFilter, pack_rows_many, step_arrays_batch
@@ -66,6 +67,9 @@ KCF_SCHEMA: dict[str, Field] = {
     "max_tilt_deg": Field("float", 45.0, 0.0, 89.0),
     "min_thrust_01": Field("float", 0.0, 0.0, 1.0),
     "dt_s": Field("float", 0.02, 1e-4, 1.0, doc="step assumed at the first tick"),
+    # the shared short-range separation layer, off by default: the paper's law has none
+    # (separation_max_age_s is not used: the neighbours are the flocking law's, neighbour_max_age_s)
+    **separation_fields(default_on=False),
 }
 register_controller_schema("kcf", KCF_SCHEMA)
 
@@ -240,6 +244,7 @@ class KcfFlockingController(Controller):
         super().__init__(drone_id, n_drones, p, vehicle)
         self.p = p
         self.flock = FlockingParams.from_mapping(p)
+        self.sep = SeparationParams.from_params(p, default_on=False)
         self.kcf = KalmanConsensusFilter(
             q_psd=p["q_psd"],
             r_meas=np.repeat([p["r_q"], p["r_p"], p["r_u"]], 3),
@@ -325,6 +330,8 @@ class KcfFlockingController(Controller):
         vel = np.asarray(obs.vel_ned_mps, dtype=float)
         self.gamma = self._gamma(t, pos, x_hat)
         u = flocking_accel_one(pos, vel, qj, pj, x_hat[:3], x_hat[3:6], x_hat[6:9], self.gamma, self.flock)
+        if self.sep.active and len(qj):
+            u = u + separation_accel(pos, vel, np.zeros(len(qj), dtype=np.int64), qj, pj, self.sep)[0]
         return self._attitude(u)
 
     @classmethod
@@ -391,6 +398,12 @@ class KcfFlockingController(Controller):
             dist = np.sqrt(np.matmul(d[:, None, :], d[:, :, None])[:, 0, 0])
             gamma = np.where(init & (dist <= p["R_max_m"]), 1.0, 0.0)
         u = flocking_accel_batch(pos, vel, qj, pj, k_fl, x_hat[:, :3], x_hat[:, 3:6], x_hat[:, 6:9], gamma, c0.flock)
+        if c0.sep.active and ok.any():
+            with np.errstate(invalid="ignore"):
+                q_ok_rows = qa[ok] + pa[ok] * age[ok, None]
+            sep = separation_accel(pos, vel, owner[ok], q_ok_rows, pa[ok], c0.sep)
+            has = np.bincount(owner[ok], minlength=nb) > 0  # the scalar path adds only with neighbours
+            u = np.where(has[:, None], u + sep, u)
         veh = [c.vehicle for c in ctrls]
         tmax = np.array([v.max_thrust_N for v in veh])
         q, thr, ulim = attitude_fast_batch(u, p["yaw_rad"], np.array([v.mass_kg for v in veh]), tmax,

@@ -51,6 +51,7 @@ from typing import Any, ClassVar
 import numpy as np
 from scipy.linalg import solve_continuous_are, solve_discrete_are
 
+from fleet.control.separation import SeparationParams, separation_fields, separation_for
 from fleet.controllers.base import Controller, Neighbour, Observation, Setpoint, VehicleInfo, register
 from fleet.controllers.lqr_model import (
     IDX_E,
@@ -112,6 +113,11 @@ SCENARIO_SCHEMA: dict[str, tuple[str, float | None, float | None, Any]] = {
     # multi-drone only: a drone out of the race holds finish_spread_m * (i // 2 + 1) to the left
     # (even i) or right (odd i) of its last carrot, clear of the course's finish line (m)
     "finish_spread_m": ("float", 0.0, 50.0, 3.0),
+    # the shared short-range separation layer (fleet/control/separation.py), off by default (the
+    # paper's repulsion above is the race's own); its acceleration a enters as a position-reference
+    # shift a * 1 s^2, capped at separation_radius_m
+    "separation": ("bool", None, None, False),
+    **{k: ("float", f.min, f.max, f.default) for k, f in separation_fields(False).items() if k != "separation"},
 }
 
 # The paper's three racers (Table 1). It gives numbers only for Qwak (the finalized weights);
@@ -122,6 +128,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "kupo": {"name": "Kupo", "eta": 1.0, "rho": 2.0, "speed_mps": 0.8},
 }
 
+SEPARATION_SHIFT_S2 = 1.0  # separation acceleration (m/s^2) -> position-reference shift (m)
 BLOCK_SIZE = 7  # [p_hat (3) NED m, v_hat (3) NED m/s, next ring index (-1 if none)]
 
 
@@ -141,6 +148,10 @@ def validate_params(params: Mapping[str, Any], where: str = "controller") -> dic
         if kind == "str":
             if not isinstance(val, str):
                 raise LqrParamError(f"{name}: expected a string, got {val!r}")
+        elif kind == "bool":
+            if not isinstance(val, bool | np.bool_):
+                raise LqrParamError(f"{name}: expected true or false, got {val!r}")
+            val = bool(val)
         elif kind == "float":
             if isinstance(val, bool) or not isinstance(val, int | float) or not math.isfinite(val):
                 raise LqrParamError(f"{name}: expected a finite number, got {val!r}")
@@ -189,6 +200,8 @@ def scenario_fields() -> dict[str, Any]:
         if kind == "str":
             choices = ("discrete", "continuous") if key == "lqr_design" else None
             out[key] = Field("str", default, choices=choices)
+        elif kind == "bool":
+            out[key] = Field("bool", default)
         else:
             out[key] = Field(kind, list(default) if isinstance(default, list) else default, lo, hi)
     return out
@@ -363,6 +376,7 @@ class LqrRaceController(Controller):
         self.A, self.B, self.C, self.K, self.L = d["A"], d["B"], d["C"], d["K"], d["L"]
         self.observer = HeadingObserver(self.A, self.B, self.C, self.L)
         self.u_e = np.array([self.body.hover_thrust_N, 0.0, 0.0, 0.0])
+        self.sep = SeparationParams.from_params(p, default_on=False)
         self.max_thrust_N = float(vehicle.max_thrust_N)
         self.x_hat: np.ndarray | None = None
         self.x_ref = np.zeros(N_X)
@@ -452,6 +466,13 @@ class LqrRaceController(Controller):
         norm = float(np.linalg.norm(shift))
         if norm > self.p["rep_max_shift_m"]:
             shift *= self.p["rep_max_shift_m"] / norm
+        if self.sep.active and neighbours:
+            a_sep = separation_for(obs.t_s, self.drone_id, p_hat, x_hat[IDX_V], neighbours, self.sep)
+            sep_shift = a_sep * SEPARATION_SHIFT_S2
+            norm = float(np.linalg.norm(sep_shift))
+            if norm > self.sep.radius_m:
+                sep_shift *= self.sep.radius_m / norm
+            shift = shift + sep_shift
         x_ref[IDX_P] = p_ref + shift
         x_ref[IDX_V] = v_ref
         x_ref[8] = yaw_ref

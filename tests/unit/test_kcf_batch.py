@@ -80,7 +80,8 @@ def _assert_same(a: Controller, b: Controller) -> None:
 
 @pytest.mark.parametrize("seed,n,params", [(0, 12, PARAMS), (1, 7, {}), (2, 20, {"potential": "near"}),
                                             (3, 9, {"coupling_dt_s": 0.02, "gamma_mode": "sensed"}),
-                                            (4, 5, {"gamma_mode": "always", "mu": 0.0})])
+                                            (4, 5, {"gamma_mode": "always", "mu": 0.0}),
+                                            (5, 12, {"separation": True, "separation_radius_m": 30.0})])
 def test_update_batch_equals_update_loop(seed: int, n: int, params: dict) -> None:
     rng = np.random.default_rng(seed)
     ref = [make_controller("kcf", i, n, {**PARAMS, **params}, VEH) for i in range(n)]
