@@ -95,6 +95,12 @@ class StartupFailed(RuntimeError):
     """Hosted drones that never heard what they need to fly (the simulator's truth, any neighbour)."""
 
 
+def _num(v: float) -> float | None:
+    """A record value: 6 decimals, None for NaN/inf (JSON has no NaN). Python floats: 50 drones x 10 Hz."""
+    v = float(v)
+    return round(v, 6) if math.isfinite(v) else None
+
+
 class HostedCompanion:
     """One drone's companion inside a host: its link, its agent (controller + decisions), its record."""
 
@@ -134,16 +140,13 @@ class HostedCompanion:
             return
         self.next_record_t_s = t + 1.0 / self.cfg.record_rate_hz
 
-        def num(v: float) -> float | None:
-            return round(float(v), 6) if np.isfinite(v) else None
-
         ctrl = self.controller
         rec = {"t_s": round(t, 4), "mission": self.agent.mission_active, "offboard": self.link.state.offboard,
-               "ctrl_s": num(self.ctrl_time_s[-1]) if self.ctrl_time_s else None,
-               "metrics": {k: num(v) for k, v in ctrl.metrics().items()},
-               "block": [num(x) for x in np.asarray(ctrl.block(), dtype=float).ravel()]}
+               "ctrl_s": _num(self.ctrl_time_s[-1]) if self.ctrl_time_s else None,
+               "metrics": {k: _num(v) for k, v in ctrl.metrics().items()},
+               "block": list(map(_num, np.asarray(ctrl.block(), dtype=float).ravel().tolist()))}
         if sp.accel_cmd_ned_mps2 is not None:
-            rec["accel_cmd_ned_mps2"] = [num(x) for x in np.ravel(sp.accel_cmd_ned_mps2)]
+            rec["accel_cmd_ned_mps2"] = list(map(_num, np.ravel(sp.accel_cmd_ned_mps2).tolist()))
         self._record.write(json.dumps(rec, separators=(",", ":")) + "\n")
 
     def close_record(self) -> None:
@@ -564,7 +567,8 @@ def run_host(cfg: HostConfig, parent_pid: int | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     if parent_pid is not None:
-        set_parent_death_signal()
+        if not os.environ.get("SWARM_TEST_NO_PDEATHSIG"):  # tests: a host that outlives its supervisor
+            set_parent_death_signal()
         if os.getppid() != parent_pid:  # the supervisor died before prctl took effect
             return 1
     try:

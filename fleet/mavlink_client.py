@@ -40,9 +40,20 @@ QUIET_STREAMS = (  # telemetry a companion does not use: slowed (not stopped: a 
 
 _LPN_ID = mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 _AQ_ID = mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
-# the two messages that arrive every control tick: decoded with struct (a third of a host's CPU in pymavlink)
+_FT_ID = mavlink2.MAVLINK_MSG_ID_FOLLOW_TARGET
+# what `VehicleLink._handle` reads; every other message (ATTITUDE, HIGHRES_IMU, ... for a stock GCS)
+# is skipped unparsed
+HANDLED_MSG_IDS = frozenset((
+    _LPN_ID, _AQ_ID, _FT_ID, mavlink2.MAVLINK_MSG_ID_HEARTBEAT, mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+    mavlink2.MAVLINK_MSG_ID_HOME_POSITION, mavlink2.MAVLINK_MSG_ID_COMMAND_ACK, mavlink2.MAVLINK_MSG_ID_PARAM_VALUE,
+    mavlink2.MAVLINK_MSG_ID_STATUSTEXT, mavlink2.MAVLINK_MSG_ID_LANDING_TARGET,
+    mavlink2.MAVLINK_MSG_ID_OBSTACLE_DISTANCE_3D))
+# the messages that arrive every control tick (and the leader sensor): decoded with struct, as pymavlink
+# was a third of a host's CPU
 _TELEMETRY_FILTER = FrameFilter((mavlink2.MAVLink_local_position_ned_message,
-                                 mavlink2.MAVLink_attitude_quaternion_message))
+                                 mavlink2.MAVLink_attitude_quaternion_message,
+                                 mavlink2.MAVLink_follow_target_message),
+                                ignore=frozenset(mavlink2.mavlink_map) - HANDLED_MSG_IDS)
 _SAT = mavlink2.MAVLink_set_attitude_target_message
 
 
@@ -131,9 +142,11 @@ class VehicleLink:
                     s.t_s = v[0] / 1000.0
                     s.pos_ned_m = np.array(v[1:4])
                     s.vel_ned_mps = np.array(v[4:7])
-                else:
+                elif msg_id == _AQ_ID:
                     s.quat_wxyz = np.array(v[1:5])
                     s.omega_body_radps = np.array(v[5:8])
+                else:  # FOLLOW_TARGET: timestamp, custom_state, lat, lon, alt, vel[3], acc[3], ...
+                    self._follow_target(v[2], v[3], v[4], v[5:8], v[8:11], v[0])
             if rest:
                 try:
                     msgs = mav.parse_buffer(rest) or []
@@ -186,8 +199,8 @@ class VehicleLink:
         elif t == "STATUSTEXT":
             self.statustext.append(msg.text)
             del self.statustext[:-50]
-        elif t == "FOLLOW_TARGET":
-            self._follow_target(msg)
+        elif t == "FOLLOW_TARGET":  # only from a signed link (else the fast path in poll)
+            self._follow_target(msg.lat, msg.lon, msg.alt, msg.vel, msg.acc, msg.timestamp)
         elif t == "LANDING_TARGET":
             ring = [msg.x, msg.y, msg.z, *msg.q, msg.size_x, msg.target_num]
             self._sensor("next_ring", np.array(ring, dtype=float), msg.time_usec / 1e6)
@@ -199,16 +212,18 @@ class VehicleLink:
             self.state.sensors[kind] = value
             self.state.sensor_t_s[kind] = t_s
 
-    def _follow_target(self, msg) -> None:  # noqa: ANN001
+    def _follow_target(self, lat_e7: int, lon_e7: int, alt_m: float, vel: tuple, acc: tuple,
+                       timestamp_ms: int) -> None:
+        """The leader sensor z_i = [q, p, u] in NED from FOLLOW_TARGET (needs HOME_POSITION first)."""
         s = self.state
         if s.origin_lat_deg is None:
             return
-        north = math.radians(msg.lat / 1e7 - s.origin_lat_deg) * EARTH_RADIUS_M
-        east = math.radians(msg.lon / 1e7 - s.origin_lon_deg) * EARTH_RADIUS_M * math.cos(
+        north = math.radians(lat_e7 / 1e7 - s.origin_lat_deg) * EARTH_RADIUS_M
+        east = math.radians(lon_e7 / 1e7 - s.origin_lon_deg) * EARTH_RADIUS_M * math.cos(
             math.radians(s.origin_lat_deg))
-        down = s.origin_alt_m - msg.alt
-        z = np.array([north, east, down, *msg.vel, *msg.acc], dtype=float)
-        self._sensor("leader", z, msg.timestamp / 1000.0)
+        down = s.origin_alt_m - alt_m
+        z = np.array([north, east, down, *vel, *acc], dtype=float)
+        self._sensor("leader", z, timestamp_ms / 1000.0)
 
     def sensors_at(self, t_s: float, max_age_s: float = 0.25) -> dict[str, np.ndarray]:
         """World sensor readings no older than max_age_s at sim time t_s."""

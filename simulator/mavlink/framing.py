@@ -132,11 +132,16 @@ class FrameFilter:
     ``(msg_id, sysid, compid, values)`` for every CRC-valid unsigned frame of a wanted type, values
     in `cls.unpacker` order (the payload's MAVLink 2 zero truncation undone); `rest` is the bytes of
     every other frame, in order, for pymavlink (signed frames, other types, bad CRCs, MAVLink 1,
-    garbage, a truncated tail), so nothing is lost and nothing invalid is decoded here.
+    garbage, a truncated tail), so nothing is lost and nothing invalid is decoded here. Complete
+    unsigned frames whose id is in `ignore` (messages the receiver has no use for) are skipped
+    without a CRC check and counted in `ignored`.
     """
 
-    def __init__(self, classes: tuple[type[mavlink2.MAVLink_message], ...]) -> None:
+    def __init__(self, classes: tuple[type[mavlink2.MAVLink_message], ...], ignore: frozenset[int] = frozenset()
+                 ) -> None:
         self._types = {cls.id: (bytes((cls.crc_extra,)), cls.unpacker, cls.unpacker.size) for cls in classes}
+        self._ignore = ignore - self._types.keys()
+        self.ignored = 0
 
     def split(self, data: bytes) -> tuple[list[tuple[int, int, int, tuple[Any, ...]]], bytes]:
         fast: list[tuple[int, int, int, tuple[Any, ...]]] = []
@@ -150,7 +155,9 @@ class FrameFilter:
             end = i + 12 + plen + (13 if incompat & 1 else 0)
             msg_id = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
             t = types.get(msg_id) if incompat == 0 and end <= n else None
-            if t is not None and crc16(data[i + 1 : i + 10 + plen] + t[0]) == (data[end - 2] | data[end - 1] << 8):
+            if t is None and msg_id in self._ignore and incompat == 0 and end <= n:
+                self.ignored += 1
+            elif t is not None and crc16(data[i + 1 : i + 10 + plen] + t[0]) == (data[end - 2] | data[end - 1] << 8):
                 size = t[2]
                 body = data[i + 10 : i + 10 + plen]
                 fast.append((msg_id, data[i + 5], data[i + 6],

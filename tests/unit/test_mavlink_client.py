@@ -72,3 +72,22 @@ def test_send_attitude_target_is_the_pymavlink_frame(link_and_drone):
     np.testing.assert_allclose(m.q, q, rtol=1e-6)
     np.testing.assert_allclose([m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate, m.thrust],
                                [0.0, 0.1, 0.0, 0.55], rtol=1e-6)
+
+
+def test_leader_sensor_and_skipped_streams(link_and_drone):
+    link, drone, addr = link_and_drone
+    tx = Parser(None, 3, 1)
+    home = tx.home_position_encode(471234567, 85432100, 400000, 10.0, -5.0, 0.0, [1, 0, 0, 0], 0, 0, 0)
+    ft = tx.follow_target_encode(2040, 7, 471240000, 85440000, 395.5, [1.0, -2.0, 0.5], [0.1, 0.2, 0.3],
+                                 [1, 0, 0, 0], [0, 0, 0], [0, 0, 0], 0)
+    att = tx.attitude_encode(2040, 0.1, 0.2, 0.3, 0, 0, 0)  # a stream a companion does not read
+    drone.sendto(home.pack(tx), addr)
+    assert _recv_all(link) == 1
+    drone.sendto(att.pack(tx) + ft.pack(tx), addr)
+    assert _recv_all(link) == 1  # the attitude frame is skipped unparsed
+    fast = link.state.sensors["leader"].copy()
+    ref = Parser(None, 1, 1).parse_buffer(ft.pack(Parser(None, 3, 1)))[0]
+    link._follow_target(ref.lat, ref.lon, ref.alt, ref.vel, ref.acc, ref.timestamp)  # pymavlink's decode
+    np.testing.assert_array_equal(fast, link.state.sensors["leader"])
+    assert link.state.sensor_t_s["leader"] == 2.04
+    assert np.all(np.isfinite(fast)) and abs(fast[2] - (400.0 + 0.0 - 395.5)) < 1e-9  # down = origin alt - alt
