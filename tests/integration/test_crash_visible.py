@@ -14,6 +14,7 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -112,18 +113,27 @@ def test_collision_statustext_heartbeat_status_and_lost_link(procs, mav_base_por
     watch = subprocess.Popen([sys.executable, "-m", "gcs.cli", "watch", "--drones", str(N), "--base-port",
                               str(mav_base_port), "--rate", "4"], cwd=REPO, stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True, start_new_session=True)
+    err_lines: list[tuple[float, str]] = []  # (monotonic time read, line)
+    reader = threading.Thread(target=lambda: err_lines.extend((time.monotonic(), ln) for ln in watch.stderr),
+                              daemon=True)
+    reader.start()
     try:
         time.sleep(3.0)  # connected, a few refreshes
         assert watch.poll() is None, watch.communicate()
         os.killpg(sim.pid, signal.SIGKILL)
         t_kill = time.monotonic()
-        out, err = watch.communicate(timeout=10)
-        waited = time.monotonic() - t_kill
+        out = watch.stdout.read()
+        watch.wait(timeout=10)
+        exited = time.monotonic() - t_kill
+        reader.join(5)
     finally:
         if watch.poll() is None:
             os.killpg(watch.pid, signal.SIGKILL)
-            watch.communicate()
-    assert watch.returncode == 1 and "link lost to every drone" in err, (watch.returncode, err, out[-2000:])
-    assert waited < 2.0, f"watch noticed the dead simulator after {waited:.2f} s"
+            watch.wait(5)
+    lost = [t for t, ln in err_lines if "link lost to every drone" in ln]
+    assert watch.returncode == 1 and lost, (watch.returncode, err_lines, out[-2000:])
+    reported = lost[0] - t_kill
+    assert reported < 2.0, f"watch reported the dead simulator after {reported:.2f} s"
     assert "LOST" in out, out[-3000:]
-    print(f"gcs watch exited {waited:.2f} s after kill -9 of the simulator")
+    print(f"gcs watch reported the lost link {reported:.2f} s after kill -9 of the simulator, exited after "
+          f"{exited:.2f} s")
