@@ -185,10 +185,14 @@ def run(args: argparse.Namespace) -> int:
                                                     _percentiles(runner.stats.setpoint_age_s[
                                                         runner.stats.steady_from:])),
                         "mavlink": {i + 1: endpoints.counters(i) for i in range(args.drones)}})
-        if recorder is not None:
-            recorder.save()
-        if args.out:
-            (args.out / "sim_metrics.json").write_text(json.dumps(metrics, indent=2))
+        try:
+            if recorder is not None:
+                recorder.save()
+            if args.out:
+                (args.out / "sim_metrics.json").write_text(json.dumps(metrics, indent=2))
+        except OSError as exc:  # disk full, read-only run directory: say so, keep the summary line
+            print(f"sitl: error: cannot write the run directory {args.out}: {exc}", file=sys.stderr)
+            code = 1
         print(f"sitl: stopped at t={sim.t_s:.2f} s sim, {wall:.2f} s wall (x{metrics['real_time_factor']:.2f}), "
               f"{metrics['collisions']} collision(s)", flush=True)
     return code

@@ -2,6 +2,10 @@
 
 Samples true state and the world's truth at a fixed sim-time rate and writes RUN_DIR/truth.npz
 atomically (temp file + rename), periodically and at exit, so a crash loses at most one period.
+The periodic writes run in a background thread: compressing a long 50-drone record takes about a
+second, which in the loop stalled real-time runs (setpoint age spikes) and lockstep ticks alike.
+A write that fails (disk full, read-only run directory) is reported once on stderr and retried at
+the next period; the simulator keeps flying.
 Arrays: t_s (k,), pos_ned_m (k,n,3), vel_ned_mps (k,n,3), quat_wxyz (k,n,4), armed (k,n), mode (k,n),
 crashed (k,n), torque_disturbance_body_Nm (k,n,3) (the true D_i), eso_disturbance_Nm (k,n,3) when the
 ESO attitude controller runs, and world_<name> for each array in World.truth() (e.g. world_leader_state (k,9)).
@@ -10,6 +14,8 @@ ESO attitude controller runs, and world_<name> for each array in World.truth() (
 from __future__ import annotations
 
 import os
+import sys
+import threading
 import time
 from pathlib import Path
 
@@ -27,6 +33,8 @@ class TruthRecorder:
         self._next_t = 0.0
         self._next_save = time.monotonic() + save_every_s
         self.series: dict[str, list[np.ndarray]] = {}
+        self.write_errors = 0
+        self._writer: threading.Thread | None = None
 
     def _add(self, name: str, value: np.ndarray) -> None:
         self.series.setdefault(name, []).append(np.array(value, copy=True))
@@ -53,13 +61,39 @@ class TruthRecorder:
             self._add(f"world_{k}", np.asarray(v, dtype=float))
         if time.monotonic() >= self._next_save:
             self._next_save = time.monotonic() + self.save_every_s
-            self.save()
+            self.save_in_background()
+
+    def _snapshot(self) -> dict[str, list[np.ndarray]]:
+        return {k: list(v) for k, v in self.series.items()}  # the sample arrays are never modified
+
+    def save_in_background(self) -> None:
+        """Write what is recorded so far in a thread; skipped while the previous write still runs."""
+        if self._writer is not None and self._writer.is_alive():
+            return
+        self._writer = threading.Thread(target=self._write_reporting, args=(self._snapshot(),), daemon=True,
+                                        name="truth-writer")
+        self._writer.start()
 
     def save(self) -> None:
-        if not self.series:
+        """Write everything now (at exit), after any background write; raises OSError on failure."""
+        if self._writer is not None:
+            self._writer.join()
+        self._write(self._snapshot())
+
+    def _write_reporting(self, series: dict[str, list[np.ndarray]]) -> None:
+        try:
+            self._write(series)
+        except OSError as exc:
+            self.write_errors += 1
+            if self.write_errors == 1:
+                print(f"sitl: error: cannot write {self.path}: {exc}; still flying, retrying every "
+                      f"{self.save_every_s:g} s", file=sys.stderr, flush=True)
+
+    def _write(self, series: dict[str, list[np.ndarray]]) -> None:
+        if not series:
             return
         arrays = {}
-        for k, v in self.series.items():
+        for k, v in series.items():
             try:
                 arrays[k] = np.stack(v)
             except ValueError:  # ragged world truth (e.g. sets of sensed obstacles): keep as object array

@@ -1,0 +1,43 @@
+"""TruthRecorder: periodic writes off the loop thread, a clear error (and no crash) when the run
+directory cannot be written, and a final save that holds every sample."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from simulator.recorder import TruthRecorder
+from simulator.sim import Simulation
+
+
+def _fly(rec: TruthRecorder, sim: Simulation, steps: int) -> None:
+    for _ in range(steps):
+        sim.step()
+        rec.sample()
+
+
+def test_background_writes_then_final_save_holds_every_sample(tmp_path):
+    sim = Simulation(2)
+    rec = TruthRecorder(sim, tmp_path / "truth.npz", rate_hz=50.0, save_every_s=0.0)  # write at every sample
+    _fly(rec, sim, 50)
+    assert rec._writer is not None  # periodic writes went to the background thread
+    rec.save()
+    with np.load(tmp_path / "truth.npz") as z:
+        assert z["pos_ned_m"].shape[1:] == (2, 3)
+        assert len(z["t_s"]) == len(rec.series["t_s"]) >= 5
+        np.testing.assert_array_equal(z["t_s"], np.stack(rec.series["t_s"]))
+
+
+def test_unwritable_run_dir_is_reported_once_and_the_loop_keeps_going(tmp_path, capsys):
+    run_dir = tmp_path / "gone"  # never created: every write fails with an OSError, as on a full disk
+    sim = Simulation(1)
+    rec = TruthRecorder(sim, run_dir / "truth.npz", rate_hz=50.0, save_every_s=0.0)
+    for _ in range(5):
+        _fly(rec, sim, 10)
+        if rec._writer is not None:
+            rec._writer.join()
+    assert rec.write_errors >= 2
+    assert capsys.readouterr().err.count("cannot write") == 1
+    with pytest.raises(OSError):
+        rec.save()
+    assert len(rec.series["t_s"]) >= 5  # what was recorded is still held
