@@ -179,6 +179,7 @@ def stop_pids(pids: list[int], grace_s: float = 5.0) -> list[int]:
 
     for p in started:
         signal_(p, signal.SIGTERM)
+        signal_(p, signal.SIGCONT)  # a stopped orphan must run to act on its SIGTERM
     deadline = time.monotonic() + grace_s
     while any(is_running(p, st) for p, st in started.items()) and time.monotonic() < deadline:
         time.sleep(0.05)

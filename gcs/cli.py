@@ -323,9 +323,15 @@ def cmd_watch(args: argparse.Namespace) -> int:
 
     try:
         with LinkSet(ids, args.base_port) as links, Live(console=_console(), auto_refresh=False) as live:
+            from gcs.rejects import LinkCounters
+
+            counters, next_counters = LinkCounters(links), 0.0  # MAVLink reject counts, every 2 s
             for ln in links:
                 ln.send_heartbeat()
             while True:
+                if time.monotonic() >= next_counters:
+                    counters.request()
+                    next_counters = time.monotonic() + 2.0
                 t_end = time.monotonic() + period
                 n_alerts = sum(len(ln.alerts) for ln in links)
                 was_lost = {ln.drone_id for ln in links if link_lost(ln)}
@@ -335,7 +341,7 @@ def cmd_watch(args: argparse.Namespace) -> int:
                             or {ln.drone_id for ln in links if link_lost(ln)} != was_lost):
                         break
                 now = time.monotonic()
-                rows = [row(ln, poller.stats, now) for ln in links]
+                rows = [row(ln, poller.stats, now, counters) for ln in links]
                 fig = swarm_figures(rows)
                 live_n = sum(r["state"] not in ("OFFLINE", "LOST") for r in rows)
                 lost = [r["id"] for r in rows if r["state"] == "LOST"]

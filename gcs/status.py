@@ -16,7 +16,7 @@ from simulator.autopilot import modes
 
 JSON_FIELDS = ("id", "online", "state", "mode", "custom_mode", "armed", "system_status", "pos_ned_m", "alt_m",
                "vel_ned_mps", "speed_mps", "battery_pct", "heartbeat_age_s", "companion", "neighbours",
-               "delivery_ratio")
+               "delivery_ratio", "rejected_mavlink", "rejected_bus", "rejected")
 LANDED = {0: "?", 1: "ground", 2: "air", 3: "takeoff", 4: "landing"}
 # wall seconds without any message after which a drone that was online counts as LOST: the
 # endpoint streams at 50 Hz and sends a keep-alive HEARTBEAT after 1 s without one (a held or
@@ -105,8 +105,10 @@ def companion_figures(i: int, stats: dict[int, dict]) -> tuple[bool, int | None,
     return True, neighbours, ratio
 
 
-def row(ln: DroneLink, stats: dict[int, dict], now: float | None = None) -> dict[str, Any]:
-    """One drone's status row (see JSON_FIELDS / docs/gcs.md)."""
+def row(ln: DroneLink, stats: dict[int, dict], now: float | None = None, counters: Any = None) -> dict[str, Any]:
+    """One drone's status row (see JSON_FIELDS / docs/gcs.md); counters: a gcs.rejects.LinkCounters."""
+    from gcs.rejects import rejected_fields
+
     now = time.monotonic() if now is None else now
     s = ln.state
     online = s.heartbeat_wall_s > 0
@@ -131,6 +133,7 @@ def row(ln: DroneLink, stats: dict[int, dict], now: float | None = None) -> dict
         "companion": comp,
         "neighbours": nbrs,
         "delivery_ratio": ratio,
+        **rejected_fields(ln.drone_id, stats, counters),
     }
 
 
@@ -162,7 +165,8 @@ def table(rows: list[dict[str, Any]], title: str = "") -> Any:
     from rich.text import Text
 
     t = Table(title=title or None)
-    for col in ("id", "state", "mode", "armed", "pos NED (m)", "m/s", "batt%", "hb s", "comp", "nbrs", "dlv"):
+    for col in ("id", "state", "mode", "armed", "pos NED (m)", "m/s", "batt%", "hb s", "comp", "nbrs", "dlv",
+                "rej mav/bus"):
         t.add_column(col, justify="left" if col in ("state", "mode", "pos NED (m)") else "right", no_wrap=True)
     for r in rows:
         style = None if r["online"] else "red"
@@ -170,7 +174,8 @@ def table(rows: list[dict[str, Any]], title: str = "") -> Any:
                   _fmt(r["mode"]) if r["online"] else "-", _fmt(r["armed"]),
                   _fmt(r["pos_ned_m"]), _fmt(r["speed_mps"], ".2f"), _fmt(r["battery_pct"], ".0f"),
                   _fmt(r["heartbeat_age_s"], ".1f"), _fmt(r["companion"]), _fmt(r["neighbours"]),
-                  _fmt(r["delivery_ratio"], ".1%"), style=style)
+                  _fmt(r["delivery_ratio"], ".1%"),
+                  f"{_fmt(r.get('rejected_mavlink'))}/{_fmt(r.get('rejected_bus'))}", style=style)
     return t
 
 
@@ -216,9 +221,14 @@ def gather(links: LinkSet, fleet: str, n: int, base_port: int, settle_s: float =
 
     th = threading.Thread(target=get_stats, daemon=True)
     th.start()
-    # wait for position and battery (SYS_STATUS is 1 Hz) from every online drone, at most settle_s
+    from gcs.rejects import LinkCounters
+
+    counters = LinkCounters(links)
+    counters.request()
+    # wait for position, battery (SYS_STATUS is 1 Hz) and the reject counters from every online drone,
+    # at most settle_s
     links.wait_until(lambda: all(ln.state.pos_ned_m and ln.state.battery_pct is not None
-                                 and ln.state.landed_state is not None
+                                 and ln.state.landed_state is not None and counters.complete(ln.drone_id)
                                  for ln in links if ln.state.heartbeat_wall_s > 0), settle_s)
     th.join(stats_timeout_s + 2.5)
-    return [row(ln, result) for ln in links]
+    return [row(ln, result, counters=counters) for ln in links]

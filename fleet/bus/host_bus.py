@@ -234,12 +234,15 @@ class HostBus:
         self.say_hello()
         return True
 
-    def control_queue(self, key: str, maxlen: int = 256) -> deque:
+    def control_queue(self, key: str, maxlen: int = 256, name: str | None = None) -> deque:
         """Subscribe to a low-rate control key: samples' payload bytes land in the returned deque
-        (oldest dropped past maxlen) and wake the loop."""
+        (oldest dropped past maxlen, counted as bad input `name`/queue_full: a flood) and wake the loop."""
         q: deque = deque(maxlen=maxlen)
+        source = name or key.rsplit("/", 1)[-1]
 
         def on_sample(sample: zenoh.Sample) -> None:
+            if len(q) == maxlen:
+                self._count_async(source, "queue_full")
             q.append(sample.payload.to_bytes())
             self._wake()
 
