@@ -44,15 +44,21 @@ class Swarm:
         raise AssertionError(f"timed out waiting for {what}: {rows}")
 
 
-def start_mission(procs, swarm: Swarm, scenario: Path, run_dir: Path, *sim_args: str, alt_m: float = 5.0,
-                  fleet_args: tuple[str, ...] = ()):
-    """Lockstep `sitl run` + `fleet up --scenario`, arm, take off to alt_m, mission start, all OFFBOARD.
+def start_mission(procs, swarm: Swarm, scenario: Path | str, run_dir: Path, *sim_args: str, alt_m: float = 5.0,
+                  fleet_args: tuple[str, ...] = (), lockstep: bool = True):
+    """`sitl run` (lockstep unless told otherwise) + `fleet up`, arm, take off to alt_m, mission start,
+    all OFFBOARD.
 
+    scenario: a scenario TOML (`fleet up --scenario FILE`, `gcs mission start FILE`) or a controller
+    name (`fleet up --controller NAME`, `gcs mission start NAME`: the README's by-hand flow).
     Returns the simulator and fleet processes (procs stops them at teardown)."""
+    clock = ("--lockstep",) if lockstep else ()
     sim = procs.start("sitl", "-m", "simulator.cli", "run", "--drones", str(swarm.n), "--base-port", str(swarm.base),
-                      "--lockstep", "--fleet", swarm.fleet, "--out", str(run_dir), *sim_args)
+                      *clock, "--fleet", swarm.fleet, "--out", str(run_dir), *sim_args)
     procs.wait_log(sim, "sitl:", 30)
-    up = procs.start("fleet", "-m", "fleet.cli", "up", "--scenario", str(scenario), "--base-port", str(swarm.base),
+    source = ("--scenario", str(scenario)) if isinstance(scenario, Path) else ("--controller", scenario,
+                                                                              "--drones", str(swarm.n))
+    up = procs.start("fleet", "-m", "fleet.cli", "up", *source, "--base-port", str(swarm.base),
                      "--fleet", swarm.fleet, "--run-dir", str(run_dir), *fleet_args)
     procs.wait_log(up, "companions up", 90)
     assert swarm.gcs("arm").returncode == 0

@@ -1,5 +1,5 @@
 """Simulator + 5 real companions (consensus over Zenoh, one host process each) in lockstep; kill -9 one;
-compare with batch."""
+compare with batch. And the README's by-hand flow as written (real time, default ring): no collision."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from fleet.batch import run_batch
-from fleet.controllers.consensus import slot_offsets
+from fleet.controllers.consensus import drone_slots, slot_offsets
 from tests.integration.fleetflow import Swarm, start_mission
 
 pytestmark = pytest.mark.integration
@@ -74,6 +74,35 @@ def test_consensus_fleet_lockstep_kill_and_batch_agreement(procs, mav_base_port,
     sitl_centroid = (pos - slot_offsets(N, 5.0, "grid")).mean(axis=0)
     batch_centroid = (res.pos[-1] - slot_offsets(N, 5.0, "grid")).mean(axis=0)
     assert np.linalg.norm(sitl_centroid - batch_centroid) < 1.0, (sitl_centroid, batch_centroid)
+
+
+def test_readme_flow_flies_to_the_ring_without_collision(procs, mav_base_port, tmp_path, record_property):
+    """README "Running the pieces by hand" as written: `sitl run --drones 5 --world empty` (real time),
+    `fleet up --drones 5 --controller consensus`, `gcs arm`, `gcs takeoff 10`, `gcs mission start
+    consensus`. Issue 12: drones 0 and 4 crossed paths to their ring slots and collided within 20 s.
+    Now: 0 collisions, the ring formed, and the closest approach stays near the assignment's bound."""
+    swarm = Swarm(mav_base_port, f"r{os.getpid()}", N, procs.env)
+    sim, _ = start_mission(procs, swarm, "consensus", tmp_path, "--world", "empty", alt_m=10.0, lockstep=False)
+    slots = drone_slots(N, {})  # the default ring, as every companion assigned it
+
+    def ring_err(rows: list[dict]) -> np.ndarray:
+        pos = np.array([r["pos_ned_m"] for r in rows])
+        rel = pos - slots
+        return np.linalg.norm(rel - rel.mean(axis=0), axis=1)
+
+    rows = swarm.wait_status(lambda rows: bool(np.all(ring_err(rows) < 0.7)), 60, "the ring")
+    time.sleep(10)  # hold it a while (the collision of issue 12 came within 20 s of the start)
+    rows = swarm.status()
+    assert np.all(ring_err(rows) < 0.7), ring_err(rows)
+    assert all(r["mode"] == "OFFBOARD" and r["armed"] for r in rows), rows
+    assert np.allclose([r["alt_m"] for r in rows], 10.0, atol=0.7)
+    sim.send_signal(signal.SIGINT)
+    sim.wait(timeout=30)
+    metrics = json.loads((tmp_path / "sim_metrics.json").read_text())
+    record_property("min_distance_m", metrics["min_distance_m"])
+    print(f"README flow: {metrics['collisions']} collision(s), min distance {metrics['min_distance_m']} m")
+    assert metrics["collisions"] == 0, metrics["collision_events"]
+    assert metrics["min_distance_m"] > 1.5  # synchronised paths keep >= 2.12 m; tracking error aside
 
 
 def test_companion_without_drone_times_out_clearly(mav_base_port, zenoh_env):
