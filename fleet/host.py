@@ -266,19 +266,22 @@ class CompanionHost:
         - any neighbour, when the drone is one of a whole fleet (`fleet up`: fleet_wait_s > 0; a lone
           `fleet companion` cannot know whether the other drones have companions), the fleet has
           other drones and its controller reads neighbours (`uses_neighbours`; hover without its
-          separation layer does not). Heard = a state message from another drone reached this
-          host's receiver (before the radio emulation: range and loss may rightly drop all of them
-          at first), or this host hears a peer host of the fleet (the hello handshake: the same
-          Zenoh link as the states; in a held clock no states flow after the first tick)."""
+          separation layer does not). Heard = this host hosts another drone too (its own session
+          delivers their states: no link to fail), or it hears a peer host of the fleet (the hello
+          handshake: the same Zenoh link as the states; in a held clock no states flow after the
+          first tick, and some controllers publish none before their mission: KCF), or a state
+          message from another drone reached this host (before the radio emulation: range and
+          loss may rightly drop all of them at first). So in practice the check bites on hosts
+          of one drone (`--procs N`), the layout in which a drone once flew blind."""
         bus, cfg = self.bus, self.cfg
         no_truth = not math.isinf(bus.link.range_m) and bus.receiver.truth.latest_t_s is None
-        peer_heard = any(drones for drones, _ in bus.peer_hello.values())
+        peer_heard = len(self.comps) > 1 or any(drones for drones, _ in bus.peer_hello.values())
         out = {}
         for c in self.comps:
-            lacks = ["the simulator's ground truth (the radio range needs it)"] if no_truth else []
+            lacks = ["ground truth from the simulator (the radio range needs it)"] if no_truth else []
             if (cfg.fleet_wait_s > 0 and cfg.n_drones > 1 and c.controller.uses_neighbours and not peer_heard
                     and not any(n for j, n in enumerate(bus.counters(c.drone_id).links["sent"]) if j != c.drone_id)):
-                lacks.append("any neighbour's state")
+                lacks.append("neighbour (no other drone's state, no peer host)")
             if lacks:
                 out[c.drone_id] = " nor ".join(lacks)
         return out
@@ -316,7 +319,7 @@ class CompanionHost:
                     bus.wait_fleet(cfg.link_check_s)
         by_id = {c.drone_id: c for c in self.comps}
         for i, what in sorted(missing.items()):
-            by_id[i].log(f"FAILED heard no {what} over Zenoh ({attempts} attempt(s) of {cfg.link_check_s:g} s): "
+            by_id[i].log(f"FAILED: heard no {what} over Zenoh in {attempts} attempt(s) of {cfg.link_check_s:g} s; "
                          "not flying blind")
         raise StartupFailed(f"drone(s) {sorted(missing)} heard no {missing[min(missing)]} over Zenoh")
 

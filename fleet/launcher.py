@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 _READY = re.compile(r"^\[companion (\d+)\] READY", re.MULTILINE)
-_FAILED = re.compile(r"^\[companion (\d+)\] FAILED (.*)$", re.MULTILINE)
+_FAILED = re.compile(r"^\[companion (\d+)\] FAILED:? (.*)$", re.MULTILINE)
 
 
 def state_file(fleet: str, base_port: int) -> Path:
