@@ -134,25 +134,35 @@ def neighbour_rows(t_s: Sequence[float], own_ids: Sequence[int], neighbours: Seq
     """Flat (owner (M,), pos (M, 3), vel (M, 3)) rows from B drones' neighbour lists, for separation_accel.
 
     A neighbour counts if it is not the drone itself, its message is at most max_age_s old and its
-    position and velocity are 3 finite numbers; its position is extrapolated by its age."""
-    owner: list[int] = []
-    ps: list[np.ndarray] = []
-    vs: list[np.ndarray] = []
-    for b, (t, me, nbs) in enumerate(zip(t_s, own_ids, neighbours, strict=True)):
-        for nb in nbs:
-            age = t - nb.t_s
-            if nb.drone_id == me or not -1e-6 <= age <= max_age_s:
-                continue
-            p = np.asarray(nb.pos_ned_m, dtype=float).reshape(-1)
-            v = np.asarray(nb.vel_ned_mps, dtype=float).reshape(-1)
-            if p.shape != (3,) or v.shape != (3,) or not (np.isfinite(p).all() and np.isfinite(v).all()):
-                continue
-            owner.append(b)
-            ps.append(p + v * max(age, 0.0))
-            vs.append(v)
-    if not owner:
+    position and velocity are 3 finite numbers; its position is extrapolated by its age. Rows keep
+    the lists' order."""
+    counts = [len(nbs) for nbs in neighbours]
+    flat = [nb for nbs in neighbours for nb in nbs]
+    if not flat:
         return np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3))
-    return np.array(owner, dtype=np.int64), np.array(ps), np.array(vs)
+    owner = np.repeat(np.arange(len(counts), dtype=np.int64), counts)
+    ids = np.array([nb.drone_id for nb in flat])
+    age = np.asarray(t_s, dtype=float)[owner] - np.array([nb.t_s for nb in flat], dtype=float)
+    try:
+        p = np.array([nb.pos_ned_m for nb in flat], dtype=float).reshape(len(flat), 3)
+        v = np.array([nb.vel_ned_mps for nb in flat], dtype=float).reshape(len(flat), 3)
+    except ValueError:  # a wrong-sized state somewhere: row by row, such rows become NaN (dropped)
+        p, v = _rows_slow(flat, "pos_ned_m"), _rows_slow(flat, "vel_ned_mps")
+    with np.errstate(invalid="ignore"):
+        ok = ((ids != np.asarray(own_ids)[owner]) & (age >= -1e-6) & (age <= max_age_s)
+              & np.isfinite(p).all(axis=1) & np.isfinite(v).all(axis=1))
+    if not ok.all():
+        owner, age, p, v = owner[ok], age[ok], p[ok], v[ok]
+    return owner, p + v * np.maximum(age, 0.0)[:, None], v
+
+
+def _rows_slow(flat: list[Neighbour], attr: str) -> np.ndarray:
+    out = np.full((len(flat), 3), np.nan)
+    for m, nb in enumerate(flat):
+        a = np.asarray(getattr(nb, attr), dtype=float).reshape(-1)
+        if a.shape == (3,):
+            out[m] = a
+    return out
 
 
 def separation_for(t_s: float, drone_id: int, pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray,
