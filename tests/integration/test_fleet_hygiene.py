@@ -177,8 +177,11 @@ def test_garbage_flood_is_counted_and_log_lines_are_rate_limited(procs, mav_base
     logged = Counter()
     for m in bad:
         logged[m["source"]] += int(m["n"])
+    print(f"flood: sent {sent}; {len(lines)} host log lines, {len(bad)} bad-input lines, per reason "
+          f"{dict(per_reason)}, logged counts {dict(logged)}")
     swarm = Swarm(base, fleet, n, zenoh_env)
     rows = swarm.status()
+    print("status rejected:", [(r["id"], r["rejected_mavlink"], r["rejected_bus"], r["rejected"]) for r in rows])
     assert len(rows) == n
     for r in rows:
         assert r["companion"] and r["rejected_bus"] is not None, r
