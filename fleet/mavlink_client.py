@@ -117,11 +117,12 @@ class VehicleLink:
     def poll(self) -> int:
         """Drain every pending datagram; returns how many messages were handled.
 
-        Unsigned LOCAL_POSITION_NED and ATTITUDE_QUATERNION frames are decoded with struct
-        (`FrameFilter`), everything else (and every frame of a signed link) by pymavlink.
+        Unsigned LOCAL_POSITION_NED, ATTITUDE_QUATERNION and FOLLOW_TARGET frames are decoded with
+        struct (`FrameFilter`), the rest (and every frame of a signed link) by pymavlink, in the
+        order they were sent.
         """
         n = 0
-        sock, mav = self.conn.port, self.mav
+        sock = self.conn.port
         sysid = self.sysid
         s = self.state
         while True:
@@ -133,8 +134,11 @@ class VehicleLink:
                 break
             if not data:
                 break
-            fast, rest = _TELEMETRY_FILTER.split(data) if self._fast_rx else ((), data)
-            for msg_id, src_sys, src_comp, v in fast:
+            for item in _TELEMETRY_FILTER.split(data) if self._fast_rx else (data,):
+                if isinstance(item, bytes):
+                    n += self._parse_with_pymavlink(item)
+                    continue
+                msg_id, src_sys, src_comp, v = item
                 if src_sys != sysid or src_comp != 1:
                     continue
                 n += 1
@@ -147,25 +151,30 @@ class VehicleLink:
                     s.omega_body_radps = np.array(v[5:8])
                 else:  # FOLLOW_TARGET: timestamp, custom_state, lat, lon, alt, vel[3], acc[3], ...
                     self._follow_target(v[2], v[3], v[4], v[5:8], v[8:11], v[0])
-            if rest:
-                try:
-                    msgs = mav.parse_buffer(rest) or []
-                except Exception:  # noqa: BLE001 - a corrupt datagram must not stop the companion
-                    msgs = [None]
-                if mav.buf_len() > 0:  # a truncated frame: counted, never glued to the next datagram
-                    self.rx_parse_errors += 1
-                    reset_parse_buffer(mav)
-                for msg in msgs:
-                    if msg is None or msg.get_type() == "BAD_DATA":
-                        self.rx_parse_errors += 1
-                        continue
-                    n += 1
-                    self._handle(msg)
         now = time.monotonic()
         if now - self._last_hb_sent >= 1.0:
             self._last_hb_sent = now
             self.mav.heartbeat_send(mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
                                     mavlink2.MAV_STATE_ACTIVE)
+        return n
+
+    def _parse_with_pymavlink(self, data: bytes) -> int:
+        """Frames the fast path leaves (and a signed link's): pymavlink, one datagram on its own."""
+        mav = self.mav
+        try:
+            msgs = mav.parse_buffer(data) or []
+        except Exception:  # noqa: BLE001 - a corrupt datagram must not stop the companion
+            msgs = [None]
+        if mav.buf_len() > 0:  # a truncated frame: counted, never glued to the next datagram
+            self.rx_parse_errors += 1
+            reset_parse_buffer(mav)
+        n = 0
+        for msg in msgs:
+            if msg is None or msg.get_type() == "BAD_DATA":
+                self.rx_parse_errors += 1
+                continue
+            n += 1
+            self._handle(msg)
         return n
 
     def _handle(self, msg) -> None:  # noqa: ANN001, C901

@@ -428,10 +428,10 @@ class MavlinkEndpoints:
 
         Returns False (caller falls back to pymavlink) for anything else or a bad CRC.
         """
-        fast, rest = _SAT_FILTER.split(data)
-        if rest or len(fast) != 1:
+        frames = _SAT_FILTER.split(data)
+        if len(frames) != 1 or isinstance(frames[0], bytes):
             return False
-        v = fast[0][3]
+        v = frames[0][3]
         c = d.counters
         c["rx_frames"] += 1
         self._register(d, addr)

@@ -125,16 +125,19 @@ class Encoder:
         return self._frame(cls.id, cls.crc_extra, payload)
 
 
+Decoded = tuple[int, int, int, tuple[Any, ...]]  # (msg_id, sysid, compid, values in unpacker order)
+
+
 class FrameFilter:
     """Decodes the unsigned MAVLink 2 frames of a few message types with struct, skipping pymavlink.
 
-    `split(data)` walks one datagram frame by frame and returns ``(fast, rest)``: `fast` lists
-    ``(msg_id, sysid, compid, values)`` for every CRC-valid unsigned frame of a wanted type, values
-    in `cls.unpacker` order (the payload's MAVLink 2 zero truncation undone); `rest` is the bytes of
-    every other frame, in order, for pymavlink (signed frames, other types, bad CRCs, MAVLink 1,
-    garbage, a truncated tail), so nothing is lost and nothing invalid is decoded here. Complete
-    unsigned frames whose id is in `ignore` (messages the receiver has no use for) are skipped
-    without a CRC check and counted in `ignored`.
+    `split(data)` walks one datagram frame by frame and returns its frames in order: a `Decoded`
+    ``(msg_id, sysid, compid, values)`` for every CRC-valid unsigned frame of a wanted type (the
+    payload's MAVLink 2 zero truncation undone), and between them `bytes` runs of every other
+    frame for pymavlink (signed frames, other types, bad CRCs, MAVLink 1, garbage, a truncated
+    tail), so nothing is lost, nothing invalid is decoded here and the receiver sees the sender's
+    order (HOME_POSITION before the FOLLOW_TARGET that needs it). Complete unsigned frames whose id
+    is in `ignore` (messages the receiver has no use for) are skipped unchecked, counted in `ignored`.
     """
 
     def __init__(self, classes: tuple[type[mavlink2.MAVLink_message], ...], ignore: frozenset[int] = frozenset()
@@ -143,29 +146,42 @@ class FrameFilter:
         self._ignore = ignore - self._types.keys()
         self.ignored = 0
 
-    def split(self, data: bytes) -> tuple[list[tuple[int, int, int, tuple[Any, ...]]], bytes]:
-        fast: list[tuple[int, int, int, tuple[Any, ...]]] = []
-        rest: list[bytes] = []
+    def split(self, data: bytes) -> list[Decoded | bytes]:
+        out: list[Decoded | bytes] = []
+        raw_from = -1  # start of the current run of frames left to pymavlink
         i, n, types = 0, len(data), self._types
         while i < n:
             if data[i] != 253 or n - i < 12:  # MAVLink 1, garbage or a truncated header: pymavlink's job
-                rest.append(data[i:])
+                if raw_from < 0:
+                    raw_from = i
+                i = n
                 break
             plen, incompat = data[i + 1], data[i + 2]
             end = i + 12 + plen + (13 if incompat & 1 else 0)
             msg_id = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
             t = types.get(msg_id) if incompat == 0 and end <= n else None
-            if t is None and msg_id in self._ignore and incompat == 0 and end <= n:
+            skip = t is None and msg_id in self._ignore and incompat == 0 and end <= n
+            if t is not None and crc16(data[i + 1 : i + 10 + plen] + t[0]) != (data[end - 2] | data[end - 1] << 8):
+                t = None
+            if t is None and not skip:
+                if raw_from < 0:
+                    raw_from = i
+                i = end
+                continue
+            if raw_from >= 0:
+                out.append(data[raw_from:i])
+                raw_from = -1
+            if skip:
                 self.ignored += 1
-            elif t is not None and crc16(data[i + 1 : i + 10 + plen] + t[0]) == (data[end - 2] | data[end - 1] << 8):
+            else:
                 size = t[2]
                 body = data[i + 10 : i + 10 + plen]
-                fast.append((msg_id, data[i + 5], data[i + 6],
-                             t[1].unpack(body.ljust(size, b"\x00") if plen < size else body[:size])))
-            else:
-                rest.append(data[i : min(end, n)])
+                out.append((msg_id, data[i + 5], data[i + 6],
+                            t[1].unpack(body.ljust(size, b"\x00") if plen < size else body[:size])))
             i = end
-        return fast, b"".join(rest)
+        if raw_from >= 0:
+            out.append(data[raw_from:min(i, n)])
+        return out
 
 
 def payload_of(msg: mavlink2.MAVLink_message) -> bytes:

@@ -81,10 +81,9 @@ def test_leader_sensor_and_skipped_streams(link_and_drone):
     ft = tx.follow_target_encode(2040, 7, 471240000, 85440000, 395.5, [1.0, -2.0, 0.5], [0.1, 0.2, 0.3],
                                  [1, 0, 0, 0], [0, 0, 0], [0, 0, 0], 0)
     att = tx.attitude_encode(2040, 0.1, 0.2, 0.3, 0, 0, 0)  # a stream a companion does not read
-    drone.sendto(home.pack(tx), addr)
-    assert _recv_all(link) == 1
-    drone.sendto(att.pack(tx) + ft.pack(tx), addr)
-    assert _recv_all(link) == 1  # the attitude frame is skipped unparsed
+    # one datagram: the fast path must keep the sender's order (the leader needs the home first)
+    drone.sendto(home.pack(tx) + att.pack(tx) + ft.pack(tx), addr)
+    assert _recv_all(link) == 2  # home and leader; the attitude frame is skipped unparsed
     fast = link.state.sensors["leader"].copy()
     ref = Parser(None, 1, 1).parse_buffer(ft.pack(Parser(None, 3, 1)))[0]
     link._follow_target(ref.lat, ref.lon, ref.alt, ref.vel, ref.acc, ref.timestamp)  # pymavlink's decode

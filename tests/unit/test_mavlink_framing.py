@@ -127,17 +127,26 @@ def _frames_of_mixed_datagram() -> tuple[bytes, list]:
     return bytes(lpn + hb + aq + bad + signed + b"\x01\x02garbage"), [lpn, aq, hb, bytes(bad), signed]
 
 
-def test_frame_filter_decodes_hot_frames_like_pymavlink_and_leaves_the_rest():
+def test_frame_filter_decodes_hot_frames_like_pymavlink_and_leaves_the_rest_in_order():
     data, (lpn, aq, hb, bad, signed) = _frames_of_mixed_datagram()
     filt = FrameFilter((M.MAVLink_local_position_ned_message, M.MAVLink_attitude_quaternion_message))
-    fast, rest = filt.split(data)
-    assert [f[:3] for f in fast] == [(M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 3, 1),
-                                     (M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 3, 1)]
+    items = filt.split(data)
+    assert [it if isinstance(it, bytes) else it[:3] for it in items] == [
+        (M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 3, 1), hb, (M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 3, 1),
+        bad + signed + b"\x01\x02garbage"]  # the sender's order, nothing dropped
     rx = Parser(None, 1, 1)
     ref_lpn, ref_aq = rx.parse_buffer(lpn)[0], rx.parse_buffer(aq)[0]
-    assert fast[0][3] == tuple(getattr(ref_lpn, k) for k in ref_lpn.ordered_fieldnames)
-    assert fast[1][3][:8] == tuple(getattr(ref_aq, k) for k in ref_aq.ordered_fieldnames[:8])
-    assert rest == hb + bad + signed + b"\x01\x02garbage"  # in order, nothing dropped
+    assert items[0][3] == tuple(getattr(ref_lpn, k) for k in ref_lpn.ordered_fieldnames)
+    assert items[2][3][:8] == tuple(getattr(ref_aq, k) for k in ref_aq.ordered_fieldnames[:8])
+
+
+def test_frame_filter_skips_ignored_types_unparsed():
+    tx = Parser(None, 3, 1)
+    att = tx.attitude_encode(1, 0.1, 0.2, 0.3, 0, 0, 0).pack(tx)
+    lpn = tx.local_position_ned_encode(1, 1.0, 2.0, 3.0, 0, 0, 0).pack(tx)
+    filt = FrameFilter((M.MAVLink_local_position_ned_message,), ignore=frozenset({M.MAVLINK_MSG_ID_ATTITUDE}))
+    items = filt.split(att + lpn + att)
+    assert len(items) == 1 and items[0][0] == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED and filt.ignored == 2
 
 
 @pytest.mark.parametrize("cut", [1, 5, 11, 20])
@@ -145,5 +154,4 @@ def test_frame_filter_never_decodes_a_truncated_frame(cut):
     tx = Parser(None, 3, 1)
     frame = tx.local_position_ned_encode(1, 1.0, 2.0, 3.0, 0, 0, 0).pack(tx)
     filt = FrameFilter((M.MAVLink_local_position_ned_message,))
-    fast, rest = filt.split(frame[:-cut])
-    assert fast == [] and rest == frame[:-cut]
+    assert filt.split(frame[:-cut]) == [frame[:-cut]]
