@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 
 from fleet.agent import Agent, CommandTable, next_tick_after
-from fleet.bus.codec import encode_state
+from fleet.bus.codec import encode_state, sender_status
 from fleet.bus.host_receiver import HostReceiver
 from fleet.bus.link_emulation import LinkParams
 from fleet.bus.receiver import BusCounters
@@ -370,11 +370,16 @@ class BatchRunner:
         """Bus publish on each Agent's schedule; each payload is ingested once for all receivers."""
         rx = self.rx
         assert rx is not None
+        crashed, on_ground = None, None
         for i, (a, o) in enumerate(zip(self.agents, obs, strict=True)):
             if not a.publish_due(t):
                 continue
+            if crashed is None:  # what the drone's companion learns over MAVLink (heartbeat, landed state)
+                crashed = self.sim.physics.crashed.tolist()
+                on_ground = (self.sim.physics.landed | ~self.sim.autopilot.armed).tolist()
             try:
-                payload = encode_state(i, int(self._seq[i]), t, o.pos_ned_m, o.vel_ned_mps, self.controllers[i].block())
+                payload = encode_state(i, int(self._seq[i]), t, o.pos_ned_m, o.vel_ned_mps, self.controllers[i].block(),
+                                       sender_status(crashed[i], on_ground[i]))
             except ValueError:
                 continue  # a non-finite local state is not put on the air
             self._seq[i] = (self._seq[i] + 1) % (2**32)

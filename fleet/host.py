@@ -413,7 +413,8 @@ class CompanionHost:
             c.write_record(o.t_s, sp)
             if c.agent.publish_due(o.t_s):
                 try:
-                    bus.publish(c.drone_id, o.t_s, o.pos_ned_m, o.vel_ned_mps, c.controller.block())
+                    bus.publish(c.drone_id, o.t_s, o.pos_ned_m, o.vel_ned_mps, c.controller.block(),
+                                c.link.state.bus_status)
                 except ValueError:
                     pass  # a non-finite local state is not put on the air
         bus.publish_tick(t)

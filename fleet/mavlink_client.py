@@ -18,6 +18,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
+from fleet.bus.codec import sender_status  # noqa: E402
 from simulator.mavlink.framing import Encoder, FrameFilter, reset_parse_buffer  # noqa: E402 - pure MAVLink framing
 
 EARTH_RADIUS_M = 6378137.0  # same flat-earth model as the simulator's GLOBAL_POSITION_INT
@@ -28,6 +29,8 @@ CONTROL_STREAMS = {
     mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: None,  # = control rate
     mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: None,
     mavlink2.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+    # on the ground or not, on sim time, for the status the companion puts on the bus
+    mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,
     mavlink2.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
 }
 QUIET_RATE_HZ = 4.0
@@ -70,7 +73,8 @@ class VehicleState:
     omega_body_radps: np.ndarray = field(default_factory=lambda: np.zeros(3))
     armed: bool = False
     custom_mode: int = 0
-    landed_state: int = 0
+    landed_state: int = 0  # MAV_LANDED_STATE from EXTENDED_SYS_STATE
+    system_status: int = 0  # MAV_STATE from HEARTBEAT (EMERGENCY: the drone crashed)
     heartbeat_wall_s: float = 0.0
     origin_lat_deg: float | None = None
     origin_lon_deg: float | None = None
@@ -85,6 +89,12 @@ class VehicleState:
     @property
     def offboard(self) -> bool:
         return self.main_mode == PX4_MAIN_OFFBOARD
+
+    @property
+    def bus_status(self) -> int:
+        """Flying / landed / crashed, as this drone announces itself on the neighbour bus."""
+        return sender_status(self.system_status == mavlink2.MAV_STATE_EMERGENCY,
+                             self.landed_state == mavlink2.MAV_LANDED_STATE_ON_GROUND)
 
 
 class VehicleLink:
@@ -192,6 +202,7 @@ class VehicleLink:
         elif t == "HEARTBEAT":
             s.armed = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
             s.custom_mode = msg.custom_mode
+            s.system_status = msg.system_status
             s.heartbeat_wall_s = time.monotonic()
         elif t == "EXTENDED_SYS_STATE":
             s.landed_state = msg.landed_state

@@ -1,17 +1,21 @@
 """Versioned binary codec for neighbour-bus state messages (struct, little-endian, never pickle).
 
-Layout of a STATE payload (version 1), 66 bytes + 8 bytes per block element::
+Layout of a STATE payload (version 2), 67 bytes + 8 bytes per block element::
 
     offset size type     field
     0      1    u8       magic 0x53 ('S', the message kind)
-    1      1    u8       version (1)
+    1      1    u8       version (2; version 1 had no status byte and is rejected as bad_version)
     2      2    i16      drone_id (signed so a negative id is representable and rejected)
     4      4    u32      seq, per-sender sequence number (starts at 0, +1 per published message)
     8      8    f64      t_s, sim time at which the sender published, seconds
     16     24   3 x f64  pos_ned_m
     40     24   3 x f64  vel_ned_mps
     64     2    u16      k = block length (number of float64 elements)
-    66     8k   k x f64  controller-specific block
+    66     1    u8       status of the sender: 0 flying, 1 landed (on the ground or disarmed), 2 crashed
+    67     8k   k x f64  controller-specific block
+
+The status lets receivers drop landed and crashed drones from their consensus terms while still
+seeing them as obstacles (issue 12: the swarm followed frozen wrecks' altitude).
 
 Decoding never raises: every failure returns a reason string from `REJECT_REASONS` so that the
 receiver can count it. Nothing that fails validation is ever applied.
@@ -26,11 +30,19 @@ from dataclasses import dataclass
 import numpy as np
 
 STATE_MAGIC = 0x53
-STATE_VERSION = 1
+STATE_VERSION = 2
+STATUS_FLYING, STATUS_LANDED, STATUS_CRASHED = 0, 1, 2
+STATUS_NAMES = ("flying", "landed", "crashed")
+
+
+def sender_status(crashed: bool, on_ground: bool) -> int:
+    """The status byte from what a drone knows of itself (crashed wins over on the ground)."""
+    return STATUS_CRASHED if crashed else STATUS_LANDED if on_ground else STATUS_FLYING
+
 MAX_BLOCK_LEN = 1024  # float64 elements; bigger is rejected as "block_too_long"
 
-_HEADER = struct.Struct("<BBhId6dH")
-HEADER_SIZE = _HEADER.size  # 66
+_HEADER = struct.Struct("<BBhId6dHB")
+HEADER_SIZE = _HEADER.size  # 67
 
 # Every reason a decoded (or transport-level) message can be rejected for, in a fixed order.
 REJECT_REASONS: tuple[str, ...] = (
@@ -46,6 +58,7 @@ REJECT_REASONS: tuple[str, ...] = (
     "bad_key",  # key expression does not parse as swarm/<fleet>/drone/<id>/state
     "key_mismatch",  # id in the key differs from the id in the payload
     "replay",  # seq not increasing and time not increasing (duplicate or replayed message)
+    "bad_status",  # status byte not one of STATUS_NAMES
 )
 
 
@@ -60,6 +73,7 @@ class StateMsg:
     vel_ned_mps: np.ndarray  # (3,) float64
     block: np.ndarray  # (k,) float64
     size_bytes: int  # payload size on the wire, for the bandwidth emulation
+    status: int = STATUS_FLYING  # STATUS_FLYING / STATUS_LANDED / STATUS_CRASHED
 
 
 def encode_state(
@@ -69,6 +83,7 @@ def encode_state(
     pos_ned_m: np.ndarray,
     vel_ned_mps: np.ndarray,
     block: np.ndarray | None = None,
+    status: int = STATUS_FLYING,
     *,
     validate: bool = True,
     version: int = STATE_VERSION,
@@ -92,7 +107,9 @@ def encode_state(
             raise ValueError("non-finite position, velocity or block")
         if blk.size > MAX_BLOCK_LEN:
             raise ValueError(f"block of {blk.size} > {MAX_BLOCK_LEN} elements")
-    head = _HEADER.pack(magic, version, drone_id, seq, t_s, *pos, *vel, blk.size)
+        if status not in (STATUS_FLYING, STATUS_LANDED, STATUS_CRASHED):
+            raise ValueError(f"bad status {status}")
+    head = _HEADER.pack(magic, version, drone_id, seq, t_s, *pos, *vel, blk.size, status)
     return head + blk.astype("<f8").tobytes()
 
 
@@ -134,7 +151,7 @@ def decode_state(
             if size >= 2 and buf[1] != STATE_VERSION:
                 return None, "bad_version"
             return None, "truncated"
-        magic, version, drone_id, seq, t_s, px, py, pz, vx, vy, vz, k = _HEADER.unpack_from(buf, 0)
+        magic, version, drone_id, seq, t_s, px, py, pz, vx, vy, vz, k, status = _HEADER.unpack_from(buf, 0)
         if magic != STATE_MAGIC:
             return None, "bad_magic"
         if version != STATE_VERSION:
@@ -156,6 +173,8 @@ def decode_state(
                 return None, "non_finite"
         if t_s < 0.0:
             return None, "bad_time"
+        if status > STATUS_CRASHED:
+            return None, "bad_status"
         if drone_id < 0 or drone_id >= n_drones:
             return None, "unknown_id"
         if t_now_s is not None and t_s > t_now_s + future_tol_s:
@@ -166,7 +185,8 @@ def decode_state(
         block = _frombuffer(buf, _F8, k, HEADER_SIZE) if k else _NO_BLOCK
         msg = _new(StateMsg)  # frozen-dataclass __init__ costs ~2x; same fields, same object
         msg.__dict__.update(
-            drone_id=drone_id, seq=seq, t_s=t_s, pos_ned_m=tpv[1:4], vel_ned_mps=tpv[4:7], block=block, size_bytes=size
+            drone_id=drone_id, seq=seq, t_s=t_s, pos_ned_m=tpv[1:4], vel_ned_mps=tpv[4:7], block=block, size_bytes=size,
+            status=status,
         )
         return msg, None
     except Exception:  # hostile input must never escape as an exception

@@ -38,7 +38,7 @@ import zenoh
 from fleet.badinput import BadInput
 from fleet.controllers.base import Neighbour
 
-from .codec import check_fleet_name, encode_state, state_key, stats_key, truth_key
+from .codec import STATUS_FLYING, check_fleet_name, encode_state, state_key, stats_key, truth_key
 from .host_receiver import HostReceiver
 from .link_emulation import LinkParams
 from .receiver import BusCounters
@@ -255,9 +255,9 @@ class HostBus:
 
     # --- publish ---------------------------------------------------------------------------------
     def publish(self, drone_id: int, t_s: float, pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray,
-                block: np.ndarray | None = None) -> None:
+                block: np.ndarray | None = None, status: int = STATUS_FLYING) -> None:
         """Put one hosted drone's state (the caller keeps the schedule). ValueError on non-finite state."""
-        payload = encode_state(drone_id, self._seq[drone_id], t_s, pos_ned_m, vel_ned_mps, block)
+        payload = encode_state(drone_id, self._seq[drone_id], t_s, pos_ned_m, vel_ned_mps, block, status)
         self._pub_state[drone_id].put(payload)
         self._seq[drone_id] = (self._seq[drone_id] + 1) % (2**32)
         self._published[drone_id] += 1

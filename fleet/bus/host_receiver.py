@@ -496,6 +496,7 @@ class HostReceiver:
                 pos_ned_m=_readonly(msg.pos_ned_m),
                 vel_ned_mps=_readonly(msg.vel_ned_mps),
                 block=_readonly(msg.block),
+                status=msg.status,
             )
         )
         return None

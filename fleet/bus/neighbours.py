@@ -113,6 +113,7 @@ class NeighbourTable:
                         pos_ned_m=_readonly(m.pos_ned_m),
                         vel_ned_mps=_readonly(m.vel_ned_mps),
                         block=_readonly(m.block),
+                        status=m.status,
                     )
                 out.append(nb)
                 if t < t_min:

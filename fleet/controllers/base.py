@@ -54,6 +54,17 @@ class Neighbour:
     pos_ned_m: np.ndarray  # (3,)
     vel_ned_mps: np.ndarray  # (3,)
     block: np.ndarray  # controller-specific float vector (KCF estimate, next ring, slot, ...)
+    status: int = 0  # the sender's own state: 0 flying, 1 landed, 2 crashed (fleet/bus/codec.py STATUS_*)
+
+    @property
+    def flying(self) -> bool:
+        """False for a landed or crashed neighbour: out of consensus terms, still an obstacle."""
+        return self.status == 0
+
+
+def flying_only(neighbours: Sequence[Neighbour]) -> list[Neighbour]:
+    """The neighbours that take part in consensus terms (landed and crashed ones do not)."""
+    return [nb for nb in neighbours if nb.status == 0]
 
 
 @dataclass

@@ -175,8 +175,10 @@ class ConsensusController(Controller):
         if self._t0 is None:  # no mission-start hook (a bare controller): the transfer starts now
             self.on_mission_start(obs)
         own = obs.pos_ned_m - self.slots[self.drone_id]
+        # landed and crashed neighbours leave the centroid (the swarm must not follow a wreck);
+        # the separation layer below still sees them as obstacles
         ests = [own] + [nb.pos_ned_m - self.slots[nb.drone_id] for nb in neighbours
-                        if 0 <= nb.drone_id < self.n_drones and nb.drone_id != self.drone_id
+                        if nb.flying and 0 <= nb.drone_id < self.n_drones and nb.drone_id != self.drone_id
                         and np.all(np.isfinite(nb.pos_ned_m))]
         self.centroid = np.mean(ests, axis=0)
         if self.altitude_m is not None:

@@ -494,11 +494,13 @@ class FormationController(Controller):
             if nb.drone_id == self.drone_id or age > self.p["stale_s"]:
                 continue
             pj = np.asarray(nb.pos_ned_m, dtype=float) + np.asarray(nb.vel_ned_mps, dtype=float) * max(age, 0.0)
+            nb_pos.append(pj)  # every neighbour repels, a landed or crashed one too
+            if not nb.flying:
+                continue  # ... but only flying ones take part in the consensus term
             off_j = self.offsets[nb.drone_id] if 0 <= nb.drone_id < len(self.offsets) else np.zeros(3)
             e_pj = pj - p0 - off_j
             e_vj = np.asarray(nb.vel_ned_mps, dtype=float) - v0
             u -= g1 * (e_p - e_pj) + g2 * (e_v - e_vj)
-            nb_pos.append(pj)
         pr = self.p
         f = np.zeros(3)
         pts = obs.sensors.get("obstacles")

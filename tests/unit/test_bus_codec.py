@@ -11,9 +11,13 @@ from fleet.bus.codec import (
     HEADER_SIZE,
     MAX_BLOCK_LEN,
     REJECT_REASONS,
+    STATUS_CRASHED,
+    STATUS_FLYING,
+    STATUS_LANDED,
     decode_state,
     encode_state,
     parse_state_key,
+    sender_status,
     state_key,
 )
 from fleet.bus.receiver import BusReceiver
@@ -40,6 +44,24 @@ def test_round_trip_exact():
     assert msg.size_bytes == len(buf)
 
 
+@pytest.mark.parametrize("status", [STATUS_FLYING, STATUS_LANDED, STATUS_CRASHED])
+def test_status_round_trip_and_reaches_the_neighbour(status):
+    msg, reason = decode_state(_msg(status=status), N)
+    assert reason is None and msg.status == status
+    rx = BusReceiver(0, N, FLEET)
+    rx.ingest_truth(encode_truth(1.0, np.zeros((N, 3))))
+    assert rx.ingest(None, _msg(status=status), 1.0) is None
+    rx.deliver(1.2)  # delivered strictly after the send time (plus the default latency)
+    (nb,) = rx.neighbours(1.2)
+    assert nb.status == status and nb.flying == (status == STATUS_FLYING)
+
+
+def test_sender_status_crashed_wins():
+    assert sender_status(False, False) == STATUS_FLYING
+    assert sender_status(False, True) == STATUS_LANDED
+    assert sender_status(True, True) == sender_status(True, False) == STATUS_CRASHED
+
+
 def test_empty_block_round_trip():
     buf = encode_state(0, 0, 0.0, np.zeros(3), np.zeros(3), None)
     msg, reason = decode_state(buf, N)
@@ -58,14 +80,16 @@ def test_encode_refuses_bad_local_state():
 def _hostile_cases():
     """(reason, key, payload, t_now_s) for every reason in REJECT_REASONS."""
     good = _msg()
-    big_k = struct.pack("<BBhId6dH", 0x53, 1, 1, 0, 1.0, *([0.0] * 6), MAX_BLOCK_LEN + 1)
+    big_k = struct.pack("<BBhId6dHB", 0x53, 2, 1, 0, 1.0, *([0.0] * 6), MAX_BLOCK_LEN + 1, 0)
     return [
         ("truncated", None, b"", 1.0),
         ("truncated", None, good[:-3], 1.0),
         ("truncated", None, good[: HEADER_SIZE - 1], 1.0),
         ("bad_magic", None, b"\x00garbage" * 20, 1.0),
         ("bad_magic", None, b"\xff", 1.0),
-        ("bad_version", None, _msg(version=2, validate=False), 1.0),
+        ("bad_version", None, _msg(version=1, validate=False), 1.0),  # version 1 had no status byte
+        ("bad_version", None, _msg(version=3, validate=False), 1.0),
+        ("bad_status", None, _msg(status=3, validate=False), 1.0),
         ("bad_length", None, good + b"\x00", 1.0),
         ("block_too_long", None, big_k, 1.0),
         ("non_finite", None, _msg(pos=(np.nan, 0, 0), validate=False), 1.0),

@@ -1,0 +1,58 @@
+"""Landed and crashed neighbours leave the consensus terms but stay obstacles (issue 12: a swarm
+followed the frozen wrecks' altitude because crashed drones stayed in the consensus)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fleet.bus.codec import STATUS_CRASHED, STATUS_FLYING, STATUS_LANDED
+from fleet.controllers import make_controller
+from fleet.controllers.base import Neighbour, Observation, VehicleInfo, flying_only
+
+VEH = VehicleInfo(1.3, 25.0)
+
+
+def _obs(t: float, pos) -> Observation:
+    return Observation(t, 0, np.asarray(pos, dtype=float), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3))
+
+
+def test_flying_only_keeps_flying_neighbours():
+    nbs = [Neighbour(j, 1.0, np.zeros(3), np.zeros(3), np.zeros(0), status=s)
+           for j, s in enumerate((STATUS_FLYING, STATUS_LANDED, STATUS_CRASHED, STATUS_FLYING))]
+    assert [nb.drone_id for nb in flying_only(nbs)] == [0, 3]
+
+
+def test_consensus_centroid_ignores_a_crashed_neighbour_that_still_repels():
+    """Drone 1 crashed 30 m below the formation: drone 0's centroid is its own estimate alone; the
+    same neighbour 1 m away (in the separation radius) still pushes drone 0 off."""
+    n = 2
+    for status, expect_own in ((STATUS_FLYING, False), (STATUS_CRASHED, True), (STATUS_LANDED, True)):
+        c = make_controller("consensus", 0, n, {}, VEH)
+        o = _obs(10.0, [0.0, 0.0, -10.0])
+        c.on_mission_start(o)
+        wreck = o.pos_ned_m + np.array([0.0, 0.0, 30.0]) + c.slots[1] - c.slots[0]
+        c.update(o, [Neighbour(1, 10.0, wreck, np.zeros(3), np.zeros(3), status=status)])
+        own = o.pos_ned_m - c.slots[0]
+        assert np.allclose(c.centroid, own) == expect_own, status
+    near = Neighbour(1, 10.0, np.array([0.0, 1.0, -10.0]), np.zeros(3), np.zeros(3), status=STATUS_CRASHED)
+    sep_on = make_controller("consensus", 0, n, {}, VEH)
+    sep_off = make_controller("consensus", 0, n, {"separation": False}, VEH)
+    o = _obs(10.0, [0.0, 0.0, -10.0])
+    a_on = sep_on.update(o, [near]).accel_cmd_ned_mps2
+    a_off = sep_off.update(o, [near]).accel_cmd_ned_mps2
+    assert a_on[1] < a_off[1]  # pushed away from the wreck (east of it), westward
+
+
+def test_formation_consensus_term_drops_a_crashed_neighbour_repulsion_keeps_it():
+    o = _obs(1.0, [0.0, 0.0, -10.0])
+    out = {}
+    for status in (STATUS_FLYING, STATUS_CRASHED):
+        for dist in (1.0, 40.0):
+            c = make_controller("formation", 0, 2, {}, VEH)
+            nb = Neighbour(1, 1.0, o.pos_ned_m + np.array([0.0, dist, 0.0]), np.zeros(3), np.zeros(c.block_size),
+                           status=status)
+            out[status, dist] = c.update(o, [nb]).accel_cmd_ned_mps2
+    alone = make_controller("formation", 0, 2, {}, VEH).update(o, []).accel_cmd_ned_mps2
+    np.testing.assert_array_equal(out[STATUS_CRASHED, 40.0], alone)  # far wreck: no consensus pull
+    assert not np.array_equal(out[STATUS_FLYING, 40.0], alone)  # a flying neighbour pulls
+    assert not np.array_equal(out[STATUS_CRASHED, 1.0], alone)  # a near wreck still repels
