@@ -56,3 +56,28 @@ def test_formation_consensus_term_drops_a_crashed_neighbour_repulsion_keeps_it()
     np.testing.assert_array_equal(out[STATUS_CRASHED, 40.0], alone)  # far wreck: no consensus pull
     assert not np.array_equal(out[STATUS_FLYING, 40.0], alone)  # a flying neighbour pulls
     assert not np.array_equal(out[STATUS_CRASHED, 1.0], alone)  # a near wreck still repels
+
+
+def test_batch_consensus_does_not_follow_a_wreck():
+    """Five drones in the consensus ring at 10 m; drone 4 becomes a wreck frozen at 3 m. Its crashed
+    status reaches the others over the emulated bus and they keep their 10 m; before, the centroid
+    (altitude consensus) pulled all of them to the average with the wreck, (4 x 10 + 3) / 5 = 8.6 m."""
+    from fleet.batch import BatchRunner, apply_overrides
+    from fleet.scenario import parse_scenario
+
+    sc = parse_scenario({"fleet": {"n_drones": 5, "duration_s": 30.0, "seed": 0}, "world": {"kind": "empty"},
+                         "controller": {"name": "consensus"}})
+    sc, runner = apply_overrides(sc, None)
+    br = BatchRunner(sc, 5, 0, runner, 10.0, 0.1)
+    br.takeoff()
+    br.start_mission()
+    br.run_mission(10.0)
+    ph = br.sim.physics
+    alt_before = -ph.pos_ned_m[:4, 2].copy()
+    ph.pos_ned_m[4, 2] = -3.0
+    ph.set_crashed(np.arange(5) == 4)
+    br.run_mission(10.0)
+    alt_after = -ph.pos_ned_m[:4, 2]
+    assert np.all(np.abs(alt_before - 10.0) < 0.5)
+    assert np.all(np.abs(alt_after - alt_before) < 0.3), alt_after
+    assert not np.any(ph.crashed[:4])
