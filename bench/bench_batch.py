@@ -92,11 +92,14 @@ def one_run(n: int, duration_s: float, seed: int, scenario: str | None = None,
             split: bool = False) -> tuple[float, float, float, dict[str, float]]:
     """(mission RTF, whole-run RTF, mission CPU-time RTF, split ms per sim s) of one batch run.
 
-    Without a scenario: n hover drones in the empty world; with one: that scenario with n drones.
+    Without a scenario: n hover drones in the empty world, separation layer off (no bus: the
+    configuration crazyflow's figures are for); with one: that scenario with n drones.
     """
     if scenario is None:
         sc = parse_scenario({"fleet": {"n_drones": n, "duration_s": duration_s, "seed": seed, "rate_hz": 50.0},
-                             "world": {"kind": "empty"}, "controller": {"name": "hover"}})
+                             "world": {"kind": "empty"},
+                             # no radio, as crazyflow's hover (the separation layer would need the bus)
+                             "controller": {"name": "hover", "params": {"separation": False}}})
         alt = 2.0
     else:
         sc = load_scenario(scenario)

@@ -104,7 +104,9 @@ def batch_run(drones: int, seconds: float) -> dict:
     from fleet.scenario import parse_scenario
 
     sc = parse_scenario({"fleet": {"n_drones": drones, "duration_s": seconds, "seed": 0, "rate_hz": 50.0},
-                         "world": {"kind": "empty"}, "controller": {"name": "hover"}})
+                         "world": {"kind": "empty"},
+                         # no radio, as crazyflow's hover (the separation layer would need the bus)
+                         "controller": {"name": "hover", "params": {"separation": False}}})
     sc, runner = apply_overrides(sc, {"physics_hz": 500.0})
     br = BatchRunner(sc, drones, 0, runner, 2.0, 0.1)
     br.takeoff()
