@@ -72,6 +72,7 @@ CAPABILITIES = (
 FLIGHT_SW_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | M.FIRMWARE_VERSION_TYPE_DEV  # 0.1.0 dev
 UID_BASE = 0x5357524D00000000  # "SWRM" << 32, | sysid
 
+_SEV_CRITICAL = M.MAV_SEVERITY_CRITICAL
 _SEV_WARNING = M.MAV_SEVERITY_WARNING
 _SEV_INFO = M.MAV_SEVERITY_INFO
 _CMD_PARAMS = struct.Struct("<7f")
@@ -770,7 +771,11 @@ class MavlinkEndpoints:
             except (IndexError, ValueError, TypeError):
                 break
             if isinstance(i, (int, np.integer)) and 0 <= i < self.n:
-                n += self._statustext(self._drones[int(i)], int(sev) & 0xFF, str(text), t_s)
+                d = self._drones[int(i)]
+                n += self._statustext(d, int(sev) & 0xFF, str(text), t_s)
+                if int(sev) <= _SEV_CRITICAL:  # a crash: the heartbeat's EMERGENCY goes out with it, not ~1 s later
+                    self._keepalive_heartbeat(d, t_s, time.monotonic())
+                    n += 1
         return n
 
     def _statustext(self, d: _Drone, severity: int, text: str, t_s: float) -> int:

@@ -149,6 +149,9 @@ def test_endpoint_sends_the_crash_once_and_heartbeat_emergency():
     for i in range(2):
         crit = [m.text for m in got[i] if m.get_type() == "STATUSTEXT" and m.severity <= M.MAV_SEVERITY_CRITICAL]
         assert crit == [f"CRASH: collision with drone {1 - i} at {rel:.1f} m/s"], crit
+        k = next(k for k, m in enumerate(got[i]) if m.get_type() == "STATUSTEXT" and m.text == crit[0])
+        nxt = got[i][k + 1]  # the heartbeat goes out with the text, not at the next 1 Hz keep-alive
+        assert nxt.get_type() == "HEARTBEAT" and nxt.system_status == M.MAV_STATE_EMERGENCY
         hb = [m for m in got[i] if m.get_type() == "HEARTBEAT"]
         assert hb[-1].system_status == M.MAV_STATE_EMERGENCY
         assert not hb[-1].base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
