@@ -1,4 +1,4 @@
-"""`fleet up|down|companion`: the companion computers of a swarm."""
+"""`fleet up|down|restart|host|companion`: the companion computers of a swarm."""
 
 from __future__ import annotations
 
@@ -34,6 +34,9 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--peer-wait-ms", type=float_in(0.0, 60000.0), default=None,
                    help="how long a control tick waits for a lagging companion host's previous tick (wall ms, "
                         "default 1000; 0 = never wait, for real-time runs that must not stall)")
+    p.add_argument("--wait-for-sim", action="store_true",
+                   help="when the simulator goes silent (no telemetry for 1.5 s, $SWARM_SIM_LOSS_S), log it and "
+                        "keep waiting for it instead of exiting (exit code 5)")
 
 
 def drone_ids(text: str) -> list[int]:
@@ -65,6 +68,13 @@ def build_parser() -> argparse.ArgumentParser:
     down = sub.add_parser("down", help="stop the companions started by `fleet up`")
     down.add_argument("--fleet", default=DEFAULT_FLEET)
     down.add_argument("--base-port", type=int_at_least(1024), default=DEFAULT_MAVLINK_BASE_PORT)
+    rst = sub.add_parser("restart", help="restart the companion host of one drone in a running `fleet up` "
+                                         "(it rejoins the running mission)")
+    rst.add_argument("--drone", type=int_at_least(0), required=True, help="drone index whose host to restart")
+    rst.add_argument("--fleet", default=DEFAULT_FLEET)
+    rst.add_argument("--base-port", type=int_at_least(1024), default=DEFAULT_MAVLINK_BASE_PORT)
+    rst.add_argument("--timeout", type=float_in(1.0, 3600.0), default=60.0,
+                     help="how long to wait for the restarted host's READY (s, default 60)")
     host = sub.add_parser("host", help="run the companions of several drones in one process (what `fleet up` starts)")
     host.add_argument("--ids", type=drone_ids, required=True, help="hosted drone indices, e.g. 0-24")
     host.add_argument("--record-dir", type=Path, help="write each drone's controller metrics to DIR/drone_<i>.jsonl")
@@ -140,6 +150,8 @@ def _forward_args(args: argparse.Namespace) -> list[str]:
         out += ["--zenoh-listen", ep]
     if args.autostart:
         out.append("--autostart")
+    if args.wait_for_sim:
+        out.append("--wait-for-sim")
     return out
 
 
@@ -157,6 +169,7 @@ def cmd_host(args: argparse.Namespace) -> int:
         key = _read_key(args.signing_key)
     extra = {} if args.peer_wait_ms is None else {"peer_wait_s": args.peer_wait_ms / 1000.0}
     extra["fleet_wait_s"] = getattr(args, "fleet_wait", 0.0)
+    extra["wait_for_sim"] = args.wait_for_sim
     cfg = HostConfig(drone_ids=ids, host=args.host, base_port=args.base_port, fleet=args.fleet,
                      signing_key=key, autostart=args.autostart, zenoh_connect=args.zenoh_connect,
                      zenoh_listen=args.zenoh_listen, record_dir=str(args.record_dir) if args.record_dir else None,
@@ -168,7 +181,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.progress import Progress
 
-    from fleet.launcher import FleetLauncher, default_procs, take_over_stale
+    from fleet.launcher import EXIT_SIM_LOST, FleetLauncher, default_procs, take_over_stale
 
     s = companion_settings(args)  # validate once here, before starting N processes
     n = s["n_drones"]
@@ -209,7 +222,15 @@ def cmd_up(args: argparse.Namespace) -> int:
         while not stop["flag"]:
             for msg in launcher.check():
                 console.print(f"[red]fleet: {msg}")
+            for msg in launcher.serve_restarts():  # `fleet restart --drone I`
+                console.print(f"fleet: {msg}")
             if not launcher.alive():
+                codes = launcher.exit_codes()
+                if EXIT_SIM_LOST in codes.values():
+                    console.print(f"[red]fleet: lost the simulator: {sum(c == EXIT_SIM_LOST for c in codes.values())} "
+                                  f"of {len(codes)} companion host(s) heard no telemetry and exited; exiting "
+                                  f"(code {EXIT_SIM_LOST}; `fleet up --wait-for-sim` waits for it)")
+                    return EXIT_SIM_LOST
                 console.print("[red]fleet: every companion host has exited")
                 return 1
             time.sleep(0.5)
@@ -229,9 +250,21 @@ def cmd_down(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_restart(args: argparse.Namespace) -> int:
+    from fleet.launcher import RestartError, request_restart
+
+    try:
+        print(f"fleet: {request_restart(args.fleet, args.base_port, args.drone, args.timeout)}", flush=True)
+    except RestartError as exc:
+        print(f"fleet: error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return {"up": cmd_up, "down": cmd_down, "host": cmd_host, "companion": cmd_host}[args.cmd](args)
+    return {"up": cmd_up, "down": cmd_down, "restart": cmd_restart, "host": cmd_host,
+            "companion": cmd_host}[args.cmd](args)
 
 
 if __name__ == "__main__":

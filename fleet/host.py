@@ -15,6 +15,13 @@ tick (HostBus.wait_peers), drain and deliver the bus, start scheduled missions, 
 controllers, publish the states that are due, put this host's tick mark, then per drone: an
 OFFBOARD request if due, then the setpoint stamped with the state's time (the request goes
 first so the simulator has applied it before its lockstep barrier sees the setpoint).
+
+Faults: a host that hears nothing from any of its drones' endpoints for `sim_loss_s` of wall time
+(the endpoints' keep-alive heartbeat is 1 Hz, held clocks repeat telemetry every 0.2 s, so only a
+dead or frozen simulator is that quiet) logs `lost the simulator: no telemetry from drones A-B`,
+closes its records and exits with EXIT_SIM_LOST (`--wait-for-sim`: logs it and keeps waiting for
+the same simulator). A host that starts while its fleet flies a mission (`fleet restart`) asks its
+peers for the mission state (fleet/mission.py host_mission_key) before READY and rejoins it.
 """
 
 from __future__ import annotations
@@ -49,12 +56,25 @@ from fleet.mavlink_client import (
     VehicleLink,
     mavlink2,
 )
-from fleet.mission import MissionAck, MissionError, ack_key, decode_command, mission_key
+from fleet.mission import (
+    MissionAck,
+    MissionCommand,
+    MissionError,
+    ack_key,
+    decode_command,
+    decode_mission_state,
+    encode_mission_state,
+    host_mission_key,
+    mission_key,
+)
 from fleet.ports import zenoh_config
 
 STARTUP_PARAMS = ("VEH_MASS_KG", "THR_MAX_N", "COM_OF_STRM_T")
 MAV_CMD_DO_SET_MODE = 176
 GATHER_S = 0.02  # wall s a tick waits for the rest of its hosted drones' telemetry
+EXIT_SIM_LOST = 5  # run_host's exit code when the simulator went silent (fleet up exits with it too)
+MISSION_QUERY_S = 1.0  # wall s a starting host waits for its peers' mission states
+KEEPALIVE_S = 0.2  # while a tick waits for a lagging peer: re-send the last setpoints this often (wall s)
 
 
 @dataclass
@@ -85,6 +105,9 @@ class HostConfig:
     # retry the Zenoh link after that (see CompanionHost._check_links)
     link_check_s: float = field(default_factory=lambda: float(os.environ.get("SWARM_LINK_CHECK_S", "5")))
     link_retries: int = 1
+    # no datagram from any hosted drone's endpoint for this long (wall s): the simulator is gone
+    sim_loss_s: float = field(default_factory=lambda: float(os.environ.get("SWARM_SIM_LOSS_S", "1.5")))
+    wait_for_sim: bool = False  # on losing the simulator, keep waiting for it instead of exiting
 
     @property
     def host_id(self) -> int:
@@ -93,6 +116,23 @@ class HostConfig:
 
 class StartupFailed(RuntimeError):
     """Hosted drones that never heard what they need to fly (the simulator's truth, any neighbour)."""
+
+
+class SimulatorLost(RuntimeError):
+    """No hosted drone's endpoint sent anything for sim_loss_s (the simulator died or froze)."""
+
+
+def id_ranges(ids: list[int]) -> str:
+    """'drone 3', 'drones 0-4', 'drones 0-2,5' (for log lines)."""
+    ids = sorted(ids)
+    parts, k = [], 0
+    while k < len(ids):
+        j = k
+        while j + 1 < len(ids) and ids[j + 1] == ids[j] + 1:
+            j += 1
+        parts.append(str(ids[k]) if j == k else f"{ids[k]}-{ids[j]}")
+        k = j + 1
+    return ("drone " if len(ids) == 1 else "drones ") + ",".join(parts)
 
 
 def _num(v: float) -> float | None:
@@ -111,6 +151,7 @@ class HostedCompanion:
         self.agent: Agent | None = None
         self.vehicle: VehicleInfo | None = None
         self.answered_t_s = -1.0
+        self.rx_wall_s = 0.0  # wall time this drone's endpoint last sent anything (simulator-loss check)
         self.ctrl_time_s: list[float] = []
         self.next_record_t_s = 0.0
         self.warned_no_truth = False
@@ -178,6 +219,13 @@ class CompanionHost:
         self._next_log = time.monotonic() + cfg.log_every_s
         self._log_rr = 0
         self.tick_wall_s: list[float] = []  # wall time of each control tick (wait, bus, controllers, answers)
+        self.sim_lost = False  # the simulator went silent (exiting, or waiting for it: sim_lost_since)
+        self.sim_lost_since: float | None = None
+        self._lost_t_s = -1.0  # latest sim time heard before the simulator went silent
+        self._mission_cmd: MissionCommand | None = None  # the latest start command (answered to peers)
+        self._mission_state = encode_mission_state(cfg.host_id, False, None)
+        self._mission_queryable = None
+        self._keepalive_sent = 0  # keep-alive setpoints sent during the current peer wait
 
     def log(self, msg: str) -> None:
         print(f"[host {self.cfg.host_id}] {msg}", flush=True)
@@ -253,11 +301,18 @@ class CompanionHost:
         self._tick(self._due())
         self._answer()
         self._check_links()
+        active = self._query_mission()
+        self._mission_queryable = self.bus.session.declare_queryable(host_mission_key(cfg.fleet, cfg.host_id),
+                                                                     self._on_mission_query)
+        now = time.monotonic()
         for c in c0:
+            c.rx_wall_s = now
             c.log(f"READY controller={cfg.controller} mass={c.vehicle.mass_kg:.3f}kg "
                   f"thr_max={c.vehicle.max_thrust_N:.2f}N link={c.link.address} host={cfg.host_id}")
             if cfg.autostart:
                 c.agent.schedule_mission("autostart", None)
+        if active is not None:
+            self._rejoin(active)
 
     def _missing(self) -> dict[int, str]:
         """What each hosted drone still lacks to be READY ({} when none lacks anything):
@@ -341,6 +396,57 @@ class CompanionHost:
                     ok, reason = self._start(c, cmd) if cmd.action == "start" else self._stop(c)
                     self._handled[c.drone_id] = (cmd.id, ok, reason)
                 self._ack_pub[c.drone_id].put(MissionAck(cmd.id, c.drone_id, ok, reason).encode())
+            self._note_mission(cmd)
+
+    # ---- the running mission, for a host that (re)starts mid-mission -----------------------
+    def _note_mission(self, cmd: MissionCommand) -> None:
+        """Keep the answer to peers' mission-state queries current (a start command and whether any
+        hosted drone flies it or has it scheduled)."""
+        if cmd.action == "start":
+            self._mission_cmd = cmd
+        active = self._mission_cmd is not None and any(c.agent.mission_active or c.agent.mission_pending
+                                                       for c in self.comps)
+        self._mission_state = encode_mission_state(self.cfg.host_id, active, self._mission_cmd)
+
+    def _on_mission_query(self, query: Any) -> None:  # Zenoh thread: answer with the latest snapshot
+        try:
+            query.reply(host_mission_key(self.cfg.fleet, self.cfg.host_id), self._mission_state)
+        except Exception:  # noqa: BLE001 - a query that went away
+            pass
+
+    def _query_mission(self) -> MissionCommand | None:
+        """Before READY: the start command of the mission the fleet is flying (the one most peer hosts
+        report active), else None. Bad answers are counted as bad mission input, never applied."""
+        votes: dict[str, list] = {}
+        try:
+            replies = self.bus.session.get(host_mission_key(self.cfg.fleet, "*"), timeout=MISSION_QUERY_S)
+            for r in replies:
+                if r.ok is None:
+                    continue
+                try:
+                    host, active, cmd = decode_mission_state(r.ok.payload.to_bytes())
+                except MissionError as exc:
+                    self.bus.bad_input.note("mission", exc.reason, f"mission state: {exc}")
+                    continue
+                if host != self.cfg.host_id and active and cmd is not None:
+                    votes.setdefault(cmd.id, [cmd, 0])[1] += 1
+        except Exception as exc:  # noqa: BLE001 - no answer is no running mission
+            self.log(f"WARNING: could not ask the peer hosts for a running mission: {exc}")
+        if not votes:
+            return None
+        return max(votes.values(), key=lambda v: v[1])[0]
+
+    def _rejoin(self, cmd: MissionCommand) -> None:
+        """Join the mission the fleet is flying (a restarted host): start it as if the command had just
+        arrived (a scheduled start already passed starts at the next tick); a re-published copy of the
+        same command is then answered, not started again."""
+        self.log(f"the fleet is flying mission {cmd.mission or cmd.id!r} ({cmd.id}): rejoining it")
+        for c in self.comps:
+            ok, reason = self._start(c, cmd)
+            self._handled[c.drone_id] = (cmd.id, ok, reason)
+            if not ok:
+                c.log(f"cannot rejoin mission {cmd.id}: {reason}")
+        self._note_mission(cmd)
 
     def _start(self, c: HostedCompanion, cmd: Any) -> tuple[bool, str]:
         cfg = self.cfg
@@ -378,7 +484,8 @@ class CompanionHost:
         if t > self._tick_t + 1e-9:
             self._prev_tick_t, self._tick_t = self._tick_t, t
         prev = self._prev_tick_t
-        late = bus.wait_peers(prev, self.cfg.peer_wait_s, self.detached_peers)
+        self._keepalive_sent = 0
+        late = bus.wait_peers(prev, self.cfg.peer_wait_s, self.detached_peers, self._keep_alive)
         if late:
             self.peer_timeouts += len(late)
             self.log(f"peer host(s) {late} did not mark t = {prev:.2f} s within "
@@ -418,6 +525,22 @@ class CompanionHost:
                 except ValueError:
                     pass  # a non-finite local state is not put on the air
         bus.publish_tick(t)
+
+    def _keep_alive(self, left_s: float) -> None:
+        """While a tick waits for a lagging peer host (up to peer_wait_s): every KEEPALIVE_S of wall time
+        re-send each hosted drone's last setpoint with its last answer's stamp. A stopped or stalled peer
+        then no longer trips the offboard-loss failsafe (COM_OF_LOSS_T, 0.5 s) of this host's drones
+        in a real-time run (it did: one SIGSTOPped host put the whole fleet in HOLD); in lockstep the
+        same stamp answers no new tick, so the barrier and the results are unchanged."""
+        waited = self.cfg.peer_wait_s - left_s
+        if waited < KEEPALIVE_S * (1 + self._keepalive_sent):
+            return
+        self._keepalive_sent += 1
+        for c in self.comps:
+            cmd = c.agent.last_command if c.agent is not None else None
+            if cmd is not None and c.answered_t_s >= 0:
+                c.link.send_attitude_target(c.answered_t_s, cmd.q_wxyz, cmd.thrust_01, cmd.rates_body_radps,
+                                            cmd.type_mask)
 
     def _wait_truth(self, t_send_s: float) -> None:
         """Range decisions need the truth at the send time of what is delivered now (at most the
@@ -469,15 +592,20 @@ class CompanionHost:
         fds = [*self.by_fd, self.bus.wake_fd]
         if self._gather_since is not None:
             timeout_s = max(0.0, min(timeout_s, self._gather_since + GATHER_S - time.monotonic()))
+        if self.sim_lost_since is None:  # wake when the simulator-loss deadline passes
+            quiet_until = max(c.rx_wall_s for c in self.comps) + self.cfg.sim_loss_s
+            timeout_s = max(0.0, min(timeout_s, quiet_until - time.monotonic() + 0.005))
         try:
             readable, _, _ = select.select(fds, [], [], timeout_s)
         except (InterruptedError, ValueError):
             readable = []
         self.bus.drain_wake()
+        now = time.monotonic()
         for fd in readable:
             c = self.by_fd.get(fd)
-            if c is not None:
-                c.link.poll()
+            if c is not None and c.link.poll():
+                c.rx_wall_s = now
+        self._check_simulator(now)
         self._handle_missions()
         due = self._due()
         if due and self._gathering(due):
@@ -496,6 +624,37 @@ class CompanionHost:
             self._next_log = now + self.cfg.log_every_s / len(self.comps)
             self._log_status(self.comps[self._log_rr % len(self.comps)])
             self._log_rr += 1
+
+    def _check_simulator(self, now: float) -> None:
+        """The simulator is lost when no hosted drone's endpoint sent anything for sim_loss_s: log it
+        once naming the drones, then exit (SimulatorLost) or, with wait_for_sim, keep waiting; a
+        simulator that comes back with its clock restarted cannot be followed (exit too)."""
+        cfg = self.cfg
+        quiet = now - max(c.rx_wall_s for c in self.comps)
+        t_now = max(c.link.state.t_s for c in self.comps)
+        if self.sim_lost_since is not None:
+            if quiet >= cfg.sim_loss_s:
+                return
+            self.log(f"the simulator is back after {now - self.sim_lost_since:.1f} s without telemetry")
+            self.sim_lost, self.sim_lost_since = False, None
+            if t_now < self._lost_t_s - 1e-6:
+                self.sim_lost = True
+                msg = (f"the simulator restarted (sim time {self._lost_t_s:.2f} -> {t_now:.2f} s): this host "
+                       f"cannot follow a new clock; exiting (code {EXIT_SIM_LOST}), start the fleet again")
+                self.log(msg)
+                raise SimulatorLost(msg)
+            return
+        if quiet < cfg.sim_loss_s:
+            return
+        self.sim_lost, self._lost_t_s = True, t_now
+        what = (f"lost the simulator: no telemetry from {id_ranges([c.drone_id for c in self.comps])} "
+                f"for {quiet:.1f} s")
+        if cfg.wait_for_sim:
+            self.sim_lost_since = now - quiet
+            self.log(f"{what}; waiting for it (--wait-for-sim)")
+            return
+        self.log(f"{what}; exiting (code {EXIT_SIM_LOST})")
+        raise SimulatorLost(what)
 
     def _log_status(self, c: HostedCompanion) -> None:
         cnt = self.bus.counters(c.drone_id)
@@ -524,7 +683,9 @@ class CompanionHost:
 
     def close(self) -> None:
         """Leave every hosted drone safe: out of OFFBOARD into HOLD (the autopilot would fail safe anyway)."""
-        pending = {c.drone_id for c in self.comps if c.link.state.offboard and c.link.state.armed}
+        # (no simulator: nobody to answer a mode change; leave at once)
+        pending = set() if self.sim_lost else {c.drone_id for c in self.comps
+                                               if c.link.state.offboard and c.link.state.armed}
         deadline = time.monotonic() + 1.0
         for c in self.comps:
             if c.drone_id in pending:
@@ -539,6 +700,12 @@ class CompanionHost:
                 c.link.poll()
                 if MAV_CMD_DO_SET_MODE in c.link.acks:
                     pending.discard(c.drone_id)
+        if self._mission_queryable is not None:
+            try:
+                self._mission_queryable.undeclare()
+            except Exception:  # noqa: BLE001 - the session may be gone already
+                pass
+            self._mission_queryable = None
         if self.bus is not None:
             self.bus.close()
         for c in self.comps:
@@ -559,7 +726,8 @@ def set_parent_death_signal(sig: int = signal.SIGTERM) -> None:
 
 def run_host(cfg: HostConfig, parent_pid: int | None = None) -> int:
     """Run a host until SIGTERM/SIGINT; exit code 3 when a drone never answered at start-up, 4 when
-    one never heard the simulator's truth or any neighbour over Zenoh (`CompanionHost._check_links`)."""
+    one never heard the simulator's truth or any neighbour over Zenoh (`CompanionHost._check_links`),
+    EXIT_SIM_LOST (5) when the simulator went silent in flight (`CompanionHost._check_simulator`)."""
     host = CompanionHost(cfg)
     phase = {"running": False}
 
@@ -585,6 +753,8 @@ def run_host(cfg: HostConfig, parent_pid: int | None = None) -> int:
     except StartupFailed as exc:
         print(f"fleet host {cfg.host_id}: error: {exc}", file=sys.stderr, flush=True)
         return 4
+    except SimulatorLost:
+        return EXIT_SIM_LOST  # the log line said why; close() below closes the records
     finally:
         host.close()
     return 0

@@ -17,6 +17,13 @@ of /proc/<pid>/stat), so a pid the kernel has since given to another process is 
 ours: a state file whose supervisor is gone is stale, and `fleet up` takes it over with a
 warning. `fleet down` also finds orphans without any state file: `fleet host` processes of that
 fleet and base port whose supervisor (`--parent-pid`) is no longer their parent (`find_orphans`).
+
+`fleet restart --drone I` (`request_restart`) asks the running supervisor to restart the host that
+hosts drone I: it drops a request file beside the state file, the supervisor (which polls for it
+every 0.5 s) stops that host if it still runs, writes a marker line into its log and starts it
+again as its own child (same arguments, the log and the companion records appended), and records
+the new pid in the state file; `fleet restart` then waits for the host's READY lines after the
+marker. The restarted host learns the running mission from its peers (fleet/host.py).
 """
 
 from __future__ import annotations
@@ -29,16 +36,27 @@ import subprocess
 import sys
 import tempfile
 import time
+import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 _READY = re.compile(r"^\[companion (\d+)\] READY", re.MULTILINE)
 _FAILED = re.compile(r"^\[companion (\d+)\] FAILED:? (.*)$", re.MULTILINE)
+EXIT_SIM_LOST = 5  # = fleet.host.EXIT_SIM_LOST (not imported: the launcher stays light)
+EXIT_MEANING = {3: "a drone never answered at start-up", 4: "a drone heard no truth or neighbour over Zenoh",
+                EXIT_SIM_LOST: "lost the simulator", -signal.SIGKILL: "killed by SIGKILL"}
+RESTART_MARKER = "=== fleet restart {id}: host of {drones} restarted (pid {pid}) ==="
 
 
 def state_file(fleet: str, base_port: int) -> Path:
     return Path(tempfile.gettempdir()) / f"swarm-sitl-fleet-{fleet}-{base_port}.json"
+
+
+def restart_requests(fleet: str, base_port: int) -> list[Path]:
+    """Pending `fleet restart` request files of that fleet and port (beside the state file)."""
+    p = state_file(fleet, base_port)
+    return sorted(p.parent.glob(f"{p.stem}.restart-*.json"))
 
 
 def tail(path: Path, lines: int = 10) -> str:
@@ -256,6 +274,8 @@ class FleetLauncher:
     groups: dict[int, list[int]] = field(default_factory=dict)  # host id -> hosted drone ids
     reported: set[int] = field(default_factory=set)
     failures: dict[int, str] = field(default_factory=dict)  # drone -> why its companion FAILED
+    restarts: dict[int, str] = field(default_factory=dict)  # host id -> id of its latest `fleet restart`
+    fleet_wait_s: float = 55.0
 
     @property
     def log_dir(self) -> Path:
@@ -272,17 +292,10 @@ class FleetLauncher:
         """
         self.log_dir.mkdir(parents=True, exist_ok=True)
         k = self.procs_per_fleet or default_procs(self.n_drones)
+        self.fleet_wait_s = max(5.0, timeout_s - 5.0)
         for ids in split_drones(self.n_drones, k):
-            h = ids[0]
-            self.groups[h] = ids
-            log = self.log_path(h).open("w")
-            cmd = [sys.executable, "-u", "-m", "fleet.cli", "host", "--ids", ids_arg(ids),
-                   "--record-dir", str(self.run_dir / "companions"), "--parent-pid", str(os.getpid()),
-                   "--fleet-wait", str(max(5.0, timeout_s - 5.0)),
-                   *self.companion_args]
-            self.procs[h] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                             process_group=0)
-            log.close()
+            self.groups[ids[0]] = ids
+            self._spawn(ids[0])
         self.write_state()
         deadline = time.monotonic() + timeout_s
         pending = set(range(self.n_drones))
@@ -301,13 +314,77 @@ class FleetLauncher:
         dead = {i for h, p in self.procs.items() if p.poll() is not None for i in self.groups[h]}
         return sorted(pending | dead | set(self.failures))
 
+    def _spawn(self, h: int, marker: str | None = None) -> None:
+        """Start host h (its log truncated; appended to after `marker`, a restart's log line)."""
+        ids = self.groups[h]
+        cmd = [sys.executable, "-u", "-m", "fleet.cli", "host", "--ids", ids_arg(ids),
+               "--record-dir", str(self.run_dir / "companions"), "--parent-pid", str(os.getpid()),
+               "--fleet-wait", str(self.fleet_wait_s), *self.companion_args]
+        with self.log_path(h).open("w" if marker is None else "a") as log:
+            p = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                 process_group=0)
+            if marker is not None:  # before the host's first line: it has not imported numpy yet
+                log.write(marker.format(pid=p.pid) + "\n")
+                log.flush()
+        self.procs[h] = p
+
+    def restart_host(self, h: int, request_id: str, grace_s: float = 5.0) -> None:
+        """Stop host h if it still runs (SIGTERM + SIGCONT, SIGKILL after grace_s), then start it again
+        with the same arguments; its log and records are appended to, the state file updated."""
+        p = self.procs.get(h)
+        if p is not None and p.poll() is None:
+            for sig in (signal.SIGTERM, signal.SIGCONT):
+                try:
+                    os.killpg(p.pid, sig)
+                except ProcessLookupError:
+                    pass
+            try:
+                p.wait(timeout=grace_s)
+            except subprocess.TimeoutExpired:
+                try:
+                    os.killpg(p.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                p.wait(timeout=5)
+        self._spawn(h, RESTART_MARKER.format(id=request_id, drones=ids_arg(self.groups[h]), pid="{pid}"))
+        self.restarts[h] = request_id
+        self.reported.discard(h)
+        self.write_state()
+
+    def serve_restarts(self) -> list[str]:
+        """Act on pending `fleet restart` requests (the supervisor's loop calls this); returns log lines."""
+        out = []
+        for path in restart_requests(self.fleet, self.base_port):
+            try:
+                req = json.loads(path.read_text())
+                rid, drone = str(req["id"]), int(req["drone"])
+            except (OSError, ValueError, KeyError, TypeError):
+                req = None
+            path.unlink(missing_ok=True)
+            if req is None:
+                out.append(f"ignored an unreadable restart request {path.name}")
+                continue
+            h = next((h for h, ids in self.groups.items() if drone in ids), None)
+            if h is None:
+                out.append(f"restart request {rid}: no host hosts drone {drone}")
+                continue
+            self.restart_host(h, rid)
+            out.append(f"restarted the host of {ids_arg(self.groups[h])} for drone {drone} "
+                       f"(pid {self.procs[h].pid}, request {rid})")
+        return out
+
+    def exit_codes(self) -> dict[int, int]:
+        """Exit codes of the hosts that have exited (host id -> code)."""
+        return {h: p.returncode for h, p in self.procs.items() if p.poll() is not None}
+
     def write_state(self) -> None:
         path = state_file(self.fleet, self.base_port)
         tmp = path.with_suffix(f".{os.getpid()}.tmp")
         tmp.write_text(json.dumps(
             {"supervisor_pid": os.getpid(), "supervisor_start": proc_start_time(os.getpid()),
              "fleet": self.fleet, "base_port": self.base_port, "run_dir": str(self.run_dir),
-             "hosts": {str(h): {"pid": p.pid, "start": proc_start_time(p.pid), "drones": self.groups[h]}
+             "hosts": {str(h): {"pid": p.pid, "start": proc_start_time(p.pid), "drones": self.groups[h],
+                                **({"restart_id": self.restarts[h]} if h in self.restarts else {})}
                        for h, p in self.procs.items()}}))
         tmp.replace(path)  # atomic: a reader never sees half a file
 
@@ -318,7 +395,8 @@ class FleetLauncher:
             code = p.poll()
             if code is not None and h not in self.reported:
                 self.reported.add(h)
-                out.append(f"host of drones {ids_arg(self.groups[h])} exited with code {code}; last log lines:\n"
+                why = f" ({EXIT_MEANING[code]})" if code in EXIT_MEANING else ""
+                out.append(f"host of drones {ids_arg(self.groups[h])} exited with code {code}{why}; last log lines:\n"
                            f"{tail(self.log_path(h))}")
         return out
 
@@ -385,3 +463,63 @@ def stop_from_state(fleet: str, base_port: int, timeout_s: float = 10.0) -> str:
         raise FileNotFoundError(f"no running fleet {fleet!r} on base port {base_port} ({path} not found, "
                                 "no orphaned companion host)")
     return "; ".join(parts)
+
+
+class RestartError(RuntimeError):
+    """`fleet restart` could not restart the host (no running fleet, unknown drone, not READY)."""
+
+
+def request_restart(fleet: str, base_port: int, drone: int, timeout_s: float = 60.0,
+                    poll_s: float = 0.1) -> str:
+    """`fleet restart --drone I`: have the running supervisor restart the host of drone I and wait
+    until every drone of that host is READY again; returns a status line, RestartError otherwise."""
+    state = read_state(fleet, base_port)
+    if not state or not supervisor_running(state):
+        raise RestartError(f"no running `fleet up` for fleet {fleet!r} on base port {base_port} "
+                           f"({state_file(fleet, base_port)}); `fleet restart` needs its supervisor")
+    hosts = state.get("hosts") or {}
+    h = next((k for k, v in hosts.items() if drone in (v.get("drones") or [])), None)
+    if h is None:
+        raise RestartError(f"drone {drone} is not in fleet {fleet!r} (hosts: "
+                           f"{ {k: v.get('drones') for k, v in hosts.items()} })")
+    rid = uuid.uuid4().hex[:10]
+    req = state_file(fleet, base_port)
+    req = req.with_name(f"{req.stem}.restart-{rid}.json")
+    tmp = req.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"id": rid, "drone": int(drone)}))
+    tmp.replace(req)
+    log = Path(state.get("run_dir", ".")) / "logs" / f"host_{h}.log"
+    marker = f"=== fleet restart {rid}:"
+    drones = [int(i) for i in hosts[h]["drones"]]
+    deadline = time.monotonic() + timeout_s
+    pid = None
+    try:
+        while time.monotonic() < deadline:
+            try:
+                text = log.read_text(errors="replace")
+            except OSError:
+                text = ""
+            if marker in text:
+                after = text.split(marker, 1)[1]
+                if pid is None:
+                    m = re.search(r"\(pid (\d+)\)", after)
+                    pid = int(m.group(1)) if m else None
+                failed = dict(_FAILED.findall(after))
+                if failed:
+                    raise RestartError(f"drone(s) {sorted(map(int, failed))} FAILED after the restart: "
+                                       f"{next(iter(failed.values()))}")
+                ready = {int(i) for i in _READY.findall(after)}
+                if ready >= set(drones):
+                    return f"host of {ids_arg(drones)} restarted (pid {pid}): READY"
+                if pid is not None and proc_start_time(pid) is None:
+                    raise RestartError(f"the restarted host (pid {pid}) exited before READY; last log lines:\n"
+                                       f"{tail(log)}")
+            elif not supervisor_running(state):
+                raise RestartError("the supervisor exited before acting on the restart request")
+            time.sleep(poll_s)
+    finally:
+        req.unlink(missing_ok=True)
+    if pid is None:
+        raise RestartError(f"the supervisor did not act on the restart request within {timeout_s:g} s")
+    raise RestartError(f"drone(s) {drones} not READY within {timeout_s:g} s of the restart; last log lines:\n"
+                       f"{tail(log)}")

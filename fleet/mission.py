@@ -11,6 +11,12 @@ start_t_s schedules the start on sim time (the companions start at their first c
 after it; null: at once). With the simulator's clock held (`sitl run --hold`) this makes a
 mission start at the same sim time run after run (docs/gcs.md).
 ack:     {"v": 1, "id": str, "drone": int, "ok": bool, "reason": str}
+
+A restarted companion host learns the mission that is already running from its peers: every host
+answers queries on `swarm/<fleet>/host/<h>/mission` with its mission state,
+{"v": 1, "host": int, "active": bool, "command": <the start command>|null} (active: a hosted
+drone flies the mission or has it scheduled), and a host that starts up asks
+`swarm/<fleet>/host/*/mission` once before READY (fleet/host.py, `fleet restart`).
 """
 
 from __future__ import annotations
@@ -30,6 +36,11 @@ def mission_key(fleet: str) -> str:
 
 def ack_key(fleet: str, drone_id: int | str = "*") -> str:
     return f"swarm/{fleet}/drone/{drone_id}/mission_ack"
+
+
+def host_mission_key(fleet: str, host_id: int | str = "*") -> str:
+    """Where host h answers queries for its mission state (see the module docstring)."""
+    return f"swarm/{fleet}/host/{host_id}/mission"
 
 
 @dataclass
@@ -105,3 +116,33 @@ def decode_ack(payload: bytes) -> MissionAck:
                           extra=dict(d.get("extra") or {}))
     except (KeyError, TypeError, ValueError) as exc:
         raise MissionError(f"bad ack: {exc}", "bad_fields") from None
+
+
+def encode_mission_state(host_id: int, active: bool, command: MissionCommand | None) -> bytes:
+    """A host's answer on host_mission_key: whether its drones fly a mission, and the start command."""
+    return json.dumps({"v": VERSION, "host": int(host_id), "active": bool(active),
+                       "command": None if command is None else asdict(command)}, separators=(",", ":")).encode()
+
+
+def decode_mission_state(payload: bytes) -> tuple[int, bool, MissionCommand | None]:
+    """(host, active, start command or None); MissionError for anything else (a hostile answer is
+    counted like a bad command, never applied). An active state must carry a start command."""
+    d = _load(payload)
+    host, active, cmd = d.get("host"), d.get("active"), d.get("command")
+    if isinstance(host, bool) or not isinstance(host, int) or not isinstance(active, bool):
+        raise MissionError(f"bad mission state: host={host!r} active={active!r}", "bad_fields")
+    if cmd is None:
+        if active:
+            raise MissionError("an active mission state without its command", "bad_fields")
+        return host, False, None
+    if not isinstance(cmd, dict):
+        raise MissionError("mission state command must be an object", "bad_fields")
+    try:
+        command = decode_command(json.dumps(cmd).encode())
+    except (TypeError, ValueError) as exc:
+        if isinstance(exc, MissionError):
+            raise
+        raise MissionError(f"bad mission state command: {exc}", "bad_fields") from None
+    if command.action != "start":
+        raise MissionError("mission state command is not a start", "bad_fields")
+    return host, active, command
