@@ -206,3 +206,60 @@ def test_companion_stop_kill_restart_then_simulator_kill(procs, mav_base_port, z
         assert rec and rec[-1]["mission"], rec[-1:]
         print(f"drone {i}: tlog {frames} frames to {wall_kill - last:.2f} s before the kill, record {len(rec)} "
               f"lines to t = {rec[-1]['t_s']} s")
+
+
+FLOOD_RATE_HZ, FLOOD_S = 10_000, 10.0
+FLOOD_SCRIPT = r"""
+import random, socket, sys, time
+port, rate, secs = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
+rng = random.Random(5)
+# garbage that looks like MAVLink 2 (magic byte, random header and payload) and plain noise
+pool = [bytes([0xFD]) + rng.randbytes(rng.randint(11, 60)) if k % 2 else rng.randbytes(rng.randint(1, 80))
+        for k in range(512)]
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+sent, t0 = 0, time.monotonic()
+while (now := time.monotonic()) < t0 + secs:
+    due = int((now - t0) * rate)
+    while sent < due:
+        s.sendto(pool[sent % 512], ("127.0.0.1", port))
+        sent += 1
+    time.sleep(0.001)
+print(sent, round(time.monotonic() - t0, 3), flush=True)
+"""
+
+
+def test_udp_flood_on_one_drone_port(procs, mav_base_port, zenoh_env, tmp_path):
+    """10,000 garbage datagrams/s for 10 s at drone 0's MAVLink port, from another process, while 3
+    drones hover in OFFBOARD (real time, one companion host). The flooder paces itself on the wall
+    clock and prints what it sent: on this 2-core machine it keeps the full rate beside the simulator
+    and the host (measured: 100,000 datagrams in 10.0 s)."""
+    swarm = Swarm(mav_base_port + 30, f"udpflood{mav_base_port}", N, zenoh_env)
+    start_mission(procs, swarm, "hover", tmp_path / "run", alt_m=4.0, lockstep=False)
+    before = {r["id"]: r for r in swarm.status()}
+    watch = ModeLog(swarm.base + 1, 2)  # the sim clock as a neighbour of the flooded drone sees it
+    try:
+        time.sleep(4.0)
+        t0 = time.monotonic()
+        flood = subprocess.Popen([sys.executable, "-c", FLOOD_SCRIPT, str(swarm.base), str(FLOOD_RATE_HZ),
+                                  str(FLOOD_S)], stdout=subprocess.PIPE, text=True)
+        rtf_before = watch.rtf(t0 - 3.5, t0)
+        out, _ = flood.communicate(timeout=FLOOD_S + 20)
+        t1 = time.monotonic()
+        sent, secs = int(out.split()[0]), float(out.split()[1])
+        rtf_during = watch.rtf(t0 + 1.0, t1 - 0.5)
+        rows = {r["id"]: r for r in swarm.status()}
+    finally:
+        watch.close()
+    got = sent / secs
+    rejected = rows[0]["rejected_mavlink"] - (before[0]["rejected_mavlink"] or 0)
+    print(f"UDP flood: {sent} datagrams in {secs:.2f} s ({got:.0f}/s) at drone 0; RTF {rtf_before:.3f} before, "
+          f"{rtf_during:.3f} during; drone 0 rejected_mavlink +{rejected} {rows[0]['rejected']['mavlink']}; "
+          f"modes {[rows[i]['mode'] for i in range(N)]}")
+    assert got > 0.8 * FLOOD_RATE_HZ, f"the flooder managed only {got:.0f} datagrams/s"
+    assert abs(rtf_during - rtf_before) < 0.10 * rtf_before, (rtf_before, rtf_during)
+    assert watch.changes[-1][1] == "OFFBOARD" and len(watch.changes) == 1, watch.changes
+    for i in range(N):
+        assert rows[i]["mode"] == "OFFBOARD" and rows[i]["armed"] and abs(rows[i]["alt_m"] - 4.0) < 0.7, rows[i]
+        assert rows[i]["companion"], rows[i]
+    assert rejected > 0.5 * sent, (rejected, sent, rows[0]["rejected"])  # the counters show the flood
+    assert all(not rows[i]["rejected_mavlink"] for i in (1, 2)), [rows[i]["rejected"] for i in (1, 2)]
