@@ -284,6 +284,8 @@ class CompanionHost:
         zcfg = zenoh_config(cfg.base_port, 1 + cfg.host_id, cfg.zenoh_connect, cfg.zenoh_listen)
         self.bus = HostBus([c.drone_id for c in c0], cfg.n_drones, host_id=cfg.host_id, fleet=cfg.fleet, link=link,
                            zenoh_config=zcfg, log=self.log)
+        links = {c.drone_id: c.link for c in c0}
+        self.bus.drone_rejected = lambda i: {"companion_mavlink": {"parse_errors": links[i].rx_parse_errors}}
         self._missions = self.bus.control_queue(mission_key(cfg.fleet))
         self._ack_pub = {c.drone_id: self.bus.publisher(ack_key(cfg.fleet, c.drone_id)) for c in c0}
         for c in c0:
@@ -485,7 +487,8 @@ class CompanionHost:
             self._prev_tick_t, self._tick_t = self._tick_t, t
         prev = self._prev_tick_t
         self._keepalive_sent = 0
-        late = bus.wait_peers(prev, self.cfg.peer_wait_s, self.detached_peers, self._keep_alive)
+        # the first tick has no previous one to wait for (the hello handshake already saw every peer)
+        late = bus.wait_peers(prev, self.cfg.peer_wait_s, self.detached_peers, self._keep_alive) if prev >= 0 else []
         if late:
             self.peer_timeouts += len(late)
             self.log(f"peer host(s) {late} did not mark t = {prev:.2f} s within "

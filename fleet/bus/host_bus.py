@@ -112,6 +112,9 @@ class HostBus:
         os.set_blocking(self._wake_r, False)
         os.set_blocking(self._wake_w, False)
         self.bad_input = BadInput(log or (lambda text: print(f"[host {host_id}] {text}", flush=True)))
+        # per-drone bad input outside the bus (e.g. the companion's own MAVLink socket), merged into stats:
+        # drone id -> {source: {reason: count}}
+        self.drone_rejected: Callable[[int], dict[str, dict[str, int]]] | None = None
         self._bad_lock = threading.Lock()
         self._bad_async: dict[tuple[str, str], int] = {}  # counted on Zenoh threads, logged by service()
         self.peer_ticks: dict[int, float] = {}  # host id -> latest tick mark (sim s)
@@ -381,6 +384,11 @@ class HostBus:
         # every bad input this drone's host dropped, by source (state, truth, mission, tick, hello) and reason
         d["rejected"] = {src: dict(r) for src, r in self.bad_input.counts.items()}
         d["rejected_total"] = self.bad_input.total()
+        if self.drone_rejected is not None:
+            for src, by_reason in self.drone_rejected(drone_id).items():
+                if any(by_reason.values()):
+                    d["rejected"][src] = dict(by_reason)
+                    d["rejected_total"] += sum(by_reason.values())
         return d
 
     def stats_bytes(self, drone_id: int) -> bytes:
