@@ -188,12 +188,20 @@ class HostedCompanion:
                "block": list(map(_num, np.asarray(ctrl.block(), dtype=float).ravel().tolist()))}
         if sp.accel_cmd_ned_mps2 is not None:
             rec["accel_cmd_ned_mps2"] = list(map(_num, np.ravel(sp.accel_cmd_ned_mps2).tolist()))
-        self._record.write(json.dumps(rec, separators=(",", ":")) + "\n")
+        try:
+            self._record.write(json.dumps(rec, separators=(",", ":")) + "\n")
+        except OSError as exc:  # disk full, run directory gone: say so once, keep flying
+            self.log(f"ERROR: cannot write the record {self._record.name}: {exc}; recording stops here "
+                     "(the lines written before stay readable), the drone keeps flying")
+            self.close_record()
 
     def close_record(self) -> None:
         if self._record is not None:
-            self._record.close()
-            self._record = None
+            rec, self._record = self._record, None
+            try:
+                rec.close()
+            except OSError:
+                pass
 
 
 class CompanionHost:

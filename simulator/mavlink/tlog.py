@@ -8,13 +8,18 @@ Readable with `pymavlink.mavutil.mavlink_connection(path)` and mavlogdump.py.
 from __future__ import annotations
 
 import struct
+import sys
 from pathlib import Path
 
 _TS = struct.Struct(">Q")
 
 
 class TlogWriter:
-    """Appends frames to one .tlog file; `flush()` regularly, `close()` at the end."""
+    """Appends frames to one .tlog file; `flush()` regularly, `close()` at the end.
+
+    A write that fails (disk full, the directory gone) ends this log with one error line on
+    stderr; the frames flushed before stay readable and the simulator keeps flying.
+    """
 
     def __init__(self, path: str | Path, wall0_s: float) -> None:
         self.path = Path(path)
@@ -23,6 +28,7 @@ class TlogWriter:
         self._wall0_us = int(wall0_s * 1e6)
         self._last_us = 0
         self.frames = 0
+        self.error: OSError | None = None
 
     def write(self, t_s: float, frame: bytes) -> None:
         """Log one complete MAVLink frame at sim time t_s (seconds)."""
@@ -32,14 +38,31 @@ class TlogWriter:
         if us < self._last_us:
             us = self._last_us
         self._last_us = us
-        self._f.write(_TS.pack(us) + frame)
+        try:
+            self._f.write(_TS.pack(us) + frame)
+        except OSError as exc:
+            self._fail(exc)
+            return
         self.frames += 1
 
     def flush(self) -> None:
         if not self._f.closed:
-            self._f.flush()
+            try:
+                self._f.flush()
+            except OSError as exc:
+                self._fail(exc)
 
     def close(self) -> None:
         if not self._f.closed:
-            self._f.flush()
+            self.flush()
+        if not self._f.closed:
             self._f.close()
+
+    def _fail(self, exc: OSError) -> None:
+        self.error = exc
+        print(f"sitl: error: cannot write {self.path}: {exc}; this drone's tlog stops here (what was "
+              f"flushed before stays readable), the simulator keeps flying", file=sys.stderr, flush=True)
+        try:
+            self._f.close()
+        except OSError:
+            pass

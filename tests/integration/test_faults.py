@@ -12,6 +12,8 @@ nothing recorded is lost:
 - a UDP flood of garbage on one drone's MAVLink port: every drone keeps flying, the endpoint's
   reject counters (`gcs status --json` rejected_mavlink) show it, the simulator's real-time factor
   stays within 10 %.
+- the run directory's disk full (a 256 KiB tmpfs): one clear error per tlog, the simulator keeps its
+  real-time rate and its MAVLink service, every tlog reads to its last flushed frame.
 """
 
 from __future__ import annotations
@@ -263,3 +265,45 @@ def test_udp_flood_on_one_drone_port(procs, mav_base_port, zenoh_env, tmp_path):
         assert rows[i]["companion"], rows[i]
     assert rejected > 0.5 * sent, (rejected, sent, rows[0]["rejected"])  # the counters show the flood
     assert all(not rows[i]["rejected_mavlink"] for i in (1, 2)), [rows[i]["rejected"] for i in (1, 2)]
+
+
+def test_full_run_directory_keeps_the_simulator_flying(procs, mav_base_port, tmp_path):
+    """The run directory on a 256 KiB tmpfs (a real full disk): three drones' tlogs fill it within
+    seconds. The simulator says so once per tlog, keeps its real-time tick rate and its MAVLink
+    service, ends with a clear error about the run directory (exit 1), and every tlog reads back
+    to its last flushed frame."""
+    run_dir = tmp_path / "full"
+    run_dir.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(run_dir)],
+                      capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a tmpfs here (needs root)")
+    logs: list[ModeLog] = []
+    try:
+        sim = procs.start("sitl", "-m", "simulator.cli", "run", "--drones", str(N), "--world", "empty",
+                          "--base-port", str(mav_base_port), "--out", str(run_dir))
+        procs.wait_log(sim, "sitl:", 30)
+        logs = [ModeLog(mav_base_port + i, i + 1) for i in range(N)]  # clients: the endpoints stream (and log)
+        deadline = time.monotonic() + 30
+        while "cannot write" not in procs.log(sim):
+            assert time.monotonic() < deadline, f"the tmpfs never filled:\n{procs.log(sim)[-2000:]}"
+            time.sleep(0.2)
+        t_full = time.monotonic()
+        time.sleep(4.0)
+        t_end = time.monotonic()
+        assert sim.poll() is None, procs.log(sim)[-2000:]
+        rtf = logs[0].rtf(t_full, t_end)
+        assert 0.9 <= rtf <= 1.1, rtf  # real time x1 kept on a full disk
+        assert all(lg.gcs.last.get("HEARTBEAT") is not None for lg in logs)
+        os.killpg(sim.pid, signal.SIGTERM)
+        assert sim.wait(timeout=15) == 1
+        out = procs.log(sim)
+        assert out.count("tlog stops here") <= N and "sitl: stopped at" in out, out[-2000:]
+        assert "Traceback" not in out, out[-3000:]
+        for i in range(N):
+            frames, _ = _read_tlog(run_dir / f"drone_{i + 1}.tlog")
+            assert frames > 0
+        print(f"full run dir: {out.count('tlog stops here')} tlog(s) stopped, RTF on the full disk {rtf:.3f}")
+    finally:
+        for lg in logs:
+            lg.close()
+        subprocess.run(["umount", "-l", str(run_dir)], capture_output=True)
