@@ -11,7 +11,8 @@ whole-run figure, takeoff included, and sim time / process CPU time, robust on a
 the world's takeoff_alt_m or 2 m). --split also times the runner's parts during the mission and
 prints their cost in ms of wall time per sim second (median over the runs): the simulator
 (Simulation.step), the controllers (update_batch), the bus (HostReceiver deliver, neighbour lists, publish
-fan-out), telemetry (observations), the rest of the tick and of the step loop.
+fan-out), telemetry (observations), the rest of the tick and of the step loop. Neighbour lists
+include `HostReceiver.neighbour_arrays` (called inside update_batch, taken out of controllers).
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ SPLIT_PARTS = ("simulator", "controllers", "bus_deliver", "bus_neighbours", "bus
 @contextlib.contextmanager
 def _split_timers(br: BatchRunner) -> Iterator[dict[str, float]]:
     """Wall time of the runner's parts while the block runs (instance-level wrappers, removed after)."""
-    acc = dict.fromkeys(SPLIT_PARTS + ("tick", "advance"), 0.0)
+    acc = dict.fromkeys(SPLIT_PARTS + ("tick", "advance", "nested"), 0.0)
     pc = time.perf_counter
 
     def timed(name: str, fn: Any) -> Any:
@@ -66,6 +67,19 @@ def _split_timers(br: BatchRunner) -> Iterator[dict[str, float]]:
     if br.rx is not None:
         patch(br.rx, "deliver", "bus_deliver")
         patch(br.rx, "neighbours", "bus_neighbours")
+        if hasattr(br.rx, "neighbour_arrays"):  # called inside update_batch: counted here, not in controllers
+            fn = br.rx.neighbour_arrays
+
+            @functools.wraps(fn)
+            def arrays(*a: Any, **kw: Any) -> Any:
+                t0 = pc()
+                try:
+                    return fn(*a, **kw)
+                finally:
+                    acc["bus_neighbours"] += pc() - t0
+                    acc["nested"] += pc() - t0
+            saved.append((br.rx, "neighbour_arrays", vars(br.rx).get("neighbour_arrays", missing)))
+            br.rx.neighbour_arrays = arrays
     classes = {cls for cls, _, _ in br.groups}
     orig = {cls: cls.__dict__.get("update_batch") for cls in classes}
     for cls in classes:
@@ -83,6 +97,7 @@ def _split_timers(br: BatchRunner) -> Iterator[dict[str, float]]:
                 del cls.update_batch
             else:
                 cls.update_batch = fn
+        acc["controllers"] -= acc["nested"]
         inner = acc["controllers"] + acc["bus_deliver"] + acc["bus_neighbours"] + acc["bus_publish"] + acc["telemetry"]
         acc["tick_other"] = acc["tick"] - inner
         acc["loop_other"] = acc["advance"] - acc["tick"] - acc["simulator"] - acc["after_step"]

@@ -327,10 +327,16 @@ class BatchRunner:
                     a.start_mission(o)
             self._mission_pending = any(a.mission_pending for a in self.agents)
             self._mission_active = any(a.mission_active for a in self.agents)
-        nbs = [rx.neighbours(i, t) for i in range(self.n)] if rx is not None else self._no_nbs
         sps: list[Any] = [None] * self.n
         for cls, idx, ctrls in self.groups:
-            out = cls.update_batch(ctrls, [obs[i] for i in idx], [nbs[i] for i in idx])
+            # the group's neighbour lists (lazy: KCF reads them as arrays, HostReceiver.neighbour_lists)
+            if rx is None:
+                nbs: Any = self._no_nbs[:len(idx)]
+            elif hasattr(rx, "neighbour_lists"):
+                nbs = rx.neighbour_lists(idx, t)
+            else:  # a receiver with the per-drone API only (tests plug in one BusReceiver per drone)
+                nbs = [rx.neighbours(i, t) for i in idx]
+            out = cls.update_batch(ctrls, [obs[i] for i in idx], nbs)
             for i, sp in zip(idx, out, strict=True):
                 sps[i] = sp
         self.commands.accept(t, sps)

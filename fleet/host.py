@@ -520,7 +520,7 @@ class CompanionHost:
         for cls, ks in groups.items():
             w0 = time.perf_counter()
             out = cls.update_batch([due[k].controller for k in ks], [obs[k] for k in ks],
-                                   [bus.neighbours(due[k].drone_id, obs[k].t_s) for k in ks])
+                                   bus.neighbour_lists([due[k].drone_id for k in ks], [obs[k].t_s for k in ks]))
             dt = (time.perf_counter() - w0) / len(ks)
             for k, sp in zip(ks, out, strict=True):
                 sps[k] = sp

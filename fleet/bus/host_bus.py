@@ -372,6 +372,11 @@ class HostBus:
     def neighbours(self, drone_id: int, t_now_s: float) -> list[Neighbour]:
         return self.receiver.neighbours(drone_id, t_now_s)
 
+    def neighbour_lists(self, drone_ids: Sequence[int], t_now_s: float | Sequence[float]) -> Sequence[list[Neighbour]]:
+        """``[self.neighbours(i, t_i) ...]`` for update_batch, lazily, with the array fast path
+        (`HostReceiver.neighbour_lists`)."""
+        return self.receiver.neighbour_lists(drone_ids, t_now_s)
+
     def counters(self, drone_id: int) -> BusCounters:
         c = self.receiver.counters(drone_id)
         c.published = self._published[drone_id]

@@ -49,6 +49,7 @@ from .link_emulation import (
     LinkParams,
     link_key,
 )
+from .neighbour_arrays import NeighbourArrays, NeighbourLists, message_rows
 from .neighbours import _readonly
 from .receiver import LINK_FIELDS, BusCounters, BusReceiver
 from .truth import TruthCache, decode_truth
@@ -129,6 +130,7 @@ class HostReceiver:
         self._rid = np.array(ids, dtype=np.int64)
         self._ri_of = np.full(n, -1, dtype=np.int64)  # drone id -> hosted index or -1
         self._ri_of[self._rid] = np.arange(R)
+        self._rid_pos = np.arange(R)
         self._others = np.ones((n, R), dtype=np.int64)  # [j, r] = 1 if receiver r is not sender j
         self._others[self._rid, np.arange(R)] = 0
         self._n_others = self._others.sum(axis=1).tolist()
@@ -182,6 +184,10 @@ class HostReceiver:
         self._c_from_a = np.full(R, _INF)  # neighbours() cache: computed at this time ...
         self._c_min_a = np.full(R, _INF)  # ... oldest send time in it (inf: empty list)
         self._c_list: list[list[Neighbour]] = [[] for _ in range(R)]
+        # neighbour_arrays(): numeric rows of the queued messages and of the held entries, kept
+        # from its first call on (block width self._aw; None: not kept)
+        self._aw: int | None = None
+        self.version = 0  # deliveries that changed a held entry, and restarts
         # pending (message row, receiver) pairs; rows in arrival order
         self._M = 0
         self._alloc(64)
@@ -214,6 +220,14 @@ class HostReceiver:
             ts[:M], over[:M], nb[:M] = self._ts[:M], self._over[:M], self._nb[:M]
         self._tk, self._lost, self._snd, self._seq, self._ts, self._over, self._nb = tk, lost, snd, seq, ts, over, nb
         self._cap = cap
+        if self._aw is not None:
+            mval, mok, mst = np.zeros((cap, 6 + self._aw)), np.zeros((cap, 3), dtype=bool), np.zeros(cap, np.int64)
+            mval[:M], mok[:M], mst[:M] = self._mval[:M], self._mok[:M], self._mst[:M]
+            self._mval, self._mok, self._mst = mval, mok, mst
+
+    def _msg_arrays(self) -> tuple[np.ndarray, ...]:
+        arrs = (self._tk, self._lost, self._snd, self._seq, self._ts, self._over, self._nb)
+        return arrs if self._aw is None else arrs + (self._mval, self._mok, self._mst)
 
     def _compact(self) -> None:
         M = self._M
@@ -221,7 +235,7 @@ class HostReceiver:
         k = keep.size
         if k == M:
             return
-        for a in (self._tk, self._lost, self._snd, self._seq, self._ts, self._over, self._nb):
+        for a in self._msg_arrays():
             a[:k] = a[keep]
         self._tk[k:M] = _INF
         self._nb[k:M] = None
@@ -421,6 +435,8 @@ class HostReceiver:
         nb = self._nb[m0:m1]
         for q, x in enumerate(self._new_nb):
             nb[q] = x
+        if self._aw is not None:
+            self._mval[m0:m1], self._mok[m0:m1], self._mst[m0:m1] = message_rows(self._new_nb, self._aw)
         self._M = m1
         self._new_j, self._new_i, self._new_seq, self._new_ts = [], [], [], []
         self._new_over, self._new_nb = [], []
@@ -437,6 +453,7 @@ class HostReceiver:
         self._hv[:, j] = False
         self._hnb[:, j] = None
         self._dirty[:] = True
+        self.version += 1
 
     def _accept(self, msg: StateMsg) -> str | None:
         j = msg.drone_id
@@ -621,6 +638,12 @@ class HostReceiver:
                 self._hv[sr, sj] = True
                 self._hnb[sr, sj] = self._nb[sm]
                 self._dirty[sr] = True
+                if self._aw is not None:  # neighbour_arrays(): the held rows (flat indices: one fast take/put each)
+                    h = sr * n + sj
+                    self._hval.reshape(-1, self._hval.shape[2])[h] = self._mval.take(sm, axis=0)
+                    self._hok.reshape(-1, 3)[h] = self._mok.take(sm, axis=0)
+                    self._hst.reshape(-1)[h] = self._mst.take(sm)
+                self.version += 1
         done = np.flatnonzero(resolved)
         if done.size:
             flat = (code[done] * R + ri[done]) * n + js[done]
@@ -655,3 +678,60 @@ class HostReceiver:
             start = end
         out = self._c_list[r]
         return list(out)
+
+    def neighbour_lists(self, receiver_ids: Sequence[int], t_now_s: float | Sequence[float]
+                        ) -> NeighbourLists | list[list[Neighbour]]:
+        """``[self.neighbours(i, t_i) for i in receiver_ids]`` as a lazy `NeighbourLists`, whose
+        ``arrays(width)`` gives the same neighbours as flat numeric rows (`neighbour_arrays`). t_now_s:
+        one time for all or one per receiver. A delegating (K = 1) receiver returns plain lists."""
+        if self._single is not None:
+            ts = [t_now_s] * len(receiver_ids) if isinstance(t_now_s, (int, float)) else list(t_now_s)
+            return [self.neighbours(i, t) for i, t in zip(receiver_ids, ts, strict=True)]
+        return NeighbourLists(self, receiver_ids, t_now_s)
+
+    def _track_arrays(self, width: int) -> None:
+        """Keep numeric rows of width `width` from now on: converted from the Neighbour objects of
+        the queued messages and held entries once, then per new message (`_flush_new`) and per
+        applied delivery (`deliver`)."""
+        self._flush_new()
+        self._aw = width
+        cap, M, R, n = self._cap, self._M, self._R, self.n
+        self._mval, self._mok, self._mst = np.zeros((cap, 6 + width)), np.zeros((cap, 3), dtype=bool), np.zeros(
+            cap, np.int64)
+        if M:
+            self._mval[:M], self._mok[:M], self._mst[:M] = message_rows(self._nb[:M].tolist(), width)
+        self._hval = np.zeros((R, n, 6 + width))
+        self._hok = np.zeros((R, n, 3), dtype=bool)
+        self._hst = np.zeros((R, n), dtype=np.int64)
+        rr, jj = np.nonzero(self._hnb != None)  # noqa: E711 (elementwise on an object array)
+        if rr.size:
+            self._hval[rr, jj], self._hok[rr, jj], self._hst[rr, jj] = message_rows(self._hnb[rr, jj].tolist(), width)
+
+    def neighbour_arrays(self, receiver_ids: Sequence[int], t_now_s: float | Sequence[float],
+                         block_width: int) -> NeighbourArrays:
+        """The neighbours `neighbours(i, t_i)` of several hosted receivers as flat rows (see
+        `NeighbourArrays`), in the same order as the lists: receiver by receiver, senders ascending.
+        The first call (or one with another block_width) converts what is held; later calls only
+        index arrays kept up to date by `deliver`."""
+        if self._single is not None:
+            raise ValueError("neighbour_arrays: not kept by a delegating (single receiver) HostReceiver")
+        if self._aw != block_width:
+            self._track_arrays(int(block_width))
+        rows = self._ri_of[np.asarray(receiver_ids, dtype=np.int64)]
+        if (rows < 0).any():
+            raise KeyError(f"neighbour_arrays: not hosted here: {np.asarray(receiver_ids)[rows < 0].tolist()}")
+        n = self.n
+        t = np.asarray(t_now_s, dtype=float)
+        fresh = (t[:, None] if t.ndim else t) - self._ht[rows] <= self.staleness_s  # == neighbours(): held, fresh
+        f = np.flatnonzero(fresh)  # (position, sender) row-major: the lists' order
+        owner = f // n
+        sender = f - owner * n
+        if rows.size == self._R and (rows == self._rid_pos).all():
+            flat = f  # all hosted receivers in their order (the batch runner)
+        else:
+            flat = rows[owner] * n + sender  # into the (R, n) tables
+        w = self._hval.shape[2]
+        return NeighbourArrays(counts=np.bincount(owner, minlength=rows.size), owner=owner, sender=sender,
+                               t_s=self._ht.reshape(-1).take(flat), vals=self._hval.reshape(-1, w).take(flat, axis=0),
+                               ok=self._hok.reshape(-1, 3).take(flat, axis=0), status=self._hst.reshape(-1).take(flat),
+                               version=self.version)

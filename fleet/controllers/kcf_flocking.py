@@ -362,15 +362,23 @@ class KcfFlockingController(Controller):
             t[b], dt[b], z = c._prelude(o)
             zs.append(z)
             me[b] = c.drone_id
-        cnt, ids, ts, slots = c0._rows.gather(ctrls, neighbours)
-        owner = np.repeat(np.arange(nb), cnt)
-        keep = ids != me[owner]
-        if not keep.all():
-            owner, ts, slots = owner[keep], ts[keep], slots[keep]
+        if hasattr(neighbours, "arrays"):  # NeighbourLists (HostReceiver.neighbour_lists): rows already numeric
+            na = neighbours.arrays(cls.block_size)
+            owner, ids, ts, rows, oks = na.owner, na.sender, na.t_s, na.vals, na.ok
+            keep = ids != me[owner]
+            if not keep.all():
+                owner, ts, rows, oks = owner[keep], ts[keep], rows[keep], oks[keep]
+            q_ok, p_ok, has_blk = oks[:, 0], oks[:, 1], oks[:, 2]
+        else:
+            cnt, ids, ts, slots = c0._rows.gather(ctrls, neighbours)
+            owner = np.repeat(np.arange(nb), cnt)
+            keep = ids != me[owner]
+            if not keep.all():
+                owner, ts, slots = owner[keep], ts[keep], slots[keep]
+            rows, q_ok, p_ok, has_blk = c0._rows.values(slots, finite=True)
         age = t[owner] - ts
         fresh = np.isfinite(age) & (age <= max_age) & (age >= -1e-6)
         age = np.maximum(age, 0.0)
-        rows, q_ok, p_ok, has_blk = c0._rows.values(slots, finite=True)
         qa, pa, blk = rows[:, :3], rows[:, 3:6], rows[:, 6:]
         # the rows every filter's own check keeps (finite estimate, as values(finite=True) flags it;
         # fresh age, the clamped age is then in [0, max_age_s]), so step_arrays_batch uses them as
