@@ -45,6 +45,7 @@ A_LEADER = np.block([[Z3, I3, Z3], [Z3, Z3, I3], [Z3, Z3, Z3]])
 B_LEADER = np.vstack([Z3, Z3, I3])
 
 PATHS = ("paper_helix", "hover")
+NOISE_BLOCK = 512  # deviation draws (rows of 9) fetched from the generator at once
 NOISE_MODES = ("tracked", "open", "none")
 
 # key -> (kind, min, max, default); kind in {"float", "int", "vec3", "str"}
@@ -132,6 +133,24 @@ def paper_helix_ned(tau_s: float | np.ndarray) -> np.ndarray:
     return np.stack([y_up, x_up, -z_up, vy_up, vx_up, -vz_up, ay_up, ax_up, -az_up], axis=-1)
 
 
+def _paper_helix_scalar(tau_s: float, off_n: float, off_e: float, off_d: float) -> np.ndarray:
+    """``paper_helix_ned(tau)`` + [offset, 0...] for one scalar tau, bit-identical and ~5x cheaper.
+
+    The same float operations in the same order as paper_helix_ned on a 0-d array (numpy's sin and
+    cos on the same 0-d argument, then IEEE double arithmetic on Python floats, which is what
+    numpy's scalar operations compute; -0.0 kept), without the ~20 temporary arrays and np.stack.
+    """
+    tau = np.asarray(tau_s, dtype=float)
+    w = math.pi / 120.0
+    arg = w * (tau - 90.0)
+    s, c = float(np.sin(arg)), float(np.cos(arg))
+    t = float(tau)
+    x_up, vx_up, ax_up = 60 * s + 135, 60 * w * c, -60 * w * w * s
+    y_up, vy_up, ay_up = 60 * c + 128, -60 * w * s, -60 * w * w * c
+    z_up = 0.5 * t + 128
+    return np.array([y_up + off_n, x_up + off_e, -z_up + off_d, vy_up, vx_up, -0.5, ay_up, ax_up, -0.0])
+
+
 def discretise(a: np.ndarray, b: np.ndarray, q: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact discretisation of x' = a x + b w, E[w w^T] = q delta: (F, Qd) by Van Loan."""
     n = a.shape[0]
@@ -164,10 +183,23 @@ class LeaderWorld(World):
         self.dev = np.zeros(9)  # deviation from the nominal path
         self.t_s = 0.0
         self._disc: dict[float, tuple[np.ndarray, np.ndarray]] = {}  # dt -> (F, sqrt(Qd))
+        self._last_disc: tuple[float, tuple[np.ndarray, np.ndarray]] | None = None  # the last step's dt, entry
+        self._helix = cfg["path"] == "paper_helix"
+        self._tau_shift = (cfg["t0_s"], cfg["path_tau0_s"])
+        self._off = [float(v) for v in self.offset]
+        self._noisy = cfg["noise_mode"] != "none"
+        # standard normal draws of the deviation, fetched NOISE_BLOCK rows at a time: row k is what the
+        # k-th rng.standard_normal(9) call would return (Generator fills arrays draw by draw), so the
+        # stream, hence the run, is unchanged
+        self._noise = np.zeros((0, 9))
+        self._noise_i = 0
         self.state = self.nominal(0.0)
 
     def nominal(self, t_s: float) -> np.ndarray:
         """Nominal leader state [q, p, u] (9,) NED at sim time t_s."""
+        if self._helix and isinstance(t_s, float):  # the per-step path: scalar, same numbers
+            t0, tau0 = self._tau_shift
+            return _paper_helix_scalar(t_s - t0 + tau0, *self._off)
         if self.cfg["path"] == "hover":
             x = np.zeros(9)
         else:
@@ -208,9 +240,19 @@ class LeaderWorld(World):
 
     def step(self, t_s: float, dt_s: float, pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray) -> None:
         """Advance the leader to t_s (dt_s since the last step)."""
-        if dt_s > 0 and self.cfg["noise_mode"] != "none":
-            f, sq = self._transition(dt_s)
-            self.dev = f @ self.dev + sq @ self.rng.standard_normal(9)
+        if dt_s > 0 and self._noisy:
+            last = self._last_disc
+            if last is not None and last[0] == dt_s:  # the same dt: the same cache entry
+                f, sq = last[1]
+            else:
+                f, sq = self._transition(dt_s)
+                self._last_disc = (dt_s, (f, sq))
+            if self._noise_i >= self._noise.shape[0]:
+                self._noise = self.rng.standard_normal((NOISE_BLOCK, 9))
+                self._noise_i = 0
+            z = self._noise[self._noise_i]
+            self._noise_i += 1
+            self.dev = f @ self.dev + sq @ z
         self.t_s = t_s
         self.state = self.nominal(t_s) + self.dev
 
