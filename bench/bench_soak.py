@@ -1,0 +1,170 @@
+"""Soak benchmark (not a test): a lockstep fleet flown for a long time with random companion-host
+kills and restarts (issue 12).
+
+    python bench/bench_soak.py [--drones 20] [--procs 4] [--sim-minutes 120] [--kill-every-s 180]
+
+`sitl run --lockstep` + `fleet up --procs K --controller hover`, armed, taken off, hover mission
+started; then every --kill-every-s of sim time one random host (seeded) is killed with SIGKILL and
+brought back with `fleet restart --drone I`, and its drones are armed and taken off again (they
+fail safe and land while their companion is away). Measures: process crashes (a supervisor or a
+host that exited without being killed, a simulator that stopped), RSS of every process sampled
+each sim minute and its growth from the 10th sim minute to the end (processes alive for both),
+restart times, lockstep timeouts and collisions, and whether every tlog and truth.npz reads back.
+Prints one JSON line. Run under `flock /tmp/swarm-bench.lock`; ports from --base-port and
+SWARM_ZENOH_BASE_PORT.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_fleet import rss_mb  # noqa: E402
+from bench_sitl import clients, gcs, pump, start, stop  # noqa: E402
+from pymavlink import mavutil  # noqa: E402
+
+
+def _host_drones(state: dict) -> dict[int, tuple[int, list[int]]]:
+    """host id -> (pid, drone ids) from the fleet's state file."""
+    return {int(h): (int(v["pid"]), [int(d) for d in v["drones"]]) for h, v in state["hosts"].items()}
+
+
+def _tlog_frames(path: Path) -> int:
+    mlog = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
+    n = 0
+    while (m := mlog.recv_match()) is not None:
+        n += m.get_type() != "BAD_DATA"
+    mlog.close()
+    return n
+
+
+def soak(a: argparse.Namespace, env: dict, out: Path) -> dict:
+    from fleet.launcher import read_state
+
+    fleet, base, n = f"soak{os.getpid()}", a.base_port, a.drones
+    rng = random.Random(a.seed)
+    sim = start([sys.executable, "-m", "simulator.cli", "run", "--drones", str(n), "--world", "empty", "--lockstep",
+                 "--base-port", str(base), "--fleet", fleet, "--out", str(out)], out / "sitl.log", env)
+    up = None
+    result: dict = {"bench": "soak", "drones": n, "procs": a.procs, "sim_minutes": a.sim_minutes,
+                    "kill_every_s": a.kill_every_s, "kills": 0, "restart_s": [], "rejoin_errors": 0}
+    rss: dict[str, list[tuple[float, float]]] = {}
+    try:
+        time.sleep(3)
+        up = start([sys.executable, "-m", "fleet.cli", "up", "--drones", str(n), "--controller", "hover",
+                    "--procs", str(a.procs), "--base-port", str(base), "--fleet", fleet, "--run-dir", str(out),
+                    "--timeout", "300"], out / "fleet.log", env)
+        deadline = time.monotonic() + 300
+        while "companions up" not in (out / "fleet.log").read_text():
+            if time.monotonic() > deadline or up.poll() is not None:
+                raise RuntimeError("fleet did not come up: " + (out / "fleet.log").read_text()[-2000:])
+            time.sleep(0.5)
+        gcs(["arm", "--timeout", "30"], base, n, fleet, env)
+        gcs(["takeoff", "5", "--timeout", "30"], base, n, fleet, env)
+        gcs(["mission", "start", "hover", "--timeout", "60"], base, n, fleet, env)
+        cs = clients(base, 1)
+        t_end_s = 60.0 * a.sim_minutes
+        t_s = pump(cs, 2.0).get(0, 0.0)
+        next_kill, next_rss, wall0 = t_s + a.kill_every_s, t_s, time.monotonic()
+        while t_s < t_end_s:
+            t_s = pump(cs, 1.0).get(0, t_s)
+            if sim.poll() is not None or up.poll() is not None:
+                raise RuntimeError(f"sitl exited {sim.poll()}, fleet up exited {up.poll()}")
+            hosts = _host_drones(read_state(fleet, base))
+            if t_s >= next_rss:
+                next_rss += 60.0
+                for name, pid in [("sim", sim.pid), ("supervisor", up.pid)] + [(f"host{h}:{p}", p)
+                                                                              for h, (p, _) in hosts.items()]:
+                    try:
+                        rss.setdefault(name, []).append((t_s, rss_mb(pid)))
+                    except OSError:
+                        pass
+            if t_s >= next_kill:
+                next_kill += a.kill_every_s
+                h = rng.choice(sorted(hosts))
+                pid, drones = hosts[h]
+                os.kill(pid, signal.SIGKILL)
+                result["kills"] += 1
+                w = time.monotonic()
+                r = subprocess.run([sys.executable, "-m", "fleet.cli", "restart", "--drone", str(drones[0]),
+                                    "--fleet", fleet, "--base-port", str(base)], env=env, capture_output=True,
+                                   text=True, timeout=120)
+                result["restart_s"].append(round(time.monotonic() - w, 1) if r.returncode == 0 else None)
+                sel = f"{drones[0]}-{drones[-1]}" if len(drones) > 1 else str(drones[0])
+                for cmd in (["arm", "--timeout", "30"], ["takeoff", "5", "--timeout", "30"]):
+                    try:
+                        subprocess.run([sys.executable, "-m", "gcs.cli", *cmd, "--drone", sel, "--drones", str(n),
+                                        "--base-port", str(base), "--fleet", fleet], env=env, check=True,
+                                       capture_output=True, timeout=120)
+                    except (subprocess.CalledProcessError, subprocess.TimeoutExpired):
+                        result["rejoin_errors"] += 1
+        result["wall_s"] = round(time.monotonic() - wall0, 1)
+        st = subprocess.run([sys.executable, "-m", "gcs.cli", "status", "--json", "--drones", str(n), "--base-port",
+                             str(base), "--fleet", fleet], env=env, capture_output=True, text=True, timeout=60)
+        try:
+            rows = json.loads(st.stdout)
+            rows = rows.get("drones", rows) if isinstance(rows, dict) else rows
+            result["flying_at_end"] = sum(1 for r in rows if r.get("state") == "FLYING")
+        except (ValueError, AttributeError):
+            result["flying_at_end"] = None
+        result["rtf"] = round(t_s / result["wall_s"], 3)
+        for c in cs:
+            c.close()
+    finally:
+        if up is not None:
+            stop(up)
+        stop(sim)
+    fleet_log = (out / "fleet.log").read_text(errors="replace")
+    result["unexpected_exits"] = sum(1 for line in fleet_log.splitlines()
+                                     if "exited with code" in line and "SIGKILL" not in line)
+    result["sim_exit"] = sim.returncode
+    growth = {}
+    for name, pts in rss.items():
+        at10 = [r for t, r in pts if t >= 600.0]
+        if len(at10) >= 2:
+            growth[name] = round(100.0 * (at10[-1] - at10[0]) / at10[0], 1)
+    result["rss_growth_pct_after_10_min"] = growth
+    result["rss_mb_end"] = {k: round(v[-1][1], 0) for k, v in rss.items()}
+    m = json.loads((out / "sim_metrics.json").read_text())
+    result.update(lockstep_timeouts=m.get("lockstep_timeouts"), collisions=m.get("collisions"))
+    with np.load(out / "truth.npz", allow_pickle=True) as z:
+        result["truth_samples"] = int(len(z["t_s"]))
+    frames = [_tlog_frames(p) for p in sorted(out.glob("drone_*.tlog"))]
+    result["tlogs_readable"] = f"{sum(f > 0 for f in frames)}/{len(frames)}"
+    result["date"] = time.strftime("%Y-%m-%d")
+    return result
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--drones", type=int, default=20)
+    ap.add_argument("--procs", type=int, default=4)
+    ap.add_argument("--sim-minutes", type=float, default=120.0)
+    ap.add_argument("--kill-every-s", type=float, default=180.0, help="sim seconds between host kills")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--base-port", type=int, default=15500)
+    ap.add_argument("--out", type=Path, default=None, help="run directory (default: a temporary one)")
+    a = ap.parse_args()
+    env = dict(os.environ)
+    if a.out is not None:
+        a.out.mkdir(parents=True, exist_ok=True)
+        print(json.dumps(soak(a, env, a.out)))
+    else:
+        with tempfile.TemporaryDirectory() as tmp:
+            print(json.dumps(soak(a, env, Path(tmp))))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
