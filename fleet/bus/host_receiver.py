@@ -49,7 +49,7 @@ from .link_emulation import (
     LinkParams,
     link_key,
 )
-from .neighbour_arrays import NeighbourArrays, NeighbourLists, message_rows
+from .neighbour_arrays import NeighbourArrays, NeighbourLists, message_rows, unpack_rows
 from .neighbours import _readonly
 from .receiver import LINK_FIELDS, BusCounters, BusReceiver
 from .truth import TruthCache, decode_truth
@@ -221,13 +221,13 @@ class HostReceiver:
         self._tk, self._lost, self._snd, self._seq, self._ts, self._over, self._nb = tk, lost, snd, seq, ts, over, nb
         self._cap = cap
         if self._aw is not None:
-            mval, mok, mst = np.zeros((cap, 6 + self._aw)), np.zeros((cap, 3), dtype=bool), np.zeros(cap, np.int64)
-            mval[:M], mok[:M], mst[:M] = self._mval[:M], self._mok[:M], self._mst[:M]
-            self._mval, self._mok, self._mst = mval, mok, mst
+            mrow = np.zeros((cap, 10 + self._aw))
+            mrow[:M] = self._mrow[:M]
+            self._mrow = mrow
 
     def _msg_arrays(self) -> tuple[np.ndarray, ...]:
         arrs = (self._tk, self._lost, self._snd, self._seq, self._ts, self._over, self._nb)
-        return arrs if self._aw is None else arrs + (self._mval, self._mok, self._mst)
+        return arrs if self._aw is None else arrs + (self._mrow,)
 
     def _compact(self) -> None:
         M = self._M
@@ -436,7 +436,7 @@ class HostReceiver:
         for q, x in enumerate(self._new_nb):
             nb[q] = x
         if self._aw is not None:
-            self._mval[m0:m1], self._mok[m0:m1], self._mst[m0:m1] = message_rows(self._new_nb, self._aw)
+            self._mrow[m0:m1] = message_rows(self._new_nb, self._aw)
         self._M = m1
         self._new_j, self._new_i, self._new_seq, self._new_ts = [], [], [], []
         self._new_over, self._new_nb = [], []
@@ -638,11 +638,8 @@ class HostReceiver:
                 self._hv[sr, sj] = True
                 self._hnb[sr, sj] = self._nb[sm]
                 self._dirty[sr] = True
-                if self._aw is not None:  # neighbour_arrays(): the held rows (flat indices: one fast take/put each)
-                    h = sr * n + sj
-                    self._hval.reshape(-1, self._hval.shape[2])[h] = self._mval.take(sm, axis=0)
-                    self._hok.reshape(-1, 3)[h] = self._mok.take(sm, axis=0)
-                    self._hst.reshape(-1)[h] = self._mst.take(sm)
+                if self._aw is not None:  # neighbour_arrays(): the held rows (flat (R * n) index: one put)
+                    self._hrow[sr * n + sj] = self._mrow.take(sm, axis=0)
                 self.version += 1
         done = np.flatnonzero(resolved)
         if done.size:
@@ -696,16 +693,14 @@ class HostReceiver:
         self._flush_new()
         self._aw = width
         cap, M, R, n = self._cap, self._M, self._R, self.n
-        self._mval, self._mok, self._mst = np.zeros((cap, 6 + width)), np.zeros((cap, 3), dtype=bool), np.zeros(
-            cap, np.int64)
+        self._mrow = np.zeros((cap, 10 + width))
         if M:
-            self._mval[:M], self._mok[:M], self._mst[:M] = message_rows(self._nb[:M].tolist(), width)
-        self._hval = np.zeros((R, n, 6 + width))
-        self._hok = np.zeros((R, n, 3), dtype=bool)
-        self._hst = np.zeros((R, n), dtype=np.int64)
-        rr, jj = np.nonzero(self._hnb != None)  # noqa: E711 (elementwise on an object array)
-        if rr.size:
-            self._hval[rr, jj], self._hok[rr, jj], self._hst[rr, jj] = message_rows(self._hnb[rr, jj].tolist(), width)
+            self._mrow[:M] = message_rows(self._nb[:M].tolist(), width)
+        self._hrow = np.zeros((R * n, 10 + width))  # [receiver * n + sender]: message_rows of the held entry
+        held = np.flatnonzero(self._hnb.reshape(-1) != None)  # noqa: E711 (elementwise on an object array)
+        if held.size:
+            self._hrow[held] = message_rows(self._hnb.reshape(-1)[held].tolist(), width)
+        self._na_cache: dict[tuple, tuple[int, float, float, NeighbourArrays]] = {}
 
     def neighbour_arrays(self, receiver_ids: Sequence[int], t_now_s: float | Sequence[float],
                          block_width: int) -> NeighbourArrays:
@@ -717,21 +712,35 @@ class HostReceiver:
             raise ValueError("neighbour_arrays: not kept by a delegating (single receiver) HostReceiver")
         if self._aw != block_width:
             self._track_arrays(int(block_width))
-        rows = self._ri_of[np.asarray(receiver_ids, dtype=np.int64)]
+        key = tuple(receiver_ids)
+        scalar = isinstance(t_now_s, (int, float))
+        if scalar:  # nothing delivered since and every row still fresh: the same arrays (as neighbours())
+            hit = self._na_cache.get(key)
+            if (hit is not None and hit[0] == self.version and t_now_s >= hit[1]
+                    and t_now_s - hit[2] <= self.staleness_s):
+                return hit[3]
+        rows = self._ri_of[np.asarray(key, dtype=np.int64)]
         if (rows < 0).any():
-            raise KeyError(f"neighbour_arrays: not hosted here: {np.asarray(receiver_ids)[rows < 0].tolist()}")
+            raise KeyError(f"neighbour_arrays: not hosted here: {np.asarray(key)[rows < 0].tolist()}")
         n = self.n
         t = np.asarray(t_now_s, dtype=float)
-        fresh = (t[:, None] if t.ndim else t) - self._ht[rows] <= self.staleness_s  # == neighbours(): held, fresh
+        ht = self._ht[rows]
+        fresh = (t[:, None] if t.ndim else t) - ht <= self.staleness_s  # == neighbours(): held and fresh
         f = np.flatnonzero(fresh)  # (position, sender) row-major: the lists' order
         owner = f // n
         sender = f - owner * n
         if rows.size == self._R and (rows == self._rid_pos).all():
             flat = f  # all hosted receivers in their order (the batch runner)
         else:
-            flat = rows[owner] * n + sender  # into the (R, n) tables
-        w = self._hval.shape[2]
-        return NeighbourArrays(counts=np.bincount(owner, minlength=rows.size), owner=owner, sender=sender,
-                               t_s=self._ht.reshape(-1).take(flat), vals=self._hval.reshape(-1, w).take(flat, axis=0),
-                               ok=self._hok.reshape(-1, 3).take(flat, axis=0), status=self._hst.reshape(-1).take(flat),
-                               version=self.version)
+            flat = rows[owner] * n + sender  # into the (R * n) tables
+        t_s = self._ht.reshape(-1).take(flat)
+        vals, ok, st = unpack_rows(self._hrow.take(flat, axis=0))
+        out = NeighbourArrays(counts=np.bincount(owner, minlength=rows.size), owner=owner, sender=sender, t_s=t_s,
+                              vals=vals, ok=ok, status=st, version=self.version)
+        for a in (out.counts, owner, sender, t_s, vals, ok, st):
+            a.flags.writeable = False  # handed out again while nothing changes
+        if scalar:
+            if len(self._na_cache) > 8:
+                self._na_cache.clear()
+            self._na_cache[key] = (self.version, float(t_now_s), float(t_s.min()) if t_s.size else math.inf, out)
+        return out

@@ -34,19 +34,21 @@ def vec_row(a: Any, width: int, exact: bool) -> tuple[np.ndarray, bool]:
     return np.full(width, np.nan), False
 
 
-def message_rows(nbs: Sequence[Neighbour], width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Rows of messages: (vals (k, 6 + width) [pos, vel, block[:width]], ok (k, 3), status (k,)).
+def message_rows(nbs: Sequence[Neighbour], width: int) -> np.ndarray:
+    """Packed rows of messages, (k, 10 + width): [pos(3), vel(3), block[:width], ok(3), status].
 
-    ok[:, 0] / [:, 1] / [:, 2]: pos / vel / block usable (pos and vel of exactly 3 values, a block
-    of at least width) and all finite; unusable parts are NaN. The same conversion as `vec_row`
-    per part, for a whole list at once when the arrays have the usual shapes.
+    ok (1.0 / 0.0): pos / vel / block usable (pos and vel of exactly 3 values, a block of at least
+    width) and all finite; unusable parts are NaN. The same conversion as `vec_row` per part, for a
+    whole list at once when the arrays have the usual shapes. One row holds everything a held
+    entry needs, so the receiver copies one array per delivery (`unpack_rows` splits them).
     """
     k = len(nbs)
-    vals = np.empty((k, 6 + width))
+    out = np.empty((k, 10 + width))
+    vals = out[:, :6 + width]
     usable = np.ones((k, 3), dtype=bool)
-    st = np.fromiter((getattr(nb, "status", 0) for nb in nbs), dtype=np.int64, count=k)
+    out[:, -1] = np.fromiter((getattr(nb, "status", 0) for nb in nbs), dtype=float, count=k)
     if not k:
-        return vals, usable, st
+        return out
     fast = False
     try:
         q = np.array([nb.pos_ned_m for nb in nbs], dtype=float)
@@ -68,8 +70,14 @@ def message_rows(nbs: Sequence[Neighbour], width: int) -> tuple[np.ndarray, np.n
                                                    (nb.block, width, False, 6))):
                 vals[r, lo:lo + w], usable[r, c] = vec_row(a, w, exact)
     fin = np.isfinite(vals)
-    ok = usable & np.stack([fin[:, :3].all(axis=1), fin[:, 3:6].all(axis=1), fin[:, 6:].all(axis=1)], axis=1)
-    return vals, ok, st
+    out[:, 6 + width:9 + width] = usable & np.stack([fin[:, :3].all(axis=1), fin[:, 3:6].all(axis=1),
+                                                     fin[:, 6:].all(axis=1)], axis=1)
+    return out
+
+
+def unpack_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(vals (k, 6 + width) view, ok (k, 3) bool, status (k,) int64) of `message_rows` output."""
+    return rows[:, :-4], rows[:, -4:-1] != 0.0, rows[:, -1].astype(np.int64)
 
 
 @dataclass
@@ -79,7 +87,8 @@ class NeighbourArrays:
     counts (B,): list lengths; owner (M,): receiver position 0..B-1 of each row; sender (M,):
     drone id (== Neighbour.drone_id); t_s (M,): send time; vals (M, 6 + width): [pos, vel,
     block[:width]]; ok (M, 3): pos, vel, block usable and finite (see `message_rows`); status (M,).
-    version: the receiver's delivery count when taken (equal versions and times: equal arrays).
+    version: the receiver's `version` when taken (it counts the changes of held entries). Read-only:
+    the receiver may hand the same arrays out again while nothing changed.
     """
 
     counts: np.ndarray
