@@ -413,8 +413,18 @@ class BatchRunner:
         self.rec_t.append(t)
         self.rec_pos.append(ph.pos_ned_m.copy())
         self.rec_vel.append(ph.vel_ned_mps.copy())
-        self.rec_ctrl.append([c.metrics() for c in self.controllers])
+        self.rec_ctrl.append(self._metrics())
         self.rec_truth.append({k: np.array(v, dtype=float) for k, v in self.sim.world.truth().items()})
+
+    def _metrics(self) -> list[dict[str, float]]:
+        """``[c.metrics() for c in self.controllers]``, per class group through its metrics_batch if it has one."""
+        out: list[Any] = [None] * self.n
+        for cls, idx, ctrls in self.groups:
+            batch = getattr(cls, "metrics_batch", None)
+            ms = batch(ctrls) if batch is not None and len(ctrls) > 1 else [c.metrics() for c in ctrls]
+            for i, m in zip(idx, ms, strict=True):
+                out[i] = m
+        return out
 
     def advance_to(self, t_end: float, until: Any = None, before_tick: bool = False) -> bool:
         """Step physics (and control ticks on the sim-time grid) until t_end or until() is true.

@@ -440,6 +440,42 @@ class KcfFlockingController(Controller):
     def block(self) -> np.ndarray:
         return self.kcf.x
 
+    @classmethod
+    def metrics_batch(cls, ctrls: Sequence[KcfFlockingController]) -> list[dict[str, float]]:
+        """``[c.metrics() for c in ctrls]`` with the array work done once for the group (same floats:
+        the same diagonal sum, and each norm as np.linalg.norm computes it, sqrt(v.dot(v)))."""
+        if any(type(c).metrics is not KcfFlockingController.metrics for c in ctrls):
+            return [c.metrics() for c in ctrls]
+        nan9 = np.full(9, np.nan)
+        kcfs = [c.kcf for c in ctrls]
+        init = [f.initialised for f in kcfs]
+        x = np.array([f.kf.x.ravel() if i else nan9 for f, i in zip(kcfs, init, strict=True)], dtype=float)
+        P = np.array([f.kf.P for f in kcfs], dtype=float).reshape(len(kcfs), 9, 9)
+        tr = ((P[:, 0, 0] + P[:, 1, 1]) + P[:, 2, 2]).tolist()  # np.trace(P[:3, :3])
+        sq = np.sqrt
+        u_norm = [float(sq(u.dot(u))) for u in (np.asarray(c.last_u, dtype=float).ravel() for c in ctrls)]
+        xl = x.tolist()
+        out = []
+        for b, c in enumerate(ctrls):
+            xb = xl[b]
+            m = {
+                "kcf_initialised": float(init[b]),
+                "kcf_n_neighbours": float(kcfs[b].last_n_neighbours),
+                "kcf_trace_P_pos": tr[b],
+                "gamma": c.gamma,
+                "u_norm_mps2": u_norm[b],
+                "kcf_q_hat_n_m": xb[0], "kcf_p_hat_n_mps": xb[3],
+                "kcf_q_hat_e_m": xb[1], "kcf_p_hat_e_mps": xb[4],
+                "kcf_q_hat_d_m": xb[2], "kcf_p_hat_d_mps": xb[5],
+            }
+            if c.last_z is not None and init[b]:
+                d = x[b, :3] - c.last_z[:3]
+                e = x[b, 3:6] - c.last_z[3:6]
+                m["kcf_err_pos_m"] = float(sq(d.dot(d)))
+                m["kcf_err_vel_mps"] = float(sq(e.dot(e)))
+            out.append(m)
+        return out
+
     def metrics(self) -> dict[str, float]:
         """KCF figures a drone can know: its estimate, innovation vs its own measurement, P."""
         x = self.kcf.x

@@ -1,4 +1,5 @@
-"""HostReceiver.neighbour_lists / neighbour_arrays == the neighbour lists, and KCF's array path == update.
+"""HostReceiver.neighbour_lists / neighbour_arrays == the neighbour lists; KCF's array path == update,
+KCF metrics_batch == metrics().
 
 The arrays are the fast path of the batch runner and the companion host (KCF reads its neighbours
 as numeric rows instead of walking Neighbour objects). Reference: `HostReceiver.neighbours` per
@@ -166,6 +167,11 @@ def test_kcf_array_path_equals_update_loop() -> None:
             np.testing.assert_array_equal(x.accel_cmd_ned_mps2, y.accel_cmd_ned_mps2)
             np.testing.assert_array_equal(a.block(), b.block())
             np.testing.assert_array_equal(a.kcf.P, b.kcf.P)
+        if k % 10 == 0:  # metrics_batch (the batch runner's record) == metrics() per controller
+            got, want = type(bat[0]).metrics_batch(bat), [c.metrics() for c in bat]
+            assert [m.keys() for m in got] == [m.keys() for m in want]
+            for mg, mw in zip(got, want, strict=True):
+                assert all(mg[key] == mw[key] or (np.isnan(mg[key]) and np.isnan(mw[key])) for key in mw)
         if k % 2 == 0:
             for i in range(n):
                 blk = ref[i].block()
