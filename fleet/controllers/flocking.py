@@ -274,39 +274,51 @@ def flocking_accel_batch(
     counts = np.asarray(counts, dtype=np.int64).reshape(nb)
     u = np.zeros((nb, 3))
     scalar: list[int] = []
-    for k in np.unique(counts):
-        k = int(k)
-        if k == 0:
-            continue
-        rows = np.flatnonzero(counts == k)
-        dq = q_j[rows, :k] - q_i[rows, None, :]
-        dp = p_j[rows, :k] - p_i[rows, None, :]
-        r = np.sqrt(np.einsum("bkd,bkd->bk", dq, dq))
-        good = (r > 1e-9).all(axis=1)
-        if not good.all():
-            scalar.extend(rows[~good].tolist())
-            rows, dq, dp, r = rows[good], dq[good], dp[good], r[good]
-            if not rows.size:
-                continue
-        m = rows.size
-        inside = r <= prm.d_max_m
-        w = np.where(inside, ((1.0 + r * r) ** -prm.beta - (1.0 + prm.d_max_m**2) ** -prm.beta) / prm.alpha, 0.0)
-        a_ij = r < prm.d_max_m
-        inner = np.einsum("bkd,bkd->bk", dp, dq)
-        c1 = np.where(a_ij, prm.sigma1 / (2.0 * r * r) * inner, 0.0)
-        spring = a_ij if prm.potential == "paper" else a_ij & (r < prm.near_ratio * prm.R0_m)
-        c2 = np.where(spring, prm.sigma2 / (2.0 * r) * (r - prm.R0_m), 0.0)
-        if prm.coupling_dt_s > 0:
-            g_i = prm.k1 * w.sum(axis=1) + prm.k2 * prm.sigma1 / 2.0 * a_ij.sum(axis=1)
-            s_i = np.minimum(1.0, prm.coupling_cap / (prm.coupling_dt_s * np.maximum(g_i, 1e-12)))[:, None]
-            w = w * s_i
-            c1 = c1 * s_i
-        if prm.interaction_tau_s > 0:
-            g_i = prm.k1 * w.sum(axis=1) + prm.k2 * prm.sigma1 / 2.0 * a_ij.sum(axis=1)
-            s_i = np.minimum(1.0, prm.coupling_cap / (prm.interaction_tau_s * np.maximum(g_i, 1e-12)))[:, None]
-            w, c1, c2 = w * s_i, c1 * s_i, c2 * s_i
-        u[rows] = (prm.k1 * np.matmul(w.reshape(m, 1, k), dp)[:, 0]
-                   + prm.k2 * np.matmul((c1 + c2).reshape(m, 1, k), dq)[:, 0])
+    ks = np.unique(counts)
+    ks = ks[ks > 0]
+    if ks.size:
+        # The elementwise part (distances, weights, coefficients) for every (agent, slot) at once:
+        # elementwise operations give each element the same value whatever the array around it, and
+        # the 3-term einsum reductions sum each slot's d = 0, 1, 2 in the same kernel either way;
+        # padding slots are computed (errors ignored) and never used. Only what sums over k (the
+        # coupling gains, the matmuls) runs per neighbour count on (m, k) copies, as before.
+        q_j = np.asarray(q_j, dtype=float)
+        p_j = np.asarray(p_j, dtype=float)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            DQ = q_j - q_i[:, None, :]
+            DP = p_j - p_i[:, None, :]
+            R = np.sqrt(np.einsum("bkd,bkd->bk", DQ, DQ))
+            W = np.where(R <= prm.d_max_m, ((1.0 + R * R) ** -prm.beta - (1.0 + prm.d_max_m**2) ** -prm.beta)
+                         / prm.alpha, 0.0)
+            A = R < prm.d_max_m
+            INNER = np.einsum("bkd,bkd->bk", DP, DQ)
+            C1 = np.where(A, prm.sigma1 / (2.0 * R * R) * INNER, 0.0)
+            SPRING = A if prm.potential == "paper" else A & (R < prm.near_ratio * prm.R0_m)
+            C2 = np.where(SPRING, prm.sigma2 / (2.0 * R) * (R - prm.R0_m), 0.0)
+        for k in ks.tolist():
+            rows = np.flatnonzero(counts == k)
+            good = (R[rows, :k] > 1e-9).all(axis=1)
+            if not good.all():
+                scalar.extend(rows[~good].tolist())
+                rows = rows[good]
+                if not rows.size:
+                    continue
+            m = rows.size
+            dq, dp = DQ[rows, :k], DP[rows, :k]  # fresh C-ordered (m, k, 3) copies, as the per-group arrays were
+            w, c1, c2 = W[rows, :k], C1[rows, :k], C2[rows, :k]
+            if prm.coupling_dt_s > 0 or prm.interaction_tau_s > 0:
+                a_ij = A[rows, :k]
+            if prm.coupling_dt_s > 0:
+                g_i = prm.k1 * w.sum(axis=1) + prm.k2 * prm.sigma1 / 2.0 * a_ij.sum(axis=1)
+                s_i = np.minimum(1.0, prm.coupling_cap / (prm.coupling_dt_s * np.maximum(g_i, 1e-12)))[:, None]
+                w = w * s_i
+                c1 = c1 * s_i
+            if prm.interaction_tau_s > 0:
+                g_i = prm.k1 * w.sum(axis=1) + prm.k2 * prm.sigma1 / 2.0 * a_ij.sum(axis=1)
+                s_i = np.minimum(1.0, prm.coupling_cap / (prm.interaction_tau_s * np.maximum(g_i, 1e-12)))[:, None]
+                w, c1, c2 = w * s_i, c1 * s_i, c2 * s_i
+            u[rows] = (prm.k1 * np.matmul(w.reshape(m, 1, k), dp)[:, 0]
+                       + prm.k2 * np.matmul((c1 + c2).reshape(m, 1, k), dq)[:, 0])
     lq = np.asarray(leader_q, dtype=float)
     lp = np.asarray(leader_p, dtype=float)
     lu = np.asarray(leader_u, dtype=float)
