@@ -40,13 +40,32 @@ def _host_drones(state: dict) -> dict[int, tuple[int, list[int]]]:
     return {int(h): (int(v["pid"]), [int(d) for d in v["drones"]]) for h, v in state["hosts"].items()}
 
 
-def _tlog_frames(path: Path) -> int:
-    mlog = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
-    n = 0
+def _tlog_frames(path: Path, check_last: int = 200) -> int:
+    """Frames of a tlog if it reads to its end (-1 if not): the (timestamp, MAVLink 2 frame) records
+    walked by their length fields, the last `check_last` frames decoded by pymavlink (a full pymavlink
+    read of a 2 h, 12 MB-per-20-min log takes minutes per drone)."""
+    data = path.read_bytes()
+    starts, i = [], 0
+    while i + 8 + 12 <= len(data):
+        if data[i + 8] == 253:
+            end = i + 8 + 12 + data[i + 9] + (13 if data[i + 10] & 1 else 0)
+        elif data[i + 8] == 254:  # MAVLink 1
+            end = i + 8 + 8 + data[i + 9]
+        else:
+            return -1
+        if end > len(data):
+            break  # a truncated last record: what was flushed before it counts
+        starts.append(i)
+        i = end
+    tail = path.with_suffix(".tail.tlog")
+    tail.write_bytes(data[starts[-check_last]:i] if starts else b"")
+    mlog = mavutil.mavlink_connection(str(tail), dialect="ardupilotmega")
+    good = 0
     while (m := mlog.recv_match()) is not None:
-        n += m.get_type() != "BAD_DATA"
+        good += m.get_type() != "BAD_DATA"
     mlog.close()
-    return n
+    tail.unlink()
+    return len(starts) if good == min(check_last, len(starts)) else -1
 
 
 def soak(a: argparse.Namespace, env: dict, out: Path) -> dict:
@@ -142,6 +161,7 @@ def soak(a: argparse.Namespace, env: dict, out: Path) -> dict:
         result["truth_samples"] = int(len(z["t_s"]))
     frames = [_tlog_frames(p) for p in sorted(out.glob("drone_*.tlog"))]
     result["tlogs_readable"] = f"{sum(f > 0 for f in frames)}/{len(frames)}"
+    result["tlog_frames_total"] = sum(max(f, 0) for f in frames)
     result["date"] = time.strftime("%Y-%m-%d")
     return result
 

@@ -8,6 +8,7 @@ import os
 import signal
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -63,7 +64,7 @@ def _read_key(path: Path) -> bytes:
     return key
 
 
-def _percentiles(samples_s: list[float]) -> dict[str, float] | None:
+def _percentiles(samples_s: Sequence[float]) -> dict[str, float] | None:
     """p50/p99/max in ms of setpoint ages at the autopilot (None when no drone flew OFFBOARD)."""
     if not samples_s:
         return None

@@ -32,12 +32,36 @@ class TruthRecorder:
         self.save_every_s = save_every_s
         self._next_t = 0.0
         self._next_save = time.monotonic() + save_every_s
-        self.series: dict[str, list[np.ndarray]] = {}
+        self.series: dict[str, list[np.ndarray]] = {}  # the samples not yet stacked into a block
+        self._blocks: dict[str, list[np.ndarray]] = {}  # BLOCK samples each, stacked (no per-sample overhead)
+        self._ragged: set[str] = set()  # world truth whose samples differ in shape: kept per sample
         self.write_errors = 0
         self._writer: threading.Thread | None = None
 
+    BLOCK = 256
+
     def _add(self, name: str, value: np.ndarray) -> None:
-        self.series.setdefault(name, []).append(np.array(value, copy=True))
+        pending = self.series.setdefault(name, [])
+        pending.append(np.array(value, copy=True))
+        if len(pending) >= self.BLOCK and name not in self._ragged:
+            try:
+                block = np.stack(pending)
+            except ValueError:
+                self._ragged.add(name)
+                return
+            self._blocks.setdefault(name, []).append(block)
+            pending.clear()
+
+    def samples(self, name: str) -> np.ndarray:
+        """Every sample of one series so far, stacked (k, ...)."""
+        return self._stack(self._blocks.get(name, []), self.series.get(name, []))
+
+    @staticmethod
+    def _stack(blocks: list[np.ndarray], pending: list[np.ndarray]) -> np.ndarray:
+        try:
+            return np.concatenate(blocks + [np.stack(pending)]) if pending else np.concatenate(blocks)
+        except ValueError:  # ragged world truth (e.g. sets of sensed obstacles): keep as object array
+            return np.array([row for b in blocks for row in b] + pending, dtype=object)
 
     def sample(self) -> None:
         """Call after each physics step; records when the sim-time period has elapsed."""
@@ -63,8 +87,9 @@ class TruthRecorder:
             self._next_save = time.monotonic() + self.save_every_s
             self.save_in_background()
 
-    def _snapshot(self) -> dict[str, list[np.ndarray]]:
-        return {k: list(v) for k, v in self.series.items()}  # the sample arrays are never modified
+    def _snapshot(self) -> dict[str, tuple[list[np.ndarray], list[np.ndarray]]]:
+        # (blocks, pending samples) per series; the arrays themselves are never modified
+        return {k: (list(self._blocks.get(k, [])), list(v)) for k, v in self.series.items()}
 
     def save_in_background(self) -> None:
         """Write what is recorded so far in a thread; skipped while the previous write still runs."""
@@ -80,7 +105,7 @@ class TruthRecorder:
             self._writer.join()
         self._write(self._snapshot())
 
-    def _write_reporting(self, series: dict[str, list[np.ndarray]]) -> None:
+    def _write_reporting(self, series: dict[str, tuple[list[np.ndarray], list[np.ndarray]]]) -> None:
         try:
             self._write(series)
         except OSError as exc:
@@ -89,15 +114,10 @@ class TruthRecorder:
                 print(f"sitl: error: cannot write {self.path}: {exc}; still flying, retrying every "
                       f"{self.save_every_s:g} s", file=sys.stderr, flush=True)
 
-    def _write(self, series: dict[str, list[np.ndarray]]) -> None:
+    def _write(self, series: dict[str, tuple[list[np.ndarray], list[np.ndarray]]]) -> None:
         if not series:
             return
-        arrays = {}
-        for k, v in series.items():
-            try:
-                arrays[k] = np.stack(v)
-            except ValueError:  # ragged world truth (e.g. sets of sensed obstacles): keep as object array
-                arrays[k] = np.array(v, dtype=object)
+        arrays = {k: self._stack(blocks, pending) for k, (blocks, pending) in series.items()}
         tmp = self.path.with_suffix(".tmp.npz")
         np.savez_compressed(tmp, **arrays)
         os.replace(tmp, self.path)

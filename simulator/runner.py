@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import select
 import time
+from array import array
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -44,7 +45,8 @@ class RunnerStats:
     lockstep_timeouts: int = 0
     lockstep_waits: int = 0
     rtf: float = 0.0
-    setpoint_age_s: list[float] = field(default_factory=list)  # offboard drones, sampled each 20 ms tick
+    # offboard drones, sampled each 20 ms tick; array('d'): 8 bytes a sample, not a 32-byte float object
+    setpoint_age_s: array = field(default_factory=lambda: array("d"))
     # index into setpoint_age_s from which the samples are the mission's steady state: taken from
     # STEADY_AFTER_S after the mission clock started (every flying drone OFFBOARD), so the entry
     # into OFFBOARD and the GCS commands around it are not counted; None until then
@@ -299,7 +301,7 @@ class SitlRunner:
             self.stats.steady_from = len(self.stats.setpoint_age_s)
         off = (ap.mode == 5) & ap.armed  # FlightMode.OFFBOARD
         if np.any(off) and len(self.stats.setpoint_age_s) < 2_000_000:
-            self.stats.setpoint_age_s.extend((ap.t_s - ap.sp_rx_t_s[off]).tolist())
+            self.stats.setpoint_age_s.frombytes((ap.t_s - ap.sp_rx_t_s[off]).astype(np.float64).tobytes())
 
     def _advance(self, sim_dt_s: float) -> None:
         steps = int(round(sim_dt_s / self.sim.dt_s))

@@ -24,8 +24,26 @@ def test_background_writes_then_final_save_holds_every_sample(tmp_path):
     rec.save()
     with np.load(tmp_path / "truth.npz") as z:
         assert z["pos_ned_m"].shape[1:] == (2, 3)
-        assert len(z["t_s"]) == len(rec.series["t_s"]) >= 5
-        np.testing.assert_array_equal(z["t_s"], np.stack(rec.series["t_s"]))
+        assert len(z["t_s"]) == len(rec.samples("t_s")) >= 5
+        np.testing.assert_array_equal(z["t_s"], rec.samples("t_s"))
+
+
+def test_blocks_hold_the_same_samples_as_one_stack(tmp_path):
+    """Samples are stacked BLOCK at a time (no per-sample array overhead in a long run); the file
+    and samples() hold every one of them in order."""
+    sim = Simulation(2)
+    rec = TruthRecorder(sim, tmp_path / "truth.npz", rate_hz=500.0, save_every_s=1e9)
+    rec.BLOCK = 4
+    ref = []
+    for _ in range(11):
+        sim.step()
+        rec.sample()
+        ref.append(sim.physics.pos_ned_m.copy())
+    assert len(rec._blocks["pos_ned_m"]) == 2 and len(rec.series["pos_ned_m"]) == 3
+    np.testing.assert_array_equal(rec.samples("pos_ned_m"), np.stack(ref))
+    rec.save()
+    with np.load(tmp_path / "truth.npz") as z:
+        np.testing.assert_array_equal(z["pos_ned_m"], np.stack(ref))
 
 
 def test_unwritable_run_dir_is_reported_once_and_the_loop_keeps_going(tmp_path, capsys):
@@ -40,4 +58,4 @@ def test_unwritable_run_dir_is_reported_once_and_the_loop_keeps_going(tmp_path, 
     assert capsys.readouterr().err.count("cannot write") == 1
     with pytest.raises(OSError):
         rec.save()
-    assert len(rec.series["t_s"]) >= 5  # what was recorded is still held
+    assert len(rec.samples("t_s")) >= 5  # what was recorded is still held
