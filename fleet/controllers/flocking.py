@@ -274,51 +274,63 @@ def flocking_accel_batch(
     counts = np.asarray(counts, dtype=np.int64).reshape(nb)
     u = np.zeros((nb, 3))
     scalar: list[int] = []
-    ks = np.unique(counts)
-    ks = ks[ks > 0]
-    if ks.size:
+    if nb and counts.max() > 0:
         # The elementwise part (distances, weights, coefficients) for every (agent, slot) at once:
         # elementwise operations give each element the same value whatever the array around it, and
         # the 3-term einsum reductions sum each slot's d = 0, 1, 2 in the same kernel either way;
-        # padding slots are computed (errors ignored) and never used. Only what sums over k (the
-        # coupling gains, the matmuls) runs per neighbour count on (m, k) copies, as before.
+        # padding slots are computed (errors ignored) and never used. What sums over k (the coupling
+        # gains' sum of w, the two matmuls) runs per neighbour count k on (m, k) slices of the agents
+        # sorted by count: each agent's k numbers in the same kernel as the one-agent function.
         q_j = np.asarray(q_j, dtype=float)
         p_j = np.asarray(p_j, dtype=float)
+        K = q_j.shape[1]
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             DQ = q_j - q_i[:, None, :]
             DP = p_j - p_i[:, None, :]
             R = np.sqrt(np.einsum("bkd,bkd->bk", DQ, DQ))
-            W = np.where(R <= prm.d_max_m, ((1.0 + R * R) ** -prm.beta - (1.0 + prm.d_max_m**2) ** -prm.beta)
-                         / prm.alpha, 0.0)
-            A = R < prm.d_max_m
-            INNER = np.einsum("bkd,bkd->bk", DP, DQ)
-            C1 = np.where(A, prm.sigma1 / (2.0 * R * R) * INNER, 0.0)
-            SPRING = A if prm.potential == "paper" else A & (R < prm.near_ratio * prm.R0_m)
-            C2 = np.where(SPRING, prm.sigma2 / (2.0 * R) * (R - prm.R0_m), 0.0)
-        for k in ks.tolist():
-            rows = np.flatnonzero(counts == k)
-            good = (R[rows, :k] > 1e-9).all(axis=1)
-            if not good.all():
-                scalar.extend(rows[~good].tolist())
-                rows = rows[good]
-                if not rows.size:
-                    continue
-            m = rows.size
-            dq, dp = DQ[rows, :k], DP[rows, :k]  # fresh C-ordered (m, k, 3) copies, as the per-group arrays were
-            w, c1, c2 = W[rows, :k], C1[rows, :k], C2[rows, :k]
-            if prm.coupling_dt_s > 0 or prm.interaction_tau_s > 0:
-                a_ij = A[rows, :k]
-            if prm.coupling_dt_s > 0:
-                g_i = prm.k1 * w.sum(axis=1) + prm.k2 * prm.sigma1 / 2.0 * a_ij.sum(axis=1)
-                s_i = np.minimum(1.0, prm.coupling_cap / (prm.coupling_dt_s * np.maximum(g_i, 1e-12)))[:, None]
-                w = w * s_i
-                c1 = c1 * s_i
-            if prm.interaction_tau_s > 0:
-                g_i = prm.k1 * w.sum(axis=1) + prm.k2 * prm.sigma1 / 2.0 * a_ij.sum(axis=1)
-                s_i = np.minimum(1.0, prm.coupling_cap / (prm.interaction_tau_s * np.maximum(g_i, 1e-12)))[:, None]
-                w, c1, c2 = w * s_i, c1 * s_i, c2 * s_i
-            u[rows] = (prm.k1 * np.matmul(w.reshape(m, 1, k), dp)[:, 0]
-                       + prm.k2 * np.matmul((c1 + c2).reshape(m, 1, k), dq)[:, 0])
+            used = np.arange(K)[None, :] < counts[:, None]
+            # an agent with a coincident (or NaN-distance) neighbour takes the scalar path
+            bad = (used & ~(R > 1e-9)).any(axis=1)
+            if bad.any():
+                scalar.extend(np.flatnonzero(bad).tolist())
+            order = np.argsort(counts, kind="stable")
+            order = order[(counts[order] > 0) & ~bad[order]]
+            if order.size:
+                cs = counts[order]
+                ks, first = np.unique(cs, return_index=True)
+                bounds = list(zip(ks.tolist(), first.tolist(), [*first[1:].tolist(), order.size], strict=True))
+                # agents sorted by count: a group is a contiguous slice
+                DQ, DP, R = DQ[order], DP[order], R[order]
+                W = np.where(R <= prm.d_max_m, ((1.0 + R * R) ** -prm.beta - (1.0 + prm.d_max_m**2) ** -prm.beta)
+                             / prm.alpha, 0.0)
+                A = R < prm.d_max_m
+                INNER = np.einsum("bkd,bkd->bk", DP, DQ)
+                C1 = np.where(A, prm.sigma1 / (2.0 * R * R) * INNER, 0.0)
+                SPRING = A if prm.potential == "paper" else A & (R < prm.near_ratio * prm.R0_m)
+                C2 = np.where(SPRING, prm.sigma2 / (2.0 * R) * (R - prm.R0_m), 0.0)
+                n_a = None
+                for variant, period in (("coupling", prm.coupling_dt_s), ("interaction", prm.interaction_tau_s)):
+                    if not period > 0:
+                        continue
+                    if n_a is None:  # integer counts: exact in any order
+                        n_a = (A & used[order]).sum(axis=1)
+                    wsum = np.empty(order.size)
+                    for k, s0, s1 in bounds:
+                        wsum[s0:s1] = W[s0:s1, :k].sum(axis=1)
+                    g_i = prm.k1 * wsum + prm.k2 * prm.sigma1 / 2.0 * n_a
+                    s_i = np.minimum(1.0, prm.coupling_cap / (period * np.maximum(g_i, 1e-12)))[:, None]
+                    W = W * s_i
+                    C1 = C1 * s_i
+                    if variant == "interaction":  # it scales the spring term too
+                        C2 = C2 * s_i
+                C = C1 + C2
+                M1 = np.empty((order.size, 3))
+                M2 = np.empty((order.size, 3))
+                for k, s0, s1 in bounds:
+                    m = s1 - s0
+                    M1[s0:s1] = np.matmul(W[s0:s1, :k].reshape(m, 1, k), DP[s0:s1, :k])[:, 0]
+                    M2[s0:s1] = np.matmul(C[s0:s1, :k].reshape(m, 1, k), DQ[s0:s1, :k])[:, 0]
+                u[order] = prm.k1 * M1 + prm.k2 * M2
     lq = np.asarray(leader_q, dtype=float)
     lp = np.asarray(leader_p, dtype=float)
     lu = np.asarray(leader_u, dtype=float)
