@@ -15,6 +15,12 @@ lattice flocking, interaction range r = kappa d with kappa = 1.2), so far agents
 the flock together; the sigma1 and alignment terms are unchanged.
 The output is then limited in norm to ``a_max_mps2`` (direction kept).
 
+Obstacle neighbours (`flocking_accel_one`'s ``obstacle`` mask: landed or crashed drones, by their
+bus status; issue 12) take no part in the consensus terms: no velocity coupling (u_alpha and the
+sigma1 part are 0 for them, and they leave the coupling gains) and only the repulsive half of the
+sigma2 spring (r < R0). The paper's law has no such agents: a flight where every neighbour flies
+is exactly the paper's.
+
 ``coupling_dt_s > 0`` (variant, off by default) scales the velocity-coupling terms (u_alpha and
 the sigma1 part of u_beta) of agent i by min(1, coupling_cap / (dt G_i)), where
 G_i = k1 sum_j phi(r_ij) + k2 sigma1/2 |N_i| is its total velocity-coupling gain: with 50 agents
@@ -187,8 +193,11 @@ def flocking_accel_one(
     leader_u: np.ndarray,
     gamma: float,
     prm: FlockingParams,
+    obstacle: np.ndarray | None = None,
 ) -> np.ndarray:
     """Fast single-agent u_i (3,): the same law as :func:`flocking_accel`, neighbours (K, 3) all finite.
+
+    obstacle (K,) bool: neighbours that only repel (module docstring); None or all False: none.
 
     The per-tick path of the controller (one drone, up to ~49 neighbours); equality with
     :func:`flocking_accel` is tested. Non-finite neighbours must be removed by the caller.
@@ -199,6 +208,8 @@ def flocking_accel_one(
     ok = r > 1e-9
     if not ok.all():
         dq, dp, r = dq[ok], dp[ok], r[ok]
+        if obstacle is not None:
+            obstacle = obstacle[ok]
     u = np.zeros(3)
     if r.size:
         inside = r <= prm.d_max_m
@@ -208,6 +219,9 @@ def flocking_accel_one(
         c1 = np.where(a_ij, prm.sigma1 / (2.0 * r * r) * inner, 0.0)
         spring = a_ij if prm.potential == "paper" else a_ij & (r < prm.near_ratio * prm.R0_m)
         c2 = np.where(spring, prm.sigma2 / (2.0 * r) * (r - prm.R0_m), 0.0)
+        if obstacle is not None and obstacle.any():  # landed / crashed: repel only, no consensus
+            w, c1 = np.where(obstacle, 0.0, w), np.where(obstacle, 0.0, c1)
+            c2, a_ij = np.where(obstacle, np.minimum(c2, 0.0), c2), a_ij & ~obstacle
         if prm.coupling_dt_s > 0:
             g_i = prm.k1 * w.sum() + prm.k2 * prm.sigma1 / 2.0 * a_ij.sum()
             s_i = min(1.0, prm.coupling_cap / (prm.coupling_dt_s * max(g_i, 1e-12)))

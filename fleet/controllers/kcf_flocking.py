@@ -307,12 +307,15 @@ class KcfFlockingController(Controller):
         ages = np.zeros(0)
         qj = np.zeros((0, 3))
         pj = np.zeros((0, 3))
+        obstacle = None
         if nbs:
             age = t - np.array([float(nb.t_s) for nb in nbs])
             fresh = np.isfinite(age) & (age <= max_age) & (age >= -1e-6)
             age = np.maximum(age, 0.0)
             blocks = [np.asarray(nb.block, dtype=float).ravel() for nb in nbs]
-            has_blk = np.array([b.size >= 9 for b in blocks]) & fresh
+            # landed / crashed neighbours: out of the KCF consensus, obstacles for the flocking law
+            flying = np.array([nb.status == 0 for nb in nbs])
+            has_blk = np.array([b.size >= 9 for b in blocks]) & fresh & flying
             if has_blk.any():
                 ests = np.array([b[:9] for b, h in zip(blocks, has_blk, strict=True) if h])
                 ages = age[has_blk]
@@ -324,12 +327,15 @@ class KcfFlockingController(Controller):
                 qa, pa, ok = self._states_slow(nbs, fresh)
             qj = qa[ok] + pa[ok] * age[ok, None]  # extrapolate by age: q_j + p_j age
             pj = pa[ok]
+            if not flying.all():
+                obstacle = ~flying[ok]
 
         x_hat = self.kcf.step_arrays(dt, z, ests, ages)
         pos = np.asarray(obs.pos_ned_m, dtype=float)
         vel = np.asarray(obs.vel_ned_mps, dtype=float)
         self.gamma = self._gamma(t, pos, x_hat)
-        u = flocking_accel_one(pos, vel, qj, pj, x_hat[:3], x_hat[3:6], x_hat[6:9], self.gamma, self.flock)
+        u = flocking_accel_one(pos, vel, qj, pj, x_hat[:3], x_hat[3:6], x_hat[6:9], self.gamma, self.flock,
+                               obstacle)
         if self.sep.active and len(qj):
             u = u + separation_accel(pos, vel, np.zeros(len(qj), dtype=np.int64), qj, pj, self.sep)[0]
         return self._attitude(u)
@@ -352,6 +358,9 @@ class KcfFlockingController(Controller):
         if (nb < 2 or cls.update is not KcfFlockingController.update
                 or any(type(c) is not cls or c.p != c0.p for c in ctrls)):
             return super().update_batch(ctrls, obs, neighbours)
+        na = neighbours.arrays(cls.block_size) if hasattr(neighbours, "arrays") else None
+        if (na.status != 0).any() if na is not None else any(n.status != 0 for lst in neighbours for n in lst):
+            return super().update_batch(ctrls, obs, neighbours)  # a landed / crashed neighbour: the scalar law
         p = c0.p
         max_age = p["neighbour_max_age_s"]
         t = np.empty(nb)
@@ -362,8 +371,7 @@ class KcfFlockingController(Controller):
             t[b], dt[b], z = c._prelude(o)
             zs.append(z)
             me[b] = c.drone_id
-        if hasattr(neighbours, "arrays"):  # NeighbourLists (HostReceiver.neighbour_lists): rows already numeric
-            na = neighbours.arrays(cls.block_size)
+        if na is not None:  # NeighbourLists (HostReceiver.neighbour_lists): rows already numeric
             owner, ids, ts, rows, oks = na.owner, na.sender, na.t_s, na.vals, na.ok
             keep = ids != me[owner]
             if not keep.all():

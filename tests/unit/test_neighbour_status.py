@@ -81,3 +81,39 @@ def test_batch_consensus_does_not_follow_a_wreck():
     assert np.all(np.abs(alt_before - 10.0) < 0.5)
     assert np.all(np.abs(alt_after - alt_before) < 0.3), alt_after
     assert not np.any(ph.crashed[:4])
+
+
+def test_kcf_flocking_treats_a_wreck_as_an_obstacle_only():
+    """KCF flocking (paper 000's law): a crashed neighbour beyond R0 (15 m) no longer pulls (the spring's
+    attractive half and the velocity coupling are off), one inside R0 still pushes away, and its
+    leader estimate stays out of the Kalman consensus; a flying one does all of that as the paper says."""
+    def run(dist: float | None, status: int = STATUS_FLYING):
+        c = make_controller("kcf", 0, 2, {"gamma_mode": "always"}, VEH)
+        for t in (1.0, 1.02):  # the first tick initialises the filter from the leader sensor
+            o = _obs(t, [0.0, 0.0, -10.0])
+            o.vel_ned_mps = np.array([1.0, 0.0, 0.0])
+            o.sensors = {"leader": np.array([100.0, 0.0, -20.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])}
+            nbs = [] if dist is None else [Neighbour(1, t, o.pos_ned_m + np.array([0.0, dist, 0.0]), np.zeros(3),
+                                                     np.full(9, 50.0), status=status)]
+            sp = c.update(o, nbs)
+        assert c.kcf.initialised
+        return sp.accel_cmd_ned_mps2, c.kcf.x.copy(), c
+    alone_u, alone_x, _ = run(None)
+    far_fly, x_fly, _ = run(40.0)
+    far_wreck, x_wreck, _ = run(40.0, STATUS_CRASHED)
+    near_wreck, _, _ = run(5.0, STATUS_CRASHED)
+    assert far_fly[1] > 0 and not np.allclose(far_fly, alone_u)  # attraction and velocity coupling
+    np.testing.assert_array_equal(far_wreck, alone_u)  # nothing from a far wreck
+    assert near_wreck[1] < alone_u[1]  # pushed away from a near one
+    np.testing.assert_array_equal(x_wreck, alone_x)  # its estimate is not fused ...
+    assert not np.array_equal(x_fly, alone_x)  # ... a flying neighbour's is
+    # the batch path gives the scalar law's answer with a wreck among the neighbours
+    cs = [make_controller("kcf", i, 3, {}, VEH) for i in range(2)]
+    ref = [make_controller("kcf", i, 3, {}, VEH) for i in range(2)]
+    obs = [_obs(1.0, [0.0, 0.0, -10.0]), _obs(1.0, [0.0, 8.0, -10.0])]
+    wreck = Neighbour(2, 1.0, np.array([0.0, 4.0, -10.0]), np.zeros(3), np.full(9, 50.0), status=STATUS_CRASHED)
+    nbs = [[Neighbour(1, 1.0, obs[1].pos_ned_m, np.zeros(3), np.full(9, 1.0)), wreck],
+           [Neighbour(0, 1.0, obs[0].pos_ned_m, np.zeros(3), np.full(9, 1.0)), wreck]]
+    out = type(cs[0]).update_batch(cs, obs, nbs)
+    for c, o_, nb, sp in zip(ref, obs, nbs, out, strict=True):
+        np.testing.assert_array_equal(c.update(o_, nb).accel_cmd_ned_mps2, sp.accel_cmd_ned_mps2)
