@@ -263,6 +263,18 @@ def take_over_stale(fleet: str, base_port: int) -> str | None:
 
 
 @dataclass
+
+def _wait_or_kill(p: subprocess.Popen, timeout_s: float) -> None:
+    """Wait up to timeout_s for p to exit, then SIGKILL its process group."""
+    try:
+        p.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        try:
+            os.killpg(p.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        p.wait(timeout=5)
+
 class FleetLauncher:
     n_drones: int
     companion_args: list[str]  # arguments shared by every `fleet host` (without --ids)
@@ -338,14 +350,7 @@ class FleetLauncher:
                     os.killpg(p.pid, sig)
                 except ProcessLookupError:
                     pass
-            try:
-                p.wait(timeout=grace_s)
-            except subprocess.TimeoutExpired:
-                try:
-                    os.killpg(p.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                p.wait(timeout=5)
+            _wait_or_kill(p, grace_s)
         self._spawn(h, RESTART_MARKER.format(id=request_id, drones=ids_arg(self.groups[h]), pid="{pid}"))
         self.restarts[h] = request_id
         self.reported.discard(h)
@@ -412,14 +417,7 @@ class FleetLauncher:
                     pass
         deadline = time.monotonic() + grace_s
         for p in self.procs.values():
-            try:
-                p.wait(timeout=max(0.05, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                try:
-                    os.killpg(p.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                p.wait(timeout=5)
+            _wait_or_kill(p, max(0.05, deadline - time.monotonic()))
         state = read_state(self.fleet, self.base_port)
         if state is not None and state.get("supervisor_pid") == os.getpid():  # only our own file
             state_file(self.fleet, self.base_port).unlink(missing_ok=True)

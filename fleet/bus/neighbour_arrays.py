@@ -19,19 +19,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from fleet.controllers.base import vec_row
+
 if TYPE_CHECKING:
     from fleet.bus.host_receiver import HostReceiver
     from fleet.controllers.base import Neighbour
-
-
-def vec_row(a: Any, width: int, exact: bool) -> tuple[np.ndarray, bool]:
-    """(the first `width` floats of a, usable); exact: a must hold exactly width values."""
-    if type(a) is np.ndarray and a.dtype == np.float64 and a.shape == (width,):
-        return a, True
-    v = np.asarray(a, dtype=float).ravel()
-    if v.size == width or (not exact and v.size > width):
-        return v[:width], True
-    return np.full(width, np.nan), False
 
 
 def message_rows(nbs: Sequence[Neighbour], width: int) -> np.ndarray:

@@ -62,6 +62,16 @@ class Neighbour:
         return self.status == 0
 
 
+def vec_row(a: Any, width: int, exact: bool) -> tuple[np.ndarray, bool]:
+    """(the first `width` floats of a Neighbour field, usable); exact: a must hold exactly width values."""
+    if type(a) is np.ndarray and a.dtype == np.float64 and a.shape == (width,):
+        return a, True
+    v = np.asarray(a, dtype=float).ravel()
+    if v.size == width or (not exact and v.size > width):
+        return v[:width], True
+    return np.full(width, np.nan), False
+
+
 def flying_only(neighbours: Sequence[Neighbour]) -> list[Neighbour]:
     """The neighbours that take part in consensus terms (landed and crashed ones do not)."""
     return [nb for nb in neighbours if nb.status == 0]

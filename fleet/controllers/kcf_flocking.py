@@ -28,7 +28,7 @@ import numpy as np
 
 from fleet.control.accel_to_attitude import attitude_fast, attitude_fast_batch
 from fleet.control.separation import SeparationParams, separation_accel, separation_fields
-from fleet.controllers.base import Controller, Neighbour, Observation, Setpoint, VehicleInfo, register
+from fleet.controllers.base import Controller, Neighbour, Observation, Setpoint, VehicleInfo, register, vec_row
 from fleet.controllers.flocking import FlockingParams, flocking_accel_batch, flocking_accel_one
 from fleet.estimators.kcf import KalmanConsensusFilter, pack_rows_many, step_arrays_batch
 from fleet.scenario import Field, ScenarioError, register_controller_schema, validate_section
@@ -79,16 +79,6 @@ _IS = operator.is_
 _POS, _VEL, _BLOCK = attrgetter("pos_ned_m"), attrgetter("vel_ned_mps"), attrgetter("block")
 
 
-def _vec_row(a: Any, width: int, exact: bool) -> tuple[np.ndarray, bool]:
-    """(the first `width` floats of a, usable); exact: a must hold exactly width values."""
-    if type(a) is np.ndarray and a.dtype == np.float64 and a.shape == (width,):
-        return a, True
-    v = np.asarray(a, dtype=float).ravel()
-    if v.size == width or (not exact and v.size > width):
-        return v[:width], True
-    return np.full(width, np.nan), False
-
-
 class _NeighbourRows:
     """Neighbour -> numeric row [pos(3), vel(3), block(9)] + usable flags, converted once per message.
 
@@ -128,9 +118,9 @@ class _NeighbourRows:
         return slot
 
     def _convert(self, nb: Neighbour, slot: int) -> None:
-        q, fq = _vec_row(nb.pos_ned_m, 3, True)
-        v, fv = _vec_row(nb.vel_ned_mps, 3, True)
-        blk, fb = _vec_row(nb.block, 9, False)
+        q, fq = vec_row(nb.pos_ned_m, 3, True)
+        v, fv = vec_row(nb.vel_ned_mps, 3, True)
+        blk, fb = vec_row(nb.block, 9, False)
         self._vals[slot, :3], self._vals[slot, 3:6], self._vals[slot, 6:] = q, v, blk
         fin = np.isfinite(self._vals[slot])
         self._flags[slot] = (fq, fv, fb, fq and fin[:3].all(), fv and fin[3:6].all(), fb and fin[6:].all())

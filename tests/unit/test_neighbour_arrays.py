@@ -19,10 +19,10 @@ import pytest
 from fleet.bus.codec import StateMsg, encode_state, state_key
 from fleet.bus.host_receiver import HostReceiver
 from fleet.bus.link_emulation import LinkParams
-from fleet.bus.neighbour_arrays import NeighbourLists, vec_row
+from fleet.bus.neighbour_arrays import NeighbourLists
 from fleet.bus.truth import encode_truth
 from fleet.controllers import make_controller
-from fleet.controllers.base import Observation, VehicleInfo
+from fleet.controllers.base import Observation, VehicleInfo, vec_row
 
 FLEET = "na"
 N = 10
