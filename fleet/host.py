@@ -105,8 +105,11 @@ class HostConfig:
     # retry the Zenoh link after that (see CompanionHost._check_links)
     link_check_s: float = field(default_factory=lambda: float(os.environ.get("SWARM_LINK_CHECK_S", "5")))
     link_retries: int = 1
-    # no datagram from any hosted drone's endpoint for this long (wall s): the simulator is gone
+    # no datagram from any hosted drone's endpoint for this long (wall s) and its UDP port refuses a
+    # probe: the simulator is gone; silent that long with the port open (a simulator busy or stalled on
+    # a loaded machine) only after sim_stall_s
     sim_loss_s: float = field(default_factory=lambda: float(os.environ.get("SWARM_SIM_LOSS_S", "1.5")))
+    sim_stall_s: float = field(default_factory=lambda: float(os.environ.get("SWARM_SIM_STALL_S", "10")))
     wait_for_sim: bool = False  # on losing the simulator, keep waiting for it instead of exiting
 
     @property
@@ -228,6 +231,7 @@ class CompanionHost:
         self._log_rr = 0
         self.tick_wall_s: list[float] = []  # wall time of each control tick (wait, bus, controllers, answers)
         self.sim_lost = False  # the simulator went silent (exiting, or waiting for it: sim_lost_since)
+        self._probe: Any = None  # connected UDP socket probing a silent simulator's port (_port_refused)
         self.sim_lost_since: float | None = None
         self._lost_t_s = -1.0  # latest sim time heard before the simulator went silent
         self._mission_cmd: MissionCommand | None = None  # the latest start command (answered to peers)
@@ -604,8 +608,8 @@ class CompanionHost:
         if self._gather_since is not None:
             timeout_s = max(0.0, min(timeout_s, self._gather_since + GATHER_S - time.monotonic()))
         if self.sim_lost_since is None:  # wake when the simulator-loss deadline passes
-            quiet_until = max(c.rx_wall_s for c in self.comps) + self.cfg.sim_loss_s
-            timeout_s = max(0.0, min(timeout_s, quiet_until - time.monotonic() + 0.005))
+            left = max(c.rx_wall_s for c in self.comps) + self.cfg.sim_loss_s - time.monotonic()
+            timeout_s = max(0.0, min(timeout_s, left + 0.005 if left > 0 else 0.1))  # then probe at 10 Hz
         try:
             readable, _, _ = select.select(fds, [], [], timeout_s)
         except (InterruptedError, ValueError):
@@ -656,16 +660,49 @@ class CompanionHost:
                 raise SimulatorLost(msg)
             return
         if quiet < cfg.sim_loss_s:
+            self._close_probe()
             return
+        refused = self._port_refused()
+        if not refused and quiet < cfg.sim_stall_s:
+            return  # silent but its port is open: a busy simulator, not (yet) a lost one
         self.sim_lost, self._lost_t_s = True, t_now
+        self._close_probe()
         what = (f"lost the simulator: no telemetry from {id_ranges([c.drone_id for c in self.comps])} "
-                f"for {quiet:.1f} s")
+                f"for {quiet:.1f} s" + (" and its port refuses" if refused else " (its port is open: frozen?)"))
         if cfg.wait_for_sim:
             self.sim_lost_since = now - quiet
             self.log(f"{what}; waiting for it (--wait-for-sim)")
             return
         self.log(f"{what}; exiting (code {EXIT_SIM_LOST})")
         raise SimulatorLost(what)
+
+    def _port_refused(self) -> bool:
+        """Probe the first hosted drone's endpoint with an empty datagram from a connected UDP socket
+        (the endpoint ignores it; a closed port answers ICMP unreachable, which only a connected socket
+        reports): True once the port refused."""
+        import socket
+
+        if self._probe is None:
+            host, port = self.comps[0].link.address.rsplit(":", 1)
+            self._probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self._probe.setblocking(False)
+            try:
+                self._probe.connect((host, int(port)))
+            except OSError:
+                return False
+        try:
+            self._probe.send(b"")
+            self._probe.recv(1)
+        except ConnectionRefusedError:
+            return True
+        except OSError:
+            pass
+        return False
+
+    def _close_probe(self) -> None:
+        if self._probe is not None:
+            self._probe.close()
+            self._probe = None
 
     def _log_status(self, c: HostedCompanion) -> None:
         cnt = self.bus.counters(c.drone_id)
