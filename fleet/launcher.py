@@ -262,8 +262,6 @@ def take_over_stale(fleet: str, base_port: int) -> str | None:
     return None
 
 
-@dataclass
-
 def _wait_or_kill(p: subprocess.Popen, timeout_s: float) -> None:
     """Wait up to timeout_s for p to exit, then SIGKILL its process group."""
     try:
@@ -275,6 +273,8 @@ def _wait_or_kill(p: subprocess.Popen, timeout_s: float) -> None:
             pass
         p.wait(timeout=5)
 
+
+@dataclass
 class FleetLauncher:
     n_drones: int
     companion_args: list[str]  # arguments shared by every `fleet host` (without --ids)
