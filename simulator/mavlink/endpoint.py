@@ -701,7 +701,8 @@ class MavlinkEndpoints:
         d.last_hb_wall = wall
         self._last_hb_wall[d.i] = wall
 
-    def _keepalive_heartbeat(self, d: _Drone, t_s: float, wall: float) -> None:
+    def _keepalive_heartbeat(self, d: _Drone, t_s: float, wall: float) -> bool:
+        """Queue a HEARTBEAT for drone d now; True if it was queued."""
         ap = self.autopilot
         fields = getattr(ap, "heartbeat_fields", None)
         if fields is not None:
@@ -711,6 +712,8 @@ class MavlinkEndpoints:
             values = heartbeat_values(int(s.custom_mode), bool(s.armed), bool(s.crashed))
         if self._emit_values(d, MSG_CLASS[M.MAVLINK_MSG_ID_HEARTBEAT], values, t_s):
             self._mark_heartbeat(d, wall)
+            return True
+        return False
 
     def _send_streams(self, t_s: float, due: np.ndarray, sensors: Mapping[str, Mapping[int, Any]]) -> int:
         rows = np.flatnonzero(due[:, STATE_COLS].any(axis=1))
@@ -774,8 +777,7 @@ class MavlinkEndpoints:
                 d = self._drones[int(i)]
                 n += self._statustext(d, int(sev) & 0xFF, str(text), t_s)
                 if int(sev) <= _SEV_CRITICAL:  # a crash: the heartbeat's EMERGENCY goes out with it, not ~1 s later
-                    self._keepalive_heartbeat(d, t_s, time.monotonic())
-                    n += 1
+                    n += self._keepalive_heartbeat(d, t_s, time.monotonic())
         return n
 
     def _statustext(self, d: _Drone, severity: int, text: str, t_s: float) -> int:
