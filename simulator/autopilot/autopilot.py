@@ -99,6 +99,7 @@ class Autopilot:
         self.pos_sp = physics.pos_ned_m.copy()
         self.yaw_sp = quat.yaw(physics.quat_wxyz)
         self.rtl_phase = np.zeros(n, dtype=int)  # 0 climb, 1 transit, 2 land
+        self.cruise_speed_mps = np.full(n, np.nan)  # horizontal speed limit (DO_CHANGE_SPEED); NaN: MPC_XY_VEL_MAX
         self.has_flown = np.zeros(n, dtype=bool)
         self.landed_time_s = np.zeros(n)
         self.in_air_hold_failsafe = np.zeros(n, dtype=bool)
@@ -250,6 +251,17 @@ class Autopilot:
         if not self.armed[i]:
             return denied("not armed")
         self._set_mode(i, FlightMode.RTL)
+        return ACCEPTED
+
+    def set_cruise_speed(self, i: int, speed_mps: float) -> CommandResult:
+        """Horizontal speed limit of the position modes (DO_CHANGE_SPEED, mission speed items);
+        -1 or NaN restores MPC_XY_VEL_MAX (as PX4's -1 = default)."""
+        if speed_mps is None or not math.isfinite(speed_mps) or speed_mps == -1:
+            self.cruise_speed_mps[i] = np.nan
+            return ACCEPTED
+        if not 0.0 < speed_mps <= 30.0:
+            return denied(f"speed {speed_mps:g} m/s outside 0..30")
+        self.cruise_speed_mps[i] = float(speed_mps)
         return ACCEPTED
 
     def set_attitude_target(self, i: int, t_s: float, type_mask: int, q_wxyz: Sequence[float],
@@ -434,7 +446,7 @@ class Autopilot:
         vz_override[landing] = np.broadcast_to(np.asarray(p["MPC_LAND_SPEED"], float), (n,))[landing]
 
         q_sp, thrust = self.pos_ctrl.update(dt_s, pos, ph.vel_ned_mps, self.pos_sp, vz_override,
-                                            climb_limit, self.yaw_sp)
+                                            climb_limit, self.yaw_sp, self.cruise_speed_mps)
         off = (mode == FlightMode.OFFBOARD) & self.armed
         self.q_sp = np.where(off[:, None], self._offboard_q(), q_sp)
         self.thrust_sp_N = np.where(off, self.sp_thrust_01 * self.airframe.max_thrust_N, thrust)

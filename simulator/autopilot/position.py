@@ -61,11 +61,14 @@ class PositionController:
         vz_override_mps: np.ndarray,
         climb_limit_mps: np.ndarray,
         yaw_sp_rad: np.ndarray,
+        xy_speed_limit_mps: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Return (q_sp_wxyz (n,4), thrust_N (n,)).
 
         vz_override_mps: NaN where the vertical velocity comes from the position loop, else the
         commanded down velocity (landing). climb_limit_mps: per-drone climb limit (takeoff speed).
+        xy_speed_limit_mps: per-drone horizontal speed limit below MPC_XY_VEL_MAX (NaN or None: none;
+        DO_CHANGE_SPEED and mission speed items set it).
         """
         p = self.params
         version = getattr(p, "version", None)
@@ -78,7 +81,7 @@ class PositionController:
         kp, kv, ki, tilt_max = self._gains
         if not self.compiled:
             return self._update_reference(dt_s, pos_ned_m, vel_ned_mps, pos_sp_ned_m, vz_override_mps,
-                                          climb_limit_mps, yaw_sp_rad, kp, kv, ki, tilt_max)
+                                          climb_limit_mps, yaw_sp_rad, kp, kv, ki, tilt_max, xy_speed_limit_mps)
         n = self.n
         if self._kernel_gains is None or self._kernel_version != self._gains_version:
             self._kernel_gains = np.ascontiguousarray(np.concatenate(
@@ -86,6 +89,9 @@ class PositionController:
             self._kernel_version = self._gains_version
         per = p.per_drone if hasattr(p, "per_drone") else (lambda k: np.broadcast_to(np.asarray(p[k], float), (n,)))
         up_max = np.minimum(np.asarray(p["MPC_Z_VEL_MAX_UP"]), climb_limit_mps)
+        vxy_max = per("MPC_XY_VEL_MAX")
+        if xy_speed_limit_mps is not None:
+            vxy_max = np.fmin(vxy_max, xy_speed_limit_mps)  # fmin: NaN = no extra limit
         tan_tilt = np.tan(tilt_max)  # numpy's tan, as the reference computes it
         q = np.empty((n, 4))
         thrust = np.empty(n)
@@ -95,7 +101,7 @@ class PositionController:
                     np.ascontiguousarray(np.broadcast_to(vz_override_mps, (n,)), dtype=np.float64),
                     np.ascontiguousarray(np.broadcast_to(up_max, (n,)), dtype=np.float64),
                     np.ascontiguousarray(per("MPC_Z_VEL_MAX_DN"), dtype=np.float64),
-                    np.ascontiguousarray(per("MPC_XY_VEL_MAX"), dtype=np.float64),
+                    np.ascontiguousarray(vxy_max, dtype=np.float64),
                     np.ascontiguousarray(np.broadcast_to(tan_tilt, (n,)), dtype=np.float64),
                     np.ascontiguousarray(np.cos(yaw_sp_rad), dtype=np.float64),
                     np.ascontiguousarray(np.sin(yaw_sp_rad), dtype=np.float64),
@@ -104,12 +110,15 @@ class PositionController:
         return q, thrust
 
     def _update_reference(self, dt_s, pos_ned_m, vel_ned_mps, pos_sp_ned_m, vz_override_mps,  # noqa: ANN001, PLR0913
-                          climb_limit_mps, yaw_sp_rad, kp, kv, ki, tilt_max) -> tuple[np.ndarray, np.ndarray]:
+                          climb_limit_mps, yaw_sp_rad, kp, kv, ki, tilt_max,
+                          xy_speed_limit_mps=None) -> tuple[np.ndarray, np.ndarray]:
         """The numpy cascade; the compiled `_pos_kernel` is tested bit-identical to it."""
         p = self.params
         vel_sp = kp * (pos_sp_ned_m - pos_ned_m)
         # horizontal speed limit (keep direction)
         vxy_max = p["MPC_XY_VEL_MAX"]
+        if xy_speed_limit_mps is not None:
+            vxy_max = np.fmin(vxy_max, xy_speed_limit_mps)
         hs = np.linalg.norm(vel_sp[:, :2], axis=1)
         scale = np.minimum(1.0, vxy_max / np.maximum(hs, 1e-9))
         vel_sp[:, :2] *= scale[:, None]
