@@ -116,6 +116,17 @@ class Origin:
         lon = self.lon_deg + np.degrees(ned_m[:, 1] / (EARTH_RADIUS_M * math.cos(math.radians(self.lat_deg))))
         return np.rint(lat * 1e7).astype(np.int64), np.rint(lon * 1e7).astype(np.int64), self.alt_m - ned_m[:, 2]
 
+    def to_ned(self, lat_deg: np.ndarray | float, lon_deg: np.ndarray | float,
+               alt_amsl_m: np.ndarray | float) -> np.ndarray:
+        """The inverse of `to_global` (without its degE7 rounding): (k,) lat/lon deg, AMSL m -> (k,3) NED m.
+        Setpoints, DO_REPOSITION and mission items in global frames come through here."""
+        lat = np.atleast_1d(np.asarray(lat_deg, dtype=float))
+        lon = np.atleast_1d(np.asarray(lon_deg, dtype=float))
+        alt = np.atleast_1d(np.asarray(alt_amsl_m, dtype=float))
+        north = np.radians(lat - self.lat_deg) * EARTH_RADIUS_M
+        east = np.radians(lon - self.lon_deg) * (EARTH_RADIUS_M * math.cos(math.radians(self.lat_deg)))
+        return np.stack(np.broadcast_arrays(north, east, self.alt_m - alt), axis=1)
+
 
 def euler_zyx(q: np.ndarray) -> np.ndarray:
     """(k,4) wxyz body->world -> (k,3) roll, pitch, yaw (rad)."""

@@ -155,3 +155,14 @@ def test_frame_filter_never_decodes_a_truncated_frame(cut):
     frame = tx.local_position_ned_encode(1, 1.0, 2.0, 3.0, 0, 0, 0).pack(tx)
     filt = FrameFilter((M.MAVLink_local_position_ned_message,))
     assert filt.split(frame[:-cut]) == [frame[:-cut]]
+
+
+def test_origin_to_ned_inverts_to_global_within_its_rounding() -> None:
+    o = Origin(47.397742, 8.545594, 488.0)
+    ned = np.array([[120.5, -33.25, -20.0], [0.0, 0.0, 0.0], [-1500.0, 2500.0, 3.5]])
+    lat, lon, alt = o.to_global(ned)
+    back = o.to_ned(lat / 1e7, lon / 1e7, alt)
+    # degE7 rounds to 5e-8 deg: 5.6 mm north, 3.8 mm east at this latitude
+    assert np.all(np.abs(back - ned)[:, :2] < 6e-3)
+    np.testing.assert_allclose(back[:, 2], ned[:, 2], atol=1e-9)
+    np.testing.assert_allclose(o.to_ned(o.lat_deg, o.lon_deg, o.alt_m), [[0.0, 0.0, 0.0]], atol=1e-9)
