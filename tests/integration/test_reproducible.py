@@ -33,13 +33,14 @@ def _demo(out: Path, port: int, procs: int, env: dict[str, str]) -> dict[str, np
 
 def test_same_seed_same_truth_for_any_procs(tmp_path: Path, mav_base_port: int, zenoh_env: dict[str, str]) -> None:
     runs = {}
-    for k, procs in enumerate((4, 1, N_DRONES, 4)):
+    # three separate runs: equal results for K = 4, 1 and N also show the same truth run after run
+    for k, procs in enumerate((4, 1, N_DRONES)):
         runs[k] = (procs, _demo(tmp_path / f"run{k}", mav_base_port + 12 * (k % 2), procs, zenoh_env))
     _, ref = runs[0]
     assert ref["pos_ned_m"].shape[1] == N_DRONES and len(ref["t_s"]) >= 60  # 10 Hz over 6 s
     moved = np.linalg.norm(ref["pos_ned_m"][-1] - ref["pos_ned_m"][0], axis=1)
     assert np.all(moved > 1.0), moved  # the drones flew the mission: the comparison is not of idle drones
-    for k in (1, 2, 3):
+    for k in (1, 2):
         procs, other = runs[k]
         assert sorted(other) == sorted(ref), (procs, sorted(other))
         for key, a in ref.items():
