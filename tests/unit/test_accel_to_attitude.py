@@ -52,10 +52,19 @@ def test_round_trip_reproduces_u_vectorised():
     np.testing.assert_allclose(c1.quat_wxyz, c.quat_wxyz[7])
 
 
-def test_matches_physics_quaternion_helpers_if_present():
-    quat = pytest.importorskip("simulator.physics.quaternion")
-    c = accel_to_attitude(np.array([[1.0, -2.0, 0.5]]), [0.3], M, TMAX)
-    np.testing.assert_allclose(quat.to_rotation_matrix(c.quat_wxyz), quat_wxyz_to_rotmat(c.quat_wxyz), atol=1e-12)
+def test_body_z_is_along_minus_the_thrust_vector_and_yaw_is_kept():
+    """Against an independent rotation implementation (scipy): body z = -(u - g e_down)/|..| in NED."""
+    from scipy.spatial.transform import Rotation
+
+    u = np.array([[1.0, -2.0, 0.5], [0.0, 0.0, 0.0], [-3.0, 1.0, -2.0]])
+    yaw = np.array([0.3, -1.2, 2.5])
+    c = accel_to_attitude(u, yaw, M, TMAX, max_tilt_rad=math.radians(80))
+    r = Rotation.from_quat(np.roll(c.quat_wxyz, -1, axis=1))
+    f = u - np.array([0.0, 0.0, 9.81])
+    np.testing.assert_allclose(r.apply([0.0, 0.0, 1.0]), -f / np.linalg.norm(f, axis=1, keepdims=True), atol=1e-9)
+    # heading: the body x axis projected on the horizontal plane points along yaw
+    x_b = r.apply([1.0, 0.0, 0.0])
+    np.testing.assert_allclose(np.arctan2(x_b[:, 1], x_b[:, 0]), yaw, atol=1e-9)
 
 
 def test_tilt_limit_keeps_vertical_and_scales_horizontal():

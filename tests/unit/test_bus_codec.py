@@ -145,6 +145,9 @@ def test_random_garbage_never_raises():
                 b[int(rng.integers(0, len(b)))] = int(rng.integers(0, 256))
             buf = bytes(b)
         rx.ingest(state_key(FLEET, 1), buf, 1.0)
+    # most of the 3000 are rejected, each counted under one reason (a flip inside a float field may
+    # still decode: those are delivered and must be finite)
+    assert sum(rx.counters.invalid.values()) > 1500, rx.counters.invalid
     rx.deliver(10.0)
     for nb in rx.neighbours(1.0):
         assert np.all(np.isfinite(nb.pos_ned_m)) and np.all(np.isfinite(nb.block))

@@ -94,3 +94,31 @@ def test_error_is_body_frame_and_shortest():
 def test_tilt(tilt_deg):
     q = Q.from_euler(np.radians(tilt_deg), 0.0, 1.0)
     assert Q.tilt_rad(q) == pytest.approx(np.radians(tilt_deg), abs=1e-7)
+
+
+def _scipy(q_wxyz: np.ndarray):
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_quat(np.roll(q_wxyz, -1, axis=-1))  # scipy is scalar-last (xyzw)
+
+
+def test_agrees_with_scipy_rotation():
+    """Every conversion against scipy.spatial.transform.Rotation (an independent implementation)."""
+    q = random_quats(200)
+    r = _scipy(q)
+    np.testing.assert_allclose(Q.to_rotation_matrix(q), r.as_matrix(), atol=1e-12)
+    p = random_quats(200)
+    qp_scipy = np.roll((r * _scipy(p)).as_quat(), 1, axis=-1)
+    np.testing.assert_allclose(Q.canonical(Q.multiply(q, p)), Q.canonical(qp_scipy), atol=1e-12)
+    v = RNG.standard_normal((200, 3))
+    np.testing.assert_allclose(Q.rotate_body_to_world(q, v), r.apply(v), atol=1e-12)
+    np.testing.assert_allclose(Q.rotate_world_to_body(q, v), r.inv().apply(v), atol=1e-12)
+    np.testing.assert_allclose(Q.to_rotvec(q), r.as_rotvec(), atol=1e-9)
+    rv = RNG.uniform(-3.0, 3.0, (200, 3))
+    np.testing.assert_allclose(Q.canonical(Q.from_rotvec(rv)),
+                               Q.canonical(np.roll(type(r).from_rotvec(rv).as_quat(), 1, axis=-1)), atol=1e-12)
+    # ZYX Euler [roll, pitch, yaw] = scipy's intrinsic "ZYX" angles reversed
+    np.testing.assert_allclose(Q.to_euler(q), r.as_euler("ZYX")[:, ::-1], atol=1e-9)
+    e = Q.to_euler(q)
+    np.testing.assert_allclose(Q.canonical(Q.from_euler(e[:, 0], e[:, 1], e[:, 2])), Q.canonical(q), atol=1e-9)
+    np.testing.assert_allclose(Q.from_rotation_matrix(r.as_matrix()), Q.canonical(q), atol=1e-12)

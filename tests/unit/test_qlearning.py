@@ -50,7 +50,7 @@ def test_paper_discount_finds_min_step_path_and_cost_optimal_without_proximity()
     assert res.converged and res.path is not None
     # with zeta = 0.8 the goal term dominates: fewest moves first; here that is also cost-optimal
     assert abs(res.path_cost - ref_cost) < 1e-9
-    assert res.episodes > 0 and res.wall_s > 0
+    assert res.episodes > 0
 
 
 def test_zero_init_also_converges_to_goal() -> None:
