@@ -77,32 +77,6 @@ def euler_to_rotmat(phi: float, theta: float, psi: float) -> np.ndarray:
     )
 
 
-def euler_to_quat(phi: float, theta: float, psi: float) -> np.ndarray:
-    """ZYX Euler angles (rad) -> unit quaternion wxyz (body -> world)."""
-    cf, sf = math.cos(phi / 2), math.sin(phi / 2)
-    ct, st = math.cos(theta / 2), math.sin(theta / 2)
-    cp, sp = math.cos(psi / 2), math.sin(psi / 2)
-    return np.array(
-        [
-            cp * ct * cf + sp * st * sf,
-            cp * ct * sf - sp * st * cf,
-            cp * st * cf + sp * ct * sf,
-            sp * ct * cf - cp * st * sf,
-        ]
-    )
-
-
-def quat_to_euler(q: np.ndarray) -> np.ndarray:
-    """Unit quaternion wxyz -> ZYX Euler [roll, pitch, yaw] (rad); pitch clipped at +-90 deg."""
-    w, x, y, z = (float(c) for c in q)
-    n = math.sqrt(w * w + x * x + y * y + z * z) or 1.0
-    w, x, y, z = w / n, x / n, y / n, z / n
-    phi = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    theta = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
-    psi = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return np.array([phi, theta, psi])
-
-
 def euler_rates_matrix(phi: float, theta: float) -> np.ndarray:
     """W with e' = W w for ZYX Euler angles (singular at theta = +-90 deg)."""
     cf, sf = math.cos(phi), math.sin(phi)
@@ -110,11 +84,6 @@ def euler_rates_matrix(phi: float, theta: float) -> np.ndarray:
     ct = math.copysign(max(abs(ct), 1e-6), ct)
     tt = math.sin(theta) / ct
     return np.array([[1.0, sf * tt, cf * tt], [0.0, cf, -sf], [0.0, sf / ct, cf / ct]])
-
-
-def wrap_pi(a: float | np.ndarray) -> float | np.ndarray:
-    """Angle(s) wrapped to [-pi, pi)."""
-    return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi
 
 
 # ---------------------------------------------------------------- dynamics and Jacobians

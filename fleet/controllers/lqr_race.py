@@ -61,12 +61,10 @@ from fleet.controllers.lqr_model import (
     N_X,
     RigidBody,
     discretise_zoh,
-    euler_to_quat,
     numeric_jacobians,
     output_matrix_pose,
-    quat_to_euler,
-    wrap_pi,
 )
+from simulator.physics import quaternion as quat
 
 # key -> (kind, min, max, default); kind in {"float", "vec3", "str"}. The scenario loader
 # (fleet/scenario.py) validates a [controller] section against this; validate_params does the same.
@@ -291,18 +289,18 @@ class HeadingObserver:
         Ad, Bd = self.disc(dt_s)
         xh = Ad @ to_heading(x_hat, psi) + Bd @ du
         out = from_heading(xh, psi)
-        out[8] = float(wrap_pi(out[8]))
+        out[8] = float(quat.wrap_pi_one(out[8]))
         return out
 
     def correct(self, x_hat: np.ndarray, y: np.ndarray, dt_s: float) -> np.ndarray:
         psi = float(x_hat[8])
         innov = y - self.C @ x_hat
-        innov[5] = float(wrap_pi(innov[5]))
+        innov[5] = float(quat.wrap_pi_one(innov[5]))
         c, s = math.cos(psi), math.sin(psi)
         innov[0], innov[1] = c * innov[0] + s * innov[1], -s * innov[0] + c * innov[1]
         dx = from_heading(self.L @ innov, psi) * dt_s
         out = x_hat + dx
-        out[8] = float(wrap_pi(out[8]))
+        out[8] = float(quat.wrap_pi_one(out[8]))
         return out
 
 
@@ -414,7 +412,7 @@ class LqrRaceController(Controller):
     # -- estimation
 
     def _measure(self, obs: Observation) -> np.ndarray:
-        return np.concatenate([np.asarray(obs.pos_ned_m, dtype=float), quat_to_euler(obs.quat_wxyz)])
+        return np.concatenate([np.asarray(obs.pos_ned_m, dtype=float), quat.to_euler_one(obs.quat_wxyz)])
 
     def _estimate(self, obs: Observation, y: np.ndarray) -> np.ndarray:
         if self.x_hat is None or self._t_prev is None or not (0.0 < obs.t_s - self._t_prev < 1.0):
@@ -490,7 +488,7 @@ class LqrRaceController(Controller):
         x_ref = self._reference(obs, x_hat, neighbours)
         psi = float(x_hat[8])
         err = x_hat - x_ref
-        err[8] = float(wrap_pi(err[8]))
+        err[8] = float(quat.wrap_pi_one(err[8]))
         err_h = to_heading(err, psi)
         du = -self.K @ err_h
         u = self.u_e + du
@@ -505,7 +503,7 @@ class LqrRaceController(Controller):
         rates = x_pred[IDX_W].copy()
         rmax = np.array([p["rate_max_rp_radps"], p["rate_max_rp_radps"], p["rate_max_y_radps"]])
         rates = np.clip(rates, -rmax, rmax)
-        q_sp = euler_to_quat(roll, pitch, float(x_pred[8]))
+        q_sp = quat.from_euler_one(roll, pitch, float(x_pred[8]))
         thrust_01 = float(u[0] / self.max_thrust_N)
 
         self.x_hat, self.x_ref, self.du, self.u, self._t_prev = x_hat, x_ref, du, u, obs.t_s

@@ -9,6 +9,8 @@ leading shape, broadcasting like numpy.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 _EPS = 1e-12
@@ -231,3 +233,34 @@ def angle_between(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     """Smallest rotation angle (rad, [0, pi]) taking attitude q1 to q2."""
     d = np.abs(np.sum(np.asarray(q1, dtype=float) * np.asarray(q2, dtype=float), axis=-1))
     return 2.0 * np.arccos(np.clip(d, -1.0, 1.0))
+
+
+def wrap_pi(a: np.ndarray | float) -> np.ndarray:
+    """Angles (rad) wrapped to (-pi, pi], the interval of atan2 and of `yaw`."""
+    return -((-np.asarray(a) + np.pi) % (2 * np.pi) - np.pi)
+
+
+# ---- scalar fast paths (one drone, plain floats; tests keep them equal to the vectorised ones) ----
+def from_euler_one(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
+    """`from_euler` for one attitude, in math-module floats: (4,) wxyz."""
+    cf, sf = math.cos(roll_rad / 2), math.sin(roll_rad / 2)
+    ct, st = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
+    cp, sp = math.cos(yaw_rad / 2), math.sin(yaw_rad / 2)
+    return np.array([cp * ct * cf + sp * st * sf, cp * ct * sf - sp * st * cf,
+                     cp * st * cf + sp * ct * sf, sp * ct * cf - cp * st * sf])
+
+
+def to_euler_one(q: np.ndarray) -> np.ndarray:
+    """`to_euler(normalize(q))` for one quaternion, in math-module floats: (3,) [roll, pitch, yaw]."""
+    w, x, y, z = (float(c) for c in q)
+    n = math.sqrt(w * w + x * x + y * y + z * z) or 1.0
+    w, x, y, z = w / n, x / n, y / n, z / n
+    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+    yaw_ = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.array([roll, pitch, yaw_])
+
+
+def wrap_pi_one(a: float) -> float:
+    """`wrap_pi` for one float."""
+    return -((-a + math.pi) % (2 * math.pi) - math.pi)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from simulator.autopilot.params import ParamDef
+from simulator.physics import quaternion as quat
 
 SENS_PARAM_DEFS: list[ParamDef] = [
     ParamDef("SENS_POS_STD", 0.05, 0.0, 100.0, doc="position noise std per axis, m"),
@@ -49,30 +50,6 @@ class Measured:
     baro_alt_m: np.ndarray  # (k,)
 
 
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of (k,4) wxyz quaternions."""
-    aw, ax, ay, az = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
-    bw, bx, by, bz = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
-    return np.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        axis=1,
-    )
-
-
-def rotvec_to_quat(v: np.ndarray) -> np.ndarray:
-    """(k,3) rotation vectors (rad) -> (k,4) unit quaternions wxyz."""
-    angle = np.linalg.norm(v, axis=1)
-    half = 0.5 * angle
-    # sin(half)/angle with the small-angle limit 0.5
-    s = np.where(angle > 1e-12, np.sin(half) / np.where(angle > 1e-12, angle, 1.0), 0.5)
-    return np.concatenate([np.cos(half)[:, None], v * s[:, None]], axis=1)
-
-
 class SensorModel:
     """Seeded white-noise sensor model for n drones.
 
@@ -90,8 +67,8 @@ class SensorModel:
         noise = self.rng.standard_normal((k, 16))
         pos = truth.pos_ned_m + noise[:, 0:3] * s[:, 0:1]
         vel = truth.vel_ned_mps + noise[:, 3:6] * s[:, 1:2]
-        dq = rotvec_to_quat(noise[:, 6:9] * s[:, 2:3])
-        q = quat_mul(truth.quat_wxyz, dq)  # body-frame perturbation
+        dq = quat.from_rotvec(noise[:, 6:9] * s[:, 2:3])
+        q = quat.multiply(truth.quat_wxyz, dq)  # body-frame perturbation
         q /= np.linalg.norm(q, axis=1, keepdims=True)
         q *= np.where(q[:, :1] < 0.0, -1.0, 1.0)  # canonical sign, w >= 0
         gyro = truth.omega_body_radps + noise[:, 9:12] * s[:, 3:4]

@@ -13,15 +13,14 @@ from fleet.controllers.lqr_model import (
     analytic_jacobians,
     controllability_matrix,
     dynamics,
-    euler_to_quat,
     euler_to_rotmat,
     hover_point,
     numeric_jacobians,
     observability_matrix,
     output_matrix_markers,
     output_matrix_pose,
-    quat_to_euler,
 )
+from simulator.physics import quaternion as quat
 
 BODY = RigidBody()  # m = 1.3 kg, J = diag(6.23e-3, 6.23e-3, 1.12e-3), g = 9.81
 
@@ -71,9 +70,9 @@ def test_euler_quaternion_rotation_consistent() -> None:
     rng = np.random.default_rng(0)
     for _ in range(20):
         e = rng.uniform([-1.0, -1.2, -3.0], [1.0, 1.2, 3.0])
-        q = euler_to_quat(*e)
+        q = quat.from_euler_one(*e)
         assert np.linalg.norm(q) == pytest.approx(1.0)
-        assert np.allclose(quat_to_euler(q), e, atol=1e-9)
+        assert np.allclose(quat.to_euler_one(q), e, atol=1e-9)
         w, x, y, z = q
         R_q = np.array(
             [

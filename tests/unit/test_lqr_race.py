@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from fleet.controllers.base import REGISTRY, Neighbour, Observation, VehicleInfo
-from fleet.controllers.lqr_model import RigidBody, cross3, dynamics, euler_to_quat
+from fleet.controllers.lqr_model import RigidBody, cross3, dynamics
 from fleet.controllers.lqr_race import (
     HeadingObserver,
     LqrParamError,
@@ -19,6 +19,7 @@ from fleet.controllers.lqr_race import (
     ring_reference,
     validate_params,
 )
+from simulator.physics import quaternion as quat
 from simulator.worlds.rings import RingWorld, load_ring_config
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -29,7 +30,7 @@ RING = np.array([10.0, 0.0, -3.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0])  # at 10 m nort
 
 
 def obs_at(pos, t=0.0, yaw=0.0, ring: np.ndarray | None = RING) -> Observation:
-    o = Observation(t, 0, np.asarray(pos, float), np.zeros(3), euler_to_quat(0.0, 0.0, yaw), np.zeros(3))
+    o = Observation(t, 0, np.asarray(pos, float), np.zeros(3), quat.from_euler_one(0.0, 0.0, yaw), np.zeros(3))
     if ring is not None:
         o.sensors["next_ring"] = ring
     return o
@@ -117,7 +118,7 @@ def test_ring_reference_track_and_align() -> None:
     p_ref, v_ref, _, aligning = ring_reference(np.array([9.8, 4.0, -3.0]), RING, p, False)
     assert aligning and p_ref[0] == pytest.approx(10.0 - p["upstream_m"]) and np.allclose(v_ref, 0.0)
     # a ring facing east rotates everything: yaw 90 deg, velocity east
-    q = euler_to_quat(0.0, 0.0, math.pi / 2)
+    q = quat.from_euler_one(0.0, 0.0, math.pi / 2)
     ring_e = np.r_[0.0, 10.0, -3.0, q, 1.0, 3.0]
     p_ref, v_ref, yaw, _ = ring_reference(np.array([0.0, 2.0, -3.0]), ring_e, p, False)
     assert yaw == pytest.approx(math.pi / 2) and v_ref[1] == pytest.approx(p["speed_mps"])
@@ -177,7 +178,7 @@ def fly_course(params: dict, seed: int, t_end: float = 90.0) -> tuple[RingWorld,
     dt, t, est = 0.02, 0.0, []
     world.step(0.0, dt, x[None, 0:3], x[None, 3:6])
     while t < t_end and world.racing[0]:
-        q = euler_to_quat(*x[6:9])
+        q = quat.from_euler_one(*x[6:9])
         o = Observation(
             t, 0, x[0:3] + rng.normal(0, 0.05, 3), x[3:6], _qmul(q, np.r_[1.0, rng.normal(0, 0.0025, 3)]), x[9:12]
         )
@@ -188,7 +189,7 @@ def fly_course(params: dict, seed: int, t_end: float = 90.0) -> tuple[RingWorld,
         est.append(np.linalg.norm(ctrl.x_hat[0:3] - x[0:3]))
 
         def f(z: np.ndarray, sp=sp) -> np.ndarray:
-            err = _rotvec(_qmul(_qconj(euler_to_quat(*z[6:9])), sp.quat_wxyz))
+            err = _rotvec(_qmul(_qconj(quat.from_euler_one(*z[6:9])), sp.quat_wxyz))
             rate_cmd = np.clip(att_p * err + sp.body_rates_radps, -rate_max, rate_max)
             w = z[9:12]
             tau = Jd * rate_p * (rate_cmd - w) + cross3(w, Jd * w)

@@ -122,3 +122,18 @@ def test_agrees_with_scipy_rotation():
     e = Q.to_euler(q)
     np.testing.assert_allclose(Q.canonical(Q.from_euler(e[:, 0], e[:, 1], e[:, 2])), Q.canonical(q), atol=1e-9)
     np.testing.assert_allclose(Q.from_rotation_matrix(r.as_matrix()), Q.canonical(q), atol=1e-12)
+
+
+def test_scalar_fast_paths_equal_the_vectorised_ones():
+    e = RNG.uniform([-3.0, -1.5, -3.1], [3.0, 1.5, 3.1], (100, 3))
+    q = Q.from_euler(e[:, 0], e[:, 1], e[:, 2])
+    for k in range(100):
+        np.testing.assert_allclose(Q.from_euler_one(*e[k]), q[k], atol=1e-15)
+        np.testing.assert_allclose(Q.to_euler_one(3.0 * q[k]), Q.to_euler(Q.normalize(q[k])), atol=1e-12)
+    a = np.concatenate([RNG.uniform(-20.0, 20.0, 200), [np.pi, -np.pi, 0.0, 3 * np.pi]])
+    w = Q.wrap_pi(a)
+    assert np.all((w > -np.pi) & (w <= np.pi))
+    np.testing.assert_allclose(np.cos(w), np.cos(a), atol=1e-12)
+    np.testing.assert_allclose(np.sin(w), np.sin(a), atol=1e-12)
+    assert Q.wrap_pi(-np.pi) == np.pi and Q.wrap_pi_one(-np.pi) == np.pi
+    assert [Q.wrap_pi_one(float(x)) for x in a] == w.tolist()

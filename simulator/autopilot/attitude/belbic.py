@@ -41,6 +41,7 @@ import numpy as np
 
 from simulator.autopilot.attitude.base import AttitudeController, register
 from simulator.autopilot.params import ParamDef
+from simulator.physics import quaternion as quat
 from simulator.physics._numba import jit, np_max, np_min
 
 PARAM_DEFS: list[ParamDef] = [
@@ -73,22 +74,6 @@ def inertia_diag(airframe: Any) -> np.ndarray:
         if all(hasattr(airframe, k) for k in names):
             return np.array([float(getattr(airframe, k)) for k in names])
     raise AttributeError("airframe has no recognisable inertia field (e.g. inertia_kgm2 (3,) or Jx/Jy/Jz)")
-
-
-def wrap_pi(a: np.ndarray) -> np.ndarray:
-    """Wrap angles (rad) to (-pi, pi]."""
-    return -((-np.asarray(a) + np.pi) % (2 * np.pi) - np.pi)
-
-
-def quat_to_euler(q_wxyz: np.ndarray) -> np.ndarray:
-    """(n, 4) wxyz -> (n, 3) ZYX Euler [roll, pitch, yaw] (rad)."""
-    q = np.asarray(q_wxyz, dtype=float)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2 * (w * y - x * z), -1.0, 1.0))
-    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return np.stack([roll, pitch, yaw], axis=-1)
 
 
 class BelbicCore:
@@ -211,7 +196,11 @@ class BelbicAttitude(AttitudeController):
         omega = np.asarray(omega_body_radps, dtype=float).reshape(self.n, 3)
         rate_sp = np.asarray(rate_sp_body_radps, dtype=float).reshape(self.n, 3)
         rate_sp = np.where(np.isfinite(rate_sp), rate_sp, 0.0)
-        e = wrap_pi(quat_to_euler(q_sp_wxyz) - quat_to_euler(q_wxyz))
+        # plain division, not quat.normalize: a non-finite quaternion must stay non-finite (the kernel's rule)
+        q_sp = np.asarray(q_sp_wxyz, dtype=float)
+        q = np.asarray(q_wxyz, dtype=float)
+        e = quat.wrap_pi(quat.to_euler(q_sp / np.linalg.norm(q_sp, axis=-1, keepdims=True))
+                         - quat.to_euler(q / np.linalg.norm(q, axis=-1, keepdims=True)))
         e = np.where(rate_only, 0.0, e)
         eb = self.core.step(e, dt_s, active=~rate_only)
         kd = self.core.p("BEL_KD")
