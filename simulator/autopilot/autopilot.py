@@ -58,6 +58,15 @@ PARAM_DEFS = [
 # Read-only vehicle constants (min == max, so a set to another value is refused).
 _INFO_DEFS = ("VEH_MASS_KG", "THR_MAX_N", "HOVER_THR")
 _MAX_RATE_SP_RADPS = 20.0
+# trajectory setpoints (set_position_target): sane ranges, per component
+_MAX_TRAJ_POS_M = 1.0e5
+_MAX_TRAJ_VEL_MPS = 30.0  # MPC_XY_VEL_MAX's upper bound
+_MAX_TRAJ_ACC_MPS2 = 50.0
+_MAX_TRAJ_YAW_RAD = 4.0 * math.pi
+_TRAJ_LIMITS = (_MAX_TRAJ_POS_M,) * 3 + (_MAX_TRAJ_VEL_MPS,) * 3 + (_MAX_TRAJ_ACC_MPS2,) * 3 + (
+    _MAX_TRAJ_YAW_RAD, _MAX_RATE_SP_RADPS)
+_TRAJ_FIELDS = ("position",) * 3 + ("velocity",) * 3 + ("acceleration",) * 3 + ("yaw", "yaw rate")
+SP_KIND_ATTITUDE, SP_KIND_TRAJECTORY = 0, 1  # Autopilot.sp_kind: the last accepted offboard setpoint's kind
 _CUSTOM_MODE = np.array([modes.encode(m) for m in sorted(FlightMode)], dtype=np.int64)  # by FlightMode value
 _TILT_PREARM_RAD = float(np.radians(30))
 
@@ -115,6 +124,14 @@ class Autopilot:
         self.sp_rx_t_s = np.full(n, -np.inf)
         self.sp_stream_start_t_s = np.full(n, np.inf)
         self.rejected_setpoints = np.zeros(n, dtype=int)
+        # offboard trajectory setpoints (set_position_target; world NED, NaN = not controlled)
+        self.sp_kind = np.zeros(n, dtype=np.int8)  # SP_KIND_ATTITUDE / SP_KIND_TRAJECTORY
+        self.sp_pos = np.full((n, 3), np.nan)
+        self.sp_vel = np.full((n, 3), np.nan)
+        self.sp_acc = np.full((n, 3), np.nan)
+        self.sp_yaw = np.full(n, np.nan)
+        self.sp_yaw_rate = np.full(n, np.nan)
+        self.traj_active = np.zeros(n, dtype=bool)  # the cascade flew drone i's trajectory setpoint last tick
         # outputs of the cascade
         self.q_sp = physics.quat_wxyz.copy()
         self.rate_sp = np.zeros((n, 3))
@@ -319,6 +336,7 @@ class Autopilot:
             self.sp_stream_start_t_s[i] = t
         self.sp_rx_t_s[i] = t
         self.sp_mask[i] = type_mask
+        self.sp_kind[i] = SP_KIND_ATTITUDE
         if q is not None:
             row = self.sp_q[i]
             row[0], row[1], row[2], row[3] = q
@@ -367,11 +385,82 @@ class Autopilot:
         self.sp_stream_start_t_s[i_ok[restart]] = self.t_s
         self.sp_rx_t_s[i_ok] = self.t_s
         self.sp_mask[i_ok] = mask[ok]
+        self.sp_kind[i_ok] = SP_KIND_ATTITUDE
         sel = ok & use_att
         self.sp_q[idx[sel]] = qn[sel]
         self.sp_rates[i_ok] = np.where(np.isfinite(rates[ok]), rates[ok], 0.0)
         sel = ok & use_thr
         self.sp_thrust_01[idx[sel]] = thr[sel]
+        return np.where(ok, int(MavResult.ACCEPTED), int(MavResult.DENIED)).astype(np.int64)
+
+    def set_position_target(self, i: int, t_s: float, pos_ned_m: Sequence[float], vel_ned_mps: Sequence[float],
+                            acc_ned_mps2: Sequence[float], yaw_rad: float, yaw_rate_radps: float) -> CommandResult:
+        """Validate and store an offboard trajectory setpoint (PX4 trajectory_setpoint semantics).
+
+        World NED. NaN in a component = not controlled: position (+ velocity feed-forward),
+        velocity only, acceleration alone or as feed-forward; yaw, else yaw rate, else the heading
+        is kept. As PX4's PositionControl requires, every axis needs a position, velocity or
+        acceleration and x, y come in pairs. Infinities, all-NaN setpoints and values out of range
+        are rejected and counted, never applied. Streaming bookkeeping as set_attitude_target
+        (both kinds feed the same OFFBOARD entry and loss rules); the accepted setpoint's kind
+        becomes drone i's `sp_kind`.
+        """
+        try:
+            vals = [float(x) for x in pos_ned_m] + [float(x) for x in vel_ned_mps] + \
+                [float(x) for x in acc_ned_mps2] + [float(yaw_rad), float(yaw_rate_radps)]
+            reason = "" if len(vals) == 11 else "position, velocity and acceleration need 3 components"
+        except (TypeError, ValueError):
+            vals, reason = [], "setpoint fields are not numbers"
+        if not reason:
+            reason = _trajectory_reason(vals)
+        if reason:
+            self.rejected_setpoints[i] += 1
+            return denied(reason)
+        t = self.t_s
+        if t - self.sp_rx_t_s[i] > self.params[i]["COM_OF_LOSS_T"]:
+            self.sp_stream_start_t_s[i] = t
+        self.sp_rx_t_s[i] = t
+        self.sp_kind[i] = SP_KIND_TRAJECTORY
+        self.sp_pos[i] = vals[0:3]
+        self.sp_vel[i] = vals[3:6]
+        self.sp_acc[i] = vals[6:9]
+        self.sp_yaw[i] = vals[9]
+        self.sp_yaw_rate[i] = vals[10]
+        return ACCEPTED
+
+    def set_position_targets(self, idx: Sequence[int] | np.ndarray, t_s: float, pos_ned_m: np.ndarray,
+                             vel_ned_mps: np.ndarray, acc_ned_mps2: np.ndarray, yaw_rad: float | np.ndarray,
+                             yaw_rate_radps: float | np.ndarray) -> np.ndarray:
+        """`set_position_target` for several distinct drones at once (the batch runner's path).
+
+        idx (k,) distinct drone indices; pos/vel/acc (k, 3); yaw and yaw rate scalar or (k,).
+        Same validation, stored state and counters as k scalar calls (tested equal). Returns (k,)
+        MAV_RESULT values.
+        """
+        idx = np.asarray(idx, dtype=np.intp).reshape(-1)
+        k = idx.size
+        if k == 0:
+            return np.zeros(0, dtype=np.int64)
+        if np.unique(idx).size != k:
+            raise ValueError("set_position_targets: drone indices must be distinct")
+        vals = np.concatenate([np.asarray(pos_ned_m, dtype=float).reshape(k, 3),
+                               np.asarray(vel_ned_mps, dtype=float).reshape(k, 3),
+                               np.asarray(acc_ned_mps2, dtype=float).reshape(k, 3),
+                               np.broadcast_to(np.asarray(yaw_rad, dtype=float), (k,))[:, None],
+                               np.broadcast_to(np.asarray(yaw_rate_radps, dtype=float), (k,))[:, None]], axis=1)
+        ok = _trajectory_ok_rows(vals)
+        np.add.at(self.rejected_setpoints, idx[~ok], 1)
+        i_ok = idx[ok]
+        restart = self.t_s - self.sp_rx_t_s[i_ok] > self.p.per_drone("COM_OF_LOSS_T")[i_ok]
+        self.sp_stream_start_t_s[i_ok[restart]] = self.t_s
+        self.sp_rx_t_s[i_ok] = self.t_s
+        self.sp_kind[i_ok] = SP_KIND_TRAJECTORY
+        v = vals[ok]
+        self.sp_pos[i_ok] = v[:, 0:3]
+        self.sp_vel[i_ok] = v[:, 3:6]
+        self.sp_acc[i_ok] = v[:, 6:9]
+        self.sp_yaw[i_ok] = v[:, 9]
+        self.sp_yaw_rate[i_ok] = v[:, 10]
         return np.where(ok, int(MavResult.ACCEPTED), int(MavResult.DENIED)).astype(np.int64)
 
     def _stream_ok(self, i: int) -> bool:
@@ -445,21 +534,55 @@ class Autopilot:
         landing = (mode == FlightMode.LAND) | (rtl & (self.rtl_phase == 2))
         vz_override[landing] = np.broadcast_to(np.asarray(p["MPC_LAND_SPEED"], float), (n,))[landing]
 
-        q_sp, thrust = self.pos_ctrl.update(dt_s, pos, ph.vel_ned_mps, self.pos_sp, vz_override,
-                                            climb_limit, self.yaw_sp, self.cruise_speed_mps)
         off = (mode == FlightMode.OFFBOARD) & self.armed
-        self.q_sp = np.where(off[:, None], self._offboard_q(), q_sp)
-        self.thrust_sp_N = np.where(off, self.sp_thrust_01 * self.airframe.max_thrust_N, thrust)
+        traj = off & (self.sp_kind == SP_KIND_TRAJECTORY)
+        if traj.any() or self.traj_active.any():
+            q_sp, thrust = self._trajectory_cascade(dt_s, traj, vz_override, climb_limit)
+        else:  # no trajectory setpoints flown: the cascade exactly as before they existed
+            q_sp, thrust = self.pos_ctrl.update(dt_s, pos, ph.vel_ned_mps, self.pos_sp, vz_override,
+                                                climb_limit, self.yaw_sp, self.cruise_speed_mps)
+        off_att = off & ~traj  # attitude setpoints bypass the position cascade
+        self.q_sp = np.where(off_att[:, None], self._offboard_q(), q_sp)
+        self.thrust_sp_N = np.where(off_att, self.sp_thrust_01 * self.airframe.max_thrust_N, thrust)
         rates_used = np.stack([(self.sp_mask & b) == 0 for b in
                                (IGNORE_ROLL_RATE, IGNORE_PITCH_RATE, IGNORE_YAW_RATE)], axis=1)
         att_ignored = (self.sp_mask & IGNORE_ATTITUDE) != 0
-        self.rate_sp = np.where(off[:, None] & rates_used, self.sp_rates, 0.0)
-        self.rate_only = off[:, None] & rates_used & att_ignored[:, None]
+        self.rate_sp = np.where(off_att[:, None] & rates_used, self.sp_rates, 0.0)
+        self.rate_only = off_att[:, None] & rates_used & att_ignored[:, None]
         # on the ground in a position mode: stay down at idle until a takeoff is commanded
         grounded = ph.landed & ~off & (mode != FlightMode.TAKEOFF)
         self.thrust_sp_N[grounded | ~self.armed] = 0.0
         self.pos_ctrl.reset(grounded | ~self.armed)
         self.has_flown |= self.armed & ~ph.landed
+
+    def _trajectory_cascade(self, dt_s: float, traj: np.ndarray, vz_override: np.ndarray,
+                            climb_limit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The position cascade with drones in `traj` flying their offboard trajectory setpoint.
+
+        A drone that starts flying one (OFFBOARD entry, or a switch from attitude setpoints)
+        starts with clean velocity integrators and its current heading, as PX4 resets the
+        position controller when it is enabled. Yaw: the setpoint's yaw, else its yaw rate
+        integrated, else the heading held. The cruise speed (DO_CHANGE_SPEED) does not limit
+        offboard setpoints (PX4 limits them by MPC_XY_VEL_MAX only).
+        """
+        ph = self.physics
+        started = traj & ~self.traj_active
+        if started.any():
+            self.pos_ctrl.reset(started)
+            self.yaw_sp[started] = quat.yaw(ph.quat_wxyz[started])
+        self.traj_active = traj
+        has_yaw = traj & np.isfinite(self.sp_yaw)
+        self.yaw_sp[has_yaw] = self.sp_yaw[has_yaw]
+        has_rate = traj & ~has_yaw & np.isfinite(self.sp_yaw_rate)
+        if has_rate.any():
+            y = self.yaw_sp[has_rate] + self.sp_yaw_rate[has_rate] * dt_s
+            self.yaw_sp[has_rate] = (y + math.pi) % (2.0 * math.pi) - math.pi
+        t2 = traj[:, None]
+        pos_sp = np.where(t2, self.sp_pos, self.pos_sp)
+        cruise = np.where(traj, np.nan, self.cruise_speed_mps)
+        return self.pos_ctrl.update(dt_s, ph.pos_ned_m, ph.vel_ned_mps, pos_sp, vz_override, climb_limit,
+                                    self.yaw_sp, cruise, traj, np.where(t2, self.sp_vel, np.nan),
+                                    np.where(t2, self.sp_acc, np.nan))
 
     def _offboard_q(self) -> np.ndarray:
         """Offboard attitude setpoints, tilt-clamped (OFFB_TILT_MAX); ignored attitude -> hold current."""
@@ -625,6 +748,41 @@ class Autopilot:
             prearm_ok=self.prearm_ok(i),
             extra=extra,
         )
+
+
+def _trajectory_reason(vals: list[float]) -> str:
+    """Why a trajectory setpoint [x, y, z, vx, vy, vz, ax, ay, az, yaw, yaw_rate] (NaN = not
+    controlled) is refused, or "" (plain floats: this runs for every streamed setpoint)."""
+    for v in vals:
+        if math.isinf(v):
+            return "setpoint not finite"
+    has = [[v == v for v in vals[0:3]], [v == v for v in vals[3:6]], [v == v for v in vals[6:9]]]
+    if not (any(has[0]) or any(has[1]) or any(has[2])):
+        return "no position, velocity or acceleration"
+    for name, h in zip(("position", "velocity", "acceleration"), has, strict=True):
+        if h[0] != h[1]:
+            return f"{name} x and y must come together"
+    for axis in range(3):
+        if not (has[0][axis] or has[1][axis] or has[2][axis]):
+            return "every axis needs a position, velocity or acceleration"
+    for v, limit, what in zip(vals, _TRAJ_LIMITS, _TRAJ_FIELDS, strict=True):
+        if abs(v) > limit:  # False for NaN
+            return f"{what} {v:g} beyond {limit:g}"
+    return ""
+
+
+def _trajectory_ok_rows(vals: np.ndarray) -> np.ndarray:
+    """`_trajectory_reason(row) == ""` for each row of a (k, 11) array, vectorised."""
+    fin = ~np.isnan(vals)
+    ok = ~np.isinf(vals).any(axis=1)
+    pos, vel, acc = fin[:, 0:3], fin[:, 3:6], fin[:, 6:9]
+    ok &= pos.any(axis=1) | vel.any(axis=1) | acc.any(axis=1)
+    for h in (pos, vel, acc):
+        ok &= h[:, 0] == h[:, 1]
+    ok &= (pos | vel | acc).all(axis=1)
+    with np.errstate(invalid="ignore"):
+        ok &= ~(np.abs(vals) > np.array(_TRAJ_LIMITS)).any(axis=1)
+    return ok
 
 
 @jit
