@@ -140,7 +140,92 @@ def build_parser() -> argparse.ArgumentParser:
     _timeout(m, 10.0, "every drone's ack")
     m.set_defaults(func=cmd_mission)
     _add_run_commands(sub, common)
+    _add_plan_commands(sub, common)
     return ap
+
+
+def _latitude(s: str) -> float:
+    v = finite_float(s)
+    if not -90.0 <= v <= 90.0:
+        raise argparse.ArgumentTypeError(f"latitude must be in [-90, 90], got {s}")
+    return v
+
+
+def _longitude(s: str) -> float:
+    v = finite_float(s)
+    if not -180.0 <= v <= 180.0:
+        raise argparse.ArgumentTypeError(f"longitude must be in [-180, 180], got {s}")
+    return v
+
+
+def _offset_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("per-drone offsets (one plan/point for several drones; docs/gcs.md)")
+    x = g.add_mutually_exclusive_group()
+    x.add_argument("--offset", choices=("home", "none"), default=None,
+                   help="home: each drone flies it around its own home (the default for several drones); "
+                        "none: the file's coordinates as they are (the default for one drone)")
+    x.add_argument("--spacing-m", metavar="NORTH,EAST", default=None,
+                   help="drone with id i is moved by i * (NORTH, EAST) metres")
+    x.add_argument("--offset-m", metavar="ID:NORTH,EAST", action="append", default=None,
+                   help="metres for one drone id (repeatable; drones not named: 0)")
+
+
+def _offset_spec(args: argparse.Namespace):  # noqa: ANN202 - gcs.plan_commands.OffsetSpec
+    from gcs.plan_commands import OffsetSpec, parse_explicit, parse_ne
+
+    if args.spacing_m is not None:
+        return OffsetSpec("spacing", spacing_ne_m=parse_ne(args.spacing_m, "--spacing-m"))
+    if args.offset_m:
+        return OffsetSpec("explicit", explicit_ne_m=parse_explicit(args.offset_m))
+    return OffsetSpec(args.offset or "auto")
+
+
+def _add_plan_commands(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    """plan upload|download|start|resume|pause|clear and goto (docs/gcs.md)."""
+    p = sub.add_parser("plan", help="QGroundControl .plan files and the MAVLink mission protocol")
+    psub = p.add_subparsers(dest="plan_cmd", required=True, metavar="upload|download|start|resume|pause|clear")
+    u = psub.add_parser("upload", parents=[common], help="upload a .plan (mission, geofence, rally points)")
+    u.add_argument("file", metavar="FILE.plan", help="QGC plan; with {id} in the name: one file per drone")
+    _select(u)
+    _offset_options(u)
+    _timeout(u, 1.0, "each protocol step (5 retries)")
+    u.set_defaults(func=cmd_plan)
+    d = psub.add_parser("download", parents=[common], help="download mission, geofence and rally points to a .plan")
+    d.add_argument("out", metavar="OUT.plan", help="output file ({id} or _<id> per drone when several)")
+    d.add_argument("--drone", default="0", metavar="ID|all|A-B", help="which drone(s) (default 0)")
+    _timeout(d, 1.0, "each protocol step (5 retries)")
+    d.set_defaults(func=cmd_plan)
+    s = psub.add_parser("start", parents=[common],
+                        help="MAV_CMD_MISSION_START: AUTO.MISSION from the first item (PX4 arms the vehicle)")
+    s.add_argument("--from", dest="first_seq", type=int, default=0, metavar="SEQ",
+                   help="first mission item (default 0)")
+    _select(s)
+    _timeout(s, 5.0, "the COMMAND_ACKs")
+    s.set_defaults(func=cmd_plan)
+    r = psub.add_parser("resume", parents=[common], help="DO_SET_MODE AUTO.MISSION: continue at the current item")
+    _select(r)
+    _timeout(r, 5.0, "the COMMAND_ACKs")
+    r.set_defaults(func=cmd_plan)
+    q = psub.add_parser("pause", parents=[common], help="DO_SET_MODE AUTO.LOITER (HOLD): stop and hold in place")
+    _select(q)
+    _timeout(q, 5.0, "the COMMAND_ACKs")
+    q.set_defaults(func=cmd_plan)
+    c = psub.add_parser("clear", parents=[common], help="MISSION_CLEAR_ALL")
+    c.add_argument("--type", dest="mission_types", choices=("all", "mission", "fence", "rally"), default="all",
+                   help="which list (default all three)")
+    _select(c)
+    _timeout(c, 1.0, "each MISSION_ACK (5 retries)")
+    c.set_defaults(func=cmd_plan)
+
+    g = sub.add_parser("goto", parents=[common], help="MAV_CMD_DO_REPOSITION to LAT LON ALT (QGC's go to location)")
+    g.add_argument("lat", type=_latitude, metavar="LAT", help="latitude, degrees")
+    g.add_argument("lon", type=_longitude, metavar="LON", help="longitude, degrees")
+    g.add_argument("alt", type=finite_float, metavar="ALT", help="metres above each drone's home (--amsl: AMSL)")
+    g.add_argument("--amsl", action="store_true", help="ALT is above mean sea level")
+    _select(g)
+    _offset_options(g)
+    _timeout(g, 5.0, "the COMMAND_ACKs")
+    g.set_defaults(func=cmd_goto)
 
 
 def _probability(s: str) -> float:
@@ -389,6 +474,63 @@ def cmd_mission(args: argparse.Namespace) -> int:
         _err(f"{what}: {len(bad)} of {args.drones} drone(s) refused or did not answer")
         return 1
     return 0
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    from gcs import plan_commands as pc
+
+    ids = parse_selection(args.drone, args.drones)
+    con = _console()
+    if args.plan_cmd == "upload":
+        spec = _offset_spec(args)
+        if "{id}" not in args.file:
+            from gcs.plan import load_plan
+
+            for w in load_plan(args.file).warnings:  # bad files fail here (exit 2), before any link
+                con.print(f"[yellow]plan: warning: {w}")
+
+        def up(links: LinkSet) -> list:
+            plans = pc.plans_for(args.file, list(links.links), spec, links)
+            return pc.upload(links, plans, args.timeout)
+
+        return _print_results(f"plan upload {args.file}", _with_links(args, up))
+    if args.plan_cmd == "download":
+        got: dict = {}
+
+        def down(links: LinkSet) -> list:
+            plans, results = pc.download(links, args.timeout)
+            got.update(plans)
+            return results
+
+        results = _with_links(args, down)
+        for path in pc.write_download(got, args.out, ids):
+            con.print(f"plan download: wrote {path}")
+        for p in got.values():
+            for w in p.warnings:
+                con.print(f"[yellow]plan: warning: {w}")
+        return _print_results("plan download", results)
+    if args.plan_cmd == "start":
+        if args.first_seq < 0:
+            raise ValueError(f"--from {args.first_seq}: must be >= 0")
+        return _print_results("plan start", _with_links(args, lambda ln: pc.start(ln, args.first_seq, args.timeout)))
+    if args.plan_cmd in ("resume", "pause"):
+        sub_mode = pc.PX4_SUB_MISSION if args.plan_cmd == "resume" else pc.PX4_SUB_LOITER
+        return _print_results(f"plan {args.plan_cmd}",
+                              _with_links(args, lambda ln: pc.set_auto_mode(ln, sub_mode, args.timeout)))
+    from gcs.plan import FENCE, MISSION, RALLY
+
+    types = {"all": (MISSION, FENCE, RALLY), "mission": (MISSION,), "fence": (FENCE,), "rally": (RALLY,)}
+    return _print_results(f"plan clear {args.mission_types}",
+                          _with_links(args, lambda ln: pc.clear(ln, types[args.mission_types], args.timeout)))
+
+
+def cmd_goto(args: argparse.Namespace) -> int:
+    from gcs import plan_commands as pc
+
+    spec = _offset_spec(args)
+    parse_selection(args.drone, args.drones)  # bad selections exit 2 before any link
+    results = _with_links(args, lambda ln: pc.goto(ln, args.lat, args.lon, args.alt, args.amsl, spec, args.timeout))
+    return _print_results(f"goto {args.lat:.7f} {args.lon:.7f} {args.alt:g}{' AMSL' if args.amsl else ''}", results)
 
 
 def _sim_time(text: str) -> float:

@@ -50,8 +50,12 @@ def _send_command(ln: DroneLink, cmd: int, params: tuple[float, ...], confirmati
 
 
 def run_command(links: LinkSet, cmd: int, params: tuple[float, ...] = (), timeout_s: float = 5.0,
-                retry_s: float = 1.0) -> list[DroneResult]:
-    """Send one COMMAND_LONG to every link, retransmit (confirmation+1) every retry_s, collect acks."""
+                retry_s: float = 1.0,
+                sender: Callable[[DroneLink, int], None] | None = None) -> list[DroneResult]:
+    """Send one COMMAND_LONG to every link, retransmit (confirmation+1) every retry_s, collect acks.
+
+    sender(link, confirmation), when given, sends the command instead (e.g. a per-drone COMMAND_INT,
+    which has no confirmation field: it is retransmitted as is)."""
     acks: dict[int, int] = {}
     t_sent = time.monotonic()
 
@@ -71,7 +75,10 @@ def run_command(links: LinkSet, cmd: int, params: tuple[float, ...] = (), timeou
             now = time.monotonic()
             for ln in links:
                 if ln.drone_id not in acks and now >= next_send[ln.drone_id]:
-                    _send_command(ln, cmd, params, min(confirmation[ln.drone_id], 255))
+                    if sender is not None:
+                        sender(ln, min(confirmation[ln.drone_id], 255))
+                    else:
+                        _send_command(ln, cmd, params, min(confirmation[ln.drone_id], 255))
                     confirmation[ln.drone_id] += 1
                     next_send[ln.drone_id] = now + retry_s
             links.poll(0.02)

@@ -63,6 +63,12 @@ class DroneState:
     battery_pct: float | None = None
     landed_state: int | None = None
     last_rx_wall_s: float = 0.0  # monotonic wall time of the last message from this drone (any type)
+    home: tuple[float, float, float] | None = None  # HOME_POSITION: lat deg, lon deg, AMSL m
+    mission_seq: int | None = None  # MISSION_CURRENT.seq / .total (total 0: no mission)
+    mission_total: int | None = None
+    # the setpoint echoes: POSITION_TARGET_LOCAL_NED (wall time, type_mask), ATTITUDE_TARGET wall time
+    pos_target: tuple[float, int] | None = None
+    att_target_wall_s: float = 0.0
 
     @property
     def armed(self) -> bool:
@@ -140,6 +146,14 @@ class DroneLink:
             s.landed_state = msg.landed_state
         elif t == "STATUSTEXT":
             self._statustext(msg)
+        elif t == "HOME_POSITION":
+            s.home = (msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0)
+        elif t == "MISSION_CURRENT":
+            s.mission_seq, s.mission_total = int(msg.seq), int(getattr(msg, "total", 0))
+        elif t == "POSITION_TARGET_LOCAL_NED":
+            s.pos_target = (s.last_rx_wall_s, int(msg.type_mask))
+        elif t == "ATTITUDE_TARGET":
+            s.att_target_wall_s = s.last_rx_wall_s
         for h in self.handlers:
             h(self, msg)
 

@@ -16,7 +16,8 @@ from simulator.autopilot import modes
 
 JSON_FIELDS = ("id", "online", "state", "mode", "custom_mode", "armed", "system_status", "pos_ned_m", "alt_m",
                "vel_ned_mps", "speed_mps", "battery_pct", "heartbeat_age_s", "companion", "neighbours",
-               "delivery_ratio", "rejected_mavlink", "rejected_bus", "rejected")
+               "delivery_ratio", "rejected_mavlink", "rejected_bus", "rejected", "mission_seq", "mission_total",
+               "setpoint")
 LANDED = {0: "?", 1: "ground", 2: "air", 3: "takeoff", 4: "landing"}
 # wall seconds without any message after which a drone that was online counts as LOST: the
 # endpoint streams at 50 Hz and sends a keep-alive HEARTBEAT after 1 s without one (a held or
@@ -53,6 +54,33 @@ def vehicle_state(online: bool, lost: bool, system_status: int | None, armed: bo
     if landed_state in (M.MAV_LANDED_STATE_IN_AIR, M.MAV_LANDED_STATE_TAKEOFF, M.MAV_LANDED_STATE_LANDING):
         return "FLYING"
     return "ARMED"
+
+
+ECHO_FRESH_S = 1.5  # a setpoint echo older than this (wall s) no longer says what the drone tracks
+# POSITION_TARGET_TYPEMASK ignore bits per part
+_IGNORE_POS, _IGNORE_VEL, _IGNORE_ACC = 1 | 2 | 4, 8 | 16 | 32, 64 | 128 | 256
+
+
+def position_target_kind(type_mask: int) -> str:
+    """'pos', 'vel', 'pos+vel', 'acc', 'vel+acc', ... from a POSITION_TARGET_LOCAL_NED type_mask: a part is
+    used unless all three of its ignore bits are set; '-' when none is."""
+    parts = [name for name, bits in (("pos", _IGNORE_POS), ("vel", _IGNORE_VEL), ("acc", _IGNORE_ACC))
+             if type_mask & bits != bits]
+    return "+".join(parts) or "-"
+
+
+def setpoint_kind(mode: str | None, pos_target: tuple[float, int] | None, att_target_wall_s: float,
+                  now: float) -> str:
+    """The offboard setpoint a drone tracks: 'att' (ATTITUDE_TARGET echo), a position_target_kind, or '-'
+    (not in OFFBOARD, or no fresh echo). A fresh POSITION_TARGET_LOCAL_NED wins: the attitude echo is
+    the cascade's output then."""
+    if mode != "OFFBOARD":
+        return "-"
+    if pos_target is not None and now - pos_target[0] <= ECHO_FRESH_S:
+        return position_target_kind(pos_target[1])
+    if att_target_wall_s > 0 and now - att_target_wall_s <= ECHO_FRESH_S:
+        return "att"
+    return "-"
 
 
 def link_lost(ln: DroneLink, now: float | None = None) -> bool:
@@ -134,6 +162,10 @@ def row(ln: DroneLink, stats: dict[int, dict], now: float | None = None, counter
         "neighbours": nbrs,
         "delivery_ratio": ratio,
         **rejected_fields(ln.drone_id, stats, counters),
+        "mission_seq": s.mission_seq if online else None,
+        "mission_total": s.mission_total if online else None,
+        "setpoint": setpoint_kind(mode_name(s.custom_mode) if online else None, s.pos_target, s.att_target_wall_s,
+                                  now),
     }
 
 
@@ -166,7 +198,7 @@ def table(rows: list[dict[str, Any]], title: str = "") -> Any:
 
     t = Table(title=title or None)
     for col in ("id", "state", "mode", "armed", "pos NED (m)", "m/s", "batt%", "hb s", "comp", "nbrs", "dlv",
-                "rej mav/bus"):
+                "rej mav/bus", "wp", "sp"):
         t.add_column(col, justify="left" if col in ("state", "mode", "pos NED (m)") else "right", no_wrap=True)
     for r in rows:
         style = None if r["online"] else "red"
@@ -175,8 +207,17 @@ def table(rows: list[dict[str, Any]], title: str = "") -> Any:
                   _fmt(r["pos_ned_m"]), _fmt(r["speed_mps"], ".2f"), _fmt(r["battery_pct"], ".0f"),
                   _fmt(r["heartbeat_age_s"], ".1f"), _fmt(r["companion"]), _fmt(r["neighbours"]),
                   _fmt(r["delivery_ratio"], ".1%"),
-                  f"{_fmt(r.get('rejected_mavlink'))}/{_fmt(r.get('rejected_bus'))}", style=style)
+                  f"{_fmt(r.get('rejected_mavlink'))}/{_fmt(r.get('rejected_bus'))}", _mission_cell(r),
+                  r.get("setpoint") or "-", style=style)
     return t
+
+
+def _mission_cell(r: dict[str, Any]) -> str:
+    """'seq/total' of MISSION_CURRENT ('-' before one arrived or without a mission)."""
+    seq, total = r.get("mission_seq"), r.get("mission_total")
+    if seq is None or not total:
+        return "-"
+    return f"{seq}/{total}"
 
 
 class StatsPoller:

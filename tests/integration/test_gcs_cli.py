@@ -22,7 +22,7 @@ REPO = Path(__file__).resolve().parents[2]
 N = 3
 FIELDS = {"id", "online", "state", "mode", "custom_mode", "armed", "system_status", "pos_ned_m", "alt_m",
           "vel_ned_mps", "speed_mps", "battery_pct", "heartbeat_age_s", "companion", "neighbours", "delivery_ratio",
-          "rejected_mavlink", "rejected_bus", "rejected"}
+          "rejected_mavlink", "rejected_bus", "rejected", "mission_seq", "mission_total", "setpoint"}
 
 
 def _base_port() -> int:
