@@ -15,6 +15,8 @@ from collections.abc import Sequence
 import numpy as np
 
 from simulator.autopilot import battery as battery_mod
+from simulator.autopilot import geofence as geofence_mod
+from simulator.autopilot import mission as mission_mod
 from simulator.autopilot import modes
 from simulator.autopilot import position as position_mod
 from simulator.autopilot.api import (
@@ -87,6 +89,7 @@ class Autopilot:
                      doc="normalised hover thrust"),
         ]
         defs = list(PARAM_DEFS) + info + position_mod.PARAM_DEFS + battery_mod.PARAM_DEFS
+        defs += mission_mod.PARAM_DEFS + geofence_mod.PARAM_DEFS
         for cls in ATT_REGISTRY.values():
             defs += cls.PARAM_DEFS
         defs += list(extra_param_defs)
@@ -95,6 +98,8 @@ class Autopilot:
         self.events: deque[tuple[int, int, str]] = deque(maxlen=1000)
         self.mixer = Mixer(airframe)
         self.battery = battery_mod.Battery(n, self.p)
+        self.mission = mission_mod.MissionExecutor(n)  # AUTO.MISSION (mission.py)
+        self.geofence = geofence_mod.Geofence(n)
         self.pos_ctrl = position_mod.PositionController(n, airframe.mass_kg, airframe.gravity_mps2,
                                                         airframe.max_thrust_N, self.p)
         self.att_ctrls: dict[int, AttitudeController] = {}
@@ -197,6 +202,8 @@ class Autopilot:
         self.yaw_sp[i] = float(quat.yaw(self.physics.quat_wxyz[i]))
         self._reset_controllers(i)
         self._event(i, SEV_INFO, "Armed")
+        if self.mode[i] == FlightMode.MISSION:
+            self.mission.activate(i, bool(self.physics.landed[i]))
         return ACCEPTED
 
     def disarm(self, i: int, force: bool = False) -> CommandResult:
@@ -224,6 +231,8 @@ class Autopilot:
             return self.takeoff(i)
         if mode == FlightMode.OFFBOARD and not self._stream_ok(i):
             return temporarily_rejected("offboard setpoints not streaming")
+        if mode == FlightMode.MISSION and not self.mission.count(i):
+            return denied("no valid mission")
         self._set_mode(i, mode)
         return ACCEPTED
 
@@ -232,12 +241,15 @@ class Autopilot:
             return
         self.mode[i] = int(mode)
         self.in_air_hold_failsafe[i] = False
-        if mode in (FlightMode.HOLD, FlightMode.POSCTL):
+        if mode in (FlightMode.HOLD, FlightMode.POSCTL, FlightMode.MISSION):
             self.pos_sp[i] = self.physics.pos_ned_m[i] + 0.3 * self.physics.vel_ned_mps[i]
             self.yaw_sp[i] = float(quat.yaw(self.physics.quat_wxyz[i]))
         if mode == FlightMode.RTL:
             self.rtl_phase[i] = 0
             self.pos_sp[i] = self.physics.pos_ned_m[i]
+        if mode == FlightMode.MISSION:  # (re)enter: resume the current item (PX4 resume after HOLD)
+            self.mission.yaw_sp[i] = self.yaw_sp[i]
+            self.mission.activate(i, bool(self.physics.landed[i]))
         self._event(i, SEV_INFO, f"Mode {mode.name}")
 
     def takeoff(self, i: int, alt_m: float | None = None) -> CommandResult:
@@ -531,8 +543,10 @@ class Autopilot:
         rtl = mode == FlightMode.RTL
         for i in np.flatnonzero(rtl & self.armed):
             self._rtl_step(int(i))
-        landing = (mode == FlightMode.LAND) | (rtl & (self.rtl_phase == 2))
+        mission_fly = self._mission_step(t, climb_limit)
+        landing = (mode == FlightMode.LAND) | (rtl & (self.rtl_phase == 2)) | self._mission_landing
         vz_override[landing] = np.broadcast_to(np.asarray(p["MPC_LAND_SPEED"], float), (n,))[landing]
+        self._geofence_step()
 
         off = (mode == FlightMode.OFFBOARD) & self.armed
         traj = off & (self.sp_kind == SP_KIND_TRAJECTORY)
@@ -550,10 +564,104 @@ class Autopilot:
         self.rate_sp = np.where(off_att[:, None] & rates_used, self.sp_rates, 0.0)
         self.rate_only = off_att[:, None] & rates_used & att_ignored[:, None]
         # on the ground in a position mode: stay down at idle until a takeoff is commanded
-        grounded = ph.landed & ~off & (mode != FlightMode.TAKEOFF)
+        grounded = ph.landed & ~off & (mode != FlightMode.TAKEOFF) & ~mission_fly
         self.thrust_sp_N[grounded | ~self.armed] = 0.0
         self.pos_ctrl.reset(grounded | ~self.armed)
         self.has_flown |= self.armed & ~ph.landed
+
+    # ---- missions and geofence (mission.py, geofence.py; the MAVLink side: mission_protocol.py) ----
+    def set_mission(self, i: int, items: Sequence[mission_mod.MissionItem]) -> CommandResult:
+        """Replace drone i's mission (a new upload; starts at item 0). An empty list clears it."""
+        reason = self.mission.load(i, items)
+        if reason:
+            return denied(reason)
+        if self.mode[i] == FlightMode.MISSION:  # a new mission while flying one: fly it from item 0
+            self.mission.activate(i, bool(self.physics.landed[i]))
+        return ACCEPTED
+
+    def set_geofence(self, i: int, fence: geofence_mod.Fence) -> CommandResult:
+        self.geofence.set_fence(i, fence)
+        return ACCEPTED
+
+    def mission_start(self, i: int, first: int = -1, last: int = -1) -> CommandResult:
+        """MAV_CMD_MISSION_START: switch to MISSION and arm, as PX4 (arming runs the pre-arm checks)."""
+        if self.physics.crashed[i]:
+            return denied("vehicle crashed")
+        reason = self.mission.start(i, first, last)
+        if reason:
+            return denied(reason)
+        if not self.armed[i]:
+            r = self.arm(i)
+            if not r.ok:
+                return temporarily_rejected(f"mission start: {r.reason}")
+        if self.mode[i] == FlightMode.MISSION:
+            self.mission.activate(i, bool(self.physics.landed[i]))
+        else:
+            self._set_mode(i, FlightMode.MISSION)
+        return ACCEPTED
+
+    def set_mission_current(self, i: int, seq: int) -> CommandResult:
+        """MISSION_SET_CURRENT / DO_SET_MISSION_CURRENT: item seq is next (flown at once in MISSION)."""
+        reason = self.mission.set_current(i, seq)
+        return denied(reason) if reason else ACCEPTED
+
+    def mission_status(self, i: int) -> tuple[int, int, int]:
+        """(current seq, total items, MAV MISSION_STATE) of drone i (MISSION_CURRENT)."""
+        seq, total, state = self.mission.status(i, bool(self.mode[i] == FlightMode.MISSION and self.armed[i]))
+        return seq, total, int(state)
+
+    def _mission_step(self, t: float, climb_limit: np.ndarray) -> np.ndarray:
+        """Step the MISSION drones; writes pos_sp/yaw_sp/climb_limit, applies the executor's
+        actions. Returns the drones that fly even from the ground (their mission climbs)."""
+        n = self.n
+        active = (self.mode == FlightMode.MISSION) & self.armed & ~self.physics.crashed
+        self._mission_landing = np.zeros(n, dtype=bool)
+        if not active.any():
+            return self._mission_landing
+        p = self.p
+        params = {k: p.per_drone(k) for k in ("NAV_ACC_RAD", "NAV_MC_ALT_RAD", "MIS_END_ACT", "MIS_TAKEOFF_ALT")}
+        out = self.mission.step(t, active, self.physics.pos_ned_m, self.physics.landed, self.home_ned_m, params)
+        sel = active & np.all(np.isfinite(out.pos_sp_ned_m), axis=1)
+        self.pos_sp[sel] = out.pos_sp_ned_m[sel]
+        ysel = active & np.isfinite(out.yaw_sp_rad)
+        self.yaw_sp[ysel] = out.yaw_sp_rad[ysel]
+        climb_limit[out.climbing] = p.per_drone("MPC_TKO_SPEED")[out.climbing]
+        self._mission_landing = out.landing
+        for i, kind, value in out.actions:
+            if kind == "speed":
+                self.set_cruise_speed(i, float(value))  # type: ignore[arg-type]
+            elif kind == "rtl":
+                self.rtl(i)
+            elif kind == "land":
+                self.land(i)
+            elif kind == "text":
+                sev, text = value  # type: ignore[misc]
+                self._event(i, int(sev), str(text))
+        return out.fly & (self.mode == FlightMode.MISSION)
+
+    def _geofence_step(self) -> None:
+        """Check the geofence of the armed drones in the air; GF_ACTION on each new breach, once."""
+        ph = self.physics
+        p = self.p
+        active = self.armed & ~ph.landed & ~ph.crashed
+        if not active.any() and not self.geofence.breached.any():
+            return
+        new = self.geofence.check(ph.pos_ned_m, self.home_ned_m, active, p.per_drone("GF_MAX_HOR_DIST"),
+                                  p.per_drone("GF_MAX_VER_DIST"))
+        for i, why in new:
+            action = int(self.params[i]["GF_ACTION"])
+            if action == geofence_mod.GF_NONE:
+                continue
+            text = f"Geofence breach {int(self.geofence.breaches[i])}: {why}, {geofence_mod.ACTION_NAMES[action]}"
+            self._event(i, SEV_CRITICAL if action == geofence_mod.GF_TERMINATE else SEV_WARNING, text)
+            if action == geofence_mod.GF_HOLD:
+                self._set_mode(i, FlightMode.HOLD)
+            elif action == geofence_mod.GF_RTL:
+                self.rtl(i)
+            elif action == geofence_mod.GF_LAND:
+                self.land(i)
+            elif action == geofence_mod.GF_TERMINATE:  # flight termination: motors off, the drone falls
+                self._disarm(i, "Flight termination (geofence)")
 
     def _trajectory_cascade(self, dt_s: float, traj: np.ndarray, vz_override: np.ndarray,
                             climb_limit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

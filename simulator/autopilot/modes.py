@@ -36,6 +36,7 @@ class FlightMode(IntEnum):
     LAND = 3
     RTL = 4
     OFFBOARD = 5
+    MISSION = 6  # AUTO.MISSION: flies the uploaded mission (simulator/autopilot/mission.py)
 
 
 _ENCODING: dict[FlightMode, tuple[int, int]] = {
@@ -45,6 +46,7 @@ _ENCODING: dict[FlightMode, tuple[int, int]] = {
     FlightMode.LAND: (MainMode.AUTO, AutoSub.LAND),
     FlightMode.RTL: (MainMode.AUTO, AutoSub.RTL),
     FlightMode.OFFBOARD: (MainMode.OFFBOARD, 0),
+    FlightMode.MISSION: (MainMode.AUTO, AutoSub.MISSION),
 }
 
 MODE_NAMES: dict[str, FlightMode] = {
@@ -56,6 +58,7 @@ MODE_NAMES: dict[str, FlightMode] = {
     "LAND": FlightMode.LAND,
     "RTL": FlightMode.RTL,
     "OFFBOARD": FlightMode.OFFBOARD,
+    "MISSION": FlightMode.MISSION,
 }
 
 

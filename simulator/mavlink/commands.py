@@ -28,6 +28,7 @@ FORCE_MAGIC = 21196  # ARM_DISARM param2 that forces arming/disarming (PX4, Ardu
 STATEFUL = {
     M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_NAV_TAKEOFF, M.MAV_CMD_NAV_LAND,
     M.MAV_CMD_NAV_RETURN_TO_LAUNCH, M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_SET_MESSAGE_INTERVAL,
+    M.MAV_CMD_MISSION_START,
 }
 DUPLICATE_WINDOW_S = 5.0
 GLOBAL_AMSL_FRAMES = {M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT}
@@ -138,4 +139,7 @@ def execute(ep: MavlinkEndpoints, i: int, t_s: float, req: CommandRequest) -> Ou
         if isinstance(mid, str):
             return _deny(mid)
         return Outcome(int(MavResult.ACCEPTED), then=[lambda: ep.send_message_interval(i, mid)])
+    if c in (M.MAV_CMD_MISSION_START, M.MAV_CMD_DO_SET_MISSION_CURRENT):  # mission_protocol.py
+        result, reason = ep.missions.command(i, c, p)
+        return Outcome(result, reason)
     return Outcome(int(MavResult.UNSUPPORTED), f"command {c} not supported")
