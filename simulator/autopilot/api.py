@@ -125,6 +125,8 @@ class SnapshotRows:
     battery_remaining_pct: list[float]
     battery_consumed_mah: list[float]
     prearm_ok: list[bool]
+    # zero-argument callable -> Autopilot.target_rows(rows) (setpoint echoes; computed only when one is due)
+    targets: Any = None
 
     @classmethod
     def from_snapshots(cls, snaps: Sequence[VehicleSnapshot]) -> SnapshotRows:

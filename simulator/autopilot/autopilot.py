@@ -293,6 +293,32 @@ class Autopilot:
         self.cruise_speed_mps[i] = float(speed_mps)
         return ACCEPTED
 
+    def reposition(self, i: int, pos_ned_m: Sequence[float], yaw_rad: float = math.nan) -> CommandResult:
+        """DO_REPOSITION: hold (AUTO.LOITER) at a new world-NED position, as PX4's navigator does;
+        a NaN component keeps the current one, a NaN yaw the current heading. In the air only."""
+        if not self.armed[i]:
+            return denied("not armed")
+        if self.physics.crashed[i]:
+            return denied("vehicle crashed")
+        if self.physics.landed[i] or self.mode[i] in (FlightMode.TAKEOFF, FlightMode.LAND):
+            return temporarily_rejected("reposition needs a flying vehicle (not taking off or landing)")
+        try:
+            target = [float(v) for v in pos_ned_m]
+            yaw = float(yaw_rad)
+        except (TypeError, ValueError):
+            return denied("reposition target is not numbers")
+        if len(target) != 3 or any(math.isinf(v) or abs(v) > _MAX_TRAJ_POS_M for v in target) or math.isinf(yaw):
+            return denied("reposition target out of range")
+        if target[2] == target[2] and target[2] > self.home_ned_m[i, 2] - 0.5:
+            return denied("reposition altitude below 0.5 m above home")
+        self._set_mode(i, FlightMode.HOLD)
+        now = self.physics.pos_ned_m[i]
+        self.pos_sp[i] = [v if v == v else float(c) for v, c in zip(target, now, strict=True)]
+        if yaw == yaw:
+            self.yaw_sp[i] = (yaw + math.pi) % (2.0 * math.pi) - math.pi
+        self._event(i, SEV_INFO, "Reposition")
+        return ACCEPTED
+
     def set_attitude_target(self, i: int, t_s: float, type_mask: int, q_wxyz: Sequence[float],
                             body_rates_radps: Sequence[float], thrust_01: float) -> CommandResult:
         """Validate and store an offboard setpoint; rejected ones are counted, never applied.
@@ -819,7 +845,37 @@ class Autopilot:
             battery_remaining_pct=(100.0 * soc).tolist(),
             battery_consumed_mah=self.battery.consumed_mah[rows].tolist(),
             prearm_ok=self.prearm_ok_rows(rows, soc).tolist(),
+            targets=lambda: self.target_rows(rows),
         )
+
+    def target_rows(self, rows: np.ndarray) -> dict[str, np.ndarray]:
+        """What drones `rows` are commanded, for the setpoint echoes (POSITION_TARGET_*, ATTITUDE_TARGET).
+
+        pos_ctl (k,) bool: the position cascade flies the drone (armed, not on attitude setpoints);
+        pos/vel/acc (k,3) world NED and yaw/yaw_rate (k,): its trajectory setpoint, or the position
+        mode's position and yaw setpoint; NaN = not controlled. q_wxyz (k,4), rates_radps (k,3),
+        thrust_01 (k,), att_type_mask (k,): the attitude setpoint the attitude loop tracks.
+        """
+        rows = np.asarray(rows, dtype=np.intp)
+        armed = self.armed[rows]
+        traj = self.traj_active[rows] & armed
+        att = (self.mode[rows] == FlightMode.OFFBOARD) & armed & ~traj & (self.sp_kind[rows] == SP_KIND_ATTITUDE)
+        t2 = traj[:, None]
+        mask = self.sp_mask[rows]
+        rate_cmd = att[:, None] & np.stack([(mask & b) == 0 for b in
+                                            (IGNORE_ROLL_RATE, IGNORE_PITCH_RATE, IGNORE_YAW_RATE)], axis=1)
+        att_mask = (~rate_cmd * np.array([IGNORE_ROLL_RATE, IGNORE_PITCH_RATE, IGNORE_YAW_RATE])).sum(axis=1)
+        att_mask += np.where(att & ((mask & IGNORE_ATTITUDE) != 0), IGNORE_ATTITUDE, 0)
+        return {
+            "pos_ctl": armed & ~att,
+            "pos": np.where(t2, self.sp_pos[rows], self.pos_sp[rows]),
+            "vel": np.where(t2, self.sp_vel[rows], np.nan),
+            "acc": np.where(t2, self.sp_acc[rows], np.nan),
+            "yaw": np.where(traj, self.sp_yaw[rows], self.yaw_sp[rows]),
+            "yaw_rate": np.where(traj, self.sp_yaw_rate[rows], np.nan),
+            "q_wxyz": self.q_sp[rows], "rates_radps": self.rate_sp[rows],
+            "thrust_01": self.thrust_sp_N[rows] / self.airframe.max_thrust_N, "att_type_mask": att_mask,
+        }
 
     def heartbeat_fields(self, i: int) -> tuple[int, bool, bool]:
         """(custom_mode, armed, crashed) of drone i: all a HEARTBEAT needs."""

@@ -28,7 +28,7 @@ FORCE_MAGIC = 21196  # ARM_DISARM param2 that forces arming/disarming (PX4, Ardu
 STATEFUL = {
     M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_NAV_TAKEOFF, M.MAV_CMD_NAV_LAND,
     M.MAV_CMD_NAV_RETURN_TO_LAUNCH, M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_SET_MESSAGE_INTERVAL,
-    M.MAV_CMD_MISSION_START,
+    M.MAV_CMD_MISSION_START, M.MAV_CMD_DO_REPOSITION, M.MAV_CMD_DO_CHANGE_SPEED,
 }
 DUPLICATE_WINDOW_S = 5.0
 GLOBAL_AMSL_FRAMES = {M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT}
@@ -142,4 +142,57 @@ def execute(ep: MavlinkEndpoints, i: int, t_s: float, req: CommandRequest) -> Ou
     if c in (M.MAV_CMD_MISSION_START, M.MAV_CMD_DO_SET_MISSION_CURRENT):  # mission_protocol.py
         result, reason = ep.missions.command(i, c, p)
         return Outcome(result, reason)
+    if c == M.MAV_CMD_DO_REPOSITION:
+        return _reposition(ep, i, req)
+    if c == M.MAV_CMD_DO_CHANGE_SPEED:
+        return _change_speed(ep, i, p)
     return Outcome(int(MavResult.UNSUPPORTED), f"command {c} not supported")
+
+
+RELATIVE_ALT_FRAMES = {M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}
+
+
+def _reposition(ep: MavlinkEndpoints, i: int, req: CommandRequest) -> Outcome:
+    """MAV_CMD_DO_REPOSITION (QGC "go to location", MAVSDK goto_location): param1 ground speed
+    (m/s, > 0 sets the cruise speed, -1 keeps it), param2 flags (bit 0 CHANGE_MODE; we always go
+    to HOLD, as PX4 does with it), param4 yaw (rad, NaN keeps the heading), params 5-7 lat, lon,
+    alt (NaN keeps the current one). Altitude AMSL, or above home for COMMAND_INT in a
+    GLOBAL_RELATIVE_ALT frame. COMMAND_INT carries lat/lon in degE7, COMMAND_LONG in degrees."""
+    p = req.params
+    speed, yaw, lat, lon, alt = p[0], p[3], p[4], p[5], p[6]
+    if req.frame is not None:  # COMMAND_INT: x, y are degE7 integers
+        lat, lon = lat / 1e7, lon / 1e7
+    for name, v, lim in (("latitude", lat, 90.0), ("longitude", lon, 180.0)):
+        if math.isinf(v) or (v == v and abs(v) > lim):
+            return _deny(f"reposition {name} {v} out of range")
+    if (lat != lat) != (lon != lon):
+        return _deny("reposition needs both latitude and longitude, or neither")
+    if math.isinf(alt) or math.isinf(yaw):
+        return _deny("reposition altitude and yaw must be finite or NaN")
+    if alt == alt and req.frame in RELATIVE_ALT_FRAMES:
+        alt = alt + ep.home_amsl_m(i)
+    ned = ep.origin.to_ned(0.0 if lat != lat else lat, 0.0 if lon != lon else lon, 0.0 if alt != alt else alt)[0]
+    target = (math.nan if lat != lat else float(ned[0]), math.nan if lon != lon else float(ned[1]),
+              math.nan if alt != alt else float(ned[2]))
+    if speed == speed and speed > 0:
+        r = ep.autopilot.set_cruise_speed(i, float(speed))
+        if not r.ok:
+            return _from(r)
+    return _from(ep.autopilot.reposition(i, target, yaw))
+
+
+def _change_speed(ep: MavlinkEndpoints, i: int, p: tuple[float, ...]) -> Outcome:
+    """MAV_CMD_DO_CHANGE_SPEED: param1 speed type (0 airspeed, 1 ground speed: both the multicopter's
+    horizontal cruise speed, as PX4), param2 m/s (-1 or 0: back to MPC_XY_VEL_MAX, -2: unchanged).
+    Climb/descent types (2, 3) are refused (PX4 would set the horizontal speed from them)."""
+    kind = _int_param(p[0] if p[0] == p[0] else 1.0, "speed type", 0, 3)
+    if isinstance(kind, str):
+        return _deny(kind)
+    if kind in (2, 3):
+        return Outcome(int(MavResult.UNSUPPORTED), "climb/descent speed changes not supported")
+    speed = p[1]
+    if speed == -2.0:
+        return Outcome(int(MavResult.ACCEPTED))
+    if speed != speed or speed == -1.0 or speed == 0.0:
+        return _from(ep.autopilot.set_cruise_speed(i, -1.0))
+    return _from(ep.autopilot.set_cruise_speed(i, float(speed)))

@@ -25,6 +25,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from simulator.autopilot.api import MavResult
 from simulator.mavlink import commands
+from simulator.mavlink import position_target as ptarget
 from simulator.mavlink.commands import CommandRequest, Outcome
 from simulator.mavlink.framing import Encoder, FrameFilter, Parser, payload_of
 from simulator.mavlink.mission_protocol import HANDLED as MISSION_MSGS
@@ -229,6 +230,7 @@ class MavlinkEndpoints:
         self._params_dirty = True
         self._last_maint_wall = time.monotonic()
         self._refresh_params(0.0, initial=True)
+        self._sp_notices = ptarget.RejectNotices(self.n)  # rate-limited STATUSTEXT for refused setpoints
         self._handlers = {
             M.MAVLINK_MSG_ID_COMMAND_LONG: self._on_command_long,
             M.MAVLINK_MSG_ID_COMMAND_INT: self._on_command_int,
@@ -237,6 +239,8 @@ class MavlinkEndpoints:
             M.MAVLINK_MSG_ID_PARAM_REQUEST_READ: self._on_param_request_read,
             M.MAVLINK_MSG_ID_PARAM_SET: self._on_param_set,
             M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET: self._on_set_attitude_target,
+            M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: self._on_set_position_target_local,
+            M.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: self._on_set_position_target_global,
             M.MAVLINK_MSG_ID_TIMESYNC: self._on_timesync,
         }
         # the mission microservice (mission_protocol.py): upload/download/clear/set current, MISSION_CURRENT
@@ -411,7 +415,8 @@ class MavlinkEndpoints:
         d = self._drones[i]
         if msg_id in STATE_BUILDERS:
             batch = self._batch(np.array([i]), t_s, self._aux_model)
-            ok = self._emit_values(d, MSG_CLASS[msg_id], STATE_BUILDERS[msg_id](batch, 0), t_s)
+            vals = STATE_BUILDERS[msg_id](batch, 0)  # None: nothing to report (a setpoint echo)
+            ok = vals is not None and self._emit_values(d, MSG_CLASS[msg_id], vals, t_s)
             if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT and ok:
                 self._mark_heartbeat(d, time.monotonic())
             return ok
@@ -592,6 +597,39 @@ class MavlinkEndpoints:
         else:
             d.counters["rejected_setpoints"] += 1
 
+    def _on_set_position_target_local(self, d: _Drone, m: Any, t_s: float) -> None:
+        ph = self.autopilot.physics
+        q = ph.quat_wxyz[d.i]
+        yaw = math.atan2(2.0 * (q[0] * q[3] + q[1] * q[2]), 1.0 - 2.0 * (q[2] * q[2] + q[3] * q[3]))
+        tgt = ptarget.decode_local(m.coordinate_frame, m.type_mask, (m.x, m.y, m.z), (m.vx, m.vy, m.vz),
+                                   (m.afx, m.afy, m.afz), m.yaw, m.yaw_rate, ph.pos_ned_m[d.i].tolist(), yaw)
+        self._position_target(d, m.time_boot_ms, tgt, t_s)
+
+    def _on_set_position_target_global(self, d: _Drone, m: Any, t_s: float) -> None:
+        home_amsl = self.origin.alt_m - float(self.autopilot.home_ned_m[d.i, 2])
+        tgt = ptarget.decode_global(m.coordinate_frame, m.type_mask, m.lat_int, m.lon_int, m.alt, (m.vx, m.vy, m.vz),
+                                    (m.afx, m.afy, m.afz), m.yaw, m.yaw_rate, self.origin, home_amsl)
+        self._position_target(d, m.time_boot_ms, tgt, t_s)
+
+    def _position_target(self, d: _Drone, time_boot_ms: int, tgt: ptarget.Target | str, t_s: float) -> None:
+        """Hand a decoded trajectory setpoint to the autopilot; a refusal (decoding or autopilot) is
+        counted in both rejected_setpoints counters, with a rate-limited STATUSTEXT."""
+        t_sp = time_boot_ms / 1000.0
+        if isinstance(tgt, str):
+            reason = tgt
+            self.autopilot.rejected_setpoints[d.i] += 1
+        else:
+            r = self.autopilot.set_position_target(d.i, t_sp, tgt.pos, tgt.vel, tgt.acc, tgt.yaw, tgt.yaw_rate)
+            if r.ok:
+                d.last_sp_t = t_sp
+                self._answer_ms[d.i] = int(round(t_sp * 1000))  # answers a lockstep tick as attitude setpoints do
+                return
+            reason = r.reason
+        d.counters["rejected_setpoints"] += 1
+        text = self._sp_notices.text(d.i, t_s, reason)
+        if text:
+            self._statustext(d, _SEV_WARNING, text, t_s)
+
     def _on_timesync(self, d: _Drone, m: Any, t_s: float) -> None:
         if m.tc1 == 0:  # a request: answer with our (sim) time in ns, echo ts1
             self._emit_values(d, M.MAVLink_timesync_message, (max(1, int(t_s * 1e9)), m.ts1), t_s)
@@ -739,7 +777,8 @@ class MavlinkEndpoints:
                     n_frames += self._emit_values(d, cls, vals, t_s)
                 continue
             assert batch is not None
-            if self._emit_values(d, MSG_CLASS[s.msg_id], STATE_BUILDERS[s.msg_id](batch, pos_of[i]), t_s):
+            vals = STATE_BUILDERS[s.msg_id](batch, pos_of[i])
+            if vals is not None and self._emit_values(d, MSG_CLASS[s.msg_id], vals, t_s):
                 n_frames += 1
                 if k == 0:
                     self._mark_heartbeat(d, wall)

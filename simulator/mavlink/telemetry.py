@@ -18,6 +18,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from simulator.autopilot.api import LandedState, SnapshotRows, VehicleSnapshot
 from simulator.autopilot.params import ParamDef
+from simulator.mavlink.position_target import echo_type_mask
 from simulator.sensors.noise import Measured, SensorModel, Truth
 
 M = mavlink2
@@ -51,6 +52,10 @@ STREAMS: tuple[Stream, ...] = (
     Stream(M.MAVLINK_MSG_ID_SYSTEM_TIME, "SR_SYSTEM_TIME", 1.0),
     Stream(M.MAVLINK_MSG_ID_ALTITUDE, "SR_ALTITUDE", 1.0),
     Stream(M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, "SR_GPS_ORIGIN", 0.2),
+    # setpoint echoes (PX4 onboard profile: 10 Hz; 5 / 1 / 5 here to keep the 50-drone tick cheap)
+    Stream(M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, "SR_POS_TGT_LOC", 5.0),
+    Stream(M.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT, "SR_POS_TGT_GLB", 1.0),
+    Stream(M.MAVLINK_MSG_ID_ATTITUDE_TARGET, "SR_ATT_TARGET", 5.0),
     Stream(M.MAVLINK_MSG_ID_FOLLOW_TARGET, "SR_FOLLOW_TGT", 50.0, sensor="leader"),
     Stream(M.MAVLINK_MSG_ID_LANDING_TARGET, "SR_LANDING_TGT", 50.0, sensor="next_ring"),
     Stream(M.MAVLINK_MSG_ID_OBSTACLE_DISTANCE_3D, "SR_OBSTACLE", 50.0, sensor="obstacles"),
@@ -216,6 +221,29 @@ class StateBatch:
         self.v_acc_mm = np.maximum(std[rows, 0] * 1500.0, 1.0).tolist()
         self.vel_acc_mm = np.maximum(std[rows, 1] * 1000.0, 1.0).tolist()
         self.origin = origin
+        self._targets: dict | None = None
+
+    def targets(self) -> dict | None:
+        """The echo columns (Autopilot.target_rows, made wire-ready) on first use; None without them."""
+        if self._targets is None and getattr(self.snaps, "targets", None) is not None:
+            self._targets = _target_cols(self.snaps.targets(), self.origin)
+        return self._targets
+
+
+def _target_cols(t: dict, origin: Origin) -> dict:
+    """Setpoint columns -> per-row lists for the POSITION_TARGET_* / ATTITUDE_TARGET builders:
+    the type_mask says which fields are controlled, ignored fields go out as 0."""
+    pos, vel, acc, yaw, rate = t["pos"], t["vel"], t["acc"], t["yaw"], t["yaw_rate"]
+    mask = echo_type_mask(pos, vel, acc, yaw, rate)
+    pos0 = np.nan_to_num(pos)
+    lat, lon, alt = origin.to_global(pos0)
+    return {
+        "pos_ctl": t["pos_ctl"].tolist(), "mask": mask.tolist(), "pos": pos0.tolist(),
+        "vel": np.nan_to_num(vel).tolist(), "acc": np.nan_to_num(acc).tolist(), "yaw": np.nan_to_num(yaw).tolist(),
+        "yaw_rate": np.nan_to_num(rate).tolist(), "lat": lat.tolist(), "lon": lon.tolist(), "alt": alt.tolist(),
+        "q": t["q_wxyz"].tolist(), "rates": t["rates_radps"].tolist(), "thrust": t["thrust_01"].tolist(),
+        "att_mask": t["att_type_mask"].tolist(),
+    }
 
 
 # --- builders: (batch, row) -> payload tuple in wire order ---------------------------------------
@@ -334,6 +362,35 @@ def b_gps_global_origin(b: StateBatch, r: int) -> tuple:
     return (int(round(o.lat_deg * 1e7)), int(round(o.lon_deg * 1e7)), int(round(o.alt_m * 1000.0)), b.t_us)
 
 
+def b_position_target_local(b: StateBatch, r: int) -> tuple | None:
+    """POSITION_TARGET_LOCAL_NED, only while the position cascade flies the drone (as PX4 streams it)."""
+    t = b.targets()
+    if t is None or not t["pos_ctl"][r]:
+        return None
+    p, v, a = t["pos"][r], t["vel"][r], t["acc"][r]
+    return (b.t_ms, p[0], p[1], p[2], v[0], v[1], v[2], a[0], a[1], a[2], t["yaw"][r], t["yaw_rate"][r],
+            t["mask"][r], M.MAV_FRAME_LOCAL_NED)
+
+
+def b_position_target_global(b: StateBatch, r: int) -> tuple | None:
+    """POSITION_TARGET_GLOBAL_INT (frame GLOBAL_INT, altitude AMSL) of the same setpoint."""
+    t = b.targets()
+    if t is None or not t["pos_ctl"][r]:
+        return None
+    v, a = t["vel"][r], t["acc"][r]
+    return (b.t_ms, t["lat"][r], t["lon"][r], t["alt"][r], v[0], v[1], v[2], a[0], a[1], a[2], t["yaw"][r],
+            t["yaw_rate"][r], t["mask"][r], M.MAV_FRAME_GLOBAL_INT)
+
+
+def b_attitude_target(b: StateBatch, r: int) -> tuple | None:
+    """ATTITUDE_TARGET: the attitude setpoint the attitude loop tracks (quaternion, body rates, thrust 0..1)."""
+    t = b.targets()
+    if t is None:
+        return None
+    q, w = t["q"][r], t["rates"][r]
+    return (b.t_ms, q[0], q[1], q[2], q[3], w[0], w[1], w[2], t["thrust"][r], t["att_mask"][r])
+
+
 STATE_BUILDERS = {
     M.MAVLINK_MSG_ID_HEARTBEAT: b_heartbeat,
     M.MAVLINK_MSG_ID_SYS_STATUS: b_sys_status,
@@ -350,6 +407,9 @@ STATE_BUILDERS = {
     M.MAVLINK_MSG_ID_SYSTEM_TIME: b_system_time,
     M.MAVLINK_MSG_ID_ALTITUDE: b_altitude,
     M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: b_gps_global_origin,
+    M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: b_position_target_local,
+    M.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT: b_position_target_global,
+    M.MAVLINK_MSG_ID_ATTITUDE_TARGET: b_attitude_target,
 }
 MSG_CLASS = {mid: M.mavlink_map[mid] for mid in [s.msg_id for s in STREAMS]}
 
