@@ -23,7 +23,7 @@ def start_sitl(procs, base: int, n: int, *extra: str):
 
 def test_takeoff_offboard_and_setpoint_loss_failsafe(procs, mav_base_port):
     n = 2
-    start_sitl(procs, mav_base_port, n)
+    start_sitl(procs, mav_base_port, n, "--speed", "2")  # the checks are on sim events; twice real time saves CI time
     gcs = [Gcs(mav_base_port + i, i + 1) for i in range(n)]
     try:
         for g in gcs:
@@ -32,16 +32,16 @@ def test_takeoff_offboard_and_setpoint_loss_failsafe(procs, mav_base_port):
             assert g.mode_name() == "LOITER"
         for g in gcs:
             assert g.command(ARM, 1) == 0
-            assert g.command(TAKEOFF, 0, 0, 0, float("nan"), 0, 0, 10.0) == 0
+            assert g.command(TAKEOFF, 0, 0, 0, float("nan"), 0, 0, 5.0) == 0
         for g in gcs:
-            g.wait(lambda c: abs(c.alt_m() - 10.0) < 0.5 and c.mode_name() == "LOITER", 60, "10 m and HOLD")
+            g.wait(lambda c: abs(c.alt_m() - 5.0) < 0.5 and c.mode_name() == "LOITER", 60, "5 m and HOLD")
         # companion 0 flies OFFBOARD (hover controller, autostart)
         comp = procs.start("comp0", "-m", "fleet.cli", "companion", "--id", "0", "--drones", str(n),
                            "--controller", "hover", "--base-port", str(mav_base_port), "--autostart")
         procs.wait_log(comp, "READY", 30)
         gcs[0].wait(lambda c: c.mode_name() == "OFFBOARD", 10, "OFFBOARD")
-        gcs[0].pump(3.0)
-        assert abs(gcs[0].alt_m() - 10.0) < 0.5, "hover controller holds altitude through SET_ATTITUDE_TARGET"
+        gcs[0].pump(1.5)
+        assert abs(gcs[0].alt_m() - 5.0) < 0.5, "hover controller holds altitude through SET_ATTITUDE_TARGET"
         # kill -9 the companion: hold, then land, then auto-disarm; drone 1 untouched
         os.killpg(comp.pid, signal.SIGKILL)
         t_kill = time.monotonic()
@@ -51,7 +51,7 @@ def test_takeoff_offboard_and_setpoint_loss_failsafe(procs, mav_base_port):
         gcs[0].wait(lambda c: not c.armed() and c.alt_m() < 0.2, 30, "landed and disarmed")
         assert any("offboard lost" in t for t in gcs[0].texts)
         gcs[1].pump(0.5)
-        assert gcs[1].armed() and abs(gcs[1].alt_m() - 10.0) < 0.5
+        assert gcs[1].armed() and abs(gcs[1].alt_m() - 5.0) < 0.5
         assert gcs[1].command(LAND) == 0
     finally:
         for g in gcs:
