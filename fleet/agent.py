@@ -15,11 +15,12 @@ import math
 from dataclasses import dataclass
 from itertools import repeat
 from operator import is_not
+from typing import ClassVar
 
 import numpy as np
 
 from fleet.bus.bus import RateLimiter
-from fleet.controllers.base import Controller, Observation, Setpoint
+from fleet.controllers.base import Controller, Observation, Setpoint, TrajectorySetpoint
 
 MODE_RETRY_S = 0.5  # sim seconds between OFFBOARD requests while a mission waits for it
 _EPS = 1e-6
@@ -30,19 +31,64 @@ TYPE_MASK_IGNORE_RATES = 1 | 2 | 4  # SET_ATTITUDE_TARGET: body roll/pitch/yaw r
 class AttitudeCommand:
     """A validated setpoint exactly as SET_ATTITUDE_TARGET carries it (float32-rounded fields)."""
 
+    kind: ClassVar[str] = "att"
     type_mask: int
     q_wxyz: np.ndarray  # (4,)
     rates_body_radps: np.ndarray  # (3,)
     thrust_01: float
 
 
+# SET_POSITION_TARGET_LOCAL_NED type_mask ignore bits (POSITION_TARGET_TYPEMASK), per component
+_TRAJ_BITS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
+TYPE_MASK_IGNORE_YAW, TYPE_MASK_IGNORE_YAW_RATE = 1024, 2048
+
+
+@dataclass(frozen=True)
+class TrajectoryCommand:
+    """A validated trajectory setpoint as SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED) carries it:
+    float32-rounded fields, NaN where not controlled, and the type_mask that ignores exactly those."""
+
+    kind: ClassVar[str] = "traj"
+    type_mask: int
+    pos_ned_m: np.ndarray  # (3,)
+    vel_ned_mps: np.ndarray  # (3,)
+    acc_ned_mps2: np.ndarray  # (3,)
+    yaw_rad: float
+    yaw_rate_radps: float
+
+
 def _f32(a: np.ndarray) -> np.ndarray:
     return np.asarray(a, dtype=float).astype(np.float32).astype(float)
 
 
-def wire_setpoint(sp: Setpoint) -> AttitudeCommand | None:
+def wire_trajectory(sp: TrajectorySetpoint) -> TrajectoryCommand | None:
+    """A TrajectorySetpoint as it goes on the wire (float32 fields, NaN = ignored, type_mask from the
+    NaNs); None for wrong shapes, an infinity, or nothing controlled (never sent)."""
+    try:
+        v = np.concatenate([np.asarray(sp.pos_ned_m, dtype=float).reshape(3),
+                            np.asarray(sp.vel_ned_mps, dtype=float).reshape(3),
+                            np.asarray(sp.acc_ned_mps2, dtype=float).reshape(3)])
+        yaw, yaw_rate = float(sp.yaw_rad), float(sp.yaw_rate_radps)
+    except (TypeError, ValueError, AttributeError):
+        return None
+    if np.isinf(v).any() or math.isinf(yaw) or math.isinf(yaw_rate) or np.isnan(v).all():
+        return None
+    nan = np.isnan(v)
+    mask = sum(b for b, n in zip(_TRAJ_BITS, nan.tolist(), strict=True) if n)
+    if math.isnan(yaw):
+        mask |= TYPE_MASK_IGNORE_YAW
+    if math.isnan(yaw_rate):
+        mask |= TYPE_MASK_IGNORE_YAW_RATE
+    v = v.astype(np.float32).astype(float)
+    return TrajectoryCommand(int(mask), v[0:3], v[3:6], v[6:9], float(np.float32(yaw)), float(np.float32(yaw_rate)))
+
+
+def wire_setpoint(sp: Setpoint | TrajectorySetpoint) -> AttitudeCommand | TrajectoryCommand | None:
     """The setpoint as it goes on the wire: thrust clipped to [0, 1], float32 fields; None if not finite
-    (a controller bug is never sent: the previous setpoint keeps streaming)."""
+    (a controller bug is never sent: the previous setpoint keeps streaming). A TrajectorySetpoint goes
+    through `wire_trajectory`."""
+    if type(sp) is TrajectorySetpoint:
+        return wire_trajectory(sp)
     q = np.asarray(sp.quat_wxyz, dtype=float)
     if q.shape != (4,) or not (np.all(np.isfinite(q)) and math.isfinite(sp.thrust_01)):
         return None
@@ -84,14 +130,14 @@ class Agent:
         self._last_offboard_req_t_s = -math.inf
 
     @property
-    def last_command(self) -> AttitudeCommand | None:
+    def last_command(self) -> AttitudeCommand | TrajectoryCommand | None:
         """The latest valid command (what keeps streaming); None before the first valid setpoint."""
         if self._cmd_table is not None:
             return self._cmd_table.command(self._cmd_row)
         return self._last_command
 
     @last_command.setter
-    def last_command(self, cmd: AttitudeCommand | None) -> None:
+    def last_command(self, cmd: AttitudeCommand | TrajectoryCommand | None) -> None:
         if self._cmd_table is not None:
             self._cmd_table.set_command(self._cmd_row, cmd)
         else:
@@ -109,7 +155,7 @@ class Agent:
         self.next_tick_t_s = next_tick_after(t_s, self.period_s)
         self.ticks += 1
 
-    def accept(self, t_s: float, sp: Setpoint) -> AttitudeCommand | None:
+    def accept(self, t_s: float, sp: Setpoint | TrajectorySetpoint) -> AttitudeCommand | TrajectoryCommand | None:
         """Validate the controller's output; the latest valid command keeps streaming."""
         cmd = wire_setpoint(sp)
         if cmd is not None:
@@ -173,7 +219,10 @@ class CommandTable:
     validation, clipping and float32 rounding as `wire_setpoint`, same `last_command` and
     `first_setpoint_t_s`), vectorised: the batch runner's per-tick cost at N = 1000 drones would
     otherwise be ~5 us of Python per drone. Rows: `has` (a valid command exists), `type_mask`,
-    `q_wxyz` (n, 4), `rates_body_radps` (n, 3), `thrust_01` (n,).
+    `q_wxyz` (n, 4), `rates_body_radps` (n, 3), `thrust_01` (n,). Rows whose latest command is a
+    TrajectoryCommand have `traj` set and their fields in `traj_type_mask`, `pos_ned_m`, `vel_ned_mps`,
+    `acc_ned_mps2`, `yaw_rad`, `yaw_rate_radps` (`any_traj`: some row has; trajectory setpoints take
+    the scalar path of `accept`, the attitude fast path is unchanged).
     """
 
     def __init__(self, agents: list[Agent]) -> None:
@@ -184,6 +233,14 @@ class CommandTable:
         self.q_wxyz = np.zeros((n, 4))
         self.rates_body_radps = np.zeros((n, 3))
         self.thrust_01 = np.zeros(n)
+        self.traj = np.zeros(n, dtype=bool)
+        self.any_traj = False
+        self.traj_type_mask = np.zeros(n, dtype=np.int64)
+        self.pos_ned_m = np.full((n, 3), np.nan)
+        self.vel_ned_mps = np.full((n, 3), np.nan)
+        self.acc_ned_mps2 = np.full((n, 3), np.nan)
+        self.yaw_rad = np.full(n, np.nan)
+        self.yaw_rate_radps = np.full(n, np.nan)
         self._started = np.array([math.isfinite(a.first_setpoint_t_s) for a in agents], dtype=bool)
         self._all_started = bool(self._started.all())
         for r, a in enumerate(agents):
@@ -191,17 +248,33 @@ class CommandTable:
             a._cmd_table, a._cmd_row = self, r
             a.last_command = cmd
 
-    def command(self, r: int) -> AttitudeCommand | None:
+    def command(self, r: int) -> AttitudeCommand | TrajectoryCommand | None:
         if not self.has[r]:
             return None
+        if self.traj[r]:
+            return TrajectoryCommand(int(self.traj_type_mask[r]), self.pos_ned_m[r].copy(), self.vel_ned_mps[r].copy(),
+                                     self.acc_ned_mps2[r].copy(), float(self.yaw_rad[r]),
+                                     float(self.yaw_rate_radps[r]))
         return AttitudeCommand(int(self.type_mask[r]), self.q_wxyz[r].copy(), self.rates_body_radps[r].copy(),
                                float(self.thrust_01[r]))
 
-    def set_command(self, r: int, cmd: AttitudeCommand | None) -> None:
+    def set_command(self, r: int, cmd: AttitudeCommand | TrajectoryCommand | None) -> None:
         if cmd is None:
             self.has[r] = False
             return
         self.has[r] = True
+        if cmd.kind == "traj":
+            self.traj[r] = self.any_traj = True
+            self.traj_type_mask[r] = cmd.type_mask
+            self.pos_ned_m[r] = cmd.pos_ned_m
+            self.vel_ned_mps[r] = cmd.vel_ned_mps
+            self.acc_ned_mps2[r] = cmd.acc_ned_mps2
+            self.yaw_rad[r] = cmd.yaw_rad
+            self.yaw_rate_radps[r] = cmd.yaw_rate_radps
+            return
+        if self.any_traj:
+            self.traj[r] = False
+            self.any_traj = bool(self.traj.any())
         self.type_mask[r] = cmd.type_mask
         self.q_wxyz[r] = cmd.q_wxyz
         self.rates_body_radps[r] = cmd.rates_body_radps
@@ -258,8 +331,14 @@ class CommandTable:
         if ok.all():  # the usual case: the new arrays are the table
             self.has[:] = True
             self.type_mask, self.q_wxyz, self.rates_body_radps, self.thrust_01 = mask, q, rates, thr
+            if self.any_traj:  # every row is an attitude command again
+                self.traj[:] = False
+                self.any_traj = False
             return ok
         idx = np.flatnonzero(ok)
+        if self.any_traj:
+            self.traj[idx] = False
+            self.any_traj = bool(self.traj.any())
         self.has[idx] = True
         self.type_mask[idx] = mask[idx]
         self.q_wxyz[idx] = q[idx]

@@ -362,6 +362,9 @@ class BatchRunner:
         the SET_ATTITUDE_TARGET the companion streams (same validation and state as one call per drone)."""
         cmd = self.commands
         ap = self.sim.autopilot
+        if cmd.any_traj:  # some drone streams a trajectory setpoint (SET_POSITION_TARGET_LOCAL_NED)
+            self._stream_trajectories(t)
+            return
         if cmd.has.all():  # the usual case: every drone, no row selection
             ap.set_attitude_targets(self.rows, t, cmd.type_mask, cmd.q_wxyz, cmd.rates_body_radps, cmd.thrust_01)
             self.setpoints_sent += self.n
@@ -371,6 +374,21 @@ class BatchRunner:
             ap.set_attitude_targets(rows, t, cmd.type_mask[rows], cmd.q_wxyz[rows], cmd.rates_body_radps[rows],
                                     cmd.thrust_01[rows])
             self.setpoints_sent += int(rows.size)
+
+    def _stream_trajectories(self, t: float) -> None:
+        """Trajectory rows through `autopilot.set_position_targets` (what the endpoint makes of the
+        companion's SET_POSITION_TARGET_LOCAL_NED: the float32 fields, NaN where ignored), attitude rows
+        as in `_stream_commands`."""
+        cmd = self.commands
+        ap = self.sim.autopilot
+        rows = np.flatnonzero(cmd.has & cmd.traj)
+        ap.set_position_targets(rows, t, cmd.pos_ned_m[rows], cmd.vel_ned_mps[rows], cmd.acc_ned_mps2[rows],
+                                cmd.yaw_rad[rows], cmd.yaw_rate_radps[rows])
+        att = np.flatnonzero(cmd.has & ~cmd.traj)
+        if att.size:
+            ap.set_attitude_targets(att, t, cmd.type_mask[att], cmd.q_wxyz[att], cmd.rates_body_radps[att],
+                                    cmd.thrust_01[att])
+        self.setpoints_sent += int(rows.size + att.size)
 
     def _publish(self, t: float, obs: list[Observation]) -> None:
         """Bus publish on each Agent's schedule; each payload is ingested once for all receivers."""

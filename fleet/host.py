@@ -554,8 +554,7 @@ class CompanionHost:
         for c in self.comps:
             cmd = c.agent.last_command if c.agent is not None else None
             if cmd is not None and c.answered_t_s >= 0:
-                c.link.send_attitude_target(c.answered_t_s, cmd.q_wxyz, cmd.thrust_01, cmd.rates_body_radps,
-                                            cmd.type_mask)
+                c.link.send_command(c.answered_t_s, cmd)
 
     def _wait_truth(self, t_send_s: float) -> None:
         """Range decisions need the truth at the send time of what is delivered now (at most the
@@ -584,7 +583,10 @@ class CompanionHost:
                                              mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_MAIN_OFFBOARD, 0,
                                              0, 0, 0, 0)
             cmd = a.last_command
-            c.link.send_attitude_target(s.t_s, cmd.q_wxyz, cmd.thrust_01, cmd.rates_body_radps, cmd.type_mask)
+            if cmd.kind == "att":  # the attitude fast path: no extra call
+                c.link.send_attitude_target(s.t_s, cmd.q_wxyz, cmd.thrust_01, cmd.rates_body_radps, cmd.type_mask)
+            else:
+                c.link.send_position_target(s.t_s, cmd)
 
     def _gathering(self, due: list[HostedCompanion]) -> bool:
         """True while a tick should wait for the rest of its drones' telemetry (up to GATHER_S of wall

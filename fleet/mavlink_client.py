@@ -58,6 +58,7 @@ _TELEMETRY_FILTER = FrameFilter((mavlink2.MAVLink_local_position_ned_message,
                                  mavlink2.MAVLink_follow_target_message),
                                 ignore=frozenset(mavlink2.mavlink_map) - HANDLED_MSG_IDS)
 _SAT = mavlink2.MAVLink_set_attitude_target_message
+_SPT = mavlink2.MAVLink_set_position_target_local_ned_message
 
 
 class LinkTimeout(RuntimeError):
@@ -260,6 +261,22 @@ class VehicleLink:
         # wire order: time_boot_ms, q[4], body roll/pitch/yaw rate, thrust, target system/component, type_mask
         self.conn.write(self.encoder.pack(_SAT, (int(round(t_s * 1000)), *q_wxyz.tolist(), *rates_body_radps.tolist(),
                                                  float(thrust_01), self.sysid, 1, int(type_mask))))
+
+    def send_position_target(self, t_s: float, cmd) -> None:  # noqa: ANN001 - fleet.agent.TrajectoryCommand
+        """SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED) stamped with sim time t_s; ignored fields
+        (NaN in cmd, their type_mask bit set) go as 0 (PX4 reads the bit, not the value)."""
+        v = np.concatenate([cmd.pos_ned_m, cmd.vel_ned_mps, cmd.acc_ned_mps2, (cmd.yaw_rad, cmd.yaw_rate_radps)])
+        v = np.where(np.isnan(v), 0.0, v).tolist()
+        # wire order: time_boot_ms, x y z, vx vy vz, afx afy afz, yaw, yaw_rate, type_mask, target sys/comp, frame
+        self.conn.write(self.encoder.pack(_SPT, (int(round(t_s * 1000)), *v, int(cmd.type_mask), self.sysid, 1,
+                                                 mavlink2.MAV_FRAME_LOCAL_NED)))
+
+    def send_command(self, t_s: float, cmd) -> None:  # noqa: ANN001 - AttitudeCommand | TrajectoryCommand
+        """The agent's latest command as its message (SET_ATTITUDE_TARGET or SET_POSITION_TARGET_LOCAL_NED)."""
+        if cmd.kind == "att":
+            self.send_attitude_target(t_s, cmd.q_wxyz, cmd.thrust_01, cmd.rates_body_radps, cmd.type_mask)
+        else:
+            self.send_position_target(t_s, cmd)
 
     def set_message_interval(self, msg_id: int, rate_hz: float | None) -> None:
         interval = -1 if rate_hz is None or rate_hz <= 0 else int(1e6 / rate_hz)

@@ -36,7 +36,8 @@ class ScenarioError(ValueError):
 
 @dataclass(frozen=True)
 class Field:
-    """One key of a schema. kind: "float" | "int" | "bool" | "str" | "vec3" | "floats"."""
+    """One key of a schema. kind: "float" | "int" | "bool" | "str" | "vec3" | "floats" | "vec3_list"
+    (a list of 3-vectors, e.g. waypoints) | "vec3_lists" (a list of those, e.g. one path per drone)."""
 
     kind: str
     default: Any = REQUIRED
@@ -96,9 +97,29 @@ def validate_section(data: Mapping[str, Any], schema: Schema, where: str) -> dic
                 want = "3 numbers" if f.kind == "vec3" else "a list of numbers"
                 raise ScenarioError(f"{name}: expected {want}, got {val!r}")
             out[key] = [_check_number(f"{name}[{i}]", v, f) for i, v in enumerate(val)]
+        elif f.kind in ("vec3_list", "vec3_lists"):
+            out[key] = _check_vec3_lists(name, val, f) if f.kind == "vec3_lists" else _check_vec3_list(name, val, f)
         else:  # pragma: no cover - schema bug
             raise ScenarioError(f"{name}: schema kind {f.kind!r} unknown")
     return out
+
+
+def _check_vec3_list(name: str, val: Any, f: Field) -> list[list[float]]:
+    """A non-empty list of [x, y, z] numbers (ranges as f's)."""
+    if not isinstance(val, list | tuple) or not val:
+        raise ScenarioError(f"{name}: expected a non-empty list of [x, y, z], got {val!r}")
+    out = []
+    for i, v in enumerate(val):
+        if not isinstance(v, list | tuple) or len(v) != 3:
+            raise ScenarioError(f"{name}[{i}]: expected 3 numbers [x, y, z], got {v!r}")
+        out.append([_check_number(f"{name}[{i}][{j}]", c, f) for j, c in enumerate(v)])
+    return out
+
+
+def _check_vec3_lists(name: str, val: Any, f: Field) -> list[list[list[float]]]:
+    if not isinstance(val, list | tuple) or not val:
+        raise ScenarioError(f"{name}: expected a non-empty list of lists of [x, y, z], got {val!r}")
+    return [_check_vec3_list(f"{name}[{i}]", v, f) for i, v in enumerate(val)]
 
 
 # ---- registries ------------------------------------------------------------------------------

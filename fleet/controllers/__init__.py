@@ -8,7 +8,7 @@ from typing import Any
 
 from fleet.controllers.base import REGISTRY, Controller, VehicleInfo, make
 
-MODULES = ("hover", "consensus", "kcf_flocking", "lqr_race", "formation")
+MODULES = ("hover", "consensus", "kcf_flocking", "lqr_race", "formation", "waypoints")
 _loaded = False
 
 

@@ -7,6 +7,7 @@ body->world. Times are simulation seconds.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -87,6 +88,27 @@ class Setpoint:
     accel_cmd_ned_mps2: np.ndarray | None = None  # the virtual acceleration u_i, if the law has one
 
 
+@dataclass
+class TrajectorySetpoint:
+    """What goes into SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED): world-NED position,
+    velocity and acceleration, NaN in a component = not controlled (PX4's trajectory_setpoint), and
+    a yaw or yaw rate (both NaN: the heading is kept). A controller returns this instead of a
+    `Setpoint` to let the autopilot's own position/velocity cascade fly (e.g. `waypoints`)."""
+
+    pos_ned_m: np.ndarray  # (3,)
+    vel_ned_mps: np.ndarray  # (3,)
+    acc_ned_mps2: np.ndarray  # (3,)
+    yaw_rad: float = math.nan
+    yaw_rate_radps: float = math.nan
+    accel_cmd_ned_mps2: np.ndarray | None = None  # for logs, as Setpoint's (none for a velocity law)
+
+    @staticmethod
+    def velocity(vel_ned_mps: np.ndarray, yaw_rad: float = math.nan) -> TrajectorySetpoint:
+        """A velocity-only setpoint."""
+        nan3 = np.full(3, np.nan)
+        return TrajectorySetpoint(nan3, np.asarray(vel_ned_mps, dtype=float), nan3.copy(), float(yaw_rad))
+
+
 class Controller:
     """Base class. Subclasses set `name` and implement `update`; `block()` is what they publish."""
 
@@ -103,7 +125,8 @@ class Controller:
         self.params = params
         self.vehicle = vehicle
 
-    def update(self, obs: Observation, neighbours: list[Neighbour]) -> Setpoint:
+    def update(self, obs: Observation, neighbours: list[Neighbour]) -> Setpoint | TrajectorySetpoint:
+        """One control tick: an attitude `Setpoint`, or a `TrajectorySetpoint` for the autopilot's cascade."""
         raise NotImplementedError
 
     @classmethod
