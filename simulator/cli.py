@@ -151,6 +151,11 @@ def run(args: argparse.Namespace) -> int:
     recorder = TruthRecorder(sim, args.out / "truth.npz") if args.out else None
     runner = SitlRunner(sim, endpoints, lockstep=args.lockstep, speed=args.speed, truth_publisher=truth,
                         recorder=recorder, hold=args.hold, clock_link=clock_link)
+    view = None
+    if truth is not None:  # full truth for `gcs view`, sent only while a viewer subscribes
+        from simulator.view_stream import ViewPublisher
+
+        view = runner.view_publisher = ViewPublisher(args.fleet, session)
 
     def on_signal(signum, frame):  # noqa: ANN001, ARG001
         runner.stop()
@@ -172,6 +177,8 @@ def run(args: argparse.Namespace) -> int:
         endpoints.close()
         if truth is not None:
             truth.close()
+        if view is not None:
+            view.close()
         if clock_link is not None:
             clock_link.close()
         if session is not None:

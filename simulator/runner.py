@@ -65,6 +65,8 @@ class RunnerStats:
 class SitlRunner:
     """Owns the loop; `endpoints` is the MAVLink adapter (or None for a headless run)."""
 
+    view_publisher = None  # simulator.view_stream.ViewPublisher: full truth for `gcs view`, at the truth rate
+
     def __init__(self, sim: Simulation, endpoints, lockstep: bool = False, speed: float = 1.0,
                  truth_publisher=None, truth_period_s: float = 0.02, recorder=None,
                  on_tick: Callable[[SitlRunner], None] | None = None, hold: bool = False,
@@ -138,6 +140,8 @@ class SitlRunner:
             self._check_mission_start(t)
             if self.truth_publisher is not None:
                 self.truth_publisher.publish(t, self.sim.physics.pos_ned_m)
+            if self.view_publisher is not None:
+                self.view_publisher.publish(self.sim)
 
     def _log_collisions(self) -> None:
         """Each new collision/crash as one log line at once, with its sim time (the STATUSTEXT goes

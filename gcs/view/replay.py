@@ -1,0 +1,129 @@
+"""A run directory as a Rerun recording: RUN_DIR/run.rrd, replayable with `gcs view RUN_DIR` or `rerun run.rrd`.
+
+Reads what `gcs report` reads (gcs.report.load_run: truth.npz or series.npz, run.json, the companions'
+controller metrics, sim_metrics.json) plus truth.npz's attitude, mode, armed and crash arrays, and
+computes the time series with the report's own analysis functions (gcs.analysis), on the whole
+recording (takeoff included), so the plots match the report's figures over the mission window.
+What a run directory does not hold is not shown: neighbour-link deliveries are only in the live view
+(`gcs view`, saved with --save), the bus_stats.json of a run holds end totals only.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gcs.view import rrd
+from gcs.view.scene import Scene, ring_centres_from_world, scene_from_scenario
+
+RRD_NAME = "run.rrd"
+OFFBOARD = 5  # simulator.autopilot.modes.FlightMode.OFFBOARD: batch runs record no mode
+
+
+def _full_truth(run: Any) -> dict[str, np.ndarray]:
+    """The whole recording (not cut to the mission window): times, pos, vel, quat, mode, armed, crashed, world."""
+    d = Path(run.run_dir)
+    out: dict[str, np.ndarray] = {}
+    if run.source == "sitl" and (d / "truth.npz").is_file():
+        z = np.load(d / "truth.npz", allow_pickle=False)
+        out = {"times": z["t_s"], "pos": z["pos_ned_m"], "vel": z["vel_ned_mps"]}
+        for src, dst in (("quat_wxyz", "quat"), ("mode", "mode"), ("armed", "armed"), ("crashed", "crashed")):
+            if src in z.files:
+                out[dst] = z[src]
+        out["world"] = {k[6:]: z[k] for k in z.files if k.startswith("world_") and z[k].dtype != object}
+    else:
+        out = {"times": run.times, "pos": run.pos, "vel": run.vel, "world": dict(run.world)}
+    k, n = out["pos"].shape[:2]
+    out.setdefault("quat", np.tile([1.0, 0.0, 0.0, 0.0], (k, n, 1)))
+    out.setdefault("mode", np.full((k, n), OFFBOARD))
+    out.setdefault("armed", np.ones((k, n), bool))
+    out.setdefault("crashed", np.zeros((k, n), bool))
+    return out
+
+
+def metric_series(times: np.ndarray, pos: np.ndarray, vel: np.ndarray, world: dict[str, np.ndarray],
+                  scene: Scene) -> dict[str, np.ndarray]:
+    """The plotted series by entity name under plots/ (gcs.analysis functions; missing inputs: absent)."""
+    from gcs.analysis import flocking as fl
+    from gcs.analysis import formation as fm
+
+    out: dict[str, np.ndarray] = {}
+    if pos.shape[1] > 1:
+        out["min_distance_m"] = fl.min_distance_series(pos)
+    leader = world.get("leader_state")
+    if leader is not None and np.ndim(leader) == 2 and len(leader) == len(times):
+        ve = fl.velocity_error(vel, leader[:, 3:6])
+        out["velocity_error_mps/max"] = ve.max(axis=1)
+        out["velocity_error_mps/mean"] = ve.mean(axis=1)
+    if scene.kind == "flock" and pos.shape[1] > 1:
+        out["lambda2"] = fl.lambda2_series(pos, scene.d_max_m)
+    if scene.kind == "formation":
+        run = {"pos": pos} if scene.offsets_ned_m is None else {"pos": pos, "offsets_ned_m": scene.offsets_ned_m}
+        fe = fm.formation_error(run)
+        out["formation_error_m/max"] = fe.max(axis=1)
+        out["formation_error_m/mean"] = fe.mean(axis=1)
+    rp = world.get("rings_passed")
+    if rp is not None and np.ndim(rp) == 2 and len(rp) == len(times):
+        out["rings_passed/mean"] = np.asarray(rp, float).mean(axis=1)
+        out["rings_passed/min"] = np.asarray(rp, float).min(axis=1)
+    return out
+
+
+def log_run(rec: Any, run_dir: str | Path) -> Scene:
+    """Everything a run directory holds, into rec (static scene, drones, world, series, events)."""
+    from gcs.report import load_run, q_hat_from_ctrl
+
+    run = load_run(run_dir)
+    full = _full_truth(run)
+    scenario = run.meta.get("scenario_file") or run.scenario
+    scene = scene_from_scenario(scenario, run.n_drones, run.meta.get("seed"), kind=run.kind)
+    scene = ring_centres_from_world(full["world"], scene)
+    rec.send_blueprint(rrd.blueprint(scene))
+    rrd.log_static(rec, scene)
+    t, pos = full["times"], full["pos"]
+    rrd.log_drones(rec, t, pos, full["quat"], full["mode"], full["armed"], full["crashed"])
+    trail_t = np.arange(t[0], t[-1] + 1e-9, rrd.TRAIL_EVERY_S) if len(t) else np.zeros(0)
+    rrd.log_trails(rec, trail_t, [rrd.trail_strips(t, pos, tt) for tt in trail_t])
+    world = full["world"]
+    leader = world.get("leader_state")
+    if leader is not None and np.ndim(leader) == 2 and len(leader) == len(t):
+        rrd.log_leader(rec, t, leader)
+    q_hat = q_hat_from_ctrl(run.ctrl)
+    if q_hat is not None:
+        rrd.log_leader_estimates(rec, run.times, q_hat)
+    nr = world.get("next_ring")
+    if nr is not None and np.ndim(nr) == 2 and len(nr) == len(t):
+        rrd.log_next_rings(rec, t, nr, scene)
+    if scene.offsets_ned_m is not None:
+        from gcs.analysis.formation import leader_reference
+
+        ref = leader_reference({"ctrl": run.ctrl})
+        if ref is not None:
+            rrd.log_slots(rec, run.times, ref, scene.offsets_ned_m)
+    for name, v in metric_series(t, pos, full["vel"], world, scene).items():
+        rrd.log_series(rec, name, t, v)
+    events = (run.meta.get("sim_metrics") or {}).get("collision_events") or []
+    rrd.log_collisions(rec, events, t, pos)
+    if run.meta.get("mission_start_t_s", run.t0) is not None:
+        rrd.log_text(rec, run.t0, f"mission {run.scenario or run.kind} starts ({run.n_drones} drones)")
+    for note in (*scene.notes, *run.notes):
+        rrd.log_text(rec, float(t[0]) if len(t) else 0.0, f"note: {note}", "DEBUG")
+    return scene
+
+
+def write_rrd(run_dir: str | Path, out: str | Path | None = None) -> Path:
+    """Write RUN_DIR/run.rrd (or out) and return its path; ViewUnavailable without rerun-sdk."""
+    d = Path(run_dir)
+    path = Path(out) if out is not None else d / RRD_NAME
+    rec = rrd.new_recording(recording_id=f"run-{d.resolve().name}")
+    tmp = path.with_suffix(".tmp.rrd")
+    rec.save(tmp)
+    try:
+        log_run(rec, d)
+        rec.flush()
+    finally:
+        rec.disconnect()
+    tmp.replace(path)
+    return path
