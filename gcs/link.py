@@ -149,7 +149,8 @@ class DroneLink:
         elif t == "HOME_POSITION":
             s.home = (msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0)
         elif t == "MISSION_CURRENT":
-            s.mission_seq, s.mission_total = int(msg.seq), int(getattr(msg, "total", 0))
+            total = int(getattr(msg, "total", 0))
+            s.mission_seq, s.mission_total = int(msg.seq), 0 if total == 65535 else total  # PX4: 65535 = none
         elif t == "POSITION_TARGET_LOCAL_NED":
             s.pos_target = (s.last_rx_wall_s, int(msg.type_mask))
         elif t == "ATTITUDE_TARGET":
