@@ -258,6 +258,8 @@ def _add_run_commands(sub: argparse._SubParsersAction, common: argparse.Argument
     p.add_argument("--procs", type=positive_int, default=None,
                    help="companion host processes (default: fleet up's, one per core beside the simulator's)")
     p.add_argument("--no-report", action="store_true", help="do not write the report at the end")
+    p.add_argument("--view", nargs="?", const="native", choices=("native", "web"), default=None,
+                   help="open the live 3-D view beside the demo (`gcs view`; web: the local web viewer)")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("record", parents=[common], help="record a tlog per drone (GCS side) and the bus counters")
@@ -270,6 +272,21 @@ def _add_run_commands(sub: argparse._SubParsersAction, common: argparse.Argument
     p.add_argument("run_dir", type=Path, metavar="RUN_DIR")
     p.add_argument("--out", type=Path, default=None, help="where to write (default RUN_DIR)")
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("view", help="live 3-D view of a running fleet, or replay of RUN_DIR (Rerun)")
+    p.add_argument("run_dir", type=Path, nargs="?", default=None, metavar="RUN_DIR|FILE.rrd",
+                   help="replay this run (writes RUN_DIR/run.rrd when missing); without it: live over Zenoh")
+    p.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 and print its URL "
+                   "(default: the native viewer; the web one when there is no display)")
+    p.add_argument("--base-port", type=port, default=DEFAULT_BASE_PORT, help="MAVLink base port (default 14540)")
+    p.add_argument("--fleet", default=DEFAULT_FLEET, help=f"fleet name (default {DEFAULT_FLEET!r})")
+    p.add_argument("--drones", type=positive_int, default=None, help="fleet size (default: the simulator's)")
+    p.add_argument("--scenario", default=None, help="scenario file or name: rings, obstacles, plan, slots")
+    p.add_argument("--save", type=Path, default=None, metavar="FILE.rrd", help="also write the live stream here")
+    p.add_argument("--duration", type=positive_float, default=None, help="wall seconds (default: until Ctrl-C)")
+    p.add_argument("--grpc-port", type=port, default=9876, help="the viewer's gRPC port (default 9876)")
+    p.add_argument("--web-port", type=port, default=9090, help="the web viewer's HTTP port (default 9090)")
+    p.set_defaults(func=cmd_view)
 
     p = sub.add_parser("trials", help="Monte Carlo trials of a scenario (batch runner by default)")
     p.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file or name (e.g. flock50)")
@@ -549,7 +566,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     opt = DemoOptions(mission=args.mission, drones=args.drones, duration_s=args.duration, out=args.out,
                       dropout=args.dropout, lockstep=not args.realtime, base_port=args.base_port, fleet=args.fleet,
                       seed=args.seed, scenario=args.scenario, takeoff_alt_m=args.takeoff_alt,
-                      report=not args.no_report, procs=args.procs)
+                      report=not args.no_report, procs=args.procs, view=args.view)
     try:
         run_dir, metrics = run_demo(opt)
     except DemoError as exc:
@@ -579,6 +596,29 @@ def cmd_record(args: argparse.Namespace) -> int:
     if silent:
         _err(f"record: no telemetry from drone(s) {silent} - is `sitl run` running on base port {args.base_port}?")
         return 1
+    return 0
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from gcs.view import ViewUnavailable
+
+    con = _console()
+    try:
+        if args.run_dir is not None:
+            from gcs.view.replay import view_run
+
+            view_run(args.run_dir, args.web, args.grpc_port, args.web_port, say=con.print)
+            return 0
+        from gcs.view.live import run_live
+        from gcs.view.scene import scene_from_scenario
+
+        scene = scene_from_scenario(args.scenario, args.drones)
+        frames = run_live(args.fleet, args.drones, args.base_port, scene, web=args.web, grpc_port=args.grpc_port,
+                          web_port=args.web_port, save=args.save, duration_s=args.duration, say=con.print)
+    except ViewUnavailable as exc:
+        _err(f"view: {exc}")
+        return 1
+    con.print(f"view: {frames} frame(s) shown{'; saved ' + str(args.save) if args.save else ''}")
     return 0
 
 

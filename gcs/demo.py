@@ -162,6 +162,7 @@ class DemoOptions:
     report: bool = True
     quiet: bool = False
     procs: int | None = None  # companion host processes (None: fleet up's default)
+    view: str | None = None  # "native" | "web": `gcs view` beside the demo (issue 15)
 
 
 @dataclass
@@ -434,6 +435,32 @@ class Demo:
                         st.unlink()
         self.children.clear()
 
+    def start_view(self) -> None:
+        """`gcs view` as a child (not checked by _check_children: a viewer that fails never stops the demo);
+        it saves the live stream, neighbour links included, to RUN_DIR/live.rrd."""
+        o = self.opt
+        if not o.view:
+            return
+        args = ["-m", "gcs.cli", "view", "--fleet", o.fleet, "--base-port", str(o.base_port), "--drones", str(self.n),
+                "--scenario", str(self.scenario_path), "--save", str(self.run_dir / "live.rrd")]
+        if o.view == "web":
+            args.append("--web")
+        self.viewer = start_child("view", args, self.run_dir / "logs" / "view.log")
+        deadline = time.monotonic() + 20.0
+        while time.monotonic() < deadline and self.viewer.alive():
+            lines = [ln for ln in self.viewer.tail(20).splitlines() if ln.startswith("view:")]
+            if any("Ctrl-C" in ln for ln in lines):
+                for ln in lines:
+                    self.console.print(f"demo: {ln}")
+                return
+            time.sleep(0.2)
+        self.console.print(f"[yellow]demo: the viewer did not start (log {self.viewer.log}):\n{self.viewer.tail(5)}")
+
+    def stop_view(self) -> None:
+        viewer, self.viewer = getattr(self, "viewer", None), None
+        if viewer is not None:
+            viewer.stop(signal.SIGINT, grace_s=5.0)
+
     def execute(self) -> Path:
         """The whole demo; returns the run directory. Stops every child on any exit."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -456,6 +483,7 @@ class Demo:
             self.console.print(f"demo: {o.mission} with {self.n} drones, {self.duration_s:g} s sim, "
                                f"run directory {self.run_dir}")
             self.start_sim()
+            self.start_view()
             self.wait_startup()
             if o.lockstep:
                 from gcs.clock import SimClock
@@ -470,6 +498,7 @@ class Demo:
                     self.clock.close()
                 self.clock = None
             with contextlib.suppress(_Terminated, KeyboardInterrupt):
+                self.stop_view()
                 self.stop_all()
             signal.signal(signal.SIGTERM, old)
             signal.signal(signal.SIGINT, old_int)

@@ -459,6 +459,7 @@ def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> dict
     elif run.meta.get("bus"):
         metrics["bus_stats_file"] = "bus_stats.json"
     metrics["figures"] = [f for f, _ in figs]
+    write_view_file(run.run_dir, out, metrics)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=json_default) + "\n", encoding="utf-8")
     lines = [f"# Run report: {run.scenario or run.run_dir.name}", "",
              f"{run.source} run, {run.n_drones} drone(s), mission kind `{run.kind}`, "
@@ -471,3 +472,18 @@ def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> dict
         lines += ["", "## Notes", ""] + [f"- {n}" for n in run.notes]
     (out / "report.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
     return metrics
+
+
+def write_view_file(run_dir: Path, out: Path, metrics: dict[str, Any]) -> None:
+    """out/run.rrd for `gcs view RUN_DIR` and `rerun run.rrd` (gcs/view/replay.py); a note when it cannot be."""
+    from gcs.view import ViewUnavailable
+
+    try:
+        from gcs.view.replay import write_rrd
+
+        write_rrd(run_dir, out / "run.rrd")
+        metrics["view_file"] = "run.rrd"
+    except ViewUnavailable as exc:
+        metrics.setdefault("notes", []).append(f"run.rrd not written: {exc}")
+    except Exception as exc:  # noqa: BLE001 - the 3-D replay never costs the report
+        metrics.setdefault("notes", []).append(f"run.rrd not written: {exc!r}")

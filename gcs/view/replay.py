@@ -43,34 +43,6 @@ def _full_truth(run: Any) -> dict[str, np.ndarray]:
     return out
 
 
-def metric_series(times: np.ndarray, pos: np.ndarray, vel: np.ndarray, world: dict[str, np.ndarray],
-                  scene: Scene) -> dict[str, np.ndarray]:
-    """The plotted series by entity name under plots/ (gcs.analysis functions; missing inputs: absent)."""
-    from gcs.analysis import flocking as fl
-    from gcs.analysis import formation as fm
-
-    out: dict[str, np.ndarray] = {}
-    if pos.shape[1] > 1:
-        out["min_distance_m"] = fl.min_distance_series(pos)
-    leader = world.get("leader_state")
-    if leader is not None and np.ndim(leader) == 2 and len(leader) == len(times):
-        ve = fl.velocity_error(vel, leader[:, 3:6])
-        out["velocity_error_mps/max"] = ve.max(axis=1)
-        out["velocity_error_mps/mean"] = ve.mean(axis=1)
-    if scene.kind == "flock" and pos.shape[1] > 1:
-        out["lambda2"] = fl.lambda2_series(pos, scene.d_max_m)
-    if scene.kind == "formation":
-        run = {"pos": pos} if scene.offsets_ned_m is None else {"pos": pos, "offsets_ned_m": scene.offsets_ned_m}
-        fe = fm.formation_error(run)
-        out["formation_error_m/max"] = fe.max(axis=1)
-        out["formation_error_m/mean"] = fe.mean(axis=1)
-    rp = world.get("rings_passed")
-    if rp is not None and np.ndim(rp) == 2 and len(rp) == len(times):
-        out["rings_passed/mean"] = np.asarray(rp, float).mean(axis=1)
-        out["rings_passed/min"] = np.asarray(rp, float).min(axis=1)
-    return out
-
-
 def log_run(rec: Any, run_dir: str | Path) -> Scene:
     """Everything a run directory holds, into rec (static scene, drones, world, series, events)."""
     from gcs.report import load_run, q_hat_from_ctrl
@@ -102,7 +74,7 @@ def log_run(rec: Any, run_dir: str | Path) -> Scene:
         ref = leader_reference({"ctrl": run.ctrl})
         if ref is not None:
             rrd.log_slots(rec, run.times, ref, scene.offsets_ned_m)
-    for name, v in metric_series(t, pos, full["vel"], world, scene).items():
+    for name, v in rrd.metric_series(t, pos, full["vel"], world, scene).items():
         rrd.log_series(rec, name, t, v)
     events = (run.meta.get("sim_metrics") or {}).get("collision_events") or []
     rrd.log_collisions(rec, events, t, pos)
@@ -126,4 +98,38 @@ def write_rrd(run_dir: str | Path, out: str | Path | None = None) -> Path:
     finally:
         rec.disconnect()
     tmp.replace(path)
+    return path
+
+
+def view_run(run_dir: str | Path, web: bool = False, grpc_port: int | None = None, web_port: int | None = None,
+             say: Any = print, wait: bool = True) -> Path:
+    """`gcs view RUN_DIR`: write run.rrd when missing or older than the run's truth, open it in a viewer.
+
+    Web: serves it on 127.0.0.1 and, with wait, blocks until Ctrl-C (the server dies with it).
+    Native: the window is left open. Returns the .rrd path."""
+    from gcs.view.live import DEFAULT_GRPC_PORT, DEFAULT_WEB_PORT, open_viewer
+
+    d = Path(run_dir)
+    path = d / RRD_NAME if d.is_dir() else d
+    sources = [d / f for f in ("truth.npz", "series.npz", "run.json")] if d.is_dir() else []
+    newest = max((p.stat().st_mtime for p in sources if p.is_file()), default=0.0)
+    if d.is_dir() and (not path.is_file() or path.stat().st_mtime < newest):
+        say(f"view: writing {write_rrd(d)}")
+    if not path.is_file():
+        raise ValueError(f"{run_dir}: neither a run directory nor an .rrd file")
+    v = open_viewer(web, grpc_port or DEFAULT_GRPC_PORT, web_port or DEFAULT_WEB_PORT, paths=(str(path),), say=say)
+    if not v.web:
+        say(f"view: {path} in the native viewer (pid {v.proc.pid}); also `rerun {path}`")
+        return path
+    say(f"view: {path} at {v.url}  (Ctrl-C to stop)")
+    if wait:
+        import time
+
+        try:
+            while v.proc.poll() is None:
+                time.sleep(0.5)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            v.stop()
     return path

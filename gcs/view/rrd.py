@@ -294,10 +294,16 @@ def log_collisions(rec: Any, events: Sequence[dict[str, Any]], times: np.ndarray
                      columns=rr.TextLog.columns(text=texts, level=["WARN"] * len(evs)))
     k = np.clip(np.searchsorted(times, t), 0, len(times) - 1)
     where = np.array([pos[kk, int(e.get("drone", 0)) % pos.shape[1]] for kk, e in zip(k, evs, strict=True)])
-    cum = [where[: j + 1] for j in range(len(evs))]
-    rec.send_columns(E_COLLISIONS, indexes=_time(rr, t),
-                     columns=rr.Points3D.columns(positions=np.concatenate(cum), radii=np.full(sum(map(len, cum)), 0.8),
-                                                 colors=np.tile([255, 0, 0, 160], (sum(map(len, cum)), 1)))
+    log_collision_markers(rec, t, [where[: j + 1] for j in range(len(evs))])
+
+
+def log_collision_markers(rec: Any, times: np.ndarray, cum: Sequence[np.ndarray]) -> None:
+    """Collision markers: cum[j] (m_j, 3) every collision position up to times[j] (they stay shown)."""
+    rr = require_rerun()
+    m = sum(len(c) for c in cum)
+    rec.send_columns(E_COLLISIONS, indexes=_time(rr, times),
+                     columns=rr.Points3D.columns(positions=np.concatenate(cum).reshape(-1, 3), radii=np.full(m, 0.8),
+                                                 colors=np.tile([255, 0, 0, 160], (m, 1)))
                      .partition([len(c) for c in cum]))
 
 
@@ -323,3 +329,31 @@ def log_series(rec: Any, name: str, times: np.ndarray, values: np.ndarray) -> No
     if ok.any():
         rec.send_columns(f"plots/{name}", indexes=_time(rr, np.asarray(times)[ok]),
                          columns=rr.Scalars.columns(scalars=v[ok]))
+
+
+def metric_series(times: np.ndarray, pos: np.ndarray, vel: np.ndarray, world: dict[str, np.ndarray],
+                  scene: Scene) -> dict[str, np.ndarray]:
+    """The plotted series by entity name under plots/ (gcs.analysis functions; missing inputs: absent)."""
+    from gcs.analysis import flocking as fl
+    from gcs.analysis import formation as fm
+
+    out: dict[str, np.ndarray] = {}
+    if pos.shape[1] > 1:
+        out["min_distance_m"] = fl.min_distance_series(pos)
+    leader = world.get("leader_state")
+    if leader is not None and np.ndim(leader) == 2 and len(leader) == len(times):
+        ve = fl.velocity_error(vel, leader[:, 3:6])
+        out["velocity_error_mps/max"] = ve.max(axis=1)
+        out["velocity_error_mps/mean"] = ve.mean(axis=1)
+    if scene.kind == "flock" and pos.shape[1] > 1:
+        out["lambda2"] = fl.lambda2_series(pos, scene.d_max_m)
+    if scene.kind == "formation":
+        run = {"pos": pos} if scene.offsets_ned_m is None else {"pos": pos, "offsets_ned_m": scene.offsets_ned_m}
+        fe = fm.formation_error(run)
+        out["formation_error_m/max"] = fe.max(axis=1)
+        out["formation_error_m/mean"] = fe.mean(axis=1)
+    rp = world.get("rings_passed")
+    if rp is not None and np.ndim(rp) == 2 and len(rp) == len(times):
+        out["rings_passed/mean"] = np.asarray(rp, float).mean(axis=1)
+        out["rings_passed/min"] = np.asarray(rp, float).min(axis=1)
+    return out

@@ -34,7 +34,7 @@ class Scene:
     notes: tuple[str, ...] = ()
 
 
-def scene_from_scenario(scenario: str | Path | None, n: int, seed: int | None = None,
+def scene_from_scenario(scenario: str | Path | None, n: int | None = None, seed: int | None = None,
                         kind: str | None = None) -> Scene:
     """Scene of a scenario (file or name); an empty Scene of `kind` when there is none or it is unreadable."""
     if not scenario:
@@ -48,6 +48,7 @@ def scene_from_scenario(scenario: str | Path | None, n: int, seed: int | None = 
     except (OSError, ValueError) as exc:
         return Scene(kind=kind or "generic", notes=(f"scenario {scenario!s} not loaded: {exc}",))
     seed = sc.fleet.seed if seed is None else seed
+    n = sc.fleet.n_drones if n is None else n
     wkind = sc.world.params.get("kind")
     if kind is None:
         kind = {"leader": "flock", "rings": "race", "grid": "formation"}.get(str(wkind), "generic")
