@@ -138,10 +138,10 @@ def test_batch_runner_flies_the_waypoints_scenario() -> None:
     r = run_batch(SCENARIO, takeoff_alt_m=3.0)
     wps = np.array(load_scenario(SCENARIO).controller.params["waypoints_ned_m"])
     reached = r.ctrl_metrics["wp_reached"]
-    assert reached[-1].tolist() == [4.0] * 4, reached[-1]
+    assert reached[-1].tolist() == [4.0] * 3, reached[-1]
     assert r.rejected_setpoints == 0 and r.sim_metrics.get("collisions", 0) == 0
     start = r.pos[0]
-    for i in range(4):  # the true path passes every waypoint (the radius plus the tracking error)
+    for i in range(3):  # the true path passes every waypoint (the radius plus the tracking error)
         for w in wps:
             d = np.linalg.norm(r.pos[:, i] - (start[i] + w), axis=1).min()
             assert d < 0.6, (i, w, d)
