@@ -16,6 +16,7 @@ import os
 import shutil
 import subprocess
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 CHROMIUM_NAMES = ("chromium", "chromium-browser", "google-chrome")
@@ -60,8 +61,10 @@ class _Pipe:
 
 
 def screenshot(url: str, out_png: str | Path, wait_s: float = 20.0, size: tuple[int, int] = (1600, 900),
-               chromium: str | None = None) -> Path:
-    """Load url in headless Chromium, wait wait_s seconds, write the page as a PNG; returns its path."""
+               chromium: str | None = None, ready: Callable[[bytes], bool] | None = None,
+               poll_s: float = 2.0) -> Path:
+    """Load url in headless Chromium and write the page as a PNG after wait_s seconds, or, with ready, at the
+    first capture (every poll_s) that ready(png bytes) accepts, the last one after wait_s; returns its path."""
     exe = chromium or find_chromium()
     if exe is None:
         raise FileNotFoundError("no chromium on PATH (Debian: apt-get install -y chromium)")
@@ -96,10 +99,15 @@ def screenshot(url: str, out_png: str | Path, wait_s: float = 20.0, size: tuple[
         if page is None:
             raise RuntimeError("chromium opened no page")
         session = pipe.call("Target.attachToTarget", {"targetId": page["targetId"], "flatten": True})["sessionId"]
-        time.sleep(wait_s)
-        data = pipe.call("Page.captureScreenshot", {"format": "png"}, session=session, timeout_s=60.0)["data"]
+        t_end = time.monotonic() + wait_s
+        while True:
+            time.sleep(poll_s if ready is not None else wait_s)
+            png = base64.b64decode(pipe.call("Page.captureScreenshot", {"format": "png"}, session=session,
+                                             timeout_s=60.0)["data"])
+            if ready is None or ready(png) or time.monotonic() >= t_end:
+                break
         out = Path(out_png)
-        out.write_bytes(base64.b64decode(data))
+        out.write_bytes(png)
         return out
     finally:
         with contextlib.suppress(Exception):
