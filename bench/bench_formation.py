@@ -42,11 +42,10 @@ class RecordingRunner(BatchRunner):
         ap, ph = self.sim.autopilot, self.sim.physics
         extra = self.rec_truth[-1]
         extra["torque_disturbance_body_Nm"] = np.array(ph.torque_disturbance_body_Nm, dtype=float).copy()
-        eso = ap.att_ctrls.get(2)
-        if eso is not None:
-            tel = eso.telemetry()
-            if "eso_disturbance" in tel:
-                extra["eso_disturbance_Nm"] = np.array(tel["eso_disturbance"], dtype=float).reshape(self.n, 3)
+        for ctrl in ap.att_ctrls.values():  # AttitudeController.TRUTH_KEYS (the ESO's eso_disturbance_Nm)
+            tel = ctrl.telemetry() if ctrl.TRUTH_KEYS else {}
+            for k in ctrl.TRUTH_KEYS:
+                extra[k] = np.array(tel[k], dtype=float).reshape(self.n, -1)
         extra["att_err_rad"] = np.asarray(angle_between(ap.q_sp, ph.quat_wxyz), dtype=float)
 
 

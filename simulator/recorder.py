@@ -7,8 +7,8 @@ second, which in the loop stalled real-time runs (setpoint age spikes) and locks
 A write that fails (disk full, read-only run directory) is reported once on stderr and retried at
 the next period; the simulator keeps flying.
 Arrays: t_s (k,), pos_ned_m (k,n,3), vel_ned_mps (k,n,3), quat_wxyz (k,n,4), armed (k,n), mode (k,n),
-crashed (k,n), torque_disturbance_body_Nm (k,n,3) (the true D_i), eso_disturbance_Nm (k,n,3) when the
-ESO attitude controller runs, and world_<name> for each array in World.truth() (e.g. world_leader_state (k,9)).
+crashed (k,n), torque_disturbance_body_Nm (k,n,3) (the true D_i), the attitude controllers' TRUTH_KEYS
+telemetry (eso_disturbance_Nm (k,n,3) when the ESO attitude controller runs), and world_<name> for each array in World.truth() (e.g. world_leader_state (k,9)).
 """
 
 from __future__ import annotations
@@ -78,9 +78,11 @@ class TruthRecorder:
         self._add("mode", ap.mode)
         self._add("crashed", ph.crashed)
         self._add("torque_disturbance_body_Nm", ph.torque_disturbance_body_Nm)
-        eso = ap.att_ctrls.get(2)  # the ESO's disturbance estimate, for the observer figures
-        if eso is not None:
-            self._add("eso_disturbance_Nm", eso.telemetry()["eso_disturbance"])
+        for ctrl in ap.att_ctrls.values():  # AttitudeController.TRUTH_KEYS, e.g. the ESO's disturbance estimate
+            if ctrl.TRUTH_KEYS:
+                tel = ctrl.telemetry()
+                for k in ctrl.TRUTH_KEYS:
+                    self._add(k, tel[k])
         for k, v in sim.world.truth().items():
             self._add(f"world_{k}", np.asarray(v, dtype=float))
         if time.monotonic() >= self._next_save:

@@ -175,7 +175,7 @@ class SitlRunner:
                 self.endpoints.send_named_float("RTF", self.stats.rtf, t)
             if t + 1e-9 >= self._next_eso_t:
                 self._next_eso_t = t + 0.1
-                self._send_eso(t)
+                self._send_attitude_debug(t)
             self.endpoints.send_due(t, self._sensors)
 
     # ---- clock hold ------------------------------------------------------------------------
@@ -275,16 +275,18 @@ class SitlRunner:
                 self.truth_publisher.publish(t, self.sim.physics.pos_ned_m)
         self._io(min(0.005, max(0.0, self._held_repeat_wall - time.monotonic())))
 
-    def _send_eso(self, t: float) -> None:
-        """The ESO's disturbance estimate (N m, body FRD) as DEBUG_VECT "ESO_D" at 10 Hz, for the drones
-        that fly the ESO attitude loop (ATT_CTRL 2)."""
+    def _send_attitude_debug(self, t: float) -> None:
+        """Each attitude controller's AttitudeController.DEBUG_VECT telemetry at 10 Hz (e.g. the ESO's
+        disturbance estimate, N m body FRD, as "ESO_D"), from the drones that fly that controller."""
         ap = self.sim.autopilot
-        eso = ap.att_ctrls.get(2)
-        if eso is None:
-            return
-        est = eso.telemetry()["eso_disturbance"]
-        for i in np.flatnonzero(ap.p.per_drone("ATT_CTRL") == 2):
-            self.endpoints.send_debug_vect(int(i), "ESO_D", est[i], t)
+        for ctrl in ap.att_ctrls.values():
+            if not ctrl.DEBUG_VECT:
+                continue
+            tel = ctrl.telemetry()
+            rows = np.flatnonzero(ap.p.per_drone("ATT_CTRL") == ctrl.param_id)
+            for key, name in ctrl.DEBUG_VECT.items():
+                for i in rows:
+                    self.endpoints.send_debug_vect(int(i), name, tel[key][i], t)
 
     def _check_mission_start(self, t: float) -> None:
         """The world's mission clock (e.g. the race timer) starts when every flying drone is OFFBOARD,

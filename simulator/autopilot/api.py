@@ -94,7 +94,7 @@ class VehicleSnapshot:
     battery_consumed_mah: float
     setpoint_age_s: float  # age of the last valid offboard setpoint (inf if none)
     prearm_ok: bool
-    extra: dict[str, tuple[float, ...]]  # controller telemetry, e.g. {"eso_disturbance": (x, y, z)}
+    extra: dict[str, tuple[float, ...]]  # controller telemetry, e.g. {"eso_disturbance_Nm": (x, y, z)}
 
 
 @dataclass

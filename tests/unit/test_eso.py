@@ -48,7 +48,7 @@ def test_controller_rejects_torque_disturbance_on_rigid_body() -> None:
         om = om + dt * om_dot
         q = quat.normalize(quat.multiply(q, quat.from_rotvec(om * dt)))
     assert np.all(quat.angle_between(q, q_sp) < 0.01)
-    np.testing.assert_allclose(ctl.telemetry()["eso_disturbance"], d, atol=2e-3)
+    np.testing.assert_allclose(ctl.telemetry()["eso_disturbance_Nm"], d, atol=2e-3)
 
 
 def test_rate_only_axis_tracks_rate() -> None:

@@ -23,6 +23,11 @@ class AttitudeController:
     name: ClassVar[str] = ""
     param_id: ClassVar[int] = -1  # value of ATT_CTRL that selects it
     PARAM_DEFS: ClassVar[list[ParamDef]] = []
+    # telemetry() keys streamed as MAVLink DEBUG_VECT (key -> name, <= 10 chars) at 10 Hz of sim time by the
+    # drones that fly this controller (simulator/runner.py)
+    DEBUG_VECT: ClassVar[dict[str, str]] = {}
+    # telemetry() keys the truth recorder writes to truth.npz (simulator/recorder.py), e.g. for paper figures
+    TRUTH_KEYS: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, n: int, airframe: Airframe, params: Mapping[str, float]) -> None:
         self.n = n
@@ -45,7 +50,9 @@ class AttitudeController:
         raise NotImplementedError
 
     def telemetry(self) -> dict[str, np.ndarray]:
-        """Extra per-drone arrays (n, k) for telemetry, e.g. an observer's disturbance estimate."""
+        """Extra per-drone arrays (n, k) for telemetry, e.g. an observer's disturbance estimate, keyed with
+        their unit (eso_disturbance_Nm). `Autopilot.snapshot` carries the own drone's row; DEBUG_VECT and
+        TRUTH_KEYS say which keys go out over MAVLink and into truth.npz."""
         return {}
 
 

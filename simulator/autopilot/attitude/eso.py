@@ -18,7 +18,7 @@ rate_only axes: E_Theta = 0 and Omega_d = the rate setpoint (a rate loop U = G^-
 Omega_sp) - F - D_hat), still with disturbance compensation). The torque is clipped per axis to
 ESO_TAU_RP / ESO_TAU_Y and the ESO is fed the clipped torque.
 
-telemetry(): {"eso_disturbance": J * D_hat (n, 3), N m body} comparable with the physics' torque
+telemetry(): {"eso_disturbance_Nm": J * D_hat (n, 3), N m body} (DEBUG_VECT "ESO_D") comparable with the physics' torque
 disturbance (it also absorbs unmodelled effects: rotor lag, drag torques, mixer saturation).
 """
 
@@ -59,6 +59,8 @@ def backstepping_accel(e_theta: np.ndarray, omega: np.ndarray, omega_d: np.ndarr
 class EsoAttitude(AttitudeController):
     name = "eso"
     param_id = 2
+    DEBUG_VECT = {"eso_disturbance_Nm": "ESO_D"}
+    TRUTH_KEYS = ("eso_disturbance_Nm",)  # the observer figures compare it with torque_disturbance_body_Nm
     PARAM_DEFS = [
         ParamDef("ESO_WO", 40.0, 1.0, 300.0, doc="observer bandwidth w_o (rad/s): g3 = 2 w_o, g4 = w_o^2"),
         ParamDef("ESO_C1_RP", 10.0, 0.0, 100.0, doc="roll/pitch backstepping attitude gain c1 (1/s)"),
@@ -155,7 +157,7 @@ class EsoAttitude(AttitudeController):
         return tau
 
     def telemetry(self) -> dict[str, np.ndarray]:
-        return {"eso_disturbance": self.d_hat * self.J}
+        return {"eso_disturbance_Nm": self.d_hat * self.J}
 
 
 @jit
