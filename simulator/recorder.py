@@ -8,7 +8,8 @@ A write that fails (disk full, read-only run directory) is reported once on stde
 the next period; the simulator keeps flying.
 Arrays: t_s (k,), pos_ned_m (k,n,3), vel_ned_mps (k,n,3), quat_wxyz (k,n,4), armed (k,n), mode (k,n),
 crashed (k,n), torque_disturbance_body_Nm (k,n,3) (the true D_i), the attitude controllers' TRUTH_KEYS
-telemetry (eso_disturbance_Nm (k,n,3) when the ESO attitude controller runs), and world_<name> for each array in World.truth() (e.g. world_leader_state (k,9)).
+telemetry (eso_disturbance_Nm (k,n,3) when the ESO attitude controller runs), and world_<name> for each
+array in World.truth() (e.g. world_leader_state (k,9)).
 """
 
 from __future__ import annotations
