@@ -127,6 +127,8 @@ class SnapshotRows:
     prearm_ok: list[bool]
     # zero-argument callable -> Autopilot.target_rows(rows) (setpoint echoes; computed only when one is due)
     targets: Any = None
+    # zero-argument callable -> Autopilot.fence_status_rows(rows) (SYS_STATUS geofence bits; only when one is due)
+    fence: Any = None
 
     @classmethod
     def from_snapshots(cls, snaps: Sequence[VehicleSnapshot]) -> SnapshotRows:

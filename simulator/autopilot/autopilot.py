@@ -846,7 +846,15 @@ class Autopilot:
             battery_consumed_mah=self.battery.consumed_mah[rows].tolist(),
             prearm_ok=self.prearm_ok_rows(rows, soc).tolist(),
             targets=lambda: self.target_rows(rows),
+            fence=lambda: self.fence_status_rows(rows),
         )
+
+    def fence_status_rows(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(present, enabled, healthy) geofence of drones `rows` for SYS_STATUS (geofence.py's rule)."""
+        rows = np.asarray(rows, dtype=np.intp)
+        p = self.p
+        return self.geofence.sensor_status(rows, p.per_drone("GF_MAX_HOR_DIST")[rows],
+                                           p.per_drone("GF_MAX_VER_DIST")[rows], p.per_drone("GF_ACTION")[rows])
 
     def target_rows(self, rows: np.ndarray) -> dict[str, np.ndarray]:
         """What drones `rows` are commanded, for the setpoint echoes (POSITION_TARGET_*, ATTITUDE_TARGET).

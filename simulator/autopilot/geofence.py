@@ -169,3 +169,14 @@ class Geofence:
                 text = f"{float(-rel[i, 2]):.0f} m above home > {float(max_ver_m[i]):g}"
             out.append((i, text))
         return out
+
+    def sensor_status(self, rows: np.ndarray, max_hor_m: np.ndarray, max_ver_m: np.ndarray,
+                      action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """SYS_STATUS geofence bits of drones `rows` (the params are already per row): present =
+        a fence shape or a distance limit is set, enabled = present and GF_ACTION acts (not 0),
+        healthy = not breached (also when absent, so a client never reads a missing fence as a
+        breach)."""
+        rows = np.asarray(rows, dtype=np.intp)
+        shaped = np.array([not self.fences[i].empty for i in rows.tolist()], dtype=bool)
+        present = shaped | (np.asarray(max_hor_m) > 0) | (np.asarray(max_ver_m) > 0)
+        return present, present & (np.asarray(action) != GF_NONE), ~self.breached[rows]

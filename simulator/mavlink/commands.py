@@ -118,6 +118,9 @@ def execute(ep: MavlinkEndpoints, i: int, t_s: float, req: CommandRequest) -> Ou
         if not ep.can_build(mid):
             return Outcome(int(MavResult.UNSUPPORTED), f"cannot send message {mid}")
         return Outcome(int(MavResult.ACCEPTED), then=[lambda: ep.send_message(i, mid, t_s)])
+    if c == M.MAV_CMD_GET_HOME_POSITION:  # deprecated for REQUEST_MESSAGE(242); MAVProxy and older GCSs send it
+        return Outcome(int(MavResult.ACCEPTED),
+                       then=[lambda: ep.send_message(i, M.MAVLINK_MSG_ID_HOME_POSITION, t_s)])
     if c == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
         if p[0] != 1.0:
             return _deny("REQUEST_AUTOPILOT_CAPABILITIES param1 must be 1")

@@ -54,7 +54,7 @@ ALLOW_UNSIGNED: frozenset[int] = frozenset({
     M.MAVLINK_MSG_ID_HEARTBEAT, M.MAVLINK_MSG_ID_SYSTEM_TIME, M.MAVLINK_MSG_ID_PARAM_REQUEST_READ,
     M.MAVLINK_MSG_ID_PARAM_REQUEST_LIST, M.MAVLINK_MSG_ID_MISSION_REQUEST_LIST, M.MAVLINK_MSG_ID_TIMESYNC,
     M.MAVLINK_MSG_ID_MISSION_REQUEST_INT, M.MAVLINK_MSG_ID_MISSION_REQUEST,
-    M.MAVLINK_MSG_ID_RADIO_STATUS, M.MAVLINK_MSG_ID_REQUEST_DATA_STREAM,
+    M.MAVLINK_MSG_ID_RADIO_STATUS, M.MAVLINK_MSG_ID_REQUEST_DATA_STREAM, M.MAVLINK_MSG_ID_PING,
 })
 # received and deliberately ignored (not counted as unhandled)
 IGNORED: frozenset[int] = frozenset({
@@ -242,6 +242,7 @@ class MavlinkEndpoints:
             M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: self._on_set_position_target_local,
             M.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: self._on_set_position_target_global,
             M.MAVLINK_MSG_ID_TIMESYNC: self._on_timesync,
+            M.MAVLINK_MSG_ID_PING: self._on_ping,
         }
         # the mission microservice (mission_protocol.py): upload/download/clear/set current, MISSION_CURRENT
         self.missions = MissionService(autopilot, self.origin,
@@ -633,6 +634,12 @@ class MavlinkEndpoints:
     def _on_timesync(self, d: _Drone, m: Any, t_s: float) -> None:
         if m.tc1 == 0:  # a request: answer with our (sim) time in ns, echo ts1
             self._emit_values(d, M.MAVLink_timesync_message, (max(1, int(t_s * 1e9)), m.ts1), t_s)
+
+    def _on_ping(self, d: _Drone, m: Any, t_s: float) -> None:
+        """A PING request (target 0/0) is echoed to its sender, as PX4 does (MAVSDK sends one a second);
+        a PING addressed to us is an answer to a ping we never send: ignored."""
+        if m.target_system == 0 and m.target_component == 0:
+            self._emit_values(d, M.MAVLink_ping_message, (m.time_usec, m.seq, *self._src(m)), t_s)
 
     def _on_mission(self, d: _Drone, m: Any, t_s: float) -> None:
         self.missions.handle(d.i, m, t_s)

@@ -222,6 +222,16 @@ class StateBatch:
         self.vel_acc_mm = np.maximum(std[rows, 1] * 1000.0, 1.0).tolist()
         self.origin = origin
         self._targets: dict | None = None
+        self._fence: tuple | None = None
+
+    def fence_bits(self) -> tuple[list[int], list[int], list[int]] | None:
+        """Per-row MAV_SYS_STATUS_GEOFENCE bits (present, enabled, health) from the snapshot's `fence`
+        columns on first use; None without them."""
+        if self._fence is None and getattr(self.snaps, "fence", None) is not None:
+            bit = M.MAV_SYS_STATUS_GEOFENCE
+            self._fence = tuple((np.asarray(a, dtype=bool).astype(np.int64) * bit).tolist()
+                                for a in self.snaps.fence())
+        return self._fence
 
     def targets(self) -> dict | None:
         """The echo columns (Autopilot.target_rows, made wire-ready) on first use; None without them."""
@@ -270,12 +280,18 @@ def b_heartbeat(b: StateBatch, r: int) -> tuple:
 
 
 def b_sys_status(b: StateBatch, r: int) -> tuple:
-    health = SENSORS_PRESENT
+    present = enabled = SENSORS_PRESENT
+    health = SENSORS_PRESENT | M.MAV_SYS_STATUS_GEOFENCE  # healthy unless breached, also with no fence
+    fence = b.fence_bits()
+    if fence is not None:
+        present |= fence[0][r]
+        enabled |= fence[1][r]
+        health = (health & ~M.MAV_SYS_STATUS_GEOFENCE) | fence[2][r]
     if not b.prearm_ok[r]:
         health &= ~M.MAV_SYS_STATUS_PREARM_CHECK
     if b.crashed[r]:
         health &= ~_UNHEALTHY_WHEN_CRASHED
-    return (SENSORS_PRESENT, SENSORS_PRESENT, health, 0,
+    return (present, enabled, health, 0,
             _clamp_int(b.battery_voltage_v[r] * 1000.0, 0, 65534),
             _clamp_int(b.battery_current_a[r] * 100.0, -1, 32767),
             0, 0, 0, 0, 0, 0, _clamp_int(b.battery_remaining_pct[r], -1, 100), 0, 0, 0)
