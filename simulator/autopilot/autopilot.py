@@ -631,6 +631,10 @@ class Autopilot:
         reason = self.mission.set_current(i, seq)
         return denied(reason) if reason else ACCEPTED
 
+    def mission_status_rows(self) -> np.ndarray:
+        """`mission_status` of every drone: (n, 3) int64 [current seq, total, MISSION_STATE]."""
+        return self.mission.status_rows((self.mode == FlightMode.MISSION) & self.armed)
+
     def mission_status(self, i: int) -> tuple[int, int, int]:
         """(current seq, total items, MAV MISSION_STATE) of drone i (MISSION_CURRENT)."""
         seq, total, state = self.mission.status(i, bool(self.mode[i] == FlightMode.MISSION and self.armed[i]))
@@ -669,11 +673,13 @@ class Autopilot:
         """Check the geofence of the armed drones in the air; GF_ACTION on each new breach, once."""
         ph = self.physics
         p = self.p
+        max_hor, max_ver = p.per_drone("GF_MAX_HOR_DIST"), p.per_drone("GF_MAX_VER_DIST")
+        if self.geofence.idle(max_hor, max_ver):
+            return
         active = self.armed & ~ph.landed & ~ph.crashed
         if not active.any() and not self.geofence.breached.any():
             return
-        new = self.geofence.check(ph.pos_ned_m, self.home_ned_m, active, p.per_drone("GF_MAX_HOR_DIST"),
-                                  p.per_drone("GF_MAX_VER_DIST"))
+        new = self.geofence.check(ph.pos_ned_m, self.home_ned_m, active, max_hor, max_ver)
         for i, why in new:
             action = int(self.params[i]["GF_ACTION"])
             if action == geofence_mod.GF_NONE:

@@ -122,11 +122,18 @@ class Geofence:
     def __init__(self, n: int) -> None:
         self.n = n
         self.fences: list[Fence] = [EMPTY_FENCE] * n
+        self.fenced = np.zeros(n, dtype=bool)  # drone i has a non-empty fence
         self.breached = np.zeros(n, dtype=bool)
         self.breaches = np.zeros(n, dtype=np.int64)  # breach counter per drone
 
     def set_fence(self, i: int, fence: Fence) -> None:
         self.fences[i] = fence
+        self.fenced[i] = not fence.empty
+
+    def idle(self, max_hor_m: np.ndarray, max_ver_m: np.ndarray) -> bool:
+        """Nothing to check: no fence, no distance limit, no breach in progress (the usual case;
+        the autopilot then skips the check at no per-drone cost)."""
+        return not (self.fenced.any() or self.breached.any() or (max_hor_m > 0).any() or (max_ver_m > 0).any())
 
     def violations(self, pos_ned_m: np.ndarray, home_ned_m: np.ndarray, max_hor_m: np.ndarray,
                    max_ver_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -139,9 +146,8 @@ class Geofence:
         too_high = (max_ver_m > 0) & (height > max_ver_m)
         outside = np.zeros(n, dtype=bool)
         groups: dict[tuple, list[int]] = {}
-        for i, f in enumerate(self.fences):
-            if not f.empty:
-                groups.setdefault(f.key, []).append(i)
+        for i in np.flatnonzero(self.fenced).tolist():
+            groups.setdefault(self.fences[i].key, []).append(i)
         for rows in groups.values():
             idx = np.array(rows)
             outside[idx] = ~self.fences[rows[0]].allowed(pos_ned_m[idx, :2])

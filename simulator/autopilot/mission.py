@@ -147,6 +147,7 @@ class MissionExecutor:
     def __init__(self, n: int) -> None:
         self.n = n
         self.items: list[list[MissionItem]] = [[] for _ in range(n)]
+        self.n_items = np.zeros(n, dtype=np.int64)  # len(items[i])
         self.jump_count: list[list[int]] = [[] for _ in range(n)]
         self.current = np.zeros(n, dtype=np.int64)  # seq of the current item (MISSION_CURRENT.seq)
         self.last_seq = np.full(n, -1, dtype=np.int64)  # MISSION_START param2 (-1: to the end)
@@ -171,6 +172,7 @@ class MissionExecutor:
         if reason:
             return reason
         self.items[i] = list(items)
+        self.n_items[i] = len(items)
         self.jump_count[i] = [0] * len(items)
         self.current[i] = 0
         self.last_seq[i] = -1
@@ -233,6 +235,16 @@ class MissionExecutor:
             self.finished[i] = False
         self.phase[i] = Phase.IDLE
         self.need_begin[i] = True
+
+    def status_rows(self, in_mission: np.ndarray) -> np.ndarray:
+        """`status` of every drone at once: (n, 3) int64 [current seq, total, MISSION_STATE]
+        (MISSION_CURRENT is checked for changes every tick; this keeps that O(1) Python calls)."""
+        total = self.n_items
+        state = np.where(self.finished, int(MissionState.COMPLETE),
+                         np.where(~self.started, int(MissionState.NOT_STARTED),
+                                  np.where(in_mission, int(MissionState.ACTIVE), int(MissionState.PAUSED))))
+        state = np.where(total == 0, int(MissionState.NO_MISSION), state)
+        return np.stack([np.where(total == 0, 0, self.current), total, state], axis=1)
 
     def status(self, i: int, in_mission: bool) -> tuple[int, int, MissionState]:
         """(current seq, total, MISSION_STATE) for MISSION_CURRENT."""

@@ -92,8 +92,6 @@ class _DroneState:
     lists: dict[int, list[RawItem]] = field(default_factory=lambda: {t: [] for t in TYPES})
     transfer: _Transfer | None = None
     done_upload: tuple[tuple[int, int], int, int] | None = None  # (partner, type, count): a repeated last item
-    sent_current: tuple[int, int, int, int] | None = None
-    next_current_t: float = 0.0
     counters: dict[str, int] = field(default_factory=lambda: {"mission_rejected": 0, "mission_timeouts": 0,
                                                               "mission_retries": 0})
 
@@ -120,6 +118,9 @@ class MissionService:
         self.home_amsl_m = home_amsl_m
         self.wall = wall
         self.drones = [_DroneState() for _ in range(int(autopilot.n))]
+        n = len(self.drones)
+        self._sent_current = np.full((n, 4), -1, dtype=np.int64)  # the last MISSION_CURRENT fields sent
+        self._next_current_t = np.zeros(n)  # sim time of each drone's next periodic MISSION_CURRENT
         self._handlers = {
             M.MAVLINK_MSG_ID_MISSION_COUNT: self._on_count,
             M.MAVLINK_MSG_ID_MISSION_ITEM_INT: self._on_item,
@@ -157,23 +158,33 @@ class MissionService:
                 self._request(i, tr)
 
     def send_due(self, t_s: float) -> None:
-        """MISSION_CURRENT at SR_MIS_CURRENT (sim time) and on change; MISSION_ITEM_REACHED per item."""
+        """MISSION_CURRENT at SR_MIS_CURRENT (sim time) and on change; MISSION_ITEM_REACHED per item.
+
+        Runs every tick for every drone: the change check and the schedule are array operations,
+        Python runs only for the drones that send."""
         ex = getattr(self.ap, "mission", None)
         if ex is not None:
             while ex.reached:
                 i, seq = ex.reached.popleft()
                 if 0 <= i < len(self.drones):
                     self.emit(i, M.MAVLink_mission_item_reached_message, (int(seq) & 0xFFFF,))
-        for i, s in enumerate(self.drones):
-            status = self._current(i)
-            rate = float(self.ap.params[i]["SR_MIS_CURRENT"]) if "SR_MIS_CURRENT" in self.ap.params[i] else 1.0
-            due = rate > 0 and t_s >= s.next_current_t
-            if status != s.sent_current or due:
-                self._send_current(i, status)
-                if rate > 0:
-                    s.next_current_t = (math.floor(t_s * rate + 1e-6) + 1.0) / rate
-            if t_s < s.next_current_t - 2.0 / max(rate, 1e-3):  # the clock went back (a new run)
-                s.next_current_t = 0.0
+        status = self._current_rows()
+        rate = self._rates()
+        due = (rate > 0) & (t_s >= self._next_current_t)
+        send = due | np.any(status != self._sent_current, axis=1)
+        for i in np.flatnonzero(send).tolist():
+            self._send_current(i, tuple(status[i].tolist()))
+        upd = send & (rate > 0)
+        self._next_current_t[upd] = (np.floor(t_s * rate[upd] + 1e-6) + 1.0) / rate[upd]
+        back = t_s < self._next_current_t - 2.0 / np.maximum(rate, 1e-3)  # the clock went back (a new run)
+        self._next_current_t[back] = 0.0
+
+    def _rates(self) -> np.ndarray:
+        """SR_MIS_CURRENT per drone (Hz; 1 where the autopilot has no such parameter)."""
+        try:
+            return np.asarray(self.ap.p.per_drone("SR_MIS_CURRENT"), dtype=float)
+        except (AttributeError, KeyError):
+            return np.ones(len(self.drones))
 
     def command(self, i: int, command: int, params: tuple[float, ...]) -> tuple[int, str]:
         """MAV_CMD_MISSION_START (300) and MAV_CMD_DO_SET_MISSION_CURRENT (224): (MAV_RESULT, reason)."""
@@ -228,19 +239,23 @@ class MissionService:
                                   mission_type=tr.mission_type))
         tr.last_tx = self.wall()
 
+    def _current_rows(self) -> np.ndarray:
+        """(n, 4) int64 MISSION_CURRENT fields [seq, total, mission_state, mission_mode] of every drone."""
+        n = len(self.drones)
+        if not hasattr(self.ap, "mission_status_rows"):
+            return np.tile(np.array([0, 0, 1, 0], dtype=np.int64), (n, 1))
+        in_mission = np.asarray(self.ap.mode) == int(FlightMode.MISSION)
+        return np.column_stack([self.ap.mission_status_rows(), np.where(in_mission, 1, 2)])
+
     def _current(self, i: int) -> tuple[int, int, int, int]:
-        if not hasattr(self.ap, "mission_status"):
-            return 0, 0, 1, 0
-        seq, total, state = self.ap.mission_status(i)
-        in_mission = int(self.ap.mode[i]) == int(FlightMode.MISSION)
-        return int(seq), int(total), int(state), 1 if in_mission else 2
+        return tuple(self._current_rows()[i].tolist())
 
     def _send_current(self, i: int, status: tuple[int, int, int, int]) -> None:
         seq, total, state, mode = status
         self.emit(i, M.MAVLink_mission_current_message,
                   _values(M.MAVLink_mission_current_message, seq=seq & 0xFFFF,
                           total=total if total > 0 else 0xFFFF, mission_state=state, mission_mode=mode))
-        self.drones[i].sent_current = status
+        self._sent_current[i] = status
 
     # ------------------------------------------------------------------ upload
     def _on_count(self, i: int, m: Any, t_s: float) -> None:
