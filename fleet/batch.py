@@ -195,6 +195,7 @@ class BatchResult:
         d.mkdir(parents=True, exist_ok=True)
         m = self.to_metrics()
         m["collision_events"] = self.sim_metrics.get("collision_events", [])
+        m["world_kind"] = self.sim_metrics.get("world_kind")  # the recorded world kind (gcs report's mission kind)
         (d / "metrics.json").write_text(json.dumps(m, indent=2, default=json_default) + "\n", encoding="utf-8")
         arrays: dict[str, np.ndarray] = {"times": self.times, "pos": self.pos, "vel": self.vel}
         arrays.update({f"ctrl_{k}": v for k, v in self.ctrl_metrics.items()})
@@ -502,12 +503,17 @@ class BatchRunner:
             raise BatchError(f"OFFBOARD not entered by all drones: modes {ap.mode.tolist()}")
         self.sim.world.on_mission_start(self.sim.t_s)  # world hook: e.g. the ring race clock starts now
 
-    def run_mission(self, duration_s: float) -> float:
+    def start_recording(self) -> float:
+        """Record the state now and every record_every_s of sim time from here on; returns the start time."""
         t0 = self.sim.t_s
         self.recording = True
-        self._next_rec = t0
         self._record(t0)
         self._next_rec = t0 + self.record_every_s
+        return t0
+
+    def run_mission(self, duration_s: float) -> float:
+        """Record from now and fly duration_s of the mission; returns the mission's start time."""
+        t0 = self.start_recording()
         self.advance_to(t0 + duration_s)
         return t0
 

@@ -1,24 +1,33 @@
-"""Randomised trials of a scenario over the in-process batch runner, in parallel; race metrics.
+"""The trials layer: seeded runs of a scenario over the in-process batch runner, in parallel, for every mission.
 
-API (``gcs trials`` calls these two)::
+One runner, one trials.jsonl writer, one summary-statistics helper; what a mission measures is plugged in::
 
-    run_trials(scenario_path, trials=N, seed=S, workers=W, overrides=None, progress=None,
-               seeds=None, keep_samples=True) -> list[dict]      # one dict per trial, in trial order
-    aggregate(results) -> dict
+    run_trials(scenario_path, trials=N, seed=S, workers=W, overrides=None, progress=None, seeds=None,
+               keep_samples=True, kind=RACE, out=None) -> list[dict]    # one row per trial, in trial order
+    TrialsLog(out_dir)      # out_dir/trials.jsonl: rows appended as trials finish, rewritten in trial order
+    describe(values, fields) -> dict   # n, mean, std, min, max, median, pXX of the finite values
+    TrialKind(name, run, aggregate)    # a mission's trial function and its aggregate over rows
 
-- Trial k flies seed ``S + k`` (or ``seeds[k]``): the seed moves the ring heights, the spawn, the
-  sensor noise, the wind and the radio, exactly as a ``fleet.batch`` run with that seed.
+- Trial k flies seed ``S + k`` (or ``seeds[k]``): the seed moves the spawn, the sensor noise, the wind,
+  the radio and the world's randomness (e.g. ring heights), exactly as a ``fleet.batch`` run with that seed.
 - ``overrides``: one mapping for every trial or a list of ``trials`` mappings (one per trial, e.g.
   a weight sweep); keys as ``fleet.batch.apply_overrides`` (``controller.params.eta``,
-  ``world.time_limit_s``, ``fleet.duration_s``, ``physics_hz``, ...).
-- ``workers``: W > 1 runs W processes of a ``spawn`` multiprocessing pool; W = 1 runs in-process.
-- ``progress(done, total, result)`` is called in the parent after each finished trial.
-- Each trial: the batch runner's take-off, OFFBOARD and mission (``BatchRunner`` phases, as in
-  ``run_batch``); the world's ``on_mission_start`` hook starts the race clock; the mission stops
-  early once every drone has finished, is out of the race (DNF) or has crashed, else after
-  ``fleet.duration_s``.
+  ``world.time_limit_s``, ``fleet.duration_s``, ``fleet.n_drones``, ``physics_hz``, ...).
+- ``workers``: W > 1 runs W processes of a ``spawn`` multiprocessing pool (no fork: the parent may run
+  threads, e.g. a progress display); W = 1 runs in-process. Rows do not depend on W.
+- ``progress(done, total, row)`` is called in the parent after each finished trial.
+- ``out``: the directory of ``trials.jsonl`` (``TrialsLog``), or None for no file.
+- ``kind.run(scenario_path, trial, seed, overrides, keep_samples) -> row`` runs in the worker (a
+  module-level function: spawned workers import it by name); ``kind.aggregate(rows) -> dict``. ``RACE``
+  (below: race metrics, early stop) is this module's; ``gcs.trials.ANALYSED`` (every other mission: the
+  run through `gcs report`'s analyser of the scenario's kind) is the ground station's.
 
-A trial dict (JSON-ready; ``samples`` holds lists):
+The race trial (``RACE``, ``race_trial``): the batch runner's take-off, OFFBOARD and mission
+(``BatchRunner`` phases, as in ``run_batch``); the world's ``on_mission_start`` hook starts the race
+clock; the mission stops early once every drone has finished, is out of the race (DNF) or has
+crashed, else after ``fleet.duration_s``.
+
+A race row (JSON-ready; ``samples`` holds lists):
     trial, seed, scenario, n_drones, overrides, error (None or the BatchError text),
     mission_start_t_s, sim_time_s, wall_time_s, real_time_factor,
     n_finished, completion (finished / n_drones), all_finished (bool), finish_time_s (mean over
@@ -40,15 +49,15 @@ position from the reference line (the axis of the drone's next ring) while racin
 DNF reason: the drone's first crash (collision event detail) if it crashed, else the world's
 reason ("missed ring k", "hit ring frame", "time limit"), else "mission ended".
 
-``aggregate``: trials, errors, drone_runs, completions, completion_rate (finished drone-runs /
+``race_aggregate``: trials, errors, drone_runs, completions, completion_rate (finished drone-runs /
 drone-runs), all_finished_rate (trials where every drone finished), finish_time_s {n, mean,
 median, p5, p95, min, max}, collisions {drone_drone, trials_with_drone_collision, world,
 ground}, min_distance_m {min, p5, median}, compute_us / obs_err_m / track_err_m (pooled samples
 when present, else the per-trial stats' worst p99), dnf_reasons {reason: count}, by_name
 {call sign: {runs, completions, completion_rate, mean_time_s}}.
 
-CLI: ``python -m fleet.trials SCENARIO --trials N --seed S --workers W --out DIR [--set K=V]``
-writes DIR/trials.jsonl (one trial per line, no samples), DIR/samples.npz and DIR/aggregate.json.
+CLI: ``python -m fleet.trials SCENARIO --trials N --seed S --workers W --out DIR [--set K=V]`` (race
+trials) writes DIR/trials.jsonl (one trial per line, no samples), DIR/samples.npz and DIR/aggregate.json.
 """
 
 from __future__ import annotations
@@ -59,24 +68,129 @@ import multiprocessing as mp
 import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 SAMPLE_KEYS = ("compute_us", "compute_cpu_us", "obs_err_m", "track_err_m", "ref_err_m")
+SAMPLE_FIELDS = ("n", "mean", "p50", "p95", "p99", "max")  # per-step samples (compute time, errors)
+FINISH_FIELDS = ("n", "mean", "median", "p5", "p95", "min", "max")  # finish times over drone-runs
 Progress = Callable[[int, int, dict[str, Any]], None]
+Row = dict[str, Any]
+
+
+# ---- the mechanism: statistics, the plug-in, the trials.jsonl writer, the pool runner -------------
+
+
+def describe(x: Sequence[float | None] | np.ndarray, fields: Sequence[str]) -> dict[str, float | int | None]:
+    """The statistics `fields` of the finite values of x, in that order: n, mean, std, min, max, median,
+    pXX (percentile XX, linear interpolation); every field but n is None when there is no finite value."""
+    a = np.asarray(x if isinstance(x, np.ndarray) else [np.nan if v is None else v for v in x], dtype=float)
+    a = a[np.isfinite(a)]
+    if a.size == 0:
+        return {f: 0 if f == "n" else None for f in fields}
+    qs = [f for f in fields if f == "median" or f.startswith("p")]
+    pct = dict(zip(qs, np.percentile(a, [50.0 if f == "median" else float(f[1:]) for f in qs]), strict=True)) \
+        if qs else {}
+    plain = {"n": lambda: int(a.size), "mean": lambda: float(a.mean()), "std": lambda: float(a.std()),
+             "min": lambda: float(a.min()), "max": lambda: float(a.max())}
+    return {f: float(pct[f]) if f in pct else plain[f]() for f in fields}
 
 
 def stats(x: Sequence[float] | np.ndarray) -> dict[str, float | int | None]:
     """{n, mean, p50, p95, p99, max} of the finite values (None entries when empty)."""
-    a = np.asarray(x, dtype=float)
-    a = a[np.isfinite(a)]
-    if a.size == 0:
-        return {"n": 0, "mean": None, "p50": None, "p95": None, "p99": None, "max": None}
-    p50, p95, p99 = np.percentile(a, [50, 95, 99])
-    return {"n": int(a.size), "mean": float(a.mean()), "p50": float(p50), "p95": float(p95), "p99": float(p99),
-            "max": float(a.max())}
+    return describe(x, SAMPLE_FIELDS)
+
+
+@dataclass(frozen=True)
+class TrialKind:
+    """What a mission plugs into the trials layer.
+
+    run(scenario_path, trial, seed, overrides, keep_samples) -> row: one trial, in a worker (a module-level
+    function, so that spawned workers import it); the row holds at least "trial" and "seed".
+    aggregate(rows) -> dict: the summary over the rows (aggregate.json).
+    """
+
+    name: str
+    run: Callable[[str, int, int, Mapping[str, Any] | None, bool], Row]
+    aggregate: Callable[[Sequence[Mapping[str, Any]]], dict[str, Any]]
+
+
+class TrialsLog:
+    """out_dir/trials.jsonl: one JSON row per trial, appended as trials finish (what finished survives an
+    interrupted run), rewritten in trial order by `finish`. Rows go without "samples" (samples.npz holds
+    them) and "traceback" (a failed trial's stack, for the console only)."""
+
+    SKIP = ("samples", "traceback")
+
+    def __init__(self, out_dir: str | Path) -> None:
+        self.path = Path(out_dir) / "trials.jsonl"
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.path.write_text("", encoding="utf-8")
+
+    def _line(self, row: Mapping[str, Any]) -> str:
+        from fleet.batch import json_default
+
+        return json.dumps({k: v for k, v in row.items() if k not in self.SKIP}, default=json_default) + "\n"
+
+    def append(self, row: Mapping[str, Any]) -> None:
+        with self.path.open("a", encoding="utf-8") as fh:
+            fh.write(self._line(row))
+
+    def finish(self, rows: Sequence[Mapping[str, Any]]) -> None:
+        self.path.write_text("".join(self._line(r) for r in sorted(rows, key=lambda r: r["trial"])), encoding="utf-8")
+
+
+def _run_task(task: tuple[Callable[..., Row], str, int, int, Mapping[str, Any] | None, bool]) -> Row:
+    fn, *args = task
+    return fn(*args)
+
+
+def run_trials(scenario_path: str | Path, trials: int = 10, seed: int = 0, workers: int = 1,
+               overrides: Mapping[str, Any] | Sequence[Mapping[str, Any]] | None = None,
+               progress: Progress | None = None, seeds: Sequence[int] | None = None,
+               keep_samples: bool = True, kind: TrialKind | None = None,
+               out: str | Path | None = None) -> list[Row]:
+    """Run `trials` trials of `kind` (default RACE; seed + k, or seeds[k]) on `workers` spawn processes,
+    appending each row to out/trials.jsonl as it finishes; rows in trial order."""
+    kind = RACE if kind is None else kind
+    path = str(scenario_path)
+    if isinstance(overrides, Mapping) or overrides is None:
+        ov_list: list[Mapping[str, Any] | None] = [overrides] * trials
+    else:
+        ov_list = list(overrides)
+        if len(ov_list) != trials:
+            raise ValueError(f"overrides: {len(ov_list)} mappings for {trials} trials")
+    sd = [seed + k for k in range(trials)] if seeds is None else [int(s) for s in seeds]
+    if len(sd) != trials:
+        raise ValueError(f"seeds: {len(sd)} seeds for {trials} trials")
+    from fleet.batch import _as_scenario
+
+    _as_scenario(path)  # fail fast on a bad scenario, in the parent
+    tasks = [(kind.run, path, k, sd[k], ov_list[k], keep_samples) for k in range(trials)]
+    log = TrialsLog(out) if out is not None else None
+    rows: list[Row] = []
+
+    def keep(row: Row) -> None:
+        rows.append(row)
+        if log is not None:
+            log.append(row)
+        if progress is not None:
+            progress(len(rows), trials, row)
+
+    if workers <= 1:
+        for t in tasks:
+            keep(_run_task(t))
+    else:
+        with mp.get_context("spawn").Pool(processes=min(workers, trials)) as pool:
+            for r in pool.imap_unordered(_run_task, tasks):
+                keep(r)
+    rows.sort(key=lambda r: r["trial"])
+    if log is not None:
+        log.finish(rows)
+    return rows
 
 
 def collision_counts(events: Sequence[Mapping[str, Any]]) -> dict[str, int]:
@@ -92,7 +206,7 @@ def pooled_samples(results: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarray
             for k in SAMPLE_KEYS}
 
 
-# ---- one trial (runs in a worker) --------------------------------------------------------------
+# ---- the race trial (runs in a worker) --------------------------------------------------------------
 
 
 def _errors(res: Any, t0: float) -> dict[int, dict[str, np.ndarray]]:
@@ -132,9 +246,9 @@ def _errors(res: Any, t0: float) -> dict[int, dict[str, np.ndarray]]:
     return out
 
 
-def run_one(scenario_path: str, trial: int, seed: int, overrides: Mapping[str, Any] | None = None,
-            keep_samples: bool = True, record_every_s: float = 0.1) -> dict[str, Any]:
-    """One trial: take-off, OFFBOARD, the race (early stop when every drone is done); the trial dict."""
+def race_trial(scenario_path: str, trial: int, seed: int, overrides: Mapping[str, Any] | None = None,
+               keep_samples: bool = True, record_every_s: float = 0.1) -> dict[str, Any]:
+    """One race trial: take-off, OFFBOARD, the race (early stop when every drone is done); the race row."""
     from fleet.batch import BatchError, BatchRunner, _as_scenario, apply_overrides
 
     w0 = time.perf_counter()
@@ -159,10 +273,7 @@ def run_one(scenario_path: str, trial: int, seed: int, overrides: Mapping[str, A
             return False
         return bool(np.all(fin | dnf | ph.crashed))
 
-    t0 = br.sim.t_s
-    br.recording = True
-    br._record(t0)
-    br._next_rec = t0 + br.record_every_s
+    t0 = br.start_recording()
     br.advance_to(t0 + sc.fleet.duration_s, done)
     res = br.result(sc.fleet.duration_s, t0, time.perf_counter() - w0)
     sm = res.sim_metrics
@@ -212,59 +323,8 @@ def run_one(scenario_path: str, trial: int, seed: int, overrides: Mapping[str, A
     return base
 
 
-def _run_task(task: tuple[str, int, int, Mapping[str, Any] | None, bool]) -> dict[str, Any]:
-    return run_one(*task)
-
-
-# ---- many trials ---------------------------------------------------------------------------
-
-
-def run_trials(scenario_path: str | Path, trials: int = 10, seed: int = 0, workers: int = 1,
-               overrides: Mapping[str, Any] | Sequence[Mapping[str, Any]] | None = None,
-               progress: Progress | None = None, seeds: Sequence[int] | None = None,
-               keep_samples: bool = True) -> list[dict[str, Any]]:
-    """Run `trials` trials (seed + k, or seeds[k]) on `workers` spawn processes; dicts in trial order."""
-    path = str(scenario_path)
-    if isinstance(overrides, Mapping) or overrides is None:
-        ov_list: list[Mapping[str, Any] | None] = [overrides] * trials
-    else:
-        ov_list = list(overrides)
-        if len(ov_list) != trials:
-            raise ValueError(f"overrides: {len(ov_list)} mappings for {trials} trials")
-    sd = [seed + k for k in range(trials)] if seeds is None else [int(s) for s in seeds]
-    if len(sd) != trials:
-        raise ValueError(f"seeds: {len(sd)} seeds for {trials} trials")
-    from fleet.batch import _as_scenario
-
-    _as_scenario(path)  # fail fast on a bad scenario, in the parent
-    tasks = [(path, k, sd[k], ov_list[k], keep_samples) for k in range(trials)]
-    out: list[dict[str, Any]] = []
-    if workers <= 1:
-        for t in tasks:
-            out.append(_run_task(t))
-            if progress is not None:
-                progress(len(out), trials, out[-1])
-    else:
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(processes=min(workers, trials)) as pool:
-            for r in pool.imap_unordered(_run_task, tasks):
-                out.append(r)
-                if progress is not None:
-                    progress(len(out), trials, r)
-    return sorted(out, key=lambda r: r["trial"])
-
-
-def _num_stats(x: Sequence[float]) -> dict[str, float | int | None]:
-    a = np.asarray([v for v in x if v is not None], dtype=float)
-    if a.size == 0:
-        return {"n": 0, "mean": None, "median": None, "p5": None, "p95": None, "min": None, "max": None}
-    p5, med, p95 = np.percentile(a, [5, 50, 95])
-    return {"n": int(a.size), "mean": float(a.mean()), "median": float(med), "p5": float(p5), "p95": float(p95),
-            "min": float(a.min()), "max": float(a.max())}
-
-
-def aggregate(results: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """Summary over trial dicts (see the module docstring for the keys)."""
+def race_aggregate(results: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Summary over race trial rows (see the module docstring for the keys)."""
     runs = sum(int(r.get("n_drones", 0)) for r in results)
     drones = [d for r in results for d in r.get("drones", [])]
     comp = sum(1 for d in drones if d.get("finished"))
@@ -292,7 +352,7 @@ def aggregate(results: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         "completions": comp,
         "completion_rate": comp / runs if runs else None,
         "all_finished_rate": (sum(1 for r in results if r.get("all_finished")) / len(results)) if results else None,
-        "finish_time_s": _num_stats([d.get("time_s") for d in drones if d.get("finished")]),
+        "finish_time_s": describe([d.get("time_s") for d in drones if d.get("finished")], FINISH_FIELDS),
         "collisions": {"drone_drone": sum(c.get("drone", 0) for c in col),
                        "trials_with_drone_collision": sum(1 for c in col if c.get("drone", 0) > 0),
                        "world": sum(c.get("world", 0) for c in col), "ground": sum(c.get("ground", 0) for c in col)},
@@ -311,18 +371,18 @@ def aggregate(results: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     return out
 
 
+RACE = TrialKind("race", race_trial, race_aggregate)
+
+
 # ---- CLI -----------------------------------------------------------------------------------
 
 
 def write_results(out_dir: str | Path, results: Sequence[Mapping[str, Any]], agg: Mapping[str, Any]) -> Path:
-    """DIR/trials.jsonl (without samples), DIR/samples.npz, DIR/aggregate.json."""
+    """DIR/samples.npz (the race rows' pooled samples) and DIR/aggregate.json; trials.jsonl is TrialsLog's."""
     from fleet.batch import json_default
 
     d = Path(out_dir)
     d.mkdir(parents=True, exist_ok=True)
-    with (d / "trials.jsonl").open("w", encoding="utf-8") as fh:
-        for r in results:
-            fh.write(json.dumps({k: v for k, v in r.items() if k != "samples"}, default=json_default) + "\n")
     np.savez_compressed(d / "samples.npz", **pooled_samples(results))
     (d / "aggregate.json").write_text(json.dumps(agg, indent=2, default=json_default) + "\n", encoding="utf-8")
     return d
@@ -351,13 +411,14 @@ def main(argv: list[str] | None = None) -> int:
               f"{'' if not r.get('error') else ', error ' + r['error']}", file=sys.stderr, flush=True)
 
     try:
-        res = run_trials(args.scenario, args.trials, args.seed, args.workers, overrides or None, prog)
+        res = run_trials(args.scenario, args.trials, args.seed, args.workers, overrides or None, prog,
+                         out=args.out)
     except (ValueError, KeyError, OSError) as exc:
         print(f"fleet.trials: error: {exc}", file=sys.stderr)
         return 2
     from fleet.batch import json_default
 
-    agg = aggregate(res)
+    agg = race_aggregate(res)
     if args.out:
         write_results(args.out, res, agg)
     print(json.dumps(agg, indent=2, default=json_default))

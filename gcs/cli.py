@@ -639,8 +639,10 @@ def cmd_trials(args: argparse.Namespace) -> int:
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from fleet.trials import run_trials
+    from gcs.analysis import mission_kind
     from gcs.demo import find_scenario
-    from gcs.trials import TrialJob, run_trials, write_aggregate
+    from gcs.trials import ANALYSED, trial_overrides, write_aggregate
 
     path = find_scenario(args.scenario).resolve()
     from fleet.batch import _as_scenario, parse_overrides
@@ -656,7 +658,7 @@ def cmd_trials(args: argparse.Namespace) -> int:
             "overrides": overrides}
     from gcs.analysis.racing import SWEEP_SIZE
 
-    race = sc.world.kind == "rings"
+    race = mission_kind(sc.world.kind) == "race"
     if (args.sweep or args.compare) and not race:
         raise ValueError("--sweep and --compare apply to race scenarios (world kind 'rings') only")
     if args.compare and not args.sitl:
@@ -682,9 +684,9 @@ def cmd_trials(args: argparse.Namespace) -> int:
             rows = run_sitl_trials(path, args, out, overrides, tick)
         else:
             info["workers"] = workers
-            jobs = [TrialJob(k, str(path), args.seed + k, args.drones, args.duration, overrides)
-                    for k in range(args.trials)]
-            rows = run_trials(jobs, workers, out, tick)
+            rows = run_trials(path, args.trials, args.seed, workers,
+                              trial_overrides(overrides, args.drones, args.duration), lambda _d, _t, r: tick(r),
+                              kind=ANALYSED, out=out)
     if race:
         rate = agg["completion_rate"]
         con.print(f"trials: {agg['trials']} race(s), {agg['errors']} error(s); drone completion rate "

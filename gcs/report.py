@@ -17,7 +17,8 @@ from typing import Any
 import numpy as np
 
 from fleet.batch import json_default
-from gcs.analysis import ANALYSERS, RunData
+from gcs.analysis import ANALYSERS, RunData, mission_kind
+from gcs.analysis.flocking import q_hat_from_ctrl  # noqa: F401 - re-exported: gcs/view/replay.py imports it here
 
 JSONL_MAX_AGE_S = 0.25  # a grid time this far from every companion sample counts as missing
 TLOG_RATE_HZ = 10.0
@@ -131,15 +132,11 @@ def _tlog_series(run_dir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray] | N
     return times, data[..., :3], data[..., 3:]
 
 
-def _kind(scenario: str, world: dict[str, np.ndarray], world_kind: str | None) -> str:
-    s = scenario.lower()
-    if "leader_state" in world or world_kind == "leader" or "flock" in s:
-        return "flock"
-    if world_kind == "rings" or "race" in s:
-        return "race"
-    if world_kind == "grid" or "formation" in s:
-        return "formation"
-    return "generic"
+def run_kind(meta: dict[str, Any]) -> str:
+    """The run's mission kind from its metadata: the world kind the simulator recorded (sim_metrics.json, the
+    batch metrics.json), else the scenario's [world] kind; "generic" when neither is known."""
+    recorded = (meta.get("sim_metrics") or {}).get("world_kind")
+    return mission_kind(recorded or (meta.get("world_params") or {}).get("kind"))
 
 
 def load_run(run_dir: str | Path) -> RunData:
@@ -158,7 +155,8 @@ def load_run(run_dir: str | Path) -> RunData:
         ctrl = {k[5:]: z[k] for k in z.files if k.startswith("ctrl_")}
         scenario = str(run_json.get("scenario") or bm.get("scenario") or "")
         meta: dict[str, Any] = {"sim_metrics": {k: bm.get(k) for k in ("collisions", "crashed", "min_distance_m",
-                                                                          "collision_events", "world")},
+                                                                          "collision_events", "world",
+                                                                          "world_kind")},
                                 "bus": bm.get("bus"), "delivery_ratio": bm.get("delivery_ratio"),
                                 "seed": bm.get("seed"), "real_time_factor": bm.get("real_time_factor")}
         t0 = float(times[0]) if times.size else 0.0
@@ -220,21 +218,11 @@ def load_run(run_dir: str | Path) -> RunData:
         if k in run_json and run_json[k] is not None:
             meta[k] = run_json[k]
     scenario = scenario or str(meta.get("scenario", ""))
-    world_kind = (meta.get("world_params") or {}).get("kind")
-    return RunData(run_dir=d, source=src, kind=_kind(scenario, world, world_kind), scenario=scenario, times=times,
+    return RunData(run_dir=d, source=src, kind=run_kind(meta), scenario=scenario, times=times,
                    pos=pos, vel=vel, world=world, ctrl=ctrl, meta=meta, t0=t0, notes=notes)
 
 
 # ---- analysis ----------------------------------------------------------------------------
-def _plt():  # noqa: ANN202
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _base_metrics(run: RunData) -> dict[str, Any]:
     sm = run.meta.get("sim_metrics") or {}
     from gcs.analysis.flocking import min_distance_series
@@ -258,153 +246,17 @@ def _base_metrics(run: RunData) -> dict[str, Any]:
     }
 
 
-def _trajectories(run: RunData, out: Path, leader: np.ndarray | None = None) -> tuple[str, str]:
-    plt = _plt()
-    fig = plt.figure(figsize=(7, 6))
-    ax = fig.add_subplot(projection="3d")
-    for i in range(run.n_drones):  # plot east, north, up
-        ax.plot(run.pos[:, i, 1], run.pos[:, i, 0], -run.pos[:, i, 2], lw=0.7)
-    if leader is not None:
-        ax.plot(leader[:, 1], leader[:, 0], -leader[:, 2], "k-", lw=2.5, label="leader")
-        ax.legend(loc="upper left")
-    ax.set_xlabel("east (m)")
-    ax.set_ylabel("north (m)")
-    ax.set_zlabel("up (m)")
-    ax.set_title(f"trajectories ({run.n_drones} drones)")
-    fig.tight_layout()
-    fig.savefig(out / "trajectories_3d.png", dpi=110)
-    plt.close(fig)
-    return "trajectories_3d.png", "3-D trajectories" + (" with the leader (black)" if leader is not None else "")
-
-
-def _min_distance_plot(run: RunData, out: Path, t: np.ndarray, md: np.ndarray, nn: np.ndarray | None,
-                       r0: float | None) -> tuple[str, str]:
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(7, 3.5))
-    ax.plot(t, md, label="min inter-agent distance")
-    if nn is not None:
-        ax.plot(t, nn, label="mean nearest-neighbour distance", alpha=0.8)
-    if r0 is not None:
-        ax.axhline(r0, color="k", ls="--", lw=1, label=f"R0 = {r0:g} m")
-    ax.set_xlabel("mission time (s)")
-    ax.set_ylabel("distance (m)")
-    ax.set_ylim(bottom=0)
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(out / "min_distance.png", dpi=110)
-    plt.close(fig)
-    return "min_distance.png", "minimum inter-agent distance over time" + (" (R0 dashed)" if r0 else "")
-
-
-def analyse_generic(run: RunData, out: Path) -> tuple[dict[str, Any], list[tuple[str, str]]]:
-    """Trajectories and minimum distance; for missions without their own analyser."""
-    from gcs.analysis.flocking import mean_nn_distance_series, min_distance_series
-
-    figs = [_trajectories(run, out)]
-    if run.n_drones > 1:
-        t = run.times - run.t0
-        figs.append(_min_distance_plot(run, out, t, min_distance_series(run.pos), mean_nn_distance_series(run.pos),
-                                       None))
-    return {}, figs
-
-
-def q_hat_from_ctrl(ctrl: dict[str, np.ndarray]) -> np.ndarray | None:
-    """(k, n, 3) KCF leader-position estimates from the kcf_q_hat_{n,e,d}_m controller metrics."""
-    keys = [f"kcf_q_hat_{a}_m" for a in ("n", "e", "d")]
-    if not all(k in ctrl for k in keys):
-        return None
-    q = np.stack([ctrl[k] for k in keys], axis=-1)
-    init = ctrl.get("kcf_initialised")
-    if init is not None:
-        q = np.where((init > 0.5)[..., None], q, np.nan)
-    return q
-
-
-def analyse_flock(run: RunData, out: Path) -> tuple[dict[str, Any], list[tuple[str, str]]]:
-    """Paper 000 figures: consensus, spacing, order, lambda2, KCF error; five plots."""
-    from gcs.analysis import flocking as fl
-
-    params = run.meta.get("controller_params") or {}
-    d_max = float(params.get("d_max_m") or 60.0)
-    r0 = float(params.get("R0_m") or 15.0)
-    leader = run.world.get("leader_state")
-    if leader is None:
-        run.notes.append("no leader truth (world_leader_state): consensus time, velocity and KCF errors are null")
-    q_hat = q_hat_from_ctrl(run.ctrl)
-    s = fl.flocking_series(run.times, run.pos, run.vel, leader, q_hat, d_max)
-    m = fl.flocking_metrics(run.times, run.pos, run.vel, leader, q_hat, d_max, t0=run.t0, series=s)
-    m.pop("duration_s", None)
-    m.update({"d_max_m": d_max, "R0_m": r0, "consensus_tol_mps": fl.CONSENSUS_TOL_MPS})
-    t = run.times - run.t0
-    plt = _plt()
-    figs = [_trajectories(run, out, None if leader is None else leader[:, :3])]
-
-    fig, axes = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
-    axes[0].plot(t, s["speed"], lw=0.6, alpha=0.6)
-    if "leader_speed" in s:
-        axes[0].plot(t, s["leader_speed"], "k-", lw=2, label="leader")
-        axes[0].legend()
-    axes[0].set_ylabel("speed (m/s)")
-    axes[0].grid(alpha=0.3)
-    if "vel_err" in s:
-        axes[1].plot(t, s["vel_err"].max(axis=1), label="max_i |v_i - v_L|")
-        axes[1].plot(t, s["vel_err"].mean(axis=1), label="mean_i |v_i - v_L|")
-        axes[1].axhline(fl.CONSENSUS_TOL_MPS, color="k", ls="--", lw=1, label="0.5 m/s")
-        if m["consensus_time_s"] is not None:
-            axes[1].axvline(m["consensus_time_s"], color="g", ls=":", label=f"consensus {m['consensus_time_s']:.1f} s")
-        axes[1].set_yscale("symlog", linthresh=1.0)
-        axes[1].legend()
-    else:
-        axes[1].text(0.5, 0.5, "no leader truth", ha="center", transform=axes[1].transAxes)
-    axes[1].set_ylabel("velocity error (m/s)")
-    axes[1].set_xlabel("mission time (s)")
-    axes[1].grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out / "velocity.png", dpi=110)
-    plt.close(fig)
-    figs.append(("velocity.png", "speeds (leader black) and velocity error to the leader, 0.5 m/s consensus band"))
-
-    if run.n_drones > 1:
-        figs.append(_min_distance_plot(run, out, t, s["min_dist"], s["mean_nn"], r0))
-
-    fig, ax = plt.subplots(figsize=(7, 3.5))
-    if "kcf_err" in s and np.isfinite(s["kcf_err"]).any():
-        ax.plot(t, s["kcf_err"], lw=0.7)
-        ax.set_yscale("log")
-    else:
-        ax.text(0.5, 0.5, "no KCF estimates recorded", ha="center", transform=ax.transAxes)
-    ax.set_xlabel("mission time (s)")
-    ax.set_ylabel("|q_hat_i - q_L| (m)")
-    ax.set_title("KCF leader-position estimation error per drone")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out / "kcf_error.png", dpi=110)
-    plt.close(fig)
-    figs.append(("kcf_error.png", "KCF leader-position estimation error per drone"))
-
-    fig, ax = plt.subplots(figsize=(7, 3.5))
-    ax.plot(t, s["lambda2"], label="lambda2(G(t))")
-    ax.plot(t, s["order"], label="order (mean cos of neighbours' velocities)", alpha=0.8)
-    ax.set_xlabel("mission time (s)")
-    ax.set_title(f"algebraic connectivity (edges r_ij < {d_max:g} m) and order")
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(out / "lambda2.png", dpi=110)
-    plt.close(fig)
-    figs.append(("lambda2.png", "algebraic connectivity lambda2 of G(t) and the order parameter"))
-    return m, figs
-
-
-def _analyser(kind: str):  # noqa: ANN202
+def _analyser(kind: str) -> tuple[Any, tuple[str, ...]]:
+    """The kind's analyse function and its module's KEY_METRICS (the generic analysis when it cannot be loaded)."""
     spec = ANALYSERS.get(kind, ANALYSERS["generic"])
     mod, fn = spec.split(":")
     try:
-        return getattr(importlib.import_module(mod), fn)
+        m = importlib.import_module(mod)
+        return getattr(m, fn), tuple(getattr(m, "KEY_METRICS", ()))
     except (ImportError, AttributeError):
         mod, fn = ANALYSERS["generic"].split(":")
-        return getattr(importlib.import_module(mod), fn)
+        m = importlib.import_module(mod)
+        return getattr(m, fn), tuple(getattr(m, "KEY_METRICS", ()))
 
 
 def bus_notes(bus: dict[str, Any] | None) -> list[str]:
@@ -423,7 +275,8 @@ def analyse(run: RunData, out: Path) -> tuple[dict[str, Any], list[tuple[str, st
     out.mkdir(parents=True, exist_ok=True)
     run.notes.extend(bus_notes(run.meta.get("bus")))
     metrics = _base_metrics(run)
-    extra, figs = _analyser(run.kind)(run, out)
+    analyser, _ = _analyser(run.kind)
+    extra, figs = analyser(run, out)
     metrics.update(extra)
     metrics["notes"] = list(run.notes)
     return metrics, figs
@@ -437,9 +290,14 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
-KEY_METRICS = ("n_drones", "duration_s", "collisions", "min_distance_m", "mean_nn_distance_m", "consensus_time_s",
-               "velocity_error_final_mps", "kcf_error_final_m", "order", "algebraic_connectivity_min", "dropout",
-               "range_m", "real_time_factor")
+# report.md's key-metrics table: these base rows, with the mission analyser's KEY_METRICS between them
+KEY_METRICS_HEAD = ("n_drones", "duration_s", "collisions", "min_distance_m")
+KEY_METRICS_TAIL = ("dropout", "range_m", "real_time_factor")
+
+
+def key_metrics(kind: str) -> tuple[str, ...]:
+    """The rows of report.md's key-metrics table for a run of this mission kind."""
+    return KEY_METRICS_HEAD + _analyser(kind)[1] + KEY_METRICS_TAIL
 
 
 def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> dict[str, Any]:
@@ -465,7 +323,7 @@ def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> dict
              f"{run.source} run, {run.n_drones} drone(s), mission kind `{run.kind}`, "
              f"{metrics['duration_s']:g} s of sim time from t = {run.t0:.2f} s.", "", "## Key metrics", "",
              "| metric | value |", "|---|---|"]
-    lines += [f"| `{k}` | {_fmt(metrics.get(k))} |" for k in KEY_METRICS if k in metrics]
+    lines += [f"| `{k}` | {_fmt(metrics.get(k))} |" for k in key_metrics(run.kind) if k in metrics]
     lines += ["", "All figures are in `metrics.json` (fields: docs/gcs.md).", "", "## Figures", ""]
     lines += [f"- `{f}`: {cap}\n\n  ![{cap}]({f})" for f, cap in figs]
     if run.notes:

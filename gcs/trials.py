@@ -1,9 +1,10 @@
 """`gcs trials SCENARIO --trials N --seed S`: Monte Carlo runs, per-trial metrics and the aggregate.
 
-Default: the in-process batch runner (fleet.batch.run_batch, seed S+k for trial k) in a process
-pool; each trial's series go through the same analysis as `gcs report` (gcs.report.analyse), so
-trial metrics and report metrics are the same fields. `--sitl`: each trial is a small lockstep
-`gcs demo` run (sequential, one run directory per trial).
+Every trial runs through the one trials layer (fleet/trials.py: spawn pool, trials.jsonl writer,
+statistics). Race scenarios (world kind "rings") plug in `fleet.trials.RACE`; every other mission plugs
+in ANALYSED: the batch runner's run (seed S+k for trial k) through `gcs report`'s analyser of the
+scenario's kind (gcs.report.analyse), so trial metrics and report metrics are the same fields.
+`--sitl`: each trial is a small lockstep `gcs demo` run (sequential, one run directory per trial).
 """
 
 from __future__ import annotations
@@ -12,42 +13,40 @@ import json
 import math
 import tempfile
 import traceback
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from fleet.batch import json_default
+from fleet.trials import TrialKind, TrialsLog, describe
 
 HIST_METRICS = ("consensus_time_s", "min_distance_m", "mean_nn_distance_m", "velocity_error_final_mps",
                 "kcf_error_final_m", "order", "algebraic_connectivity_min", "collisions", "real_time_factor")
+METRIC_FIELDS = ("n", "mean", "std", "min", "p5", "p25", "median", "p75", "p95", "max")
 
 
-@dataclass(frozen=True)
-class TrialJob:
-    index: int
-    scenario: str
-    seed: int
-    n_drones: int | None
-    duration_s: float | None
-    overrides: dict[str, Any]
+def trial_overrides(overrides: Mapping[str, Any], drones: int | None, duration_s: float | None) -> dict[str, Any]:
+    """The --set/--dropout overrides with --drones and --duration as fleet.n_drones / fleet.duration_s."""
+    return {**overrides, **({"fleet.n_drones": drones} if drones else {}),
+            **({"fleet.duration_s": duration_s} if duration_s else {})}
 
 
 def run_from_batch(res: Any, scenario_file: str | None = None) -> Any:
     """A gcs.analysis.RunData from a fleet.batch.BatchResult (what `gcs report` reads from series.npz)."""
     from gcs.analysis import RunData
-    from gcs.report import _kind, _scenario_meta
+    from gcs.report import _scenario_meta, run_kind
 
     meta = _scenario_meta(scenario_file or res.scenario)
     m = res.to_metrics()
-    meta.update({"sim_metrics": {k: m.get(k) for k in ("collisions", "crashed", "min_distance_m", "world")},
+    meta.update({"sim_metrics": {k: res.sim_metrics.get(k) for k in ("collisions", "crashed", "min_distance_m",
+                                                                     "world", "world_kind")},
                  "bus": m.get("bus"), "delivery_ratio": m.get("delivery_ratio"), "seed": res.seed,
                  "real_time_factor": m.get("real_time_factor")})
-    world_kind = (meta.get("world_params") or {}).get("kind")
-    return RunData(run_dir=Path("."), source="batch", kind=_kind(res.scenario, res.world_truth, world_kind),
-                   scenario=res.scenario, times=res.times, pos=res.pos, vel=res.vel, world=dict(res.world_truth),
-                   ctrl=dict(res.ctrl_metrics), meta=meta, t0=float(res.times[0]) if len(res.times) else 0.0)
+    return RunData(run_dir=Path("."), source="batch", kind=run_kind(meta), scenario=res.scenario, times=res.times,
+                   pos=res.pos, vel=res.vel, world=dict(res.world_truth), ctrl=dict(res.ctrl_metrics), meta=meta,
+                   t0=float(res.times[0]) if len(res.times) else 0.0)
 
 
 def _finished(world: Any) -> bool | None:
@@ -65,17 +64,19 @@ def _finished(world: Any) -> bool | None:
     return None
 
 
-def run_trial(job: TrialJob) -> dict[str, Any]:
-    """One batch trial -> its metrics row (never raises: errors become {"error": ...})."""
+def analysed_trial(scenario_path: str, trial: int, seed: int, overrides: Mapping[str, Any] | None = None,
+                   keep_samples: bool = False) -> dict[str, Any]:
+    """One batch run through the analyser of the scenario's kind -> its metrics row (never raises: errors
+    become {"ok": False, "error": ...}). keep_samples: unused (the row holds summary figures only)."""
     from fleet.batch import run_batch
     from gcs.report import analyse
 
-    row: dict[str, Any] = {"trial": job.index, "seed": job.seed}
+    ov = dict(overrides or {})
+    row: dict[str, Any] = {"trial": trial, "seed": seed}
     try:
-        res = run_batch(job.scenario, n_drones=job.n_drones, duration_s=job.duration_s, seed=job.seed,
-                        overrides=job.overrides or None)
-        run = run_from_batch(res, job.scenario)
-        for k, v in (("dropout", job.overrides.get("fleet.dropout")), ("range_m", job.overrides.get("fleet.range_m"))):
+        res = run_batch(scenario_path, seed=seed, overrides=ov or None)
+        run = run_from_batch(res, scenario_path)
+        for k, v in (("dropout", ov.get("fleet.dropout")), ("range_m", ov.get("fleet.range_m"))):
             if v is not None:
                 run.meta[k] = v
         with tempfile.TemporaryDirectory() as tmp:
@@ -91,7 +92,7 @@ def run_trial(job: TrialJob) -> dict[str, Any]:
     return row
 
 
-def aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
+def metrics_aggregate(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Completion/success rates and mean/median/percentiles of every numeric top-level metric."""
     ok = [r for r in rows if r.get("ok")]
     fin = [r["finished"] for r in ok if r.get("finished") is not None]
@@ -113,12 +114,13 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
         if vals.size == 0:
             out["metrics"][k] = {"n": 0, "missing": missing}
             continue
-        p = np.percentile(vals, [5, 25, 50, 75, 95])
-        out["metrics"][k] = {"n": int(vals.size), "missing": missing, "mean": float(vals.mean()),
-                             "std": float(vals.std()), "min": float(vals.min()), "p5": float(p[0]),
-                             "p25": float(p[1]), "median": float(p[2]), "p75": float(p[3]), "p95": float(p[4]),
-                             "max": float(vals.max())}
+        d = describe(vals, METRIC_FIELDS)
+        out["metrics"][k] = {"n": d["n"], "missing": missing, **{f: d[f] for f in METRIC_FIELDS[1:]}}
     return out
+
+
+# every mission but the race: its run through `gcs report`'s analyser
+ANALYSED = TrialKind("analysed", analysed_trial, metrics_aggregate)
 
 
 def histograms(rows: list[dict[str, Any]], out: Path) -> list[str]:
@@ -146,38 +148,22 @@ def histograms(rows: list[dict[str, Any]], out: Path) -> list[str]:
     return files
 
 
-def run_trials(jobs: list[TrialJob], workers: int, out: Path, progress: Any = None) -> list[dict[str, Any]]:
-    """Run the jobs in a Pool(workers) (in-process for 1), appending each row to out/trials.jsonl."""
-    out.mkdir(parents=True, exist_ok=True)
-    rows: list[dict[str, Any]] = []
-    path = out / "trials.jsonl"
-    path.write_text("", encoding="utf-8")
-
-    def keep(row: dict[str, Any]) -> None:
-        rows.append(row)
-        with path.open("a", encoding="utf-8") as fh:
-            fh.write(json.dumps({k: v for k, v in row.items() if k != "traceback"}, default=json_default) + "\n")
-        if progress is not None:
-            progress(row)
-
-    if workers <= 1:
-        for j in jobs:
-            keep(run_trial(j))
-    else:
-        import multiprocessing as mp
-
-        with mp.get_context("fork").Pool(workers) as pool:
-            for row in pool.imap_unordered(run_trial, jobs):
-                keep(row)
-    rows.sort(key=lambda r: r["trial"])
-    return rows
-
-
 def write_aggregate(rows: list[dict[str, Any]], out: Path, info: dict[str, Any]) -> dict[str, Any]:
-    agg = {**info, **aggregate(rows)}
+    """out/aggregate.json (info + metrics_aggregate + the histogram files) and the histograms."""
+    agg = {**info, **metrics_aggregate(rows)}
     agg["histograms"] = histograms(rows, out)
     (out / "aggregate.json").write_text(json.dumps(agg, indent=2, default=json_default) + "\n", encoding="utf-8")
     return agg
+
+
+def _demo_mission(world_kind: str) -> str:
+    """The `gcs demo` mission of a scenario's kind; a kind with no demo of its own flies under the demo's
+    default mission name (the scenario gives world and controller; the name only labels run.json)."""
+    from gcs.analysis import mission_kind
+    from gcs.demo import MISSIONS, DemoOptions
+
+    kind = mission_kind(world_kind)
+    return kind if kind in MISSIONS else DemoOptions.mission
 
 
 def run_sitl_trials(scenario: Path, args: Any, out: Path, overrides: dict[str, Any], progress: Any = None
@@ -186,17 +172,17 @@ def run_sitl_trials(scenario: Path, args: Any, out: Path, overrides: dict[str, A
 
     Only fleet.dropout of the overrides applies (the SITL path has no generic override).
     """
+    from fleet.batch import _as_scenario
     from gcs.demo import DemoOptions, run_demo
 
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / "trials.jsonl"
-    path.write_text("", encoding="utf-8")
+    mission = _demo_mission(_as_scenario(scenario).world.kind)
+    log = TrialsLog(out)
     rows: list[dict[str, Any]] = []
     for k in range(args.trials):
         seed = args.seed + k
         row: dict[str, Any] = {"trial": k, "seed": seed, "run_dir": str(out / f"trial_{k}")}
         try:
-            opt = DemoOptions(mission="flock", scenario=str(scenario), drones=args.drones, duration_s=args.duration,
+            opt = DemoOptions(mission=mission, scenario=str(scenario), drones=args.drones, duration_s=args.duration,
                               out=out / f"trial_{k}", dropout=overrides.get("fleet.dropout"), lockstep=True,
                               base_port=args.base_port, fleet=args.fleet, seed=seed, quiet=True)
             _, metrics = run_demo(opt)
@@ -211,14 +197,14 @@ def run_sitl_trials(scenario: Path, args: Any, out: Path, overrides: dict[str, A
         except Exception as exc:  # noqa: BLE001 - report and go on with the next trial
             row.update(ok=False, error=f"{type(exc).__name__}: {exc}")
         rows.append(row)
-        with path.open("a", encoding="utf-8") as fh:
-            fh.write(json.dumps(row, default=json_default) + "\n")
+        log.append(row)
         if progress is not None:
             progress(row)
+    log.finish(rows)
     return rows
 
 
-# ---- race scenarios (ring world): fleet.trials and the paper's figures ---------------------------
+# ---- race scenarios (ring world): fleet.trials.RACE and the paper's figures ----------------------
 
 
 def _call_signs(scenario: Path, n: int) -> list[str]:
@@ -235,6 +221,7 @@ def _sitl_race_trials(path: Path, args: Any, out: Path, progress: Any = None) ->
     from gcs.analysis.racing import sitl_trial
     from gcs.demo import DemoOptions, run_demo
 
+    log = TrialsLog(out)
     rows: list[dict[str, Any]] = []
     for k in range(args.trials):
         seed, d = args.seed + k, out / f"trial_{k}"
@@ -248,8 +235,10 @@ def _sitl_race_trials(path: Path, args: Any, out: Path, progress: Any = None) ->
             row = {"trial": k, "seed": seed, "source": "sitl", "n_drones": 0, "drones": [],
                    "error": f"{type(exc).__name__}: {exc}"}
         rows.append(row)
+        log.append(row)
         if progress is not None:
             progress(row)
+    log.finish(rows)
     return rows
 
 
@@ -260,18 +249,14 @@ def run_race_trials(path: Path, args: Any, out: Path, overrides: dict[str, Any],
     Default: `args.trials` batch-runner trials, seed S+k. `args.sweep`: one trial per (eta, zeta, rho)
     of the paper's Fig. 1 grid, all on seed S. `args.sitl`: each trial a lockstep `gcs demo race`;
     with `args.compare` the batch runner also flies those seeds and compare.json holds the agreement.
-    Returns the aggregate (fleet.trials.aggregate keys, plus figures and compare when made).
+    Returns the aggregate (fleet.trials.race_aggregate keys, plus figures and compare when made).
     """
     from fleet import trials as ft
     from gcs.analysis import racing
 
     out.mkdir(parents=True, exist_ok=True)
-    partial = out / "trials.jsonl"  # appended as trials finish (kept if the run is interrupted), rewritten sorted
-    partial.write_text("", encoding="utf-8")
 
     def tick(_done: int, _total: int, row: dict[str, Any]) -> None:
-        with partial.open("a", encoding="utf-8") as fh:
-            fh.write(json.dumps({k: v for k, v in row.items() if k != "samples"}, default=json_default) + "\n")
         if progress is not None:
             progress(row)
 
@@ -280,15 +265,13 @@ def run_race_trials(path: Path, args: Any, out: Path, overrides: dict[str, Any],
     if args.sweep:
         ovs = racing.sweep_overrides(overrides)
         rows = ft.run_trials(path, len(ovs), args.seed, workers, ovs, tick, seeds=[args.seed] * len(ovs),
-                             keep_samples=False)
+                             keep_samples=False, kind=ft.RACE, out=out)
     elif args.sitl:
-        rows = _sitl_race_trials(path, args, out, lambda row: tick(0, 0, row))
+        rows = _sitl_race_trials(path, args, out, progress)
     else:
-        if args.drones or args.duration:
-            overrides = {**overrides, **({"fleet.n_drones": args.drones} if args.drones else {}),
-                         **({"fleet.duration_s": args.duration} if args.duration else {})}
-        rows = ft.run_trials(path, args.trials, args.seed, workers, overrides or None, tick)
-    agg = ft.aggregate(rows)
+        overrides = trial_overrides(overrides, args.drones, args.duration)
+        rows = ft.run_trials(path, args.trials, args.seed, workers, overrides or None, tick, kind=ft.RACE, out=out)
+    agg = ft.RACE.aggregate(rows)
     ft.write_results(out, rows, agg)
     figs = racing.trial_figures(rows, ft.pooled_samples(rows), out)
     text = [f"# gcs trials {path.name}", ""]
@@ -300,7 +283,7 @@ def run_race_trials(path: Path, args: Any, out: Path, overrides: dict[str, Any],
         text.append(racing.summary_markdown(rows, agg, "SITL (lockstep)" if args.sitl else "batch runner"))
     if args.sitl and args.compare:
         same = {"fleet.n_drones": args.drones} if args.drones else None
-        batch = ft.run_trials(path, args.trials, args.seed, workers, same, None, keep_samples=False)
+        batch = ft.run_trials(path, args.trials, args.seed, workers, same, None, keep_samples=False, kind=ft.RACE)
         cmp = racing.compare_paths(batch, rows)
         (out / "compare.json").write_text(json.dumps(cmp, indent=2) + "\n", encoding="utf-8")
         agg["compare"] = cmp

@@ -184,6 +184,7 @@ class Simulation:
             "crashed": int(self.physics.crashed.sum()),
             "min_distance_m": None if not np.isfinite(self.min_distance_m) else round(float(self.min_distance_m), 3),
             "world": self.world.metrics(),
+            "world_kind": self.world.kind,  # what `gcs report` takes the mission kind from
         }
 
 

@@ -1,9 +1,12 @@
-"""Mission analysis for `gcs report`: the run data every analyser receives, and the analyser registry.
+"""Mission analysis for `gcs report` and `gcs trials`: the run data every analyser receives, and the registry.
 
 An analyser for mission kind K is a function ``analyse(run: RunData, out_dir: Path) -> (metrics,
 figures)``: metrics is a JSON-ready dict merged into metrics.json, figures a list of
 ``(file name, caption)`` of PNGs it wrote into out_dir. Register it in ANALYSERS as
-"module:function"; a module that cannot be imported falls back to the generic analysis.
+"module:function"; the module's KEY_METRICS tuple names its key metrics (report.md's table). A module
+that cannot be imported falls back to the generic analysis. A run's kind comes from its recorded world
+kind (sim_metrics.json / the batch metrics.json ``world_kind``, else the scenario's ``[world] kind``)
+through WORLD_KINDS.
 """
 
 from __future__ import annotations
@@ -14,13 +17,20 @@ from typing import Any
 
 import numpy as np
 
-# mission kind -> "module:function"; racing/formation modules are written by their owners
+# mission kind -> "module:function"
 ANALYSERS: dict[str, str] = {
-    "flock": "gcs.report:analyse_flock",
+    "flock": "gcs.analysis.flocking:analyse",
     "race": "gcs.analysis.racing:analyse",
     "formation": "gcs.analysis.formation:analyse",
-    "generic": "gcs.report:analyse_generic",
+    "generic": "gcs.analysis.common:analyse",
 }
+# world kind (simulator/worlds, World.kind) -> mission kind; any other world is "generic"
+WORLD_KINDS: dict[str, str] = {"leader": "flock", "rings": "race", "grid": "formation"}
+
+
+def mission_kind(world_kind: str | None) -> str:
+    """The mission kind (an ANALYSERS key) of a run or scenario with this world kind."""
+    return WORLD_KINDS.get(world_kind or "", "generic")
 
 
 @dataclass

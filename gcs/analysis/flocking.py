@@ -1,17 +1,22 @@
-"""Flocking-mission figures as pure functions on arrays (paper 000: KCF flocking behind a leader).
+"""Flocking mission (paper 000: KCF flocking behind a leader): its metrics in one place, and its analyser.
 
 Shapes: times (k,) sim seconds, pos/vel (k, n, 3) NED metres and m/s, leader (k, 9) = [q, p, u]
-(position, velocity, acceleration of the virtual leader, NED). Nothing here reads files or plots.
+(position, velocity, acceleration of the virtual leader, NED). The metric functions are pure on arrays
+(`gcs report`, `gcs trials` and bench/bench_flock.py all call them); `analyse` is the `gcs report`
+analyser of kind "flock" (metrics + five figures), KEY_METRICS its rows of report.md's key-metrics table.
 """
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 CONSENSUS_TOL_MPS = 0.5
+KEY_METRICS = ("mean_nn_distance_m", "consensus_time_s", "velocity_error_final_mps", "kcf_error_final_m", "order",
+               "algebraic_connectivity_min")
 
 
 def pairwise_distances(pos: np.ndarray) -> np.ndarray:
@@ -169,3 +174,95 @@ def flocking_metrics(times: np.ndarray, pos: np.ndarray, vel: np.ndarray, leader
         out["kcf_error_final_m"] = _r(last.mean()) if last.size else None
         out["kcf_error_mean_m"] = _r(np.nanmean(ke)) if np.isfinite(ke).any() else None
     return out
+
+
+# ---- the `gcs report` analyser -------------------------------------------------------------
+
+
+def q_hat_from_ctrl(ctrl: dict[str, np.ndarray]) -> np.ndarray | None:
+    """(k, n, 3) KCF leader-position estimates from the kcf_q_hat_{n,e,d}_m controller metrics."""
+    keys = [f"kcf_q_hat_{a}_m" for a in ("n", "e", "d")]
+    if not all(k in ctrl for k in keys):
+        return None
+    q = np.stack([ctrl[k] for k in keys], axis=-1)
+    init = ctrl.get("kcf_initialised")
+    if init is not None:
+        q = np.where((init > 0.5)[..., None], q, np.nan)
+    return q
+
+
+def analyse(run: Any, out: Path) -> tuple[dict[str, Any], list[tuple[str, str]]]:
+    """`gcs report` analyser for kind "flock" (paper 000): consensus, spacing, order, lambda2, KCF error;
+    five plots. run: a gcs.analysis.RunData."""
+    from gcs.analysis.common import min_distance_plot, pyplot, trajectories
+
+    params = run.meta.get("controller_params") or {}
+    d_max = float(params.get("d_max_m") or 60.0)
+    r0 = float(params.get("R0_m") or 15.0)
+    leader = run.world.get("leader_state")
+    if leader is None:
+        run.notes.append("no leader truth (world_leader_state): consensus time, velocity and KCF errors are null")
+    q_hat = q_hat_from_ctrl(run.ctrl)
+    s = flocking_series(run.times, run.pos, run.vel, leader, q_hat, d_max)
+    m = flocking_metrics(run.times, run.pos, run.vel, leader, q_hat, d_max, t0=run.t0, series=s)
+    m.pop("duration_s", None)
+    m.update({"d_max_m": d_max, "R0_m": r0, "consensus_tol_mps": CONSENSUS_TOL_MPS})
+    t = run.times - run.t0
+    plt = pyplot()
+    figs = [trajectories(run, out, None if leader is None else leader[:, :3])]
+
+    fig, axes = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    axes[0].plot(t, s["speed"], lw=0.6, alpha=0.6)
+    if "leader_speed" in s:
+        axes[0].plot(t, s["leader_speed"], "k-", lw=2, label="leader")
+        axes[0].legend()
+    axes[0].set_ylabel("speed (m/s)")
+    axes[0].grid(alpha=0.3)
+    if "vel_err" in s:
+        axes[1].plot(t, s["vel_err"].max(axis=1), label="max_i |v_i - v_L|")
+        axes[1].plot(t, s["vel_err"].mean(axis=1), label="mean_i |v_i - v_L|")
+        axes[1].axhline(CONSENSUS_TOL_MPS, color="k", ls="--", lw=1, label="0.5 m/s")
+        if m["consensus_time_s"] is not None:
+            axes[1].axvline(m["consensus_time_s"], color="g", ls=":", label=f"consensus {m['consensus_time_s']:.1f} s")
+        axes[1].set_yscale("symlog", linthresh=1.0)
+        axes[1].legend()
+    else:
+        axes[1].text(0.5, 0.5, "no leader truth", ha="center", transform=axes[1].transAxes)
+    axes[1].set_ylabel("velocity error (m/s)")
+    axes[1].set_xlabel("mission time (s)")
+    axes[1].grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "velocity.png", dpi=110)
+    plt.close(fig)
+    figs.append(("velocity.png", "speeds (leader black) and velocity error to the leader, 0.5 m/s consensus band"))
+
+    if run.n_drones > 1:
+        figs.append(min_distance_plot(run, out, t, s["min_dist"], s["mean_nn"], r0))
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    if "kcf_err" in s and np.isfinite(s["kcf_err"]).any():
+        ax.plot(t, s["kcf_err"], lw=0.7)
+        ax.set_yscale("log")
+    else:
+        ax.text(0.5, 0.5, "no KCF estimates recorded", ha="center", transform=ax.transAxes)
+    ax.set_xlabel("mission time (s)")
+    ax.set_ylabel("|q_hat_i - q_L| (m)")
+    ax.set_title("KCF leader-position estimation error per drone")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "kcf_error.png", dpi=110)
+    plt.close(fig)
+    figs.append(("kcf_error.png", "KCF leader-position estimation error per drone"))
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.plot(t, s["lambda2"], label="lambda2(G(t))")
+    ax.plot(t, s["order"], label="order (mean cos of neighbours' velocities)", alpha=0.8)
+    ax.set_xlabel("mission time (s)")
+    ax.set_title(f"algebraic connectivity (edges r_ij < {d_max:g} m) and order")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "lambda2.png", dpi=110)
+    plt.close(fig)
+    figs.append(("lambda2.png", "algebraic connectivity lambda2 of G(t) and the order parameter"))
+    return m, figs

@@ -10,8 +10,8 @@ Optional (a metric whose inputs are missing is None):
                          companions' JSON lines): formation_err_m, leader_ref_{n,e,d}_m, plan_episodes,
                          replan_episodes, plan_train_wall_s, replan_wall_s
     truth                {name: (k, n[, 3])} world/physics truth: obstacle_clearance_m (k, n),
-                         torque_disturbance_body_Nm (k, n, 3), eso_disturbance_Nm (k, n, 3) (the ESO's J D_hat,
-                         autopilot att_ctrls[2].telemetry()["eso_disturbance"]), att_err_rad (k, n)
+                         torque_disturbance_body_Nm (k, n, 3), eso_disturbance_Nm (k, n, 3) (the ESO's J D_hat, its
+                         AttitudeController.telemetry() as truth.npz records it), att_err_rad (k, n)
     collisions           int (simulator count); else counted as clearance < drone_radius_m or pair
                          distance < 2 drone_radius_m (events, per drone / pair)
     drone_radius_m       float, default 0.25
@@ -35,6 +35,9 @@ from typing import Any
 
 import numpy as np
 
+# report.md's formation rows: shape error, obstacle clearance, planner cost, ESO estimate
+KEY_METRICS = ("formation_error_rms_m", "formation_error_max_m", "tracking_error_rms_m", "min_obstacle_clearance_m",
+               "planner_episodes", "planner_time_s", "eso_error_rms")
 DEFAULT_OFFSETS = np.array([[0.0, 0.0, 0.0], [-3.0, -3.0, 0.0], [-3.0, 3.0, 0.0], [3.0, -3.0, 0.0], [3.0, 3.0, 0.0]])
 
 

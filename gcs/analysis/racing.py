@@ -23,13 +23,13 @@ SWEEP_KEYS = ("controller.params.eta", "controller.params.zeta", "controller.par
 SWEEP_SIZE = len(ETAS) * len(ZETAS) * len(RHOS)
 
 
+KEY_METRICS = ("n_finished", "completion_rate", "finish_time_mean_s")  # report.md's race rows
+
+
 def _plt():  # noqa: ANN202
-    import matplotlib
+    from gcs.analysis.common import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    return pyplot()
 
 
 def _f(v: Any, fmt: str = "{:.1f}") -> str:
@@ -58,7 +58,7 @@ def race_metrics(world: Mapping[str, Any]) -> dict[str, Any]:
 
 def analyse(run: Any, out: Path) -> tuple[dict[str, Any], list[tuple[str, str]]]:
     """`gcs report` analyser for kind "race": the generic figures, race metrics and a top view with the rings."""
-    from gcs.report import analyse_generic
+    from gcs.analysis.common import analyse as analyse_generic
 
     metrics, figs = analyse_generic(run, out)
     world = (run.meta.get("sim_metrics") or {}).get("world") or {}

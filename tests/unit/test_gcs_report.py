@@ -125,3 +125,43 @@ def test_bus_notes_name_companions_without_ground_truth(tmp_path: Path) -> None:
     m = write_report(d)
     assert any("drone(s) [3] received no ground truth" in n and "1234" in n for n in m["notes"])
     assert bus_notes({"drones": {"0": {"truth_received": 5}}}) == [] and bus_notes(None) == []
+
+
+def _table(md: str) -> dict[str, str]:
+    """report.md's key-metrics table as {metric: printed value}, in row order."""
+    return {ln.split("`")[1]: ln.rsplit("|", 2)[1].strip() for ln in md.splitlines() if ln.startswith("| `")}
+
+
+def test_formation_report_key_metrics_table(tmp_path: Path) -> None:
+    """A formation run's report.md lists the formation's own figures (formation error, obstacle clearance,
+    planner time), and the kind comes from the recorded world kind, not from the scenario's name."""
+    from gcs.analysis.formation import DEFAULT_OFFSETS
+    from gcs.report import key_metrics
+
+    t = np.round(np.arange(0.0, 5.0, 0.1), 3)
+    k, n = t.size, 3
+    ref = np.stack([t, np.zeros(k), np.full(k, -5.0)], axis=1)  # virtual leader: 1 m/s north at 5 m
+    pos = ref[:, None, :] + DEFAULT_OFFSETS[None, :n]
+    pos[:, 1, 0] += 0.2  # drone 1 flies 0.2 m ahead of its slot: shape errors 2/3 * 0.2 and 1/3 * 0.2 m
+    vel = np.zeros_like(pos)
+    vel[..., 0] = 1.0
+    one = np.ones((k, n))
+    d = tmp_path / "b"
+    d.mkdir()
+    np.savez(d / "series.npz", times=t, pos=pos, vel=vel, truth_obstacle_clearance_m=(4.0 - 0.1 * t)[:, None] * one,
+             ctrl_plan_episodes=300 * one, ctrl_replan_episodes=50 * one, ctrl_plan_train_wall_s=1.5 * one,
+             ctrl_replan_wall_s=0.25 * one, **{f"ctrl_leader_ref_{a}_m": ref[:, j, None] * one
+                                              for j, a in enumerate("ned")})
+    (d / "metrics.json").write_text(json.dumps({"scenario": "flock_lookalike", "world_kind": "grid", "n_drones": n,
+                                                "seed": 1, "collisions": 0, "crashed": 0, "min_distance_m": 4.2}))
+    m = write_report(d)
+    assert m["kind"] == "formation"
+    rows = _table((d / "report.md").read_text())
+    assert list(rows)[:4] == ["n_drones", "duration_s", "collisions", "min_distance_m"]
+    assert rows["formation_error_rms_m"] == "0.09428"  # sqrt((0.1333^2 + 2 * 0.0667^2) / 3) = 0.2 sqrt(2) / 3
+    assert rows["tracking_error_rms_m"] == "0.1155"  # drone 1 only: sqrt(0.2^2 / 3)
+    assert rows["min_obstacle_clearance_m"] == "3.51" and rows["planner_time_s"] == "1.75"
+    assert rows["planner_episodes"] == "350"
+    assert "consensus_time_s" not in rows
+    # the flock report's table is the one it always was
+    assert key_metrics("flock") == REQUIRED[:-2] + ("dropout", "range_m", "real_time_factor")

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fleet.trials import aggregate
+from fleet.trials import race_aggregate as aggregate
 from gcs.analysis import racing
 from gcs.cli import main as gcs_main
 

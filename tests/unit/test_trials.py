@@ -1,12 +1,15 @@
-"""fleet.trials: two tiny in-process trials (short race clock) and aggregate() on synthetic results."""
+"""fleet.trials: two tiny race trials (short race clock) in-process and on a spawn pool, the trials.jsonl
+writer, the statistics helper and race_aggregate() on synthetic results."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
 
-from fleet.trials import SAMPLE_KEYS, aggregate, run_trials
+from fleet.trials import SAMPLE_KEYS, TrialsLog, describe, run_trials
+from fleet.trials import race_aggregate as aggregate
 
 ROOT = Path(__file__).resolve().parents[2]
 TRIAL_KEYS = {"trial", "seed", "scenario", "n_drones", "overrides", "error", "mission_start_t_s", "sim_time_s",
@@ -69,3 +72,47 @@ def test_aggregate_completion_rate() -> None:
 def test_overrides_list_length_checked() -> None:
     with pytest.raises(ValueError, match="overrides"):
         run_trials(ROOT / "scenarios" / "race_single.toml", trials=2, overrides=[{}])
+
+
+WALL_KEYS = {"wall_time_s", "real_time_factor", "compute_us", "compute_cpu_us"}  # wall-clock figures
+
+
+def _sim_only(row: dict) -> dict:
+    """A row without its wall-clock figures (they vary run to run; everything else is sim-time determined)."""
+    out = {k: v for k, v in row.items() if k not in WALL_KEYS}
+    out["drones"] = [{k: v for k, v in d.items() if k not in WALL_KEYS} for d in row["drones"]]
+    out["samples"] = {k: v for k, v in row["samples"].items() if k not in WALL_KEYS}
+    return out
+
+
+def test_rows_do_not_depend_on_workers(tiny: list[dict], tmp_path: Path) -> None:
+    """The one runner: the same seeds give the same rows in-process (workers=1) and on a 2-process spawn pool,
+    and trials.jsonl holds them in trial order without their samples."""
+    ov = {"world.time_limit_s": 2.0, "fleet.duration_s": 5.0}
+    two = run_trials(ROOT / "scenarios" / "race_single.toml", trials=2, seed=5, workers=2, overrides=ov,
+                     out=tmp_path)
+    assert [_sim_only(r) for r in two] == [_sim_only(r) for r in tiny]
+    assert two[0]["obs_err_m"]["n"] > 5 and two[0]["samples"]["track_err_m"]  # compared something non-trivial
+    lines = [json.loads(x) for x in (tmp_path / "trials.jsonl").read_text().splitlines()]
+    assert [r["trial"] for r in lines] == [0, 1]
+    assert lines == [json.loads(json.dumps({k: v for k, v in r.items() if k != "samples"})) for r in two]
+
+
+def test_trials_log_appends_then_rewrites_in_trial_order(tmp_path: Path) -> None:
+    log = TrialsLog(tmp_path)
+    rows = [{"trial": 2, "seed": 7, "samples": [1.0], "traceback": "x"}, {"trial": 0, "seed": 5}]
+    for r in rows:
+        log.append(r)
+    first = [json.loads(x) for x in (tmp_path / "trials.jsonl").read_text().splitlines()]
+    assert first == [{"trial": 2, "seed": 7}, {"trial": 0, "seed": 5}]  # as they finished, without samples/traceback
+    log.finish(rows)
+    final = [json.loads(x) for x in (tmp_path / "trials.jsonl").read_text().splitlines()]
+    assert final == [{"trial": 0, "seed": 5}, {"trial": 2, "seed": 7}]
+
+
+def test_describe_fields_and_empty_input() -> None:
+    d = describe([3.0, None, 1.0, float("nan"), 2.0, 4.0], ("n", "mean", "median", "p25", "min", "max", "std"))
+    assert list(d) == ["n", "mean", "median", "p25", "min", "max", "std"]
+    assert d == {"n": 4, "mean": 2.5, "median": 2.5, "p25": 1.75, "min": 1.0, "max": 4.0,
+                 "std": pytest.approx(1.118034, abs=1e-6)}
+    assert describe([None, float("inf")], ("n", "mean", "p95")) == {"n": 0, "mean": None, "p95": None}
