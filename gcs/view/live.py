@@ -8,7 +8,8 @@ Subscribes (one Zenoh session in a GCS slot, like `gcs status`) to
 - swarm/<fleet>/drone/*/stats, queried once a second: the per-link delivered counters; a link
   counts as delivered in the last second when its counter grew since the previous query.
 Frames are drained every VIEW_PERIOD_S of wall time and logged as one batch per entity type
-(gcs.view.rrd), so 50 drones at 50 Hz are a few calls per tenth of a second. The viewer is a separate
+(gcs.view.rrd): 50 drones at the 50 Hz truth rate are about ten calls per half second (the view lags
+the simulation by up to that much); the time series are sampled at 10 Hz of sim time. The viewer is a separate
 `rerun` process (native window, or gRPC proxy + web viewer bound to 127.0.0.1), so its rendering never
 competes with this process's Python.
 """
@@ -34,7 +35,8 @@ import numpy as np
 from gcs.view import ViewUnavailable, require_rerun, rrd
 from gcs.view.scene import Scene, ring_centres_from_world
 
-VIEW_PERIOD_S = 0.1  # wall seconds between batches
+VIEW_PERIOD_S = 0.5  # wall seconds between batches: each costs ~10 send_columns calls, whatever its length
+METRIC_PERIOD_S = 0.1  # sim seconds between time-series samples (lambda2 and min distance loop over samples)
 LINK_PERIOD_S = 1.0  # stats query period: "delivered in the last second"
 DEFAULT_GRPC_PORT = 9876
 DEFAULT_WEB_PORT = 9090
@@ -246,7 +248,7 @@ class LiveView:
             if scene.kind == "generic":
                 scene.kind = kind_of_world(frames[0].world)
             ring_centres_from_world(frames[0].world, scene)
-            rec.send_blueprint(rrd.blueprint(scene))
+            rec.send_blueprint(rrd.blueprint(scene, rrd.eye_for(frames[-1].pos_ned_m)))
             rrd.log_static(rec, scene)
             self._static_done = True
         t = np.array([f.t_s for f in frames])
@@ -262,8 +264,9 @@ class LiveView:
         if "next_ring" in world:
             rrd.log_next_rings(rec, t, world["next_ring"], scene)
         self._log_blocks(t[-1:])
-        for name, v in rrd.metric_series(t, pos, vel, world, scene).items():
-            rrd.log_series(rec, name, t, v)
+        m = np.flatnonzero(np.diff(np.floor(t / METRIC_PERIOD_S), prepend=-1.0) > 0)  # <= 10 samples per sim s
+        for name, v in rrd.metric_series(t[m], pos[m], vel[m], {k: a[m] for k, a in world.items()}, scene).items():
+            rrd.log_series(rec, name, t[m], v)
         self._log_trails(t, pos)
         self._log_crashes(t, pos, crashed)
         with self._links_lock:
@@ -352,7 +355,8 @@ def run_live(fleet: str, n: int | None, base_port: int, scene: Scene, web: bool 
                 live.poll()
                 if not warned and live.frames == 0 and time.monotonic() - t0 > 10.0:
                     say(f"view: no frames from the simulator on swarm/{fleet}/sim/view after 10 s - is `sitl run` "
-                        f"running with --fleet {fleet} --base-port {base_port} (and without --no-truth)?")
+                        f"running with --fleet {fleet} --base-port {base_port}, without --no-truth, its clock "
+                        "not held?")
                     warned = True
         except KeyboardInterrupt:
             pass

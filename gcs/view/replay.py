@@ -52,9 +52,9 @@ def log_run(rec: Any, run_dir: str | Path) -> Scene:
     scenario = run.meta.get("scenario_file") or run.scenario
     scene = scene_from_scenario(scenario, run.n_drones, run.meta.get("seed"), kind=run.kind)
     scene = ring_centres_from_world(full["world"], scene)
-    rec.send_blueprint(rrd.blueprint(scene))
-    rrd.log_static(rec, scene)
     t, pos = full["times"], full["pos"]
+    rec.send_blueprint(rrd.blueprint(scene, rrd.eye_for(pos[len(pos) // 2:])))
+    rrd.log_static(rec, scene)
     rrd.log_drones(rec, t, pos, full["quat"], full["mode"], full["armed"], full["crashed"])
     trail_t = np.arange(t[0], t[-1] + 1e-9, rrd.TRAIL_EVERY_S) if len(t) else np.zeros(0)
     rrd.log_trails(rec, trail_t, [rrd.trail_strips(t, pos, tt) for tt in trail_t])

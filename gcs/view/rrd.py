@@ -90,10 +90,30 @@ def drone_classes(pos_ned_m: np.ndarray, mode: np.ndarray, armed: np.ndarray, cr
     return cls
 
 
-def blueprint(scene: Scene) -> Any:
-    """3-D view beside the time series and the event log."""
+def eye_for(pos_ned_m: np.ndarray) -> tuple[np.ndarray, float]:
+    """(look target, distance) framing positions (..., 3): their median and spread, at least 20 m away."""
+    p = np.asarray(pos_ned_m, float).reshape(-1, 3)
+    p = p[np.isfinite(p).all(axis=1)]
+    if not len(p):
+        return np.zeros(3), 30.0
+    centre = np.median(p, axis=0)
+    spread = float(np.percentile(np.linalg.norm(p - centre, axis=1), 90))
+    return centre, max(20.0, 2.5 * spread)
+
+
+def blueprint(scene: Scene, eye: tuple[np.ndarray, float] | None = None) -> Any:
+    """3-D view beside the time series and the event log; eye = (look target, distance) from eye_for,
+    seen from the south-west and above (a flock's camera follows the leader)."""
     require_rerun()
     import rerun.blueprint as rrb
+
+    controls = None
+    if eye is not None:
+        target, dist = np.asarray(eye[0], float), float(eye[1])
+        position = target + dist * np.array([-0.6, -0.45, -0.65])  # NED: south, west, up
+        controls = rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=position, look_target=target,
+                                     eye_up=(0.0, 0.0, -1.0),
+                                     tracking_entity=E_LEADER if scene.kind == "flock" else None)
 
     plots = [rrb.TimeSeriesView(origin="plots/min_distance_m", name="min distance (m)")]
     if scene.kind == "flock":
@@ -106,7 +126,7 @@ def blueprint(scene: Scene) -> Any:
     else:
         plots += [rrb.TimeSeriesView(origin="plots", name="time series")]
     return rrb.Blueprint(
-        rrb.Horizontal(rrb.Spatial3DView(origin="world", name="swarm (NED, up = -z)"),
+        rrb.Horizontal(rrb.Spatial3DView(origin="world", name="swarm (NED, up = -z)", eye_controls=controls),
                        rrb.Vertical(*plots, rrb.TextLogView(origin=E_EVENTS, name="events")),
                        column_shares=[3, 2]),
         collapse_panels=True)
@@ -118,7 +138,8 @@ def log_static(rec: Any, scene: Scene) -> None:
     rec.log("world", rr.ViewCoordinates.FRD, static=True)
     rec.log(E_DRONES, rr.AnnotationContext([rr.ClassDescription(info=rr.AnnotationInfo(id=i, label=lb, color=c))
                                             for i, lb, c in _MODE_CLASSES]), static=True)
-    rec.log(E_BODIES, rr.Boxes3D.from_fields(half_sizes=[BODY_HALF_SIZE_M], fill_mode="solid"), static=True)
+    rec.log(E_BODIES, rr.Boxes3D.from_fields(half_sizes=[BODY_HALF_SIZE_M], fill_mode="solid", show_labels=False),
+            static=True)  # labels (drone id) and class (mode) on hover: 50 of them would cover the view
     if scene.ring_centres_ned_m is not None and len(scene.ring_centres_ned_m):
         rec.log(E_RINGS, rr.LineStrips3D(ring_outlines(scene), colors=[(150, 150, 150)], radii=[0.05],
                                          labels=[str(k + 1) for k in range(len(scene.ring_centres_ned_m))]),
