@@ -176,6 +176,76 @@ def flocking_metrics(times: np.ndarray, pos: np.ndarray, vel: np.ndarray, leader
     return out
 
 
+def batch_flock_metrics(res: Any, tail_s: float = 20.0, d_max_m: float | None = None) -> dict[str, Any]:
+    """bench/bench_flock.py's figures (issue 5; definitions in its docstring) from a fleet.batch BatchResult,
+    times relative to the mission start. Some names mean other windows than `flocking_metrics`' (the
+    report's): mean_nn_distance_m and order here average the last tail_s seconds, kcf_error_final_m
+    averages every drone's estimate. d_max_m: default res.extra["d_max_m"], else 60 m."""
+    t = res.times - res.mission_start_t_s
+    pos, vel = res.pos, res.vel
+    leader = res.world_truth["leader_state"]
+    d_max = float(d_max_m if d_max_m is not None else res.extra.get("d_max_m", 60.0))
+    n = pos.shape[1]
+    verr = np.linalg.norm(vel - leader[:, None, 3:6], axis=2)  # (k, n)
+    vmax = verr.max(axis=1)
+    d = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=3)
+    iu = np.triu_indices(n, 1)
+    dd = d.copy()
+    dd[:, np.arange(n), np.arange(n)] = np.inf
+    nn = dd.min(axis=2)  # (k, n)
+    tail = t >= t[-1] - tail_s
+    sp = np.linalg.norm(vel, axis=2)
+    unit = vel / np.where(sp > 1e-9, sp, 1.0)[..., None]
+    cos = np.einsum("kid,kjd->kij", unit, unit)[:, iu[0], iu[1]]
+    nbr = d[:, iu[0], iu[1]] < d_max
+    order = float(cos[tail][nbr[tail]].mean()) if nbr[tail].any() else float("nan")
+    qhat = np.stack([res.ctrl_metrics[f"kcf_q_hat_{a}_m"] for a in "ned"], axis=-1)  # (k, n, 3)
+    kcf_err = np.linalg.norm(qhat - leader[:, None, :3], axis=2)
+    phat = np.stack([res.ctrl_metrics[f"kcf_p_hat_{a}_mps"] for a in "ned"], axis=-1)
+    kcf_verr = np.linalg.norm(phat - leader[:, None, 3:6], axis=2)
+    lam = lambda2_series(pos, d_max)
+    steady = t >= 20.0
+    vmean = vel.mean(axis=1)  # (k, 3)
+    common = np.linalg.norm(vmean - leader[:, 3:6], axis=1)
+    spread = np.linalg.norm(vel - vmean[:, None, :], axis=2).max(axis=1)
+    att = res.extra.get("att_err_rad")
+    out: dict[str, Any] = {
+        "n_drones": n,
+        "duration_s": res.duration_s,
+        "ATT_CTRL": res.extra.get("ATT_CTRL"),
+        "collisions": int(res.sim_metrics["collisions"]),
+        "crashed": int(res.sim_metrics["crashed"]),
+        "min_distance_m": float(res.sim_metrics["min_distance_m"]),
+        "min_distance_sampled_m": float(d[:, iu[0], iu[1]].min()),
+        "mean_nn_distance_m": float(nn[tail].mean()),
+        "consensus_time_s": consensus_time(t, vmax, CONSENSUS_TOL_MPS, t0=0.0),
+        "consensus_time_mean_s": consensus_time(t, verr.mean(axis=1), CONSENSUS_TOL_MPS, t0=0.0),
+        "consensus_time_1mps_s": consensus_time(t, vmax, 1.0, t0=0.0),
+        "velocity_error_final_mps": float(verr[-1].mean()),
+        "velocity_error_final_max_mps": float(vmax[-1]),
+        "velocity_error_mean_tail_mps": float(verr[tail].mean()),
+        "kcf_error_final_m": float(np.nanmean(kcf_err[-1])),
+        "kcf_error_tail_mean_m": float(np.nanmean(kcf_err[tail])),
+        "kcf_vel_error_final_mps": float(np.nanmean(kcf_verr[-1])),
+        "order": order,
+        "algebraic_connectivity_min": float(lam.min()),
+        "centroid_leader_offset_final_m": float(np.linalg.norm(pos[-1].mean(axis=0) - leader[-1, :3])),
+        "u_norm_mean_tail_mps2": float(np.nanmean(res.ctrl_metrics["u_norm_mps2"][tail])),
+        # where the velocity error comes from, after the gathering transient (t >= 20 s): the flock's
+        # common error against the leader vs the spread inside the flock, and the KCF's own error
+        "consensus_fraction_after_20s": float(np.mean(vmax[steady] < CONSENSUS_TOL_MPS)) if steady.any() else None,
+        "velocity_error_common_after_20s_mps": float(np.mean(common[steady])) if steady.any() else None,
+        "velocity_spread_max_after_20s_mps": float(np.mean(spread[steady])) if steady.any() else None,
+        "kcf_vel_error_after_20s_mps": float(np.nanmean(kcf_verr[steady])) if steady.any() else None,
+        "delivery_ratio": res.delivery_ratio,
+        "wall_time_s": round(res.wall_time_s, 1),
+    }
+    if att is not None and len(att):
+        out["att_rms_rad"] = float(np.sqrt(np.mean(np.asarray(att) ** 2)))
+        out["att_rms_tail_rad"] = float(np.sqrt(np.mean(np.asarray(att)[tail[: len(att)]] ** 2)))
+    return out
+
+
 # ---- the `gcs report` analyser -------------------------------------------------------------
 
 

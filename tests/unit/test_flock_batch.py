@@ -4,38 +4,45 @@
 mean_i ||v_i - v_leader|| < 0.8 m/s over the last 5 s (true states, world_truth leader), neighbour
 velocity order > 0.9, KCF position error < 1 m. The strict 0.5 m/s all-drone consensus is measured
 by bench/bench_flock.py (docs/flocking.md), not asserted here: with the leader sensor's R = 0.5 I the
-max over drones keeps crossing 0.5 m/s (noise floor).
+max over drones keeps crossing 0.5 m/s (noise floor). The metrics are bench_flock's, from the library
+(gcs.analysis.flocking.batch_flock_metrics).
 """
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT / "bench"))
+from fleet.batch import BatchRunner, apply_overrides
+from fleet.scenario import load_scenario
+from gcs.analysis.flocking import batch_flock_metrics
 
-from bench_flock import flock_metrics, run_flock  # noqa: E402
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
 def flock8() -> tuple:
-    res = run_flock(ROOT / "scenarios" / "flock8.toml", n_drones=8, duration_s=20.0, seed=1)
-    return res, flock_metrics(res, tail_s=5.0)
+    sc, runner = apply_overrides(load_scenario(ROOT / "scenarios" / "flock8.toml"), None)
+    br = BatchRunner(sc, 8, 1, runner, 10.0, 0.1)  # bench_flock's run: run_batch's phases, seed 1
+    br.takeoff()
+    br.start_mission()
+    t0 = br.run_mission(20.0)
+    res = br.result(20.0, t0, 1.0)
+    att = [int(br.sim.autopilot.params[i]["ATT_CTRL"]) for i in range(8)]
+    return res, batch_flock_metrics(res, tail_s=5.0, d_max_m=float(sc.controller.params["d_max_m"])), att, br
 
 
 def test_no_collisions(flock8: tuple) -> None:
-    res, m = flock8
-    assert m["ATT_CTRL"] == 1  # BELBIC (the scenario default) really ran
+    res, m, att, br = flock8
+    assert att == [1] * 8 and 1 in br.sim.autopilot.att_ctrls  # BELBIC (the scenario default) really ran
     assert m["collisions"] == 0 and m["crashed"] == 0
     assert m["min_distance_m"] > 1.0
 
 
 def test_velocity_consensus(flock8: tuple) -> None:
-    res, m = flock8
+    res, m, _, _ = flock8
     t = res.times - res.mission_start_t_s
     verr = np.linalg.norm(res.vel - res.world_truth["leader_state"][:, None, 3:6], axis=2)
     assert verr[t >= t[-1] - 5.0].mean() < 0.8, m
