@@ -172,10 +172,10 @@ def run_sitl_trials(scenario: Path, args: Any, out: Path, overrides: dict[str, A
 
     Only fleet.dropout of the overrides applies (the SITL path has no generic override).
     """
-    from fleet.batch import _as_scenario
+    from fleet.scenario import load_scenario
     from gcs.demo import DemoOptions, run_demo
 
-    mission = _demo_mission(_as_scenario(scenario).world.kind)
+    mission = _demo_mission(load_scenario(scenario).world.kind)
     log = TrialsLog(out)
     rows: list[dict[str, Any]] = []
     for k in range(args.trials):
