@@ -334,6 +334,7 @@ def run_live(fleet: str, n: int | None, base_port: int, scene: Scene, web: bool 
         raise ViewUnavailable(f"cannot open a Zenoh session for base port {base_port} (all GCS slots busy?)")
     viewer = None
     live = None
+    rec = None
     try:
         viewer = open_viewer(web, grpc_port, web_port, log_path=log_path, say=say)
         rec = rrd.new_recording(recording_id=f"live-{fleet}-{int(time.time())}")
@@ -360,11 +361,14 @@ def run_live(fleet: str, n: int | None, base_port: int, scene: Scene, web: bool 
                     warned = True
         except KeyboardInterrupt:
             pass
-        rec.flush()
         return live.frames
     finally:
         if live is not None:
             live.close()
+        if rec is not None:  # flushed to the viewer and the file before the viewer goes
+            with contextlib.suppress(Exception):
+                rec.flush()
+                rec.disconnect()
         with contextlib.suppress(Exception):
             session.close()
         if viewer is not None and viewer.web:
