@@ -4,8 +4,8 @@ An `Agent` holds what a companion decides on sim time, apart from sockets: when 
 is due (the 20 ms sim-time grid the lockstep barrier also uses), how a controller's setpoint is
 validated and clipped into what SET_ATTITUDE_TARGET carries (float32 fields), when the bus
 publish is due (a sim-time rate limiter), when a mission starts (at once or at a scheduled sim
-time) and PX4's OFFBOARD entry rule (request OFFBOARD only after setpoints have streamed for
-COM_OF_STRM_T, retry every MODE_RETRY_S of sim time). The host (fleet/host.py) turns its
+time) and the OFFBOARD entry rule (request OFFBOARD only after setpoints have streamed for
+max(COM_OF_STRM_T, OFFBOARD_STREAM_MIN_S), retry every MODE_RETRY_S of sim time). The host (fleet/host.py) turns its
 decisions into MAVLink and Zenoh; the batch runner (fleet/batch.py) into autopilot calls.
 """
 
@@ -23,6 +23,7 @@ from fleet.bus.bus import RateLimiter
 from fleet.controllers.base import Controller, Observation, Setpoint, TrajectorySetpoint
 
 MODE_RETRY_S = 0.5  # sim seconds between OFFBOARD requests while a mission waits for it
+OFFBOARD_STREAM_MIN_S = 0.3  # a companion streams setpoints this long before it asks for OFFBOARD
 _EPS = 1e-6
 TYPE_MASK_IGNORE_RATES = 1 | 2 | 4  # SET_ATTITUDE_TARGET: body roll/pitch/yaw rates ignored
 
@@ -115,7 +116,9 @@ class Agent:
         self.controller = controller
         self.period_s = 1.0 / control_rate_hz
         self.bus_rate = RateLimiter(bus_rate_hz)
-        self.offboard_stream_s = offboard_stream_s
+        # the companion's own rule: stream OFFBOARD_STREAM_MIN_S before asking (PX4's guidance; PX4 itself,
+        # and our default COM_OF_STRM_T = 0, accept one setpoint), longer if the vehicle asks for more
+        self.offboard_stream_s = max(float(offboard_stream_s), OFFBOARD_STREAM_MIN_S)
         self.next_tick_t_s = -1.0
         self.ticks = 0
         self.late_ticks = 0
@@ -198,7 +201,7 @@ class Agent:
         self._pending_mission = None
 
     def offboard_request_due(self, t_s: float, armed: bool, offboard: bool) -> bool:
-        """PX4's entry rule: OFFBOARD is asked for only after setpoints streamed for COM_OF_STRM_T,
+        """OFFBOARD is asked for only after setpoints streamed for max(COM_OF_STRM_T, OFFBOARD_STREAM_MIN_S),
         and again every MODE_RETRY_S of sim time until the drone is in it."""
         if not (self.mission_active and armed and not offboard):
             return False

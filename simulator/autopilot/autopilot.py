@@ -48,7 +48,8 @@ SEV_CRITICAL, SEV_WARNING, SEV_NOTICE, SEV_INFO = 2, 4, 5, 6
 PARAM_DEFS = [
     ParamDef("ATT_CTRL", 0, 0, 9, is_int=True, doc="attitude controller: 0 pid, 1 belbic, 2 eso"),
     ParamDef("COM_OF_LOSS_T", 0.5, 0.05, 60.0, doc="offboard setpoint loss timeout (s)"),
-    ParamDef("COM_OF_STRM_T", 0.3, 0.0, 10.0, doc="setpoints must stream this long before OFFBOARD (s)"),
+    ParamDef("COM_OF_STRM_T", 0.0, 0.0, 10.0,
+             doc="setpoints must stream this long before OFFBOARD (s); 0: one within COM_OF_LOSS_T, as PX4"),
     ParamDef("COM_OBL_HOLD_T", 3.0, 0.0, 600.0, doc="after offboard loss: hold this long, then land (s)"),
     ParamDef("COM_DISARM_LAND", 2.0, 0.0, 60.0, doc="auto-disarm this long after landing (s)"),
     ParamDef("COM_DISARM_PRFLT", 10.0, 0.0, 600.0, doc="auto-disarm if armed on ground without takeoff (s)"),

@@ -4,9 +4,9 @@ start_mission, mission_progress to the end), then Offboard (set_velocity_ned + s
 stop) and Action (goto_location, land). One simulator for the module, twice real time; the tests run in
 order and each leaves the drone where the next one starts.
 
-`sitl run --param COM_OF_STRM_T=0`: MAVSDK's Offboard.start() switches mode right after the first
-setpoint, which PX4 accepts (it only needs a recent setpoint); our default asks for 0.3 s of stream
-first (docs/mavlink.md "Stock clients").
+Default parameters: MAVSDK's Offboard.start() switches mode right after the first setpoint, which
+PX4 accepts (it only needs a recent setpoint) and so do we (COM_OF_STRM_T = 0, docs/mavlink.md
+"Stock clients").
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ def drone(tmp_path_factory):
     sdk = None
     try:
         p = procs.start("sitl", "-m", "simulator.cli", "run", "--drones", "1", "--base-port", str(base), "--no-truth",
-                        "--speed", "2", "--param", "COM_OF_STRM_T=0")
+                        "--speed", "2")
         procs.wait_log(p, "sitl:", 30)
         sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
         sdk.add_any_connection(f"udpout://127.0.0.1:{base}")  # our endpoint answers whoever sends it a frame

@@ -54,7 +54,8 @@ def test_arming_checks_and_takeoff_needs_arming():
 def test_offboard_needs_a_setpoint_stream_first():
     s = airborne()
     ap = s.autopilot
-    assert ap.set_mode(0, 6, 0).result == MavResult.TEMPORARILY_REJECTED
+    assert ap.set_mode(0, 6, 0).result == MavResult.TEMPORARILY_REJECTED  # no setpoint at all (PX4 too)
+    ap.set_param(0, "COM_OF_STRM_T", 0.3)  # our stricter option: a 0.3 s stream first
     stream(s, 0.1)
     assert ap.set_mode(0, 6, 0).result == MavResult.TEMPORARILY_REJECTED  # streamed 0.1 s < COM_OF_STRM_T
     stream(s, 0.4)

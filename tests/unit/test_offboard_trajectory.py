@@ -151,6 +151,7 @@ def test_offboard_entry_needs_a_trajectory_stream():
     s = airborne()
     ap = s.autopilot
     assert ap.set_mode(0, MainMode.OFFBOARD, 0).result == MavResult.TEMPORARILY_REJECTED
+    ap.set_param(0, "COM_OF_STRM_T", 0.3)
     assert ap.set_position_target(0, s.t_s, N3, (0, 0, 0), N3, NAN, NAN).ok
     s.run_for(0.1)
     assert ap.set_mode(0, MainMode.OFFBOARD, 0).result == MavResult.TEMPORARILY_REJECTED  # < COM_OF_STRM_T
