@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from simulator.autopilot.api import LandedState, VehicleSnapshot
+from simulator.autopilot.api import LandedState, SnapshotRows, VehicleSnapshot
 from simulator.autopilot.params import ParamDef, ParamStore
 from simulator.mavlink.endpoint import expand_output
 from simulator.mavlink.framing import Encoder, FrameFilter, Parser
@@ -29,21 +29,21 @@ def snap(i: int = 0) -> VehicleSnapshot:
     )
 
 
-class _Snaps(list):
-    """Snapshots plus the setpoint-echo columns (Autopilot.target_rows' layout: a drone flying a
-    velocity setpoint with a yaw), so the POSITION_TARGET_* / ATTITUDE_TARGET builders have data."""
-
-    def targets(self) -> dict[str, np.ndarray]:
-        nan3 = np.full((1, 3), np.nan)
-        return {"pos_ctl": np.array([True]), "pos": nan3, "vel": np.array([[1.0, -2.0, 0.5]]), "acc": nan3,
-                "yaw": np.array([0.5]), "yaw_rate": np.array([np.nan]),
-                "q_wxyz": np.array([[math.cos(0.25), 0.0, 0.0, math.sin(0.25)]]), "rates_radps": np.zeros((1, 3)),
-                "thrust_01": np.array([0.55]), "att_type_mask": np.array([7])}
+def _targets() -> dict[str, np.ndarray]:
+    """Setpoint-echo columns in Autopilot.target_rows' layout (a drone flying a velocity setpoint with a
+    yaw), so the POSITION_TARGET_* / ATTITUDE_TARGET builders have data."""
+    nan3 = np.full((1, 3), np.nan)
+    return {"pos_ctl": np.array([True]), "pos": nan3, "vel": np.array([[1.0, -2.0, 0.5]]), "acc": nan3,
+            "yaw": np.array([0.5]), "yaw_rate": np.array([np.nan]),
+            "q_wxyz": np.array([[math.cos(0.25), 0.0, 0.0, math.sin(0.25)]]), "rates_radps": np.zeros((1, 3)),
+            "thrust_01": np.array([0.55]), "att_type_mask": np.array([7])}
 
 
 def batch() -> StateBatch:
     std = np.zeros((1, 6))
-    return StateBatch(1.5, np.array([0]), _Snaps([snap()]), SensorModel(1), std, Origin(47.0, 8.0, 400.0), 1.7e9)
+    rows = SnapshotRows.from_snapshots([snap()])
+    rows.targets = _targets
+    return StateBatch(1.5, np.array([0]), rows, SensorModel(1), std, Origin(47.0, 8.0, 400.0), 1.7e9)
 
 
 @pytest.mark.parametrize("msg_id", sorted(STATE_BUILDERS))
