@@ -370,12 +370,8 @@ class Autopilot:
         if reason:
             self.rejected_setpoints[i] += 1
             return denied(reason)
-        t = self.t_s
-        if t - self.sp_rx_t_s[i] > self.params[i]["COM_OF_LOSS_T"]:
-            self.sp_stream_start_t_s[i] = t
-        self.sp_rx_t_s[i] = t
+        self._note_setpoint(i, SP_KIND_ATTITUDE)
         self.sp_mask[i] = type_mask
-        self.sp_kind[i] = SP_KIND_ATTITUDE
         if q is not None:
             row = self.sp_q[i]
             row[0], row[1], row[2], row[3] = q
@@ -420,11 +416,8 @@ class Autopilot:
         ok = ~bad
         np.add.at(self.rejected_setpoints, idx[bad], 1)
         i_ok = idx[ok]
-        restart = self.t_s - self.sp_rx_t_s[i_ok] > self.p.per_drone("COM_OF_LOSS_T")[i_ok]
-        self.sp_stream_start_t_s[i_ok[restart]] = self.t_s
-        self.sp_rx_t_s[i_ok] = self.t_s
+        self._note_setpoints(i_ok, SP_KIND_ATTITUDE)
         self.sp_mask[i_ok] = mask[ok]
-        self.sp_kind[i_ok] = SP_KIND_ATTITUDE
         sel = ok & use_att
         self.sp_q[idx[sel]] = qn[sel]
         self.sp_rates[i_ok] = np.where(np.isfinite(rates[ok]), rates[ok], 0.0)
@@ -455,11 +448,7 @@ class Autopilot:
         if reason:
             self.rejected_setpoints[i] += 1
             return denied(reason)
-        t = self.t_s
-        if t - self.sp_rx_t_s[i] > self.params[i]["COM_OF_LOSS_T"]:
-            self.sp_stream_start_t_s[i] = t
-        self.sp_rx_t_s[i] = t
-        self.sp_kind[i] = SP_KIND_TRAJECTORY
+        self._note_setpoint(i, SP_KIND_TRAJECTORY)
         self.sp_pos[i] = vals[0:3]
         self.sp_vel[i] = vals[3:6]
         self.sp_acc[i] = vals[6:9]
@@ -490,10 +479,7 @@ class Autopilot:
         ok = _trajectory_ok_rows(vals)
         np.add.at(self.rejected_setpoints, idx[~ok], 1)
         i_ok = idx[ok]
-        restart = self.t_s - self.sp_rx_t_s[i_ok] > self.p.per_drone("COM_OF_LOSS_T")[i_ok]
-        self.sp_stream_start_t_s[i_ok[restart]] = self.t_s
-        self.sp_rx_t_s[i_ok] = self.t_s
-        self.sp_kind[i_ok] = SP_KIND_TRAJECTORY
+        self._note_setpoints(i_ok, SP_KIND_TRAJECTORY)
         v = vals[ok]
         self.sp_pos[i_ok] = v[:, 0:3]
         self.sp_vel[i_ok] = v[:, 3:6]
@@ -501,6 +487,22 @@ class Autopilot:
         self.sp_yaw[i_ok] = v[:, 9]
         self.sp_yaw_rate[i_ok] = v[:, 10]
         return np.where(ok, int(MavResult.ACCEPTED), int(MavResult.DENIED)).astype(np.int64)
+
+    def _note_setpoint(self, i: int, kind: int) -> None:
+        """Streaming bookkeeping of an accepted setpoint of either kind (one OFFBOARD entry and loss
+        rule for both): a stream (re)starts after a gap > COM_OF_LOSS_T; the kind becomes sp_kind[i]."""
+        t = self.t_s
+        if t - self.sp_rx_t_s[i] > self.params[i]["COM_OF_LOSS_T"]:
+            self.sp_stream_start_t_s[i] = t
+        self.sp_rx_t_s[i] = t
+        self.sp_kind[i] = kind
+
+    def _note_setpoints(self, idx: np.ndarray, kind: int) -> None:
+        """`_note_setpoint` for distinct drones idx at once (the batch runner's paths)."""
+        restart = self.t_s - self.sp_rx_t_s[idx] > self.p.per_drone("COM_OF_LOSS_T")[idx]
+        self.sp_stream_start_t_s[idx[restart]] = self.t_s
+        self.sp_rx_t_s[idx] = self.t_s
+        self.sp_kind[idx] = kind
 
     def _stream_ok(self, i: int) -> bool:
         p = self.params[i]
