@@ -66,6 +66,7 @@ COUNTER_KEYS: tuple[str, ...] = (
     "rx_datagrams", "rx_frames", "bad_crc", "parse_errors", "unknown_msgid", "wrong_target",
     "unsigned_rejected", "bad_signature", "rejected_setpoints", "rejected_commands", "rejected_params",
     "unhandled", "handler_errors", "bad_sensor", "tx_frames", "tx_errors", "encode_errors",
+    "geofence_breaches",  # the autopilot's count (Geofence.breaches), copied in by _sync_autopilot_counters
 )
 
 CAPABILITIES = (
@@ -264,7 +265,16 @@ class MavlinkEndpoints:
 
     def counters(self, i: int) -> dict[str, int]:
         """A copy of drone i's link counters (keys COUNTER_KEYS)."""
+        self._sync_autopilot_counters()
         return dict(self._drones[i].counters)
+
+    def _sync_autopilot_counters(self) -> None:
+        """Counters the autopilot keeps (geofence breaches) into each drone's counter dict, which the
+        read-only parameters (GF_BREACHES) and sim_metrics.json read."""
+        fence = getattr(self.autopilot, "geofence", None)
+        if fence is not None:
+            for d, b in zip(self._drones, fence.breaches.tolist(), strict=True):
+                d.counters["geofence_breaches"] = b
 
     def clients(self, i: int) -> list[tuple[str, int]]:
         """Addresses currently receiving drone i's telemetry (clients and outputs)."""
@@ -699,6 +709,8 @@ class MavlinkEndpoints:
             self._param_streaming.pop(d.i, None)
 
     def _emit_param(self, d: _Drone, index: int, t_s: float) -> None:
+        if d.params.names[index] == "GF_BREACHES":
+            self._sync_autopilot_counters()
         self._emit(d, d.enc.pack_raw(M.MAVLink_param_value_message, d.params.payload(index)), t_s)
 
     def _refresh_params(self, t_s: float, initial: bool = False) -> None:
@@ -712,6 +724,7 @@ class MavlinkEndpoints:
         for i in range(self.n):
             for k in range(len(STREAMS)):
                 self._recompute_interval(i, k, t_s, initial=initial)
+        self._sync_autopilot_counters()
         self._params_dirty = False
         self._last_refresh_t = t_s
 

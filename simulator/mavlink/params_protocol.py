@@ -33,6 +33,7 @@ COUNTER_PARAMS: tuple[tuple[str, str], ...] = (
     ("LNK_REJ_PARAM", "rejected_params"),
     ("LNK_TX_FRAMES", "tx_frames"),
     ("LNK_TX_ERRORS", "tx_errors"),
+    ("GF_BREACHES", "geofence_breaches"),  # geofence breaches so far (one per excursion)
 )
 COUNTER_NAMES = {name: key for name, key in COUNTER_PARAMS}
 

@@ -31,6 +31,7 @@ from simulator.autopilot.api import (  # noqa: E402
 )
 from simulator.autopilot.params import ParamDef, ParamStore  # noqa: E402
 from simulator.mavlink import PARAM_DEFS, MavlinkEndpoints  # noqa: E402
+from simulator.mavlink.params_protocol import COUNTER_PARAMS  # noqa: E402
 from simulator.sensors.noise import SensorModel  # noqa: E402
 
 PORT_BASE = int(os.environ.get("SWARM_TEST_PORT_BASE", 12000 + (os.getpid() % 400) * 20))
@@ -345,7 +346,7 @@ def test_param_protocol_round_trip(rig):
             if m.get_type() == "PARAM_VALUE":
                 count = m.param_count
                 got[m.param_index] = m
-    assert count == len(ap.params[0]) + 12 and sorted(got) == list(range(count))
+    assert count == len(ap.params[0]) + len(COUNTER_PARAMS) and sorted(got) == list(range(count))
     names = [got[k].param_id for k in range(count)]
     assert names[: len(ap.params[0])] == list(ap.params[0]) and "LNK_RX_FRAMES" in names
     int_msg = next(m for m in got.values() if m.param_id == "ATT_CTRL")

@@ -13,7 +13,7 @@ from simulator.autopilot.api import LandedState, SnapshotRows, VehicleSnapshot
 from simulator.autopilot.params import ParamDef, ParamStore
 from simulator.mavlink.endpoint import expand_output
 from simulator.mavlink.framing import Encoder, FrameFilter, Parser
-from simulator.mavlink.params_protocol import ParamTable, decode_set_value
+from simulator.mavlink.params_protocol import COUNTER_PARAMS, ParamTable, decode_set_value
 from simulator.mavlink.telemetry import MSG_CLASS, STATE_BUILDERS, Origin, StateBatch, sensor_payloads
 from simulator.sensors.noise import SensorModel
 
@@ -100,7 +100,8 @@ def test_param_int_bytewise_and_decode():
     store = ParamStore([ParamDef("A_FLOAT", 1.5, 0, 10), ParamDef("B_INT", -3, -10, 10, is_int=True)])
     t = ParamTable(store, {"rx_frames": 7})
     v, count, idx, pid, ptype = struct.unpack("<iHH16sB", t.payload(1))
-    assert (v, count, idx, ptype) == (-3, 2 + 12, 1, M.MAV_PARAM_TYPE_INT32) and pid.rstrip(b"\0") == b"B_INT"
+    assert (v, count, idx, ptype) == (-3, 2 + len(COUNTER_PARAMS), 1, M.MAV_PARAM_TYPE_INT32)
+    assert pid.rstrip(b"\0") == b"B_INT"
     f = struct.unpack("<fHH16sB", t.payload(0))
     assert f[0] == 1.5 and f[4] == M.MAV_PARAM_TYPE_REAL32
     assert struct.unpack("<i", t.payload(t.index["LNK_RX_FRAMES"])[:4])[0] == 7

@@ -9,6 +9,7 @@ MavlinkEndpoints on loopback UDP (SWARM_TEST_PORT_BASE + 14, next to test_crash_
 from __future__ import annotations
 
 import os
+import struct
 import time
 from collections.abc import Callable, Iterator
 
@@ -96,6 +97,12 @@ def test_sys_status_geofence_bits_follow_the_fence(rig):
     assert ss.onboard_control_sensors_present & FENCE
     # the other sensors are untouched by the fence bits
     assert ss.onboard_control_sensors_health & M.MAV_SYS_STATUS_SENSOR_GPS
+    # the breach counter: read-only parameter GF_BREACHES and the endpoint's counters (sim_metrics.json)
+    rig.c.mav.param_request_read_send(1, 1, b"GF_BREACHES", -1)
+    pv = rig.run_until(["PARAM_VALUE"], lambda m: m.param_id == "GF_BREACHES")
+    assert pv.param_type == M.MAV_PARAM_TYPE_INT32
+    assert int.from_bytes(struct.pack("<f", pv.param_value), "little", signed=True) == 1  # PX4 int32 bytes
+    assert rig.ep.counters(0)["geofence_breaches"] == 1
 
 
 def test_get_home_position_is_acked_then_sent(rig):
