@@ -154,7 +154,9 @@ def test_bad_type_mask_refused_counted_and_offboard_kept(drone):
         send_local(g, 0b110111111111)
         good()
         g.pump(0.025)
-    g.pump(0.3)
+    for _ in range(12):  # keep the good stream up while the last texts arrive: 0.3 s wall is 0.6 s sim
+        good()           # at --speed 2, more than COM_OF_LOSS_T (0.5 s) without a setpoint
+        g.pump(0.025)
     refusals = [t for t in g.texts[n_texts:] if t.startswith("setpoint rejected")]
     assert refusals and len(refusals) <= 2, refusals  # rate-limited: at most one per sim second
     assert g.mode_name() == "OFFBOARD"
