@@ -2,14 +2,40 @@
 
 - Everything under tests/integration is marked `integration` (real processes and sockets), so
   `pytest -m "not integration"` is the fast path of pure tests.
-- With pytest-xdist (`-n 2 --dist loadgroup`, pyproject addopts) every integration test runs on
-  one worker, one after another, as without xdist (their processes, ports and CPU share stay as
-  they were designed), while the unit tests run beside them on the other worker.
+- pytest-xdist runs two workers (`-n 2 --dist loadgroup`, pyproject addopts). The integration tests
+  form two groups, each run one test after another on one worker: "sitl" (lockstep fleets, CPU-bound
+  or timing-sensitive: RTF checks, floods, kills) and "sitl_light" (one simulator with 1-2 drones
+  and a client, mostly waiting on sim events); the unit tests fill the workers around them.
+- Each worker gets its own port blocks: SWARM_TEST_PORT_BASE (MAVLink UDP) and
+  SWARM_ZENOH_BASE_PORT (Zenoh TCP), from the values you set (default: from the session's pid,
+  so two test runs on one machine differ) plus a per-worker offset, so the two workers never share
+  a port. Every fixture and test reads these two variables first.
 """
 
 from __future__ import annotations
 
+import os
+
 import pytest
+
+# integration modules that run beside the "sitl" group (light: one small simulator, event waits)
+LIGHT_MODULES = frozenset({
+    "test_offboard_position.py", "test_mission_sitl.py", "test_gcs_plan.py", "test_stock_mavsdk.py",
+    "test_stock_mavproxy.py", "test_view.py", "test_sitl_flight.py",
+})
+_MAV_BLOCK, _ZENOH_BLOCK = 1200, 2400  # per worker; a test uses < 200 UDP and < 2100 TCP ports of its block
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    worker = os.environ.get("PYTEST_XDIST_WORKER")  # "gw0", "gw1" in an xdist worker
+    if not worker:
+        return
+    k = int(worker.removeprefix("gw"))
+    session = os.getppid() % 4  # the controller's pid: another run on this machine likely differs
+    mav = int(os.environ.get("SWARM_TEST_PORT_BASE", 20000 + session * 2 * _MAV_BLOCK))
+    zen = int(os.environ.get("SWARM_ZENOH_BASE_PORT", 10000 + session * 2 * _ZENOH_BLOCK))
+    os.environ["SWARM_TEST_PORT_BASE"] = str(mav + k * _MAV_BLOCK)
+    os.environ["SWARM_ZENOH_BASE_PORT"] = str(zen + k * _ZENOH_BLOCK)
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -17,4 +43,5 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         if "integration" in item.path.parts:
             item.add_marker(pytest.mark.integration)
         if item.get_closest_marker("integration") is not None:
-            item.add_marker(pytest.mark.xdist_group("sitl"))
+            group = "sitl_light" if item.path.name in LIGHT_MODULES else "sitl"
+            item.add_marker(pytest.mark.xdist_group(group))

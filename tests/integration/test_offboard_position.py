@@ -58,7 +58,7 @@ def base_port_module():
     import os
 
     from tests.integration.conftest import _free_udp
-    base = 21000 + (os.getpid() % 100) * 70
+    base = int(os.environ.get("SWARM_TEST_PORT_BASE", 20000 + (os.getpid() % 100) * 100)) + 79
     for _ in range(20):
         if all(_free_udp(base + k) for k in range(4)):
             return base
