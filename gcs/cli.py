@@ -603,18 +603,22 @@ def cmd_view(args: argparse.Namespace) -> int:
     from gcs.view import ViewUnavailable
 
     con = _console()
+
+    def say(text: str) -> None:  # one line per message, however narrow the console: a URL stays whole
+        con.print(text, soft_wrap=True)
+
     try:
         if args.run_dir is not None:
             from gcs.view.replay import view_run
 
-            view_run(args.run_dir, args.web, args.grpc_port, args.web_port, say=con.print)
+            view_run(args.run_dir, args.web, args.grpc_port, args.web_port, say=say)
             return 0
         from gcs.view.live import run_live
         from gcs.view.scene import scene_from_scenario
 
         scene = scene_from_scenario(args.scenario, args.drones)
         frames = run_live(args.fleet, args.drones, args.base_port, scene, web=args.web, grpc_port=args.grpc_port,
-                          web_port=args.web_port, save=args.save, duration_s=args.duration, say=con.print)
+                          web_port=args.web_port, save=args.save, duration_s=args.duration, say=say)
     except ViewUnavailable as exc:
         _err(f"view: {exc}")
         return 1

@@ -449,7 +449,7 @@ class Demo:
         deadline = time.monotonic() + 20.0
         while time.monotonic() < deadline and self.viewer.alive():
             lines = [ln for ln in self.viewer.tail(20).splitlines() if ln.startswith("view:")]
-            if any("Ctrl-C" in ln for ln in lines):
+            if any("Ctrl-C to stop" in ln for ln in lines):
                 for ln in lines:
                     self.console.print(f"demo: {ln}")
                 return
