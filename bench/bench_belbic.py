@@ -23,9 +23,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fleet.control.accel_to_attitude import euler_zyx_to_quat_wxyz, quat_wxyz_to_euler_zyx  # noqa: E402
-from simulator.autopilot.modes import FlightMode  # noqa: E402
-from simulator.sim import Simulation  # noqa: E402
+from fleet.control.accel_to_attitude import euler_zyx_to_quat_wxyz, quat_wxyz_to_euler_zyx
+from simulator.autopilot.modes import FlightMode
+from simulator.sim import Simulation
 
 STEPS = {"roll": (0, 0.2), "pitch": (1, 0.2), "yaw": (2, 0.5)}
 

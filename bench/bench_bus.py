@@ -38,12 +38,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fleet.bus import NeighbourBus, ZenohConfig, drone_slot  # noqa: E402
-from fleet.bus.codec import decode_state, encode_state, state_key  # noqa: E402
-from fleet.bus.host_receiver import HostReceiver  # noqa: E402
-from fleet.bus.link_emulation import GilbertElliott, LinkParams  # noqa: E402
-from fleet.bus.receiver import BusReceiver  # noqa: E402
-from fleet.bus.truth import encode_truth  # noqa: E402
+from fleet.bus import NeighbourBus, ZenohConfig, drone_slot
+from fleet.bus.codec import decode_state, encode_state, state_key
+from fleet.bus.host_receiver import HostReceiver
+from fleet.bus.link_emulation import GilbertElliott, LinkParams
+from fleet.bus.receiver import BusReceiver
+from fleet.bus.truth import encode_truth
 
 FLEET = "bench"
 RATES_HZ = [20.0, 200.0, 1000.0, 5000.0, 0.0]  # 0 = as fast as possible

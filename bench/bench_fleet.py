@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_sitl import clients, cpu_s, gcs, pump, start, stop  # noqa: E402
+from bench_sitl import clients, cpu_s, gcs, pump, start, stop
 
 
 def rss_mb(pid: int) -> float:

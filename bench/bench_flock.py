@@ -35,9 +35,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fleet.batch import BatchResult, BatchRunner, _as_scenario, apply_overrides  # noqa: E402
-from fleet.gc_quiet import quiet_gc  # noqa: E402
-from gcs.analysis import flocking as fl  # noqa: E402 - the flock metrics live in the library
+from fleet.batch import BatchResult, BatchRunner, _as_scenario, apply_overrides
+from fleet.gc_quiet import quiet_gc
+from gcs.analysis import flocking as fl  # the flock metrics live in the library
 
 SCENARIO = Path(__file__).resolve().parents[1] / "scenarios" / "flock50.toml"
 

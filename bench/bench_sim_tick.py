@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_sitl import cpu_s, stop  # noqa: E402
+from bench_sitl import cpu_s, stop
 
 ATT = {"pid": 0, "belbic": 1, "eso": 2}
 

@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
+from pymavlink import mavutil
 
 CLK = os.sysconf("SC_CLK_TCK")
 

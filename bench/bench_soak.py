@@ -30,9 +30,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_fleet import rss_mb  # noqa: E402
-from bench_sitl import clients, gcs, pump, start, stop  # noqa: E402
-from pymavlink import mavutil  # noqa: E402
+from bench_fleet import rss_mb
+from bench_sitl import clients, gcs, pump, start, stop
+from pymavlink import mavutil
 
 
 def _host_drones(state: dict) -> dict[int, tuple[int, list[int]]]:

@@ -25,8 +25,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fleet.controllers.flocking import FlockingParams, flocking_accel_all  # noqa: E402
-from simulator.worlds.leader import LeaderWorld  # noqa: E402
+from fleet.controllers.flocking import FlockingParams, flocking_accel_all
+from simulator.worlds.leader import LeaderWorld
 
 
 def run(

@@ -196,7 +196,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
     stop = {"flag": False}
 
-    def on_signal(signum, frame):  # noqa: ANN001, ARG001
+    def on_signal(signum, frame):
         stop["flag"] = True
 
     signal.signal(signal.SIGTERM, on_signal)

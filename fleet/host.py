@@ -163,7 +163,7 @@ class HostedCompanion:
             from pathlib import Path
 
             Path(cfg.record_dir).mkdir(parents=True, exist_ok=True)
-            self._record = open(Path(cfg.record_dir) / f"drone_{drone_id}.jsonl", "a", buffering=1)  # noqa: SIM115
+            self._record = open(Path(cfg.record_dir) / f"drone_{drone_id}.jsonl", "a", buffering=1)
 
     @property
     def controller(self) -> Controller:
@@ -425,7 +425,7 @@ class CompanionHost:
     def _on_mission_query(self, query: Any) -> None:  # Zenoh thread: answer with the latest snapshot
         try:
             query.reply(host_mission_key(self.cfg.fleet, self.cfg.host_id), self._mission_state)
-        except Exception:  # noqa: BLE001 - a query that went away
+        except Exception:  # a query that went away
             pass
 
     def _query_mission(self) -> MissionCommand | None:
@@ -444,7 +444,7 @@ class CompanionHost:
                     continue
                 if host != self.cfg.host_id and active and cmd is not None:
                     votes.setdefault(cmd.id, [cmd, 0])[1] += 1
-        except Exception as exc:  # noqa: BLE001 - no answer is no running mission
+        except Exception as exc:  # no answer is no running mission
             self.log(f"WARNING: could not ask the peer hosts for a running mission: {exc}")
         if not votes:
             return None
@@ -753,7 +753,7 @@ class CompanionHost:
         if self._mission_queryable is not None:
             try:
                 self._mission_queryable.undeclare()
-            except Exception:  # noqa: BLE001 - the session may be gone already
+            except Exception:  # the session may be gone already
                 pass
             self._mission_queryable = None
         if self.bus is not None:
@@ -781,7 +781,7 @@ def run_host(cfg: HostConfig, parent_pid: int | None = None) -> int:
     host = CompanionHost(cfg)
     phase = {"running": False}
 
-    def on_signal(signum, frame):  # noqa: ANN001, ARG001
+    def on_signal(signum, frame):
         host.stopped = True
         if not phase["running"]:  # still waiting for the drones (connect, startup params): leave now
             raise SystemExit(128 + signum)

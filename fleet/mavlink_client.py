@@ -15,11 +15,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from fleet.bus.codec import sender_status  # noqa: E402
-from simulator.mavlink.framing import Encoder, FrameFilter, reset_parse_buffer  # noqa: E402 - pure MAVLink framing
+from fleet.bus.codec import sender_status
+from simulator.mavlink.framing import Encoder, FrameFilter, reset_parse_buffer  # pure MAVLink framing
 
 EARTH_RADIUS_M = 6378137.0  # same flat-earth model as the simulator's GLOBAL_POSITION_INT
 MAV_COMP_ID_ONBOARD_COMPUTER = 191
@@ -174,7 +174,7 @@ class VehicleLink:
         mav = self.mav
         try:
             msgs = mav.parse_buffer(data) or []
-        except Exception:  # noqa: BLE001 - a corrupt datagram must not stop the companion
+        except Exception:  # a corrupt datagram must not stop the companion
             msgs = [None]
         if mav.buf_len() > 0:  # a truncated frame: counted, never glued to the next datagram
             self.rx_parse_errors += 1
@@ -188,7 +188,7 @@ class VehicleLink:
             self._handle(msg)
         return n
 
-    def _handle(self, msg) -> None:  # noqa: ANN001, C901
+    def _handle(self, msg) -> None:
         if msg.get_srcSystem() != self.sysid or msg.get_srcComponent() != 1:
             return
         t = msg.get_type()
@@ -262,7 +262,7 @@ class VehicleLink:
         self.conn.write(self.encoder.pack(_SAT, (int(round(t_s * 1000)), *q_wxyz.tolist(), *rates_body_radps.tolist(),
                                                  float(thrust_01), self.sysid, 1, int(type_mask))))
 
-    def send_position_target(self, t_s: float, cmd) -> None:  # noqa: ANN001 - fleet.agent.TrajectoryCommand
+    def send_position_target(self, t_s: float, cmd) -> None:  # fleet.agent.TrajectoryCommand
         """SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED) stamped with sim time t_s; ignored fields
         (NaN in cmd, their type_mask bit set) go as 0 (PX4 reads the bit, not the value)."""
         v = np.concatenate([cmd.pos_ned_m, cmd.vel_ned_mps, cmd.acc_ned_mps2, (cmd.yaw_rad, cmd.yaw_rate_radps)])
@@ -271,7 +271,7 @@ class VehicleLink:
         self.conn.write(self.encoder.pack(_SPT, (int(round(t_s * 1000)), *v, int(cmd.type_mask), self.sysid, 1,
                                                  mavlink2.MAV_FRAME_LOCAL_NED)))
 
-    def send_command(self, t_s: float, cmd) -> None:  # noqa: ANN001 - AttitudeCommand | TrajectoryCommand
+    def send_command(self, t_s: float, cmd) -> None:  # AttitudeCommand | TrajectoryCommand
         """The agent's latest command as its message (SET_ATTITUDE_TARGET or SET_POSITION_TARGET_LOCAL_NED)."""
         if cmd.kind == "att":
             self.send_attitude_target(t_s, cmd.q_wxyz, cmd.thrust_01, cmd.rates_body_radps, cmd.type_mask)

@@ -170,7 +170,7 @@ def _offset_options(p: argparse.ArgumentParser) -> None:
                    help="metres for one drone id (repeatable; drones not named: 0)")
 
 
-def _offset_spec(args: argparse.Namespace):  # noqa: ANN202 - gcs.plan_commands.OffsetSpec
+def _offset_spec(args: argparse.Namespace):  # gcs.plan_commands.OffsetSpec
     from gcs.plan_commands import OffsetSpec, parse_explicit, parse_ne
 
     if args.spacing_m is not None:
@@ -310,7 +310,7 @@ def _add_run_commands(sub: argparse._SubParsersAction, common: argparse.Argument
 
 
 # ---- output ------------------------------------------------------------------------------
-def _console():  # noqa: ANN202
+def _console():
     from rich.console import Console
 
     return Console(highlight=False, width=None if sys.stdout.isatty() else 160)

@@ -106,7 +106,7 @@ def _reason(ln: DroneLink, since: float) -> str:
     return texts[-1] if texts else ""
 
 
-def _param_collector(name: str, got: dict[int, tuple[float, int]]):  # noqa: ANN202
+def _param_collector(name: str, got: dict[int, tuple[float, int]]):
     def on_msg(ln: DroneLink, msg: object) -> None:
         if msg.get_type() == "PARAM_VALUE":
             pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode("ascii", "replace")
@@ -138,7 +138,7 @@ def _request_params(links: LinkSet, name: str, ids: list[int], timeout_s: float,
     return got
 
 
-def _read_send(name: str):  # noqa: ANN202
+def _read_send(name: str):
     def send(ln: DroneLink) -> None:
         try:
             ln.mav.param_request_read_send(ln.sysid, M.MAV_COMP_ID_AUTOPILOT1, name.encode(), -1)

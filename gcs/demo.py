@@ -201,7 +201,7 @@ class Demo:
             if not c.alive():
                 raise DemoError(f"{c.name} exited with code {c.proc.returncode}; last lines of {c.log}:\n{c.tail()}")
 
-    def _progress(self):  # noqa: ANN202
+    def _progress(self):
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
         return Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
@@ -472,7 +472,7 @@ class Demo:
         old = signal.getsignal(signal.SIGTERM)
         old_int = signal.getsignal(signal.SIGINT)
 
-        def on_term(signum, frame):  # noqa: ANN001, ARG001
+        def on_term(signum, frame):
             raise _Terminated()
 
         signal.signal(signal.SIGTERM, on_term)

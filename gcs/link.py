@@ -15,8 +15,8 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 M = mavlink2
 GCS_SYSID = 255
@@ -114,7 +114,7 @@ class DroneLink:
         while True:
             try:
                 msg = self.conn.recv_match(blocking=False)
-            except Exception:  # noqa: BLE001 - ICMP errors or a corrupt datagram: keep going
+            except Exception:  # ICMP errors or a corrupt datagram: keep going
                 break
             if msg is None:
                 break
@@ -190,7 +190,7 @@ class LinkSet:
     def __init__(self, ids: Iterable[int], base_port: int, host: str = DEFAULT_HOST) -> None:
         self.links: dict[int, DroneLink] = {i: DroneLink(i, base_port, host) for i in ids}
 
-    def __iter__(self):  # noqa: ANN204
+    def __iter__(self):
         return iter(self.links.values())
 
     def __len__(self) -> int:

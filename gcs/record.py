@@ -16,7 +16,7 @@ from typing import Any, BinaryIO
 from gcs.link import DroneLink, LinkSet
 
 
-def _writer(fh: BinaryIO, counts: dict[int, int]):  # noqa: ANN202
+def _writer(fh: BinaryIO, counts: dict[int, int]):
     def on_msg(ln: DroneLink, msg: Any) -> None:
         buf = msg.get_msgbuf()
         if buf:

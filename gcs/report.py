@@ -117,7 +117,7 @@ def _tlog_series(run_dir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray] | N
                 if m is None:
                     break
                 rows.append((m.time_boot_ms / 1000.0, m.x, m.y, m.z, m.vx, m.vy, m.vz))
-        except Exception:  # noqa: BLE001 - a truncated tlog keeps what was read
+        except Exception:  # a truncated tlog keeps what was read
             pass
         per.append(np.array(rows).reshape(-1, 7))
     if any(a.shape[0] < 2 for a in per):
@@ -343,5 +343,5 @@ def write_view_file(run_dir: Path, out: Path, metrics: dict[str, Any]) -> None:
         metrics["view_file"] = "run.rrd"
     except ViewUnavailable as exc:
         metrics.setdefault("notes", []).append(f"run.rrd not written: {exc}")
-    except Exception as exc:  # noqa: BLE001 - the 3-D replay never costs the report
+    except Exception as exc:  # the 3-D replay never costs the report
         metrics.setdefault("notes", []).append(f"run.rrd not written: {exc!r}")

@@ -103,7 +103,7 @@ def open_zenoh(base_port: int) -> Any:
     for k in range(10):
         try:
             return open_session(zenoh_config(base_port, GCS_SLOT_BASE + k))
-        except Exception:  # noqa: BLE001 - port in use or bad config: try the next slot
+        except Exception:  # port in use or bad config: try the next slot
             continue
     return None
 
@@ -116,7 +116,7 @@ def bus_stats(session: Any, fleet: str, n: int, timeout_s: float = 1.0) -> dict[
 
     try:
         return collect_stats(session, fleet, n, timeout_s)
-    except Exception:  # noqa: BLE001 - the bus is optional for status
+    except Exception:  # the bus is optional for status
         return {}
 
 

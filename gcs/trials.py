@@ -87,7 +87,7 @@ def analysed_trial(scenario_path: str, trial: int, seed: int, overrides: Mapping
         metrics["finished"] = _finished(metrics["world"])
         row.update(metrics)
         row["ok"] = True
-    except Exception as exc:  # noqa: BLE001 - one bad trial must not stop the others
+    except Exception as exc:  # one bad trial must not stop the others
         row.update(ok=False, error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc(limit=3))
     return row
 
@@ -194,7 +194,7 @@ def run_sitl_trials(scenario: Path, args: Any, out: Path, overrides: dict[str, A
             metrics["finished"] = _finished(metrics["world"])
             row.update(metrics)
             row["ok"] = True
-        except Exception as exc:  # noqa: BLE001 - report and go on with the next trial
+        except Exception as exc:  # report and go on with the next trial
             row.update(ok=False, error=f"{type(exc).__name__}: {exc}")
         rows.append(row)
         log.append(row)
@@ -231,7 +231,7 @@ def _sitl_race_trials(path: Path, args: Any, out: Path, progress: Any = None) ->
                                  quiet=True))
             sm = json.loads((d / "sim_metrics.json").read_text(encoding="utf-8"))
             row = sitl_trial(k, seed, d, sm, _call_signs(path, int(sm.get("n_drones") or args.drones or 1)))
-        except Exception as exc:  # noqa: BLE001 - report and go on with the next trial
+        except Exception as exc:  # report and go on with the next trial
             row = {"trial": k, "seed": seed, "source": "sitl", "n_drones": 0, "drones": [],
                    "error": f"{type(exc).__name__}: {exc}"}
         rows.append(row)

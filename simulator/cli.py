@@ -140,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
         zcfg = zenoh_config(args.base_port, 0, args.zenoh_connect, args.zenoh_listen)
         try:
             session = open_session(zcfg)
-        except Exception as exc:  # noqa: BLE001 - zenoh raises its own error types
+        except Exception as exc:  # zenoh raises its own error types
             endpoints.close()
             return fail(f"cannot open the Zenoh session: {exc}")
         if not args.no_truth:
@@ -157,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
 
         view = runner.view_publisher = ViewPublisher(args.fleet, session)
 
-    def on_signal(signum, frame):  # noqa: ANN001, ARG001
+    def on_signal(signum, frame):
         runner.stop()
 
     signal.signal(signal.SIGINT, on_signal)
@@ -170,7 +170,7 @@ def run(args: argparse.Namespace) -> int:
     code = 0
     try:
         runner.run(args.duration)
-    except Exception as exc:  # noqa: BLE001 - report, still write what was recorded
+    except Exception as exc:  # report, still write what was recorded
         print(f"sitl: error: simulator stopped: {exc!r}", file=sys.stderr)
         code = 1
     finally:

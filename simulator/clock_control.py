@@ -177,7 +177,7 @@ class ZenohClockLink:
                 return out
             try:
                 out.append(s.payload.to_bytes())
-            except Exception:  # noqa: BLE001 - a payload we cannot even read is garbage too
+            except Exception:  # a payload we cannot even read is garbage too
                 out.append(b"")
 
     def publish(self, status: ClockStatus) -> None:
@@ -198,5 +198,5 @@ class ZenohClockLink:
         for ent in (self._sub, self._pub, self._queryable):
             try:
                 ent.undeclare()
-            except Exception:  # noqa: BLE001 - closing must not fail
+            except Exception:  # closing must not fail
                 pass

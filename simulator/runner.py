@@ -187,7 +187,7 @@ class SitlRunner:
         if self.clock_link is not None:
             try:
                 self.clock_link.publish(self.clock_status())
-            except Exception as exc:  # noqa: BLE001 - the clock status is best effort
+            except Exception as exc:  # the clock status is best effort
                 self._log(f"sitl: clock status not published: {exc!r}")
 
     def hold(self) -> None:
@@ -240,7 +240,7 @@ class SitlRunner:
             return
         try:
             payloads = link.poll()
-        except Exception:  # noqa: BLE001 - a broken link must not stop the simulator
+        except Exception:  # a broken link must not stop the simulator
             payloads = []
         for payload in payloads:
             self.apply_clock_command(payload)
@@ -248,7 +248,7 @@ class SitlRunner:
             self._publish_status()
         try:
             link.answer_queries(self.clock_status())
-        except Exception:  # noqa: BLE001
+        except Exception:
             pass
 
     def _check_hold_at(self) -> None:

@@ -144,7 +144,7 @@ class ViewPublisher:
         try:
             self._listener = self._pub.declare_matching_listener(self._on_matching)
             self.matching = bool(self._pub.matching_status.matching)
-        except Exception:  # noqa: BLE001 - a Zenoh without matching status: always publish
+        except Exception:  # a Zenoh without matching status: always publish
             self._listener = None
             self.matching = True
 
@@ -164,6 +164,6 @@ class ViewPublisher:
             if obj is not None:
                 try:
                     obj.undeclare()
-                except Exception:  # noqa: BLE001 - closing a closed session
+                except Exception:  # closing a closed session
                     pass
         self._listener = self._pub = None

@@ -17,7 +17,7 @@ from gcs.analysis import RunData
 KEY_METRICS: tuple[str, ...] = ()  # the generic analysis adds no metrics of its own
 
 
-def pyplot():  # noqa: ANN201 - matplotlib.pyplot
+def pyplot():  # matplotlib.pyplot
     """matplotlib.pyplot on the Agg backend (files only, no display)."""
     import matplotlib
 

@@ -26,7 +26,7 @@ SWEEP_SIZE = len(ETAS) * len(ZETAS) * len(RHOS)
 KEY_METRICS = ("n_finished", "completion_rate", "finish_time_mean_s")  # report.md's race rows
 
 
-def _plt():  # noqa: ANN202
+def _plt():
     from gcs.analysis.common import pyplot
 
     return pyplot()

@@ -192,7 +192,7 @@ class LiveView:
                 continue
             try:
                 stats = collect_stats(self.session, self.fleet, self.n, timeout_s=0.8)
-            except Exception:  # noqa: BLE001 - a closing session, or no fleet yet: try again
+            except Exception:  # a closing session, or no fleet yet: try again
                 continue
             if not stats:
                 continue

@@ -967,7 +967,7 @@ def _trajectory_ok_rows(vals: np.ndarray) -> np.ndarray:
 
 
 @jit
-def _gate_kernel(cmd, armed, landed, crashed, thrust_N, idle_below_N, omega_min):  # noqa: ANN001, ANN202
+def _gate_kernel(cmd, armed, landed, crashed, thrust_N, idle_below_N, omega_min):
     """In place: rotors at omega_min where armed, landed and thrust < idle_below_N; 0 where
     disarmed or crashed (the second rule wins), as the two numpy mask assignments did."""
     for i in range(cmd.shape[0]):

@@ -27,7 +27,7 @@ _AVIONICS_W = 5.0
 class Battery:
     """Per-drone pack state; `params` is the autopilot's FleetParams view (cached per-drone arrays)."""
 
-    def __init__(self, n: int, params) -> None:  # noqa: ANN001 - FleetParams
+    def __init__(self, n: int, params) -> None:  # FleetParams
         self.params = params
         self.consumed_mah = np.zeros(n)
         self.current_a = np.zeros(n)

@@ -135,7 +135,7 @@ class PositionController:
                     np.ascontiguousarray(acc_ff_ned_mps2, dtype=np.float64))
         return q, thrust
 
-    def _update_reference(self, dt_s, pos_ned_m, vel_ned_mps, pos_sp_ned_m, vz_override_mps,  # noqa: ANN001, PLR0913
+    def _update_reference(self, dt_s, pos_ned_m, vel_ned_mps, pos_sp_ned_m, vz_override_mps,
                           climb_limit_mps, yaw_sp_rad, kp, kv, ki, tilt_max,
                           xy_speed_limit_mps=None, traj=None, vel_ff=None,
                           acc_ff=None) -> tuple[np.ndarray, np.ndarray]:
@@ -172,7 +172,7 @@ class PositionController:
         return thrust_attitude_from_accel(acc_sp, yaw_sp_rad, self.mass_kg, self.g, self.max_thrust_N, tilt_max)
 
 
-def _traj_accel_reference(dt, pos, vel, pos_sp, vel_ff, acc_ff, up_max, dn_max, vxy_max, kp, kv, ki,  # noqa: ANN001, ANN202, PLR0913
+def _traj_accel_reference(dt, pos, vel, pos_sp, vel_ff, acc_ff, up_max, dn_max, vxy_max, kp, kv, ki,
                           vel_int):
     """Trajectory rows, numpy: (acceleration setpoint (k,3), new velocity integrator (k,3)).
     `_traj_accel` (compiled) does the same operations per row."""
@@ -195,7 +195,7 @@ def _traj_accel_reference(dt, pos, vel, pos_sp, vel_ff, acc_ff, up_max, dn_max, 
     return a, new_int
 
 
-def _constrain_xy_reference(v0x, v0y, v1x, v1y, mx):  # noqa: ANN001, ANN202
+def _constrain_xy_reference(v0x, v0y, v1x, v1y, mx):
     """numpy ControlMath::constrainXY: v0 + v1 limited to norm mx, v0 (the position loop's part)
     kept first; `_constrain_xy` is the per-row compiled twin."""
     sx = v0x + v1x
@@ -224,7 +224,7 @@ def _constrain_xy_reference(v0x, v0y, v1x, v1y, mx):  # noqa: ANN001, ANN202
 
 
 @jit
-def _constrain_xy(v0x, v0y, v1x, v1y, mx):  # noqa: ANN001, ANN202
+def _constrain_xy(v0x, v0y, v1x, v1y, mx):
     """ControlMath::constrainXY for one row (the operations of `_constrain_xy_reference`)."""
     sx = v0x + v1x
     sy = v0y + v1y
@@ -247,7 +247,7 @@ def _constrain_xy(v0x, v0y, v1x, v1y, mx):  # noqa: ANN001, ANN202
 
 
 @jit
-def _add_if_not_nan(sp, add):  # noqa: ANN001, ANN202
+def _add_if_not_nan(sp, add):
     """PX4's addIfNotNan: sp + add where both are numbers, else whichever is a number (NaN if neither)."""
     if sp != sp:
         return add
@@ -257,7 +257,7 @@ def _add_if_not_nan(sp, add):  # noqa: ANN001, ANN202
 
 
 @jit
-def _traj_accel(i, dt, pos, vel, pos_sp, vel_ff, acc_ff, up_max, dn_max, vxy_max, gains, vel_int):  # noqa: ANN001, ANN202, PLR0913
+def _traj_accel(i, dt, pos, vel, pos_sp, vel_ff, acc_ff, up_max, dn_max, vxy_max, gains, vel_int):
     """One trajectory row of the cascade: the acceleration setpoint (a0, a1, a2); updates vel_int[i]."""
     vp0 = gains[i, 0] * (pos_sp[i, 0] - pos[i, 0])
     vp1 = gains[i, 1] * (pos_sp[i, 1] - pos[i, 1])
@@ -278,7 +278,7 @@ def _traj_accel(i, dt, pos, vel, pos_sp, vel_ff, acc_ff, up_max, dn_max, vxy_max
 
 
 @jit
-def _vel_axis(i, k, vs, dt, vel, acc_ff, gains, vel_int):  # noqa: ANN001, ANN202, PLR0913
+def _vel_axis(i, k, vs, dt, vel, acc_ff, gains, vel_int):
     """PI velocity loop on one axis of a trajectory row (integrator frozen without a velocity
     setpoint), plus the acceleration feed-forward; NaN (nothing controlled) -> 0."""
     e = vs - vel[i, k]
@@ -289,7 +289,7 @@ def _vel_axis(i, k, vs, dt, vel, acc_ff, gains, vel_int):  # noqa: ANN001, ANN20
 
 
 @jit
-def _pos_kernel(dt, pos, vel, pos_sp, vz_ovr, up_max, dn_max, vxy_max, tan_tilt, cy, sy, gains,  # noqa: ANN001, ANN202, PLR0913
+def _pos_kernel(dt, pos, vel, pos_sp, vz_ovr, up_max, dn_max, vxy_max, tan_tilt, cy, sy, gains,
                 mass, g, max_thrust, vel_int, q_out, thrust_out, traj, vel_ff, acc_ff):
     """Per drone, PositionController._update_reference + thrust_attitude_from_accel with the same
     floating-point operations in the same order (cos/sin/tan come from numpy)."""
@@ -303,7 +303,7 @@ def _pos_kernel(dt, pos, vel, pos_sp, vz_ovr, up_max, dn_max, vxy_max, tan_tilt,
 
 
 @jit
-def _pos_accel(i, dt, pos, vel, pos_sp, vz_ovr, up_max, dn_max, vxy_max, gains, vel_int):  # noqa: ANN001, ANN202, PLR0913
+def _pos_accel(i, dt, pos, vel, pos_sp, vz_ovr, up_max, dn_max, vxy_max, gains, vel_int):
     """One row of the original cascade (position modes): the acceleration setpoint; updates vel_int[i]."""
     v0 = gains[i, 0] * (pos_sp[i, 0] - pos[i, 0])
     v1 = gains[i, 1] * (pos_sp[i, 1] - pos[i, 1])
@@ -328,7 +328,7 @@ def _pos_accel(i, dt, pos, vel, pos_sp, vz_ovr, up_max, dn_max, vxy_max, gains, 
 
 
 @jit
-def _thrust_attitude_row(i, a0, a1, a2, tan_tilt, cy, sy, mass, g, max_thrust, q_out, thrust_out):  # noqa: ANN001, ANN202, PLR0913
+def _thrust_attitude_row(i, a0, a1, a2, tan_tilt, cy, sy, mass, g, max_thrust, q_out, thrust_out):
     """thrust_attitude_from_accel for one row, into q_out[i] and thrust_out[i]."""
     f0 = mass * (a0 - 0.0)
     f1 = mass * (a1 - 0.0)

@@ -379,7 +379,7 @@ class MavlinkEndpoints:
         for d in self._drones:
             try:
                 self._flush(d)
-            except Exception:  # noqa: BLE001 - closing must not fail
+            except Exception:  # closing must not fail
                 pass
             try:
                 self._poller.unregister(d.sock.fileno())
@@ -467,7 +467,7 @@ class MavlinkEndpoints:
             return True
         try:
             self._setpoint(d, v[0], v[11], v[1:5], v[5:8], v[8])
-        except Exception:  # noqa: BLE001
+        except Exception:
             c["handler_errors"] += 1
             log.exception("drone %d: error handling SET_ATTITUDE_TARGET", d.sysid)
         return True
@@ -491,7 +491,7 @@ class MavlinkEndpoints:
             while m is not None:
                 msgs.append(m)
                 m = mav.parse_char(b"")
-        except Exception:  # noqa: BLE001 - pymavlink may raise on hostile input
+        except Exception:  # pymavlink may raise on hostile input
             c["parse_errors"] += 1
         if mav.buf_len() > 0:  # truncated frame at the end of the datagram
             c["parse_errors"] += 1
@@ -522,7 +522,7 @@ class MavlinkEndpoints:
                 continue
             try:
                 handler(d, m, t_s)
-            except Exception:  # noqa: BLE001 - one bad message must not stop the simulator
+            except Exception:  # one bad message must not stop the simulator
                 c["handler_errors"] += 1
                 log.exception("drone %d: error handling %s", d.sysid, m.get_type())
         return handled
@@ -562,7 +562,7 @@ class MavlinkEndpoints:
                 return
         try:
             out = commands.execute(self, d.i, t_s, req)
-        except Exception as e:  # noqa: BLE001 - the ACK must go out whatever happens
+        except Exception as e:  # the ACK must go out whatever happens
             d.counters["handler_errors"] += 1
             log.exception("drone %d: command %d failed", d.sysid, req.command)
             out = Outcome(int(MavResult.FAILED), f"internal error: {e}")
@@ -693,7 +693,7 @@ class MavlinkEndpoints:
                 self.autopilot.set_param(d.i, name, value)
                 if name.startswith(("SR_", "SENS_")):
                     self._params_dirty = True
-            except Exception as e:  # noqa: BLE001 - ParamError, bad type, side effects
+            except Exception as e:  # ParamError, bad type, side effects
                 c["rejected_params"] += 1
                 self._statustext(d, _SEV_WARNING, f"param set {name}: {e}", t_s)
         self._emit_param(d, k, t_s)  # always answer with the current value
@@ -790,7 +790,7 @@ class MavlinkEndpoints:
             if s.sensor:
                 try:
                     items = sensor_payloads(s.sensor, sensors[s.sensor][i], t_s, self.origin, d.last_pos)
-                except Exception:  # noqa: BLE001 - a bad world reading must not stop telemetry
+                except Exception:  # a bad world reading must not stop telemetry
                     d.counters["bad_sensor"] += 1
                     continue
                 for cls, vals in items:

@@ -24,7 +24,7 @@ class TlogWriter:
     def __init__(self, path: str | Path, wall0_s: float) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(self.path, "wb", buffering=1 << 16)  # noqa: SIM115 - closed in close()
+        self._f = open(self.path, "wb", buffering=1 << 16)  # closed in close()
         self._wall0_us = int(wall0_s * 1e6)
         self._last_us = 0
         self.frames = 0

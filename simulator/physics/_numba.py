@@ -23,7 +23,7 @@ def jit(fn: Any) -> Any:
 
 
 @jit
-def np_min(a, b):  # noqa: ANN001, ANN202
+def np_min(a, b):
     """np.minimum for two floats inside a kernel (NaN propagates, the first NaN wins)."""
     if a != a:
         return a
@@ -33,7 +33,7 @@ def np_min(a, b):  # noqa: ANN001, ANN202
 
 
 @jit
-def np_max(a, b):  # noqa: ANN001, ANN202
+def np_max(a, b):
     """np.maximum for two floats inside a kernel (NaN propagates, the first NaN wins)."""
     if a != a:
         return a

@@ -105,7 +105,7 @@ def spheres_hit_boxes(
 # ---- compiled fast path for the simulator's per-10-ms check -----------------------------------
 
 @jit
-def _sweep_kernel(pos, order, dist2, dist, sqrt_rule, pairs_out):  # noqa: ANN001, ANN202
+def _sweep_kernel(pos, order, dist2, dist, sqrt_rule, pairs_out):
     """Sort-and-sweep over x: (min squared distance over all pairs, number of close pairs).
 
     `order` lists the candidate drones by ascending x. A pair is close when d2 < dist2

@@ -121,7 +121,7 @@ class Mixer:
 
 
 @jit
-def _nanmax4(a, b, c, d):  # noqa: ANN001, ANN202
+def _nanmax4(a, b, c, d):
     """max of four floats like ndarray.max (a NaN is returned as soon as it is met)."""
     m = a
     if m != m:
@@ -135,7 +135,7 @@ def _nanmax4(a, b, c, d):  # noqa: ANN001, ANN202
 
 
 @jit
-def _nanmin4(a, b, c, d):  # noqa: ANN001, ANN202
+def _nanmin4(a, b, c, d):
     """min of four floats like ndarray.min (a NaN is returned as soon as it is met)."""
     m = a
     if m != m:
@@ -149,7 +149,7 @@ def _nanmin4(a, b, c, d):  # noqa: ANN001, ANN202
 
 
 @jit
-def _mix_kernel(thrust, torque, ainv, lo, hi, out):  # noqa: ANN001, ANN202
+def _mix_kernel(thrust, torque, ainv, lo, hi, out):
     """Per drone, the three saturation steps of Mixer.wrench_to_rotor_cmd (scalar locals, no
     per-drone temporaries; the same operations as _mix_kernel_reference, tested equal)."""
     for i in range(thrust.shape[0]):
@@ -186,7 +186,7 @@ def _mix_kernel(thrust, torque, ainv, lo, hi, out):  # noqa: ANN001, ANN202
 
 
 @jit
-def _mix_kernel_reference(thrust, torque, ainv, lo, hi, out):  # noqa: ANN001, ANN202
+def _mix_kernel_reference(thrust, torque, ainv, lo, hi, out):
     """The first compiled mixer (per-drone temporaries); kept as the reference of _mix_kernel."""
     for i in range(thrust.shape[0]):
         base = thrust[i] * ainv[0, 0]

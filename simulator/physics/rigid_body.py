@@ -54,7 +54,7 @@ def _euler_rhs(
 
 
 @jit
-def step_kernel(cmd, pos, vel, q, omega, rotor, sf, landed, crashed, wind, tdist, alloc, p):  # noqa: C901
+def step_kernel(cmd, pos, vel, q, omega, rotor, sf, landed, crashed, wind, tdist, alloc, p):
     """Advance every drone one step in place (see the module docstring for the model)."""
     n = pos.shape[0]
     m = p[P_MASS]

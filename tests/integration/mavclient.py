@@ -6,7 +6,7 @@ import os
 import time
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
+from pymavlink import mavutil
 
 
 class Gcs:

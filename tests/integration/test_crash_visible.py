@@ -39,7 +39,7 @@ def tilt_toward(dx_n: float, dy_e: float, tilt_rad: float) -> list[float]:
     return [math.cos(h), ax * math.sin(h), ay * math.sin(h), 0.0]
 
 
-def stream_until(gs: list[Gcs], q: list[list[float]], thrust: float, seconds: float, stop=None) -> bool:  # noqa: ANN001
+def stream_until(gs: list[Gcs], q: list[list[float]], thrust: float, seconds: float, stop=None) -> bool:
     """Stream SET_ATTITUDE_TARGET to every drone at ~50 Hz for `seconds` or until stop()."""
     end = time.monotonic() + seconds
     while time.monotonic() < end:

@@ -38,7 +38,7 @@ def _base_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def sitl():  # noqa: ANN201
+def sitl():
     base = _base_port()
     proc = subprocess.Popen([sys.executable, "-m", "simulator.cli", "run", "--drones", str(N), "--base-port",
                              str(base), "--no-truth"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,

@@ -57,11 +57,11 @@ class Listener:
                 if m.get_type() == "MISSION_ITEM_REACHED":
                     self.reached.append(int(m.seq))
 
-    def get(self, msg_type: str):  # noqa: ANN201
+    def get(self, msg_type: str):
         with self._lock:
             return self.gcs.last.get(msg_type)
 
-    def wait(self, pred, timeout_s: float, what: str) -> None:  # noqa: ANN001
+    def wait(self, pred, timeout_s: float, what: str) -> None:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             with self._lock:
@@ -80,7 +80,7 @@ class Listener:
 
 
 @pytest.fixture(scope="module")
-def rig(tmp_path_factory):  # noqa: ANN201
+def rig(tmp_path_factory):
     base = int(os.environ.get("SWARM_TEST_PORT_BASE", 20000 + (os.getpid() % 100) * 100)) + 71
     while not all(_free_udp(base + k) for k in range(N)):
         base += N
@@ -118,7 +118,7 @@ def _speed(ln: Listener) -> float:
     return math.sqrt(lp.vx ** 2 + lp.vy ** 2 + lp.vz ** 2)
 
 
-def test_upload_and_download_round_trip(rig, tmp_path: Path) -> None:  # noqa: ANN001
+def test_upload_and_download_round_trip(rig, tmp_path: Path) -> None:
     base, _ = rig
     bad = tmp_path / "bad.plan"
     bad.write_text(PLAN.read_text().replace('"command": 16', '"comand": 16', 1))
@@ -144,7 +144,7 @@ def test_upload_and_download_round_trip(rig, tmp_path: Path) -> None:  # noqa: A
             assert abs(a.x - b.x) <= 1 and abs(a.y - b.y) <= 1  # degE7 rounding of the offset
 
 
-def test_start_pause_resume_status(rig) -> None:  # noqa: ANN001
+def test_start_pause_resume_status(rig) -> None:
     base, lns = rig
     r = gcs(base, "plan", "start")
     assert r.returncode == 0, r.stdout + r.stderr
@@ -172,7 +172,7 @@ def test_start_pause_resume_status(rig) -> None:  # noqa: ANN001
     assert r.returncode == 0 and "wp" in r.stdout and "3/4" in r.stdout, r.stdout
 
 
-def test_goto_then_clear(rig, tmp_path: Path) -> None:  # noqa: ANN001
+def test_goto_then_clear(rig, tmp_path: Path) -> None:
     base, lns = rig
     r = gcs(base, "goto", "47.3978", "8.5457", "6")  # both drones: around each home (drone 1 3 m east)
     assert r.returncode == 0, r.stdout + r.stderr

@@ -22,7 +22,7 @@ def _zenoh_session(zenoh_env: dict[str, str]):
     for slot in range(1000, 1010):
         try:
             return open_session(ZenohConfig.loopback(base, slot))
-        except Exception:  # noqa: BLE001 - slot in use: next
+        except Exception:  # slot in use: next
             continue
     pytest.fail("no Zenoh session")
 
@@ -108,6 +108,6 @@ def test_hold_release_and_hold_at_exact_time(procs, mav_base_port, zenoh_env, tm
         for ent in (sub, pub):
             try:
                 ent.undeclare()
-            except Exception:  # noqa: BLE001
+            except Exception:
                 pass
         session.close()

@@ -13,17 +13,17 @@ import time
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import ardupilotmega as M  # noqa: E402
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as M
 
-from gcs.link import DroneLink  # noqa: E402
-from gcs.status import LINK_LOST_S, link_lost, row, vehicle_state  # noqa: E402
-from simulator.autopilot.autopilot import SEV_CRITICAL  # noqa: E402
-from simulator.mavlink import MavlinkEndpoints  # noqa: E402
-from simulator.mavlink.telemetry import heartbeat_values  # noqa: E402
-from simulator.runner import SitlRunner  # noqa: E402
-from simulator.sim import CollisionEvent, Simulation  # noqa: E402
-from tests.unit.test_mavlink_endpoint import PORT_BASE  # noqa: E402
+from gcs.link import DroneLink
+from gcs.status import LINK_LOST_S, link_lost, row, vehicle_state
+from simulator.autopilot.autopilot import SEV_CRITICAL
+from simulator.mavlink import MavlinkEndpoints
+from simulator.mavlink.telemetry import heartbeat_values
+from simulator.runner import SitlRunner
+from simulator.sim import CollisionEvent, Simulation
+from tests.unit.test_mavlink_endpoint import PORT_BASE
 
 PORT = PORT_BASE + 10
 

@@ -17,7 +17,7 @@ REQUIRED = ("n_drones", "duration_s", "collisions", "min_distance_m", "mean_nn_d
             "range_m")
 
 
-def _flock(n: int = 4, t_end: float = 12.0):  # noqa: ANN202
+def _flock(n: int = 4, t_end: float = 12.0):
     t = np.round(np.arange(0.0, t_end, 0.1), 3)
     k = t.size
     leader = np.zeros((k, 9))

@@ -18,21 +18,21 @@ from collections.abc import Callable, Iterator
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import ardupilotmega as M  # noqa: E402
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as M
 
-from simulator.autopilot import modes  # noqa: E402
-from simulator.autopilot.api import (  # noqa: E402
+from simulator.autopilot import modes
+from simulator.autopilot.api import (
     ACCEPTED,
     CommandResult,
     LandedState,
     VehicleSnapshot,
     denied,
 )
-from simulator.autopilot.params import ParamDef, ParamStore  # noqa: E402
-from simulator.mavlink import PARAM_DEFS, MavlinkEndpoints  # noqa: E402
-from simulator.mavlink.params_protocol import COUNTER_PARAMS  # noqa: E402
-from simulator.sensors.noise import SensorModel  # noqa: E402
+from simulator.autopilot.params import ParamDef, ParamStore
+from simulator.mavlink import PARAM_DEFS, MavlinkEndpoints
+from simulator.mavlink.params_protocol import COUNTER_PARAMS
+from simulator.sensors.noise import SensorModel
 
 PORT_BASE = int(os.environ.get("SWARM_TEST_PORT_BASE", 12000 + (os.getpid() % 400) * 20))
 FUZZ_FRAMES = int(os.environ.get("SWARM_FUZZ_FRAMES", "20000"))

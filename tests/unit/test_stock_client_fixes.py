@@ -17,13 +17,13 @@ import numpy as np
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import ardupilotmega as M  # noqa: E402
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as M
 
-from simulator.autopilot import geofence as gf  # noqa: E402
-from simulator.mavlink import MavlinkEndpoints  # noqa: E402
-from simulator.sim import Simulation  # noqa: E402
-from tests.unit.test_mavlink_endpoint import PORT_BASE  # noqa: E402
+from simulator.autopilot import geofence as gf
+from simulator.mavlink import MavlinkEndpoints
+from simulator.sim import Simulation
+from tests.unit.test_mavlink_endpoint import PORT_BASE
 
 PORT = PORT_BASE + 14
 FENCE = M.MAV_SYS_STATUS_GEOFENCE

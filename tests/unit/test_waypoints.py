@@ -24,11 +24,11 @@ VEH = VehicleInfo(mass_kg=1.5, max_thrust_N=30.0)
 WPS = [[4.0, 0.0, 0.0], [4.0, 2.0, -1.0]]
 
 
-def _obs(t: float, pos) -> Observation:  # noqa: ANN001
+def _obs(t: float, pos) -> Observation:
     return Observation(t, 0, np.asarray(pos, dtype=float), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3))
 
 
-def _ctrl(**params):  # noqa: ANN003, ANN202
+def _ctrl(**params):
     return make_controller("waypoints", 0, 1, {"waypoints_ned_m": WPS, **params}, VEH)
 
 

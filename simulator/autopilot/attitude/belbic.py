@@ -220,7 +220,7 @@ _KERNEL_PARAMS = ("BEL_I_MAX", "BEL_KS1", "BEL_KS2", "BEL_KR1", "BEL_KR2", "BEL_
 
 
 @jit
-def _euler_args(q_sp, q, num, den, sarg):  # noqa: ANN001, ANN202
+def _euler_args(q_sp, q, num, den, sarg):
     """quat_to_euler's arguments of arctan2 (roll, yaw) and arcsin (pitch) for q_sp and q, rows
     [roll_sp, yaw_sp, roll, yaw] and [pitch_sp, pitch]; the same operations as the reference."""
     for i in range(q.shape[0]):
@@ -245,7 +245,7 @@ def _euler_args(q_sp, q, num, den, sarg):  # noqa: ANN001, ANN202
 
 
 @jit
-def _wrap_pi(a):  # noqa: ANN001, ANN202
+def _wrap_pi(a):
     """wrap_pi for one float: -((-a + pi) % (2 pi) - pi) with numpy's float remainder."""
     x = -a + np.pi
     b = 2 * np.pi
@@ -259,7 +259,7 @@ def _wrap_pi(a):  # noqa: ANN001, ANN202
 
 
 @jit
-def _belbic_kernel(dt, ang, pitch, rate_only, omega, rate_sp, g, J, V, W, integ, u_prev, e_out, eb_out,  # noqa: ANN001, ANN202, PLR0913
+def _belbic_kernel(dt, ang, pitch, rate_only, omega, rate_sp, g, J, V, W, integ, u_prev, e_out, eb_out,
                    torque):
     """BelbicAttitude._update_reference for all drones and axes in one loop (tested equal)."""
     imax, ks1, ks2, kr1, kr2, kr3, lrf, alpha_v, alpha_w, rule, kd, out_k, rate_p = (

@@ -161,7 +161,7 @@ class EsoAttitude(AttitudeController):
 
 
 @jit
-def _error_kernel(q, q_sp, qe, sn):  # noqa: ANN001, ANN202
+def _error_kernel(q, q_sp, qe, sn):
     """quat.error(q, q_sp) (canonical conj(q) * q_sp) and the norm of its vector part, per drone."""
     for i in range(q.shape[0]):
         w1, x1, y1, z1 = q[i, 0] * 1.0, q[i, 1] * -1.0, q[i, 2] * -1.0, q[i, 3] * -1.0
@@ -182,7 +182,7 @@ def _error_kernel(q, q_sp, qe, sn):  # noqa: ANN001, ANN202
 
 
 @jit
-def _eso_kernel(dt, om, rate_sp, rate_only, qe, sn, angle, g, J, w_hat, d_hat, u_prev, started, tau):  # noqa: ANN001, ANN202, PLR0913
+def _eso_kernel(dt, om, rate_sp, rate_only, qe, sn, angle, g, J, w_hat, d_hat, u_prev, started, tau):
     """EsoAttitude._update_reference per drone (same operations, same order; tested equal)."""
     for i in range(om.shape[0]):
         if not started[i]:  # the observer starts at the measured rate

@@ -78,7 +78,7 @@ class PidAttitude(AttitudeController):
 
 
 @njit(cache=True)
-def _pid_kernel(dt, q_sp, rate_sp, rate_only, q, w, gains, J, rate_int, prev_err, out):  # noqa: PLR0913
+def _pid_kernel(dt, q_sp, rate_sp, rate_only, q, w, gains, J, rate_int, prev_err, out):
     """Per drone: body-frame error rotation vector -> rate command -> PID -> torque (in place)."""
     for i in range(q.shape[0]):
         # q_e = conj(q) * q_sp, shortest way
