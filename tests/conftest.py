@@ -3,9 +3,10 @@
 - Everything under tests/integration is marked `integration` (real processes and sockets), so
   `pytest -m "not integration"` is the fast path of pure tests.
 - pytest-xdist runs two workers (`-n 2 --dist loadgroup`, pyproject addopts). The integration tests
-  form two groups, each run one test after another on one worker: "sitl" (lockstep fleets, CPU-bound
-  or timing-sensitive: RTF checks, floods, kills) and "sitl_light" (one simulator with 1-2 drones
-  and a client, mostly waiting on sim events); the unit tests fill the workers around them.
+  form two groups, each run one test after another on one worker: "sitl" (timing-sensitive: RTF
+  checks, floods, kills, real-time fleets) and "sitl_tolerant" (tests whose checks are on sim time
+  and that stand a busy CPU: one small simulator with a client waiting on sim events, or a lockstep
+  run); the unit tests fill the workers around them.
 - Each worker gets its own port blocks: SWARM_TEST_PORT_BASE (MAVLink UDP) and
   SWARM_ZENOH_BASE_PORT (Zenoh TCP), from the values you set (default: from the session's pid,
   so two test runs on one machine differ) plus a per-worker offset, so the two workers never share
@@ -18,10 +19,11 @@ import os
 
 import pytest
 
-# integration modules that run beside the "sitl" group (light: one small simulator, event waits)
-LIGHT_MODULES = frozenset({
+# integration modules that run beside the "sitl" group (checks on sim time, they stand a busy CPU)
+TOLERANT_MODULES = frozenset({
     "test_offboard_position.py", "test_mission_sitl.py", "test_gcs_plan.py", "test_stock_mavsdk.py",
     "test_stock_mavproxy.py", "test_view.py", "test_sitl_flight.py",
+    "test_race_sitl.py", "test_formation_sitl.py", "test_gcs_demo.py",  # lockstep runs
 })
 _MAV_BLOCK, _ZENOH_BLOCK = 1200, 2400  # per worker; a test uses < 200 UDP and < 2100 TCP ports of its block
 
@@ -43,5 +45,5 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         if "integration" in item.path.parts:
             item.add_marker(pytest.mark.integration)
         if item.get_closest_marker("integration") is not None:
-            group = "sitl_light" if item.path.name in LIGHT_MODULES else "sitl"
+            group = "sitl_tolerant" if item.path.name in TOLERANT_MODULES else "sitl"
             item.add_marker(pytest.mark.xdist_group(group))
