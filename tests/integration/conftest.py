@@ -37,6 +37,33 @@ def numba_cache() -> None:
     warm_numba_cache()
 
 
+def port_block(offset: int, size: int = 1) -> int:
+    """The first free block of `size` UDP ports from SWARM_TEST_PORT_BASE (default: from the pid) +
+    offset, for a module-scoped simulator (each module its own offset, clear of mav_base_port's 60)."""
+    base = int(os.environ.get("SWARM_TEST_PORT_BASE", 20000 + (os.getpid() % 100) * 100)) + offset
+    for _ in range(50):
+        if all(_free_udp(base + k) for k in range(size)):
+            return base
+        base += size
+    pytest.fail(f"no free block of {size} UDP port(s) from {base - 50 * size}")
+
+
+def child_env(zenoh_offset: int = 0) -> dict[str, str]:
+    """Environment for children: unbuffered output and a private Zenoh port range (SWARM_ZENOH_BASE_PORT
+    when set, else from the pid, + zenoh_offset so a module's simulator stays clear of the others')."""
+    env = dict(os.environ)
+    env.setdefault("SWARM_ZENOH_BASE_PORT", str(10000 + (os.getpid() % 8) * 1200 + zenoh_offset))
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def start_sitl(procs: Procs, base: int, n: int, *extra: str) -> subprocess.Popen:
+    """`sitl run --drones n --base-port base *extra`, returned once it has said it runs."""
+    p = procs.start("sitl", "-m", "simulator.cli", "run", "--drones", str(n), "--base-port", str(base), *extra)
+    procs.wait_log(p, "sitl:", 30)
+    return p
+
+
 @pytest.fixture
 def mav_base_port() -> int:
     """A block of 60 free UDP ports for drone endpoints."""
@@ -51,10 +78,7 @@ def mav_base_port() -> int:
 @pytest.fixture
 def zenoh_env(tmp_path: Path) -> dict[str, str]:
     """Environment for children: a private Zenoh port range."""
-    env = dict(os.environ)
-    env.setdefault("SWARM_ZENOH_BASE_PORT", str(10000 + (os.getpid() % 8) * 1200))
-    env["PYTHONUNBUFFERED"] = "1"
-    return env
+    return child_env()
 
 
 class Procs:

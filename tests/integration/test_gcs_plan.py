@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from gcs.plan import load_plan, ned_offset_m, offset_plan
-from tests.integration.conftest import Procs, _free_udp
+from tests.integration.conftest import Procs, child_env, port_block, start_sitl
 from tests.integration.mavclient import Gcs
 
 pytestmark = pytest.mark.integration
@@ -81,15 +81,11 @@ class Listener:
 
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
-    base = int(os.environ.get("SWARM_TEST_PORT_BASE", 20000 + (os.getpid() % 100) * 100)) + 71
-    while not all(_free_udp(base + k) for k in range(N)):
-        base += N
-    procs = Procs(tmp_path_factory.mktemp("gcs_plan"), dict(os.environ, PYTHONUNBUFFERED="1"))
+    base = port_block(71, N)
+    procs = Procs(tmp_path_factory.mktemp("gcs_plan"), child_env())
     listeners: list[Listener] = []
     try:
-        p = procs.start("sitl", "-m", "simulator.cli", "run", "--drones", str(N), "--base-port", str(base),
-                        "--no-truth", "--speed", "2")
-        procs.wait_log(p, "sitl:", 30)
+        start_sitl(procs, base, N, "--no-truth", "--speed", "2")
         listeners = [Listener(base + i, i + 1) for i in range(N)]
         for ln in listeners:
             ln.start()

@@ -4,12 +4,11 @@ mission and a fence on one real `sitl run` (module-scoped, shared by the tests, 
 from __future__ import annotations
 
 import math
-import os
 import time
 
 import pytest
 
-from tests.integration.conftest import Procs, _free_udp
+from tests.integration.conftest import Procs, child_env, port_block, start_sitl
 from tests.integration.mavclient import Gcs
 
 pytestmark = pytest.mark.integration
@@ -20,16 +19,11 @@ REL = 6  # MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
 
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
-    base = int(os.environ.get("SWARM_TEST_PORT_BASE", 20000 + (os.getpid() % 100) * 100)) + 61
-    while not _free_udp(base):
-        base += 1
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    procs = Procs(tmp_path_factory.mktemp("mission"), env)
+    base = port_block(61)
+    procs = Procs(tmp_path_factory.mktemp("mission"), child_env())
     gcs = None
     try:
-        p = procs.start("sitl", "-m", "simulator.cli", "run", "--drones", "1", "--base-port", str(base), "--no-truth",
-                        "--speed", "2", "--param", "GF_ACTION=2")
-        procs.wait_log(p, "sitl:", 30)
+        start_sitl(procs, base, 1, "--no-truth", "--speed", "2", "--param", "GF_ACTION=2")
         gcs = Gcs(base, 1)
         gcs.hello()
         gcs.wait(lambda c: "GLOBAL_POSITION_INT" in c.last, 10, "GLOBAL_POSITION_INT")

@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-from tests.integration.conftest import Procs
+from tests.integration.conftest import Procs, child_env, port_block, start_sitl
 from tests.integration.mavclient import Gcs
 
 pytestmark = pytest.mark.integration
@@ -25,14 +25,13 @@ NAN = float("nan")
 
 
 @pytest.fixture(scope="module")
-def drone(tmp_path_factory, zenoh_env_module, base_port_module):
-    procs = Procs(tmp_path_factory.mktemp("offboard"), zenoh_env_module)
+def drone(tmp_path_factory):
+    base = port_block(79, 4)
+    procs = Procs(tmp_path_factory.mktemp("offboard"), child_env(600))
     g = None
     try:
-        p = procs.start("sitl", "-m", "simulator.cli", "run", "--drones", "1", "--base-port", str(base_port_module),
-                        "--speed", "2")
-        procs.wait_log(p, "sitl:", 30)
-        g = Gcs(base_port_module, 1)
+        start_sitl(procs, base, 1, "--speed", "2")
+        g = Gcs(base, 1)
         g.hello()
         assert g.command(ARM, 1) == 0
         assert g.command(TAKEOFF, 0, 0, 0, NAN, 0, 0, 5.0) == 0
@@ -42,28 +41,6 @@ def drone(tmp_path_factory, zenoh_env_module, base_port_module):
         if g is not None:
             g.close()
         procs.stop_all()
-
-
-@pytest.fixture(scope="module")
-def zenoh_env_module(tmp_path_factory):
-    import os
-    env = dict(os.environ)
-    env.setdefault("SWARM_ZENOH_BASE_PORT", str(10000 + (os.getpid() % 8) * 1200 + 600))
-    env["PYTHONUNBUFFERED"] = "1"
-    return env
-
-
-@pytest.fixture(scope="module")
-def base_port_module():
-    import os
-
-    from tests.integration.conftest import _free_udp
-    base = int(os.environ.get("SWARM_TEST_PORT_BASE", 20000 + (os.getpid() % 100) * 100)) + 79
-    for _ in range(20):
-        if all(_free_udp(base + k) for k in range(4)):
-            return base
-        base += 7
-    pytest.fail("no free UDP port")
 
 
 def pos(g: Gcs) -> tuple[float, float, float]:

@@ -8,17 +8,12 @@ import time
 
 import pytest
 
+from tests.integration.conftest import start_sitl
 from tests.integration.mavclient import Gcs
 
 pytestmark = pytest.mark.integration
 
 ARM, TAKEOFF, LAND, SET_MODE = 400, 22, 21, 176
-
-
-def start_sitl(procs, base: int, n: int, *extra: str):
-    p = procs.start("sitl", "-m", "simulator.cli", "run", "--drones", str(n), "--base-port", str(base), *extra)
-    procs.wait_log(p, "sitl:", 30)
-    return p
 
 
 def test_takeoff_offboard_and_setpoint_loss_failsafe(procs, mav_base_port):

@@ -17,7 +17,7 @@ import time
 
 import pytest
 
-from tests.integration.conftest import Procs, _free_udp
+from tests.integration.conftest import Procs, child_env, port_block, start_sitl
 
 pytest.importorskip("MAVProxy")
 pytestmark = pytest.mark.integration
@@ -70,16 +70,10 @@ class MavProxy:
 
 @pytest.fixture
 def sitl_port(tmp_path):
-    base = int(os.environ.get("SWARM_TEST_PORT_BASE", 20000 + (os.getpid() % 100) * 100)) + 73
-    while not _free_udp(base):
-        base += 1
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    env.setdefault("SWARM_ZENOH_BASE_PORT", str(10000 + (os.getpid() % 8) * 1200 + 1000))
-    procs = Procs(tmp_path, env)
+    base = port_block(73)
+    procs = Procs(tmp_path, child_env(1000))
     try:
-        p = procs.start("sitl", "-m", "simulator.cli", "run", "--drones", "1", "--base-port", str(base), "--no-truth",
-                        "--speed", "2")
-        procs.wait_log(p, "sitl:", 30)
+        start_sitl(procs, base, 1, "--no-truth", "--speed", "2")
         yield base
     finally:
         procs.stop_all()

@@ -12,14 +12,13 @@ PX4 accepts (it only needs a recent setpoint) and so do we (COM_OF_STRM_T = 0, d
 from __future__ import annotations
 
 import math
-import os
 import time
 from collections.abc import Callable
 from types import SimpleNamespace
 
 import pytest
 
-from tests.integration.conftest import Procs, _free_udp
+from tests.integration.conftest import Procs, child_env, port_block, start_sitl
 
 mavsdk = pytest.importorskip("mavsdk", minversion="4.1")
 from mavsdk import ComponentType, Configuration, Mavsdk  # noqa: E402
@@ -37,17 +36,11 @@ ALT_M = 5.0
 
 @pytest.fixture(scope="module")
 def drone(tmp_path_factory):
-    base = int(os.environ.get("SWARM_TEST_PORT_BASE", 20000 + (os.getpid() % 100) * 100)) + 67
-    while not _free_udp(base):
-        base += 1
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    env.setdefault("SWARM_ZENOH_BASE_PORT", str(10000 + (os.getpid() % 8) * 1200 + 900))
-    procs = Procs(tmp_path_factory.mktemp("mavsdk"), env)
+    base = port_block(67)
+    procs = Procs(tmp_path_factory.mktemp("mavsdk"), child_env(900))
     sdk = None
     try:
-        p = procs.start("sitl", "-m", "simulator.cli", "run", "--drones", "1", "--base-port", str(base), "--no-truth",
-                        "--speed", "2")
-        procs.wait_log(p, "sitl:", 30)
+        start_sitl(procs, base, 1, "--no-truth", "--speed", "2")
         sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
         sdk.add_any_connection(f"udpout://127.0.0.1:{base}")  # our endpoint answers whoever sends it a frame
         system = sdk.first_autopilot(10.0)
