@@ -78,7 +78,8 @@ def point_mass(world_cfg: dict[str, Any], params: dict[str, Any], dt: float = 0.
     """The unit test's double-integrator closed loop (`point_mass_step`: true sensor, all-to-all neighbours)."""
     n = 5
     vi = VehicleInfo(1.3, 25.0)
-    ctrls = [make("formation", i, n, params, vi) for i in range(n)]
+    shared: dict[str, Any] = {}
+    ctrls = [make("formation", i, n, params, vi, shared) for i in range(n)]
     world = GridWorld(world_cfg, n, 0)
     pos = world.spawn(np.random.default_rng(0)).pos_ned_m.copy()
     pos[:, 2] = world.start_ned_m[2]

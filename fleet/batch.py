@@ -53,7 +53,7 @@ from fleet.bus.link_emulation import LinkParams
 from fleet.bus.receiver import BusCounters
 from fleet.bus.truth import encode_truth
 from fleet.controllers import make_controller
-from fleet.controllers.base import Controller, Observation, VehicleInfo
+from fleet.controllers.base import Controller, Observation, VehicleInfo, step_group
 from fleet.gc_quiet import quiet_gc
 from fleet.scenario import Scenario, load_scenario, parse_scenario
 from simulator.autopilot.modes import FlightMode
@@ -243,9 +243,10 @@ class BatchRunner:
         self.rows = np.arange(n)
         params = {k: v for k, v in sc.controller.params.items() if v is not None}
         self.controllers: list[Controller] = []
+        shared: dict[str, Any] = {}  # one swarm: what its controllers compute identically (Controller.shared)
         for i in range(n):
             veh = VehicleInfo(mass_kg=float(ap.params[i]["VEH_MASS_KG"]), max_thrust_N=float(ap.params[i]["THR_MAX_N"]))
-            self.controllers.append(make_controller(sc.controller.name, i, n, params, veh))
+            self.controllers.append(make_controller(sc.controller.name, i, n, params, veh, shared))
         self.link = link_params(sc, seed)
         # controllers of one class are stepped together (Controller.update_batch), in drone order
         groups: dict[type[Controller], list[int]] = {}
@@ -337,7 +338,7 @@ class BatchRunner:
                 nbs = rx.neighbour_lists(idx, t)
             else:  # a receiver with the per-drone API only (tests plug in one BusReceiver per drone)
                 nbs = [rx.neighbours(i, t) for i in idx]
-            out = cls.update_batch(ctrls, [obs[i] for i in idx], nbs)
+            out = step_group(cls, ctrls, [obs[i] for i in idx], nbs)
             for i, sp in zip(idx, out, strict=True):
                 sps[i] = sp
         self.commands.accept(t, sps)

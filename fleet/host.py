@@ -43,7 +43,7 @@ from fleet.agent import Agent
 from fleet.bus.host_bus import HostBus
 from fleet.bus.link_emulation import LinkParams
 from fleet.controllers import make_controller
-from fleet.controllers.base import Controller, Observation, Setpoint, VehicleInfo
+from fleet.controllers.base import Controller, Observation, Setpoint, VehicleInfo, step_group
 from fleet.gc_quiet import quiet_gc
 from fleet.mavlink_client import (
     CONTROL_STREAMS,
@@ -300,10 +300,12 @@ class CompanionHost:
         self.bus.drone_rejected = lambda i: {"companion_mavlink": {"parse_errors": links[i].rx_parse_errors}}
         self._missions = self.bus.control_queue(mission_key(cfg.fleet))
         self._ack_pub = {c.drone_id: self.bus.publisher(ack_key(cfg.fleet, c.drone_id)) for c in c0}
+        self._shared: dict[str, Any] = {}  # the hosted drones' Controller.shared (one swarm)
         for c in c0:
             p = c.link.params
             c.vehicle = VehicleInfo(mass_kg=p["VEH_MASS_KG"], max_thrust_N=p["THR_MAX_N"])
-            ctrl = make_controller(cfg.controller, c.drone_id, cfg.n_drones, cfg.controller_params, c.vehicle)
+            ctrl = make_controller(cfg.controller, c.drone_id, cfg.n_drones, cfg.controller_params, c.vehicle,
+                                   self._shared)
             c.agent = Agent(c.drone_id, ctrl, cfg.control_rate_hz, cfg.bus_rate_hz, float(p["COM_OF_STRM_T"]))
         if cfg.fleet_wait_s > 0 and not self.bus.wait_fleet(cfg.fleet_wait_s):
             self.log(f"WARNING: not every drone's host was heard within {cfg.fleet_wait_s:g} s: flying without "
@@ -467,7 +469,8 @@ class CompanionHost:
         if cmd.controller is not None and (cmd.controller != cfg.controller or cmd.params is not None):
             try:
                 ctrl = make_controller(cmd.controller, c.drone_id, cfg.n_drones,
-                                       cmd.params if cmd.params is not None else cfg.controller_params, c.vehicle)
+                                       cmd.params if cmd.params is not None else cfg.controller_params, c.vehicle,
+                                       self._shared)
             except (ValueError, KeyError, TypeError) as exc:
                 return False, f"controller {cmd.controller!r}: {exc}"
             c.agent.controller = ctrl
@@ -523,8 +526,8 @@ class CompanionHost:
         sps: list[Setpoint | None] = [None] * len(due)
         for cls, ks in groups.items():
             w0 = time.perf_counter()
-            out = cls.update_batch([due[k].controller for k in ks], [obs[k] for k in ks],
-                                   bus.neighbour_lists([due[k].drone_id for k in ks], [obs[k].t_s for k in ks]))
+            out = step_group(cls, [due[k].controller for k in ks], [obs[k] for k in ks],
+                             bus.neighbour_lists([due[k].drone_id for k in ks], [obs[k].t_s for k in ks]))
             dt = (time.perf_counter() - w0) / len(ks)
             for k, sp in zip(ks, out, strict=True):
                 sps[k] = sp

@@ -27,6 +27,6 @@ def load_all() -> dict[str, type[Controller]]:
 
 
 def make_controller(name: str, drone_id: int, n_drones: int, params: Mapping[str, Any],
-                    vehicle: VehicleInfo) -> Controller:
+                    vehicle: VehicleInfo, shared: dict[str, Any] | None = None) -> Controller:
     load_all()
-    return make(name, drone_id, n_drones, params, vehicle)
+    return make(name, drone_id, n_drones, params, vehicle, shared)

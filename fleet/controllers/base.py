@@ -1,13 +1,18 @@
 """The pure-controller interface: observation and neighbour table in, setpoint out.
 
 No sockets, no clocks, no globals: the same object runs inside a companion process (MAVLink +
-Zenoh) and inside the in-process batch runner. Frames: world NED, body FRD, quaternions wxyz
+Zenoh) and inside the in-process batch runner. Time comes in as `Observation.t_s`; a law whose
+update() cost is a paper figure sets `records_compute_time` and its caller (step_group, below)
+times each call into `compute`; what every drone of a swarm computes identically (a leader's plan)
+may be kept in `shared`, a dict the caller creates once per swarm it builds and hands to each
+instance (nothing is cached at module level). Frames: world NED, body FRD, quaternions wxyz
 body->world. Times are simulation seconds.
 """
 
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -109,6 +114,18 @@ class TrajectorySetpoint:
         return TrajectorySetpoint(nan3, np.asarray(vel_ned_mps, dtype=float), nan3.copy(), float(yaw_rad))
 
 
+@dataclass
+class ComputeTimes:
+    """Per-update() wall and thread-CPU times (ns), filled by the caller (step_group)."""
+
+    wall_ns: list[int] = field(default_factory=list)
+    cpu_ns: list[int] = field(default_factory=list)
+
+    def clear(self) -> None:
+        self.wall_ns.clear()
+        self.cpu_ns.clear()
+
+
 class Controller:
     """Base class. Subclasses set `name` and implement `update`; `block()` is what they publish."""
 
@@ -118,12 +135,18 @@ class Controller:
     # off; an instance may override the class's value): the batch runner then need not emulate the
     # radio for it (bus_mode "auto"); the companion still publishes.
     uses_neighbours: ClassVar[bool] = True
+    # True: the caller times every update() into self.compute (racing's compute-time histogram,
+    # formation's replanning stall); the scalar update() is then always the one called
+    records_compute_time: ClassVar[bool] = False
 
-    def __init__(self, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo) -> None:
+    def __init__(self, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo,
+                 shared: dict[str, Any] | None = None) -> None:
         self.drone_id = drone_id
         self.n_drones = n_drones
         self.params = params
         self.vehicle = vehicle
+        self.shared: dict[str, Any] = {} if shared is None else shared
+        self.compute = ComputeTimes()
 
     def update(self, obs: Observation, neighbours: list[Neighbour]) -> Setpoint | TrajectorySetpoint:
         """One control tick: an attitude `Setpoint`, or a `TrajectorySetpoint` for the autopilot's cascade."""
@@ -154,6 +177,26 @@ class Controller:
         return {}
 
 
+def step_group(cls: type[Controller], ctrls: Sequence[Controller], obs: Sequence[Observation],
+               neighbours: Sequence[list[Neighbour]]) -> list[Setpoint | TrajectorySetpoint]:
+    """One control tick of a group of controllers of one class (the companion host's, the batch
+    runner's and the point-mass loop's call): `cls.update_batch`, or for a class that
+    `records_compute_time`, each scalar update() timed (wall and thread CPU) into its `compute`;
+    the clocks are read here, never in a controller."""
+    if not cls.records_compute_time:
+        return cls.update_batch(ctrls, obs, neighbours)
+    if not (len(ctrls) == len(obs) == len(neighbours)):
+        raise ValueError(f"step_group: {len(ctrls)} controllers, {len(obs)} observations, "
+                         f"{len(neighbours)} neighbour lists")
+    out: list[Setpoint | TrajectorySetpoint] = []
+    for c, o, nb in zip(ctrls, obs, neighbours, strict=True):
+        w0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+        out.append(c.update(o, nb))
+        c.compute.wall_ns.append(time.perf_counter_ns() - w0)
+        c.compute.cpu_ns.append(time.thread_time_ns() - c0)
+    return out
+
+
 REGISTRY: dict[str, type[Controller]] = {}
 
 
@@ -164,10 +207,12 @@ def register(cls: type[Controller]) -> type[Controller]:
     return cls
 
 
-def make(name: str, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo) -> Controller:
+def make(name: str, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo,
+         shared: dict[str, Any] | None = None) -> Controller:
+    """A registered controller; `shared`: one dict per swarm the caller builds (see Controller.shared)."""
     try:
         cls = REGISTRY[name]
     except KeyError:
         raise ValueError(f"unknown controller {name!r}; known: {', '.join(sorted(REGISTRY))}") from None
-    return cls(drone_id, n_drones, params, vehicle)
+    return cls(drone_id, n_drones, params, vehicle, shared)
 

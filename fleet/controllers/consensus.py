@@ -117,30 +117,23 @@ def _params(params: Mapping[str, Any]) -> dict[str, Any]:
     return {k: f.default for k, f in SCENARIO_SCHEMA.items()} | {k: v for k, v in params.items() if v is not None}
 
 
-def _key(n: int, p: Mapping[str, Any]) -> tuple:
-    return (n, float(p["radius_m"]), str(p["layout"]), float(p["min_spacing_m"]), str(p["assignment"]),
-            float(p["spawn_spacing_m"]))
-
-
-_ASSIGN_CACHE: dict[tuple, np.ndarray] = {}  # the assignment is the same for every drone of a swarm
+def slot_assignment(n: int, params: Mapping[str, Any]) -> np.ndarray:
+    """(n,) drone i takes slot_offsets row perm[i]: every drone computes the same permutation from
+    the same spawn grid (linear_sum_assignment is deterministic), so no message agrees on it."""
+    p = _params(params)
+    if p["assignment"] == "index":
+        return np.arange(n)
+    if p["assignment"] != "spawn":
+        raise ValueError(f"consensus: assignment must be 'spawn' or 'index', got {p['assignment']!r}")
+    slots = slot_offsets(n, float(p["radius_m"]), str(p["layout"]), float(p["min_spacing_m"]))
+    return assign_slots(spawn_grid(n, float(p["spawn_spacing_m"])), slots)
 
 
 def drone_slots(n: int, params: Mapping[str, Any]) -> np.ndarray:
     """(n, 3) the slot offset of each drone (row i: drone i) for these consensus params (defaults
     filled): slot_offsets permuted by the assignment. What every drone of the swarm computes."""
     p = _params(params)
-    key = _key(n, p)
-    slots = slot_offsets(n, float(p["radius_m"]), str(p["layout"]), float(p["min_spacing_m"]))
-    if key not in _ASSIGN_CACHE:
-        if p["assignment"] == "spawn":
-            perm = assign_slots(spawn_grid(n, float(p["spawn_spacing_m"])), slots)
-        elif p["assignment"] == "index":
-            perm = np.arange(n)
-        else:
-            raise ValueError(f"consensus: assignment must be 'spawn' or 'index', got {p['assignment']!r}")
-        perm.setflags(write=False)
-        _ASSIGN_CACHE[key] = perm
-    return slots[_ASSIGN_CACHE[key]]
+    return slot_offsets(n, float(p["radius_m"]), str(p["layout"]), float(p["min_spacing_m"]))[slot_assignment(n, p)]
 
 
 @register
@@ -148,12 +141,14 @@ class ConsensusController(Controller):
     name = "consensus"
     block_size = 3  # this drone's centroid estimate (NED m)
 
-    def __init__(self, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo) -> None:
-        super().__init__(drone_id, n_drones, params, vehicle)
+    def __init__(self, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo,
+                 shared: dict[str, Any] | None = None) -> None:
+        super().__init__(drone_id, n_drones, params, vehicle, shared)
         p = _params(params)
         start = spawn_grid(n_drones, float(p["spawn_spacing_m"]))
-        self.slots = drone_slots(n_drones, p)  # row i: drone i's slot
-        self.assignment = _ASSIGN_CACHE[_key(n_drones, p)]  # drone i takes slot assignment[i]
+        self.assignment = slot_assignment(n_drones, p)  # drone i takes slot assignment[i]
+        self.slots = slot_offsets(n_drones, float(p["radius_m"]), str(p["layout"]),
+                                  float(p["min_spacing_m"]))[self.assignment]  # row i: drone i's slot
         self.kp = float(p["kp"])
         self.kd = float(p["kd"])
         self.max_tilt_rad = math.radians(float(p["max_tilt_deg"]))

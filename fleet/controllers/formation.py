@@ -32,7 +32,6 @@ from __future__ import annotations
 import copy
 import json
 import math
-import time
 from collections.abc import Generator, Mapping
 from typing import Any
 
@@ -253,25 +252,29 @@ def repulsion(p_ned_m: np.ndarray, points_ned_m: np.ndarray, kappa: float, r_s: 
     return (-mag[:, None] * unit).sum(axis=0)
 
 
-_PLAN_CACHE: dict[str, tuple[QLearningPlanner, TrainResult, LeaderTrajectory, FitReport, GridWorld]] = {}
-
-
 def plan_leader(p: Mapping[str, Any], n_drones: int) -> tuple[QLearningPlanner, TrainResult, LeaderTrajectory,
                                                                 FitReport, GridWorld]:  # fmt: skip
-    """Version-0 plan from the prior map (cached per parameter set inside one process)."""
-    key = json.dumps({k: p[k] for k in ("world", "planner", "spline")}, sort_keys=True, default=str)
-    if key not in _PLAN_CACHE:
-        world = GridWorld(p["world"], max(n_drones, 1), 0)
-        occ = world.planner_occupancy(only_known=True)
-        pl = QLearningPlanner(occ, world.start_cell, world.goal_cell, QLearningConfig.from_dict(p["planner"]),
-                              cell_m=world.grid.cell_m)  # fmt: skip
-        res = pl.train()
-        if res.path is None:
-            raise RuntimeError(f"formation: Q-learning found no path ({res.iterations} iterations)")
-        known = world.obstacles.subset(world.obstacles.known)
-        traj, rep = fit_trajectory(world.grid.centers(res.path), SplineConfig.from_dict(p["spline"]), known)
-        _PLAN_CACHE[key] = (pl, res, traj, rep, world)
-    return _PLAN_CACHE[key]
+    """Version-0 plan from the prior map: what every drone of the swarm computes identically."""
+    world = GridWorld(p["world"], max(n_drones, 1), 0)
+    occ = world.planner_occupancy(only_known=True)
+    pl = QLearningPlanner(occ, world.start_cell, world.goal_cell, QLearningConfig.from_dict(p["planner"]),
+                          cell_m=world.grid.cell_m)  # fmt: skip
+    res = pl.train()
+    if res.path is None:
+        raise RuntimeError(f"formation: Q-learning found no path ({res.iterations} iterations)")
+    known = world.obstacles.subset(world.obstacles.known)
+    traj, rep = fit_trajectory(world.grid.centers(res.path), SplineConfig.from_dict(p["spline"]), known)
+    return pl, res, traj, rep, world
+
+
+def shared_plan(p: Mapping[str, Any], n_drones: int, shared: dict[str, Any]) -> tuple[
+        QLearningPlanner, TrainResult, LeaderTrajectory, FitReport, GridWorld]:  # fmt: skip
+    """plan_leader, computed once per swarm: kept in the swarm's `shared` dict under its parameters."""
+    key = "formation.plan_leader:" + json.dumps({k: p[k] for k in ("world", "planner", "spline")}, sort_keys=True,
+                                                default=str)
+    if key not in shared:
+        shared[key] = plan_leader(p, n_drones)
+    return shared[key]
 
 
 @register
@@ -280,15 +283,17 @@ class FormationController(Controller):
 
     name = "formation"
     block_size = BLOCK_SIZE
+    records_compute_time = True  # the replanning stall (metrics max_update_wall_s)
 
-    def __init__(self, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo) -> None:
-        super().__init__(drone_id, n_drones, params, vehicle)
+    def __init__(self, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo,
+                 shared: dict[str, Any] | None = None) -> None:
+        super().__init__(drone_id, n_drones, params, vehicle, shared)
         self.p = validate_params(params)
         offs = np.asarray(self.p["offsets_ned_m"], dtype=float)
         self.offsets = np.zeros((max(n_drones, len(offs)), 3))
         self.offsets[: len(offs)] = offs
         self.offset = self.offsets[drone_id] if drone_id < len(self.offsets) else np.zeros(3)
-        pl, res, traj, rep, world = plan_leader(self.p, n_drones)
+        pl, res, traj, rep, world = shared_plan(self.p, n_drones, self.shared)
         self.grid = world.grid
         self.initial_train = res
         self.fit_report = rep
@@ -312,7 +317,6 @@ class FormationController(Controller):
         self._recheck = False
         self._retrains = 0
         self.replan_episodes = 0
-        self.max_update_wall_s = 0.0
         m = int(math.ceil(self.p["replan_inflate_m"] / self.grid.cell_m)) + 1
         rng = np.arange(-m, m + 1)
         self._nbhd = np.stack(np.meshgrid(rng, rng, rng, indexing="ij"), axis=-1).reshape(-1, 3)
@@ -470,12 +474,6 @@ class FormationController(Controller):
 
     # ---- control ------------------------------------------------------------------------
     def update(self, obs: Observation, neighbours: list[Neighbour]) -> Setpoint:
-        w0 = time.perf_counter()
-        sp = self._update(obs, neighbours)
-        self.max_update_wall_s = max(self.max_update_wall_s, time.perf_counter() - w0)
-        return sp
-
-    def _update(self, obs: Observation, neighbours: list[Neighbour]) -> Setpoint:
         t = obs.t_s
         self._listen(t, neighbours)
         p0, v0, a0 = self.leader_ref(t)
@@ -530,6 +528,11 @@ class FormationController(Controller):
                                 g_mps2=self.vehicle.g_mps2, max_tilt_rad=math.radians(pr["max_tilt_deg"]))  # fmt: skip
         return Setpoint(quat_wxyz=np.asarray(cmd.quat_wxyz), thrust_01=float(cmd.thrust_01), body_rates_radps=None,
                         accel_cmd_ned_mps2=np.asarray(cmd.accel_limited_ned_mps2))  # fmt: skip
+
+    @property
+    def max_update_wall_s(self) -> float:
+        """The longest update() so far (s; timed by the caller): the replanning stall."""
+        return max(self.compute.wall_ns, default=0) / 1e9
 
     def block(self) -> np.ndarray:
         return self._block.copy()

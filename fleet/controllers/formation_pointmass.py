@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from fleet.controllers.base import Controller, Neighbour, Observation
+from fleet.controllers.base import Controller, Neighbour, Observation, step_group
 from simulator.worlds.grid import GridWorld
 
 _LEVEL_WXYZ = np.array([1.0, 0.0, 0.0, 0.0])
@@ -32,12 +32,11 @@ def point_mass_step(ctrls: Sequence[Controller], world: GridWorld, t_s: float, d
     world.step(t_s, dt_s, pos_ned_m, vel_ned_mps)
     sens = world.sensors(t_s, pos_ned_m, vel_ned_mps, rng).get("obstacles", {})
     blocks = [c.block() for c in ctrls]
-    acc = np.zeros((n, 3))
-    for i, c in enumerate(ctrls):
-        obs = Observation(t_s, i, pos_ned_m[i].copy(), vel_ned_mps[i].copy(), _LEVEL_WXYZ.copy(), np.zeros(3),
-                          sensors={"obstacles": sens[i]} if i in sens else {})  # fmt: skip
-        nbs = [Neighbour(j, t_s, pos_ned_m[j].copy(), vel_ned_mps[j].copy(), blocks[j]) for j in range(n) if j != i]
-        acc[i] = c.update(obs, nbs).accel_cmd_ned_mps2
+    obs = [Observation(t_s, i, pos_ned_m[i].copy(), vel_ned_mps[i].copy(), _LEVEL_WXYZ.copy(), np.zeros(3),
+                       sensors={"obstacles": sens[i]} if i in sens else {}) for i in range(n)]  # fmt: skip
+    nbs = [[Neighbour(j, t_s, pos_ned_m[j].copy(), vel_ned_mps[j].copy(), blocks[j]) for j in range(n) if j != i]
+           for i in range(n)]
+    acc = np.array([sp.accel_cmd_ned_mps2 for sp in step_group(type(ctrls[0]), ctrls, obs, nbs)], dtype=float)
     vel_ned_mps += acc * dt_s
     pos_ned_m += vel_ned_mps * dt_s
     return acc

@@ -55,8 +55,9 @@ class HoverController(Controller):
     # the batch runner may skip the radio emulation for a group of those (bus_mode auto)
     uses_neighbours = True
 
-    def __init__(self, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo) -> None:
-        super().__init__(drone_id, n_drones, params, vehicle)
+    def __init__(self, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo,
+                 shared: dict[str, Any] | None = None) -> None:
+        super().__init__(drone_id, n_drones, params, vehicle, shared)
         p = {k: f.default for k, f in SCENARIO_SCHEMA.items()} | {k: v for k, v in params.items() if v is not None}
         self.kp = float(p["kp"])
         self.kd = float(p["kd"])

@@ -226,12 +226,13 @@ class KcfFlockingController(Controller):
     name: ClassVar[str] = "kcf"
     block_size: ClassVar[int] = 9
 
-    def __init__(self, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo) -> None:
+    def __init__(self, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo,
+                 shared: dict[str, Any] | None = None) -> None:
         try:
             p = validate_section(dict(params), KCF_SCHEMA, "controller.params")
         except ScenarioError as e:
             raise ValueError(str(e)) from None
-        super().__init__(drone_id, n_drones, p, vehicle)
+        super().__init__(drone_id, n_drones, p, vehicle, shared)
         self.p = p
         self.flock = FlockingParams.from_mapping(p)
         self.sep = SeparationParams.from_params(p, default_on=False)

@@ -44,7 +44,6 @@ observer and restarts the statistics; ``metrics()`` adds the latest estimate and
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
@@ -364,10 +363,12 @@ class LqrRaceController(Controller):
 
     name: ClassVar[str] = "lqr_race"
     block_size: ClassVar[int] = BLOCK_SIZE
+    records_compute_time: ClassVar[bool] = True  # the compute-time histogram (paper Fig. 2)
 
-    def __init__(self, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo) -> None:
+    def __init__(self, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo,
+                 shared: dict[str, Any] | None = None) -> None:
         p = params_for_drone(params, drone_id)
-        super().__init__(drone_id, n_drones, p, vehicle)
+        super().__init__(drone_id, n_drones, p, vehicle, shared)
         self.p = p
         self.body = RigidBody(vehicle.mass_kg, tuple(p["inertia_diag_kgm2"]), vehicle.g_mps2)
         d = design(self.body, p)
@@ -386,8 +387,6 @@ class LqrRaceController(Controller):
         self._aligning = False
         self._hold: np.ndarray | None = None
         self._t_prev: float | None = None
-        self._compute_ns: list[int] = []
-        self._cpu_ns: list[int] = []
         self._ref_err_sum = 0.0
         self._n_ref = 0
         self._est_t_s = math.nan
@@ -404,8 +403,7 @@ class LqrRaceController(Controller):
         self._hold = None
         self._lost_t, self._spread = None, False
         self.du = np.zeros(4)
-        self._compute_ns = []
-        self._cpu_ns = []
+        self.compute.clear()
         self._ref_err_sum = 0.0
         self._n_ref = 0
 
@@ -480,8 +478,6 @@ class LqrRaceController(Controller):
 
     def update(self, obs: Observation, neighbours: list[Neighbour]) -> Setpoint:
         """One control step: observer, reference, LQR, setpoint mapping (module docstring)."""
-        t0 = time.perf_counter_ns()
-        c0 = time.thread_time_ns()
         p = self.p
         y = self._measure(obs)
         x_hat = self._estimate(obs, y)
@@ -510,8 +506,6 @@ class LqrRaceController(Controller):
         self._est_t_s = obs.t_s
         self._ref_err_sum += float(np.linalg.norm(err[IDX_P]))
         self._n_ref += 1
-        self._compute_ns.append(time.perf_counter_ns() - t0)
-        self._cpu_ns.append(time.thread_time_ns() - c0)
         R = _rotmat_from_quat(q_sp)
         accel = np.array([0.0, 0.0, self.body.g_mps2]) - (u[0] / self.body.mass_kg) * R[:, 2]
         return Setpoint(quat_wxyz=q_sp, thrust_01=thrust_01, body_rates_radps=rates, accel_cmd_ned_mps2=accel)
@@ -526,12 +520,12 @@ class LqrRaceController(Controller):
 
     def compute_times_ns(self) -> np.ndarray:
         """Per-step wall time of update() (ns), for the compute-time histogram (paper Fig. 2)."""
-        return np.asarray(self._compute_ns, dtype=np.int64)
+        return np.asarray(self.compute.wall_ns, dtype=np.int64)
 
     def cpu_times_ns(self) -> np.ndarray:
         """Per-step thread CPU time of update() (ns): compute without the preemption a loaded
         machine adds to the wall time (coarser on some platforms)."""
-        return np.asarray(self._cpu_ns, dtype=np.int64)
+        return np.asarray(self.compute.cpu_ns, dtype=np.int64)
 
     def metrics(self) -> dict[str, float]:
         ns = self.compute_times_ns()

@@ -47,8 +47,9 @@ class WaypointsController(Controller):
     block_size = 0
     uses_neighbours = False
 
-    def __init__(self, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo) -> None:
-        super().__init__(drone_id, n_drones, params, vehicle)
+    def __init__(self, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo,
+                 shared: dict[str, Any] | None = None) -> None:
+        super().__init__(drone_id, n_drones, params, vehicle, shared)
         p = {k: f.default for k, f in SCENARIO_SCHEMA.items()} | {k: v for k, v in params.items() if v is not None}
         wps, paths = p["waypoints_ned_m"], p["paths_ned_m"]
         if (wps is None) == (paths is None):

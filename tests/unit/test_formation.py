@@ -33,7 +33,9 @@ def test_schema_rejects_bad_keys() -> None:
 def test_closed_loop_point_mass_keeps_formation_without_collisions() -> None:
     n, dt = 5, 0.05
     vi = VehicleInfo(1.3, 25.0)
-    ctrls = [make("formation", i, n, {}, vi) for i in range(n)]
+    shared: dict = {}  # one swarm: the version-0 plan is trained once for the five drones
+    ctrls = [make("formation", i, n, {}, vi, shared) for i in range(n)]
+    assert len(shared) == 1 and all(c.traj is ctrls[0].traj for c in ctrls)
     world = GridWorld({}, n, 0)  # ground truth incl. the hidden obstacle
     pos = world.spawn(np.random.default_rng(0)).pos_ned_m.copy()
     pos[:, 2] = world.start_ned_m[2]  # start hovering at the start altitude

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fleet.controllers.base import REGISTRY, Neighbour, Observation, VehicleInfo
+from fleet.controllers.base import REGISTRY, Neighbour, Observation, VehicleInfo, step_group
 from fleet.controllers.lqr_model import RigidBody, cross3, dynamics
 from fleet.controllers.lqr_race import (
     HeadingObserver,
@@ -158,8 +158,11 @@ def test_setpoint_hover_hold_block_and_metrics() -> None:
     assert 0.0 <= sp.thrust_01 <= 1.0
     b = c.block()
     assert b.shape == (7,) and np.allclose(b[0:3], [0.0, 0.0, -3.0], atol=1e-3) and b[6] == 0.0
+    assert c.metrics()["steps"] == 0.0  # the controller reads no clock: its caller times it
+    step_group(LqrRaceController, [c], [obs_at([0.0, 0.0, -3.0], t=0.04)], [[]])
     m = c.metrics()
-    assert m["steps"] == 2.0 and m["compute_max_us"] > 0 and c.compute_times_ns().shape == (2,)
+    assert m["steps"] == 1.0 and m["compute_max_us"] > 0 and c.compute_times_ns().shape == (1,)
+    assert c.cpu_times_ns().shape == (1,)
 
 
 def fly_course(params: dict, seed: int, t_end: float = 90.0) -> tuple[RingWorld, LqrRaceController, float]:
@@ -185,7 +188,7 @@ def fly_course(params: dict, seed: int, t_end: float = 90.0) -> tuple[RingWorld,
         ring = world.sensors(t, x[None, 0:3], x[None, 3:6], rng).get("next_ring", {}).get(0)
         if ring is not None:
             o.sensors["next_ring"] = ring
-        sp = ctrl.update(o, [])
+        sp = step_group(LqrRaceController, [ctrl], [o], [[]])[0]  # timed, as the runners do
         est.append(np.linalg.norm(ctrl.x_hat[0:3] - x[0:3]))
 
         def f(z: np.ndarray, sp=sp) -> np.ndarray:

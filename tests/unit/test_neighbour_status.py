@@ -45,14 +45,14 @@ def test_consensus_centroid_ignores_a_crashed_neighbour_that_still_repels():
 
 def test_formation_consensus_term_drops_a_crashed_neighbour_repulsion_keeps_it():
     o = _obs(1.0, [0.0, 0.0, -10.0])
-    out = {}
+    out, shared = {}, {}  # shared: the plan is trained once for the five controllers
     for status in (STATUS_FLYING, STATUS_CRASHED):
         for dist in (1.0, 40.0):
-            c = make_controller("formation", 0, 2, {}, VEH)
+            c = make_controller("formation", 0, 2, {}, VEH, shared)
             nb = Neighbour(1, 1.0, o.pos_ned_m + np.array([0.0, dist, 0.0]), np.zeros(3), np.zeros(c.block_size),
                            status=status)
             out[status, dist] = c.update(o, [nb]).accel_cmd_ned_mps2
-    alone = make_controller("formation", 0, 2, {}, VEH).update(o, []).accel_cmd_ned_mps2
+    alone = make_controller("formation", 0, 2, {}, VEH, shared).update(o, []).accel_cmd_ned_mps2
     np.testing.assert_array_equal(out[STATUS_CRASHED, 40.0], alone)  # far wreck: no consensus pull
     assert not np.array_equal(out[STATUS_FLYING, 40.0], alone)  # a flying neighbour pulls
     assert not np.array_equal(out[STATUS_CRASHED, 1.0], alone)  # a near wreck still repels
