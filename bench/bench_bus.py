@@ -38,12 +38,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fleet.bus import NeighbourBus, ZenohConfig, drone_slot
-from fleet.bus.codec import decode_state, encode_state, state_key
+from fleet.bus import NeighbourBus
 from fleet.bus.host_receiver import HostReceiver
 from fleet.bus.link_emulation import GilbertElliott, LinkParams
 from fleet.bus.receiver import BusReceiver
-from fleet.bus.truth import encode_truth
+from swarm_wire.codec import decode_state, encode_state, state_key
+from swarm_wire.truth import encode_truth
+from swarm_wire.zenoh_session import ZenohConfig, drone_slot
 
 FLEET = "bench"
 RATES_HZ = [20.0, 200.0, 1000.0, 5000.0, 0.0]  # 0 = as fast as possible

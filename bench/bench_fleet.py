@@ -37,7 +37,7 @@ def rss_mb(pid: int) -> float:
 
 def fleet_run(drones: int, lockstep: bool, procs: int | None, scenario: str | None, seconds: float,
               base_port: int, env: dict, tmp: Path, fleet_args: tuple[str, ...] = ()) -> dict:
-    from gcs.demo import find_scenario
+    from fleet.scenario import find_scenario
 
     fleet = f"bench{os.getpid()}"
     world = ["--world", str(find_scenario(scenario))] if scenario else ["--world", "empty"]

@@ -47,11 +47,9 @@ from typing import Any
 import numpy as np
 
 from fleet.agent import Agent, CommandTable, next_tick_after
-from fleet.bus.codec import encode_state, sender_status
 from fleet.bus.host_receiver import HostReceiver
 from fleet.bus.link_emulation import LinkParams
 from fleet.bus.receiver import BusCounters
-from fleet.bus.truth import encode_truth
 from fleet.controllers import make_controller
 from fleet.controllers.base import Controller, Observation, VehicleInfo, step_group
 from fleet.gc_quiet import quiet_gc
@@ -59,6 +57,8 @@ from fleet.scenario import Scenario, load_scenario, parse_scenario
 from simulator.autopilot.modes import FlightMode
 from simulator.sensors.noise import STD_DEFAULTS, STD_NAMES, SensorModel, Truth
 from simulator.sim import Simulation
+from swarm_wire.codec import encode_state, sender_status
+from swarm_wire.truth import encode_truth
 
 OFFBOARD_DEADLINE_S = 10.0  # sim seconds after the mission start for every drone to be in OFFBOARD
 SENSOR_PERIOD_S = 0.1  # SITL runner: world sensors every 0.1 s of sim time

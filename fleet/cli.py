@@ -9,8 +9,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from fleet.ports import DEFAULT_FLEET, DEFAULT_MAVLINK_BASE_PORT
 from simulator.argtypes import float_in, int_at_least
+from swarm_wire.ports import DEFAULT_FLEET, DEFAULT_MAVLINK_BASE_PORT
 
 
 def _common(p: argparse.ArgumentParser) -> None:

@@ -67,7 +67,7 @@ from fleet.mission import (
     host_mission_key,
     mission_key,
 )
-from fleet.ports import zenoh_config
+from swarm_wire.ports import zenoh_config
 
 STARTUP_PARAMS = ("VEH_MASS_KG", "THR_MAX_N", "COM_OF_STRM_T")
 MAV_CMD_DO_SET_MODE = 176

@@ -151,7 +151,7 @@ def find_orphans(fleet: str, base_port: int) -> list[int]:
     """This user's `fleet host` processes of that fleet and base port whose supervisor is gone: started
     with `--parent-pid P` (by `fleet up`) but P is no longer their parent. Found by /proc cmdlines, so
     it needs no state file."""
-    from fleet.ports import DEFAULT_FLEET, DEFAULT_MAVLINK_BASE_PORT
+    from swarm_wire.ports import DEFAULT_FLEET, DEFAULT_MAVLINK_BASE_PORT
 
     out = []
     me = os.getpid()

@@ -18,8 +18,8 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from fleet.bus.codec import sender_status
 from simulator.mavlink.framing import Encoder, FrameFilter, reset_parse_buffer  # pure MAVLink framing
+from swarm_wire.codec import sender_status
 
 EARTH_RADIUS_M = 6378137.0  # same flat-earth model as the simulator's GLOBAL_POSITION_INT
 MAV_COMP_ID_ONBOARD_COMPUTER = 191

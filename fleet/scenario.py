@@ -18,6 +18,7 @@ number, got 'x'``. A new controller adds a schema: ``register_controller_schema(
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import math
 import re
@@ -28,6 +29,36 @@ from pathlib import Path
 from typing import Any
 
 REQUIRED = object()
+
+
+def scenario_dirs() -> list[Path]:
+    """Where scenario files are looked up: package data, the repo root (editable install), ./scenarios."""
+    dirs: list[Path] = []
+    with contextlib.suppress(ImportError, TypeError, ModuleNotFoundError):
+        from importlib import resources
+
+        dirs.append(Path(str(resources.files("scenarios"))))
+    dirs.append(Path(__file__).resolve().parents[1] / "scenarios")
+    dirs.append(Path.cwd() / "scenarios")
+    out: list[Path] = []
+    for d in dirs:
+        if d not in out:
+            out.append(d)
+    return out
+
+
+def find_scenario(name_or_path: str | Path) -> Path:
+    """A scenario file by path, or by name (`flock50`, `flock50.toml`) in scenario_dirs()."""
+    p = Path(name_or_path)
+    if p.is_file():
+        return p
+    names = [p.name] if p.suffix == ".toml" else [p.name + ".toml", p.name]
+    for d in scenario_dirs():
+        for nm in names:
+            if (d / nm).is_file():
+                return d / nm
+    where = ", ".join(str(d) for d in scenario_dirs())
+    raise ValueError(f"scenario {str(name_or_path)!r} not found (looked in {where})")
 
 
 class ScenarioError(ValueError):

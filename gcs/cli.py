@@ -643,9 +643,9 @@ def cmd_trials(args: argparse.Namespace) -> int:
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from fleet.scenario import find_scenario
     from fleet.trials import run_trials
     from gcs.analysis import mission_kind
-    from gcs.demo import find_scenario
     from gcs.trials import ANALYSED, trial_overrides, write_aggregate
 
     path = find_scenario(args.scenario).resolve()

@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from fleet.scenario import find_scenario
+
 # mission -> (scenario file, built-in world name, built-in mission name for `gcs mission start`)
 MISSIONS: dict[str, tuple[str, str, str]] = {
     "flock": ("flock50.toml", "flock", "flock"),
@@ -34,36 +36,6 @@ STALL_TIMEOUT_S = 20.0  # sim time must advance at least this often (wall s)
 
 class DemoError(RuntimeError):
     """A demo step failed; the message says which and where the logs are."""
-
-
-def scenario_dirs() -> list[Path]:
-    """Where scenario files are looked up: package data, the repo root (editable install), ./scenarios."""
-    dirs: list[Path] = []
-    with contextlib.suppress(ImportError, TypeError, ModuleNotFoundError):
-        from importlib import resources
-
-        dirs.append(Path(str(resources.files("scenarios"))))
-    dirs.append(Path(__file__).resolve().parents[1] / "scenarios")
-    dirs.append(Path.cwd() / "scenarios")
-    out: list[Path] = []
-    for d in dirs:
-        if d not in out:
-            out.append(d)
-    return out
-
-
-def find_scenario(name_or_path: str | Path) -> Path:
-    """A scenario file by path, or by name (`flock50`, `flock50.toml`) in scenario_dirs()."""
-    p = Path(name_or_path)
-    if p.is_file():
-        return p
-    names = [p.name] if p.suffix == ".toml" else [p.name + ".toml", p.name]
-    for d in scenario_dirs():
-        for nm in names:
-            if (d / nm).is_file():
-                return d / nm
-    where = ", ".join(str(d) for d in scenario_dirs())
-    raise ValueError(f"scenario {str(name_or_path)!r} not found (looked in {where})")
 
 
 def world_arg(builtin: str, scenario: Any) -> str:

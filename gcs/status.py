@@ -97,8 +97,8 @@ def mode_name(custom_mode: int) -> str:
 
 def open_zenoh(base_port: int) -> Any:
     """A Zenoh session in the first free GCS slot (1000 up); None when Zenoh cannot be opened."""
-    from fleet.bus.zenoh_session import open_session
-    from fleet.ports import GCS_SLOT_BASE, zenoh_config
+    from swarm_wire.ports import GCS_SLOT_BASE, zenoh_config
+    from swarm_wire.zenoh_session import open_session
 
     for k in range(10):
         try:

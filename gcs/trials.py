@@ -36,9 +36,9 @@ def trial_overrides(overrides: Mapping[str, Any], drones: int | None, duration_s
 def run_from_batch(res: Any, scenario_file: str | None = None) -> Any:
     """A gcs.analysis.RunData from a fleet.batch.BatchResult (what `gcs report` reads from series.npz)."""
     from gcs.analysis import RunData
-    from gcs.report import _scenario_meta, run_kind
+    from gcs.analysis.run_dir import run_kind, scenario_meta
 
-    meta = _scenario_meta(scenario_file or res.scenario)
+    meta = scenario_meta(scenario_file or res.scenario)
     m = res.to_metrics()
     meta.update({"sim_metrics": {k: res.sim_metrics.get(k) for k in ("collisions", "crashed", "min_distance_m",
                                                                      "world", "world_kind")},

@@ -133,9 +133,9 @@ def run(args: argparse.Namespace) -> int:
     clock_link = None
     if not args.no_truth or args.hold:
         # one Zenoh session for the process: ground truth (unless --no-truth) and clock control
-        from fleet.bus.zenoh_session import open_session
-        from fleet.ports import zenoh_config
         from simulator.clock_control import ZenohClockLink
+        from swarm_wire.ports import zenoh_config
+        from swarm_wire.zenoh_session import open_session
 
         zcfg = zenoh_config(args.base_port, 0, args.zenoh_connect, args.zenoh_listen)
         try:
@@ -144,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
             endpoints.close()
             return fail(f"cannot open the Zenoh session: {exc}")
         if not args.no_truth:
-            from fleet.bus.truth import TruthPublisher
+            from swarm_wire.truth import TruthPublisher
 
             truth = TruthPublisher(args.fleet, args.drones, session=session)
         clock_link = ZenohClockLink(session, args.fleet)

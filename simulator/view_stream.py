@@ -1,6 +1,6 @@
 """The simulator's view stream: full ground truth for a viewer (`gcs view`), never for controllers.
 
-The radio emulation's truth stream (fleet/bus/truth.py) carries positions only; a 3-D view also
+The radio emulation's truth stream (swarm_wire/truth.py) carries positions only; a 3-D view also
 needs each drone's attitude, mode and crash flag and the world's truth (leader state, ring
 progress, obstacle clearance). This stream carries them on `swarm/<fleet>/sim/view` at the truth
 rate, and only while a subscriber is attached (Zenoh matching status): with no viewer the

@@ -1,4 +1,7 @@
-"""Zenoh neighbour bus: payload codec, radio (link) emulation, neighbour table, ring channel.
+"""Zenoh neighbour bus: radio (link) emulation, neighbour table, receivers, the host's bus.
+
+The payload layouts, keys, truth stream, ports and the Zenoh session are the processes' shared
+contract and live in swarm_wire/.
 
 See docs/bus.md. Typical companion use::
 
@@ -7,17 +10,13 @@ See docs/bus.md. Typical companion use::
 """
 
 from .bus import NeighbourBus, RateLimiter, collect_stats, link_matrix
-from .codec import REJECT_REASONS, StateMsg, decode_state, encode_state, state_key, stats_key, truth_key
 from .host_receiver import HostReceiver
 from .link_emulation import GilbertElliott, LinkParams
 from .neighbours import NeighbourTable
 from .receiver import LINK_FIELDS, BusCounters, BusReceiver, ingest_many
-from .truth import TruthCache, TruthPublisher, decode_truth, encode_truth
-from .zenoh_session import ZenohConfig, drone_slot, open_session
 
 __all__ = [
     "LINK_FIELDS",
-    "REJECT_REASONS",
     "BusCounters",
     "BusReceiver",
     "GilbertElliott",
@@ -26,20 +25,7 @@ __all__ = [
     "NeighbourBus",
     "NeighbourTable",
     "RateLimiter",
-    "StateMsg",
-    "TruthCache",
-    "TruthPublisher",
-    "ZenohConfig",
     "collect_stats",
-    "decode_state",
-    "decode_truth",
-    "drone_slot",
-    "encode_state",
-    "encode_truth",
     "ingest_many",
     "link_matrix",
-    "open_session",
-    "state_key",
-    "stats_key",
-    "truth_key",
 ]

@@ -15,12 +15,12 @@ import numpy as np
 import zenoh
 
 from fleet.controllers.base import Neighbour
+from swarm_wire.codec import check_fleet_name
+from swarm_wire.zenoh_session import ZenohConfig, drone_slot
 
-from .codec import check_fleet_name
 from .host_bus import STATS_VERSION, HostBus
 from .link_emulation import LinkParams
 from .receiver import BusCounters
-from .zenoh_session import ZenohConfig, drone_slot
 
 
 class RateLimiter:

@@ -37,13 +37,13 @@ import zenoh
 
 from fleet.badinput import BadInput
 from fleet.controllers.base import Neighbour
+from swarm_wire.codec import STATUS_FLYING, check_fleet_name, encode_state, state_key, stats_key, truth_key
+from swarm_wire.truth import decode_truth
+from swarm_wire.zenoh_session import ZenohConfig, open_session
 
-from .codec import STATUS_FLYING, check_fleet_name, encode_state, state_key, stats_key, truth_key
 from .host_receiver import HostReceiver
 from .link_emulation import LinkParams
 from .receiver import BusCounters
-from .truth import decode_truth
-from .zenoh_session import ZenohConfig, open_session
 
 STATS_VERSION = 1
 TICK_MAGIC = 0x4B

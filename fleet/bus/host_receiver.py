@@ -37,8 +37,9 @@ from collections.abc import Sequence
 import numpy as np
 
 from fleet.controllers.base import Neighbour
+from swarm_wire.codec import StateMsg, decode_state, parse_state_key
+from swarm_wire.truth import TruthCache, decode_truth
 
-from .codec import StateMsg, decode_state, parse_state_key
 from .link_emulation import (
     MAX_GE_GAP,
     STREAM_GE_INIT,
@@ -52,7 +53,6 @@ from .link_emulation import (
 from .neighbour_arrays import NeighbourArrays, NeighbourLists, message_rows, unpack_rows
 from .neighbours import _readonly
 from .receiver import LINK_FIELDS, BusCounters, BusReceiver
-from .truth import TruthCache, decode_truth
 
 _U64 = np.uint64
 _C0 = _U64(0x9E3779B97F4A7C15)

@@ -7,8 +7,7 @@ import math
 import numpy as np
 
 from fleet.controllers.base import Neighbour
-
-from .codec import StateMsg
+from swarm_wire.codec import StateMsg
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:

@@ -14,11 +14,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fleet.controllers.base import Neighbour
+from swarm_wire.codec import REJECT_REASONS, StateMsg, decode_state, parse_state_key
+from swarm_wire.truth import TRUTH_REJECT_REASONS, TruthCache, decode_truth
 
-from .codec import REJECT_REASONS, StateMsg, decode_state, parse_state_key
 from .link_emulation import LinkChannel, LinkParams
 from .neighbours import NeighbourTable
-from .truth import TRUTH_REJECT_REASONS, TruthCache, decode_truth
 
 _nextafter = math.nextafter
 

@@ -60,7 +60,7 @@ class Neighbour:
     pos_ned_m: np.ndarray  # (3,)
     vel_ned_mps: np.ndarray  # (3,)
     block: np.ndarray  # controller-specific float vector (KCF estimate, next ring, slot, ...)
-    status: int = 0  # the sender's own state: 0 flying, 1 landed, 2 crashed (fleet/bus/codec.py STATUS_*)
+    status: int = 0  # the sender's own state: 0 flying, 1 landed, 2 crashed (swarm_wire/codec.py STATUS_*)
 
     @property
     def flying(self) -> bool:

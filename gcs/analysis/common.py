@@ -7,6 +7,7 @@ own). NED metres, sim seconds; plots show east, north, up.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -15,6 +16,23 @@ import numpy as np
 from gcs.analysis import RunData
 
 KEY_METRICS: tuple[str, ...] = ()  # the generic analysis adds no metrics of its own
+
+
+def pairwise_distances(pos: np.ndarray) -> np.ndarray:
+    """(n, n) distances between the rows of pos (n, 3); the diagonal is +inf."""
+    d = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    return d
+
+
+def min_distance_series(pos: np.ndarray) -> np.ndarray:
+    """(k,) minimum inter-agent distance at each sample (inf for a single drone)."""
+    return np.array([pairwise_distances(p).min() if p.shape[0] > 1 else math.inf for p in pos])
+
+
+def mean_nn_distance_series(pos: np.ndarray) -> np.ndarray:
+    """(k,) mean over drones of the distance to the nearest neighbour."""
+    return np.array([pairwise_distances(p).min(axis=1).mean() if p.shape[0] > 1 else math.nan for p in pos])
 
 
 def pyplot():  # matplotlib.pyplot
@@ -70,7 +88,6 @@ def min_distance_plot(run: RunData, out: Path, t: np.ndarray, md: np.ndarray, nn
 
 def analyse(run: RunData, out: Path) -> tuple[dict[str, Any], list[tuple[str, str]]]:
     """Trajectories and minimum distance; for missions without their own analyser."""
-    from gcs.analysis.flocking import mean_nn_distance_series, min_distance_series
 
     figs = [trajectories(run, out)]
     if run.n_drones > 1:

@@ -14,26 +14,11 @@ from typing import Any
 
 import numpy as np
 
+from gcs.analysis.common import mean_nn_distance_series, min_distance_series, pairwise_distances
+
 CONSENSUS_TOL_MPS = 0.5
 KEY_METRICS = ("mean_nn_distance_m", "consensus_time_s", "velocity_error_final_mps", "kcf_error_final_m", "order",
                "algebraic_connectivity_min")
-
-
-def pairwise_distances(pos: np.ndarray) -> np.ndarray:
-    """(n, n) distances between the rows of pos (n, 3); the diagonal is +inf."""
-    d = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1)
-    np.fill_diagonal(d, np.inf)
-    return d
-
-
-def min_distance_series(pos: np.ndarray) -> np.ndarray:
-    """(k,) minimum inter-agent distance at each sample (inf for a single drone)."""
-    return np.array([pairwise_distances(p).min() if p.shape[0] > 1 else math.inf for p in pos])
-
-
-def mean_nn_distance_series(pos: np.ndarray) -> np.ndarray:
-    """(k,) mean over drones of the distance to the nearest neighbour."""
-    return np.array([pairwise_distances(p).min(axis=1).mean() if p.shape[0] > 1 else math.nan for p in pos])
 
 
 def velocity_error(vel: np.ndarray, leader_vel: np.ndarray) -> np.ndarray:

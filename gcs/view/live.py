@@ -161,8 +161,8 @@ class LiveView:
     def __init__(self, rec: Any, session: Any, fleet: str, n: int | None, scene: Scene) -> None:
         import zenoh
 
-        from fleet.bus.codec import check_fleet_name
         from simulator.view_stream import view_key
+        from swarm_wire.codec import check_fleet_name
 
         self.rec, self.session, self.fleet, self.n, self.scene = rec, session, check_fleet_name(fleet), n, scene
         self._view = session.declare_subscriber(view_key(fleet), zenoh.handlers.RingChannel(1024))
@@ -207,7 +207,7 @@ class LiveView:
                 self._links = pairs
 
     def _drain_states(self) -> None:
-        from fleet.bus.codec import decode_state
+        from swarm_wire.codec import decode_state
 
         while True:
             s = self._state.try_recv()

@@ -1,6 +1,6 @@
 """A run directory as a Rerun recording: RUN_DIR/run.rrd, replayable with `gcs view RUN_DIR` or `rerun run.rrd`.
 
-Reads what `gcs report` reads (gcs.report.load_run: truth.npz or series.npz, run.json, the companions'
+Reads what `gcs report` reads (gcs.analysis.run_dir.load_run: truth.npz or series.npz, run.json, the companions'
 controller metrics, sim_metrics.json) plus truth.npz's attitude, mode, armed and crash arrays, and
 computes the time series with the report's own analysis functions (gcs.analysis), on the whole
 recording (takeoff included), so the plots match the report's figures over the mission window.
@@ -45,7 +45,8 @@ def _full_truth(run: Any) -> dict[str, np.ndarray]:
 
 def log_run(rec: Any, run_dir: str | Path) -> Scene:
     """Everything a run directory holds, into rec (static scene, drones, world, series, events)."""
-    from gcs.report import load_run, q_hat_from_ctrl
+    from gcs.analysis.flocking import q_hat_from_ctrl
+    from gcs.analysis.run_dir import load_run
 
     run = load_run(run_dir)
     full = _full_truth(run)

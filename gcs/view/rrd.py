@@ -357,10 +357,11 @@ def metric_series(times: np.ndarray, pos: np.ndarray, vel: np.ndarray, world: di
     """The plotted series by entity name under plots/ (gcs.analysis functions; missing inputs: absent)."""
     from gcs.analysis import flocking as fl
     from gcs.analysis import formation as fm
+    from gcs.analysis.common import min_distance_series
 
     out: dict[str, np.ndarray] = {}
     if pos.shape[1] > 1:
-        out["min_distance_m"] = fl.min_distance_series(pos)
+        out["min_distance_m"] = min_distance_series(pos)
     leader = world.get("leader_state")
     if leader is not None and np.ndim(leader) == 2 and len(leader) == len(times):
         ve = fl.velocity_error(vel, leader[:, 3:6])

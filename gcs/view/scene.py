@@ -39,8 +39,7 @@ def scene_from_scenario(scenario: str | Path | None, n: int | None = None, seed:
     """Scene of a scenario (file or name); an empty Scene of `kind` when there is none or it is unreadable."""
     if not scenario:
         return Scene(kind=kind or "generic")
-    from fleet.scenario import load_scenario
-    from gcs.demo import find_scenario
+    from fleet.scenario import find_scenario, load_scenario
 
     try:
         path = find_scenario(scenario)

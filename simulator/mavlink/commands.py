@@ -11,16 +11,34 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from simulator.autopilot.api import CommandResult, MavResult
-
-if TYPE_CHECKING:
-    from simulator.mavlink.endpoint import MavlinkEndpoints
+from simulator.autopilot.autopilot import Autopilot
+from simulator.mavlink.mission_protocol import MissionService
+from simulator.mavlink.telemetry import Origin
 
 M = mavlink2
+
+
+class CommandHost(Protocol):
+    """What a command needs from the MAVLink endpoint that received it (MavlinkEndpoints is one;
+    this module does not import it, so endpoint -> commands is the only direction)."""
+
+    autopilot: Autopilot
+    origin: Origin
+    missions: MissionService
+
+    def home_amsl_m(self, i: int) -> float: ...
+    def is_stream(self, msg_id: int) -> bool: ...
+    def can_build(self, msg_id: int) -> bool: ...
+    def set_interval(self, i: int, msg_id: int, interval_us: int, t_s: float) -> None: ...
+    def send_message(self, i: int, msg_id: int, t_s: float) -> bool: ...
+    def send_message_interval(self, i: int, msg_id: int) -> None: ...
+
+
 FORCE_MAGIC = 21196  # ARM_DISARM param2 that forces arming/disarming (PX4, ArduPilot)
 
 # commands whose effect is a state change: a retransmission (confirmation > 0) with the same
@@ -73,7 +91,7 @@ def _int_param(v: float, name: str, lo: int, hi: int) -> int | str:
     return iv
 
 
-def execute(ep: MavlinkEndpoints, i: int, t_s: float, req: CommandRequest) -> Outcome:
+def execute(ep: CommandHost, i: int, t_s: float, req: CommandRequest) -> Outcome:
     """Run one command for drone i at sim time t_s (seconds)."""
     ap = ep.autopilot
     p = req.params
@@ -155,7 +173,7 @@ def execute(ep: MavlinkEndpoints, i: int, t_s: float, req: CommandRequest) -> Ou
 RELATIVE_ALT_FRAMES = {M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}
 
 
-def _reposition(ep: MavlinkEndpoints, i: int, req: CommandRequest) -> Outcome:
+def _reposition(ep: CommandHost, i: int, req: CommandRequest) -> Outcome:
     """MAV_CMD_DO_REPOSITION (QGC "go to location", MAVSDK goto_location): param1 ground speed
     (m/s, > 0 sets the cruise speed, -1 keeps it), param2 flags (bit 0 CHANGE_MODE; we always go
     to HOLD, as PX4 does with it), param4 yaw (rad, NaN keeps the heading), params 5-7 lat, lon,
@@ -184,7 +202,7 @@ def _reposition(ep: MavlinkEndpoints, i: int, req: CommandRequest) -> Outcome:
     return _from(ep.autopilot.reposition(i, target, yaw))
 
 
-def _change_speed(ep: MavlinkEndpoints, i: int, p: tuple[float, ...]) -> Outcome:
+def _change_speed(ep: CommandHost, i: int, p: tuple[float, ...]) -> Outcome:
     """MAV_CMD_DO_CHANGE_SPEED: param1 speed type (0 airspeed, 1 ground speed: both the multicopter's
     horizontal cruise speed, as PX4), param2 m/s (-1 or 0: back to MPC_XY_VEL_MAX, -2: unchanged).
     Climb/descent types (2, 3) are refused (PX4 would set the horizontal speed from them)."""

@@ -23,9 +23,9 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+import simulator.mavlink.commands as commands
+import simulator.mavlink.position_target as ptarget
 from simulator.autopilot.api import MavResult
-from simulator.mavlink import commands
-from simulator.mavlink import position_target as ptarget
 from simulator.mavlink.commands import CommandRequest, Outcome
 from simulator.mavlink.framing import Encoder, FrameFilter, Parser, payload_of
 from simulator.mavlink.mission_protocol import HANDLED as MISSION_MSGS

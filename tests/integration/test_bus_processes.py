@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fleet.bus import ZenohConfig, collect_stats, link_matrix, open_session
+from fleet.bus import collect_stats, link_matrix
+from swarm_wire.zenoh_session import ZenohConfig, open_session
 
 REPO = Path(__file__).resolve().parents[2]
 N = 3
@@ -32,7 +33,8 @@ POS = [[0.0, 0.0, -10.0], [20.0, 0.0, -10.0], [1000.0, 0.0, -10.0]]
 DRONE = r"""
 import json, sys, time
 import numpy as np
-from fleet.bus import LinkParams, NeighbourBus, ZenohConfig, drone_slot
+from fleet.bus import LinkParams, NeighbourBus
+from swarm_wire.zenoh_session import ZenohConfig, drone_slot
 a = sys.argv
 i, n, fleet, base, epoch, run_s = int(a[1]), int(a[2]), a[3], int(a[4]), float(a[5]), float(a[6])
 pos = np.array(json.loads(sys.argv[7])[i])
@@ -59,7 +61,8 @@ print(json.dumps(out), flush=True)
 TRUTH = r"""
 import json, sys, time
 import numpy as np
-from fleet.bus import TruthPublisher, ZenohConfig
+from swarm_wire.truth import TruthPublisher
+from swarm_wire.zenoh_session import ZenohConfig
 n, fleet, base, epoch, run_s = int(sys.argv[1]), sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), float(sys.argv[5])
 pos = np.array(json.loads(sys.argv[6]))
 with TruthPublisher(fleet, n, zenoh_config=ZenohConfig.loopback(base, 0)) as tp:

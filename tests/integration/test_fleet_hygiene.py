@@ -126,8 +126,8 @@ FLOOD_S = 5.0
 _BAD_LINE = re.compile(r"dropped (?P<n>\d+) bad (?P<source>\w+) message\(s\).*?\((?P<reason>\w+); \d+ so far\)")
 FLOOD_SCRIPT = r"""
 import os, random, sys, time
-from fleet.bus.zenoh_session import open_session
-from fleet.ports import GCS_SLOT_BASE, zenoh_config
+from swarm_wire.zenoh_session import open_session
+from swarm_wire.ports import GCS_SLOT_BASE, zenoh_config
 base, fleet, n, secs = int(sys.argv[1]), sys.argv[2], int(sys.argv[3]), float(sys.argv[4])
 s = open_session(zenoh_config(base, GCS_SLOT_BASE + 5))
 time.sleep(1.0)

@@ -16,7 +16,7 @@ ARM = 400
 
 
 def _zenoh_session(zenoh_env: dict[str, str]):
-    from fleet.bus.zenoh_session import ZenohConfig, open_session
+    from swarm_wire.zenoh_session import ZenohConfig, open_session
 
     base = int(zenoh_env["SWARM_ZENOH_BASE_PORT"])
     for slot in range(1000, 1010):

@@ -6,7 +6,7 @@ import numpy as np
 
 from fleet.badinput import BadInput
 from fleet.bus.receiver import BusReceiver
-from fleet.bus.truth import encode_truth
+from swarm_wire.truth import encode_truth
 
 
 class Clock:

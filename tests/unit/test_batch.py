@@ -86,8 +86,8 @@ def test_bus_auto_skips_the_radio_for_hover_without_changing_trajectories() -> N
 def test_one_host_receiver_equals_one_bus_receiver_per_drone(monkeypatch) -> None:
     """The runner's HostReceiver (all pairs at once) gives the same run as n BusReceivers."""
     import fleet.batch as fb
-    from fleet.bus.codec import decode_state
     from fleet.bus.receiver import BusReceiver
+    from swarm_wire.codec import decode_state
 
     class PerDrone:  # the HostReceiver API the runner uses, on one BusReceiver per drone
         def __init__(self, ids, n, fleet, link):

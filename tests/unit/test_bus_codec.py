@@ -7,7 +7,8 @@ import struct
 import numpy as np
 import pytest
 
-from fleet.bus.codec import (
+from fleet.bus.receiver import BusReceiver
+from swarm_wire.codec import (
     HEADER_SIZE,
     MAX_BLOCK_LEN,
     REJECT_REASONS,
@@ -20,8 +21,7 @@ from fleet.bus.codec import (
     sender_status,
     state_key,
 )
-from fleet.bus.receiver import BusReceiver
-from fleet.bus.truth import decode_truth, encode_truth
+from swarm_wire.truth import decode_truth, encode_truth
 
 FLEET = "t1"
 N = 3

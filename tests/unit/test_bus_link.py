@@ -6,10 +6,10 @@ import math
 
 import numpy as np
 
-from fleet.bus.codec import encode_state, state_key
 from fleet.bus.link_emulation import GilbertElliott, LinkChannel, LinkParams, uniform, uniform_block
 from fleet.bus.receiver import BusReceiver
-from fleet.bus.truth import encode_truth
+from swarm_wire.codec import encode_state, state_key
+from swarm_wire.truth import encode_truth
 
 FLEET = "t1"
 DT = 0.05  # 20 Hz

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from fleet.bus.bus import RateLimiter
-from fleet.bus.codec import StateMsg
 from fleet.bus.neighbours import NeighbourTable
-from fleet.bus.truth import TruthCache
 from fleet.controllers.base import Neighbour
+from swarm_wire.codec import StateMsg
+from swarm_wire.truth import TruthCache
 
 
 def _m(j, seq, t, x=0.0):

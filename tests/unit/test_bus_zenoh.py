@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from fleet.bus import LinkParams, NeighbourBus, ZenohConfig, collect_stats, link_matrix, open_session
-from fleet.bus.truth import TruthPublisher
+from fleet.bus import LinkParams, NeighbourBus, collect_stats, link_matrix
+from swarm_wire.truth import TruthPublisher
+from swarm_wire.zenoh_session import ZenohConfig, open_session
 
 
 @pytest.fixture

@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 
 from fleet.bus import host_receiver
-from fleet.bus.codec import decode_state, encode_state, state_key
 from fleet.bus.host_receiver import HostReceiver
 from fleet.bus.link_emulation import GilbertElliott, LinkParams
 from fleet.bus.receiver import BusReceiver
-from fleet.bus.truth import encode_truth
+from swarm_wire.codec import decode_state, encode_state, state_key
+from swarm_wire.truth import encode_truth
 
 FLEET = "h1"
 N = 12

@@ -16,13 +16,13 @@ import copy
 import numpy as np
 import pytest
 
-from fleet.bus.codec import StateMsg, encode_state, state_key
 from fleet.bus.host_receiver import HostReceiver
 from fleet.bus.link_emulation import LinkParams
 from fleet.bus.neighbour_arrays import NeighbourLists
-from fleet.bus.truth import encode_truth
 from fleet.controllers import make_controller
 from fleet.controllers.base import Observation, VehicleInfo, vec_row
+from swarm_wire.codec import StateMsg, encode_state, state_key
+from swarm_wire.truth import encode_truth
 
 FLEET = "na"
 N = 10

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from fleet.bus.codec import STATUS_CRASHED, STATUS_FLYING, STATUS_LANDED
 from fleet.controllers import make_controller
 from fleet.controllers.base import Neighbour, Observation, VehicleInfo, flying_only
+from swarm_wire.codec import STATUS_CRASHED, STATUS_FLYING, STATUS_LANDED
 
 VEH = VehicleInfo(1.3, 25.0)
 

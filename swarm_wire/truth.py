@@ -20,7 +20,7 @@ from bisect import bisect_left
 
 import numpy as np
 
-from .codec import check_fleet_name, truth_key
+from swarm_wire.codec import check_fleet_name, truth_key
 
 TRUTH_MAGIC = 0x54
 TRUTH_VERSION = 1

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import os
 
-from fleet.bus.zenoh_session import BASE_PORT_ENV, DEFAULT_BASE_PORT, ZenohConfig
+from swarm_wire.zenoh_session import BASE_PORT_ENV, DEFAULT_BASE_PORT, ZenohConfig
 
 DEFAULT_MAVLINK_BASE_PORT = 14540
 DEFAULT_FLEET = "default"
