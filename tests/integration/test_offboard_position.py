@@ -9,13 +9,16 @@ import math
 import time
 
 import pytest
+from pymavlink.dialects.v20 import ardupilotmega as M
 
+from simulator.autopilot.modes import MainMode
 from tests.integration.conftest import Procs, child_env, port_block, start_sitl
 from tests.integration.mavclient import Gcs
 
 pytestmark = pytest.mark.integration
 
-ARM, TAKEOFF, SET_MODE, REPOSITION = 400, 22, 176, 192
+ARM, TAKEOFF, SET_MODE, REPOSITION = (M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_NAV_TAKEOFF, M.MAV_CMD_DO_SET_MODE,
+                                      M.MAV_CMD_DO_REPOSITION)
 LOCAL_NED, BODY_NED, GLOBAL_INT, GLOBAL_REL = 1, 8, 5, 6
 VEL_XY_HOLD_Z = 0b110111100011  # x, y ignored; z position; vx, vy; vz, acc, yaw, yaw rate ignored
 POS_ONLY = 0b110111111000
@@ -67,7 +70,7 @@ def stream(g: Gcs, wall_s: float, send, until=None) -> bool:
 def ensure_offboard(g: Gcs, send) -> None:
     stream(g, 0.5, send)
     if g.mode_name() != "OFFBOARD":
-        assert g.command(SET_MODE, 1, 6, 0) == 0
+        assert g.command(SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MainMode.OFFBOARD, 0) == 0
     assert stream(g, 3.0, send, until=lambda c: c.mode_name() == "OFFBOARD")  # heartbeats come at 1 Hz
 
 

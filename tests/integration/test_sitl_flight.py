@@ -7,13 +7,15 @@ import signal
 import time
 
 import pytest
+from pymavlink.dialects.v20 import ardupilotmega as M
 
 from tests.integration.conftest import start_sitl
 from tests.integration.mavclient import Gcs
 
 pytestmark = pytest.mark.integration
 
-ARM, TAKEOFF, LAND, SET_MODE = 400, 22, 21, 176
+ARM, TAKEOFF, LAND, SET_MODE = (M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_NAV_TAKEOFF, M.MAV_CMD_NAV_LAND,
+                              M.MAV_CMD_DO_SET_MODE)
 
 
 def test_takeoff_offboard_and_setpoint_loss_failsafe(procs, mav_base_port):

@@ -9,12 +9,14 @@ import time
 
 import numpy as np
 import pytest
+from pymavlink.dialects.v20 import ardupilotmega as M
 
+from simulator.autopilot.modes import MainMode
 from tests.integration.mavclient import Gcs
 from tests.unit.test_mavlink_endpoint import _fuzz_datagrams
 
 pytestmark = pytest.mark.integration
-ARM, TAKEOFF, SET_MODE = 400, 22, 176
+ARM, TAKEOFF, SET_MODE = M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_NAV_TAKEOFF, M.MAV_CMD_DO_SET_MODE
 FUZZ_FRAMES = int(os.environ.get("SWARM_SITL_FUZZ_FRAMES", "100000"))
 
 
@@ -78,7 +80,7 @@ def test_fuzz_while_flying_then_offboard_attitude_tracking(procs, mav_base_port)
 
         g2.hello()
         stream(1.0, [1.0, 0, 0, 0])
-        assert g.command(SET_MODE, 1, 6, 0) == 0
+        assert g.command(SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MainMode.OFFBOARD, 0) == 0
         stream(1.2, [1.0, 0, 0, 0])  # keep streaming (a pause over COM_OF_LOSS_T fails safe); HEARTBEAT is 1 Hz
         assert g.mode_name() == "OFFBOARD", g.texts
         rolls = stream(1.5, q_roll)

@@ -10,6 +10,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from fleet.mavlink_client import VehicleLink
+from simulator.autopilot.modes import FlightMode, encode
 from simulator.mavlink.framing import Parser
 
 
@@ -42,7 +43,7 @@ def test_poll_decodes_a_mixed_datagram_like_pymavlink(link_and_drone):
     tx = Parser(None, 3, 1)
     other = Parser(None, 4, 1)  # another drone's frame on this link is ignored
     data = (tx.local_position_ned_encode(1500, 1.5, -2.0, -10.0, 0.25, 0.0, -0.5).pack(tx)
-            + tx.heartbeat_encode(2, 12, M.MAV_MODE_FLAG_SAFETY_ARMED, 6 << 16, 4).pack(tx)
+            + tx.heartbeat_encode(2, 12, M.MAV_MODE_FLAG_SAFETY_ARMED, encode(FlightMode.OFFBOARD), 4).pack(tx)
             + other.local_position_ned_encode(1500, 99.0, 99.0, 99.0, 0, 0, 0).pack(other)
             + tx.attitude_quaternion_encode(1500, 0.5, 0.5, 0.5, 0.5, 0.1, 0.2, 0.3).pack(tx)
             + b"\xfd\x09garbage")
@@ -56,7 +57,7 @@ def test_poll_decodes_a_mixed_datagram_like_pymavlink(link_and_drone):
     np.testing.assert_array_equal(s.omega_body_radps, np.float32([0.1, 0.2, 0.3]))
     assert s.armed and s.offboard
     assert link.rx_parse_errors == 1  # the truncated tail, dropped: it must not swallow the next datagram
-    drone.sendto(tx.heartbeat_encode(2, 12, 0, 4 << 16, 3).pack(tx), addr)
+    drone.sendto(tx.heartbeat_encode(2, 12, 0, encode(FlightMode.HOLD), 3).pack(tx), addr)
     assert _recv_all(link) == 1
     assert not s.armed and not s.offboard
 

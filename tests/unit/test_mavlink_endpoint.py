@@ -597,10 +597,11 @@ def _fuzz_datagrams(count: int, seed: int = 7) -> Iterator[bytes]:
     rng = random.Random(seed)
     mav = M.MAVLink(None, 200, 1)
     templates = [
-        M.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0),
+        M.MAVLink_command_long_message(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0),
         M.MAVLink_set_attitude_target_message(1, 1, 1, 0, [1, 0, 0, 0], 0, 0, 0, 0.5),
         M.MAVLink_param_set_message(1, 1, b"SR_HEARTBEAT", 0.0, 9),
-        M.MAVLink_command_int_message(1, 1, 0, 176, 0, 0, 1, 4, 3, 0, 0, 0, 0),
+        M.MAVLink_command_int_message(1, 1, 0, M.MAV_CMD_DO_SET_MODE, 0, 0, 1, modes.MainMode.AUTO,
+                                      modes.AutoSub.LOITER, 0, 0, 0, 0),
         M.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3),
         M.MAVLink_param_request_list_message(1, 1),
     ]

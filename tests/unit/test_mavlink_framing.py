@@ -10,6 +10,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from simulator.autopilot.api import LandedState, SnapshotRows, VehicleSnapshot
+from simulator.autopilot.modes import FlightMode, encode
 from simulator.autopilot.params import ParamDef, ParamStore
 from simulator.mavlink.endpoint import expand_output
 from simulator.mavlink.framing import Encoder, FrameFilter, Parser
@@ -20,7 +21,8 @@ from simulator.sensors.noise import SensorModel
 
 def snap(i: int = 0) -> VehicleSnapshot:
     return VehicleSnapshot(
-        index=i, t_s=1.5, armed=True, mode=5, custom_mode=6 << 16, landed_state=LandedState.IN_AIR,
+        index=i, t_s=1.5, armed=True, mode=FlightMode.OFFBOARD, custom_mode=encode(FlightMode.OFFBOARD),
+        landed_state=LandedState.IN_AIR,
         crashed=False, pos_ned_m=(100.0, -50.0, -10.0), vel_ned_mps=(1.0, 1.0, -0.5),
         quat_wxyz=(math.cos(0.25), 0.0, 0.0, math.sin(0.25)), omega_body_radps=(0.01, 0.02, 0.03),
         specific_force_body_mps2=(0.0, 0.0, -9.81), home_ned_m=(0.0, 0.0, 0.0), thrust_01=0.55,
@@ -68,7 +70,7 @@ def test_builder_values_zero_noise():
     assert gp[1] == round((47.0 + math.degrees(100.0 / 6378137.0)) * 1e7)
     assert gp[3] == 410000 and gp[4] == 10000 and gp[8] == round(math.degrees(0.5) * 100)
     hb = STATE_BUILDERS[M.MAVLINK_MSG_ID_HEARTBEAT](b, 0)
-    assert hb[0] == 6 << 16 and hb[3] & M.MAV_MODE_FLAG_SAFETY_ARMED and hb[4] == M.MAV_STATE_ACTIVE
+    assert hb[0] == encode(FlightMode.OFFBOARD) and hb[3] & M.MAV_MODE_FLAG_SAFETY_ARMED and hb[4] == M.MAV_STATE_ACTIVE
 
 
 def test_signed_frames_verify_and_wrong_key_fails():
