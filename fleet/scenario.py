@@ -135,6 +135,14 @@ def validate_section(data: Mapping[str, Any], schema: Schema, where: str) -> dic
     return out
 
 
+def controller_params(params: Mapping[str, Any], schema: Schema) -> dict[str, Any]:
+    """A controller constructor's params checked like a scenario's [controller.params] (unknown key,
+    type, range: ScenarioError, a ValueError) with defaults filled; a None value means "default"
+    (what a resolved scenario carries for an optional key). Every shipped controller checks here, so
+    a typo in `gcs mission start --set` or a mission command fails as loudly as one in a file."""
+    return validate_section({k: v for k, v in params.items() if v is not None}, schema, "controller.params")
+
+
 def _check_vec3_list(name: str, val: Any, f: Field) -> list[list[float]]:
     """A non-empty list of [x, y, z] numbers (ranges as f's)."""
     if not isinstance(val, list | tuple) or not val:

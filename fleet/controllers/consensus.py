@@ -41,7 +41,7 @@ from scipy.optimize import linear_sum_assignment
 from fleet.control.separation import SeparationParams, separation_fields, separation_for
 from fleet.controllers.base import Controller, Neighbour, Observation, Setpoint, VehicleInfo, register
 from fleet.controllers.hover import pd_setpoint
-from fleet.scenario import Field, register_controller_schema
+from fleet.scenario import Field, controller_params, register_controller_schema
 
 SCENARIO_SCHEMA = {
     "radius_m": Field("float", 4.0, 0.5, 500.0, doc="ring radius / grid and line spacing of the slots (m)"),
@@ -114,7 +114,7 @@ def smoothstep(tau: float) -> tuple[float, float, float]:
 
 
 def _params(params: Mapping[str, Any]) -> dict[str, Any]:
-    return {k: f.default for k, f in SCENARIO_SCHEMA.items()} | {k: v for k, v in params.items() if v is not None}
+    return controller_params(params, SCENARIO_SCHEMA)
 
 
 def slot_assignment(n: int, params: Mapping[str, Any]) -> np.ndarray:

@@ -24,7 +24,7 @@ from fleet.control.separation import (
     separation_for,
 )
 from fleet.controllers.base import Controller, Neighbour, Observation, Setpoint, VehicleInfo, register
-from fleet.scenario import Field, register_controller_schema
+from fleet.scenario import Field, controller_params, register_controller_schema
 
 SCENARIO_SCHEMA = {
     "kp": Field("float", 1.5, 0.0, 50.0, doc="position gain (1/s^2)"),
@@ -58,12 +58,12 @@ class HoverController(Controller):
     def __init__(self, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo,
                  shared: dict[str, Any] | None = None) -> None:
         super().__init__(drone_id, n_drones, params, vehicle, shared)
-        p = {k: f.default for k, f in SCENARIO_SCHEMA.items()} | {k: v for k, v in params.items() if v is not None}
+        p = controller_params(params, SCENARIO_SCHEMA)
         self.kp = float(p["kp"])
         self.kd = float(p["kd"])
         self.max_tilt_rad = math.radians(float(p["max_tilt_deg"]))
         self.yaw_rad = math.radians(float(p["yaw_deg"]))
-        tgt = params.get("target_ned_m")
+        tgt = p["target_ned_m"]
         self.target: np.ndarray | None = None if tgt is None else np.asarray(tgt, dtype=float)
         self.sep = SeparationParams.from_params(params, default_on=True)
         self.uses_neighbours = self.sep.active

@@ -31,7 +31,7 @@ from fleet.control.separation import SeparationParams, separation_accel, separat
 from fleet.controllers.base import Controller, Neighbour, Observation, Setpoint, VehicleInfo, register, vec_row
 from fleet.controllers.flocking import FlockingParams, flocking_accel_batch, flocking_accel_one
 from fleet.estimators.kcf import KalmanConsensusFilter, pack_rows_many, step_arrays_batch
-from fleet.scenario import Field, ScenarioError, register_controller_schema, validate_section
+from fleet.scenario import Field, controller_params, register_controller_schema
 
 KCF_SCHEMA: dict[str, Field] = {
     "k1": Field("float", 7.5, 0.0, 1e3, doc="alignment gain"),
@@ -228,10 +228,7 @@ class KcfFlockingController(Controller):
 
     def __init__(self, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo,
                  shared: dict[str, Any] | None = None) -> None:
-        try:
-            p = validate_section(dict(params), KCF_SCHEMA, "controller.params")
-        except ScenarioError as e:
-            raise ValueError(str(e)) from None
+        p = controller_params(params, KCF_SCHEMA)
         super().__init__(drone_id, n_drones, p, vehicle, shared)
         self.p = p
         self.flock = FlockingParams.from_mapping(p)

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from fleet.controllers.base import Controller, Neighbour, Observation, TrajectorySetpoint, VehicleInfo, register
-from fleet.scenario import Field, register_controller_schema
+from fleet.scenario import Field, controller_params, register_controller_schema
 
 SCENARIO_SCHEMA = {
     "waypoints_ned_m": Field("vec3_list", None, -10000.0, 10000.0,
@@ -50,7 +50,7 @@ class WaypointsController(Controller):
     def __init__(self, drone_id: int, n_drones: int, params: Mapping[str, Any], vehicle: VehicleInfo,
                  shared: dict[str, Any] | None = None) -> None:
         super().__init__(drone_id, n_drones, params, vehicle, shared)
-        p = {k: f.default for k, f in SCENARIO_SCHEMA.items()} | {k: v for k, v in params.items() if v is not None}
+        p = controller_params(params, SCENARIO_SCHEMA)
         wps, paths = p["waypoints_ned_m"], p["paths_ned_m"]
         if (wps is None) == (paths is None):
             raise ValueError("waypoints: give exactly one of waypoints_ned_m (every drone) and paths_ned_m "

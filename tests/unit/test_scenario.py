@@ -94,3 +94,13 @@ def test_generic_schema_registration():
             parse_scenario({"controller": {"name": "demo_ctl", "params": {"gain": 3.0}}})
     finally:
         CONTROLLER_SCHEMAS.pop("demo_ctl")
+
+
+@pytest.mark.parametrize("name", ["hover", "consensus", "kcf", "waypoints", "formation", "lqr_race"])
+def test_every_controller_constructor_rejects_a_typo_like_the_file(name: str) -> None:
+    """A mission command or `--set` reaches the constructor without the file's check: it checks too."""
+    from fleet.controllers import make_controller
+    from fleet.controllers.base import VehicleInfo
+
+    with pytest.raises(ValueError, match="kpp"):
+        make_controller(name, 0, 2, {"kpp": 1.0, "waypoints_ned_m": [[0.0, 0.0, -5.0]]}, VehicleInfo(1.0, 20.0))
