@@ -34,7 +34,6 @@ are not bit-identical to the endpoint's (the endpoint draws for other messages t
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import sys
@@ -53,7 +52,7 @@ from fleet.bus.receiver import BusCounters
 from fleet.controllers import make_controller
 from fleet.controllers.base import Controller, Observation, VehicleInfo, step_group
 from fleet.gc_quiet import quiet_gc
-from fleet.scenario import Scenario, load_scenario, parse_scenario
+from fleet.scenario import OVERRIDE_SECTIONS, Scenario, load_scenario, parse_scenario, with_overrides
 from simulator.autopilot.modes import FlightMode
 from simulator.sensors.noise import STD_DEFAULTS, STD_NAMES, SensorModel, Truth
 from simulator.sim import Simulation
@@ -95,42 +94,24 @@ RUNNER_DEFAULTS: dict[str, float] = {
 
 
 def apply_overrides(sc: Scenario, overrides: Mapping[str, Any] | None) -> tuple[Scenario, dict[str, float]]:
-    """Dotted overrides: fleet.X, world.X, controller.params.X, autopilot.NAME, or a runner key.
+    """Dotted overrides: fleet.X, world.X, controller.params.X, autopilot.NAME (validated like the
+    file: fleet.scenario.with_overrides), or a runner key.
 
     Runner keys (RUNNER_DEFAULTS): physics_hz, bus_rate_hz, truth_period_s, sensor_period_s,
     takeoff_timeout_s, bus_mode (0 auto, 1 always emulate the radio). Returns the new scenario and
     the runner settings.
     """
     runner = dict(RUNNER_DEFAULTS)
-    fleet_kw: dict[str, Any] = {}
-    world = dict(sc.world.params)
-    ctl = dict(sc.controller.params)
-    ap = dict(sc.autopilot)
+    scenario_keys: dict[str, Any] = {}
     for key, val in (overrides or {}).items():
         if key in runner:
             runner[key] = float(val)
-        elif key.startswith("fleet."):
-            name = key[6:]
-            if name not in {f.name for f in dataclasses.fields(sc.fleet)}:
-                raise KeyError(f"override {key}: unknown fleet field")
-            fleet_kw[name] = val
-        elif key.startswith("world."):
-            world[key[6:]] = val
-        elif key.startswith("controller.params."):
-            ctl[key[18:]] = val
-        elif key.startswith("autopilot."):
-            ap[key[10:]] = float(val)
+        elif key.startswith(OVERRIDE_SECTIONS):
+            scenario_keys[key] = val
         else:
             raise KeyError(f"override {key!r}: use fleet.*, world.*, controller.params.*, autopilot.* or "
                            f"one of {', '.join(RUNNER_DEFAULTS)}")
-    sc = dataclasses.replace(
-        sc,
-        fleet=dataclasses.replace(sc.fleet, **fleet_kw),
-        world=dataclasses.replace(sc.world, params=world),
-        controller=dataclasses.replace(sc.controller, params=ctl),
-        autopilot=ap,
-    )
-    return sc, runner
+    return with_overrides(sc, scenario_keys), runner
 
 
 def link_params(sc: Scenario, seed: int) -> LinkParams:

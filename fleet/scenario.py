@@ -19,6 +19,7 @@ number, got 'x'``. A new controller adds a schema: ``register_controller_schema(
 from __future__ import annotations
 
 import contextlib
+import copy
 import importlib
 import math
 import re
@@ -296,6 +297,8 @@ class Scenario:
     controller: ControllerConfig
     autopilot: dict[str, float] = field(default_factory=dict)
     source: str = "<dict>"
+    # the document as read (before validation): with_overrides edits it and validates it again
+    raw: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
 
 def _validate_autopilot(data: Mapping[str, Any]) -> dict[str, float]:
@@ -364,7 +367,33 @@ def _parse(data: Mapping[str, Any], source: str) -> Scenario:
         controller=ControllerConfig(name, params),
         autopilot=autopilot,
         source=source,
+        raw=copy.deepcopy(dict(data)),
     )
+
+
+OVERRIDE_SECTIONS = ("fleet.", "world.", "controller.params.", "autopilot.")
+
+
+def with_overrides(sc: Scenario, overrides: Mapping[str, Any] | None) -> Scenario:
+    """The scenario with dotted overrides (fleet.X, world.X, controller.params.X, autopilot.NAME)
+    written into the document it was read from and validated again like the file: a typo or a
+    bad value gives the same error, naming the dotted key, as it would in the TOML."""
+    if not overrides:
+        return sc
+    data = copy.deepcopy(sc.raw)
+    for key, val in overrides.items():
+        prefix = next((s for s in OVERRIDE_SECTIONS if key.startswith(s) and len(key) > len(s)), None)
+        if prefix is None:
+            raise ScenarioError(f"override {key!r}: use {', '.join(p + '*' for p in OVERRIDE_SECTIONS)}")
+        if hasattr(val, "item") and not isinstance(val, str | list | dict):  # a numpy scalar from a sweep
+            val = val.item()
+        section = data.setdefault(prefix.split(".")[0], {})
+        if prefix == "controller.params.":
+            section = section.setdefault("params", {})
+        if not isinstance(section, dict):
+            raise ScenarioError(f"override {key!r}: [{prefix[:-1]}] is not a table")
+        section[key[len(prefix):]] = val
+    return parse_scenario(data, sc.source)
 
 
 def load_scenario(path: str | Path) -> Scenario:

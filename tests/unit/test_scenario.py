@@ -104,3 +104,17 @@ def test_every_controller_constructor_rejects_a_typo_like_the_file(name: str) ->
 
     with pytest.raises(ValueError, match="kpp"):
         make_controller(name, 0, 2, {"kpp": 1.0, "waypoints_ned_m": [[0.0, 0.0, -5.0]]}, VehicleInfo(1.0, 20.0))
+
+
+def test_overrides_are_validated_like_the_file() -> None:
+    from fleet.scenario import with_overrides
+
+    sc = load_scenario(Path(__file__).resolve().parents[2] / "scenarios" / "flock8.toml")
+    out = with_overrides(sc, {"fleet.dropout": 0.25, "controller.params.k3": 2.0, "autopilot.COM_OF_LOSS_T": 1.0})
+    assert (out.fleet.dropout, out.controller.params["k3"], out.autopilot["COM_OF_LOSS_T"]) == (0.25, 2.0, 1.0)
+    assert sc.fleet.dropout != 0.25 and with_overrides(sc, None) is sc  # the original is untouched
+    for bad, key in [({"controller.params.k33": 1.0}, "controller.params.k33"),
+                     ({"fleet.dropout": 2.0}, "fleet.dropout"), ({"fleet.n_drones": "x"}, "fleet.n_drones"),
+                     ({"world.typo_m": 1.0}, "typo_m"), ({"nonsense": 1}, "nonsense")]:
+        with pytest.raises(ScenarioError, match=key):
+            with_overrides(sc, bad)
