@@ -31,6 +31,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 import zenoh
@@ -382,9 +383,9 @@ class HostBus:
         c.published = self._published[drone_id]
         return c
 
-    def stats(self, drone_id: int) -> dict:
+    def stats(self, drone_id: int) -> dict[str, Any]:
         """One hosted drone's stats payload as a dict (see docs/bus.md)."""
-        d = {"v": STATS_VERSION, "fleet": self.fleet, "t_s": self._t_last_s, "wall_time_s": time.time()}
+        d: dict[str, Any] = {"v": STATS_VERSION, "fleet": self.fleet, "t_s": self._t_last_s, "wall_time_s": time.time()}
         d.update(self.counters(drone_id).to_dict())
         # every bad input this drone's host dropped, by source (state, truth, mission, tick, hello) and reason
         d["rejected"] = {src: dict(r) for src, r in self.bad_input.counts.items()}
@@ -439,9 +440,10 @@ class HostBus:
                     pass
 
     def _undeclare(self) -> None:
-        ents = [*self._control_subs, *self._queryables.values(), self._sub_state, self._sub_truth, self._pub_tick,
-                self._pub_hello,
-                *self._pub_state.values(), *self._pub_stats.values()]
+        ents: list[zenoh.Subscriber[Any] | zenoh.Queryable[Any] | zenoh.Publisher] = [
+            *self._control_subs, *self._queryables.values(), self._sub_state, self._sub_truth, self._pub_tick,
+            self._pub_hello,
+            *self._pub_state.values(), *self._pub_stats.values()]
         for ent in ents:
             try:
                 ent.undeclare()

@@ -95,6 +95,15 @@ class HostReceiver:
 
     DELEGATE_SINGLE = True
     _single: BusReceiver | None = None
+    # the pending-message arrays, (re)allocated by _alloc (_mrow once neighbour_arrays keeps rows)
+    _tk: np.ndarray
+    _lost: np.ndarray
+    _snd: np.ndarray
+    _seq: np.ndarray
+    _ts: np.ndarray
+    _over: np.ndarray
+    _nb: np.ndarray
+    _mrow: np.ndarray
 
     def __init__(
         self,
@@ -197,12 +206,13 @@ class HostReceiver:
         overhead (about half the cost per message at K = 1); same API, same results."""
         self._single = rx
         self.truth = rx.truth
-        self.ingest = rx.ingest
-        self.ingest_msg = rx.ingest_msg
-        self.ingest_truth = rx.ingest_truth
-        self.ingest_truth_snapshot = rx.ingest_truth_snapshot
-        self.reject = rx.reject
-        self.deliver = rx.deliver
+        # rx's bound methods shadow this class's on the instance (deliberate; mypy still checks the signatures)
+        self.ingest = rx.ingest  # type: ignore[method-assign]
+        self.ingest_msg = rx.ingest_msg  # type: ignore[method-assign]
+        self.ingest_truth = rx.ingest_truth  # type: ignore[method-assign]
+        self.ingest_truth_snapshot = rx.ingest_truth_snapshot  # type: ignore[method-assign]
+        self.reject = rx.reject  # type: ignore[method-assign]
+        self.deliver = rx.deliver  # type: ignore[method-assign]
 
     # --- storage ---------------------------------------------------------------------------
     def _alloc(self, cap: int) -> None:
@@ -277,6 +287,7 @@ class HostReceiver:
         """Add a truth snapshot, decoded once and shared by all hosted receivers."""
         res, reason = decode_truth(payload, self.n)
         if res is None:
+            assert reason is not None  # decode_truth: (None, reason) or (snapshot, None)
             for c in self._counters:
                 c.truth_invalid[reason] += 1
             return False
@@ -317,6 +328,7 @@ class HostReceiver:
                     self._key_ids[key] = key_id
         msg, reason = decode_state(payload, self.n, t_now_s, self.future_tol_s)
         if msg is None:
+            assert reason is not None  # decode_state: (None, reason) or (msg, None)
             return self.reject(reason)
         if key_id is not None and key_id != msg.drone_id:
             return self.reject("key_mismatch")
@@ -359,6 +371,7 @@ class HostReceiver:
         stationary law). Waves: the w-th queued message of every sender, so each link's chain is
         stepped in seq order."""
         ge = self.link.burst
+        assert ge is not None  # only called with a burst model (_flush_new)
         modes = self._new_ge
         occ = np.array(self._new_occ, dtype=np.int64)
         mode = np.array([m for m, _ in modes], dtype=np.int64)
@@ -713,8 +726,8 @@ class HostReceiver:
         if self._aw != block_width:
             self._track_arrays(int(block_width))
         key = tuple(receiver_ids)
-        scalar = isinstance(t_now_s, (int, float))
-        if scalar:  # nothing delivered since and every row still fresh: the same arrays (as neighbours())
+        # one time for all: nothing delivered since and every row still fresh: the same arrays (as neighbours())
+        if isinstance(t_now_s, (int, float)):
             hit = self._na_cache.get(key)
             if (hit is not None and hit[0] == self.version and t_now_s >= hit[1]
                     and t_now_s - hit[2] <= self.staleness_s):
@@ -739,7 +752,7 @@ class HostReceiver:
                               vals=vals, ok=ok, status=st, version=self.version)
         for a in (out.counts, owner, sender, t_s, vals, ok, st):
             a.flags.writeable = False  # handed out again while nothing changes
-        if scalar:
+        if isinstance(t_now_s, (int, float)):
             if len(self._na_cache) > 8:
                 self._na_cache.clear()
             self._na_cache[key] = (self.version, float(t_now_s), float(t_s.min()) if t_s.size else math.inf, out)

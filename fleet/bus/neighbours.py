@@ -107,6 +107,7 @@ class NeighbourTable:
                 nb = nbs[j]
                 if nb is None:
                     m = self._msg[j]
+                    assert m is not None  # a held entry (finite send time) keeps its message
                     nb = nbs[j] = Neighbour(
                         drone_id=j,
                         t_s=t,

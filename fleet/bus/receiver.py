@@ -125,6 +125,7 @@ class BusReceiver:
         """Add a truth snapshot to the cache; invalid ones are counted by reason."""
         res, reason = decode_truth(payload, self.n)
         if res is None:
+            assert reason is not None  # decode_truth: (None, reason) or (snapshot, None)
             self.counters.truth_invalid[reason] += 1
             return False
         return self.ingest_truth_snapshot(*res)
@@ -164,6 +165,7 @@ class BusReceiver:
                     self._key_ids[key] = key_id
         msg, reason = decode_state(payload, self.n, t_now_s, self.future_tol_s)
         if msg is None:
+            assert reason is not None  # decode_state: (None, reason) or (msg, None)
             self._reject(reason)
             return reason
         if key_id is not None and key_id != msg.drone_id:
@@ -278,6 +280,7 @@ def ingest_many(receivers: Iterable[BusReceiver], payload: bytes, t_now_s: float
         return None
     msg, reason = decode_state(payload, max(rx.n for rx in receivers))
     if msg is None:
+        assert reason is not None  # decode_state: (None, reason) or (msg, None)
         for rx in receivers:
             rx.reject(reason)
         return None
