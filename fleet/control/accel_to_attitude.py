@@ -33,6 +33,7 @@ The returned ``accel_limited_ned_mps2`` is the acceleration the attitude/thrust 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,16 +45,17 @@ G_MPS2 = 9.81
 
 @dataclass
 class AttitudeCommand:
-    """Output of :func:`accel_to_attitude`; leading shape (N,) or () follows the input."""
+    """Output of :func:`accel_to_attitude`; leading shape (N,) or () follows the input (numpy scalars
+    for one (3,) demand)."""
 
     quat_wxyz: np.ndarray  # (..., 4) body FRD -> world NED
-    thrust_N: np.ndarray  # (...,) total thrust U1
-    thrust_01: np.ndarray  # (...,) U1 / max_thrust_N, in [0, 1]
-    roll_rad: np.ndarray  # (...,) phi_d
-    pitch_rad: np.ndarray  # (...,) theta_d
+    thrust_N: np.ndarray | np.float64  # (...,) total thrust U1
+    thrust_01: np.ndarray | np.float64  # (...,) U1 / max_thrust_N, in [0, 1]
+    roll_rad: np.ndarray | np.float64  # (...,) phi_d
+    pitch_rad: np.ndarray | np.float64  # (...,) theta_d
     yaw_rad: np.ndarray  # (...,) psi_d
     accel_limited_ned_mps2: np.ndarray  # (..., 3) acceleration actually commanded
-    saturated: np.ndarray  # (...,) bool, any limit active
+    saturated: np.ndarray | np.bool_  # (...,) bool, any limit active
 
 
 # quaternion helpers under the names this module's callers use (one implementation: physics.quaternion)
@@ -222,6 +224,7 @@ def _attitude_rows_py(u: np.ndarray, yaw: np.ndarray, mass: np.ndarray, tmax: np
         ulim[i, 0], ulim[i, 1], ulim[i, 2] = ux, uy, g[i] - a_v
 
 
+_attitude_rows: Callable[..., None]
 try:
     import numba as _numba
 
@@ -230,10 +233,11 @@ except Exception:  # pragma: no cover - numba is a dependency; keep working with
     _attitude_rows = _attitude_rows_py
 
 
-def attitude_fast_batch(u: np.ndarray, yaw: np.ndarray, mass_kg: np.ndarray, max_thrust_N: np.ndarray,
-                        g_mps2: np.ndarray, max_tilt_rad: np.ndarray, min_thrust_N: np.ndarray
-                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`attitude_fast` for B drones at once: (quat (B, 4), thrust_01 (B,), u_lim (B, 3)).
+def attitude_fast_batch(u: np.ndarray, yaw: np.ndarray | float, mass_kg: np.ndarray | float,
+                        max_thrust_N: np.ndarray | float, g_mps2: np.ndarray | float, max_tilt_rad: np.ndarray | float,
+                        min_thrust_N: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`attitude_fast` for B drones at once: (quat (B, 4), thrust_01 (B,), u_lim (B, 3)); the
+    per-drone arguments are (B,) arrays or one value for all.
 
     Row b equals ``attitude_fast(u[b], yaw[b], mass_kg[b], ...)`` bit for bit (compiled kernel with
     the same float operations; rows at or over the horizontal limit go through `attitude_fast`).

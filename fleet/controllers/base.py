@@ -134,7 +134,7 @@ class Controller:
     # False for a law that never reads its neighbour list (e.g. hover with its separation layer
     # off; an instance may override the class's value): the batch runner then need not emulate the
     # radio for it (bus_mode "auto"); the companion still publishes.
-    uses_neighbours: ClassVar[bool] = True
+    uses_neighbours: bool = True
     # True: the caller times every update() into self.compute (racing's compute-time histogram,
     # formation's replanning stall); the scalar update() is then always the one called
     records_compute_time: ClassVar[bool] = False
@@ -154,7 +154,7 @@ class Controller:
 
     @classmethod
     def update_batch(cls, ctrls: Sequence[Controller], obs: Sequence[Observation],
-                     neighbours: Sequence[list[Neighbour]]) -> list[Setpoint]:
+                     neighbours: Sequence[list[Neighbour]]) -> list[Setpoint | TrajectorySetpoint]:
         """One tick of many instances of this class at once: ``[c.update(o, nb) ...]`` in order.
 
         Call it as ``type(c).update_batch(group, ...)`` on a group of controllers of one class

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -23,7 +23,15 @@ from fleet.control.separation import (
     separation_fields,
     separation_for,
 )
-from fleet.controllers.base import Controller, Neighbour, Observation, Setpoint, VehicleInfo, register
+from fleet.controllers.base import (
+    Controller,
+    Neighbour,
+    Observation,
+    Setpoint,
+    TrajectorySetpoint,
+    VehicleInfo,
+    register,
+)
 from fleet.scenario import Field, register_controller_schema
 
 SCENARIO_SCHEMA = {
@@ -80,34 +88,35 @@ class HoverController(Controller):
 
     @classmethod
     def update_batch(cls, ctrls: Sequence[Controller], obs: Sequence[Observation],
-                     neighbours: Sequence[list[Neighbour]]) -> list[Setpoint]:
+                     neighbours: Sequence[list[Neighbour]]) -> list[Setpoint | TrajectorySetpoint]:
         """The group's `update` at once: the PD law and the separation term on (B, 3) arrays and the
         compiled attitude conversion (`attitude_fast_batch`); bit-identical to the loop
         (tests/unit/test_kcf_batch.py)."""
         nb = len(ctrls)
         if not (nb == len(obs) == len(neighbours)):
             raise ValueError(f"update_batch: {nb} controllers, {len(obs)} observations, {len(neighbours)} lists")
+        group = cast("Sequence[HoverController]", ctrls)  # all of class cls once the type test below passed
         veh = [c.vehicle for c in ctrls]
         if (nb < 2 or cls.update is not HoverController.update or any(type(c) is not cls for c in ctrls)
                 or not all(v.mass_kg > 0 and v.max_thrust_N > 0 and v.g_mps2 > 0 for v in veh)
-                or not all(0.0 <= c.max_tilt_rad < math.pi / 2 for c in ctrls)
-                or any(c.sep != ctrls[0].sep for c in ctrls)):
+                or not all(0.0 <= c.max_tilt_rad < math.pi / 2 for c in group)
+                or any(c.sep != group[0].sep for c in group)):
             return super().update_batch(ctrls, obs, neighbours)  # the scalar path (and its errors)
         pos = np.array([o.pos_ned_m for o in obs], dtype=float).reshape(nb, 3)
         vel = np.array([o.vel_ned_mps for o in obs], dtype=float).reshape(nb, 3)
-        tgt = np.array([o.pos_ned_m if c.target is None else c.target for c, o in zip(ctrls, obs, strict=True)],
+        tgt = np.array([o.pos_ned_m if c.target is None else c.target for c, o in zip(group, obs, strict=True)],
                        dtype=float).reshape(nb, 3)
-        kp = np.array([c.kp for c in ctrls])[:, None]
-        kd = np.array([c.kd for c in ctrls])[:, None]
+        kp = np.array([c.kp for c in group])[:, None]
+        kd = np.array([c.kd for c in group])[:, None]
         zero = np.zeros((nb, 3))
-        sep = ctrls[0].sep
+        sep = group[0].sep
         ff = zero
         if sep.active:
             owner, nbp, nbv = neighbour_rows([o.t_s for o in obs], [c.drone_id for c in ctrls], neighbours,
                                              sep.max_age_s)
             ff = separation_accel(pos, vel, owner, nbp, nbv, sep)
         u = kp * (tgt - pos) + kd * (zero - vel) + ff  # pd_setpoint's expression, row by row
-        q, thr, ulim = attitude_fast_batch(u, np.array([c.yaw_rad for c in ctrls]), np.array([v.mass_kg for v in veh]),
+        q, thr, ulim = attitude_fast_batch(u, np.array([c.yaw_rad for c in group]), np.array([v.mass_kg for v in veh]),
                                            np.array([v.max_thrust_N for v in veh]), np.array([v.g_mps2 for v in veh]),
-                                           np.array([c.max_tilt_rad for c in ctrls]), np.zeros(nb))
+                                           np.array([c.max_tilt_rad for c in group]), np.zeros(nb))
         return [Setpoint(q[b], float(thr[b]), None, ulim[b]) for b in range(nb)]

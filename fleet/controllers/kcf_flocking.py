@@ -22,13 +22,22 @@ import math
 import operator
 from collections.abc import Mapping, Sequence
 from operator import attrgetter
-from typing import Any, ClassVar
+from typing import Any, ClassVar, cast
 
 import numpy as np
 
 from fleet.control.accel_to_attitude import attitude_fast, attitude_fast_batch
 from fleet.control.separation import SeparationParams, separation_accel, separation_fields
-from fleet.controllers.base import Controller, Neighbour, Observation, Setpoint, VehicleInfo, register, vec_row
+from fleet.controllers.base import (
+    Controller,
+    Neighbour,
+    Observation,
+    Setpoint,
+    TrajectorySetpoint,
+    VehicleInfo,
+    register,
+    vec_row,
+)
 from fleet.controllers.flocking import FlockingParams, flocking_accel_batch, flocking_accel_one
 from fleet.estimators.kcf import KalmanConsensusFilter, pack_rows_many, step_arrays_batch
 from fleet.scenario import Field, ScenarioError, register_controller_schema, validate_section
@@ -150,15 +159,16 @@ class _NeighbourRows:
                                 by_arrays[key] = slot
                         found[k] = slot
             new_ids = [ids[j] for j in miss]
-            fz = self._frozen[found]
+            slots = cast("list[int]", found)  # no None left: each one was filled in above
+            fz = self._frozen[slots]
             if fz.all():
-                self._by_nb.update(zip(new_ids, found, strict=True))
+                self._by_nb.update(zip(new_ids, slots, strict=True))
             else:
-                self._by_nb.update((i, g) for i, g, f in zip(new_ids, found, fz.tolist(), strict=True) if f)
+                self._by_nb.update((i, g) for i, g, f in zip(new_ids, slots, fz.tolist(), strict=True) if f)
             if len(miss) == len(got):
                 got = found
             else:
-                for j, g in zip(miss, found, strict=True):
+                for j, g in zip(miss, slots, strict=True):
                     got[j] = g
         self._last_ids = ids
         return np.fromiter(got, dtype=np.int64, count=len(got))
@@ -333,7 +343,7 @@ class KcfFlockingController(Controller):
 
     @classmethod
     def update_batch(cls, ctrls: Sequence[Controller], obs: Sequence[Observation],
-                     neighbours: Sequence[list[Neighbour]]) -> list[Setpoint]:
+                     neighbours: Sequence[list[Neighbour]]) -> list[Setpoint | TrajectorySetpoint]:
         """``[c.update(o, nb) ...]`` computed for the whole group at once, bit-identical to that loop.
 
         The neighbour lists are read into flat arrays once (each distinct payload array converted
@@ -345,10 +355,11 @@ class KcfFlockingController(Controller):
         nb = len(ctrls)
         if not (nb == len(obs) == len(neighbours)):
             raise ValueError(f"update_batch: {nb} controllers, {len(obs)} observations, {len(neighbours)} lists")
-        c0 = ctrls[0] if nb else None
+        group = cast("Sequence[KcfFlockingController]", ctrls)  # all of class cls once the test below passed
         if (nb < 2 or cls.update is not KcfFlockingController.update
-                or any(type(c) is not cls or c.p != c0.p for c in ctrls)):
+                or any(type(c) is not cls or c.p != group[0].p for c in group)):
             return super().update_batch(ctrls, obs, neighbours)
+        c0 = group[0]
         na = neighbours.arrays(cls.block_size) if hasattr(neighbours, "arrays") else None
         if (na.status != 0).any() if na is not None else any(n.status != 0 for lst in neighbours for n in lst):
             return super().update_batch(ctrls, obs, neighbours)  # a landed / crashed neighbour: the scalar law
@@ -358,7 +369,7 @@ class KcfFlockingController(Controller):
         dt = np.empty(nb)
         zs: list[np.ndarray | None] = []
         me = np.empty(nb, dtype=np.int64)
-        for b, (c, o) in enumerate(zip(ctrls, obs, strict=True)):
+        for b, (c, o) in enumerate(zip(group, obs, strict=True)):
             t[b], dt[b], z = c._prelude(o)
             zs.append(z)
             me[b] = c.drone_id
@@ -384,7 +395,7 @@ class KcfFlockingController(Controller):
         # packed (prepacked) when the filters' max age is the controller's
         sel = has_blk & fresh
         (ests, ages), k_est = pack_rows_many(owner, sel, (blk, age), nb)
-        kcfs = [c.kcf for c in ctrls]
+        kcfs = [c.kcf for c in group]
         x_hat = step_arrays_batch(kcfs, dt, zs, ests, ages, k_est, prepacked=kcfs[0].max_age_s == max_age)
 
         ok = fresh & q_ok & p_ok
@@ -393,13 +404,13 @@ class KcfFlockingController(Controller):
             (qj, pj), k_fl = pack_rows_many(owner, ok, (qa + pa * age[:, None], pa), nb)
         pos = np.array([o.pos_ned_m for o in obs], dtype=float).reshape(nb, 3)
         vel = np.array([o.vel_ned_mps for o in obs], dtype=float).reshape(nb, 3)
-        init = np.array([c.kcf.initialised for c in ctrls])
+        init = np.array([c.kcf.initialised for c in group])
         mode = p["gamma_mode"]
         if mode == "always":
             gamma = init.astype(float)
         elif mode == "sensed":
             gamma = np.array([1.0 if c.kcf.initialised and t[b] - c._t_sensed <= p["sensed_hold_s"] else 0.0
-                              for b, c in enumerate(ctrls)])
+                              for b, c in enumerate(group)])
         else:
             d = pos - x_hat[:, :3]
             dist = np.sqrt(np.matmul(d[:, None, :], d[:, :, None])[:, 0, 0])
@@ -416,8 +427,8 @@ class KcfFlockingController(Controller):
         q, thr, ulim = attitude_fast_batch(u, p["yaw_rad"], np.array([v.mass_kg for v in veh]), tmax,
                                            np.array([v.g_mps2 for v in veh]), math.radians(p["max_tilt_deg"]),
                                            p["min_thrust_01"] * tmax)
-        out = []
-        for b, c in enumerate(ctrls):
+        out: list[Setpoint | TrajectorySetpoint] = []
+        for b, c in enumerate(group):
             c.gamma = float(gamma[b])
             c.last_u = ulim[b]
             out.append(Setpoint(quat_wxyz=q[b], thrust_01=float(thr[b]), body_rates_radps=None,
