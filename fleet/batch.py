@@ -200,7 +200,7 @@ class BatchResult:
         arrays: dict[str, np.ndarray] = {"times": self.times, "pos": self.pos, "vel": self.vel}
         arrays.update({f"ctrl_{k}": v for k, v in self.ctrl_metrics.items()})
         arrays.update({f"truth_{k}": v for k, v in self.world_truth.items()})
-        np.savez_compressed(d / "series.npz", **arrays)
+        np.savez_compressed(d / "series.npz", **arrays)  # type: ignore[arg-type]  # stub's allow_pickle
         return d
 
 
@@ -400,7 +400,8 @@ class BatchRunner:
         for i, (a, o) in enumerate(zip(self.agents, obs, strict=True)):
             if not a.publish_due(t):
                 continue
-            if crashed is None:  # what the drone's companion learns over MAVLink (heartbeat, landed state)
+            # what the drone's companion learns over MAVLink (heartbeat, landed state); both are set together
+            if crashed is None or on_ground is None:
                 crashed = self.sim.physics.crashed.tolist()
                 on_ground = (self.sim.physics.landed | ~self.sim.autopilot.armed).tolist()
             try:

@@ -237,7 +237,7 @@ class VehicleLink:
                        timestamp_ms: int) -> None:
         """The leader sensor z_i = [q, p, u] in NED from FOLLOW_TARGET (needs HOME_POSITION first)."""
         s = self.state
-        if s.origin_lat_deg is None:
+        if s.origin_lat_deg is None or s.origin_lon_deg is None:  # (HOME_POSITION sets both)
             return
         north = math.radians(lat_e7 / 1e7 - s.origin_lat_deg) * EARTH_RADIUS_M
         east = math.radians(lon_e7 / 1e7 - s.origin_lon_deg) * EARTH_RADIUS_M * math.cos(

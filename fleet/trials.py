@@ -344,7 +344,7 @@ def race_aggregate(results: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         b["completion_rate"] = b["completions"] / b["runs"] if b["runs"] else None
         b["mean_time_s"] = float(np.mean(t)) if t else None
     col = [r.get("collisions", {}) for r in results]
-    mind = [r.get("min_distance_m") for r in results if r.get("min_distance_m") is not None]
+    mind = [md for r in results if (md := r.get("min_distance_m")) is not None]
     out: dict[str, Any] = {
         "trials": len(results),
         "errors": sum(1 for r in results if r.get("error")),
@@ -383,7 +383,7 @@ def write_results(out_dir: str | Path, results: Sequence[Mapping[str, Any]], agg
 
     d = Path(out_dir)
     d.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(d / "samples.npz", **pooled_samples(results))
+    np.savez_compressed(d / "samples.npz", **pooled_samples(results))  # type: ignore[arg-type]  # stub's allow_pickle
     (d / "aggregate.json").write_text(json.dumps(agg, indent=2, default=json_default) + "\n", encoding="utf-8")
     return d
 

@@ -28,6 +28,7 @@ estimate, the filter is uninitialised and :attr:`x` is NaN (neighbours ignore Na
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
+from typing import cast
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
@@ -52,6 +53,8 @@ def measurement_matrix(kind: str = "full") -> np.ndarray:
 class KalmanConsensusFilter:
     """Per-drone KCF over the 9-state leader model; call :meth:`step` once per control tick."""
 
+    _batch_key: tuple  # set on first use by _config_key
+
     def __init__(
         self,
         q_psd: float | np.ndarray = 1.0,
@@ -59,7 +62,7 @@ class KalmanConsensusFilter:
         mu: float = 1.0,
         *,
         H: np.ndarray | None = None,
-        p0_diag: float | np.ndarray = (100.0,) * 3 + (25.0,) * 3 + (4.0,) * 3,
+        p0_diag: float | np.ndarray | Sequence[float] = (100.0,) * 3 + (25.0,) * 3 + (4.0,) * 3,
         consensus_cap: float = 0.5,
         max_age_s: float = 1.0,
         p_max: float = 1e6,
@@ -310,8 +313,8 @@ def step_arrays_batch(filters: list[KalmanConsensusFilter], dt_s: np.ndarray, zs
         # C-ordered cores: np.dot of the (Fortran-ordered) F equals a C-ordered matmul, not an F-ordered one
         F = np.ascontiguousarray(np.stack([tr[0] for tr in trans]))
         Qd = np.stack([tr[1] for tr in trans])
-        for k, tr in zip(pr, trans, strict=True):
-            fl[k].kf.F, fl[k].kf.Q = tr
+        for kp, tr in zip(pr, trans, strict=True):
+            fl[kp].kf.F, fl[kp].kf.Q = tr
         x[pr] = np.matmul(F, x[pr])
         P[pr] = np.matmul(np.matmul(F, P[pr]), F.transpose(0, 2, 1)) + Qd
 
@@ -332,7 +335,7 @@ def step_arrays_batch(filters: list[KalmanConsensusFilter], dt_s: np.ndarray, zs
     if up:
         H, R = f0.kf.H, f0.kf.R
         ui = np.array(up)
-        z = np.stack([zv[vec[k]] for k in up])[:, :, None]
+        z = np.stack(cast("list[np.ndarray]", [zv[vec[k]] for k in up]))[:, :, None]  # up: rows with a sample
         xu, Pu = x[ui], P[ui]
         y = z - np.matmul(H, xu)
         PHT = np.matmul(Pu, H.T)
@@ -348,9 +351,9 @@ def step_arrays_batch(filters: list[KalmanConsensusFilter], dt_s: np.ndarray, zs
     big = np.flatnonzero(np.trace(P, axis1=1, axis2=2) > f0.p_max)
     if big.size:
         lam = np.linalg.eigvalsh(P[big])[:, -1]
-        for k, lk in zip(big, lam, strict=True):
+        for kb, lk in zip(big, lam, strict=True):
             if lk > f0.p_max:
-                P[k] *= f0.p_max / float(lk)
+                P[kb] *= f0.p_max / float(lk)
     P = 0.5 * (P + P.transpose(0, 2, 1))
     for k, f in enumerate(fl):
         f.kf.x = x[k]

@@ -40,7 +40,8 @@ class SplineConfig:
         bad = sorted(set(data) - set(known))
         if bad:
             raise ValueError(f"spline: unknown key(s) {bad}; known: {sorted(known)}")
-        return cls(**{k: (int(v) if known[k].type in ("int", int) else float(v)) for k, v in data.items()})
+        kwargs: dict[str, Any] = {k: (int(v) if known[k].type in ("int", int) else float(v)) for k, v in data.items()}
+        return cls(**kwargs)
 
 
 @dataclass
