@@ -170,7 +170,7 @@ class ZenohClockLink:
         self._queryable = session.declare_queryable(status_key(fleet), zenoh.handlers.RingChannel(16))
 
     def poll(self) -> list[bytes]:
-        out = []
+        out: list[bytes] = []
         while True:
             s = self._sub.try_recv()
             if s is None:

@@ -41,7 +41,7 @@ class TruthRecorder:
 
     BLOCK = 256
 
-    def _add(self, name: str, value: np.ndarray) -> None:
+    def _add(self, name: str, value: np.ndarray | np.generic) -> None:
         pending = self.series.setdefault(name, [])
         pending.append(np.array(value, copy=True))
         if len(pending) >= self.BLOCK and name not in self._ragged:
@@ -122,5 +122,5 @@ class TruthRecorder:
             return
         arrays = {k: self._stack(blocks, pending) for k, (blocks, pending) in series.items()}
         tmp = self.path.with_suffix(".tmp.npz")
-        np.savez_compressed(tmp, **arrays)
+        np.savez_compressed(tmp, **arrays)  # type: ignore[arg-type]  # stub's allow_pickle
         os.replace(tmp, self.path)

@@ -76,6 +76,7 @@ class Simulation:
         self.sensor_rng = np.random.default_rng([seed, 1])
         self.physics = QuadPhysics(self.airframe, n, dt_s=dt_s, wind=wind, seed=seed)
         spawn = self.world.spawn(self.rng)
+        i: int | np.integer  # a drone: int from range, numpy from flatnonzero
         for i in range(n):
             self.physics.reset_drone(i, spawn.pos_ned_m[i], float(spawn.yaw_rad[i]), spawn.vel_ned_mps[i])
         home = spawn.pos_ned_m.copy()
@@ -104,6 +105,7 @@ class Simulation:
         return self.physics.dt_s
 
     def step(self) -> None:
+        i: int | np.integer  # a drone: numpy from flatnonzero, int where it is passed on
         ph = self.physics
         cmd = self.autopilot.control(ph.dt_s)
         self._prev_pos[:] = ph.pos_ned_m

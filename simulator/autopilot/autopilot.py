@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Sequence
+from typing import cast
 
 import numpy as np
 
@@ -662,13 +663,13 @@ class Autopilot:
         self._mission_landing = out.landing
         for i, kind, value in out.actions:
             if kind == "speed":
-                self.set_cruise_speed(i, float(value))  # type: ignore[arg-type]
+                self.set_cruise_speed(i, float(cast(float, value)))
             elif kind == "rtl":
                 self.rtl(i)
             elif kind == "land":
                 self.land(i)
             elif kind == "text":
-                sev, text = value  # type: ignore[misc]
+                sev, text = cast("tuple[int, str]", value)
                 self._event(i, int(sev), str(text))
         return out.fly & (self.mode == FlightMode.MISSION)
 
@@ -756,6 +757,7 @@ class Autopilot:
                 self._event(i, SEV_INFO, "RTL: landing at home")
 
     def _failsafes(self, t: float) -> None:
+        i: int | np.integer  # a drone: numpy from flatnonzero, int where it is passed on
         ph = self.physics
         for i in np.flatnonzero(ph.crashed & ~self.crash_reported):
             self.crash_reported[i] = True

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -110,7 +111,7 @@ class FleetParams(Mapping[str, "float | np.ndarray"]):
         v = self._cache.get(key)
         if v is None:
             v = self._cache[key] = np.broadcast_to(np.asarray(self[name], dtype=float), (len(self.stores),))
-        return v
+        return cast(np.ndarray, v)  # the "\0" keys hold arrays
 
     def __iter__(self) -> Iterator[str]:
         return iter(self.stores[0])

@@ -19,7 +19,7 @@ from typing import Any
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 try:  # the same C CRC pymavlink uses when available
-    from fastcrc.crc16 import mcrf4xx as _mcrf4xx  # type: ignore[import-not-found]
+    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
 
     def crc16(data: bytes) -> int:
         return _mcrf4xx(data, 0xFFFF)
@@ -108,7 +108,7 @@ class Encoder:
         body = hdr + payload
         frame = body + _CRC.pack(crc16(body[1:] + bytes((crc_extra,))))
         self.frames += 1
-        if signed:
+        if self.key is not None:  # == signed
             sg = mav.signing
             ts = max(sg.timestamp, signing_now_10us())
             sg.timestamp = ts + 1
@@ -171,7 +171,7 @@ class FrameFilter:
             if raw_from >= 0:
                 out.append(data[raw_from:i])
                 raw_from = -1
-            if skip:
+            if t is None:  # == skip here (an unknown id that is not skipped was passed on above)
                 self.ignored += 1
             else:
                 size = t[2]

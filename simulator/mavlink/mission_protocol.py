@@ -503,6 +503,8 @@ class MissionService:
         it = self.drones[i].lists[tr.mission_type][seq]
         p1, p2, p3, p4 = it.params
         current = 1 if tr.mission_type == M.MAV_MISSION_TYPE_MISSION and seq == self._current(i)[0] else 0
+        x: float  # int (scaled 1e7 / 1e4) for MISSION_ITEM_INT, float for MISSION_ITEM
+        y: float
         if as_int:
             cls, x, y = M.MAVLink_mission_item_int_message, it.x, it.y
         else:
@@ -546,7 +548,8 @@ class MissionService:
         self._ack(i, src, M.MAV_MISSION_ACCEPTED, mt)
 
     def _on_set_current(self, i: int, m: Any, t_s: float) -> None:
-        if self.drones[i].transfer is not None and self.drones[i].transfer.up:
+        tr = self.drones[i].transfer
+        if tr is not None and tr.up:
             self.statustext(i, M.MAV_SEVERITY_WARNING, "Mission set current ignored: upload in progress")
             return
         r = self.ap.set_mission_current(i, int(m.seq))

@@ -177,7 +177,7 @@ def yaw(q: np.ndarray) -> np.ndarray:
     return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
-def from_yaw(yaw_rad: np.ndarray) -> np.ndarray:
+def from_yaw(yaw_rad: np.ndarray | float) -> np.ndarray:
     """Level attitude with the given heading."""
     h = 0.5 * np.asarray(yaw_rad, dtype=float)
     z = np.zeros_like(h)

@@ -91,8 +91,9 @@ class GridWorld(World):
         origin = np.asarray(cfg.get("origin_ned_m", [0.0, 0.0, 0.0]), dtype=float)
         if origin.shape != (3,) or not np.all(np.isfinite(origin)):
             raise ObstacleError("grid world: 'origin_ned_m' must be 3 finite numbers")
-        self.grid = GridSpec(tuple(int(s) for s in shape), _pos(cfg.get("cell_m", 2.0), "cell_m", True),
-                             tuple(float(o) for o in origin))  # fmt: skip
+        self.grid = GridSpec((int(shape[0]), int(shape[1]), int(shape[2])),  # both checked to have 3 entries
+                             _pos(cfg.get("cell_m", 2.0), "cell_m", True),
+                             (float(origin[0]), float(origin[1]), float(origin[2])))  # fmt: skip
         self.start_cell = _ints(cfg.get("start_cell", [2, 3, 2]), "start_cell")
         self.goal_cell = _ints(cfg.get("goal_cell", [37, 26, 3]), "goal_cell")
         for key, c in (("start_cell", self.start_cell), ("goal_cell", self.goal_cell)):
@@ -107,7 +108,7 @@ class GridWorld(World):
         if offs.ndim != 2 or offs.shape[1] != 3 or not np.all(np.isfinite(offs)):
             raise ObstacleError("grid world: 'formation_offsets_ned_m' must be a list of [n, e, d]")
         self.offsets = offs
-        inline = {k: cfg[k] for k in ("sphere", "box", "column") if k in cfg}
+        inline: dict[str, Any] = {k: cfg[k] for k in ("sphere", "box", "column") if k in cfg}
         if "generate" in cfg:
             self.obstacles = self._generate(dict(cfg["generate"]))
         elif inline:

@@ -29,7 +29,7 @@ class AttitudeController:
     # telemetry() keys the truth recorder writes to truth.npz (simulator/recorder.py), e.g. for paper figures
     TRUTH_KEYS: ClassVar[tuple[str, ...]] = ()
 
-    def __init__(self, n: int, airframe: Airframe, params: Mapping[str, float]) -> None:
+    def __init__(self, n: int, airframe: Airframe, params: Mapping[str, float | np.ndarray]) -> None:
         self.n = n
         self.airframe = airframe
         self.params = params
@@ -66,7 +66,7 @@ def register(cls: type[AttitudeController]) -> type[AttitudeController]:
     return cls
 
 
-def make(param_id: int, n: int, airframe: Airframe, params: Mapping[str, float]) -> AttitudeController:
+def make(param_id: int, n: int, airframe: Airframe, params: Mapping[str, float | np.ndarray]) -> AttitudeController:
     try:
         cls = REGISTRY[param_id]
     except KeyError:

@@ -79,7 +79,7 @@ def inertia_diag(airframe: Any) -> np.ndarray:
 class BelbicCore:
     """BELBIC learning and output for arrays of independent axes, shape (n, k)."""
 
-    def __init__(self, shape: tuple[int, ...], params: Mapping[str, float] | None = None) -> None:
+    def __init__(self, shape: tuple[int, ...], params: Mapping[str, float | np.ndarray] | None = None) -> None:
         self.shape = tuple(shape)
         self.params = params if params is not None else {}
         self.V = np.zeros(self.shape + (2,))
@@ -133,7 +133,7 @@ class BelbicAttitude(AttitudeController):
     param_id: ClassVar[int] = 1
     PARAM_DEFS: ClassVar[list[ParamDef]] = PARAM_DEFS
 
-    def __init__(self, n: int, airframe: Any, params: Mapping[str, float]) -> None:
+    def __init__(self, n: int, airframe: Any, params: Mapping[str, float | np.ndarray]) -> None:
         super().__init__(n, airframe, params)
         self.J = inertia_diag(airframe)
         self.core = BelbicCore((n, 3), params)

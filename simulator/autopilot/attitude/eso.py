@@ -72,7 +72,7 @@ class EsoAttitude(AttitudeController):
         ParamDef("ESO_RATE_MAX", 6.0, 0.1, 30.0, doc="limit on Omega_d (rad/s)"),
     ]
 
-    def __init__(self, n: int, airframe: Airframe, params: Mapping[str, float]) -> None:
+    def __init__(self, n: int, airframe: Airframe, params: Mapping[str, float | np.ndarray]) -> None:
         super().__init__(n, airframe, params)
         self.J = np.asarray(airframe.inertia_diag_kgm2, dtype=float)
         self.w_hat = np.zeros((n, 3))

@@ -33,7 +33,7 @@ class PidAttitude(AttitudeController):
         ParamDef("RATE_I_LIM", 2.0, 0.0, 50.0, doc="rate integrator limit (rad/s^2 equivalent)"),
     ]
 
-    def __init__(self, n: int, airframe: Airframe, params: Mapping[str, float]) -> None:
+    def __init__(self, n: int, airframe: Airframe, params: Mapping[str, float | np.ndarray]) -> None:
         super().__init__(n, airframe, params)
         self.J = np.asarray(airframe.inertia_diag_kgm2, dtype=float)
         self.rate_int = np.zeros((n, 3))
