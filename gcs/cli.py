@@ -353,6 +353,7 @@ def _with_links(args: argparse.Namespace, action: Callable[[LinkSet], list]) -> 
 def cmd_vehicle(args: argparse.Namespace) -> int:
     from gcs import commands as c
 
+    params: tuple[float, ...]  # COMMAND_LONG param1.. (missing ones are sent as 0)
     if args.cmd in ("arm", "disarm"):
         cmd, params = c.MAV_CMD_COMPONENT_ARM_DISARM, (1.0 if args.cmd == "arm" else 0.0,
                                                        21196.0 if args.force else 0.0)

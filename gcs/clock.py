@@ -57,6 +57,7 @@ class SimClock:
 
     def status(self) -> cc.ClockStatus:
         self._drain()
+        assert self._status is not None  # __init__ waited for the first status (or raised)
         return self._status
 
     def run_until(self, t_s: float, on_wait: Callable[[], Any] | None = None, stall_s: float = 30.0) -> float:

@@ -7,6 +7,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
 from gcs.link import GCS_COMPID, GCS_SYSID, DroneLink, LinkSet, M, decode_param_value, encode_param_value
 from simulator.autopilot import modes
 
@@ -59,7 +61,7 @@ def run_command(links: LinkSet, cmd: int, params: tuple[float, ...] = (), timeou
     acks: dict[int, int] = {}
     t_sent = time.monotonic()
 
-    def on_msg(ln: DroneLink, msg: object) -> None:
+    def on_msg(ln: DroneLink, msg: mavlink2.MAVLink_message) -> None:
         if msg.get_type() == "COMMAND_ACK" and msg.command == cmd and ln.drone_id not in acks:
             if getattr(msg, "target_system", 0) in (0, GCS_SYSID) and \
                     getattr(msg, "target_component", 0) in (0, GCS_COMPID):
@@ -107,7 +109,7 @@ def _reason(ln: DroneLink, since: float) -> str:
 
 
 def _param_collector(name: str, got: dict[int, tuple[float, int]]):
-    def on_msg(ln: DroneLink, msg: object) -> None:
+    def on_msg(ln: DroneLink, msg: mavlink2.MAVLink_message) -> None:
         if msg.get_type() == "PARAM_VALUE":
             pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode("ascii", "replace")
             if pid.split("\x00", 1)[0] == name:

@@ -86,7 +86,7 @@ class DroneLink:
     statustext: list[tuple[float, str]] = field(default_factory=list)  # (wall time, text)
     # (wall time, severity, text) of STATUSTEXTs of severity CRITICAL or worse (e.g. a crash report)
     alerts: list[tuple[float, int, str]] = field(default_factory=list)
-    handlers: list[Callable[[DroneLink, object], None]] = field(default_factory=list)
+    handlers: list[Callable[[DroneLink, mavlink2.MAVLink_message], None]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.sysid = self.drone_id + 1
@@ -124,7 +124,7 @@ class DroneLink:
             self.send_heartbeat()
         return n
 
-    def _handle(self, msg: object) -> None:
+    def _handle(self, msg: mavlink2.MAVLink_message) -> None:
         if msg.get_srcSystem() != self.sysid or msg.get_srcComponent() != M.MAV_COMP_ID_AUTOPILOT1:
             return
         t = msg.get_type()
@@ -158,7 +158,7 @@ class DroneLink:
         for h in self.handlers:
             h(self, msg)
 
-    def _statustext(self, msg: object) -> None:
+    def _statustext(self, msg: mavlink2.MAVLink_message) -> None:
         """Keep complete texts; chunked ones (id != 0) are joined until a chunk shorter than 50."""
         text = msg.text.split("\x00", 1)[0]
         sid = getattr(msg, "id", 0)

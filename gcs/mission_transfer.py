@@ -82,6 +82,14 @@ class _Machine:
         self.result = TransferResult(ok, status, reason, items or [])
         return []
 
+    def start(self, now: float) -> list[Any]:
+        """The first messages of the transfer."""
+        raise NotImplementedError
+
+    def on_message(self, msg: Any, now: float) -> list[Any]:
+        """Messages to send in answer to msg (one of the drone's)."""
+        raise NotImplementedError
+
     def on_time(self, now: float) -> list[Any]:
         """Messages to send because the peer was silent too long (retries), or [] if nothing is due."""
         if self.done or now < self._deadline:

@@ -35,7 +35,7 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple, TypeGuard, overload
 
 from simulator.mavlink.telemetry import EARTH_RADIUS_M
 
@@ -102,7 +102,7 @@ def _reject_constant(name: str) -> float:
     raise ValueError(f"{name} is not JSON (QGC writes an unset value as null)")
 
 
-def _is_num(v: Any) -> bool:
+def _is_num(v: Any) -> TypeGuard[int | float]:
     return isinstance(v, _NUM) and not isinstance(v, bool)
 
 
@@ -157,8 +157,12 @@ class _Checker:
             raise self.fail(where, f"longitude {lon} out of range [-180, 180]")
         return float(lat), float(lon)
 
-    def coord(self, v: Any, where: str, with_alt: bool) -> tuple[float, ...]:
-        n = 3 if with_alt else 2
+    @overload
+    def coord(self, v: Any, where: str, with_alt: Literal[True]) -> tuple[float, float, float]: ...
+    @overload
+    def coord(self, v: Any, where: str, with_alt: Literal[False]) -> tuple[float, float]: ...
+
+    def coord(self, v: Any, where: str, with_alt: bool) -> tuple[float, float] | tuple[float, float, float]:
         if not (isinstance(v, list) and len(v) in ((3,) if with_alt else (2, 3))):
             raise self.fail(where, f"expected [latitude, longitude{', altitude' if with_alt else ''}], got {v!r}")
         lat, lon = self.latlon(v[0], v[1], where)
@@ -167,7 +171,7 @@ class _Checker:
         alt = v[2]
         if not (_is_num(alt) and math.isfinite(alt)):
             raise self.fail(where, f"altitude must be a finite number, got {alt!r}")
-        return (lat, lon, float(alt))[:n]
+        return lat, lon, float(alt)
 
 
 def _e7(deg: float) -> int:

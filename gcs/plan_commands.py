@@ -146,9 +146,11 @@ def upload(links: LinkSet, plans: Mapping[int, Plan], timeout_s: float) -> list[
         if not todo:
             continue
         sub = links.subset(todo)
-        got = run_transfers(sub, lambda ln, t=mtype: Upload(ln.sysid, plans[ln.drone_id].items(t), t,
-                                                            timeout_s=timeout_s),
-                            overall_timeout_s=timeout_s * 8 + 2 * len(plans[todo[0]].items(mtype)))
+
+        def upload_one(ln: DroneLink, t: int = mtype) -> Upload:  # (a def: mypy infers no lambda with a default)
+            return Upload(ln.sysid, plans[ln.drone_id].items(t), t, timeout_s=timeout_s)
+
+        got = run_transfers(sub, upload_one, overall_timeout_s=timeout_s * 8 + 2 * len(plans[todo[0]].items(mtype)))
         for i, r in got.items():
             if not r.ok:
                 results[i] = _result(i, MISSION_TYPE_NAMES[mtype], r)
@@ -169,8 +171,10 @@ def download(links: LinkSet, timeout_s: float) -> tuple[dict[int, Plan], list[Dr
     homes = home_positions(links)
     lists: dict[int, dict[int, TransferResult]] = {i: {} for i in links.links}
     for mtype in (MISSION, FENCE, RALLY):
-        got = run_transfers(links, lambda ln, t=mtype: Download(ln.sysid, t, timeout_s=timeout_s),
-                            overall_timeout_s=timeout_s * 8 + 10)
+        def download_one(ln: DroneLink, t: int = mtype) -> Download:
+            return Download(ln.sysid, t, timeout_s=timeout_s)
+
+        got = run_transfers(links, download_one, overall_timeout_s=timeout_s * 8 + 10)
         for i, r in got.items():
             lists[i][mtype] = r
     plans, out = {}, []
@@ -194,8 +198,10 @@ def clear(links: LinkSet, types: Sequence[int], timeout_s: float) -> list[DroneR
     results: dict[int, DroneResult] = {}
     for mtype in types:
         todo = [i for i in links.links if i not in results]
-        got = run_transfers(links.subset(todo), lambda ln, t=mtype: Clear(ln.sysid, t, timeout_s=timeout_s),
-                            overall_timeout_s=timeout_s * 8)
+        def clear_one(ln: DroneLink, t: int = mtype) -> Clear:
+            return Clear(ln.sysid, t, timeout_s=timeout_s)
+
+        got = run_transfers(links.subset(todo), clear_one, overall_timeout_s=timeout_s * 8)
         for i, r in got.items():
             if not r.ok:
                 results[i] = _result(i, MISSION_TYPE_NAMES[mtype], r)

@@ -38,7 +38,7 @@ def record(run_dir: Path, ids: list[int], base_port: int, fleet: str, n_drones: 
     try:
         with LinkSet(ids, base_port) as links:
             for ln in links:
-                fh = (run_dir / f"gcs_drone_{ln.sysid}.tlog").open("ab")
+                fh: BinaryIO = (run_dir / f"gcs_drone_{ln.sysid}.tlog").open("ab")
                 files.append(fh)
                 ln.handlers.append(_writer(fh, counts))
                 ln.send_heartbeat()

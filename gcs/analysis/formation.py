@@ -262,6 +262,7 @@ def analyse(run: Any, out_dir: str | Path) -> tuple[dict[str, Any], list[tuple[s
             from fleet.controllers.formation import plan_leader, validate_params
 
             _, res, traj, _, world = plan_leader(validate_params(params), run.pos.shape[1])
+            assert res.path is not None  # plan_leader raises when Q-learning found none
             d["obstacles"] = world.obstacles
             d["raw_path_ned_m"] = world.grid.centers(res.path)
             d["spline_ned_m"] = traj.sample(np.arange(0.0, traj.duration_s, 0.5))[0]

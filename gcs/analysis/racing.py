@@ -127,12 +127,12 @@ def compare_paths(batch: Sequence[Mapping[str, Any]], sitl: Sequence[Mapping[str
                            "pairs": [{"seed": p[0], "drone": p[1], "batch_s": round(p[2], 3), "sitl_s": round(p[3], 3)}
                                      for p in pairs]}
     if pairs:
-        b, s = np.array([p[2] for p in pairs]), np.array([p[3] for p in pairs])
-        d = s - b
+        tb, ts = np.array([p[2] for p in pairs]), np.array([p[3] for p in pairs])
+        d = ts - tb
         out.update(mean_diff_s=float(d.mean()), max_abs_diff_s=float(np.abs(d).max()),
                    std_diff_s=float(d.std(ddof=1)) if d.size > 1 else None)
         if d.size > 1 and np.ptp(d) > 0:
-            t = stats.ttest_rel(s, b)
+            t = stats.ttest_rel(ts, tb)
             out.update(paired_t=float(t.statistic), paired_p=float(t.pvalue))
     return out
 

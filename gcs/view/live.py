@@ -116,7 +116,7 @@ def open_viewer(web: bool, grpc_port: int = DEFAULT_GRPC_PORT, web_port: int = D
         proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
                                 start_new_session=True)
     finally:
-        if log_path is not None:
+        if not isinstance(out, int):  # the log file opened above (else DEVNULL)
             out.close()
     v = Viewer(proc, web, grpc_port, web_port, log_path)
     import socket
@@ -209,6 +209,7 @@ class LiveView:
     def _drain_states(self) -> None:
         from fleet.bus.codec import decode_state
 
+        assert self.n is not None  # poll() drains states only after a frame set the fleet size
         while True:
             s = self._state.try_recv()
             if s is None:
@@ -222,7 +223,7 @@ class LiveView:
     def _drain_frames(self) -> list[Any]:
         from simulator.view_stream import decode_view
 
-        out = []
+        out: list[Any] = []
         while True:
             s = self._view.try_recv()
             if s is None:
@@ -279,6 +280,7 @@ class LiveView:
     def _log_blocks(self, t: np.ndarray) -> None:
         if not self.blocks:
             return
+        assert self.n is not None  # set by the first frame, before poll() logs anything
         if self.scene.kind == "flock":
             q = np.full((1, self.n, 3), np.nan)
             for i, b in self.blocks.items():
@@ -286,9 +288,9 @@ class LiveView:
                     q[0, i] = b[:3]
             rrd.log_leader_estimates(self.rec, t, q)
         elif self.scene.kind == "formation" and self.scene.offsets_ned_m is not None:
-            b = self.blocks.get(0)
-            if b is not None and b.size >= 12:  # drone 0's block[9:12]: the virtual-leader reference
-                rrd.log_slots(self.rec, t, b[None, 9:12], self.scene.offsets_ned_m)
+            b0 = self.blocks.get(0)
+            if b0 is not None and b0.size >= 12:  # drone 0's block[9:12]: the virtual-leader reference
+                rrd.log_slots(self.rec, t, b0[None, 9:12], self.scene.offsets_ned_m)
 
     def _log_trails(self, t: np.ndarray, pos: np.ndarray) -> None:
         for tt, p in zip(t, pos, strict=True):
@@ -302,6 +304,7 @@ class LiveView:
             rrd.log_trails(self.rec, [t[-1]], [rrd.trail_strips(ht, hp, t[-1])])
 
     def _log_crashes(self, t: np.ndarray, pos: np.ndarray, crashed: np.ndarray) -> None:
+        assert self.n is not None  # set by the first frame, before poll() logs anything
         prev = np.zeros(self.n, bool) if self._crashed is None else self._crashed
         for j in range(len(t)):
             new = np.flatnonzero(crashed[j] & ~prev)

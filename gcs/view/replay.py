@@ -22,10 +22,10 @@ RRD_NAME = "run.rrd"
 OFFBOARD = 5  # simulator.autopilot.modes.FlightMode.OFFBOARD: batch runs record no mode
 
 
-def _full_truth(run: Any) -> dict[str, np.ndarray]:
+def _full_truth(run: Any) -> dict[str, Any]:
     """The whole recording (not cut to the mission window): times, pos, vel, quat, mode, armed, crashed, world."""
     d = Path(run.run_dir)
-    out: dict[str, np.ndarray] = {}
+    out: dict[str, Any] = {}  # arrays, and "world": a dict of arrays
     if run.source == "sitl" and (d / "truth.npz").is_file():
         z = np.load(d / "truth.npz", allow_pickle=False)
         out = {"times": z["t_s"], "pos": z["pos_ned_m"], "vel": z["vel_ned_mps"]}

@@ -77,7 +77,7 @@ def new_recording(recording_id: str | None = None) -> Any:
     return rr.RecordingStream(APP_ID, recording_id=recording_id)
 
 
-def _time(rr: Any, times: np.ndarray) -> list[Any]:
+def _time(rr: Any, times: np.ndarray | Sequence[float]) -> list[Any]:
     return [rr.TimeColumn(TIMELINE, duration=np.asarray(times, dtype=float))]
 
 
@@ -183,6 +183,7 @@ def ring_outline(centre: np.ndarray, normal: np.ndarray, radius_m: float, k: int
 
 def ring_outlines(scene: Scene) -> list[np.ndarray]:
     c, nv, r = scene.ring_centres_ned_m, scene.ring_normals_ned, scene.ring_radii_m
+    assert c is not None and nv is not None and r is not None  # callers check rings exist; all three are set
     return [ring_outline(c[i], nv[i], float(r[i])) for i in range(len(c))]
 
 
@@ -221,7 +222,7 @@ def trail_strips(times: np.ndarray, pos: np.ndarray, t_now: float) -> list[np.nd
     return [p[:, i] for i in range(pos.shape[1])]
 
 
-def log_trails(rec: Any, trail_times: Sequence[float], strips: Sequence[Sequence[np.ndarray]]) -> None:
+def log_trails(rec: Any, trail_times: np.ndarray | Sequence[float], strips: Sequence[Sequence[np.ndarray]]) -> None:
     """strips[j] = n line strips at trail_times[j]."""
     rr = require_rerun()
     if not len(trail_times):

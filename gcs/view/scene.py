@@ -59,7 +59,7 @@ def scene_from_scenario(scenario: str | Path | None, n: int | None = None, seed:
         from simulator.worlds.registry import load_world_config, make_world
 
         cfg, source = load_world_config(str(path))
-        world = make_world(cfg, n, seed, source)
+        world: Any = make_world(cfg, n, seed, source)  # its geometry is read by duck typing (rings, obstacles)
         if hasattr(world, "radii") and hasattr(world, "centres"):
             s.ring_centres_ned_m = np.asarray(world.centres, float)
             s.ring_normals_ned = np.asarray(world.normals, float)
@@ -74,6 +74,7 @@ def scene_from_scenario(scenario: str | Path | None, n: int | None = None, seed:
 
             p = validate_params(params)
             _, res, traj, _, gw = plan_leader(p, n)
+            assert res.path is not None  # plan_leader raises when Q-learning found none
             s.obstacles = s.obstacles if s.obstacles is not None else gw.obstacles
             s.qlearning_path_ned_m = gw.grid.centers(res.path)
             s.spline_ned_m = traj.sample(np.arange(0.0, traj.duration_s, 0.5))[0]
