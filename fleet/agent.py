@@ -15,7 +15,7 @@ import math
 from dataclasses import dataclass
 from itertools import repeat
 from operator import is_not
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 import numpy as np
 
@@ -32,7 +32,7 @@ TYPE_MASK_IGNORE_RATES = 1 | 2 | 4  # SET_ATTITUDE_TARGET: body roll/pitch/yaw r
 class AttitudeCommand:
     """A validated setpoint exactly as SET_ATTITUDE_TARGET carries it (float32-rounded fields)."""
 
-    kind: ClassVar[str] = "att"
+    kind: ClassVar[Literal["att"]] = "att"
     type_mask: int
     q_wxyz: np.ndarray  # (4,)
     rates_body_radps: np.ndarray  # (3,)
@@ -49,7 +49,7 @@ class TrajectoryCommand:
     """A validated trajectory setpoint as SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED) carries it:
     float32-rounded fields, NaN where not controlled, and the type_mask that ignores exactly those."""
 
-    kind: ClassVar[str] = "traj"
+    kind: ClassVar[Literal["traj"]] = "traj"
     type_mask: int
     pos_ned_m: np.ndarray  # (3,)
     vel_ned_mps: np.ndarray  # (3,)

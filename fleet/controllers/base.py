@@ -15,7 +15,7 @@ import math
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, final
 
 import numpy as np
 
@@ -93,6 +93,7 @@ class Setpoint:
     accel_cmd_ned_mps2: np.ndarray | None = None  # the virtual acceleration u_i, if the law has one
 
 
+@final  # wire_setpoint dispatches on type(sp) is TrajectorySetpoint
 @dataclass
 class TrajectorySetpoint:
     """What goes into SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED): world-NED position,
