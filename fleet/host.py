@@ -38,12 +38,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import zenoh
 
 from fleet.agent import Agent
 from fleet.bus.host_bus import HostBus
 from fleet.bus.link_emulation import LinkParams
 from fleet.controllers import make_controller
-from fleet.controllers.base import Controller, Observation, Setpoint, VehicleInfo, step_group
+from fleet.controllers.base import Controller, Observation, Setpoint, TrajectorySetpoint, VehicleInfo, step_group
 from fleet.gc_quiet import quiet_gc
 from fleet.mavlink_client import (
     CONTROL_STREAMS,
@@ -151,7 +152,7 @@ class HostedCompanion:
         self.cfg = cfg
         self.drone_id = drone_id
         self.link = VehicleLink(drone_id, cfg.host, cfg.base_port, cfg.signing_key)
-        self.agent: Agent | None = None
+        self._agent: Agent | None = None  # CompanionHost.start creates it (and the vehicle) before any tick
         self.vehicle: VehicleInfo | None = None
         self.answered_t_s = -1.0
         self.rx_wall_s = 0.0  # wall time this drone's endpoint last sent anything (simulator-loss check)
@@ -164,6 +165,12 @@ class HostedCompanion:
 
             Path(cfg.record_dir).mkdir(parents=True, exist_ok=True)
             self._record = open(Path(cfg.record_dir) / f"drone_{drone_id}.jsonl", "a", buffering=1)
+
+    @property
+    def agent(self) -> Agent:
+        """The drone's agent (controller + decisions); only the host's started state reads it."""
+        assert self._agent is not None, f"drone {self.drone_id}: no agent before CompanionHost.start"
+        return self._agent
 
     @property
     def controller(self) -> Controller:
@@ -179,7 +186,7 @@ class HostedCompanion:
                            omega_body_radps=s.omega_body_radps.copy(), armed=s.armed,
                            mode="OFFBOARD" if s.offboard else "OTHER", sensors=self.link.sensors_at(t_s))
 
-    def write_record(self, t: float, sp: Setpoint) -> None:
+    def write_record(self, t: float, sp: Setpoint | TrajectorySetpoint) -> None:
         if self._record is None or t + 1e-9 < self.next_record_t_s:
             return
         self.next_record_t_s = t + 1.0 / self.cfg.record_rate_hz
@@ -217,7 +224,7 @@ class CompanionHost:
         self.stopped = False
         self.comps = [HostedCompanion(cfg, i) for i in sorted(cfg.drone_ids)]
         self.by_fd = {c.link.fileno(): c for c in self.comps}
-        self.bus: HostBus | None = None
+        self._bus: HostBus | None = None
         self.detached_peers: dict[int, float] = {}
         self.peer_timeouts = 0
         self.bad_mission_commands = 0
@@ -236,8 +243,14 @@ class CompanionHost:
         self._lost_t_s = -1.0  # latest sim time heard before the simulator went silent
         self._mission_cmd: MissionCommand | None = None  # the latest start command (answered to peers)
         self._mission_state = encode_mission_state(cfg.host_id, False, None)
-        self._mission_queryable = None
+        self._mission_queryable: zenoh.Queryable[None] | None = None
         self._keepalive_sent = 0  # keep-alive setpoints sent during the current peer wait
+
+    @property
+    def bus(self) -> HostBus:
+        """The host's bus; start() opens it before anything else reads it."""
+        assert self._bus is not None, "CompanionHost.start has not opened the bus"
+        return self._bus
 
     def log(self, msg: str) -> None:
         print(f"[host {self.cfg.host_id}] {msg}", flush=True)
@@ -294,7 +307,7 @@ class CompanionHost:
                        cfg.connect_timeout_s, ask, lambda c: all(p in c.link.params for p in STARTUP_PARAMS))
         link = LinkParams.from_dict({"seed": cfg.seed, **cfg.link})
         zcfg = zenoh_config(cfg.base_port, 1 + cfg.host_id, cfg.zenoh_connect, cfg.zenoh_listen)
-        self.bus = HostBus([c.drone_id for c in c0], cfg.n_drones, host_id=cfg.host_id, fleet=cfg.fleet, link=link,
+        self._bus = HostBus([c.drone_id for c in c0], cfg.n_drones, host_id=cfg.host_id, fleet=cfg.fleet, link=link,
                            zenoh_config=zcfg, log=self.log)
         links = {c.drone_id: c.link for c in c0}
         self.bus.drone_rejected = lambda i: {"companion_mavlink": {"parse_errors": links[i].rx_parse_errors}}
@@ -306,7 +319,7 @@ class CompanionHost:
             c.vehicle = VehicleInfo(mass_kg=p["VEH_MASS_KG"], max_thrust_N=p["THR_MAX_N"])
             ctrl = make_controller(cfg.controller, c.drone_id, cfg.n_drones, cfg.controller_params, c.vehicle,
                                    self._shared)
-            c.agent = Agent(c.drone_id, ctrl, cfg.control_rate_hz, cfg.bus_rate_hz, float(p["COM_OF_STRM_T"]))
+            c._agent = Agent(c.drone_id, ctrl, cfg.control_rate_hz, cfg.bus_rate_hz, float(p["COM_OF_STRM_T"]))
         if cfg.fleet_wait_s > 0 and not self.bus.wait_fleet(cfg.fleet_wait_s):
             self.log(f"WARNING: not every drone's host was heard within {cfg.fleet_wait_s:g} s: flying without "
                      "them (their first messages may reach some drones and not others)")
@@ -322,6 +335,7 @@ class CompanionHost:
                                                                      self._on_mission_query)
         now = time.monotonic()
         for c in c0:
+            assert c.vehicle is not None  # set with the agent above
             c.rx_wall_s = now
             c.log(f"READY controller={cfg.controller} mass={c.vehicle.mass_kg:.3f}kg "
                   f"thr_max={c.vehicle.max_thrust_N:.2f}N link={c.link.address} host={cfg.host_id}")
@@ -467,6 +481,7 @@ class CompanionHost:
     def _start(self, c: HostedCompanion, cmd: Any) -> tuple[bool, str]:
         cfg = self.cfg
         if cmd.controller is not None and (cmd.controller != cfg.controller or cmd.params is not None):
+            assert c.vehicle is not None  # a mission command is handled only after start()
             try:
                 ctrl = make_controller(cmd.controller, c.drone_id, cfg.n_drones,
                                        cmd.params if cmd.params is not None else cfg.controller_params, c.vehicle,
@@ -482,7 +497,8 @@ class CompanionHost:
         return True, ""
 
     def _stop(self, c: HostedCompanion) -> tuple[bool, str]:
-        c.agent.stop_mission()
+        if c._agent is not None:  # close() after a start-up that failed before the agents existed
+            c._agent.stop_mission()
         if c.link.state.offboard:
             c.link.mav.command_long_send(c.link.sysid, 1, MAV_CMD_DO_SET_MODE, 0,
                                          mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_MAIN_AUTO, PX4_SUB_LOITER,
@@ -520,19 +536,20 @@ class CompanionHost:
                 c.agent.start_mission(o)
                 c.log(f"mission {c.agent.mission_id} started at t = {tc:.2f} s")
             obs.append(o)
-        groups: dict[type, list[int]] = defaultdict(list)
+        groups: dict[type[Controller], list[int]] = defaultdict(list)
         for k, c in enumerate(due):
             groups[type(c.controller)].append(k)
-        sps: list[Setpoint | None] = [None] * len(due)
+        sps: list[Setpoint | TrajectorySetpoint | None] = [None] * len(due)
         for cls, ks in groups.items():
             w0 = time.perf_counter()
             out = step_group(cls, [due[k].controller for k in ks], [obs[k] for k in ks],
                              bus.neighbour_lists([due[k].drone_id for k in ks], [obs[k].t_s for k in ks]))
             dt = (time.perf_counter() - w0) / len(ks)
-            for k, sp in zip(ks, out, strict=True):
-                sps[k] = sp
+            for k, sp_k in zip(ks, out, strict=True):
+                sps[k] = sp_k
                 due[k].ctrl_time_s.append(dt)
         for c, o, sp in zip(due, obs, sps, strict=True):
+            assert sp is not None  # update_batch returned one setpoint per controller (strict zip)
             del c.ctrl_time_s[:-1000]
             c.agent.accept(o.t_s, sp)
             c.write_record(o.t_s, sp)
@@ -555,7 +572,7 @@ class CompanionHost:
             return
         self._keepalive_sent += 1
         for c in self.comps:
-            cmd = c.agent.last_command if c.agent is not None else None
+            cmd = c._agent.last_command if c._agent is not None else None
             if cmd is not None and c.answered_t_s >= 0:
                 c.link.send_command(c.answered_t_s, cmd)
 
@@ -577,7 +594,7 @@ class CompanionHost:
 
     def _answer(self) -> None:
         for c in self.comps:
-            s, a = c.link.state, c.agent
+            s, a = c.link.state, c._agent
             if s.t_s <= c.answered_t_s or a is None or a.last_command is None or a.tick_due(s.t_s):
                 continue  # nothing new, or its tick is still gathering: answer with that tick's setpoint
             c.answered_t_s = s.t_s
@@ -759,8 +776,8 @@ class CompanionHost:
             except Exception:  # the session may be gone already
                 pass
             self._mission_queryable = None
-        if self.bus is not None:
-            self.bus.close()
+        if self._bus is not None:
+            self._bus.close()
         for c in self.comps:
             c.link.close()
             c.close_record()
