@@ -169,6 +169,7 @@ class ConsensusController(Controller):
     def update(self, obs: Observation, neighbours: list[Neighbour]) -> Setpoint:
         if self._t0 is None:  # no mission-start hook (a bare controller): the transfer starts now
             self.on_mission_start(obs)
+            assert self._t0 is not None  # set by on_mission_start
         own = obs.pos_ned_m - self.slots[self.drone_id]
         # landed and crashed neighbours leave the centroid (the swarm must not follow a wreck);
         # the separation layer below still sees them as obstacles

@@ -33,7 +33,7 @@ import copy
 import json
 import math
 from collections.abc import Generator, Mapping
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -81,8 +81,8 @@ SCENARIO_SCHEMA: dict[str, tuple[str, tuple[float, float] | None, Any, str]] = {
     # the shared short-range separation layer (fleet/control/separation.py), off by default: the
     # paper's inter-drone repulsion (kappa_drone, R_s/R_p_drone_m) is the law's own
     "separation": ("bool", None, False, "short-range separation layer (fleet/control/separation.py)"),
-    **{k: ("float", (f.min, f.max), f.default, f.doc) for k, f in separation_fields(False).items()
-       if k != "separation"},
+    **{k: ("float", cast("tuple[float, float]", (f.min, f.max)), f.default, f.doc)  # (its numbers all have bounds)
+       for k, f in separation_fields(False).items() if k != "separation"},
     "world": ("table", None, {}, "grid world config (GridWorld keys; its `map` is the prior map)"),
     "planner": ("table", None, {}, "Q-learning parameters (QLearningConfig fields)"),
     "spline": ("table", None, {}, "B-spline/timing parameters (SplineConfig fields)"),
@@ -403,13 +403,14 @@ class FormationController(Controller):
         if self.prior.count:  # points the prior map explains are not news
             pts = pts[self.prior.min_distance(pts) > self.p["explained_tol_m"]]
         if len(pts) == 0:
-            return
+            return False
         r = self.p["replan_inflate_m"]
         base = self.grid.cell_of(pts)
         cells = (base[:, None, :] + self._nbhd[None]).reshape(-1, 3)
         cells = cells[self.grid.inside(cells)]
         near = np.min(np.linalg.norm(self.grid.centers(cells)[:, None, :] - pts[None], axis=-1), axis=1) < r
         cells = cells[near]
+        assert self.planner is not None  # only the planner drone maps (_maybe_replan)
         cells = cells[~self.planner.blocked[tuple(cells.T)] & ~self.known_new[tuple(cells.T)]]
         if len(cells) == 0:
             return False
@@ -418,7 +419,7 @@ class FormationController(Controller):
 
     def _advance_replan(self, t_s: float) -> None:
         """Run this tick's share of the Q-learning iterations; install the plan when training ends."""
-        assert self._session is not None
+        assert self._session is not None and self.planner is not None  # a session is the planner's
         rate = self.p["replan_iters_per_s"]
         if rate > 0:
             self._iter_credit += rate * max(0.0, t_s - self._session_t)
