@@ -24,11 +24,15 @@ import time
 from array import array
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from simulator import clock_control as cc
 from simulator.sim import Simulation
+
+if TYPE_CHECKING:  # (imported where a publisher is made: simulator/cli.py)
+    from simulator.view_stream import ViewPublisher
 
 LOCKSTEP_TICK_S = 0.02
 LOCKSTEP_TIMEOUT_S = 1.0
@@ -65,7 +69,7 @@ class RunnerStats:
 class SitlRunner:
     """Owns the loop; `endpoints` is the MAVLink adapter (or None for a headless run)."""
 
-    view_publisher = None  # simulator.view_stream.ViewPublisher: full truth for `gcs view`, at the truth rate
+    view_publisher: ViewPublisher | None = None  # full truth for `gcs view`, at the truth rate
 
     def __init__(self, sim: Simulation, endpoints, lockstep: bool = False, speed: float = 1.0,
                  truth_publisher=None, truth_period_s: float = 0.02, recorder=None,

@@ -50,7 +50,7 @@ class CommandRequest:
 class Outcome:
     result: int
     reason: str = ""
-    then: list[Callable[[], None]] = field(default_factory=list)
+    then: list[Callable[[], object]] = field(default_factory=list)  # run after the ACK; results unused
 
 
 def _from(r: CommandResult) -> Outcome:
@@ -117,7 +117,8 @@ def execute(ep: MavlinkEndpoints, i: int, t_s: float, req: CommandRequest) -> Ou
             return _deny(mid)
         if not ep.can_build(mid):
             return Outcome(int(MavResult.UNSUPPORTED), f"cannot send message {mid}")
-        return Outcome(int(MavResult.ACCEPTED), then=[lambda: ep.send_message(i, mid, t_s)])
+        msg_id = mid  # an int, also inside the lambda (mypy keeps no narrowing of mid, assigned again below)
+        return Outcome(int(MavResult.ACCEPTED), then=[lambda: ep.send_message(i, msg_id, t_s)])
     if c == M.MAV_CMD_GET_HOME_POSITION:  # deprecated for REQUEST_MESSAGE(242); MAVProxy and older GCSs send it
         return Outcome(int(MavResult.ACCEPTED),
                        then=[lambda: ep.send_message(i, M.MAVLINK_MSG_ID_HOME_POSITION, t_s)])

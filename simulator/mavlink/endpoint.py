@@ -793,8 +793,8 @@ class MavlinkEndpoints:
                 except Exception:  # a bad world reading must not stop telemetry
                     d.counters["bad_sensor"] += 1
                     continue
-                for cls, vals in items:
-                    n_frames += self._emit_values(d, cls, vals, t_s)
+                for cls, item in items:
+                    n_frames += self._emit_values(d, cls, item, t_s)
                 continue
             assert batch is not None
             vals = STATE_BUILDERS[s.msg_id](batch, pos_of[i])
@@ -934,7 +934,7 @@ class MavlinkEndpoints:
                 d.tlog.flush()
 
 
-def _next_on_grid(t_s: float, interval_s: np.ndarray) -> np.ndarray:
+def _next_on_grid(t_s: float, interval_s: np.ndarray | np.float64) -> np.ndarray | np.float64:
     """Next multiple of the interval after t_s: streams stay phase-locked to the sim-time grid, so
     a 50 Hz stream goes out at every 20 ms lockstep tick whatever time its rate was set."""
     with np.errstate(invalid="ignore"):
