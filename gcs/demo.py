@@ -445,7 +445,7 @@ class Demo:
                 "--scenario", str(self.scenario_path), "--save", str(self.run_dir / "live.rrd")]
         if o.view == "web":
             args.append("--web")
-        self.viewer = start_child("view", args, self.run_dir / "logs" / "view.log")
+        self.viewer: Child | None = start_child("view", args, self.run_dir / "logs" / "view.log")
         deadline = time.monotonic() + 20.0
         while time.monotonic() < deadline and self.viewer.alive():
             lines = [ln for ln in self.viewer.tail(20).splitlines() if ln.startswith("view:")]
@@ -517,7 +517,7 @@ def save_bus_stats(path: Path, base_port: int, fleet: str, n: int, bus_stats: An
         if session is not None:
             with contextlib.suppress(Exception):
                 session.close()
-    totals: dict[str, int] = {}
+    totals: dict[str, float] = {}  # (ints stay ints)
     for d in stats.values():
         for k, v in (d.get("totals") or {}).items():
             if isinstance(v, int | float):

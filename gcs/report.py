@@ -146,6 +146,7 @@ def load_run(run_dir: str | Path) -> RunData:
         raise ReportError(f"{d}: no such run directory")
     run_json = _read_json(d / "run.json")
     notes: list[str] = []
+    t0: float | None  # the mission start (sim s); a float by the end of either branch
     if (d / "series.npz").is_file():
         src = "batch"
         z = np.load(d / "series.npz")
