@@ -549,7 +549,7 @@ class CompanionHost:
                 sps[k] = sp_k
                 due[k].ctrl_time_s.append(dt)
         for c, o, sp in zip(due, obs, sps, strict=True):
-            assert sp is not None  # update_batch returned one setpoint per controller (strict zip)
+            assert sp is not None  # step_group returned one setpoint per controller (strict zip)
             del c.ctrl_time_s[:-1000]
             c.agent.accept(o.t_s, sp)
             c.write_record(o.t_s, sp)
