@@ -116,7 +116,10 @@ def test_endpoint_sends_the_crash_once_and_heartbeat_emergency():
     got: dict[int, list] = {0: [], 1: [], 2: []}
 
     def run(sim_s: float) -> None:
-        for _ in range(int(round(sim_s / 0.02))):
+        for k in range(int(round(sim_s / 0.02))):
+            if k % 25 == 0:  # the GCS's heartbeat, as a real one sends it: the endpoint forgets a client
+                for c in conns:  # silent for client_timeout_s (5 s wall), which a loaded machine can take
+                    c.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
             for _ in range(10):
                 s.step()
             ep.poll(s.t_s)
