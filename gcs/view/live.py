@@ -100,6 +100,20 @@ class Viewer:
                 self.proc.wait(timeout=3.0)
 
 
+def background_priority(pid: int | None = None) -> None:
+    """Lowest CPU priority for a viewer process (this one, or pid): nice 19, and, when it leads its
+    own session, the same for that session's CFS autogroup, because autogroups share the CPU as
+    equals whatever their processes' nice (`gcs demo` and open_viewer start each child in its own
+    session; a `gcs view` typed into a terminal shares the terminal's and leaves it alone). The
+    viewer only reads, so on a busy machine it takes what the simulation leaves and does not slow
+    the lockstep loop. Best effort (Linux; nothing elsewhere)."""
+    target = os.getpid() if pid is None else pid
+    with contextlib.suppress(OSError, AttributeError):
+        os.setpriority(os.PRIO_PROCESS, target, 19)
+        if os.getsid(target) == target:
+            Path(f"/proc/{target}/autogroup").write_text("19")
+
+
 def open_viewer(web: bool, grpc_port: int = DEFAULT_GRPC_PORT, web_port: int = DEFAULT_WEB_PORT,
                 paths: tuple[str, ...] = (), log_path: Path | None = None,
                 say: Callable[[str], None] = print) -> Viewer:
@@ -118,6 +132,7 @@ def open_viewer(web: bool, grpc_port: int = DEFAULT_GRPC_PORT, web_port: int = D
     finally:
         if not isinstance(out, int):  # the log file opened above (else DEVNULL)
             out.close()
+    background_priority(proc.pid)
     v = Viewer(proc, web, grpc_port, web_port, log_path)
     import socket
 
@@ -331,6 +346,8 @@ def run_live(fleet: str, n: int | None, base_port: int, scene: Scene, web: bool 
     """`gcs view` without a run directory: until Ctrl-C (or duration_s wall seconds); returns frames logged."""
     rr = require_rerun()
     from gcs.status import open_zenoh
+
+    background_priority()
 
     session = open_zenoh(base_port)
     if session is None:

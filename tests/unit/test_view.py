@@ -130,3 +130,26 @@ def test_run_rrd_read_back(tmp_path: Path) -> None:
     (d / "run.rrd").unlink()
     m = write_report(d)
     assert m.get("view_file") == "run.rrd" and (d / "run.rrd").stat().st_size > 10_000
+
+
+@pytest.mark.skipif(not Path("/proc/self/autogroup").exists(), reason="no CFS autogroups on this kernel")
+def test_viewer_runs_at_background_priority_without_touching_a_shared_session() -> None:
+    import os
+    import subprocess
+    import sys
+
+    from gcs.view.live import background_priority
+
+    sleep = [sys.executable, "-c", "import time; time.sleep(30)"]
+    leader, member = subprocess.Popen(sleep, start_new_session=True), subprocess.Popen(sleep)
+    try:
+        mine = Path("/proc/self/autogroup").read_text()
+        background_priority(leader.pid)
+        background_priority(member.pid)
+        assert os.getpriority(os.PRIO_PROCESS, leader.pid) == 19 == os.getpriority(os.PRIO_PROCESS, member.pid)
+        assert Path(f"/proc/{leader.pid}/autogroup").read_text().split()[-1] == "19"
+        assert Path("/proc/self/autogroup").read_text() == mine  # the shared session keeps its share
+    finally:
+        for p in (leader, member):
+            p.kill()
+            p.wait()
