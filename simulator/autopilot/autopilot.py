@@ -596,7 +596,10 @@ class Autopilot:
         # on the ground in a position mode: stay down at idle until a takeoff is commanded
         grounded = ph.landed & ~off & (mode != FlightMode.TAKEOFF) & ~mission_fly
         self.thrust_sp_N[grounded | ~self.armed] = 0.0
-        self.pos_ctrl.reset(grounded | ~self.armed)
+        # the cascade's output is not flown on the ground, disarmed or under OFFBOARD attitude
+        # setpoints: its velocity integrator must not wind up against a stale pos_sp meanwhile (a
+        # HOLD after a long OFFBOARD flight would start with that stored push)
+        self.pos_ctrl.reset(grounded | ~self.armed | off_att)
         self.has_flown |= self.armed & ~ph.landed
 
     # ---- missions and geofence (mission.py, geofence.py; the MAVLink side: mission_protocol.py) ----

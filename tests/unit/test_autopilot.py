@@ -216,3 +216,29 @@ def test_set_attitude_targets_equals_scalar_calls():
                  "rejected_setpoints"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
     np.testing.assert_array_equal(sims[0].physics.pos_ned_m, sims[1].physics.pos_ned_m)
+
+
+def test_hold_after_a_long_offboard_flight_far_from_the_old_setpoint_holds_in_place():
+    """The position cascade is not applied while OFFBOARD attitude setpoints fly the drone; its
+    velocity integrator must not wind up against the stale position setpoint meanwhile, or the
+    loss-failsafe HOLD starts with up to 3 m/s^2 of stored push (a soak saw two drones collide 2 s
+    into such a HOLD)."""
+    s = airborne()
+    ap = s.autopilot
+    stream(s, 0.5)
+    assert ap.set_mode(0, 6, 0).ok
+    roll = 0.15  # fly east, away from the takeoff setpoint, then hover there for 20 s
+    stream(s, 3.0, q=(math.cos(roll / 2), math.sin(roll / 2), 0.0, 0.0),
+           thrust=ap.airframe.hover_thrust_01 / math.cos(roll))
+    for _ in range(int(20.0 / 0.02)):  # level hover with a little damping: a slow drift, far from pos_sp
+        v = s.physics.vel_ned_mps[0]
+        q = (1.0, -0.02 * float(np.clip(v[1], -5, 5)), 0.02 * float(np.clip(v[0], -5, 5)), 0.0)
+        ap.set_attitude_target(0, s.t_s, 7, np.asarray(q) / np.linalg.norm(q), (0, 0, 0),
+                               ap.airframe.hover_thrust_01 - 0.05 * float(np.clip(-v[2], -2, 2)))
+        s.run_for(0.02)
+    assert np.linalg.norm(s.physics.pos_ned_m[0, :2] - ap.pos_sp[0, :2]) > 5.0  # far from the stale setpoint
+    s.run_for(0.7)  # the stream stops: the loss failsafe holds
+    assert ap.mode[0] == FlightMode.HOLD
+    hold_pos = s.physics.pos_ned_m[0].copy()
+    s.run_for(2.5)
+    assert np.linalg.norm(s.physics.pos_ned_m[0, :2] - hold_pos[:2]) < 0.5
