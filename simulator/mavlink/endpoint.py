@@ -31,6 +31,7 @@ from simulator.mavlink.framing import Encoder, FrameFilter, Parser, payload_of
 from simulator.mavlink.mission_protocol import HANDLED as MISSION_MSGS
 from simulator.mavlink.mission_protocol import MissionService
 from simulator.mavlink.params_protocol import ParamTable, decode_name, decode_set_value
+from simulator.mavlink.stream_schedule import StreamSchedule
 from simulator.mavlink.telemetry import (
     MSG_CLASS,
     STATE_BUILDERS,
@@ -213,11 +214,7 @@ class MavlinkEndpoints:
         except BaseException:
             self.close()
             raise
-        ns = len(STREAMS)
-        self._rate_hz = np.zeros((self.n, ns))
-        self._override_us = np.zeros((self.n, ns), dtype=np.int64)
-        self._interval_s = np.full((self.n, ns), np.inf)
-        self._next_due = np.zeros((self.n, ns))
+        self._schedule = StreamSchedule(self.n, len(STREAMS))
         self._local_pos_col = [s.msg_id for s in STREAMS].index(M.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
         self._local_pos_sent_t = np.full(self.n, -np.inf)
         # lockstep bookkeeping for the runner, as arrays (O(1) numpy per poll instead of a loop over drones)
@@ -326,7 +323,7 @@ class MavlinkEndpoints:
             # HEARTBEAT needs three fields, no state batch (at RTF 0.1 this runs for every drone each
             # wall second)
             self._next_keepalive_check = wall + KEEPALIVE_CHECK_S
-            due = (wall - self._last_hb_wall >= 1.0) & (self._rate_hz[:, 0] > 0) & (self._override_us[:, 0] >= 0)
+            due = (wall - self._last_hb_wall >= 1.0) & self._schedule.enabled(0)
             for i in np.flatnonzero(due).tolist():
                 self._keepalive_heartbeat(self._drones[i], t_s, wall)
         self.missions.poll()  # upload retries and transfer timeouts (wall clock)
@@ -346,7 +343,7 @@ class MavlinkEndpoints:
             self._refresh_params(t_s)
         n_frames = self._pop_events(t_s)
         self.missions.send_due(t_s)  # MISSION_CURRENT, MISSION_ITEM_REACHED
-        due = self._next_due <= t_s + 1e-6
+        due = self._schedule.due(t_s)
         if sensors:
             present = np.zeros((self.n, len(STREAMS)), dtype=bool)
             present[:, STATE_COLS] = True
@@ -365,10 +362,7 @@ class MavlinkEndpoints:
             lp = due[:, self._local_pos_col]
             self._local_pos_sent_t[lp] = t_s
             self._local_pos_sent_ms[lp] = time_boot_ms(t_s)
-            nd = self._next_due
-            nd[due] += self._interval_s[due]
-            lag = due & (nd <= t_s + 1e-6)
-            nd[lag] = _next_on_grid(t_s, self._interval_s[lag])
+            self._schedule.advance(due, t_s)
         self._flush_all()
         self._maintain(time.monotonic())
         return n_frames
@@ -410,16 +404,11 @@ class MavlinkEndpoints:
     def interval_us(self, i: int, msg_id: int) -> int:
         """Current interval of a stream in us (-1 disabled, 0 not a stream)."""
         k = STREAM_INDEX.get(msg_id)
-        if k is None:
-            return 0
-        iv = self._interval_s[i, k]
-        return -1 if not math.isfinite(iv) else int(round(iv * 1e6))
+        return 0 if k is None else self._schedule.interval_us(i, k)
 
     def set_interval(self, i: int, msg_id: int, interval_us: int, t_s: float) -> None:
         """SET_MESSAGE_INTERVAL: -1 stop, 0 back to the SR_* default, >0 interval in us."""
-        k = STREAM_INDEX[msg_id]
-        self._override_us[i, k] = interval_us
-        self._recompute_interval(i, k, t_s)
+        self._schedule.set_override(i, STREAM_INDEX[msg_id], interval_us, t_s)
 
     def send_message(self, i: int, msg_id: int, t_s: float) -> bool:
         """Queue one message for drone i now (REQUEST_MESSAGE and friends); False if unknown."""
@@ -718,32 +707,15 @@ class MavlinkEndpoints:
         for d in self._drones:
             store = self.autopilot.params[d.i]
             for k, s in enumerate(STREAMS):
-                self._rate_hz[d.i, k] = float(store.get(s.param, s.default_hz))
+                self._schedule.rate_hz[d.i, k] = float(store.get(s.param, s.default_hz))
             for j, name in enumerate(STD_NAMES):
                 self._std[d.i, j] = max(0.0, float(store.get(name, STD_DEFAULTS[j])))
         for i in range(self.n):
             for k in range(len(STREAMS)):
-                self._recompute_interval(i, k, t_s, initial=initial)
+                self._schedule.recompute(i, k, t_s, initial=initial)
         self._sync_autopilot_counters()
         self._params_dirty = False
         self._last_refresh_t = t_s
-
-    def _recompute_interval(self, i: int, k: int, t_s: float, initial: bool = False) -> None:
-        ov = int(self._override_us[i, k])
-        if ov > 0:
-            iv = ov * 1e-6
-        elif ov < 0:
-            iv = math.inf
-        else:
-            hz = self._rate_hz[i, k]
-            iv = 1.0 / hz if hz > 0 and math.isfinite(hz) else math.inf
-        old = self._interval_s[i, k]
-        if initial:
-            self._interval_s[i, k] = iv
-            self._next_due[i, k] = 0.0 if math.isfinite(iv) else math.inf
-        elif iv != old:
-            self._interval_s[i, k] = iv
-            self._next_due[i, k] = float(_next_on_grid(t_s, np.float64(iv))) if math.isfinite(iv) else math.inf
 
     # ------------------------------------------------------------------ sending
 
@@ -932,13 +904,6 @@ class MavlinkEndpoints:
                 d.rebuild_dests()
             if d.tlog is not None:
                 d.tlog.flush()
-
-
-def _next_on_grid(t_s: float, interval_s: np.ndarray | np.float64) -> np.ndarray | np.float64:
-    """Next multiple of the interval after t_s: streams stay phase-locked to the sim-time grid, so
-    a 50 Hz stream goes out at every 20 ms lockstep tick whatever time its rate was set."""
-    with np.errstate(invalid="ignore"):
-        return (np.floor(t_s / interval_s + 1e-6) + 1.0) * interval_s
 
 
 def _allow_unsigned(mav: Any, msg_id: int) -> bool:

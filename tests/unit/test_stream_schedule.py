@@ -1,0 +1,49 @@
+"""The pure telemetry stream schedule (simulator/mavlink/stream_schedule.py): sim-time grid, overrides."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from simulator.mavlink.stream_schedule import StreamSchedule, next_on_grid
+
+
+def test_a_stream_goes_out_on_the_sim_time_grid_whenever_its_rate_was_set() -> None:
+    s = StreamSchedule(1, 2)
+    s.rate_hz[0] = [1.0, 50.0]
+    for k in range(2):
+        s.recompute(0, k, 0.0, initial=True)
+    sent = []
+    for tick in range(101):  # 2 s of 20 ms ticks
+        t = tick * 0.02
+        due = s.due(t)
+        sent.append(due[0].copy())
+        s.advance(due, t)
+    sent = np.array(sent)
+    assert sent[:, 1].all()  # 50 Hz: every tick
+    assert np.flatnonzero(sent[:, 0]).tolist() == [0, 50, 100]  # 1 Hz: t = 0, 1, 2 s
+    s.rate_hz[0, 0] = 4.0
+    s.recompute(0, 0, 2.01)  # a new rate set between ticks starts on its grid: 2.25 s
+    assert np.isclose(s.next_due[0, 0], 2.25) and np.isclose(float(next_on_grid(2.01, np.float64(0.25))), 2.25)
+
+
+def test_overrides_stop_restore_and_report_the_interval() -> None:
+    s = StreamSchedule(2, 1)
+    s.rate_hz[:] = 10.0
+    for i in range(2):
+        s.recompute(i, 0, 0.0, initial=True)
+    assert s.interval_us(0, 0) == 100_000
+    s.set_override(0, 0, -1, 1.0)
+    assert s.interval_us(0, 0) == -1 and not s.due(5.0)[0, 0] and s.enabled(0).tolist() == [False, True]
+    s.set_override(0, 0, 250_000, 1.0)
+    assert s.interval_us(0, 0) == 250_000 and np.isclose(s.next_due[0, 0], 1.25)
+    s.set_override(0, 0, 0, 1.3)  # back to SR_*'s 10 Hz, on the grid
+    assert s.interval_us(0, 0) == 100_000 and np.isclose(s.next_due[0, 0], 1.4)
+
+
+def test_a_stream_that_fell_behind_resumes_on_the_grid_without_a_burst() -> None:
+    s = StreamSchedule(1, 1)
+    s.rate_hz[0, 0] = 10.0
+    s.recompute(0, 0, 0.0, initial=True)
+    due = s.due(1.03)  # ten periods missed (a held clock)
+    s.advance(due, 1.03)
+    assert np.isclose(s.next_due[0, 0], 1.1)
