@@ -9,6 +9,7 @@ asked for). Unknown commands -> UNSUPPORTED.
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -73,6 +74,35 @@ class Outcome:
 
 def _from(r: CommandResult) -> Outcome:
     return Outcome(int(r.result), r.reason)
+
+
+_CMD_PARAMS = struct.Struct("<7f")  # the params as the frame carried them (float32), for the dedupe key
+
+
+class AckCache:
+    """Command retransmission dedupe for one drone: a STATEFUL command repeated by its sender
+    (confirmation > 0) with the same float32 params within DUPLICATE_WINDOW_S (wall) gets the first
+    result again and is not executed twice. Holds at most max_entries (sender, command) keys."""
+
+    def __init__(self, max_entries: int = 64) -> None:
+        self.max_entries = max_entries
+        self._acks: dict[tuple[int, int, int], tuple[bytes, int, float]] = {}
+
+    def duplicate(self, req: CommandRequest, now: float) -> int | None:
+        """The cached result if req retransmits a command already executed, else None."""
+        if req.confirmation <= 0 or req.command not in STATEFUL:
+            return None
+        cached = self._acks.get((req.src_system, req.src_component, req.command))
+        if cached is not None and cached[0] == _CMD_PARAMS.pack(*req.params) and now - cached[2] < DUPLICATE_WINDOW_S:
+            return cached[1]
+        return None
+
+    def store(self, req: CommandRequest, result: int, now: float) -> None:
+        if req.command not in STATEFUL:
+            return
+        if len(self._acks) > self.max_entries:
+            self._acks.clear()
+        self._acks[(req.src_system, req.src_component, req.command)] = (_CMD_PARAMS.pack(*req.params), result, now)
 
 
 def _deny(reason: str) -> Outcome:

@@ -81,7 +81,6 @@ UID_BASE = 0x5357524D00000000  # "SWRM" << 32, | sysid
 _SEV_CRITICAL = M.MAV_SEVERITY_CRITICAL
 _SEV_WARNING = M.MAV_SEVERITY_WARNING
 _SEV_INFO = M.MAV_SEVERITY_INFO
-_CMD_PARAMS = struct.Struct("<7f")
 _OUTPUT_RE = re.compile(r"\{\s*(?:(\d+)\s*\+\s*)?(i|sysid)\s*\}")
 MAX_DATAGRAMS_PER_POLL = 2000  # per socket per poll() call
 KEEPALIVE_CHECK_S = 0.05  # wall: how often poll() looks for drones whose keep-alive heartbeat is due
@@ -122,7 +121,7 @@ class _Drone:
         self.tlog: TlogWriter | None = None
         self.params: ParamTable
         self.param_next: int | None = None
-        self.ack_cache: dict[tuple[int, int, int], tuple[bytes, int, float]] = {}
+        self.acks = commands.AckCache()
         self.last_sp_t: float | None = None
         self.last_hb_wall = -math.inf
         self.statustext_id = 0
@@ -541,14 +540,11 @@ class MavlinkEndpoints:
         self._command(d, CommandRequest(m.command, params, *self._src(m), frame=m.frame), t_s)
 
     def _command(self, d: _Drone, req: CommandRequest, t_s: float) -> None:
-        key = (req.src_system, req.src_component, req.command)
-        pkey = _CMD_PARAMS.pack(*req.params)
         now = time.monotonic()
-        if req.confirmation > 0 and req.command in commands.STATEFUL:
-            cached = d.ack_cache.get(key)
-            if cached is not None and cached[0] == pkey and now - cached[2] < commands.DUPLICATE_WINDOW_S:
-                self._ack(d, req.command, cached[1], req.src_system, req.src_component, t_s)
-                return
+        cached = d.acks.duplicate(req, now)
+        if cached is not None:
+            self._ack(d, req.command, cached, req.src_system, req.src_component, t_s)
+            return
         try:
             out = commands.execute(self, d.i, t_s, req)
         except Exception as e:  # the ACK must go out whatever happens
@@ -556,10 +552,7 @@ class MavlinkEndpoints:
             log.exception("drone %d: command %d failed", d.sysid, req.command)
             out = Outcome(int(MavResult.FAILED), f"internal error: {e}")
         self._finish_command(d, req.command, out, req.src_system, req.src_component, t_s)
-        if req.command in commands.STATEFUL:
-            if len(d.ack_cache) > 64:
-                d.ack_cache.clear()
-            d.ack_cache[key] = (pkey, out.result, now)
+        d.acks.store(req, out.result, now)
 
     def _finish_command(self, d: _Drone, command: int, out: Outcome, src_sys: int, src_comp: int,
                         t_s: float) -> None:

@@ -1,4 +1,4 @@
-"""The pure telemetry stream schedule (simulator/mavlink/stream_schedule.py): sim-time grid, overrides."""
+"""The endpoint's pure parts: the telemetry stream schedule (stream_schedule.py), the command dedupe (commands.py)."""
 
 from __future__ import annotations
 
@@ -47,3 +47,23 @@ def test_a_stream_that_fell_behind_resumes_on_the_grid_without_a_burst() -> None
     due = s.due(1.03)  # ten periods missed (a held clock)
     s.advance(due, 1.03)
     assert np.isclose(s.next_due[0, 0], 1.1)
+
+
+def test_command_retransmissions_get_the_first_result_and_run_once() -> None:
+    from pymavlink.dialects.v20 import ardupilotmega as M
+
+    from simulator.mavlink.commands import DUPLICATE_WINDOW_S, AckCache, CommandRequest
+
+    arm = CommandRequest(M.MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0, 0, 0, 0, 0, 0), 255, 190)
+    again = CommandRequest(arm.command, arm.params, 255, 190, confirmation=1)
+    acks = AckCache()
+    assert acks.duplicate(again, 0.0) is None  # nothing executed yet
+    acks.store(arm, 0, 0.0)
+    assert acks.duplicate(again, 1.0) == 0  # a retransmission: the cached ACK
+    assert acks.duplicate(arm, 1.0) is None  # confirmation 0 is a new command, executed again
+    other = CommandRequest(arm.command, (0.0, 0, 0, 0, 0, 0, 0), 255, 190, confirmation=1)
+    assert acks.duplicate(other, 1.0) is None  # different params (disarm)
+    assert acks.duplicate(again, DUPLICATE_WINDOW_S + 0.1) is None  # too late to be a retransmission
+    ping = CommandRequest(M.MAV_CMD_REQUEST_MESSAGE, (0.0,) * 7, 255, 190, confirmation=1)
+    acks.store(ping, 0, 0.0)
+    assert acks.duplicate(ping, 0.5) is None  # not stateful: never cached
