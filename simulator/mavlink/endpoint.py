@@ -30,7 +30,7 @@ from simulator.mavlink.commands import CommandRequest, Outcome
 from simulator.mavlink.framing import Encoder, FrameFilter, Parser, payload_of
 from simulator.mavlink.mission_protocol import HANDLED as MISSION_MSGS
 from simulator.mavlink.mission_protocol import MissionService
-from simulator.mavlink.params_protocol import ParamTable, decode_name, decode_set_value
+from simulator.mavlink.params_protocol import ParamService, ParamTable
 from simulator.mavlink.stream_schedule import StreamSchedule
 from simulator.mavlink.telemetry import (
     MSG_CLASS,
@@ -120,7 +120,6 @@ class _Drone:
         self.counters: dict[str, int] = dict.fromkeys(COUNTER_KEYS, 0)
         self.tlog: TlogWriter | None = None
         self.params: ParamTable
-        self.param_next: int | None = None
         self.acks = commands.AckCache()
         self.last_sp_t: float | None = None
         self.last_hb_wall = -math.inf
@@ -165,7 +164,6 @@ class MavlinkEndpoints:
         self.base_port = int(base_port)
         self.host = host
         self.client_timeout_s = float(client_timeout_s)
-        self.params_per_poll = max(1, int(params_per_poll))
         self.max_datagram_bytes = int(max_datagram_bytes)
         self.origin = Origin(float(home_lat_deg), float(home_lon_deg), float(home_alt_m))
         self.model = sensor_model if sensor_model is not None else SensorModel(self.n, seed)
@@ -179,7 +177,6 @@ class MavlinkEndpoints:
         out_templates = list(outputs)
         self._drones: list[_Drone] = []
         self._dirty: list[_Drone] = []  # drones with queued frames (flushed once per poll/send_due)
-        self._param_streaming: dict[int, _Drone] = {}  # drones in a paced PARAM_REQUEST_LIST answer
         self._by_fd: dict[int, _Drone] = {}
         self._poller = select.poll()
         try:
@@ -227,6 +224,10 @@ class MavlinkEndpoints:
         self._params_dirty = True
         self._last_maint_wall = time.monotonic()
         self._refresh_params(0.0, initial=True)
+        self.param_service = ParamService(
+            [d.params for d in self._drones], lambda i, k, t: self._emit_param(self._drones[i], k, t),
+            lambda i, text, t: self._statustext(self._drones[i], _SEV_WARNING, text, t),
+            autopilot.set_param, params_per_poll)
         self._sp_notices = ptarget.RejectNotices(self.n)  # rate-limited STATUSTEXT for refused setpoints
         self._handlers = {
             M.MAVLINK_MSG_ID_COMMAND_LONG: self._on_command_long,
@@ -314,9 +315,8 @@ class MavlinkEndpoints:
                     continue
                 handled += self._on_datagram(d, data, addr, t_s)
         wall = time.monotonic()
-        if self._param_streaming:
-            for d in list(self._param_streaming.values()):
-                self._stream_params(d)
+        if self.param_service.streaming:
+            self.param_service.poll(t_s)
         if wall >= self._next_keepalive_check:
             # keep-alive: stock GCSs drop a vehicle after ~3.5 s without heartbeat (wall clock); the
             # HEARTBEAT needs three fields, no state batch (at RTF 0.1 this runs for every drone each
@@ -639,56 +639,15 @@ class MavlinkEndpoints:
     # ------------------------------------------------------------------ parameters
 
     def _on_param_request_list(self, d: _Drone, m: Any, t_s: float) -> None:
-        d.param_next = 0  # (re)start the paced list; see _stream_params
-        self._param_streaming[d.i] = d
+        self.param_service.request_list(d.i)
 
     def _on_param_request_read(self, d: _Drone, m: Any, t_s: float) -> None:
-        table = d.params
-        if m.param_index >= 0:
-            if m.param_index < table.count:
-                self._emit_param(d, m.param_index, t_s)
-            else:
-                self._statustext(d, _SEV_WARNING, f"no parameter at index {m.param_index}", t_s)
-            return
-        name = decode_name(m.param_id)
-        k = table.index.get(name)
-        if k is None:
-            self._statustext(d, _SEV_WARNING, f"unknown parameter {name}", t_s)
-        else:
-            self._emit_param(d, k, t_s)
+        self.param_service.request_read(d.i, m.param_index, m.param_id, t_s)
 
     def _on_param_set(self, d: _Drone, m: Any, t_s: float) -> None:
-        table = d.params
-        name = decode_name(m.param_id)
-        k = table.index.get(name)
-        c = d.counters
-        if k is None:
-            c["rejected_params"] += 1
-            self._statustext(d, _SEV_WARNING, f"param set: unknown parameter {name}", t_s)
-            return
-        if table.is_counter(name):
-            c["rejected_params"] += 1
-            self._statustext(d, _SEV_WARNING, f"param set: {name} is read-only", t_s)
-        else:
-            try:
-                value = decode_set_value(payload_of(m)[:4], m.param_type)
-                self.autopilot.set_param(d.i, name, value)
-                if name.startswith(("SR_", "SENS_")):
-                    self._params_dirty = True
-            except Exception as e:  # ParamError, bad type, side effects
-                c["rejected_params"] += 1
-                self._statustext(d, _SEV_WARNING, f"param set {name}: {e}", t_s)
-        self._emit_param(d, k, t_s)  # always answer with the current value
-
-    def _stream_params(self, d: _Drone) -> None:
-        count = d.params.count
-        k = d.param_next if d.param_next is not None else count
-        end = min(count, k + self.params_per_poll)
-        for idx in range(k, end):
-            self._emit_param(d, idx, self._t_s)
-        d.param_next = end if end < count else None
-        if d.param_next is None:
-            self._param_streaming.pop(d.i, None)
+        name = self.param_service.set(d.i, m.param_id, payload_of(m)[:4], m.param_type, t_s)
+        if name is not None and name.startswith(("SR_", "SENS_")):
+            self._params_dirty = True
 
     def _emit_param(self, d: _Drone, index: int, t_s: float) -> None:
         if d.params.names[index] == "GF_BREACHES":

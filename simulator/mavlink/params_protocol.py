@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
@@ -102,3 +103,74 @@ class ParamTable:
         if self.is_int(name):
             return _PV_INT.pack(int32_of(self.value(name)), self.count, index, nid, M.MAV_PARAM_TYPE_INT32)
         return _PV_FLOAT.pack(self.value(name), self.count, index, nid, M.MAV_PARAM_TYPE_REAL32)
+
+
+class ParamService:
+    """The parameter microservice of every drone, without sockets: PARAM_REQUEST_LIST answered
+    paced (`per_poll` values per drone per poll, so a 300-entry list never floods a socket),
+    PARAM_REQUEST_READ by index or name, PARAM_SET (unknown names and the read-only counters
+    refused and counted in rejected_params; every set answered with the value now in force).
+
+    emit(i, index, t_s) sends drone i's PARAM_VALUE at that index; warn(i, text, t_s) a
+    STATUSTEXT warning; set_param(i, name, value) applies a value (raises on a bad one)."""
+
+    def __init__(self, tables: list[ParamTable], emit: Callable[[int, int, float], object],
+                 warn: Callable[[int, str, float], object], set_param: Callable[[int, str, float], object],
+                 per_poll: int = 20) -> None:  # the callbacks' results are ignored
+        self.tables = tables
+        self.emit, self.warn, self.set_param = emit, warn, set_param
+        self.per_poll = max(1, int(per_poll))
+        self.streaming: dict[int, int] = {}  # drone -> next index of its paced list
+
+    def request_list(self, i: int) -> None:
+        self.streaming[i] = 0  # (re)start drone i's paced list
+
+    def request_read(self, i: int, index: int, raw_name: bytes | str, t_s: float) -> None:
+        table = self.tables[i]
+        if index >= 0:
+            if index < table.count:
+                self.emit(i, index, t_s)
+            else:
+                self.warn(i, f"no parameter at index {index}", t_s)
+            return
+        name = decode_name(raw_name)
+        k = table.index.get(name)
+        if k is None:
+            self.warn(i, f"unknown parameter {name}", t_s)
+        else:
+            self.emit(i, k, t_s)
+
+    def set(self, i: int, raw_name: bytes | str, value_bytes: bytes, param_type: int, t_s: float) -> str | None:
+        """PARAM_SET for drone i; returns the name set (None if none was)."""
+        table = self.tables[i]
+        name = decode_name(raw_name)
+        k = table.index.get(name)
+        if k is None:
+            table.counters["rejected_params"] += 1
+            self.warn(i, f"param set: unknown parameter {name}", t_s)
+            return None
+        done = None
+        if table.is_counter(name):
+            table.counters["rejected_params"] += 1
+            self.warn(i, f"param set: {name} is read-only", t_s)
+        else:
+            try:
+                self.set_param(i, name, decode_set_value(value_bytes, param_type))
+                done = name
+            except Exception as e:  # ParamError, bad type, side effects
+                table.counters["rejected_params"] += 1
+                self.warn(i, f"param set {name}: {e}", t_s)
+        self.emit(i, k, t_s)  # always answer with the current value
+        return done
+
+    def poll(self, t_s: float) -> None:
+        """Send the next per_poll values of every paced list."""
+        for i, k in list(self.streaming.items()):
+            count = self.tables[i].count
+            end = min(count, k + self.per_poll)
+            for idx in range(k, end):
+                self.emit(i, idx, t_s)
+            if end < count:
+                self.streaming[i] = end
+            else:
+                del self.streaming[i]

@@ -1,4 +1,5 @@
-"""The endpoint's pure parts: the telemetry stream schedule (stream_schedule.py), the command dedupe (commands.py)."""
+"""The endpoint's pure parts: the stream schedule (stream_schedule.py), the command dedupe
+(commands.py), the parameter service (params_protocol.py)."""
 
 from __future__ import annotations
 
@@ -67,3 +68,38 @@ def test_command_retransmissions_get_the_first_result_and_run_once() -> None:
     ping = CommandRequest(M.MAV_CMD_REQUEST_MESSAGE, (0.0,) * 7, 255, 190, confirmation=1)
     acks.store(ping, 0, 0.0)
     assert acks.duplicate(ping, 0.5) is None  # not stateful: never cached
+
+
+def test_param_service_paces_the_list_checks_sets_and_always_answers() -> None:
+    import struct
+
+    from pymavlink.dialects.v20 import ardupilotmega as M
+
+    from simulator.autopilot.params import ParamDef, ParamStore
+    from simulator.mavlink.params_protocol import COUNTER_PARAMS, ParamService, ParamTable
+
+    store = ParamStore([ParamDef(f"P{k}", 1.0, 0.0, 10.0) for k in range(45)])
+    counters = {"rejected_params": 0}
+    table = ParamTable(store, counters)
+    sent: list[int] = []
+    warned: list[str] = []
+    svc = ParamService([table], lambda i, k, t: sent.append(k), lambda i, text, t: warned.append(text),
+                       lambda i, name, v: store.set(name, v), per_poll=20)
+    svc.request_list(0)
+    polls = 0
+    while svc.streaming:
+        svc.poll(0.0)
+        polls += 1
+    assert sent == list(range(table.count)) and polls == -(-table.count // 20)  # 20 per poll, in order
+    sent.clear()
+    svc.request_read(0, -1, b"P3\x00", 0.0)
+    svc.request_read(0, table.count, b"", 0.0)
+    svc.request_read(0, -1, "NOPE", 0.0)
+    assert sent == [3] and warned == [f"no parameter at index {table.count}", "unknown parameter NOPE"]
+    f32 = struct.pack("<f", 7.5)
+    assert svc.set(0, "P4", f32, M.MAV_PARAM_TYPE_REAL32, 0.0) == "P4" and store["P4"] == 7.5
+    assert svc.set(0, "P4", struct.pack("<f", 99.0), M.MAV_PARAM_TYPE_REAL32, 0.0) is None  # out of range
+    assert store["P4"] == 7.5
+    assert svc.set(0, COUNTER_PARAMS[0][0], f32, M.MAV_PARAM_TYPE_REAL32, 0.0) is None  # read-only counter
+    assert svc.set(0, "TYPO", f32, M.MAV_PARAM_TYPE_REAL32, 0.0) is None
+    assert counters["rejected_params"] == 3 and sent[-3:] == [4, 4, table.index[COUNTER_PARAMS[0][0]]]
