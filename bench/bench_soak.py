@@ -5,8 +5,9 @@ kills and restarts (issue 12).
 
 `sitl run --lockstep` + `fleet up --procs K --controller hover`, armed, taken off, hover mission
 started; then every --kill-every-s of sim time one random host (seeded) is killed with SIGKILL and
-brought back with `fleet restart --drone I`, and once its drones are on the ground (they fail safe
-and land while their companion is away) they are armed and taken off again. Measures: process crashes (a supervisor or a
+brought back with `fleet restart --drone I`; its drones that are still armed rejoin the mission with
+the restarted companion, and the ones the loss failsafe has landed meanwhile are armed and taken off
+again once they are on the ground. Measures: process crashes (a supervisor or a
 host that exited without being killed, a simulator that stopped), RSS of every process sampled
 each sim minute and its growth from the 10th sim minute to the end (processes alive for both),
 restart times, lockstep timeouts and collisions, and whether every tlog and truth.npz reads back.
@@ -68,29 +69,33 @@ def _tlog_frames(path: Path, check_last: int = 200) -> int:
     return len(starts) if good == min(check_last, len(starts)) else -1
 
 
-def _states(base: int, n: int, fleet: str, env: dict) -> dict[int, str]:
-    """drone id -> its `gcs status --json` state word ({} if the status could not be read)."""
+def _states(base: int, n: int, fleet: str, env: dict) -> dict[int, tuple[str, str]]:
+    """drone id -> (state word, mode) from `gcs status --json` ({} if the status could not be read)."""
     st = subprocess.run([sys.executable, "-m", "gcs.cli", "status", "--json", "--drones", str(n), "--base-port",
                          str(base), "--fleet", fleet], env=env, capture_output=True, text=True, timeout=60)
     try:
         rows = json.loads(st.stdout)
         rows = rows.get("drones", rows) if isinstance(rows, dict) else rows
-        return {int(r["id"]): str(r.get("state")) for r in rows}
+        return {int(r["id"]): (str(r.get("state")), str(r.get("mode"))) for r in rows}
     except (ValueError, AttributeError, KeyError, TypeError):
         return {}
 
 
-def _wait_on_ground(drones: list[int], base: int, n: int, fleet: str, env: dict,
-                    timeout_s: float = 120.0) -> float | None:
-    """Wall seconds until every one of `drones` is on the ground (LANDED or DISARMED; a drone still
-    landing by the loss failsafe refuses a takeoff), None after timeout_s."""
+def _wait_settled(drones: list[int], base: int, n: int, fleet: str, env: dict,
+                  timeout_s: float = 120.0) -> tuple[float | None, list[int]]:
+    """After a host restart: wall seconds until each of `drones` is on the ground (LANDED or
+    DISARMED: the loss failsafe landed it) or flying OFFBOARD again (still armed, it rejoined the
+    mission with its restarted companion), and the ones on the ground; (None, those) after timeout_s."""
     w = time.monotonic()
-    while time.monotonic() - w < timeout_s:
-        states = _states(base, n, fleet, env)
-        if all(states.get(d) in ("LANDED", "DISARMED") for d in drones):
-            return round(time.monotonic() - w, 1)
+    while True:
+        rows = _states(base, n, fleet, env)
+        grounded = [d for d in drones if rows.get(d, ("", ""))[0] in ("LANDED", "DISARMED")]
+        rejoined = [d for d in drones if rows.get(d, ("", "")) == ("FLYING", "OFFBOARD")]
+        if len(grounded) + len(rejoined) == len(drones):
+            return round(time.monotonic() - w, 1), grounded
+        if time.monotonic() - w > timeout_s:
+            return None, grounded
         time.sleep(1.0)
-    return None
 
 
 def soak(a: argparse.Namespace, env: dict, out: Path) -> dict:
@@ -103,7 +108,7 @@ def soak(a: argparse.Namespace, env: dict, out: Path) -> dict:
     up = None
     result: dict = {"bench": "soak", "drones": n, "procs": a.procs, "sim_minutes": a.sim_minutes,
                     "kill_every_s": a.kill_every_s, "kills": 0, "restart_s": [],
-                    "landing_wait_s": [], "rejoin_errors": 0}
+                    "settle_s": [], "rejoined_flying": 0, "rejoin_errors": 0}
     rss: dict[str, list[tuple[float, float]]] = {}
     try:
         time.sleep(3)
@@ -146,9 +151,11 @@ def soak(a: argparse.Namespace, env: dict, out: Path) -> dict:
                                     "--fleet", fleet, "--base-port", str(base)], env=env, capture_output=True,
                                    text=True, timeout=120)
                 result["restart_s"].append(round(time.monotonic() - w, 1) if r.returncode == 0 else None)
-                sel = f"{drones[0]}-{drones[-1]}" if len(drones) > 1 else str(drones[0])
-                result["landing_wait_s"].append(_wait_on_ground(drones, base, n, fleet, env))
-                for cmd in (["arm", "--timeout", "30"], ["takeoff", "5", "--timeout", "30"]):
+                settled_s, grounded = _wait_settled(drones, base, n, fleet, env)
+                result["settle_s"].append(settled_s)
+                result["rejoined_flying"] += len(drones) - len(grounded)
+                sel = ",".join(str(d) for d in grounded)
+                for cmd in [] if not grounded else (["arm", "--timeout", "30"], ["takeoff", "5", "--timeout", "30"]):
                     try:
                         subprocess.run([sys.executable, "-m", "gcs.cli", *cmd, "--drone", sel, "--drones", str(n),
                                         "--base-port", str(base), "--fleet", fleet], env=env, check=True,
@@ -157,7 +164,7 @@ def soak(a: argparse.Namespace, env: dict, out: Path) -> dict:
                         result["rejoin_errors"] += 1
         result["wall_s"] = round(time.monotonic() - wall0, 1)
         states = _states(base, n, fleet, env)
-        result["flying_at_end"] = sum(1 for v in states.values() if v == "FLYING") if states else None
+        result["flying_at_end"] = sum(1 for v in states.values() if v[0] == "FLYING") if states else None
         result["rtf"] = round(t_s / result["wall_s"], 3)
         for c in cs:
             c.close()
