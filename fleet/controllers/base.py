@@ -183,12 +183,9 @@ def step_group(cls: type[Controller], ctrls: Sequence[Controller], obs: Sequence
     """One control tick of a group of controllers of one class (the companion host's, the batch
     runner's and the point-mass loop's call): `cls.update_batch`, or for a class that
     `records_compute_time`, each scalar update() timed (wall and thread CPU) into its `compute`;
-    the clocks are read here, never in a controller."""
+    the clocks are read here, never in a controller. Unequal sequences raise ValueError (zip strict)."""
     if not cls.records_compute_time:
         return cls.update_batch(ctrls, obs, neighbours)
-    if not (len(ctrls) == len(obs) == len(neighbours)):
-        raise ValueError(f"step_group: {len(ctrls)} controllers, {len(obs)} observations, "
-                         f"{len(neighbours)} neighbour lists")
     out: list[Setpoint | TrajectorySetpoint] = []
     for c, o, nb in zip(ctrls, obs, neighbours, strict=True):
         w0, c0 = time.perf_counter_ns(), time.thread_time_ns()

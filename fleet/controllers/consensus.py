@@ -117,23 +117,21 @@ def _params(params: Mapping[str, Any]) -> dict[str, Any]:
     return controller_params(params, SCENARIO_SCHEMA)
 
 
-def slot_assignment(n: int, params: Mapping[str, Any]) -> np.ndarray:
-    """(n,) drone i takes slot_offsets row perm[i]: every drone computes the same permutation from
-    the same spawn grid (linear_sum_assignment is deterministic), so no message agrees on it."""
-    p = _params(params)
-    if p["assignment"] == "index":
-        return np.arange(n)
-    if p["assignment"] != "spawn":
-        raise ValueError(f"consensus: assignment must be 'spawn' or 'index', got {p['assignment']!r}")
+def _slot_table(n: int, p: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """(slots (n, 3), perm (n,)) for validated params: drone i takes slots[perm[i]]. Every drone
+    computes the same permutation from the same spawn grid (linear_sum_assignment is
+    deterministic), so no message agrees on it."""
     slots = slot_offsets(n, float(p["radius_m"]), str(p["layout"]), float(p["min_spacing_m"]))
-    return assign_slots(spawn_grid(n, float(p["spawn_spacing_m"])), slots)
+    if p["assignment"] == "index":
+        return slots, np.arange(n)
+    return slots, assign_slots(spawn_grid(n, float(p["spawn_spacing_m"])), slots)  # "spawn" (schema choices)
 
 
 def drone_slots(n: int, params: Mapping[str, Any]) -> np.ndarray:
     """(n, 3) the slot offset of each drone (row i: drone i) for these consensus params (defaults
     filled): slot_offsets permuted by the assignment. What every drone of the swarm computes."""
-    p = _params(params)
-    return slot_offsets(n, float(p["radius_m"]), str(p["layout"]), float(p["min_spacing_m"]))[slot_assignment(n, p)]
+    slots, perm = _slot_table(n, _params(params))
+    return slots[perm]
 
 
 @register
@@ -146,9 +144,8 @@ class ConsensusController(Controller):
         super().__init__(drone_id, n_drones, params, vehicle, shared)
         p = _params(params)
         start = spawn_grid(n_drones, float(p["spawn_spacing_m"]))
-        self.assignment = slot_assignment(n_drones, p)  # drone i takes slot assignment[i]
-        self.slots = slot_offsets(n_drones, float(p["radius_m"]), str(p["layout"]),
-                                  float(p["min_spacing_m"]))[self.assignment]  # row i: drone i's slot
+        slots, self.assignment = _slot_table(n_drones, p)  # drone i takes slot assignment[i]
+        self.slots = slots[self.assignment]  # row i: drone i's slot
         self.kp = float(p["kp"])
         self.kd = float(p["kd"])
         self.max_tilt_rad = math.radians(float(p["max_tilt_deg"]))
