@@ -1,68 +1,97 @@
 """Ground-truth recorder: the simulator's own record of a run (truth never leaves it otherwise).
 
-Samples true state and the world's truth at a fixed sim-time rate and writes RUN_DIR/truth.npz
-atomically (temp file + rename), periodically and at exit, so a crash loses at most one period.
-The periodic writes run in a background thread: compressing a long 50-drone record takes about a
-second, which in the loop stalled real-time runs (setpoint age spikes) and lockstep ticks alike.
-A write that fails (disk full, read-only run directory) is reported once on stderr and retried at
-the next period; the simulator keeps flying.
+Samples true state and the world's truth at a fixed sim-time rate and streams it to disk, so memory
+stays flat however long the run (a 2 h, 20-drone run is 165 MB of samples; the recorder holds one
+block of BLOCK samples):
+- every BLOCK samples the block is sealed and written as RUN_DIR/truth.parts/part-<k>.npz;
+- every save_every_s of wall time the unsealed samples go to part-<k>.tail.npz (a kill loses at
+  most that period);
+- at a clean exit save() joins the parts into RUN_DIR/truth.npz and removes truth.parts/.
+Every file is written to a temporary name and renamed, so whatever kills the simulator (kill -9
+included) leaves readable files; read_truth() reads truth.npz, or the parts when the simulator
+never got to join them. The parts are written uncompressed, in the loop (a 600-sample block of
+50 drones is 3.4 MB: 7 ms on this machine); only the final join compresses. A writer thread, tried
+first, starved: a busy Python loop hands the GIL over 5 ms at a time. A write that fails (disk
+full, read-only run directory) is reported once on stderr, its blocks are kept and retried at the
+next period; the simulator keeps flying.
 Arrays: t_s (k,), pos_ned_m (k,n,3), vel_ned_mps (k,n,3), quat_wxyz (k,n,4), armed (k,n), mode (k,n),
 crashed (k,n), torque_disturbance_body_Nm (k,n,3) (the true D_i), the attitude controllers' TRUTH_KEYS
 telemetry (eso_disturbance_Nm (k,n,3) when the ESO attitude controller runs), and world_<name> for each
-array in World.truth() (e.g. world_leader_state (k,9)).
+array in World.truth() (e.g. world_leader_state (k,9)). The series and their shapes are fixed by the
+first sample; a later sample that lacks one or changes its shape is recorded as NaN (0 for integer
+and boolean series) and reported once on stderr.
 """
 
 from __future__ import annotations
 
 import os
+import re
+import shutil
 import sys
-import threading
 import time
+import zipfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from simulator.sim import Simulation
+if TYPE_CHECKING:
+    from simulator.sim import Simulation
+
+Block = dict[str, np.ndarray]
 
 
 class TruthRecorder:
+    BLOCK = 600  # samples per part file: 60 s of sim time at the default 10 Hz
+
     def __init__(self, sim: Simulation, path: Path, rate_hz: float = 10.0, save_every_s: float = 5.0) -> None:
         self.sim = sim
         self.path = Path(path)
+        self.parts_dir = parts_dir(self.path)
         self.period_s = 1.0 / rate_hz
         self.save_every_s = save_every_s
         self._next_t = 0.0
         self._next_save = time.monotonic() + save_every_s
-        self.series: dict[str, list[np.ndarray]] = {}  # the samples not yet stacked into a block
-        self._blocks: dict[str, list[np.ndarray]] = {}  # BLOCK samples each, stacked (no per-sample overhead)
-        self._ragged: set[str] = set()  # world truth whose samples differ in shape: kept per sample
+        self._buf: Block = {}  # the unsealed block: BLOCK rows per series, the first _rows filled
+        self._rows = 0
+        self._index = 0  # the unsealed block's number
+        self._sealed: list[tuple[int, Block]] = []  # sealed blocks not yet on disk
+        self._bad_series: set[str] = set()
+        self._cleared = False  # a previous run's truth.npz and parts in the same directory removed
         self.write_errors = 0
-        self._writer: threading.Thread | None = None
 
-    BLOCK = 256
+    def _record(self, values: dict[str, np.ndarray]) -> None:
+        if not self._buf:
+            self._buf = {k: np.empty((self.BLOCK, *v.shape), v.dtype) for k, v in values.items()}
+        row = self._rows
+        for k, buf in self._buf.items():
+            v = values.get(k)
+            if v is not None and v.shape == buf.shape[1:]:
+                buf[row] = v
+                continue
+            buf[row] = np.nan if buf.dtype.kind == "f" else 0
+            self._warn_series(k, "missing" if v is None else f"shape {v.shape} instead of {buf.shape[1:]}")
+        for k in values.keys() - self._buf.keys():
+            self._warn_series(k, "not in the first sample")
+        self._rows += 1
+        if self._rows == self.BLOCK:
+            self._sealed.append((self._index, self._buf))
+            self._buf = {k: np.empty_like(b) for k, b in self._buf.items()}
+            self._rows, self._index = 0, self._index + 1
+            self._next_save = 0.0  # write the sealed block now
 
-    def _add(self, name: str, value: np.ndarray | np.generic) -> None:
-        pending = self.series.setdefault(name, [])
-        pending.append(np.array(value, copy=True))
-        if len(pending) >= self.BLOCK and name not in self._ragged:
-            try:
-                block = np.stack(pending)
-            except ValueError:
-                self._ragged.add(name)
-                return
-            self._blocks.setdefault(name, []).append(block)
-            pending.clear()
+    def _warn_series(self, name: str, why: str) -> None:
+        if name not in self._bad_series:
+            self._bad_series.add(name)
+            print(f"sitl: warning: truth series {name!r} at t={self.sim.t_s:.2f} s: {why}; recorded as NaN/0, "
+                  f"not recorded if new", file=sys.stderr, flush=True)
 
     def samples(self, name: str) -> np.ndarray:
-        """Every sample of one series so far, stacked (k, ...)."""
-        return self._stack(self._blocks.get(name, []), self.series.get(name, []))
-
-    @staticmethod
-    def _stack(blocks: list[np.ndarray], pending: list[np.ndarray]) -> np.ndarray:
-        try:
-            return np.concatenate(blocks + [np.stack(pending)]) if pending else np.concatenate(blocks)
-        except ValueError:  # ragged world truth (e.g. sets of sensed obstacles): keep as object array
-            return np.array([row for b in blocks for row in b] + pending, dtype=object)
+        """The samples of one series still in memory (sealed blocks not yet written, then the unsealed
+        rows), stacked (k, ...); what is on disk is read with read_truth."""
+        if not self._buf:
+            return np.empty(0)
+        return np.concatenate([b[name] for _, b in self._sealed] + [self._buf[name][:self._rows]])
 
     def sample(self) -> None:
         """Call after each physics step; records when the sim-time period has elapsed."""
@@ -71,56 +100,94 @@ class TruthRecorder:
             return
         self._next_t = sim.t_s + self.period_s
         ph, ap = sim.physics, sim.autopilot
-        self._add("t_s", np.float64(sim.t_s))
-        self._add("pos_ned_m", ph.pos_ned_m)
-        self._add("vel_ned_mps", ph.vel_ned_mps)
-        self._add("quat_wxyz", ph.quat_wxyz)
-        self._add("armed", ap.armed)
-        self._add("mode", ap.mode)
-        self._add("crashed", ph.crashed)
-        self._add("torque_disturbance_body_Nm", ph.torque_disturbance_body_Nm)
+        values = {"t_s": np.asarray(sim.t_s, dtype=np.float64), "pos_ned_m": ph.pos_ned_m,
+                  "vel_ned_mps": ph.vel_ned_mps, "quat_wxyz": ph.quat_wxyz, "armed": ap.armed, "mode": ap.mode,
+                  "crashed": ph.crashed, "torque_disturbance_body_Nm": ph.torque_disturbance_body_Nm}
         for ctrl in ap.att_ctrls.values():  # AttitudeController.TRUTH_KEYS, e.g. the ESO's disturbance estimate
             if ctrl.TRUTH_KEYS:
                 tel = ctrl.telemetry()
-                for k in ctrl.TRUTH_KEYS:
-                    self._add(k, tel[k])
-        for k, v in sim.world.truth().items():
-            self._add(f"world_{k}", np.asarray(v, dtype=float))
+                values.update({k: np.asarray(tel[k]) for k in ctrl.TRUTH_KEYS})
+        values.update({f"world_{k}": np.asarray(v, dtype=float) for k, v in sim.world.truth().items()})
+        self._record(values)
         if time.monotonic() >= self._next_save:
             self._next_save = time.monotonic() + self.save_every_s
-            self.save_in_background()
+            try:
+                self.flush()
+            except OSError as exc:
+                self.write_errors += 1
+                if self.write_errors == 1:
+                    print(f"sitl: error: cannot write {self.parts_dir}: {exc}; still flying, keeping the samples "
+                          f"and retrying every {self.save_every_s:g} s", file=sys.stderr, flush=True)
 
-    def _snapshot(self) -> dict[str, tuple[list[np.ndarray], list[np.ndarray]]]:
-        # (blocks, pending samples) per series; the arrays themselves are never modified
-        return {k: (list(self._blocks.get(k, [])), list(v)) for k, v in self.series.items()}
-
-    def save_in_background(self) -> None:
-        """Write what is recorded so far in a thread; skipped while the previous write still runs."""
-        if self._writer is not None and self._writer.is_alive():
+    def flush(self) -> None:
+        """Write the sealed blocks (each dropped from memory once on disk), then the unsealed rows as the
+        block's tail; raises OSError. Uncompressed, so it costs the loop about a millisecond per MB."""
+        if not self._buf:
             return
-        self._writer = threading.Thread(target=self._write_reporting, args=(self._snapshot(),), daemon=True,
-                                        name="truth-writer")
-        self._writer.start()
+        if not self._cleared:
+            shutil.rmtree(self.parts_dir, ignore_errors=True)
+            self.path.unlink(missing_ok=True)
+            self._cleared = True
+        self.parts_dir.mkdir(exist_ok=True)
+        while self._sealed:
+            index, block = self._sealed[0]
+            write_npz(self.parts_dir / f"part-{index:06d}.npz", block)
+            self._sealed.pop(0)
+            (self.parts_dir / f"part-{index:06d}.tail.npz").unlink(missing_ok=True)
+        if self._rows:
+            write_npz(self.parts_dir / f"part-{self._index:06d}.tail.npz",
+                      {k: b[:self._rows] for k, b in self._buf.items()})
 
     def save(self) -> None:
-        """Write everything now (at exit), after any background write; raises OSError on failure."""
-        if self._writer is not None:
-            self._writer.join()
-        self._write(self._snapshot())
+        """At exit: write everything, join the parts into a compressed truth.npz and remove them;
+        raises OSError (the parts stay readable by read_truth)."""
+        self.flush()
+        if self._cleared and self.parts_dir.is_dir():
+            write_npz(self.path, read_parts(self.parts_dir), compress=True)
+            shutil.rmtree(self.parts_dir, ignore_errors=True)
 
-    def _write_reporting(self, series: dict[str, tuple[list[np.ndarray], list[np.ndarray]]]) -> None:
-        try:
-            self._write(series)
-        except OSError as exc:
-            self.write_errors += 1
-            if self.write_errors == 1:
-                print(f"sitl: error: cannot write {self.path}: {exc}; still flying, retrying every "
-                      f"{self.save_every_s:g} s", file=sys.stderr, flush=True)
 
-    def _write(self, series: dict[str, tuple[list[np.ndarray], list[np.ndarray]]]) -> None:
-        if not series:
-            return
-        arrays = {k: self._stack(blocks, pending) for k, (blocks, pending) in series.items()}
-        tmp = self.path.with_suffix(".tmp.npz")
-        np.savez_compressed(tmp, **arrays)  # type: ignore[arg-type]  # stub's allow_pickle
-        os.replace(tmp, self.path)
+def parts_dir(truth_path: Path) -> Path:
+    """Where the recorder streams the blocks of truth_path (RUN_DIR/truth.parts for RUN_DIR/truth.npz)."""
+    return truth_path.with_name(truth_path.name.removesuffix(".npz") + ".parts")
+
+
+def write_npz(path: Path, arrays: Block, compress: bool = False) -> None:
+    """An .npz written to a temporary name and renamed, so a reader never sees half a file."""
+    tmp = path.with_name(path.name + ".tmp")
+    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED,
+                         compresslevel=1 if compress else None) as zf:
+        for k, v in arrays.items():
+            with zf.open(k + ".npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asarray(v), allow_pickle=False)
+    os.replace(tmp, path)
+
+
+_PART = re.compile(r"part-(\d+)(\.tail)?\.npz")
+
+
+def read_parts(directory: Path) -> Block:
+    """The streamed blocks joined in order: each block's full part, else its tail (a killed run)."""
+    files: dict[int, Path] = {}
+    for p in directory.iterdir():
+        m = _PART.fullmatch(p.name)
+        if m and (int(m[1]) not in files or not m[2]):
+            files[int(m[1])] = p
+    chunks: dict[str, list[np.ndarray]] = {}
+    for _, p in sorted(files.items()):
+        with np.load(p, allow_pickle=False) as z:
+            for k in z.files:
+                chunks.setdefault(k, []).append(z[k])
+    return {k: np.concatenate(v) for k, v in chunks.items()}
+
+
+def read_truth(run_dir: Path) -> Block | None:
+    """RUN_DIR's truth record: truth.npz, else the parts a killed simulator left; None if neither."""
+    path = Path(run_dir) / "truth.npz"
+    if path.is_file():
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    parts = parts_dir(path)
+    if parts.is_dir() and any(parts.glob("part-*.npz")):
+        return read_parts(parts)
+    return None

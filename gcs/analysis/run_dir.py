@@ -1,7 +1,8 @@
 """A run directory -> RunData: what `gcs report`, `gcs view RUN_DIR` and the trials read.
 
-SITL run directory (docs/gcs.md): truth.npz (else the drones' tlogs), sim_metrics.json,
-companions/drone_<i>.jsonl, run.json (written by `gcs demo`), bus_stats.json. Batch run
+SITL run directory (docs/gcs.md): truth.npz (else the truth.parts/ a killed simulator left, else the
+drones' tlogs), sim_metrics.json, companions/drone_<i>.jsonl, run.json (written by `gcs demo`),
+bus_stats.json. Batch run
 directory (fleet.batch BatchResult.save): metrics.json + series.npz. Both become a RunData on
 the same time grid, so batch and SITL give the same metrics.
 """
@@ -16,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from gcs.analysis import RunData, mission_kind
+from simulator.recorder import read_truth
 
 JSONL_MAX_AGE_S = 0.25  # a grid time this far from every companion sample counts as missing
 TLOG_RATE_HZ = 10.0
@@ -165,13 +167,15 @@ def load_run(run_dir: str | Path) -> RunData:
         if not sim_metrics:
             notes.append("sim_metrics.json missing (simulator still running or killed): collisions unknown")
         world = {}
-        if (d / "truth.npz").is_file():
-            z = np.load(d / "truth.npz")
+        z = read_truth(d)
+        if z is not None:
             times, pos, vel = z["t_s"], z["pos_ned_m"], z["vel_ned_mps"]
-            world = {k[6:]: z[k] for k in z.files if k.startswith("world_")}
+            world = {k[6:]: v for k, v in z.items() if k.startswith("world_")}
             for k in ("torque_disturbance_body_Nm", "eso_disturbance_Nm"):  # physics truth and the ESO estimate
-                if k in z.files:
+                if k in z:
                     world[k] = z[k]
+            if not (d / "truth.npz").is_file():
+                notes.append("truth.npz missing (simulator killed): truth from the recorder's truth.parts/")
         else:
             tl = _tlog_series(d)
             if tl is None:

@@ -17,6 +17,7 @@ import numpy as np
 
 from gcs.view import rrd
 from gcs.view.scene import Scene, ring_centres_from_world, scene_from_scenario
+from simulator.recorder import read_truth
 
 RRD_NAME = "run.rrd"
 OFFBOARD = 5  # simulator.autopilot.modes.FlightMode.OFFBOARD: batch runs record no mode
@@ -26,13 +27,13 @@ def _full_truth(run: Any) -> dict[str, Any]:
     """The whole recording (not cut to the mission window): times, pos, vel, quat, mode, armed, crashed, world."""
     d = Path(run.run_dir)
     out: dict[str, Any] = {}  # arrays, and "world": a dict of arrays
-    if run.source == "sitl" and (d / "truth.npz").is_file():
-        z = np.load(d / "truth.npz", allow_pickle=False)
+    z = read_truth(d) if run.source == "sitl" else None
+    if z is not None:
         out = {"times": z["t_s"], "pos": z["pos_ned_m"], "vel": z["vel_ned_mps"]}
         for src, dst in (("quat_wxyz", "quat"), ("mode", "mode"), ("armed", "armed"), ("crashed", "crashed")):
-            if src in z.files:
+            if src in z:
                 out[dst] = z[src]
-        out["world"] = {k[6:]: z[k] for k in z.files if k.startswith("world_") and z[k].dtype != object}
+        out["world"] = {k[6:]: v for k, v in z.items() if k.startswith("world_")}
     else:
         out = {"times": run.times, "pos": run.pos, "vel": run.vel, "world": dict(run.world)}
     k, n = out["pos"].shape[:2]
@@ -112,7 +113,7 @@ def view_run(run_dir: str | Path, web: bool = False, grpc_port: int | None = Non
 
     d = Path(run_dir)
     path = d / RRD_NAME if d.is_dir() else d
-    sources = [d / f for f in ("truth.npz", "series.npz", "run.json")] if d.is_dir() else []
+    sources = [d / f for f in ("truth.npz", "truth.parts", "series.npz", "run.json")] if d.is_dir() else []
     newest = max((p.stat().st_mtime for p in sources if p.is_file()), default=0.0)
     if d.is_dir() and (not path.is_file() or path.stat().st_mtime < newest):
         say(f"view: writing {write_rrd(d)}")

@@ -8,7 +8,8 @@ nothing recorded is lost:
 - kill -9 of a companion host, then `fleet restart --drone I`: the new host learns the running
   mission from its peers, is READY, takes OFFBOARD and the ring re-forms; its record is appended to.
 - kill -9 of the simulator: every host logs the lost link naming its drones within 2 s and exits
-  (code 5), `fleet up` exits too (code 5); every tlog and companion record reads to its last frame.
+  (code 5), `fleet up` exits too (code 5); every tlog and companion record reads to its last frame,
+  the truth record reads back from its streamed parts.
 - a UDP flood of garbage on one drone's MAVLink port: every drone keeps flying, the endpoint's
   reject counters (`gcs status --json` rejected_mavlink) show it, the simulator's real-time factor
   stays within 10 %.
@@ -31,6 +32,7 @@ import numpy as np
 import pytest
 
 from fleet.controllers.consensus import drone_slots
+from simulator.recorder import read_truth
 from tests.integration.fleetflow import Swarm, start_mission
 from tests.integration.mavclient import Gcs, mavutil
 
@@ -208,6 +210,16 @@ def test_companion_stop_kill_restart_then_simulator_kill(procs, mav_base_port, z
         assert rec and rec[-1]["mission"], rec[-1:]
         print(f"drone {i}: tlog {frames} frames to {wall_kill - last:.2f} s before the kill, record {len(rec)} "
               f"lines to t = {rec[-1]['t_s']} s")
+    # the simulator's truth record never got joined into truth.npz: its streamed parts read back, in order,
+    # to within one save period (5 s of wall time, real time here) of the last companion record
+    truth = read_truth(run)
+    assert not (run / "truth.npz").exists() and truth is not None
+    t_last = max(json.loads(ln)["t_s"] for i in range(N)
+                 for ln in (run / "companions" / f"drone_{i}.jsonl").read_text().splitlines()[-1:])
+    assert np.all(np.diff(truth["t_s"]) > 0) and truth["t_s"][-1] > t_last - 6.0, (truth["t_s"][-3:], t_last)
+    assert truth["pos_ned_m"].shape == (len(truth["t_s"]), N, 3)
+    print(f"kill -9 sitl: truth.parts read back {len(truth['t_s'])} samples to t = {truth['t_s'][-1]:.1f} s "
+          f"(last companion record t = {t_last:.1f} s)")
 
 
 FLOOD_RATE_HZ, FLOOD_S = 10_000, 10.0
