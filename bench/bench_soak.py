@@ -183,6 +183,8 @@ def soak(a: argparse.Namespace, env: dict, out: Path) -> dict:
             growth[name] = round(100.0 * (at10[-1] - at10[0]) / at10[0], 1)
     result["rss_growth_pct_after_10_min"] = growth
     result["rss_mb_end"] = {k: round(v[-1][1], 0) for k, v in rss.items()}
+    result["rss_mb_every_10_min"] = {k: [round(r) for t, r in rss[k] if round(t) % 600 < 60]
+                                     for k in ("sim", "supervisor") if k in rss}
     m = json.loads((out / "sim_metrics.json").read_text())
     result.update(lockstep_timeouts=m.get("lockstep_timeouts"), collisions=m.get("collisions"))
     with np.load(out / "truth.npz", allow_pickle=True) as z:

@@ -8,10 +8,7 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Sequence
 from pathlib import Path
-
-import numpy as np
 
 from simulator.argtypes import port, positive_float, positive_int
 
@@ -62,15 +59,6 @@ def _read_key(path: Path) -> bytes:
     if len(key) != 32:
         raise SystemExit(f"sitl: signing key {path} must be 32 bytes (or 64 hex chars), got {len(key)} bytes")
     return key
-
-
-def _percentiles(samples_s: Sequence[float]) -> dict[str, float] | None:
-    """p50/p99/max in ms of setpoint ages at the autopilot (None when no drone flew OFFBOARD)."""
-    if not samples_s:
-        return None
-    a = np.asarray(samples_s) * 1e3
-    return {"p50": round(float(np.percentile(a, 50)), 2), "p99": round(float(np.percentile(a, 99)), 2),
-            "max": round(float(a.max()), 2), "samples": int(a.size)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -188,10 +176,9 @@ def run(args: argparse.Namespace) -> int:
         metrics.update({"wall_time_s": round(wall, 3), "real_time_factor": round(sim.t_s / max(wall, 1e-9), 3),
                         "lockstep_timeouts": runner.stats.lockstep_timeouts,
                         "clock_commands_dropped": runner.clock_drops,
-                        "setpoint_age_ms": _percentiles(runner.stats.setpoint_age_s),
-                        "setpoint_age_mission_ms": (None if runner.stats.steady_from is None else
-                                                    _percentiles(runner.stats.setpoint_age_s[
-                                                        runner.stats.steady_from:])),
+                        "setpoint_age_ms": runner.stats.setpoint_age.summary_ms(),
+                        "setpoint_age_mission_ms": (None if runner.stats.setpoint_age_mission is None else
+                                                    runner.stats.setpoint_age_mission.summary_ms()),
                         "mavlink": {i + 1: endpoints.counters(i) for i in range(args.drones)}})
         try:
             if recorder is not None:

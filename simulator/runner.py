@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import select
 import time
-from array import array
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -43,18 +42,45 @@ COLLISION_LOG_PER_S = 20  # collision log lines per second of sim time, at most
 _NOT_DETACHED = np.iinfo(np.int64).min
 
 
+class AgeHistogram:
+    """Ages rounded to 0.01 ms bins up to 2 s (beyond: the last bin; the maximum is kept exactly):
+    fixed memory however long the run. A percentile is the sample at rank ceil(q n) (numpy's
+    "inverted_cdf" method) to within half a bin."""
+
+    BIN_S = 1e-5
+    BINS = 200_000
+
+    def __init__(self) -> None:
+        self.counts = np.zeros(self.BINS, np.int64)
+        self.max_s = 0.0
+
+    def add(self, ages_s: np.ndarray) -> None:
+        if ages_s.size:
+            np.add.at(self.counts, np.rint(np.clip(ages_s / self.BIN_S, 0, self.BINS - 1)).astype(np.int64), 1)
+            self.max_s = max(self.max_s, float(ages_s.max()))
+
+    def summary_ms(self) -> dict[str, float] | None:
+        """p50/p99/max in ms; None with no sample."""
+        n = int(self.counts.sum())
+        if n == 0:
+            return None
+        cum = np.cumsum(self.counts)
+        def pct(q: float) -> float:
+            return round(float(np.searchsorted(cum, q / 100.0 * n) * self.BIN_S * 1e3), 2)
+        return {"p50": pct(50), "p99": pct(99), "max": round(self.max_s * 1e3, 2), "samples": n}
+
+
 @dataclass
 class RunnerStats:
     wall_start_s: float = field(default_factory=time.monotonic)
     lockstep_timeouts: int = 0
     lockstep_waits: int = 0
     rtf: float = 0.0
-    # offboard drones, sampled each 20 ms tick; array('d'): 8 bytes a sample, not a 32-byte float object
-    setpoint_age_s: array = field(default_factory=lambda: array("d"))
-    # index into setpoint_age_s from which the samples are the mission's steady state: taken from
-    # STEADY_AFTER_S after the mission clock started (every flying drone OFFBOARD), so the entry
-    # into OFFBOARD and the GCS commands around it are not counted; None until then
-    steady_from: int | None = None
+    # setpoint ages of the OFFBOARD drones, sampled each 20 ms tick, over the whole run and over the
+    # mission's steady state: from STEADY_AFTER_S after the mission clock started (every flying drone
+    # OFFBOARD), so the entry into OFFBOARD and the GCS commands around it are not counted
+    setpoint_age: AgeHistogram = field(default_factory=lambda: AgeHistogram())
+    setpoint_age_mission: AgeHistogram | None = None  # None until the steady state starts
     _rtf_mark: tuple[float, float] = (0.0, 0.0)  # (wall, sim)
 
     def update_rtf(self, wall_s: float, sim_s: float) -> None:
@@ -306,12 +332,16 @@ class SitlRunner:
 
     def _sample_setpoint_age(self) -> None:
         ap = self.sim.autopilot
-        if (self.stats.steady_from is None and self._mission_started
+        st = self.stats
+        if (st.setpoint_age_mission is None and self._mission_started
                 and ap.t_s >= self._mission_start_t_s + STEADY_AFTER_S - 1e-9):
-            self.stats.steady_from = len(self.stats.setpoint_age_s)
+            st.setpoint_age_mission = AgeHistogram()
         off = (ap.mode == 5) & ap.armed  # FlightMode.OFFBOARD
-        if np.any(off) and len(self.stats.setpoint_age_s) < 2_000_000:
-            self.stats.setpoint_age_s.frombytes((ap.t_s - ap.sp_rx_t_s[off]).astype(np.float64).tobytes())
+        if np.any(off):
+            ages_s = ap.t_s - ap.sp_rx_t_s[off]
+            st.setpoint_age.add(ages_s)
+            if st.setpoint_age_mission is not None:
+                st.setpoint_age_mission.add(ages_s)
 
     def _advance(self, sim_dt_s: float) -> None:
         steps = int(round(sim_dt_s / self.sim.dt_s))
