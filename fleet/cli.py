@@ -79,6 +79,9 @@ def build_parser() -> argparse.ArgumentParser:
     host.add_argument("--ids", type=drone_ids, required=True, help="hosted drone indices, e.g. 0-24")
     host.add_argument("--record-dir", type=Path, help="write each drone's controller metrics to DIR/drone_<i>.jsonl")
     host.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)  # supervisor: die with it
+    # from the supervisor (fleet/supervision.py): resolved settings on stdin, READY/FAILED on a pipe
+    host.add_argument("--settings-stdin", action="store_true", help=argparse.SUPPRESS)
+    host.add_argument("--status-fd", type=int, help=argparse.SUPPRESS)
     host.add_argument("--fleet-wait", type=float_in(0.0, 3600.0), default=0.0, metavar="S",
                       help="before flying, wait up to S s until the hosts of every other drone are heard "
                            "(fleet up sets it)")
@@ -135,12 +138,9 @@ def companion_settings(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _forward_args(args: argparse.Namespace) -> list[str]:
-    """The flags `fleet up` passes on to every companion."""
+    """The flags `fleet up` passes on to every companion besides the resolved settings (its stdin)."""
     out: list[str] = []
-    for flag, val in (("--drones", args.drones), ("--controller", args.controller), ("--scenario", args.scenario),
-                      ("--base-port", args.base_port), ("--host", args.host), ("--fleet", args.fleet),
-                      ("--range", args.range_m), ("--dropout", args.dropout), ("--latency-ms", args.latency_ms),
-                      ("--jitter-ms", args.jitter_ms), ("--seed", args.seed), ("--control-hz", args.control_hz),
+    for flag, val in (("--base-port", args.base_port), ("--host", args.host), ("--fleet", args.fleet),
                       ("--signing-key", args.signing_key), ("--peer-wait-ms", args.peer_wait_ms)):
         if val is not None:
             out += [flag, str(val)]
@@ -158,7 +158,15 @@ def _forward_args(args: argparse.Namespace) -> list[str]:
 def cmd_host(args: argparse.Namespace) -> int:
     from fleet.host import HostConfig, run_host
 
-    s = companion_settings(args)
+    if getattr(args, "settings_stdin", False):
+        from fleet.supervision import read_settings
+
+        try:
+            s = read_settings(sys.stdin)
+        except ValueError as exc:
+            raise SystemExit(f"fleet host: error: {exc}") from None
+    else:
+        s = companion_settings(args)
     ids = [args.id] if args.cmd == "companion" else args.ids
     if max(ids) >= s["n_drones"]:
         raise SystemExit(f"fleet: error: drone {max(ids)} but the fleet has {s['n_drones']} drone(s)")
@@ -173,7 +181,7 @@ def cmd_host(args: argparse.Namespace) -> int:
     cfg = HostConfig(drone_ids=ids, host=args.host, base_port=args.base_port, fleet=args.fleet,
                      signing_key=key, autostart=args.autostart, zenoh_connect=args.zenoh_connect,
                      zenoh_listen=args.zenoh_listen, record_dir=str(args.record_dir) if args.record_dir else None,
-                     **extra, **s)
+                     status_fd=getattr(args, "status_fd", None), **extra, **s)
     return run_host(cfg, getattr(args, "parent_pid", None))
 
 
@@ -192,7 +200,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         print(f"fleet: error: {err}", file=sys.stderr)
         return 2
     run_dir = args.run_dir or Path("runs") / f"fleet-{args.fleet}-{time.strftime('%Y%m%d-%H%M%S')}"
-    launcher = FleetLauncher(n, _forward_args(args), run_dir, args.fleet, args.base_port, args.procs)
+    launcher = FleetLauncher(n, _forward_args(args), s, run_dir, args.fleet, args.base_port, args.procs)
     console = Console(stderr=True)
     stop = {"flag": False}
 
@@ -224,6 +232,8 @@ def cmd_up(args: argparse.Namespace) -> int:
                 console.print(f"[red]fleet: {msg}")
             for msg in launcher.serve_restarts():  # `fleet restart --drone I`
                 console.print(f"fleet: {msg}")
+            if launcher.poll_status():  # a restarted host's READY/FAILED, for `fleet restart`
+                launcher.write_state()
             if not launcher.alive():
                 codes = launcher.exit_codes()
                 if EXIT_SIM_LOST in codes.values():

@@ -68,6 +68,7 @@ from fleet.mission import (
     host_mission_key,
     mission_key,
 )
+from fleet.supervision import StatusWriter
 from swarm_wire.ports import zenoh_config
 
 STARTUP_PARAMS = ("VEH_MASS_KG", "THR_MAX_N", "COM_OF_STRM_T")
@@ -112,6 +113,7 @@ class HostConfig:
     sim_loss_s: float = field(default_factory=lambda: float(os.environ.get("SWARM_SIM_LOSS_S", "1.5")))
     sim_stall_s: float = field(default_factory=lambda: float(os.environ.get("SWARM_SIM_STALL_S", "10")))
     wait_for_sim: bool = False  # on losing the simulator, keep waiting for it instead of exiting
+    status_fd: int | None = None  # the supervisor's status pipe (fleet/supervision.py): READY/FAILED per drone
 
     @property
     def host_id(self) -> int:
@@ -221,6 +223,7 @@ class CompanionHost:
         if not cfg.drone_ids:
             raise ValueError("a host needs at least one drone")
         self.cfg = cfg
+        self.status = StatusWriter(cfg.status_fd)
         self.stopped = False
         self.comps = [HostedCompanion(cfg, i) for i in sorted(cfg.drone_ids)]
         self.by_fd = {c.link.fileno(): c for c in self.comps}
@@ -339,6 +342,7 @@ class CompanionHost:
             c.rx_wall_s = now
             c.log(f"READY controller={cfg.controller} mass={c.vehicle.mass_kg:.3f}kg "
                   f"thr_max={c.vehicle.max_thrust_N:.2f}N link={c.link.address} host={cfg.host_id}")
+            self.status.ready(c.drone_id)
             if cfg.autostart:
                 c.agent.schedule_mission("autostart", None)
         if active is not None:
@@ -404,8 +408,9 @@ class CompanionHost:
                     bus.wait_fleet(cfg.link_check_s)
         by_id = {c.drone_id: c for c in self.comps}
         for i, what in sorted(missing.items()):
-            by_id[i].log(f"FAILED: heard no {what} over Zenoh in {attempts} attempt(s) of {cfg.link_check_s:g} s; "
-                         "not flying blind")
+            why = f"heard no {what} over Zenoh in {attempts} attempt(s) of {cfg.link_check_s:g} s; not flying blind"
+            by_id[i].log(f"FAILED: {why}")
+            self.status.failed(i, why)
         raise StartupFailed(f"drone(s) {sorted(missing)} heard no {missing[min(missing)]} over Zenoh")
 
     # ---- mission -------------------------------------------------------------------------

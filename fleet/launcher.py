@@ -3,9 +3,10 @@
 `FleetLauncher.up()` splits the N drones into K contiguous groups and starts one `fleet host`
 process per group (K = N is one process per drone, full isolation; the default is chosen for the
 machine, `default_procs`). Each host logs to RUN_DIR/logs/host_<first id>.log, one
-`[companion i] ...` line prefix per hosted drone, and `up()` waits until every drone has printed
-READY (a host prints READY only once each drone heard the simulator's truth and a neighbour, or
-FAILED with what it lacks: fleet/host.py `_check_links`), or its host died, or the timeout passed.
+`[companion i] ...` line prefix per hosted drone. Each host gets the resolved companion settings on
+its stdin and reports each drone READY (once it heard the simulator's truth and a neighbour) or
+FAILED (with what it lacks: fleet/host.py `_check_links`) on a status pipe (fleet/supervision.py);
+`up()` waits until every drone is READY or FAILED, or its host died, or the timeout passed.
 Hosts share the supervisor's session (so one CFS autogroup with the simulator, not one each) but
 have their own process groups, and die with the supervisor (PR_SET_PDEATHSIG). `check()` reports
 a crashed host with its exit code and last log lines and keeps the others flying. `down()` stops
@@ -22,15 +23,14 @@ fleet and base port whose supervisor (`--parent-pid`) is no longer their parent 
 hosts drone I: it drops a request file beside the state file, the supervisor (which polls for it
 every 0.5 s) stops that host if it still runs, writes a marker line into its log and starts it
 again as its own child (same arguments, the log and the companion records appended), and records
-the new pid in the state file; `fleet restart` then waits for the host's READY lines after the
-marker. The restarted host learns the running mission from its peers (fleet/host.py).
+the new pid in the state file; `fleet restart` then waits until the state file shows that host
+(its restart id) READY. The restarted host learns the running mission from its peers (fleet/host.py).
 """
 
 from __future__ import annotations
 
 import json
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -41,8 +41,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-_READY = re.compile(r"^\[companion (\d+)\] READY", re.MULTILINE)
-_FAILED = re.compile(r"^\[companion (\d+)\] FAILED:? (.*)$", re.MULTILINE)
+from fleet.supervision import StatusReader, host_failed, host_ready
+
 EXIT_SIM_LOST = 5  # = fleet.host.EXIT_SIM_LOST (not imported: the launcher stays light)
 EXIT_MEANING = {3: "a drone never answered at start-up", 4: "a drone heard no truth or neighbour over Zenoh",
                 EXIT_SIM_LOST: "lost the simulator", -signal.SIGKILL: "killed by SIGKILL"}
@@ -88,28 +88,6 @@ def split_drones(n_drones: int, procs: int) -> list[list[int]]:
 
 def ids_arg(ids: list[int]) -> str:
     return f"{ids[0]}-{ids[-1]}" if len(ids) > 1 else str(ids[0])
-
-
-def ready_drones(log_dir: Path) -> set[int]:
-    """Drones whose companion printed READY in any host log of log_dir."""
-    out: set[int] = set()
-    for p in log_dir.glob("host_*.log"):
-        try:
-            out.update(int(m) for m in _READY.findall(p.read_text(errors="replace")))
-        except OSError:
-            pass
-    return out
-
-
-def failed_drones(log_dir: Path) -> dict[int, str]:
-    """Drones whose companion printed FAILED (never heard truth or a neighbour), with the reason."""
-    out: dict[int, str] = {}
-    for p in log_dir.glob("host_*.log"):
-        try:
-            out.update((int(i), why) for i, why in _FAILED.findall(p.read_text(errors="replace")))
-        except OSError:
-            pass
-    return out
 
 
 # ---- processes: pids with their start times, orphans -------------------------------------------
@@ -278,6 +256,7 @@ def _wait_or_kill(p: subprocess.Popen, timeout_s: float) -> None:
 class FleetLauncher:
     n_drones: int
     companion_args: list[str]  # arguments shared by every `fleet host` (without --ids)
+    settings: dict  # the resolved companion settings (fleet.cli.companion_settings), to each host's stdin
     run_dir: Path
     fleet: str = "default"
     base_port: int = 14540
@@ -285,6 +264,7 @@ class FleetLauncher:
     procs: dict[int, subprocess.Popen] = field(default_factory=dict)  # host id (first drone) -> process
     groups: dict[int, list[int]] = field(default_factory=dict)  # host id -> hosted drone ids
     reported: set[int] = field(default_factory=set)
+    status: dict[int, StatusReader] = field(default_factory=dict)  # host id -> its status pipe
     failures: dict[int, str] = field(default_factory=dict)  # drone -> why its companion FAILED
     restarts: dict[int, str] = field(default_factory=dict)  # host id -> id of its latest `fleet restart`
     fleet_wait_s: float = 55.0
@@ -312,9 +292,9 @@ class FleetLauncher:
         deadline = time.monotonic() + timeout_s
         pending = set(range(self.n_drones))
         while pending and time.monotonic() < deadline and not (should_stop is not None and should_stop()):
-            pending -= ready_drones(self.log_dir)
-            self.failures.update(failed_drones(self.log_dir))
-            pending -= set(self.failures)
+            if self.poll_status():
+                self.write_state()
+            pending -= self.ready() | set(self.failures)
             for h, p in self.procs.items():
                 if p.poll() is not None:
                     pending -= set(self.groups[h])
@@ -322,23 +302,52 @@ class FleetLauncher:
                 progress(self.n_drones - len(pending), self.n_drones)
             if pending:
                 time.sleep(0.2)
-        self.failures.update(failed_drones(self.log_dir))
+        if self.poll_status():
+            self.write_state()
         dead = {i for h, p in self.procs.items() if p.poll() is not None for i in self.groups[h]}
         return sorted(pending | dead | set(self.failures))
 
     def _spawn(self, h: int, marker: str | None = None) -> None:
-        """Start host h (its log truncated; appended to after `marker`, a restart's log line)."""
+        """Start host h (its log truncated; appended to after `marker`, a restart's log line) with the
+        settings on its stdin and a fresh status pipe."""
         ids = self.groups[h]
+        status_r, status_w = os.pipe()
         cmd = [sys.executable, "-u", "-m", "fleet.cli", "host", "--ids", ids_arg(ids),
                "--record-dir", str(self.run_dir / "companions"), "--parent-pid", str(os.getpid()),
-               "--fleet-wait", str(self.fleet_wait_s), *self.companion_args]
-        with self.log_path(h).open("w" if marker is None else "a") as log:
-            p = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                 process_group=0)
-            if marker is not None:  # before the host's first line: it has not imported numpy yet
-                log.write(marker.format(pid=p.pid) + "\n")
-                log.flush()
+               "--fleet-wait", str(self.fleet_wait_s), "--settings-stdin", "--status-fd", str(status_w),
+               *self.companion_args]
+        try:
+            with self.log_path(h).open("w" if marker is None else "a") as log:
+                p = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.PIPE,
+                                     process_group=0, pass_fds=(status_w,))
+                if marker is not None:  # before the host's first line: it has not imported numpy yet
+                    log.write(marker.format(pid=p.pid) + "\n")
+                    log.flush()
+        finally:
+            os.close(status_w)
+        assert p.stdin is not None
+        try:
+            p.stdin.write(json.dumps(self.settings).encode())
+            p.stdin.close()
+        except BrokenPipeError:  # the host died at once: check() reports it
+            pass
+        if h in self.status:
+            self.status[h].close()
+        self.status[h] = StatusReader(status_r)
         self.procs[h] = p
+
+    def poll_status(self) -> bool:
+        """Read every host's status pipe; True when a drone turned READY or FAILED."""
+        changed = False
+        for reader in self.status.values():
+            changed |= reader.poll()
+        for reader in self.status.values():
+            self.failures.update(reader.failed)
+        return changed
+
+    def ready(self) -> set[int]:
+        """Drones whose current host incarnation reported READY."""
+        return {i for r in self.status.values() for i in r.ready}
 
     def restart_host(self, h: int, request_id: str, grace_s: float = 5.0) -> None:
         """Stop host h if it still runs (SIGTERM + SIGCONT, SIGKILL after grace_s), then start it again
@@ -389,6 +398,8 @@ class FleetLauncher:
             {"supervisor_pid": os.getpid(), "supervisor_start": proc_start_time(os.getpid()),
              "fleet": self.fleet, "base_port": self.base_port, "run_dir": str(self.run_dir),
              "hosts": {str(h): {"pid": p.pid, "start": proc_start_time(p.pid), "drones": self.groups[h],
+                                "ready": sorted(self.status[h].ready),
+                                "failed": {str(i): w for i, w in sorted(self.status[h].failed.items())},
                                 **({"restart_id": self.restarts[h]} if h in self.restarts else {})}
                        for h, p in self.procs.items()}}))
         tmp.replace(path)  # atomic: a reader never sees half a file
@@ -487,29 +498,22 @@ def request_restart(fleet: str, base_port: int, drone: int, timeout_s: float = 6
     tmp.write_text(json.dumps({"id": rid, "drone": int(drone)}))
     tmp.replace(req)
     log = Path(state.get("run_dir", ".")) / "logs" / f"host_{h}.log"
-    marker = f"=== fleet restart {rid}:"
     drones = [int(i) for i in hosts[h]["drones"]]
     deadline = time.monotonic() + timeout_s
     pid = None
     try:
         while time.monotonic() < deadline:
-            try:
-                text = log.read_text(errors="replace")
-            except OSError:
-                text = ""
-            if marker in text:
-                after = text.split(marker, 1)[1]
-                if pid is None:
-                    m = re.search(r"\(pid (\d+)\)", after)
-                    pid = int(m.group(1)) if m else None
-                failed = dict(_FAILED.findall(after))
+            now = read_state(fleet, base_port) or {}
+            entry = (now.get("hosts") or {}).get(h) or {}
+            if entry.get("restart_id") == rid:
+                pid = int(entry["pid"])
+                failed = host_failed(entry)
                 if failed:
-                    raise RestartError(f"drone(s) {sorted(map(int, failed))} FAILED after the restart: "
+                    raise RestartError(f"drone(s) {sorted(failed)} FAILED after the restart: "
                                        f"{next(iter(failed.values()))}")
-                ready = {int(i) for i in _READY.findall(after)}
-                if ready >= set(drones):
+                if host_ready(entry) >= set(drones):
                     return f"host of {ids_arg(drones)} restarted (pid {pid}): READY"
-                if pid is not None and proc_start_time(pid) is None:
+                if proc_start_time(pid) is None:
                     raise RestartError(f"the restarted host (pid {pid}) exited before READY; last log lines:\n"
                                        f"{tail(log)}")
             elif not supervisor_running(state):

@@ -15,12 +15,12 @@ import os
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from fleet.launcher import host_pids, read_state, state_file
 from fleet.scenario import find_scenario
 
 # mission -> (scenario file, built-in world name, built-in mission name for `gcs mission start`)
@@ -92,10 +92,6 @@ def start_child(name: str, args: list[str], log: Path, env: dict[str, str] | Non
     finally:
         fh.close()
     return Child(name, p, log)
-
-
-def _fleet_state_file(fleet: str, base_port: int) -> Path:
-    return Path(tempfile.gettempdir()) / f"swarm-sitl-fleet-{fleet}-{base_port}.json"
 
 
 def _kill_companions(pids: list[int]) -> None:
@@ -193,7 +189,7 @@ class Demo:
 
     def start_fleet(self) -> None:
         o = self.opt
-        state = _fleet_state_file(o.fleet, o.base_port)
+        state = state_file(o.fleet, o.base_port)
         if state.exists():
             raise DemoError(f"a fleet {o.fleet!r} on base port {o.base_port} is already up ({state}): "
                             "`fleet down` it or use another --base-port/--fleet")
@@ -207,7 +203,7 @@ class Demo:
         self.children.append(start_child("fleet", args, self.run_dir / "logs" / "fleet.log"))
 
     def wait_startup(self) -> None:
-        from fleet.launcher import ready_drones
+        from fleet.supervision import ready_in_state
         from gcs.link import LinkSet
 
         n = self.n
@@ -234,18 +230,15 @@ class Demo:
             ready: set[int] = set()
             while len(ready) < n:
                 self._check_children()
-                ready = ready_drones(self.run_dir / "logs") & set(range(n))
+                ready = ready_in_state(read_state(self.opt.fleet, self.opt.base_port) or {}) & set(range(n))
                 prog.update(t_fl, completed=len(ready))
                 if time.monotonic() > deadline:
                     missing = sorted(set(range(n)) - ready)
                     raise DemoError(f"companion(s) {missing} not READY after {60.0 + 2.0 * n:g} s "
                                     f"(logs in {self.run_dir / 'logs'})")
                 time.sleep(0.2)
-        with contextlib.suppress(OSError, ValueError, KeyError):
-            st = json.loads(_fleet_state_file(self.opt.fleet, self.opt.base_port).read_text())
-            from fleet.launcher import host_pids
-
-            self.companion_pids = host_pids(st)
+        with contextlib.suppress(ValueError, KeyError, TypeError):
+            self.companion_pids = host_pids(read_state(self.opt.fleet, self.opt.base_port) or {})
 
     def _command(self, links: Any, cmd: int, params: tuple[float, ...], what: str) -> None:
         from gcs.commands import run_command
@@ -401,10 +394,9 @@ class Demo:
             if ch.name == "fleet":
                 if code is None or code < 0:
                     _kill_companions(self.companion_pids)
-                with contextlib.suppress(OSError, ValueError, KeyError):
-                    st = _fleet_state_file(self.opt.fleet, self.opt.base_port)
-                    if st.exists() and int(json.loads(st.read_text())["supervisor_pid"]) == ch.proc.pid:
-                        st.unlink()
+                with contextlib.suppress(ValueError, KeyError, TypeError):
+                    if int((read_state(self.opt.fleet, self.opt.base_port) or {})["supervisor_pid"]) == ch.proc.pid:
+                        state_file(self.opt.fleet, self.opt.base_port).unlink(missing_ok=True)
         self.children.clear()
 
     def start_view(self) -> None:

@@ -1,0 +1,59 @@
+"""The supervisor <-> host channel (fleet/supervision.py) over a real pipe: READY/FAILED lines arrive
+whole however the bytes are split, garbage is counted and never applied, EOF closes the reader; the
+settings document is checked; the state-file readers pick the statuses up."""
+
+from __future__ import annotations
+
+import io
+import os
+
+import pytest
+
+from fleet.supervision import StatusReader, StatusWriter, host_failed, host_ready, read_settings, ready_in_state
+
+
+def test_status_lines_over_a_pipe_split_anywhere_and_garbage_counted():
+    r, w = os.pipe()
+    reader, writer = StatusReader(r), StatusWriter(w)
+    assert reader.poll() is False  # nothing written yet: no block, no change
+    writer.ready(3)
+    os.write(w, b'{"drone": 4, "fai')  # half a line: not applied yet
+    assert reader.poll() is True and reader.ready == {3} and reader.failed == {}
+    os.write(w, b'led": "heard no truth"}\nnot json\n{"drone": "x", "ready": true}\n{"drone": 5, "ready": 1}\n')
+    assert reader.poll() is True
+    assert reader.failed == {4: "heard no truth"} and reader.ready == {3}
+    assert reader.bad_lines == 3  # garbage, a bad drone id, ready that is not true
+    os.close(w)
+    assert reader.poll() is False and reader._fd is None  # EOF: closed, later polls are no-ops
+    assert reader.poll() is False
+
+
+def test_writer_without_fd_or_with_a_closed_reader_never_raises():
+    StatusWriter(None).ready(1)
+    r, w = os.pipe()
+    os.close(r)
+    writer = StatusWriter(w)
+    writer.failed(2, "x")  # EPIPE: the supervisor is gone
+    writer.ready(2)
+    os.close(w)
+
+
+def test_settings_document_checked():
+    good = ('{"controller": "hover", "controller_params": {}, "n_drones": 2, "seed": 0, '
+            '"control_rate_hz": 50.0, "link": {}}')
+    assert read_settings(io.StringIO(good))["n_drones"] == 2
+    with pytest.raises(ValueError, match="lack"):
+        read_settings(io.StringIO('{"controller": "hover"}'))
+    with pytest.raises(ValueError, match="not a JSON object"):
+        read_settings(io.StringIO("[1, 2]"))
+    with pytest.raises(ValueError):
+        read_settings(io.StringIO("{truncated"))
+
+
+def test_state_file_readers():
+    state = {"hosts": {"0": {"drones": [0, 1], "ready": [0, 1], "failed": {}},
+                       "2": {"drones": [2, 3], "ready": [2], "failed": {"3": "heard no neighbour"}},
+                       "4": {"drones": [4]}}}  # a host that has not reported yet
+    assert ready_in_state(state) == {0, 1, 2}
+    assert host_ready(state["hosts"]["2"]) == {2} and host_failed(state["hosts"]["2"]) == {3: "heard no neighbour"}
+    assert host_ready(state["hosts"]["4"]) == set() and host_failed(state["hosts"]["4"]) == {}
