@@ -286,6 +286,9 @@ def _add_run_commands(sub: argparse._SubParsersAction, common: argparse.Argument
     p.add_argument("--duration", type=positive_float, default=None, help="wall seconds (default: until Ctrl-C)")
     p.add_argument("--grpc-port", type=port, default=9876, help="the viewer's gRPC port (default 9876)")
     p.add_argument("--web-port", type=port, default=9090, help="the web viewer's HTTP port (default 9090)")
+    p.add_argument("--screenshot", type=Path, default=None, metavar="FILE.png",
+                   help="native viewer: save a PNG of its window once it has drawn the swarm, then close it "
+                        "(needs a display; on a headless machine run under xvfb-run)")
     p.set_defaults(func=cmd_view)
 
     p = sub.add_parser("trials", help="Monte Carlo trials of a scenario (batch runner by default)")
@@ -612,14 +615,15 @@ def cmd_view(args: argparse.Namespace) -> int:
         if args.run_dir is not None:
             from gcs.view.replay import view_run
 
-            view_run(args.run_dir, args.web, args.grpc_port, args.web_port, say=say)
+            view_run(args.run_dir, args.web, args.grpc_port, args.web_port, say=say, screenshot=args.screenshot)
             return 0
         from gcs.view.live import run_live
         from gcs.view.scene import scene_from_scenario
 
         scene = scene_from_scenario(args.scenario, args.drones)
         frames = run_live(args.fleet, args.drones, args.base_port, scene, web=args.web, grpc_port=args.grpc_port,
-                          web_port=args.web_port, save=args.save, duration_s=args.duration, say=say)
+                          web_port=args.web_port, save=args.save, duration_s=args.duration, say=say,
+                          screenshot=args.screenshot)
     except ViewUnavailable as exc:
         _err(f"view: {exc}")
         return 1

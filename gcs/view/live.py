@@ -114,16 +114,27 @@ def background_priority(pid: int | None = None) -> None:
             Path(f"/proc/{target}/autogroup").write_text("19")
 
 
+SCREENSHOT_WINDOW = "1280x800"  # the native window's size (logical points) for --screenshot
+
+
 def open_viewer(web: bool, grpc_port: int = DEFAULT_GRPC_PORT, web_port: int = DEFAULT_WEB_PORT,
                 paths: tuple[str, ...] = (), log_path: Path | None = None,
-                say: Callable[[str], None] = print) -> Viewer:
-    """Start the viewer on 127.0.0.1 (web when asked or when no display is there); waits for its gRPC port."""
+                say: Callable[[str], None] = print, screenshot: Path | None = None) -> Viewer:
+    """Start the viewer on 127.0.0.1 (web when asked or when no display is there); waits for its gRPC port.
+
+    screenshot: the native viewer saves a PNG of its window there once it has drawn its data, then
+    quits (rerun's --screenshot-to); ViewUnavailable without a display (Xvfb will do)."""
+    if screenshot is not None and (web or not has_display()):
+        raise ViewUnavailable("--screenshot needs the native viewer and a display ($DISPLAY; on a headless "
+                              "machine run it under xvfb-run)")
     if not web and not has_display():
         say("view: no display ($DISPLAY and $WAYLAND_DISPLAY unset): serving the web viewer instead")
         web = True
     cmd = [rerun_executable(), "--bind", "127.0.0.1", "--port", str(grpc_port)]
     if web:
         cmd += ["--serve-web", "--web-viewer-port", str(web_port)]
+    if screenshot is not None:
+        cmd += ["--window-size", SCREENSHOT_WINDOW, "--screenshot-to", str(screenshot)]
     cmd += list(paths)
     out = log_path.open("ab") if log_path is not None else subprocess.DEVNULL
     try:
@@ -341,9 +352,10 @@ class LiveView:
 
 def run_live(fleet: str, n: int | None, base_port: int, scene: Scene, web: bool = False,
              grpc_port: int = DEFAULT_GRPC_PORT, web_port: int = DEFAULT_WEB_PORT, save: Path | None = None,
-             duration_s: float | None = None,
-             say: Callable[[str], None] = print, log_path: Path | None = None) -> int:
-    """`gcs view` without a run directory: until Ctrl-C (or duration_s wall seconds); returns frames logged."""
+             duration_s: float | None = None, say: Callable[[str], None] = print, log_path: Path | None = None,
+             screenshot: Path | None = None) -> int:
+    """`gcs view` without a run directory: until Ctrl-C, duration_s wall seconds or the native viewer's
+    window closing (by hand, or once it saved `screenshot`); returns frames logged."""
     rr = require_rerun()
     from gcs.status import open_zenoh
 
@@ -356,7 +368,7 @@ def run_live(fleet: str, n: int | None, base_port: int, scene: Scene, web: bool 
     live = None
     rec = None
     try:
-        viewer = open_viewer(web, grpc_port, web_port, log_path=log_path, say=say)
+        viewer = open_viewer(web, grpc_port, web_port, log_path=log_path, say=say, screenshot=screenshot)
         rec = rrd.new_recording(recording_id=f"live-{fleet}-{int(time.time())}")
         sinks = [rr.GrpcSink(viewer.grpc_url)]
         if save is not None:
@@ -370,7 +382,7 @@ def run_live(fleet: str, n: int | None, base_port: int, scene: Scene, web: bool 
         t0 = time.monotonic()
         next_t = t0
         try:
-            while t_end is None or time.monotonic() < t_end:
+            while (t_end is None or time.monotonic() < t_end) and viewer.proc.poll() is None:
                 next_t += VIEW_PERIOD_S
                 time.sleep(max(0.0, next_t - time.monotonic()))
                 live.poll()
@@ -381,6 +393,11 @@ def run_live(fleet: str, n: int | None, base_port: int, scene: Scene, web: bool 
                     warned = True
         except KeyboardInterrupt:
             pass
+        if screenshot is not None:
+            if viewer.proc.poll() is None or not Path(screenshot).is_file():
+                raise ViewUnavailable(f"the viewer did not save {screenshot} (still running: "
+                                      f"{viewer.proc.poll() is None}); its window needs the swarm's data first")
+            say(f"view: screenshot in {screenshot}")
         return live.frames
     finally:
         if live is not None:

@@ -104,22 +104,31 @@ def write_rrd(run_dir: str | Path, out: str | Path | None = None) -> Path:
 
 
 def view_run(run_dir: str | Path, web: bool = False, grpc_port: int | None = None, web_port: int | None = None,
-             say: Any = print, wait: bool = True) -> Path:
+             say: Any = print, wait: bool = True, screenshot: Path | None = None) -> Path:
     """`gcs view RUN_DIR`: write run.rrd when missing or older than the run's truth, open it in a viewer.
 
     Web: serves it on 127.0.0.1 and, with wait, blocks until Ctrl-C (the server dies with it).
-    Native: the window is left open. Returns the .rrd path."""
+    Native: the window is left open; with screenshot, waits until the viewer saved it and quit.
+    Returns the .rrd path."""
+    from gcs.view import ViewUnavailable
     from gcs.view.live import DEFAULT_GRPC_PORT, DEFAULT_WEB_PORT, open_viewer
 
     d = Path(run_dir)
     path = d / RRD_NAME if d.is_dir() else d
     sources = [d / f for f in ("truth.npz", "truth.parts", "series.npz", "run.json")] if d.is_dir() else []
-    newest = max((p.stat().st_mtime for p in sources if p.is_file()), default=0.0)
+    newest = max((p.stat().st_mtime for p in sources if p.exists()), default=0.0)
     if d.is_dir() and (not path.is_file() or path.stat().st_mtime < newest):
         say(f"view: writing {write_rrd(d)}")
     if not path.is_file():
         raise ValueError(f"{run_dir}: neither a run directory nor an .rrd file")
-    v = open_viewer(web, grpc_port or DEFAULT_GRPC_PORT, web_port or DEFAULT_WEB_PORT, paths=(str(path),), say=say)
+    v = open_viewer(web, grpc_port or DEFAULT_GRPC_PORT, web_port or DEFAULT_WEB_PORT, paths=(str(path),), say=say,
+                    screenshot=screenshot)
+    if screenshot is not None:
+        code = v.proc.wait(timeout=300)
+        if code != 0 or not Path(screenshot).is_file():
+            raise ViewUnavailable(f"the viewer exited with code {code} without saving {screenshot}")
+        say(f"view: screenshot of {path} in {screenshot}")
+        return path
     if not v.web:
         say(f"view: {path} in the native viewer (pid {v.proc.pid}); also `rerun {path}`")
         return path
