@@ -254,14 +254,14 @@ def run_race_trials(path: Path, args: Any, out: Path, overrides: dict[str, Any],
     from fleet import trials as ft
     from gcs.analysis import racing
 
+    if args.sitl and (overrides or args.sweep):  # before anything is written: a bad command leaves no directory
+        raise ValueError("--sitl races take no --set/--dropout/--sweep (the SITL path has no generic override)")
     out.mkdir(parents=True, exist_ok=True)
 
     def tick(_done: int, _total: int, row: dict[str, Any]) -> None:
         if progress is not None:
             progress(row)
 
-    if args.sitl and (overrides or args.sweep):
-        raise ValueError("--sitl races take no --set/--dropout/--sweep (the SITL path has no generic override)")
     if args.sweep:
         ovs = racing.sweep_overrides(overrides)
         rows = ft.run_trials(path, len(ovs), args.seed, workers, ovs, tick, seeds=[args.seed] * len(ovs),

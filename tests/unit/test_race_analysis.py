@@ -84,12 +84,17 @@ def test_trial_figures_and_summary(tmp_path: Path) -> None:
     assert "5 randomised trials (seeds 0..4)" in text and "| d1 | 5 | 5 | 100.0 % | 78.0 |" in text
 
 
-def test_gcs_trials_race_argument_errors(capsys: pytest.CaptureFixture[str]) -> None:
-    assert gcs_main(["trials", "flock8", "--sweep", "--trials", "1"]) == 2
+def test_gcs_trials_race_argument_errors(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    """Each a clear error (exit 2) that writes nothing."""
+    out = tmp_path / "trials"
+    assert gcs_main(["trials", "flock8", "--sweep", "--trials", "1", "--out", str(out)]) == 2
     assert "race scenarios" in capsys.readouterr().err
-    assert gcs_main(["trials", "race_single", "--compare", "--trials", "1"]) == 2
+    assert gcs_main(["trials", "race_single", "--compare", "--trials", "1", "--out", str(out)]) == 2
     assert "--compare needs --sitl" in capsys.readouterr().err
-    assert gcs_main(["trials", "race_single", "--sitl", "--set", "world.time_limit_s=5", "--trials", "1"]) == 2
+    assert gcs_main(["trials", "race_single", "--sitl", "--set", "world.time_limit_s=5", "--trials", "1",
+                     "--out", str(out)]) == 2
+    assert "no --set" in capsys.readouterr().err
+    assert not out.exists()
 
 
 def test_gcs_trials_race_batch(tmp_path: Path) -> None:
