@@ -4,14 +4,15 @@ Drone i (sysid i+1, compid 1) listens on UDP host:base_port+i. Every address tha
 frame within `client_timeout_s` (wall clock) is a client; every outgoing frame is encoded once and
 the same bytes go to every client and every configured output. Frames for one drone are packed
 into datagrams of at most `max_datagram_bytes` (as PX4 does); 0 sends one frame per datagram.
-All times on the wire are simulation time.
+All times on the wire are simulation time. The parts with no sockets live beside it: transport.py
+(datagram packing, destinations, client expiry), stream_schedule.py (which stream is due),
+commands.py (command dispatch and retransmission dedupe), params_protocol.py, mission_protocol.py.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-import re
 import select
 import socket
 import struct
@@ -45,6 +46,7 @@ from simulator.mavlink.telemetry import (
     time_boot_ms,
 )
 from simulator.mavlink.tlog import TlogWriter
+from simulator.mavlink.transport import drop_silent_clients, expand_output, pack_datagrams, send_datagrams
 from simulator.sensors.noise import STD_DEFAULTS, STD_NAMES, SensorModel
 
 log = logging.getLogger(__name__)
@@ -81,25 +83,11 @@ UID_BASE = 0x5357524D00000000  # "SWRM" << 32, | sysid
 _SEV_CRITICAL = M.MAV_SEVERITY_CRITICAL
 _SEV_WARNING = M.MAV_SEVERITY_WARNING
 _SEV_INFO = M.MAV_SEVERITY_INFO
-_OUTPUT_RE = re.compile(r"\{\s*(?:(\d+)\s*\+\s*)?(i|sysid)\s*\}")
 MAX_DATAGRAMS_PER_POLL = 2000  # per socket per poll() call
 KEEPALIVE_CHECK_S = 0.05  # wall: how often poll() looks for drones whose keep-alive heartbeat is due
 NO_ANSWER_MS = -1  # answer_ms(): no accepted SET_ATTITUDE_TARGET yet
 _SAT = M.MAVLink_set_attitude_target_message
 _SAT_FILTER = FrameFilter((_SAT,))
-
-
-def expand_output(template: str, i: int) -> tuple[str, int]:
-    """'host:port' template for drone i -> (host, port). '{i}', '{sysid}', '{N+i}', '{N+sysid}' expand."""
-    def sub(m: re.Match[str]) -> str:
-        base = int(m.group(1) or 0)
-        return str(base + (i if m.group(2) == "i" else i + 1))
-
-    text = _OUTPUT_RE.sub(sub, str(template))
-    host, sep, port_s = text.rpartition(":")
-    if not sep or not host or not port_s.isdigit() or not 0 < int(port_s) < 65536:
-        raise ValueError(f"output {template!r} must be 'host:port' (port 1..65535, '{{15000+i}}' allowed)")
-    return host, int(port_s)
 
 
 class _Drone:
@@ -821,27 +809,7 @@ class MavlinkEndpoints:
             return
         d.out = []
         d.counters["tx_frames"] += len(out)
-        maxd = self.max_datagram_bytes
-        if maxd <= 0 or len(out) == 1:
-            chunks = out
-        else:
-            chunks = []
-            cur: list[bytes] = []
-            size = 0
-            for f in out:
-                if cur and size + len(f) > maxd:
-                    chunks.append(b"".join(cur))
-                    cur, size = [], 0
-                cur.append(f)
-                size += len(f)
-            chunks.append(b"".join(cur))
-        sock = d.sock
-        for dest in d.dests:
-            for ch in chunks:
-                try:
-                    sock.sendto(ch, dest)
-                except OSError:
-                    d.counters["tx_errors"] += 1
+        d.counters["tx_errors"] += send_datagrams(d.sock, d.dests, pack_datagrams(out, self.max_datagram_bytes))
 
     def _maintain(self, wall: float) -> None:
         """Once a second (wall): drop silent clients, flush tlogs."""
@@ -849,10 +817,7 @@ class MavlinkEndpoints:
             return
         self._last_maint_wall = wall
         for d in self._drones:
-            stale = [a for a, t in d.clients.items() if wall - t > self.client_timeout_s]
-            if stale:
-                for a in stale:
-                    del d.clients[a]
+            if drop_silent_clients(d.clients, wall, self.client_timeout_s):
                 d.rebuild_dests()
             if d.tlog is not None:
                 d.tlog.flush()

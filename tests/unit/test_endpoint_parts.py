@@ -1,11 +1,14 @@
 """The endpoint's pure parts: the stream schedule (stream_schedule.py), the command dedupe
-(commands.py), the parameter service (params_protocol.py)."""
+(commands.py), the parameter service (params_protocol.py), datagram packing (transport.py)."""
 
 from __future__ import annotations
+
+import itertools
 
 import numpy as np
 
 from simulator.mavlink.stream_schedule import StreamSchedule, next_on_grid
+from simulator.mavlink.transport import drop_silent_clients, pack_datagrams
 
 
 def test_a_stream_goes_out_on_the_sim_time_grid_whenever_its_rate_was_set() -> None:
@@ -103,3 +106,24 @@ def test_param_service_paces_the_list_checks_sets_and_always_answers() -> None:
     assert svc.set(0, COUNTER_PARAMS[0][0], f32, M.MAV_PARAM_TYPE_REAL32, 0.0) is None  # read-only counter
     assert svc.set(0, "TYPO", f32, M.MAV_PARAM_TYPE_REAL32, 0.0) is None
     assert counters["rejected_params"] == 3 and sent[-3:] == [4, 4, table.index[COUNTER_PARAMS[0][0]]]
+
+
+# ---- transport: datagram packing and client expiry (simulator/mavlink/transport.py) -------------------
+def test_pack_datagrams_keeps_order_and_the_size_limit():
+    rng = np.random.default_rng(1)
+    frames = [bytes([k % 256]) * int(n) for k, n in enumerate(rng.integers(12, 280, 200))]
+    for max_bytes in (300, 1200, 65000):
+        chunks = pack_datagrams(frames, max_bytes)
+        assert b"".join(chunks) == b"".join(frames)  # every frame once, in order
+        assert all(len(c) <= max_bytes for c in chunks)
+        # greedy: no two neighbouring datagrams would have fitted in one
+        assert all(len(a) + len(b) > max_bytes for a, b in itertools.pairwise(chunks))
+    big = [b"x" * 500, b"y" * 10]
+    assert pack_datagrams(big, 300) == big  # a frame larger than the limit goes alone, never split
+    assert pack_datagrams(frames, 0) == frames  # 0: one frame per datagram
+
+
+def test_drop_silent_clients():
+    clients = {("127.0.0.1", 1): 10.0, ("127.0.0.1", 2): 14.5}
+    assert not drop_silent_clients(clients, 15.0, 5.0)
+    assert drop_silent_clients(clients, 15.1, 5.0) and list(clients) == [("127.0.0.1", 2)]

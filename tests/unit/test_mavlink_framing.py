@@ -12,10 +12,10 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from simulator.autopilot.api import LandedState, SnapshotRows, VehicleSnapshot
 from simulator.autopilot.modes import FlightMode, encode
 from simulator.autopilot.params import ParamDef, ParamStore
-from simulator.mavlink.endpoint import expand_output
 from simulator.mavlink.framing import Encoder, FrameFilter, Parser
 from simulator.mavlink.params_protocol import COUNTER_PARAMS, ParamTable, decode_set_value
 from simulator.mavlink.telemetry import MSG_CLASS, STATE_BUILDERS, Origin, StateBatch, sensor_payloads
+from simulator.mavlink.transport import expand_output
 from simulator.sensors.noise import SensorModel
 
 
