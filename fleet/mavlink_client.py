@@ -8,18 +8,15 @@ World NED, body FRD, quaternions wxyz body->world.
 from __future__ import annotations
 
 import math
-import os
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
-
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from simulator.mavlink.framing import Encoder, FrameFilter, reset_parse_buffer  # pure MAVLink framing
 from swarm_wire.codec import sender_status
+from swarm_wire.mavlink_udp import MavlinkUdp
 
 EARTH_RADIUS_M = 6378137.0  # same flat-earth model as the simulator's GLOBAL_POSITION_INT
 MAV_COMP_ID_ONBOARD_COMPUTER = 191
@@ -98,19 +95,13 @@ class VehicleState:
                              self.landed_state == mavlink2.MAV_LANDED_STATE_ON_GROUND)
 
 
-class VehicleLink:
+class VehicleLink(MavlinkUdp):
     """One drone's MAVLink connection from its companion (sysid = drone's, compid 191)."""
 
     def __init__(self, drone_id: int, host: str = "127.0.0.1", base_port: int = 14540,
                  signing_key: bytes | None = None) -> None:
-        self.drone_id = drone_id
-        self.sysid = drone_id + 1
-        self.address = f"{host}:{base_port + drone_id}"
-        self.conn = mavutil.mavlink_connection(f"udpout:{self.address}", source_system=self.sysid,
-                                               source_component=MAV_COMP_ID_ONBOARD_COMPUTER, dialect="ardupilotmega")
-        if signing_key is not None:
-            self.conn.setup_signing(signing_key, sign_outgoing=True)
-        self.mav = self.conn.mav
+        super().__init__(drone_id, base_port, host, drone_id + 1, MAV_COMP_ID_ONBOARD_COMPUTER,
+                         mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, signing_key)
         self.encoder = Encoder(self.mav)  # shares pymavlink's sequence numbers (and signing, if set up)
         self.state = VehicleState()
         self.rx_parse_errors = 0  # corrupt or truncated datagrams (dropped)
@@ -118,13 +109,9 @@ class VehicleLink:
         self.acks: dict[int, int] = {}
         self.params: dict[str, float] = {}
         self.statustext: list[str] = []
-        self._last_hb_sent = 0.0
         self._obstacles: dict[int, tuple[float, np.ndarray]] = {}
 
     # ---- receiving -----------------------------------------------------------------------
-    def fileno(self) -> int:
-        return self.conn.port.fileno()
-
     def poll(self) -> int:
         """Drain every pending datagram; returns how many messages were handled.
 
@@ -162,11 +149,7 @@ class VehicleLink:
                     s.omega_body_radps = np.array(v[5:8])
                 else:  # FOLLOW_TARGET: timestamp, custom_state, lat, lon, alt, vel[3], acc[3], ...
                     self._follow_target(v[2], v[3], v[4], v[5:8], v[8:11], v[0])
-        now = time.monotonic()
-        if now - self._last_hb_sent >= 1.0:
-            self._last_hb_sent = now
-            self.mav.heartbeat_send(mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
-                                    mavlink2.MAV_STATE_ACTIVE)
+        self.heartbeat_if_due()
         return n
 
     def _parse_with_pymavlink(self, data: bytes) -> int:
@@ -317,14 +300,6 @@ class VehicleLink:
         raise LinkTimeout(f"drone {self.drone_id}: no PARAM_VALUE for {name} from udp {self.address} "
                           f"after {timeout_s:g} s - is `sitl run` running?")
 
-    def wait_readable(self, timeout_s: float) -> None:
-        import select
-
-        try:
-            select.select([self.fileno()], [], [], timeout_s)
-        except (OSError, ValueError):
-            time.sleep(timeout_s)
-
     def connect(self, control_rate_hz: float, timeout_s: float = 10.0) -> None:
         """Wait for the drone's heartbeat and ask for the telemetry the controllers need."""
         deadline = time.monotonic() + timeout_s
@@ -332,9 +307,7 @@ class VehicleLink:
             if time.monotonic() > deadline:
                 raise LinkTimeout(f"no heartbeat from drone {self.drone_id} on udp {self.address} after "
                                   f"{timeout_s:g} s - is `sitl run` running with enough drones on that base port?")
-            # any datagram makes the endpoint add us as a client
-            self.mav.heartbeat_send(mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
-                                    mavlink2.MAV_STATE_ACTIVE)
+            self.send_heartbeat()  # any datagram makes the endpoint add us as a client
             self.wait_readable(0.2)
             self.poll()
         for msg_id, rate in CONTROL_STREAMS.items():
@@ -343,9 +316,3 @@ class VehicleLink:
             self.set_message_interval(msg_id, QUIET_RATE_HZ)
         self.mav.command_long_send(self.sysid, 1, mavlink2.MAV_CMD_REQUEST_MESSAGE, 0,
                                    mavlink2.MAVLINK_MSG_ID_HOME_POSITION, 0, 0, 0, 0, 0, 0)
-
-    def close(self) -> None:
-        try:
-            self.conn.close()
-        except OSError:
-            pass

@@ -7,16 +7,15 @@ then once a second. `LinkSet` polls all links with one select() so waits are con
 
 from __future__ import annotations
 
-import os
 import select
 import struct
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from swarm_wire.mavlink_udp import MavlinkUdp
 
 M = mavlink2
 GCS_SYSID = 255
@@ -76,7 +75,7 @@ class DroneState:
 
 
 @dataclass
-class DroneLink:
+class DroneLink(MavlinkUdp):
     """One drone's MAVLink connection from the GCS."""
 
     drone_id: int
@@ -89,24 +88,8 @@ class DroneLink:
     handlers: list[Callable[[DroneLink, mavlink2.MAVLink_message], None]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        self.sysid = self.drone_id + 1
-        self.port = self.base_port + self.drone_id
-        self.address = f"{self.host}:{self.port}"
-        self.conn = mavutil.mavlink_connection(f"udpout:{self.address}", source_system=GCS_SYSID,
-                                               source_component=GCS_COMPID, dialect="ardupilotmega")
-        self.mav = self.conn.mav
-        self._last_hb_sent = 0.0
+        MavlinkUdp.__init__(self, self.drone_id, self.base_port, self.host, GCS_SYSID, GCS_COMPID, M.MAV_TYPE_GCS)
         self._chunks: dict[int, dict[int, str]] = {}
-
-    def fileno(self) -> int:
-        return self.conn.port.fileno()
-
-    def send_heartbeat(self) -> None:
-        try:
-            self.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE)
-        except OSError:
-            pass  # nothing listening yet (ICMP port unreachable); the wait reports it
-        self._last_hb_sent = time.monotonic()
 
     def poll(self) -> int:
         """Drain pending messages from this drone; heartbeat the endpoint once a second."""
@@ -120,8 +103,7 @@ class DroneLink:
                 break
             n += 1
             self._handle(msg)
-        if time.monotonic() - self._last_hb_sent >= 1.0:
-            self.send_heartbeat()
+        self.heartbeat_if_due()
         return n
 
     def _handle(self, msg: mavlink2.MAVLink_message) -> None:
@@ -176,12 +158,6 @@ class DroneLink:
         if severity <= M.MAV_SEVERITY_CRITICAL:
             self.alerts.append((now, int(severity), text))
             del self.alerts[:-20]
-
-    def close(self) -> None:
-        try:
-            self.conn.close()
-        except OSError:
-            pass
 
 
 class LinkSet:

@@ -1,31 +1,28 @@
-"""A tiny pymavlink test client (GCS side: sysid 255)."""
+"""The tests' GCS: the project's one pymavlink client (swarm_wire.mavlink_udp) as sysid 255, keeping the
+last message of each type, as stock pymavlink scripts do."""
 
 from __future__ import annotations
 
-import os
 import time
 
-os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 
+from swarm_wire.mavlink_udp import MavlinkUdp, mavlink2
 
-class Gcs:
+
+class Gcs(MavlinkUdp):
     def __init__(self, port: int, sysid: int) -> None:
-        self.sysid = sysid
-        self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190,
-                                               dialect="ardupilotmega")
+        super().__init__(sysid - 1, port - (sysid - 1), "127.0.0.1", 255, mavlink2.MAV_COMP_ID_MISSIONPLANNER,
+                         mavlink2.MAV_TYPE_GCS)
         self.last: dict[str, object] = {}
         self.texts: list[str] = []
         self.statustexts: list[tuple[int, str]] = []  # (severity, text)
-        self._hb_t = 0.0
 
     def pump(self, duration_s: float = 0.0):
         """Read everything that arrives for duration_s (at least one drain of what is pending)."""
         deadline = time.monotonic() + duration_s
         while True:
-            if time.monotonic() - self._hb_t > 1.0:  # like a real GCS: the endpoint forgets silent clients
-                self._hb_t = time.monotonic()
-                self.conn.mav.heartbeat_send(6, 8, 0, 0, 0)
+            self.heartbeat_if_due()  # like a real GCS: the endpoint forgets silent clients
             left = deadline - time.monotonic()
             m = self.conn.recv_match(blocking=left > 0, timeout=max(0.0, min(left, 0.05)))
             if m is not None and m.get_srcSystem() == self.sysid:
@@ -39,7 +36,7 @@ class Gcs:
     def hello(self, timeout_s: float = 15.0):
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            self.conn.mav.heartbeat_send(6, 8, 0, 0, 0)
+            self.send_heartbeat()
             self.pump(0.3)
             if "HEARTBEAT" in self.last:
                 return self.last["HEARTBEAT"]
@@ -75,6 +72,3 @@ class Gcs:
 
     def armed(self) -> bool:
         return bool(self.last["HEARTBEAT"].base_mode & 128)
-
-    def close(self) -> None:
-        self.conn.close()
