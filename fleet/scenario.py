@@ -21,7 +21,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import importlib
-import math
 import re
 import tomllib
 from collections.abc import Callable, Mapping
@@ -29,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-REQUIRED = object()
+from swarm_wire.schema import Field, ScenarioError, Schema, check_number, validate_section
 
 
 def scenario_dirs() -> list[Path]:
@@ -62,104 +61,12 @@ def find_scenario(name_or_path: str | Path) -> Path:
     raise ValueError(f"scenario {str(name_or_path)!r} not found (looked in {where})")
 
 
-class ScenarioError(ValueError):
-    """Invalid scenario; the message starts with the dotted key that is wrong."""
-
-
-@dataclass(frozen=True)
-class Field:
-    """One key of a schema. kind: "float" | "int" | "bool" | "str" | "vec3" | "floats" | "vec3_list"
-    (a list of 3-vectors, e.g. waypoints) | "vec3_lists" (a list of those, e.g. one path per drone)."""
-
-    kind: str
-    default: Any = REQUIRED
-    min: float | None = None
-    max: float | None = None
-    choices: tuple[str, ...] | None = None
-    doc: str = ""
-
-
-Schema = Mapping[str, Field]
-
-
-def _check_number(name: str, val: Any, f: Field) -> float:
-    if isinstance(val, bool) or not isinstance(val, int | float):
-        raise ScenarioError(f"{name}: expected a number, got {val!r}")
-    if not math.isfinite(val):
-        raise ScenarioError(f"{name}: must be finite, got {val!r}")
-    if (f.min is not None and val < f.min) or (f.max is not None and val > f.max):
-        raise ScenarioError(f"{name}: {val} outside [{f.min}, {f.max}]")
-    return float(val)
-
-
-def validate_section(data: Mapping[str, Any], schema: Schema, where: str) -> dict[str, Any]:
-    """Check data against schema (unknown keys, types, ranges, choices); fill defaults."""
-    if not isinstance(data, Mapping):
-        raise ScenarioError(f"{where}: expected a table, got {data!r}")
-    for key in data:
-        if key not in schema:
-            raise ScenarioError(f"{where}.{key}: unknown key; known: {', '.join(sorted(schema))}")
-    out: dict[str, Any] = {}
-    for key, f in schema.items():
-        name = f"{where}.{key}"
-        if key not in data:
-            if f.default is REQUIRED:
-                raise ScenarioError(f"{name}: required key missing")
-            out[key] = f.default
-            continue
-        val = data[key]
-        if f.kind == "float":
-            out[key] = _check_number(name, val, f)
-        elif f.kind == "int":
-            if isinstance(val, bool) or not isinstance(val, int):
-                raise ScenarioError(f"{name}: expected an integer, got {val!r}")
-            out[key] = int(_check_number(name, val, f))
-        elif f.kind == "bool":
-            if not isinstance(val, bool):
-                raise ScenarioError(f"{name}: expected true or false, got {val!r}")
-            out[key] = val
-        elif f.kind == "str":
-            if not isinstance(val, str):
-                raise ScenarioError(f"{name}: expected a string, got {val!r}")
-            if f.choices is not None and val not in f.choices:
-                raise ScenarioError(f"{name}: {val!r} not one of {', '.join(f.choices)}")
-            out[key] = val
-        elif f.kind in ("vec3", "floats"):
-            if not isinstance(val, list | tuple) or (f.kind == "vec3" and len(val) != 3):
-                want = "3 numbers" if f.kind == "vec3" else "a list of numbers"
-                raise ScenarioError(f"{name}: expected {want}, got {val!r}")
-            out[key] = [_check_number(f"{name}[{i}]", v, f) for i, v in enumerate(val)]
-        elif f.kind in ("vec3_list", "vec3_lists"):
-            out[key] = _check_vec3_lists(name, val, f) if f.kind == "vec3_lists" else _check_vec3_list(name, val, f)
-        else:  # pragma: no cover - schema bug
-            raise ScenarioError(f"{name}: schema kind {f.kind!r} unknown")
-    return out
-
-
 def controller_params(params: Mapping[str, Any], schema: Schema) -> dict[str, Any]:
     """A controller constructor's params checked like a scenario's [controller.params] (unknown key,
     type, range: ScenarioError, a ValueError) with defaults filled; a None value means "default"
     (what a resolved scenario carries for an optional key). Every shipped controller checks here, so
     a typo in `gcs mission start --set` or a mission command fails as loudly as one in a file."""
     return validate_section({k: v for k, v in params.items() if v is not None}, schema, "controller.params")
-
-
-def _check_vec3_list(name: str, val: Any, f: Field) -> list[list[float]]:
-    """A non-empty list of [x, y, z] numbers (ranges as f's)."""
-    if not isinstance(val, list | tuple) or not val:
-        raise ScenarioError(f"{name}: expected a non-empty list of [x, y, z], got {val!r}")
-    out = []
-    for i, v in enumerate(val):
-        if not isinstance(v, list | tuple) or len(v) != 3:
-            raise ScenarioError(f"{name}[{i}]: expected 3 numbers [x, y, z], got {v!r}")
-        out.append([_check_number(f"{name}[{i}][{j}]", c, f) for j, c in enumerate(v)])
-    return out
-
-
-def _check_vec3_lists(name: str, val: Any, f: Field) -> list[list[list[float]]]:
-    if not isinstance(val, list | tuple) or not val:
-        raise ScenarioError(f"{name}: expected a non-empty list of lists of [x, y, z], got {val!r}")
-    return [_check_vec3_list(f"{name}[{i}]", v, f) for i, v in enumerate(val)]
 
 
 # ---- registries ------------------------------------------------------------------------------
@@ -173,21 +80,15 @@ def register_controller_schema(name: str, schema: Schema) -> None:
 
 
 def _validate_leader_world(cfg: Mapping[str, Any]) -> dict[str, Any]:
-    from simulator.worlds.leader import LeaderConfigError, validate_leader_config
+    from simulator.worlds.leader import validate_leader_config
 
-    try:
-        return validate_leader_config(cfg, where="world")
-    except LeaderConfigError as e:
-        raise ScenarioError(str(e)) from None
+    return validate_leader_config(cfg, where="world")  # LeaderConfigError is a ScenarioError
 
 
 def _validate_rings_world(cfg: Mapping[str, Any]) -> dict[str, Any]:
-    from simulator.worlds.rings import RingConfigError, resolve_ring_config
+    from simulator.worlds.rings import resolve_ring_config
 
-    try:
-        return resolve_ring_config(cfg, where="world")
-    except RingConfigError as e:
-        raise ScenarioError(str(e)) from None
+    return resolve_ring_config(cfg, where="world")  # RingConfigError is a ScenarioError
 
 
 def _validate_grid_world(cfg: Mapping[str, Any]) -> dict[str, Any]:
@@ -311,7 +212,7 @@ def _validate_autopilot(data: Mapping[str, Any]) -> dict[str, float]:
         if not _PARAM_NAME.match(name):
             raise ScenarioError(f"{where}: parameter names are 1..16 chars of A-Z, 0-9, _ (upper case)")
         lo, hi, is_int = known.get(name, (None, None, False))
-        v = _check_number(where, val, Field("float", min=lo, max=hi))
+        v = check_number(where, val, Field("float", min=lo, max=hi))
         if is_int and v != round(v):
             raise ScenarioError(f"{where}: integer parameter, got {val!r}")
         out[name] = v

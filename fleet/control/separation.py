@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from fleet.controllers.base import Neighbour
-from fleet.scenario import Field
+from swarm_wire.schema import Field
 
 _EPS_M = 1e-6
 

@@ -41,7 +41,8 @@ from scipy.optimize import linear_sum_assignment
 from fleet.control.separation import SeparationParams, separation_fields, separation_for
 from fleet.controllers.base import Controller, Neighbour, Observation, Setpoint, VehicleInfo, register
 from fleet.controllers.hover import pd_setpoint
-from fleet.scenario import Field, controller_params, register_controller_schema
+from fleet.scenario import controller_params, register_controller_schema
+from swarm_wire.schema import Field
 
 SCENARIO_SCHEMA = {
     "radius_m": Field("float", 4.0, 0.5, 500.0, doc="ring radius / grid and line spacing of the slots (m)"),

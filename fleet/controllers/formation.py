@@ -1,7 +1,7 @@
 """Consensus formation controller with a Q-learning + B-spline virtual leader (paper 002).
 
-Scenario files: the schema is registered with fleet.scenario at import (`scenario_fields`: the tuples
-below as Field objects, nested tables as flat world_*/planner_*/spline_* keys; see docs/formation.md).
+Scenario files: the schema is registered with fleet.scenario at import (`scenario_fields`: the
+SCENARIO_SCHEMA Fields, nested tables as flat world_*/planner_*/spline_* keys; see docs/formation.md).
 
 Law (NED, per follower i, the paper's U^P_i):
     U_i = -sum_j a_ij [g1 (P~_i - P~_j) + g2 (V~_i - V~_j)] - a_i0 (g1 P~_i + g2 V~_i) + F_i  (+ a_0 if
@@ -33,7 +33,7 @@ import copy
 import json
 import math
 from collections.abc import Generator, Mapping
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 
@@ -43,49 +43,51 @@ from fleet.controllers.base import Controller, Neighbour, Observation, Setpoint,
 from fleet.planners.bspline import FitReport, LeaderTrajectory, SplineConfig, fit_trajectory
 from fleet.planners.qlearning import QLearningConfig, QLearningPlanner, TrainResult
 from simulator.worlds.grid import DEFAULT_OFFSETS, GridWorld
+from swarm_wire.schema import Field, ScenarioError, validate_section
 
 BLOCK_SIZE = 18
 
-# key -> (type, (min, max) or None, default, doc). Nested tables "world", "planner", "spline" are
+# The controller's params (swarm_wire.schema Fields). Nested tables "world", "planner", "spline" are
 # validated by GridWorld, QLearningConfig.from_dict and SplineConfig.from_dict respectively.
-SCENARIO_SCHEMA: dict[str, tuple[str, tuple[float, float] | None, Any, str]] = {
-    "offsets_ned_m": ("list[list[float]]", (-100.0, 100.0), DEFAULT_OFFSETS, "formation slot of drone i (NED m)"),
-    "gamma1": ("float|list[float]", (0.0, 100.0), 1.0, "position consensus gain gamma_1i (1/s^2)"),
-    "gamma2": ("float|list[float]", (0.0, 100.0), 2.0, "velocity consensus gain gamma_2i (1/s)"),
-    "a_i0": ("float|list[float]", (0.0, 10.0), 1.0, "leader pinning gain a_i0 per drone"),
-    "stale_s": ("float", (0.01, 60.0), 1.0, "neighbour messages older than this are ignored (s)"),
-    "kappa_obs": ("float", (0.0, 1000.0), 4.0, "obstacle repulsion coefficient kappa_c (m^2/s^2 * m)"),
-    "R_s_obs_m": ("float", (0.0, 50.0), 1.0, "obstacle safety distance R_s (m)"),
-    "R_p_obs_m": ("float", (0.1, 100.0), 5.0, "obstacle repulsion range R_p (m)"),
-    "kappa_drone": ("float", (0.0, 1000.0), 1.0, "inter-drone repulsion coefficient"),
-    "R_s_drone_m": ("float", (0.0, 50.0), 0.6, "inter-drone safety distance (m)"),
-    "R_p_drone_m": ("float", (0.1, 100.0), 2.5, "inter-drone repulsion range (m)"),
-    "repulsion_form": ("str", None, "continuous", "'continuous' (zero at R_p) or 'paper' (1/R_p term)"),
-    "repulsion_max_mps2": ("float", (0.0, 100.0), 10.0, "cap on |F_i| (also used inside R_s) (m/s^2)"),
-    "accel_max_mps2": ("float", (0.1, 100.0), 8.0, "cap on |U_i| (m/s^2)"),
-    "leader_accel_ff": ("bool", None, False, "add the leader acceleration (not in the paper)"),
-    "t_start_s": ("float", (0.0, 3600.0), 5.0, "sim time at which the leader leaves the start (s)"),
-    "mission_delay_s": ("float", (-1.0, 3600.0), -1.0, "if >= 0: on mission start the leader departs this long "
-                        "after it (overrides t_start_s); -1: depart at t_start_s"),
-    "yaw_rad": ("float", (-math.pi, math.pi), 0.0, "yaw setpoint (rad)"),
-    "max_tilt_deg": ("float", (1.0, 80.0), 35.0, "tilt limit of the accel -> attitude conversion (deg)"),
-    "planner_id": ("int", (0, 10000), 0, "the drone that replans on newly sensed obstacles"),
-    "replan": ("bool", None, True, "enable replanning on the planner drone"),
-    "replan_inflate_m": ("float", (0.0, 20.0), 7.0, "cells within this of a sensed point become blocked (m)"),
-    "replan_min_interval_s": ("float", (0.0, 600.0), 3.0, "newly sensed cells are batched for this long (s)"),
-    "explained_tol_m": ("float", (0.0, 10.0), 0.5, "sensed points this close to a prior-map obstacle are ignored"),
-    "replan_iters_per_s": ("float", (0.0, 1e7), 3000.0,
-                           "Q-learning iterations per second of sim time while replanning (0: all in one call)"),
-    "replan_hold_tau_s": ("float", (0.1, 60.0), 1.0, "the leader reference slows with this time constant while "
-                          "a replan is in progress (s)"),
+F = Field
+SCENARIO_SCHEMA: dict[str, Field] = {
+    "offsets_ned_m": F("vec3_list", DEFAULT_OFFSETS, -100.0, 100.0, doc="formation slot of drone i (NED m)"),
+    "gamma1": F("float_or_floats", 1.0, 0.0, 100.0, doc="position consensus gain gamma_1i (1/s^2)"),
+    "gamma2": F("float_or_floats", 2.0, 0.0, 100.0, doc="velocity consensus gain gamma_2i (1/s)"),
+    "a_i0": F("float_or_floats", 1.0, 0.0, 10.0, doc="leader pinning gain a_i0 per drone"),
+    "stale_s": F("float", 1.0, 0.01, 60.0, doc="neighbour messages older than this are ignored (s)"),
+    "kappa_obs": F("float", 4.0, 0.0, 1000.0, doc="obstacle repulsion coefficient kappa_c (m^2/s^2 * m)"),
+    "R_s_obs_m": F("float", 1.0, 0.0, 50.0, doc="obstacle safety distance R_s (m)"),
+    "R_p_obs_m": F("float", 5.0, 0.1, 100.0, doc="obstacle repulsion range R_p (m)"),
+    "kappa_drone": F("float", 1.0, 0.0, 1000.0, doc="inter-drone repulsion coefficient"),
+    "R_s_drone_m": F("float", 0.6, 0.0, 50.0, doc="inter-drone safety distance (m)"),
+    "R_p_drone_m": F("float", 2.5, 0.1, 100.0, doc="inter-drone repulsion range (m)"),
+    "repulsion_form": F("str", "continuous", choices=("continuous", "paper"),
+                        doc="'continuous' (zero at R_p) or 'paper' (1/R_p term)"),
+    "repulsion_max_mps2": F("float", 10.0, 0.0, 100.0, doc="cap on |F_i| (also used inside R_s) (m/s^2)"),
+    "accel_max_mps2": F("float", 8.0, 0.1, 100.0, doc="cap on |U_i| (m/s^2)"),
+    "leader_accel_ff": F("bool", False, doc="add the leader acceleration (not in the paper)"),
+    "t_start_s": F("float", 5.0, 0.0, 3600.0, doc="sim time at which the leader leaves the start (s)"),
+    "mission_delay_s": F("float", -1.0, -1.0, 3600.0, doc="if >= 0: on mission start the leader departs this long "
+                         "after it (overrides t_start_s); -1: depart at t_start_s"),
+    "yaw_rad": F("float", 0.0, -math.pi, math.pi, doc="yaw setpoint (rad)"),
+    "max_tilt_deg": F("float", 35.0, 1.0, 80.0, doc="tilt limit of the accel -> attitude conversion (deg)"),
+    "planner_id": F("int", 0, 0, 10000, doc="the drone that replans on newly sensed obstacles"),
+    "replan": F("bool", True, doc="enable replanning on the planner drone"),
+    "replan_inflate_m": F("float", 7.0, 0.0, 20.0, doc="cells within this of a sensed point become blocked (m)"),
+    "replan_min_interval_s": F("float", 3.0, 0.0, 600.0, doc="newly sensed cells are batched for this long (s)"),
+    "explained_tol_m": F("float", 0.5, 0.0, 10.0, doc="sensed points this close to a prior-map obstacle are ignored"),
+    "replan_iters_per_s": F("float", 3000.0, 0.0, 1e7,
+                            doc="Q-learning iterations per second of sim time while replanning (0: all in one call)"),
+    "replan_hold_tau_s": F("float", 1.0, 0.1, 60.0, doc="the leader reference slows with this time constant while "
+                           "a replan is in progress (s)"),
     # the shared short-range separation layer (fleet/control/separation.py), off by default: the
     # paper's inter-drone repulsion (kappa_drone, R_s/R_p_drone_m) is the law's own
-    "separation": ("bool", None, False, "short-range separation layer (fleet/control/separation.py)"),
-    **{k: ("float", cast("tuple[float, float]", (f.min, f.max)), f.default, f.doc)  # (its numbers all have bounds)
-       for k, f in separation_fields(False).items() if k != "separation"},
-    "world": ("table", None, {}, "grid world config (GridWorld keys; its `map` is the prior map)"),
-    "planner": ("table", None, {}, "Q-learning parameters (QLearningConfig fields)"),
-    "spline": ("table", None, {}, "B-spline/timing parameters (SplineConfig fields)"),
+    "separation": F("bool", False, doc="short-range separation layer (fleet/control/separation.py)"),
+    **{k: f for k, f in separation_fields(False).items() if k != "separation"},
+    "world": F("table", {}, doc="grid world config (GridWorld keys; its `map` is the prior map)"),
+    "planner": F("table", {}, doc="Q-learning parameters (QLearningConfig fields)"),
+    "spline": F("table", {}, doc="B-spline/timing parameters (SplineConfig fields)"),
 }
 
 
@@ -138,37 +140,33 @@ def _unflatten(params: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
-def scenario_fields() -> dict[str, Any]:
-    """SCENARIO_SCHEMA (tuples) -> fleet.scenario Field objects, plus the flat nested-table keys.
-
-    Flat keys default to None (absent: the table's own default). offsets_ned_m is a flat list of
-    3 numbers per slot; gamma1/gamma2/a_i0 are scalars in a scenario file (per-drone lists only in
-    a params dict).
+def scenario_fields() -> dict[str, Field]:
+    """The Fields a scenario file's [controller.params] takes: SCENARIO_SCHEMA without the nested
+    tables, which come as flat world_*/planner_*/spline_* keys (default None: the table's own
+    default). offsets_ned_m is a flat list of 3 numbers per slot; gamma1/gamma2/a_i0 are scalars
+    in a scenario file (per-drone lists only in a params dict).
     """
     from dataclasses import MISSING
     from dataclasses import fields as dc_fields
 
-    from fleet.scenario import Field
-
-    kinds = {"float": "float", "int": "int", "bool": "bool", "str": "str", "float|list[float]": "float",
-             "list[list[float]]": "floats"}
-    out: dict[str, Any] = {}
-    for key, (typ, rng, default, doc) in SCENARIO_SCHEMA.items():
-        if typ == "table":
+    out: dict[str, Field] = {}
+    for key, f in SCENARIO_SCHEMA.items():
+        if f.kind == "table":
             continue
-        lo, hi = rng if rng else (None, None)
-        choices = ("continuous", "paper") if typ == "str" else None
-        dflt = [float(x) for row in default for x in row] if typ == "list[list[float]]" else default
-        out[key] = Field(kinds[typ], dflt, lo, hi, choices, doc)
+        if f.kind == "vec3_list":
+            f = Field("floats", [float(x) for row in f.default for x in row], f.min, f.max, doc=f.doc)
+        elif f.kind == "float_or_floats":
+            f = Field("float", f.default, f.min, f.max, doc=f.doc)
+        out[key] = f
     for key, (kind, doc) in WORLD_FLAT.items():
         out[f"world_{key}"] = Field(kind, None, doc=f"prior map: {doc}")
     for prefix, cls in (("planner", QLearningConfig), ("spline", SplineConfig)):
-        for f in dc_fields(cls):
-            t = f.type if isinstance(f.type, str) else f.type.__name__
+        for dc in dc_fields(cls):
+            t = dc.type if isinstance(dc.type, str) else dc.type.__name__
             kind = {"float": "float", "int": "int", "str": "str"}[t]
-            dv = None if f.default is MISSING else f.default
-            choices = ("heuristic", "zero") if f.name == "init" else None
-            out[f"{prefix}_{f.name}"] = Field(kind, None, choices=choices, doc=f"{prefix}.{f.name} (default {dv})")
+            dv = None if dc.default is MISSING else dc.default
+            choices = ("heuristic", "zero") if dc.name == "init" else None
+            out[f"{prefix}_{dc.name}"] = Field(kind, None, choices=choices, doc=f"{prefix}.{dc.name} (default {dv})")
     return out
 
 
@@ -180,44 +178,21 @@ def _register_schema() -> None:
     register_controller_schema("formation", scenario_fields())
 
 
+class FormationParamError(ScenarioError):
+    """Bad formation parameter; the message names the key."""
+
+
 def validate_params(params: Mapping[str, Any]) -> dict[str, Any]:
-    """Defaults filled in; raises ValueError naming the bad key. Accepts nested tables or flat keys."""
-    params = _unflatten(params)
-    bad = sorted(set(params) - set(SCENARIO_SCHEMA))
-    if bad:
-        raise ValueError(f"formation: unknown key(s) {bad}; allowed: {sorted(SCENARIO_SCHEMA)}")
-    out: dict[str, Any] = {}
-    for key, (typ, rng, default, _doc) in SCENARIO_SCHEMA.items():
-        v = params.get(key, default)
-        if typ == "bool":
-            if not isinstance(v, bool):
-                raise ValueError(f"formation: '{key}' must be true/false, got {v!r}")
-        elif typ == "str":
-            if v not in ("continuous", "paper"):
-                raise ValueError(f"formation: '{key}' must be 'continuous' or 'paper', got {v!r}")
-        elif typ == "table":
-            if not isinstance(v, Mapping):
-                raise ValueError(f"formation: '{key}' must be a table")
-            v = dict(v)
-        else:
-            try:
-                a = np.asarray(v, dtype=float)
-            except (TypeError, ValueError):
-                raise ValueError(f"formation: '{key}' must be numeric ({typ}), got {v!r}") from None
-            if typ == "list[list[float]]" and (a.ndim != 2 or a.shape[1] != 3):
-                raise ValueError(f"formation: '{key}' must be a list of [n, e, d], got {v!r}")
-            if typ in ("float", "int") and a.ndim != 0:
-                raise ValueError(f"formation: '{key}' must be a number, got {v!r}")
-            if typ == "float|list[float]" and a.ndim > 1:
-                raise ValueError(f"formation: '{key}' must be a number or a list, got {v!r}")
-            if not np.all(np.isfinite(a)) or (rng and (np.any(a < rng[0]) or np.any(a > rng[1]))):
-                raise ValueError(f"formation: '{key}' must be finite and in {list(rng or [])}, got {v!r}")
-            if typ == "int" and float(a) != round(float(a)):
-                raise ValueError(f"formation: '{key}' must be an integer, got {v!r}")
-            v = int(a) if typ == "int" else (float(a) if a.ndim == 0 else a)
-        out[key] = v
+    """Defaults filled in; raises FormationParamError (a ValueError) naming the bad key. Accepts nested
+    tables or flat keys. Slots and per-drone gains come back as arrays (offsets_ned_m (k, 3))."""
+    out = validate_section(_unflatten(params), SCENARIO_SCHEMA, "controller.params", FormationParamError)
+    out["offsets_ned_m"] = np.asarray(out["offsets_ned_m"], dtype=float)
+    for key in ("gamma1", "gamma2", "a_i0"):
+        if isinstance(out[key], list):
+            out[key] = np.asarray(out[key], dtype=float)
     if out["R_p_obs_m"] <= out["R_s_obs_m"] or out["R_p_drone_m"] <= out["R_s_drone_m"]:
-        raise ValueError("formation: R_p must exceed R_s ('R_p_obs_m' > 'R_s_obs_m', 'R_p_drone_m' > 'R_s_drone_m')")
+        raise FormationParamError("controller.params.R_p_obs_m: R_p must exceed R_s ('R_p_obs_m' > 'R_s_obs_m', "
+                                  "'R_p_drone_m' > 'R_s_drone_m')")
     QLearningConfig.from_dict(out["planner"])
     SplineConfig.from_dict(out["spline"])
     return out

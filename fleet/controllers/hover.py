@@ -32,7 +32,8 @@ from fleet.controllers.base import (
     VehicleInfo,
     register,
 )
-from fleet.scenario import Field, controller_params, register_controller_schema
+from fleet.scenario import controller_params, register_controller_schema
+from swarm_wire.schema import Field
 
 SCENARIO_SCHEMA = {
     "kp": Field("float", 1.5, 0.0, 50.0, doc="position gain (1/s^2)"),

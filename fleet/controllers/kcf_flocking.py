@@ -40,7 +40,8 @@ from fleet.controllers.base import (
 )
 from fleet.controllers.flocking import FlockingParams, flocking_accel_batch, flocking_accel_one
 from fleet.estimators.kcf import KalmanConsensusFilter, pack_rows_many, step_arrays_batch
-from fleet.scenario import Field, controller_params, register_controller_schema
+from fleet.scenario import controller_params, register_controller_schema
+from swarm_wire.schema import Field
 
 KCF_SCHEMA: dict[str, Field] = {
     "k1": Field("float", 7.5, 0.0, 1e3, doc="alignment gain"),

@@ -64,57 +64,59 @@ from fleet.controllers.lqr_model import (
     output_matrix_pose,
 )
 from simulator.physics import quaternion as quat
+from swarm_wire.schema import Field, ScenarioError, validate_section
 
-# key -> (kind, min, max, default); kind in {"float", "vec3", "str"}. The scenario loader
-# (fleet/scenario.py) validates a [controller] section against this; validate_params does the same.
-SCENARIO_SCHEMA: dict[str, tuple[str, float | None, float | None, Any]] = {
-    "name": ("str", None, None, ""),  # call sign for logs (Qwak, Wark, Kupo)
+# The scenario loader (fleet/scenario.py) validates a [controller] section against this;
+# validate_params does the same (swarm_wire.schema.validate_section).
+F = Field
+SCENARIO_SCHEMA: dict[str, Field] = {
+    "name": F("str", ""),  # call sign for logs (Qwak, Wark, Kupo)
     # LQR weights: Qc = diag(q_pos I3, eta I3, zeta I3, q_rate I3), Rc = diag(rho, r_torque I3)
-    "eta": ("float", 1e-6, 1e6, 0.1),  # velocity weight (paper: 0.1)
-    "zeta": ("float", 1e-6, 1e6, 0.1),  # attitude weight (paper: 0.1)
-    "rho": ("float", 1e-6, 1e6, 1.0),  # thrust weight (1/N^2) (paper: 1)
-    "q_pos": ("float", 1e-6, 1e6, 1.0),  # position weight (paper: 1)
-    "q_rate": ("float", 1e-6, 1e6, 1.0),  # angular-velocity weight (paper: 1)
-    "r_torque": ("float", 1e-6, 1e6, 100.0),  # torque weight (1/(N m)^2) (paper: 100)
+    "eta": F("float", 0.1, 1e-6, 1e6),  # velocity weight (paper: 0.1)
+    "zeta": F("float", 0.1, 1e-6, 1e6),  # attitude weight (paper: 0.1)
+    "rho": F("float", 1.0, 1e-6, 1e6),  # thrust weight (1/N^2) (paper: 1)
+    "q_pos": F("float", 1.0, 1e-6, 1e6),  # position weight (paper: 1)
+    "q_rate": F("float", 1.0, 1e-6, 1e6),  # angular-velocity weight (paper: 1)
+    "r_torque": F("float", 100.0, 1e-6, 1e6),  # torque weight (1/(N m)^2) (paper: 100)
     # observer: Qo = qo I12, Ro = ro I6 (paper: identities)
-    "qo": ("float", 1e-9, 1e9, 1.0),
-    "ro": ("float", 1e-9, 1e9, 1.0),
-    "control_dt_s": ("float", 1e-4, 0.5, 0.02),  # nominal control period (s), also the LQR design rate
+    "qo": F("float", 1.0, 1e-9, 1e9),
+    "ro": F("float", 1.0, 1e-9, 1e9),
+    "control_dt_s": F("float", 0.02, 1e-4, 0.5),  # nominal control period (s), also the LQR design rate
     # "discrete": DARE on the ZOH model at control_dt_s with Qc dt, Rc dt (default);
     # "continuous": CARE gain used as is (the paper's; unstable sampled at 50 Hz for r_torque < ~70)
-    "lqr_design": ("str", None, None, "discrete"),
+    "lqr_design": F("str", "discrete", choices=("discrete", "continuous")),
     # ring reference
-    "speed_mps": ("float", 0.0, 30.0, 1.0),  # velocity reference along the ring normal (m/s)
-    "lookahead_m": ("float", 0.0, 50.0, 2.0),  # carrot distance ahead of the axial projection (m)
-    "past_m": ("float", 0.0, 50.0, 3.0),  # carrot never goes further than this past the ring (m)
-    "upstream_m": ("float", 0.0, 50.0, 3.0),  # align-mode point upstream of the ring (m)
-    "capture_frac": ("float", 0.0, 1.0, 0.5),  # funnel radius at the ring plane, fraction of R
-    "funnel_slope": ("float", 0.0, 10.0, 0.5),  # funnel widening per metre upstream (m/m)
+    "speed_mps": F("float", 1.0, 0.0, 30.0),  # velocity reference along the ring normal (m/s)
+    "lookahead_m": F("float", 2.0, 0.0, 50.0),  # carrot distance ahead of the axial projection (m)
+    "past_m": F("float", 3.0, 0.0, 50.0),  # carrot never goes further than this past the ring (m)
+    "upstream_m": F("float", 3.0, 0.0, 50.0),  # align-mode point upstream of the ring (m)
+    "capture_frac": F("float", 0.5, 0.0, 1.0),  # funnel radius at the ring plane, fraction of R
+    "funnel_slope": F("float", 0.5, 0.0, 10.0),  # funnel widening per metre upstream (m/m)
     # repulsion (eq. 17-18): shift = kappa sum (p_i - p_j)/|p_i - p_j|^3 * rep_dt_s, capped
-    "kappa": ("float", 0.0, 1e6, 100.0),  # m^3/s
-    "rep_dt_s": ("float", 0.0, 10.0, 0.02),  # Delta t in eq. 18 (paper: the control step) (s)
-    "rep_range_m": ("float", 0.0, 1e4, 8.0),  # neighbours farther than this are ignored (m)
-    "rep_max_shift_m": ("float", 0.0, 100.0, 2.0),  # cap on the reference shift (m)
-    "max_extrapolation_s": ("float", 0.0, 10.0, 1.0),  # cap on neighbour prediction horizon (s)
+    "kappa": F("float", 100.0, 0.0, 1e6),  # m^3/s
+    "rep_dt_s": F("float", 0.02, 0.0, 10.0),  # Delta t in eq. 18 (paper: the control step) (s)
+    "rep_range_m": F("float", 8.0, 0.0, 1e4),  # neighbours farther than this are ignored (m)
+    "rep_max_shift_m": F("float", 2.0, 0.0, 100.0),  # cap on the reference shift (m)
+    "max_extrapolation_s": F("float", 1.0, 0.0, 10.0),  # cap on neighbour prediction horizon (s)
     # setpoint mapping and limits
-    "attitude_lead_s": ("float", 0.0, 1.0, 0.02),  # predict the attitude this far ahead (s)
-    "tilt_max_deg": ("float", 1.0, 80.0, 35.0),
-    "rate_max_rp_radps": ("float", 0.1, 20.0, 4.0),  # = autopilot RATE_MAX_RP
-    "rate_max_y_radps": ("float", 0.1, 20.0, 2.0),  # = autopilot RATE_MAX_Y
-    "thrust_min_01": ("float", 0.0, 1.0, 0.05),
-    "thrust_max_01": ("float", 0.0, 1.0, 0.95),
-    "inertia_diag_kgm2": ("vec3", 1e-6, 10.0, [6.23e-3, 6.23e-3, 1.12e-3]),
+    "attitude_lead_s": F("float", 0.02, 0.0, 1.0),  # predict the attitude this far ahead (s)
+    "tilt_max_deg": F("float", 35.0, 1.0, 80.0),
+    "rate_max_rp_radps": F("float", 4.0, 0.1, 20.0),  # = autopilot RATE_MAX_RP
+    "rate_max_y_radps": F("float", 2.0, 0.1, 20.0),  # = autopilot RATE_MAX_Y
+    "thrust_min_01": F("float", 0.05, 0.0, 1.0),
+    "thrust_max_01": F("float", 0.95, 0.0, 1.0),
+    "inertia_diag_kgm2": F("vec3", [6.23e-3, 6.23e-3, 1.12e-3], 1e-6, 10.0),
     # per-drone configurations: comma-separated PRESETS names, drone i takes entry i mod len
     # ("qwak,wark,kupo" = the paper's 3-drone race); a preset's keys override the other params
-    "drone_presets": ("str", None, None, ""),
+    "drone_presets": F("str", ""),
     # multi-drone only: a drone out of the race holds finish_spread_m * (i // 2 + 1) to the left
     # (even i) or right (odd i) of its last carrot, clear of the course's finish line (m)
-    "finish_spread_m": ("float", 0.0, 50.0, 3.0),
+    "finish_spread_m": F("float", 3.0, 0.0, 50.0),
     # the shared short-range separation layer (fleet/control/separation.py), off by default (the
     # paper's repulsion above is the race's own); its acceleration a enters as a position-reference
     # shift a * 1 s^2, capped at separation_radius_m
-    "separation": ("bool", None, None, False),
-    **{k: ("float", f.min, f.max, f.default) for k, f in separation_fields(False).items() if k != "separation"},
+    "separation": F("bool", False),
+    **{k: f for k, f in separation_fields(False).items() if k != "separation"},
 }
 
 # The paper's three racers (Table 1). It gives numbers only for Qwak (the finalized weights);
@@ -129,43 +131,13 @@ SEPARATION_SHIFT_S2 = 1.0  # separation acceleration (m/s^2) -> position-referen
 BLOCK_SIZE = 7  # [p_hat (3) NED m, v_hat (3) NED m/s, next ring index (-1 if none)]
 
 
-class LqrParamError(ValueError):
+class LqrParamError(ScenarioError):
     """Bad lqr_race parameter; the message names the key."""
 
 
 def validate_params(params: Mapping[str, Any], where: str = "controller") -> dict[str, Any]:
     """Check keys, types and ranges against SCENARIO_SCHEMA; return params with defaults filled in."""
-    out: dict[str, Any] = {}
-    for key in params:
-        if key not in SCENARIO_SCHEMA:
-            raise LqrParamError(f"{where}.{key}: unknown lqr_race key; known: {', '.join(sorted(SCENARIO_SCHEMA))}")
-    for key, (kind, lo, hi, default) in SCENARIO_SCHEMA.items():
-        val = params.get(key, default)
-        name = f"{where}.{key}"
-        if kind == "str":
-            if not isinstance(val, str):
-                raise LqrParamError(f"{name}: expected a string, got {val!r}")
-        elif kind == "bool":
-            if not isinstance(val, bool | np.bool_):
-                raise LqrParamError(f"{name}: expected true or false, got {val!r}")
-            val = bool(val)
-        elif kind == "float":
-            if isinstance(val, bool) or not isinstance(val, int | float) or not math.isfinite(val):
-                raise LqrParamError(f"{name}: expected a finite number, got {val!r}")
-            if (lo is not None and val < lo) or (hi is not None and val > hi):
-                raise LqrParamError(f"{name}: {val} outside [{lo}, {hi}]")
-            val = float(val)
-        elif kind == "vec3":
-            ok = isinstance(val, list | tuple | np.ndarray) and len(val) == 3
-            ok = ok and all(not isinstance(v, bool) and isinstance(v, int | float | np.floating) for v in val)
-            if not ok or not all(math.isfinite(v) for v in val):
-                raise LqrParamError(f"{name}: expected 3 finite numbers, got {val!r}")
-            if any((lo is not None and v < lo) or (hi is not None and v > hi) for v in val):
-                raise LqrParamError(f"{name}: {list(val)} outside [{lo}, {hi}]")
-            val = [float(v) for v in val]
-        out[key] = val
-    if out["lqr_design"] not in ("discrete", "continuous"):
-        raise LqrParamError(f"{where}.lqr_design: {out['lqr_design']!r} not one of ('discrete', 'continuous')")
+    out = validate_section(params, SCENARIO_SCHEMA, where, LqrParamError)
     if out["thrust_min_01"] >= out["thrust_max_01"]:
         raise LqrParamError(f"{where}.thrust_min_01: must be below thrust_max_01")
     for name in preset_list(out["drone_presets"]):
@@ -186,22 +158,6 @@ def params_for_drone(params: Mapping[str, Any], drone_id: int) -> dict[str, Any]
     if not names:
         return p
     return validate_params({**p, **PRESETS[names[drone_id % len(names)]]})
-
-
-def scenario_fields() -> dict[str, Any]:
-    """SCENARIO_SCHEMA as fleet.scenario Fields (defaults filled by the loader)."""
-    from fleet.scenario import Field
-
-    out: dict[str, Any] = {}
-    for key, (kind, lo, hi, default) in SCENARIO_SCHEMA.items():
-        if kind == "str":
-            choices = ("discrete", "continuous") if key == "lqr_design" else None
-            out[key] = Field("str", default, choices=choices)
-        elif kind == "bool":
-            out[key] = Field("bool", default)
-        else:
-            out[key] = Field(kind, list(default) if isinstance(default, list) else default, lo, hi)
-    return out
 
 
 # ---------------------------------------------------------------- design
@@ -562,7 +518,7 @@ def _rotmat_from_quat(q: np.ndarray) -> np.ndarray:
 def _register_schema() -> None:
     from fleet.scenario import register_controller_schema
 
-    register_controller_schema(LqrRaceController.name, scenario_fields())
+    register_controller_schema(LqrRaceController.name, SCENARIO_SCHEMA)
 
 
 _register_schema()

@@ -24,7 +24,8 @@ from typing import Any
 import numpy as np
 
 from fleet.controllers.base import Controller, Neighbour, Observation, TrajectorySetpoint, VehicleInfo, register
-from fleet.scenario import Field, controller_params, register_controller_schema
+from fleet.scenario import controller_params, register_controller_schema
+from swarm_wire.schema import Field
 
 SCENARIO_SCHEMA = {
     "waypoints_ned_m": Field("vec3_list", None, -10000.0, 10000.0,

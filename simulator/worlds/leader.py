@@ -38,6 +38,7 @@ import numpy as np
 from scipy.linalg import expm
 
 from simulator.worlds.base import Spawn, World
+from swarm_wire.schema import Field, ScenarioError, validate_section
 
 I3 = np.eye(3)
 Z3 = np.zeros((3, 3))
@@ -48,75 +49,35 @@ PATHS = ("paper_helix", "hover")
 NOISE_BLOCK = 512  # deviation draws (rows of 9) fetched from the generator at once
 NOISE_MODES = ("tracked", "open", "none")
 
-# key -> (kind, min, max, default); kind in {"float", "int", "vec3", "str"}
-CONFIG_SCHEMA: dict[str, tuple[str, float | None, float | None, Any]] = {
-    "kind": ("str", None, None, "leader"),
-    "path": ("str", None, None, "paper_helix"),
-    "t0_s": ("float", 0.0, None, 0.0),
-    "path_tau0_s": ("float", None, None, 0.0),
-    "offset_ned_m": ("vec3", None, None, [0.0, 0.0, 0.0]),
-    "noise_mode": ("str", None, None, "tracked"),
-    "q_psd": ("float", 0.0, 1e4, 1.0),
-    "dev_bw_radps": ("float", 1e-3, 100.0, 1.0),
-    "R_max_m": ("float", 0.0, None, 60.0),
-    "r_q": ("float", 0.0, 1e6, 0.5),
-    "r_p": ("float", 0.0, 1e6, 0.5),
-    "r_u": ("float", 0.0, 1e6, 0.5),
-    "spawn_half_extent_m": ("vec3", 0.0, 1e4, [40.0, 40.0, 40.0]),
-    "spawn_offset_ned_m": ("vec3", None, None, [0.0, 0.0, 0.0]),
-    "spawn_speed_mps": ("float", 0.0, 100.0, 1.0),
-    "spawn_min_sep_m": ("float", 0.0, 100.0, 2.0),
-    "spawn_min_alt_m": ("float", 0.0, None, 5.0),
+F = Field
+CONFIG_SCHEMA: dict[str, Field] = {
+    "kind": F("str", "leader", choices=("leader",)),
+    "path": F("str", "paper_helix", choices=PATHS),
+    "t0_s": F("float", 0.0, 0.0),
+    "path_tau0_s": F("float", 0.0),
+    "offset_ned_m": F("vec3", [0.0, 0.0, 0.0]),
+    "noise_mode": F("str", "tracked", choices=NOISE_MODES),
+    "q_psd": F("float", 1.0, 0.0, 1e4),
+    "dev_bw_radps": F("float", 1.0, 1e-3, 100.0),
+    "R_max_m": F("float", 60.0, 0.0),
+    "r_q": F("float", 0.5, 0.0, 1e6),
+    "r_p": F("float", 0.5, 0.0, 1e6),
+    "r_u": F("float", 0.5, 0.0, 1e6),
+    "spawn_half_extent_m": F("vec3", [40.0, 40.0, 40.0], 0.0, 1e4),
+    "spawn_offset_ned_m": F("vec3", [0.0, 0.0, 0.0]),
+    "spawn_speed_mps": F("float", 1.0, 0.0, 100.0),
+    "spawn_min_sep_m": F("float", 2.0, 0.0, 100.0),
+    "spawn_min_alt_m": F("float", 5.0, 0.0),
 }
 
 
-class LeaderConfigError(ValueError):
+class LeaderConfigError(ScenarioError):
     """Bad leader-world configuration; the message names the key."""
 
 
 def validate_leader_config(config: Mapping[str, Any], where: str = "world") -> dict[str, Any]:
-    """Check keys, types and ranges; return a full config with defaults filled in."""
-    out: dict[str, Any] = {}
-    for key in config:
-        if key not in CONFIG_SCHEMA:
-            raise LeaderConfigError(
-                f"{where}.{key}: unknown key for a leader world; known: {', '.join(sorted(CONFIG_SCHEMA))}"
-            )
-    for key, (kind, lo, hi, default) in CONFIG_SCHEMA.items():
-        val = config.get(key, default)
-        name = f"{where}.{key}"
-        if kind == "str":
-            if not isinstance(val, str):
-                raise LeaderConfigError(f"{name}: expected a string, got {val!r}")
-        elif kind in ("float", "int"):
-            if isinstance(val, bool) or not isinstance(val, int | float):
-                raise LeaderConfigError(f"{name}: expected a number, got {val!r}")
-            if kind == "int" and int(val) != val:
-                raise LeaderConfigError(f"{name}: expected an integer, got {val!r}")
-            if not math.isfinite(val):
-                raise LeaderConfigError(f"{name}: must be finite, got {val!r}")
-            if (lo is not None and val < lo) or (hi is not None and val > hi):
-                raise LeaderConfigError(f"{name}: {val} outside [{lo}, {hi}]")
-            val = float(val) if kind == "float" else int(val)
-        elif kind == "vec3":
-            if (
-                not isinstance(val, list | tuple | np.ndarray)
-                or len(val) != 3
-                or any(isinstance(v, bool) or not isinstance(v, int | float | np.floating) for v in val)
-                or not all(math.isfinite(v) for v in val)
-            ):
-                raise LeaderConfigError(f"{name}: expected 3 finite numbers, got {val!r}")
-            if any((lo is not None and v < lo) or (hi is not None and v > hi) for v in val):
-                raise LeaderConfigError(f"{name}: {list(val)} outside [{lo}, {hi}]")
-            val = [float(v) for v in val]
-        out[key] = val
-    if out["kind"] != "leader":
-        raise LeaderConfigError(f"{where}.kind: expected 'leader', got {out['kind']!r}")
-    if out["path"] not in PATHS:
-        raise LeaderConfigError(f"{where}.path: {out['path']!r} not one of {PATHS}")
-    if out["noise_mode"] not in NOISE_MODES:
-        raise LeaderConfigError(f"{where}.noise_mode: {out['noise_mode']!r} not one of {NOISE_MODES}")
-    return out
+    """Check keys, types and ranges (CONFIG_SCHEMA); return a full config with defaults filled in."""
+    return validate_section(config, CONFIG_SCHEMA, where, LeaderConfigError)
 
 
 def paper_helix_ned(tau_s: float | np.ndarray) -> np.ndarray:

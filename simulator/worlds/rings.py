@@ -34,79 +34,44 @@ from typing import Any, ClassVar
 import numpy as np
 
 from simulator.worlds.base import Spawn, World, WorldHits
+from swarm_wire.schema import Field, ScenarioError, validate_section
 
-# key -> (kind, min, max, default); kind in {"str", "float", "vec3", "opt_float"}; None = required
-TOP_SCHEMA: dict[str, tuple[str, float | None, float | None, Any]] = {
-    "kind": ("str", None, None, "rings"),
-    "name": ("str", None, None, "rings"),
-    "description": ("str", None, None, ""),
-    "ground_z_m": ("float", -1e4, 1e4, 0.0),
-    "radius_m": ("float", 0.05, 100.0, 1.0),  # default ring radius
-    "frame_m": ("float", 0.0, 100.0, 0.2),  # default frame width
-    "body_radius_m": ("float", 0.0, 10.0, 0.0),  # drone radius that shrinks the aperture
-    "height_jitter_m": ("float", 0.0, 1e3, 1.0),
-    "min_clearance_m": ("float", 0.0, 1e3, 1.0),
-    "next_ring_noise_m": ("float", 0.0, 100.0, 0.0),  # std of the sensed centre (m)
-    "start_t_s": ("float", 0.0, None, 0.0),  # race clock start (sim s); start_race() overrides
-    "time_limit_s": ("float", 0.0, None, 180.0),  # racing drones get DNF "time limit" after this
-    "takeoff_alt_m": ("float", 0.5, 100.0, 3.0),  # runners take off to this height, then the race starts
+F = Field
+TOP_SCHEMA: dict[str, Field] = {
+    "kind": F("str", "rings"),
+    "name": F("str", "rings"),
+    "description": F("str", ""),
+    "ground_z_m": F("float", 0.0, -1e4, 1e4),
+    "radius_m": F("float", 1.0, 0.05, 100.0, doc="default ring radius"),
+    "frame_m": F("float", 0.2, 0.0, 100.0, doc="default frame width"),
+    "body_radius_m": F("float", 0.0, 0.0, 10.0, doc="drone radius that shrinks the aperture"),
+    "height_jitter_m": F("float", 1.0, 0.0, 1e3),
+    "min_clearance_m": F("float", 1.0, 0.0, 1e3),
+    "next_ring_noise_m": F("float", 0.0, 0.0, 100.0, doc="std of the sensed centre (m)"),
+    "start_t_s": F("float", 0.0, 0.0, doc="race clock start (sim s); start_race() overrides"),
+    "time_limit_s": F("float", 180.0, 0.0, doc='racing drones get DNF "time limit" after this'),
+    "takeoff_alt_m": F("float", 3.0, 0.5, 100.0, doc="runners take off to this height, then the race starts"),
 }
-SPAWN_SCHEMA: dict[str, tuple[str, float | None, float | None, Any]] = {
-    "centre_ned_m": ("vec3", None, None, [0.0, 0.0, 0.0]),
-    "half_extent_m": ("vec3", 0.0, 1e4, [1.5, 1.5, 0.0]),
-    "yaw_deg": ("opt_float", -360.0, 360.0, None),  # None: face ring 0
-    "yaw_jitter_deg": ("float", 0.0, 180.0, 10.0),
-    "min_separation_m": ("float", 0.0, 100.0, 1.5),
+SPAWN_SCHEMA: dict[str, Field] = {
+    "centre_ned_m": F("vec3", [0.0, 0.0, 0.0]),
+    "half_extent_m": F("vec3", [1.5, 1.5, 0.0], 0.0, 1e4),
+    "yaw_deg": F("float", None, -360.0, 360.0, doc="None: face ring 0"),
+    "yaw_jitter_deg": F("float", 10.0, 0.0, 180.0),
+    "min_separation_m": F("float", 1.5, 0.0, 100.0),
 }
-RING_SCHEMA: dict[str, tuple[str, float | None, float | None, Any]] = {
-    "centre_ned_m": ("vec3", None, None, None),
-    "normal_ned": ("vec3", None, None, "absent"),  # exactly one of normal_ned, yaw_deg
-    "yaw_deg": ("opt_float", -360.0, 360.0, None),
-    "radius_m": ("opt_float", 0.05, 100.0, None),
-    "frame_m": ("opt_float", 0.0, 100.0, None),
+RING_SCHEMA: dict[str, Field] = {
+    "centre_ned_m": F("vec3"),
+    "normal_ned": F("vec3", None, doc="exactly one of normal_ned, yaw_deg"),
+    "yaw_deg": F("float", None, -360.0, 360.0),
+    "radius_m": F("float", None, 0.05, 100.0, doc="None: the course's radius_m"),
+    "frame_m": F("float", None, 0.0, 100.0, doc="None: the course's frame_m"),
 }
 
 PASS, FRAME, MISS = 1, 2, 3
 
 
-class RingConfigError(ValueError):
+class RingConfigError(ScenarioError):
     """Bad ring-world configuration; the message names the key."""
-
-
-def _check(table: Mapping[str, Any], schema: Mapping[str, tuple], where: str) -> dict[str, Any]:
-    if not isinstance(table, Mapping):
-        raise RingConfigError(f"{where}: expected a table, got {table!r}")
-    for key in table:
-        if key not in schema:
-            raise RingConfigError(f"{where}.{key}: unknown key; known: {', '.join(sorted(schema))}")
-    out: dict[str, Any] = {}
-    for key, (kind, lo, hi, default) in schema.items():
-        name = f"{where}.{key}"
-        if key not in table or (table[key] is None and (kind == "opt_float" or default == "absent")):
-            if default is None and kind != "opt_float":
-                raise RingConfigError(f"{name}: required key missing")
-            out[key] = None if default == "absent" else default
-            continue
-        val = table[key]
-        if kind == "str":
-            if not isinstance(val, str):
-                raise RingConfigError(f"{name}: expected a string, got {val!r}")
-        elif kind in ("float", "opt_float"):
-            if isinstance(val, bool) or not isinstance(val, int | float) or not math.isfinite(val):
-                raise RingConfigError(f"{name}: expected a finite number, got {val!r}")
-            if (lo is not None and val < lo) or (hi is not None and val > hi):
-                raise RingConfigError(f"{name}: {val} outside [{lo}, {hi}]")
-            val = float(val)
-        elif kind == "vec3":
-            ok = isinstance(val, list | tuple) and len(val) == 3
-            ok = ok and all(not isinstance(v, bool) and isinstance(v, int | float) for v in val)
-            if not ok or not all(math.isfinite(v) for v in val):
-                raise RingConfigError(f"{name}: expected 3 finite numbers, got {val!r}")
-            if any((lo is not None and v < lo) or (hi is not None and v > hi) for v in val):
-                raise RingConfigError(f"{name}: {list(val)} outside [{lo}, {hi}]")
-            val = [float(v) for v in val]
-        out[key] = val
-    return out
 
 
 def validate_ring_config(config: Mapping[str, Any], where: str = "world") -> dict[str, Any]:
@@ -118,17 +83,17 @@ def validate_ring_config(config: Mapping[str, Any], where: str = "world") -> dic
     if not isinstance(config, Mapping):
         raise RingConfigError(f"{where}: expected a table")
     top = {k: v for k, v in config.items() if k not in ("spawn", "rings")}
-    cfg = _check(top, TOP_SCHEMA, where)
+    cfg = validate_section(top, TOP_SCHEMA, where, RingConfigError)
     if cfg["kind"] != "rings":
         raise RingConfigError(f"{where}.kind: expected 'rings', got {cfg['kind']!r}")
-    cfg["spawn"] = _check(config.get("spawn", {}), SPAWN_SCHEMA, f"{where}.spawn")
+    cfg["spawn"] = validate_section(config.get("spawn", {}), SPAWN_SCHEMA, f"{where}.spawn", RingConfigError)
     rings = config.get("rings")
     if not isinstance(rings, list) or not rings:
         raise RingConfigError(f"{where}.rings: expected a non-empty array of tables ([[rings]])")
     out_rings = []
     for k, ring in enumerate(rings):
         rw = f"{where}.rings[{k}]"
-        r = _check(ring, RING_SCHEMA, rw)
+        r = validate_section(ring, RING_SCHEMA, rw, RingConfigError)
         if (r["normal_ned"] is None) == (r["yaw_deg"] is None):
             raise RingConfigError(f"{rw}.normal_ned: give exactly one of normal_ned or yaw_deg")
         if r["normal_ned"] is not None and np.linalg.norm(r["normal_ned"]) < 1e-9:

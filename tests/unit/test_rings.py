@@ -55,7 +55,7 @@ def test_race10_loads_with_ten_rings() -> None:
         (lambda c: c["rings"][0].pop("centre_ned_m"), "world.rings[0].centre_ned_m: required"),
         (lambda c: c["rings"][0].update(normal_ned=[1, 0, 0]), "world.rings[0].normal_ned: give exactly one"),
         (lambda c: c["rings"][1].update(normal_ned=[0, 0, 0]), "world.rings[1].normal_ned: must be a non-zero"),
-        (lambda c: c.update(frame_m="wide"), "world.frame_m: expected a finite number"),
+        (lambda c: c.update(frame_m="wide"), "world.frame_m: expected a number"),
         (lambda c: c.update(radius_m=-1.0), "world.radius_m: -1.0 outside"),
         (lambda c: c.update(spawn={"half_extent_m": [1, 2]}), "world.spawn.half_extent_m: expected 3"),
         (lambda c: c.update(kind="leader"), "world.kind: expected 'rings'"),

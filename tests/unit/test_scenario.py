@@ -84,7 +84,8 @@ def test_defaults_and_file_errors(tmp_path):
 
 
 def test_generic_schema_registration():
-    from fleet.scenario import CONTROLLER_SCHEMAS, Field, register_controller_schema
+    from fleet.scenario import CONTROLLER_SCHEMAS, register_controller_schema
+    from swarm_wire.schema import Field
 
     register_controller_schema("demo_ctl", {"gain": Field("float", 1.0, 0.0, 2.0)})
     try:
