@@ -30,6 +30,7 @@ import shutil
 import sys
 import time
 import zipfile
+from collections.abc import Iterable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -83,8 +84,8 @@ class TruthRecorder:
     def _warn_series(self, name: str, why: str) -> None:
         if name not in self._bad_series:
             self._bad_series.add(name)
-            print(f"sitl: warning: truth series {name!r} at t={self.sim.t_s:.2f} s: {why}; recorded as NaN/0, "
-                  f"not recorded if new", file=sys.stderr, flush=True)
+            print(f"sitl: warning: truth series {name!r} at t={self.sim.t_s:.2f} s: {why} (a known series records "
+                  "NaN, or 0 if integer, for such samples; a new one is not recorded)", file=sys.stderr, flush=True)
 
     def samples(self, name: str) -> np.ndarray:
         """The samples of one series still in memory (sealed blocks not yet written, then the unsealed
@@ -121,7 +122,7 @@ class TruthRecorder:
 
     def flush(self) -> None:
         """Write the sealed blocks (each dropped from memory once on disk), then the unsealed rows as the
-        block's tail; raises OSError. Uncompressed, so it costs the loop about a millisecond per MB."""
+        block's tail; raises OSError. Uncompressed, so it costs the loop about 2 ms per MB."""
         if not self._buf:
             return
         if not self._cleared:
@@ -142,9 +143,17 @@ class TruthRecorder:
         """At exit: write everything, join the parts into a compressed truth.npz and remove them;
         raises OSError (the parts stay readable by read_truth)."""
         self.flush()
-        if self._cleared and self.parts_dir.is_dir():
-            write_npz(self.path, read_parts(self.parts_dir), compress=True)
-            shutil.rmtree(self.parts_dir, ignore_errors=True)
+        if not (self._cleared and self.parts_dir.is_dir()):
+            return
+        parts = [np.load(p, allow_pickle=False) for p in _part_files(self.parts_dir)]
+        if not parts:
+            return
+        try:  # one series in memory at a time, not the whole record twice
+            write_npz(self.path, ((k, np.concatenate([z[k] for z in parts])) for k in parts[0].files), compress=True)
+        finally:
+            for z in parts:
+                z.close()
+        shutil.rmtree(self.parts_dir, ignore_errors=True)
 
 
 def parts_dir(truth_path: Path) -> Path:
@@ -152,12 +161,13 @@ def parts_dir(truth_path: Path) -> Path:
     return truth_path.with_name(truth_path.name.removesuffix(".npz") + ".parts")
 
 
-def write_npz(path: Path, arrays: Block, compress: bool = False) -> None:
-    """An .npz written to a temporary name and renamed, so a reader never sees half a file."""
+def write_npz(path: Path, arrays: Block | Iterable[tuple[str, np.ndarray]], compress: bool = False) -> None:
+    """An .npz written to a temporary name and renamed, so a reader never sees half a file; arrays
+    may be a generator of (name, array), written one at a time."""
     tmp = path.with_name(path.name + ".tmp")
     with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED,
                          compresslevel=1 if compress else None) as zf:
-        for k, v in arrays.items():
+        for k, v in arrays.items() if isinstance(arrays, dict) else arrays:
             with zf.open(k + ".npy", "w", force_zip64=True) as f:
                 np.lib.format.write_array(f, np.asarray(v), allow_pickle=False)
     os.replace(tmp, path)
@@ -166,15 +176,20 @@ def write_npz(path: Path, arrays: Block, compress: bool = False) -> None:
 _PART = re.compile(r"part-(\d+)(\.tail)?\.npz")
 
 
-def read_parts(directory: Path) -> Block:
-    """The streamed blocks joined in order: each block's full part, else its tail (a killed run)."""
+def _part_files(directory: Path) -> list[Path]:
+    """The streamed blocks in order: each block's full part, else its tail (a killed run)."""
     files: dict[int, Path] = {}
     for p in directory.iterdir():
         m = _PART.fullmatch(p.name)
         if m and (int(m[1]) not in files or not m[2]):
             files[int(m[1])] = p
+    return [p for _, p in sorted(files.items())]
+
+
+def read_parts(directory: Path) -> Block:
+    """The streamed blocks joined in order (what a killed simulator left)."""
     chunks: dict[str, list[np.ndarray]] = {}
-    for _, p in sorted(files.items()):
+    for p in _part_files(directory):
         with np.load(p, allow_pickle=False) as z:
             for k in z.files:
                 chunks.setdefault(k, []).append(z[k])
