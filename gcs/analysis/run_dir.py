@@ -2,9 +2,8 @@
 
 SITL run directory (docs/gcs.md): truth.npz (else the truth.parts/ a killed simulator left, else the
 drones' tlogs), sim_metrics.json, companions/drone_<i>.jsonl, run.json (written by `gcs demo`),
-bus_stats.json. Batch run
-directory (fleet.batch BatchResult.save): metrics.json + series.npz. Both become a RunData on
-the same time grid, so batch and SITL give the same metrics.
+bus_stats.json. Batch run directory (fleet.batch BatchResult.save): metrics.json + series.npz. Both
+become a RunData on the same time grid, so batch and SITL give the same metrics.
 """
 
 from __future__ import annotations

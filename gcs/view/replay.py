@@ -10,6 +10,7 @@ What a run directory does not hold is not shown: neighbour-link deliveries are o
 
 from __future__ import annotations
 
+import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -124,7 +125,11 @@ def view_run(run_dir: str | Path, web: bool = False, grpc_port: int | None = Non
     v = open_viewer(web, grpc_port or DEFAULT_GRPC_PORT, web_port or DEFAULT_WEB_PORT, paths=(str(path),), say=say,
                     screenshot=screenshot)
     if screenshot is not None:
-        code = v.proc.wait(timeout=300)
+        try:
+            code = v.proc.wait(timeout=300)
+        except subprocess.TimeoutExpired:
+            v.stop()
+            raise ViewUnavailable(f"the viewer did not save {screenshot} within 300 s") from None
         if code != 0 or not Path(screenshot).is_file():
             raise ViewUnavailable(f"the viewer exited with code {code} without saving {screenshot}")
         say(f"view: screenshot of {path} in {screenshot}")
