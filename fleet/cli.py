@@ -61,6 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     _common(up)
     up.add_argument("--run-dir", type=Path, help="where per-companion logs go (default runs/fleet-<fleet>-<time>)")
     up.add_argument("--timeout", type=float_in(1.0, 3600.0), default=60.0, help="startup timeout (s)")
+    up.add_argument("--settings-stdin", action="store_true", help=argparse.SUPPRESS)  # from `gcs demo`
     up.add_argument("--procs", type=int_at_least(1), default=None,
                     help="companion host processes K (default: one per CPU core beside the simulator's, at "
                          "most N); each hosts N/K companions with their own MAVLink link and controller; "
@@ -94,47 +95,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def companion_settings(args: argparse.Namespace) -> dict[str, Any]:
-    """Merge scenario file and flags (flags win) into CompanionConfig keyword arguments."""
+    """Merge scenario file and flags (flags win) into CompanionConfig keyword arguments; exits with a
+    clear error on a bad scenario, no controller or an unknown one."""
     from fleet.scenario import ScenarioError, load_scenario
+    from fleet.supervision import resolve_settings
 
-    out: dict[str, Any] = {"controller": None, "controller_params": {}, "n_drones": 1, "seed": 0,
-                           "control_rate_hz": 50.0, "link": {}}
-    if args.scenario is not None:
-        try:
-            sc = load_scenario(args.scenario)
-        except (ScenarioError, OSError) as exc:
-            raise SystemExit(f"fleet: error: {exc}") from None
-        out.update(controller=sc.controller.name, controller_params=dict(sc.controller.params),
-                   n_drones=sc.fleet.n_drones, seed=sc.fleet.seed, control_rate_hz=sc.fleet.rate_hz)
-        out["link"] = {"range_m": sc.fleet.range_m, "p_loss": sc.fleet.dropout,
-                       "latency_s": sc.fleet.latency_ms / 1000.0, "jitter_s": sc.fleet.jitter_ms / 1000.0}
-    if args.controller:
-        if out["controller"] and args.controller != out["controller"]:
-            out["controller_params"] = {}
-        out["controller"] = args.controller
-    if out["controller"] is None:
-        raise SystemExit("fleet: error: give --controller NAME or --scenario FILE")
-    from fleet.controllers import load_all
-
-    known = load_all()
-    if out["controller"] not in known:
-        raise SystemExit(f"fleet: error: unknown controller {out['controller']!r}; known: {', '.join(sorted(known))}")
-    if args.drones:
-        out["n_drones"] = args.drones
-    if args.seed is not None:
-        out["seed"] = args.seed
-    if args.control_hz:
-        out["control_rate_hz"] = args.control_hz
-    link = out["link"]
-    if args.range_m is not None:
-        link["range_m"] = args.range_m
-    if args.dropout is not None:
-        link["p_loss"] = args.dropout
-    if args.latency_ms is not None:
-        link["latency_s"] = args.latency_ms / 1000.0
-    if args.jitter_ms is not None:
-        link["jitter_s"] = args.jitter_ms / 1000.0
-    return out
+    try:
+        sc = None if args.scenario is None else load_scenario(args.scenario)
+        return resolve_settings(sc, controller=args.controller, drones=args.drones, seed=args.seed,
+                                control_hz=args.control_hz, range_m=args.range_m, dropout=args.dropout,
+                                latency_ms=args.latency_ms, jitter_ms=args.jitter_ms)
+    except (ScenarioError, OSError, ValueError) as exc:
+        raise SystemExit(f"fleet: error: {exc}") from None
 
 
 def _forward_args(args: argparse.Namespace) -> list[str]:
@@ -155,18 +127,20 @@ def _forward_args(args: argparse.Namespace) -> list[str]:
     return out
 
 
+def _settings_from_stdin() -> dict[str, Any]:
+    """`--settings-stdin`: the resolved settings a parent process wrote (fleet/supervision.py)."""
+    from fleet.supervision import read_settings
+
+    try:
+        return read_settings(sys.stdin)
+    except ValueError as exc:
+        raise SystemExit(f"fleet: error: {exc}") from None
+
+
 def cmd_host(args: argparse.Namespace) -> int:
     from fleet.host import HostConfig, run_host
 
-    if getattr(args, "settings_stdin", False):
-        from fleet.supervision import read_settings
-
-        try:
-            s = read_settings(sys.stdin)
-        except ValueError as exc:
-            raise SystemExit(f"fleet host: error: {exc}") from None
-    else:
-        s = companion_settings(args)
+    s = _settings_from_stdin() if getattr(args, "settings_stdin", False) else companion_settings(args)
     ids = [args.id] if args.cmd == "companion" else args.ids
     if max(ids) >= s["n_drones"]:
         raise SystemExit(f"fleet: error: drone {max(ids)} but the fleet has {s['n_drones']} drone(s)")
@@ -191,7 +165,8 @@ def cmd_up(args: argparse.Namespace) -> int:
 
     from fleet.launcher import EXIT_SIM_LOST, FleetLauncher, default_procs, take_over_stale
 
-    s = companion_settings(args)  # validate once here, before starting N processes
+    # validated once here (or by the `gcs demo` that started us), before starting N processes
+    s = _settings_from_stdin() if args.settings_stdin else companion_settings(args)
     n = s["n_drones"]
     # a live fleet (supervisor pid + start time) refuses; a stale state file is taken over with a
     # warning and the orphaned hosts it or /proc names are stopped first

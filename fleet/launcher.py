@@ -256,7 +256,7 @@ def _wait_or_kill(p: subprocess.Popen, timeout_s: float) -> None:
 class FleetLauncher:
     n_drones: int
     companion_args: list[str]  # arguments shared by every `fleet host` (without --ids)
-    settings: dict  # the resolved companion settings (fleet.cli.companion_settings), to each host's stdin
+    settings: dict  # the resolved companion settings (fleet.supervision.resolve_settings), to each host's stdin
     run_dir: Path
     fleet: str = "default"
     base_port: int = 14540

@@ -1,8 +1,9 @@
 """The channel between `fleet up` (the supervisor) and each `fleet host` process it starts.
 
-- Settings in: the supervisor reads and validates the scenario and the flags once
-  (fleet.cli.companion_settings) and writes the resolved companion settings as one JSON document to
-  the host's stdin (`fleet host --settings-stdin`); no host parses the scenario file again.
+- Settings in: the scenario and the flags are read and validated once (resolve_settings, by `fleet
+  up`, or by the `gcs demo` that starts `fleet up --settings-stdin`), and the resolved companion
+  settings go as one JSON document to each host's stdin (`fleet host --settings-stdin`); no host
+  parses the scenario file again.
 - Status out: the host writes one JSON line per hosted drone to an inherited pipe (`--status-fd N`):
   {"drone": i, "ready": true} once the drone heard the simulator's truth and a neighbour, or
   {"drone": i, "failed": "why"}. The human-readable READY/FAILED lines stay in the host's log;
@@ -92,9 +93,48 @@ class StatusReader:
             self._fd = None
 
 
+def resolve_settings(sc: Any, controller: str | None = None, drones: int | None = None, seed: int | None = None,
+                     control_hz: float | None = None, range_m: float | None = None, dropout: float | None = None,
+                     latency_ms: float | None = None, jitter_ms: float | None = None) -> dict[str, Any]:
+    """The companion settings (CompanionConfig keyword arguments) from a parsed scenario (or None) and
+    the flags that override it (None: the scenario's). ValueError without a controller or with an
+    unknown one."""
+    out: dict[str, Any] = {"controller": None, "controller_params": {}, "n_drones": 1, "seed": 0,
+                           "control_rate_hz": 50.0, "link": {}}
+    if sc is not None:
+        out.update(controller=sc.controller.name, controller_params=dict(sc.controller.params),
+                   n_drones=sc.fleet.n_drones, seed=sc.fleet.seed, control_rate_hz=sc.fleet.rate_hz)
+        out["link"] = {"range_m": sc.fleet.range_m, "p_loss": sc.fleet.dropout,
+                       "latency_s": sc.fleet.latency_ms / 1000.0, "jitter_s": sc.fleet.jitter_ms / 1000.0}
+    if controller:
+        if out["controller"] and controller != out["controller"]:
+            out["controller_params"] = {}
+        out["controller"] = controller
+    if out["controller"] is None:
+        raise ValueError("give --controller NAME or --scenario FILE")
+    from fleet.controllers import load_all
+
+    known = load_all()
+    if out["controller"] not in known:
+        raise ValueError(f"unknown controller {out['controller']!r}; known: {', '.join(sorted(known))}")
+    if drones:
+        out["n_drones"] = drones
+    if seed is not None:
+        out["seed"] = seed
+    if control_hz:
+        out["control_rate_hz"] = control_hz
+    link = out["link"]
+    for key, val in (("range_m", range_m), ("p_loss", dropout),
+                     ("latency_s", None if latency_ms is None else latency_ms / 1000.0),
+                     ("jitter_s", None if jitter_ms is None else jitter_ms / 1000.0)):
+        if val is not None:
+            link[key] = val
+    return out
+
+
 def read_settings(stream: IO[str]) -> dict[str, Any]:
     """`fleet host --settings-stdin`: the supervisor's resolved companion settings; ValueError if they
-    are not a JSON object with the fields fleet.cli.companion_settings produces."""
+    are not a JSON object with the fields resolve_settings produces."""
     s = json.load(stream)
     if not isinstance(s, dict):
         raise ValueError("companion settings on stdin are not a JSON object")

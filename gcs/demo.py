@@ -83,14 +83,22 @@ class Child:
         return self.proc.poll()
 
 
-def start_child(name: str, args: list[str], log: Path, env: dict[str, str] | None = None) -> Child:
+def start_child(name: str, args: list[str], log: Path, env: dict[str, str] | None = None,
+                stdin_text: str | None = None) -> Child:
+    """`python -u ARGS` in its own session, output to log; stdin_text, if given, is written to its stdin."""
     log.parent.mkdir(parents=True, exist_ok=True)
     fh = log.open("w")
     try:
         p = subprocess.Popen([sys.executable, "-u", *args], stdout=fh, stderr=subprocess.STDOUT,
-                             stdin=subprocess.DEVNULL, start_new_session=True, env=env)
+                             stdin=subprocess.DEVNULL if stdin_text is None else subprocess.PIPE,
+                             start_new_session=True, env=env)
     finally:
         fh.close()
+    if stdin_text is not None and p.stdin is not None:
+        with contextlib.suppress(BrokenPipeError):  # a child that died at once: _check_children says so
+            p.stdin.write(stdin_text.encode())
+        with contextlib.suppress(BrokenPipeError):
+            p.stdin.close()
     return Child(name, p, log)
 
 
@@ -193,14 +201,16 @@ class Demo:
         if state.exists():
             raise DemoError(f"a fleet {o.fleet!r} on base port {o.base_port} is already up ({state}): "
                             "`fleet down` it or use another --base-port/--fleet")
-        args = ["-m", "fleet.cli", "up", "--scenario", str(self.scenario_path), "--drones", str(self.n),
-                "--run-dir", str(self.run_dir), "--base-port", str(o.base_port), "--fleet", o.fleet,
-                "--seed", str(self.seed), "--timeout", str(60.0 + 2.0 * self.n)]
-        if o.dropout is not None:
-            args += ["--dropout", str(o.dropout)]
+        from fleet.supervision import resolve_settings
+
+        # the scenario this demo parsed, resolved once: `fleet up` and its hosts do not read the file again
+        settings = resolve_settings(self.sc, drones=self.n, seed=self.seed, dropout=o.dropout)
+        args = ["-m", "fleet.cli", "up", "--settings-stdin", "--run-dir", str(self.run_dir), "--base-port",
+                str(o.base_port), "--fleet", o.fleet, "--timeout", str(60.0 + 2.0 * self.n)]
         if o.procs is not None:
             args += ["--procs", str(o.procs)]
-        self.children.append(start_child("fleet", args, self.run_dir / "logs" / "fleet.log"))
+        self.children.append(start_child("fleet", args, self.run_dir / "logs" / "fleet.log",
+                                         stdin_text=json.dumps(settings)))
 
     def wait_startup(self) -> None:
         from fleet.supervision import ready_in_state

@@ -5,6 +5,7 @@ settings document is checked; the state-file readers pick the statuses up."""
 from __future__ import annotations
 
 import io
+import json
 import os
 
 import pytest
@@ -57,3 +58,20 @@ def test_state_file_readers():
     assert ready_in_state(state) == {0, 1, 2}
     assert host_ready(state["hosts"]["2"]) == {2} and host_failed(state["hosts"]["2"]) == {3: "heard no neighbour"}
     assert host_ready(state["hosts"]["4"]) == set() and host_failed(state["hosts"]["4"]) == {}
+
+
+def test_resolve_settings_flags_win_over_the_scenario_and_round_trip_as_json():
+    from fleet.scenario import find_scenario, load_scenario
+    from fleet.supervision import resolve_settings
+
+    sc = load_scenario(find_scenario("flock8"))
+    s = resolve_settings(sc, drones=3, seed=7, dropout=0.25, latency_ms=20.0)
+    assert (s["controller"], s["n_drones"], s["seed"]) == (sc.controller.name, 3, 7)
+    assert s["link"]["p_loss"] == 0.25 and s["link"]["latency_s"] == 0.02
+    assert s["link"]["range_m"] == sc.fleet.range_m and s["controller_params"] == dict(sc.controller.params)
+    assert read_settings(io.StringIO(json.dumps(s))) == s  # what a host gets on its stdin
+    assert resolve_settings(sc, controller="hover")["controller_params"] == {}  # another controller: its defaults
+    with pytest.raises(ValueError, match="unknown controller 'hovr'"):
+        resolve_settings(None, controller="hovr")
+    with pytest.raises(ValueError, match="give --controller"):
+        resolve_settings(None)
