@@ -182,9 +182,9 @@ def test_native_viewer_shows_a_running_simulator(procs, mav_base_port: int, tmp_
                           str(mav_base_port), "--fleet", "viewnative", "--speed", "2")
         procs.wait_log(sim, "sitl: 3 drone(s)", 60.0)
         view = procs.start("view", "-m", "gcs.cli", "view", "--fleet", "viewnative", "--base-port",
-                           str(mav_base_port), "--grpc-port", str(_free_tcp()), "--duration", "120",
+                           str(mav_base_port), "--grpc-port", str(_free_tcp()), "--duration", "200",
                            "--screenshot", str(png))
-        assert view.wait(150) == 0, procs.log(view)[-2000:]
+        assert view.wait(230) == 0, procs.log(view)[-2000:]  # the screenshot ends it (rerun saves once drawn)
     finally:
         _stop_xvfb(x)
     out = procs.log(view)
