@@ -70,6 +70,31 @@ def test_report_sitl_layout(tmp_path: Path) -> None:
     assert "consensus_time_s" in md and "lambda2.png" in md
 
 
+def test_report_of_a_killed_simulator_reads_the_truth_parts(tmp_path: Path) -> None:
+    """No truth.npz, only the recorder's truth.parts/ (the simulator was killed before joining them):
+    the same metrics as from truth.npz, and a note that says where the truth came from."""
+    from simulator.recorder import parts_dir, write_npz
+
+    (tmp_path / "a").mkdir()
+    whole = write_report(_sitl_dir(tmp_path / "a"))
+    d = tmp_path / "k"
+    d.mkdir()
+    _sitl_dir(d)
+    with np.load(d / "truth.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    (d / "truth.npz").unlink()
+    parts = parts_dir(d / "truth.npz")
+    parts.mkdir()
+    k = len(arrays["t_s"])
+    write_npz(parts / "part-000000.npz", {n: a[:60] for n, a in arrays.items()})
+    write_npz(parts / "part-000001.tail.npz", {n: a[60:] for n, a in arrays.items()})
+    killed = write_report(d)
+    assert k > 60 and killed["duration_s"] == whole["duration_s"]
+    for key in ("kcf_error_final_m", "consensus_time_s", "order", "algebraic_connectivity_min"):
+        assert killed[key] == pytest.approx(whole[key]), key
+    assert any("truth.parts" in n for n in killed["notes"])
+
+
 def test_report_batch_layout_same_metrics(tmp_path: Path) -> None:
     """A batch run directory of the same flight gives the same figures as the SITL one."""
     t, pos, vel, leader = _flock()
