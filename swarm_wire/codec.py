@@ -76,6 +76,11 @@ class StateMsg:
     status: int = STATUS_FLYING  # STATUS_FLYING / STATUS_LANDED / STATUS_CRASHED
 
 
+_F8 = np.dtype("<f8")
+_NO_BLOCK = np.zeros(0)
+_NO_BLOCK.flags.writeable = False
+
+
 def encode_state(
     drone_id: int,
     seq: int,
@@ -91,11 +96,17 @@ def encode_state(
 ) -> bytes:
     """Pack one state message. With validate=True (default) bad local input raises ValueError.
 
-    validate=False / version / magic exist so tests can build hostile payloads.
+    validate=False / version / magic exist so tests can build hostile payloads. One concatenation
+    and one finiteness check for all numbers (a companion host packs 1,000 of these a second).
     """
-    pos = np.asarray(pos_ned_m, dtype=np.float64).reshape(3)
-    vel = np.asarray(vel_ned_mps, dtype=np.float64).reshape(3)
-    blk = np.zeros(0) if block is None else np.asarray(block, dtype=np.float64).reshape(-1)
+    pos, vel = np.ravel(pos_ned_m), np.ravel(vel_ned_mps)
+    blk = _NO_BLOCK if block is None else np.ravel(block)
+    if pos.size != 3 or vel.size != 3:
+        raise ValueError(f"position and velocity need 3 numbers each, got {pos.size} and {vel.size}")
+    try:
+        vals = np.concatenate((pos, vel, blk), dtype=np.float64)
+    except TypeError:  # e.g. strings: not numbers
+        raise ValueError("position, velocity and block must be numbers") from None
     if validate:
         if not (0 <= drone_id <= 32767):
             raise ValueError(f"drone_id {drone_id} out of range")
@@ -103,21 +114,18 @@ def encode_state(
             raise ValueError(f"seq {seq} out of range")
         if not (math.isfinite(t_s) and t_s >= 0.0):
             raise ValueError(f"bad t_s {t_s}")
-        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel)) and np.all(np.isfinite(blk))):
+        if not np.isfinite(vals).all():
             raise ValueError("non-finite position, velocity or block")
         if blk.size > MAX_BLOCK_LEN:
             raise ValueError(f"block of {blk.size} > {MAX_BLOCK_LEN} elements")
         if status not in (STATUS_FLYING, STATUS_LANDED, STATUS_CRASHED):
             raise ValueError(f"bad status {status}")
-    head = _HEADER.pack(magic, version, drone_id, seq, t_s, *pos, *vel, blk.size, status)
-    return head + blk.astype("<f8").tobytes()
+    head = _HEADER.pack(magic, version, drone_id, seq, t_s, *vals[:6].tolist(), blk.size, status)
+    return head + vals[6:].astype(_F8, copy=False).tobytes()
 
 
-_F8 = np.dtype("<f8")
 _new = object.__new__
 _frombuffer = np.frombuffer
-_NO_BLOCK = np.zeros(0)
-_NO_BLOCK.flags.writeable = False
 _BLOCK_STRUCTS: dict[int, struct.Struct] = {}  # k -> "<kd", compiled on first use
 
 

@@ -178,3 +178,23 @@ def test_truth_round_trip_and_rejections():
     assert not rx.ingest_truth(b"junk")
     assert rx.counters.truth_invalid["not_monotonic"] == 1
     assert rx.counters.truth_invalid["truncated"] == 1
+
+
+def test_encode_state_bytes_are_the_documented_layout():
+    """The one-concatenation encoder against the wire layout written out field by field: header
+    <BBhId6dHB (magic, version, id, seq, t, pos, vel, block length, status), then the block as <f8."""
+    from swarm_wire.codec import STATE_MAGIC, STATE_VERSION
+
+    rng = np.random.default_rng(4)
+    for k in (0, 1, 9, 40):
+        pos, vel, blk = rng.normal(size=3), rng.normal(size=3), rng.normal(size=k)
+        want = struct.pack("<BBhId6dHB", STATE_MAGIC, STATE_VERSION, 7, 123, 4.5, *pos, *vel, k, 1)
+        want += struct.pack(f"<{k}d", *blk)
+        assert encode_state(7, 123, 4.5, pos, vel, blk if k else None, 1) == want
+        # lists, column vectors and integer arrays are the same numbers
+        assert encode_state(7, 123, 4.5, pos.tolist(), vel.reshape(3, 1), blk.tolist() if k else None, 1) == want
+    ints = encode_state(1, 1, 1.0, np.array([1, 2, 3]), np.zeros(3), np.array([4, 5]))
+    assert ints == encode_state(1, 1, 1.0, [1.0, 2.0, 3.0], [0.0, 0.0, 0.0], [4.0, 5.0])
+    for bad in ((np.zeros(4), np.zeros(3)), (np.zeros(3), np.zeros(2)), (["a", "b", "c"], np.zeros(3))):
+        with pytest.raises(ValueError):
+            encode_state(0, 0, 0.0, *bad)
