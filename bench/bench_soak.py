@@ -81,6 +81,26 @@ def _states(base: int, n: int, fleet: str, env: dict) -> dict[int, tuple[str, st
         return {}
 
 
+def _wait_altitude(drones: list[int], alt_m: float, base: int, n: int, fleet: str, env: dict,
+                   timeout_s: float = 120.0) -> bool:
+    """Until each of `drones` is above alt_m (the hover mission holds where it starts, so it must not
+    start before the takeoff climbed; `gcs takeoff` returns at the command's ack)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        st = subprocess.run([sys.executable, "-m", "gcs.cli", "status", "--json", "--drones", str(n), "--base-port",
+                             str(base), "--fleet", fleet], env=env, capture_output=True, text=True, timeout=60)
+        try:
+            rows = json.loads(st.stdout)
+            rows = rows.get("drones", rows) if isinstance(rows, dict) else rows
+            alts = {int(r["id"]): r.get("alt_m") for r in rows}
+        except (ValueError, AttributeError, KeyError, TypeError):
+            alts = {}
+        if all((alts.get(d) or 0.0) >= alt_m for d in drones):
+            return True
+        time.sleep(0.5)
+    return False
+
+
 def _wait_settled(drones: list[int], base: int, n: int, fleet: str, env: dict,
                   timeout_s: float = 120.0) -> tuple[float | None, list[int]]:
     """After a host restart: wall seconds until each of `drones` is on the ground (LANDED or
@@ -122,6 +142,8 @@ def soak(a: argparse.Namespace, env: dict, out: Path) -> dict:
             time.sleep(0.5)
         gcs(["arm", "--timeout", "30"], base, n, fleet, env)
         gcs(["takeoff", "5", "--timeout", "30"], base, n, fleet, env)
+        if not _wait_altitude(list(range(n)), 4.0, base, n, fleet, env):
+            raise RuntimeError("the drones did not climb to 4 m after `gcs takeoff 5`")
         gcs(["mission", "start", "hover", "--timeout", "60"], base, n, fleet, env)
         cs = clients(base, 1)
         t_end_s = 60.0 * a.sim_minutes
@@ -189,6 +211,9 @@ def soak(a: argparse.Namespace, env: dict, out: Path) -> dict:
     result.update(lockstep_timeouts=m.get("lockstep_timeouts"), collisions=m.get("collisions"))
     with np.load(out / "truth.npz", allow_pickle=True) as z:
         result["truth_samples"] = int(len(z["t_s"]))
+        result["alt_m_at_end"] = np.round(-z["pos_ned_m"][-1, :, 2], 1).tolist()
+        flying = z["armed"] & (-z["pos_ned_m"][:, :, 2] > 1.0)
+        result["drones_above_1m_median"] = float(np.median(flying.sum(axis=1)))
     frames = [_tlog_frames(p) for p in sorted(out.glob("drone_*.tlog"))]
     result["tlogs_readable"] = f"{sum(f > 0 for f in frames)}/{len(frames)}"
     result["tlog_frames_total"] = sum(max(f, 0) for f in frames)
