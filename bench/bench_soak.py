@@ -211,7 +211,6 @@ def soak(a: argparse.Namespace, env: dict, out: Path) -> dict:
     result.update(lockstep_timeouts=m.get("lockstep_timeouts"), collisions=m.get("collisions"))
     with np.load(out / "truth.npz", allow_pickle=True) as z:
         result["truth_samples"] = int(len(z["t_s"]))
-        result["alt_m_at_end"] = np.round(-z["pos_ned_m"][-1, :, 2], 1).tolist()
         flying = z["armed"] & (-z["pos_ned_m"][:, :, 2] > 1.0)
         result["drones_above_1m_median"] = float(np.median(flying.sum(axis=1)))
     frames = [_tlog_frames(p) for p in sorted(out.glob("drone_*.tlog"))]
