@@ -46,9 +46,7 @@ class Listener:
     def _run(self) -> None:
         g = self.gcs
         while not self._stop.is_set():
-            if time.monotonic() - g._hb_t > 1.0:
-                g._hb_t = time.monotonic()
-                g.conn.mav.heartbeat_send(6, 8, 0, 0, 0)
+            g.heartbeat_if_due()
             m = g.conn.recv_match(blocking=True, timeout=0.05)
             if m is None or m.get_srcSystem() != g.sysid:
                 continue
