@@ -69,16 +69,21 @@ def _tlog_frames(path: Path, check_last: int = 200) -> int:
     return len(starts) if good == min(check_last, len(starts)) else -1
 
 
-def _states(base: int, n: int, fleet: str, env: dict) -> dict[int, tuple[str, str]]:
-    """drone id -> (state word, mode) from `gcs status --json` ({} if the status could not be read)."""
+def _status_rows(base: int, n: int, fleet: str, env: dict) -> dict[int, dict]:
+    """drone id -> its `gcs status --json` row ({} if the status could not be read)."""
     st = subprocess.run([sys.executable, "-m", "gcs.cli", "status", "--json", "--drones", str(n), "--base-port",
                          str(base), "--fleet", fleet], env=env, capture_output=True, text=True, timeout=60)
     try:
         rows = json.loads(st.stdout)
         rows = rows.get("drones", rows) if isinstance(rows, dict) else rows
-        return {int(r["id"]): (str(r.get("state")), str(r.get("mode"))) for r in rows}
+        return {int(r["id"]): r for r in rows}
     except (ValueError, AttributeError, KeyError, TypeError):
         return {}
+
+
+def _states(base: int, n: int, fleet: str, env: dict) -> dict[int, tuple[str, str]]:
+    """drone id -> (state word, mode) from `gcs status --json` ({} if the status could not be read)."""
+    return {i: (str(r.get("state")), str(r.get("mode"))) for i, r in _status_rows(base, n, fleet, env).items()}
 
 
 def _wait_altitude(drones: list[int], alt_m: float, base: int, n: int, fleet: str, env: dict,
@@ -87,15 +92,8 @@ def _wait_altitude(drones: list[int], alt_m: float, base: int, n: int, fleet: st
     start before the takeoff climbed; `gcs takeoff` returns at the command's ack)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        st = subprocess.run([sys.executable, "-m", "gcs.cli", "status", "--json", "--drones", str(n), "--base-port",
-                             str(base), "--fleet", fleet], env=env, capture_output=True, text=True, timeout=60)
-        try:
-            rows = json.loads(st.stdout)
-            rows = rows.get("drones", rows) if isinstance(rows, dict) else rows
-            alts = {int(r["id"]): r.get("alt_m") for r in rows}
-        except (ValueError, AttributeError, KeyError, TypeError):
-            alts = {}
-        if all((alts.get(d) or 0.0) >= alt_m for d in drones):
+        rows = _status_rows(base, n, fleet, env)
+        if all((rows.get(d, {}).get("alt_m") or 0.0) >= alt_m for d in drones):
             return True
         time.sleep(0.5)
     return False

@@ -207,8 +207,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                 console.print(f"[red]fleet: {msg}")
             for msg in launcher.serve_restarts():  # `fleet restart --drone I`
                 console.print(f"fleet: {msg}")
-            if launcher.poll_status():  # a restarted host's READY/FAILED, for `fleet restart`
-                launcher.write_state()
+            launcher.poll_status()  # a restarted host's READY/FAILED, for `fleet restart`
             if not launcher.alive():
                 codes = launcher.exit_codes()
                 if EXIT_SIM_LOST in codes.values():

@@ -292,8 +292,7 @@ class FleetLauncher:
         deadline = time.monotonic() + timeout_s
         pending = set(range(self.n_drones))
         while pending and time.monotonic() < deadline and not (should_stop is not None and should_stop()):
-            if self.poll_status():
-                self.write_state()
+            self.poll_status()
             pending -= self.ready() | set(self.failures)
             for h, p in self.procs.items():
                 if p.poll() is not None:
@@ -302,8 +301,7 @@ class FleetLauncher:
                 progress(self.n_drones - len(pending), self.n_drones)
             if pending:
                 time.sleep(0.2)
-        if self.poll_status():
-            self.write_state()
+        self.poll_status()
         dead = {i for h, p in self.procs.items() if p.poll() is not None for i in self.groups[h]}
         return sorted(pending | dead | set(self.failures))
 
@@ -337,12 +335,14 @@ class FleetLauncher:
         self.procs[h] = p
 
     def poll_status(self) -> bool:
-        """Read every host's status pipe; True when a drone turned READY or FAILED."""
+        """Read every host's status pipe; when a drone turned READY or FAILED, record it in the state
+        file (what `fleet restart` and `gcs demo` wait on) and return True."""
         changed = False
         for reader in self.status.values():
             changed |= reader.poll()
-        for reader in self.status.values():
             self.failures.update(reader.failed)
+        if changed:
+            self.write_state()
         return changed
 
     def ready(self) -> set[int]:
