@@ -16,7 +16,7 @@ import numpy as np
 
 from simulator.sim import Simulation
 from simulator.view_stream import ViewPublisher, view_key
-from simulator.worlds.registry import load_world_config, make_world
+from simulator.worlds.registry import load_world, make_world
 from swarm_wire.ports import zenoh_config
 from swarm_wire.zenoh_session import open_session
 
@@ -29,8 +29,8 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=3000)
     ap.add_argument("--base-port", type=int, default=26000)
     a = ap.parse_args()
-    cfg, source = load_world_config("flock")
-    sim = Simulation(a.drones, world=make_world(cfg, a.drones, 0, source))
+    flock = load_world("flock")
+    sim = Simulation(a.drones, world=make_world(flock.config, a.drones, 0, flock.source))
     for _ in range(50):
         sim.step()
     sim_session = open_session(zenoh_config(a.base_port, 0))

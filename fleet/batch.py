@@ -52,7 +52,14 @@ from fleet.bus.receiver import BusCounters
 from fleet.controllers import make_controller
 from fleet.controllers.base import Controller, Observation, VehicleInfo, step_group
 from fleet.gc_quiet import quiet_gc
-from fleet.scenario import OVERRIDE_SECTIONS, Scenario, load_scenario, parse_scenario, with_overrides
+from fleet.scenario import (
+    OVERRIDE_SECTIONS,
+    Scenario,
+    load_scenario,
+    parse_scenario,
+    with_overrides,
+    write_scenario_record,
+)
 from simulator.autopilot.modes import FlightMode
 from simulator.sensors.noise import STD_DEFAULTS, STD_NAMES, SensorModel, Truth
 from simulator.sim import Simulation
@@ -144,6 +151,7 @@ class BatchResult:
     ticks: int = 0
     rejected_setpoints: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
+    scenario_flown: Scenario | None = None  # with the run's overrides (save writes it with n, seed, duration)
 
     @property
     def delivery_ratio(self) -> float | None:
@@ -182,6 +190,9 @@ class BatchResult:
         arrays.update({f"ctrl_{k}": v for k, v in self.ctrl_metrics.items()})
         arrays.update({f"truth_{k}": v for k, v in self.world_truth.items()})
         np.savez_compressed(d / "series.npz", **arrays)  # type: ignore[arg-type]  # stub's allow_pickle
+        if self.scenario_flown is not None:
+            write_scenario_record(d, with_overrides(self.scenario_flown, {
+                "fleet.n_drones": self.n_drones, "fleet.seed": self.seed, "fleet.duration_s": self.duration_s}))
         return d
 
 
@@ -523,7 +534,7 @@ class BatchRunner:
             wall_time_s=wall_s,
             real_time_factor=sim_time / wall_s if wall_s > 0 else math.inf, ticks=self.ticks,
             rejected_setpoints=int(self.sim.autopilot.rejected_setpoints.sum()),
-            extra={"sim_time_s": sim_time, "setpoints_sent": self.setpoints_sent},
+            extra={"sim_time_s": sim_time, "setpoints_sent": self.setpoints_sent}, scenario_flown=self.sc,
         )
 
 

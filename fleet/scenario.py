@@ -5,7 +5,7 @@ Layout (every section optional except [controller]; unknown sections and keys ar
     [scenario]   name, description
     [fleet]      n_drones, duration_s, seed, range_m, dropout, latency_ms, jitter_ms, rate_hz
     [world]      kind = "leader" | "empty" | ...; the other keys are checked by that kind's
-                 validator (WORLD_VALIDATORS)
+                 validator (simulator/worlds/registry.py validate_world, what `sitl run` uses too)
     [controller] name = "kcf" | ...; [controller.params] checked against the controller's
                  schema (CONTROLLER_SCHEMAS, filled by the controller modules in SCHEMA_MODULES)
     [autopilot]  parameter name -> number (ATT_CTRL, BEL_KS1, ...): names of at most 16 chars
@@ -21,14 +21,17 @@ from __future__ import annotations
 import contextlib
 import copy
 import importlib
+import json
 import re
+import sys
 import tomllib
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from swarm_wire.schema import Field, ScenarioError, Schema, check_number, validate_section
+from simulator.worlds.registry import validate_world
+from swarm_wire.schema import SCENARIO_SECTIONS, Field, ScenarioError, Schema, check_number, validate_section
 
 
 def scenario_dirs() -> list[Path]:
@@ -48,9 +51,10 @@ def scenario_dirs() -> list[Path]:
 
 
 def find_scenario(name_or_path: str | Path) -> Path:
-    """A scenario file by path, or by name (`flock50`, `flock50.toml`) in scenario_dirs()."""
+    """A scenario file by path, or by name (`flock50`, `flock50.toml`) in scenario_dirs(); "-" (the
+    document on stdin, see load_scenario) is returned as is."""
     p = Path(name_or_path)
-    if p.is_file():
+    if p.is_file() or str(name_or_path) == "-":
         return p
     names = [p.name] if p.suffix == ".toml" else [p.name + ".toml", p.name]
     for d in scenario_dirs():
@@ -77,52 +81,6 @@ SCHEMA_MODULES: list[str] = ["fleet.controllers.kcf_flocking"]  # imported to fi
 
 def register_controller_schema(name: str, schema: Schema) -> None:
     CONTROLLER_SCHEMAS[name] = schema
-
-
-def _validate_leader_world(cfg: Mapping[str, Any]) -> dict[str, Any]:
-    from simulator.worlds.leader import validate_leader_config
-
-    return validate_leader_config(cfg, where="world")  # LeaderConfigError is a ScenarioError
-
-
-def _validate_rings_world(cfg: Mapping[str, Any]) -> dict[str, Any]:
-    from simulator.worlds.rings import resolve_ring_config
-
-    return resolve_ring_config(cfg, where="world")  # RingConfigError is a ScenarioError
-
-
-def _validate_grid_world(cfg: Mapping[str, Any]) -> dict[str, Any]:
-    """Grid world (formation): built once to check every key (GridWorld raises naming the key);
-    the config is returned unchanged (its [wind] table too, which the runners pass to Simulation)."""
-    from simulator.physics.wind import WindConfig
-    from simulator.worlds.grid import GridWorld
-    from simulator.worlds.obstacles import ObstacleError
-
-    if not isinstance(cfg, Mapping):
-        raise ScenarioError(f"world: expected a table, got {cfg!r}")
-    try:
-        GridWorld({k: v for k, v in cfg.items() if k != "wind"}, 1, 0)
-    except (ObstacleError, KeyError, TypeError, ValueError) as e:
-        raise ScenarioError(f"world: {e}") from None
-    wind = cfg.get("wind")
-    if wind is not None:
-        try:
-            WindConfig.from_dict(dict(wind))
-        except (TypeError, ValueError) as e:
-            raise ScenarioError(f"world.wind: {e}") from None
-    return dict(cfg)
-
-
-def _validate_empty_world(cfg: Mapping[str, Any]) -> dict[str, Any]:
-    return validate_section(cfg, {"kind": Field("str", "empty")}, "world")
-
-
-WORLD_VALIDATORS: dict[str, Callable[[Mapping[str, Any]], dict[str, Any]]] = {
-    "leader": _validate_leader_world,
-    "empty": _validate_empty_world,
-    "rings": _validate_rings_world,
-    "grid": _validate_grid_world,
-}
 
 
 def _load_schema_modules() -> None:
@@ -161,7 +119,6 @@ FLEET_SCHEMA: dict[str, Field] = {
     "rate_hz": Field("float", 50.0, 0.1, 1000.0, doc="controller / bus publish rate"),
 }
 SCENARIO_SCHEMA: dict[str, Field] = {"name": Field("str", ""), "description": Field("str", "")}
-TOP_LEVEL = ("scenario", "fleet", "world", "controller", "autopilot")
 _PARAM_NAME = re.compile(r"^[A-Z][A-Z0-9_]{0,15}$")
 
 
@@ -201,6 +158,19 @@ class Scenario:
     # the document as read (before validation): with_overrides edits it and validates it again
     raw: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
+    def document(self) -> dict[str, Any]:
+        """The resolved scenario in the file's layout, every default filled and every override applied;
+        JSON-able, and parse_scenario(sc.document()) == sc. What a process that read the file hands its
+        children (`sitl run --world -`, `gcs view --scenario -`) and keeps in RUN_DIR/scenario.json."""
+
+        def given(table: Mapping[str, Any]) -> dict[str, Any]:  # an absent optional key is None here
+            return {k: v for k, v in table.items() if v is not None}
+
+        return {"scenario": {"name": self.name, "description": self.description}, "fleet": asdict(self.fleet),
+                "world": given(self.world.params),
+                "controller": {"name": self.controller.name, "params": given(self.controller.params)},
+                "autopilot": dict(self.autopilot)}
+
 
 def _validate_autopilot(data: Mapping[str, Any]) -> dict[str, float]:
     if not isinstance(data, Mapping):
@@ -229,18 +199,13 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
 
 def _parse(data: Mapping[str, Any], source: str) -> Scenario:
     for key in data:
-        if key not in TOP_LEVEL:
-            raise ScenarioError(f"{key}: unknown section; known: {', '.join(TOP_LEVEL)}")
+        if key not in SCENARIO_SECTIONS:
+            raise ScenarioError(f"{key}: unknown section; known: {', '.join(SCENARIO_SECTIONS)}")
     meta = validate_section(data.get("scenario", {}), SCENARIO_SCHEMA, "scenario")
     fleet = FleetConfig(**validate_section(data.get("fleet", {}), FLEET_SCHEMA, "fleet"))
 
-    world_raw = data.get("world", {"kind": "empty"})
-    if not isinstance(world_raw, Mapping):
-        raise ScenarioError(f"world: expected a table, got {world_raw!r}")
-    kind = world_raw.get("kind", "empty")
-    if kind not in WORLD_VALIDATORS:
-        raise ScenarioError(f"world.kind: unknown world {kind!r}; known: {', '.join(sorted(WORLD_VALIDATORS))}")
-    world = WorldConfig(kind, WORLD_VALIDATORS[kind](world_raw))
+    world_params = validate_world(data.get("world", {"kind": "empty"}))
+    world = WorldConfig(str(world_params.get("kind", "empty")), world_params)
 
     if "controller" not in data:
         raise ScenarioError("controller: required section missing")
@@ -298,7 +263,18 @@ def with_overrides(sc: Scenario, overrides: Mapping[str, Any] | None) -> Scenari
 
 
 def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario TOML file; raises ScenarioError naming the bad key."""
+    """Read and validate a scenario TOML file, or with "-" the JSON scenario document on stdin (a
+    parent's Scenario.document()); raises ScenarioError naming the bad key."""
+    if str(path) == "-":
+        try:
+            data = json.load(sys.stdin)
+        except ValueError as e:
+            raise ScenarioError(f"scenario on stdin: not a JSON document: {e}") from None
+        if not isinstance(data, dict):
+            raise ScenarioError("scenario on stdin: expected a JSON object")
+        meta = data.get("scenario")
+        name = meta.get("name") if isinstance(meta, dict) else None
+        return parse_scenario(data, f"{name} (on stdin)" if name else "scenario on stdin")
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
@@ -309,3 +285,31 @@ def load_scenario(path: str | Path) -> Scenario:
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(f"{p}: not valid TOML: {e}") from None
     return parse_scenario(data, str(p))
+
+
+SCENARIO_RECORD = "scenario.json"  # in a run directory: the resolved scenario the run flew
+
+
+def write_scenario_record(run_dir: str | Path, sc: Scenario) -> Path:
+    """RUN_DIR/scenario.json: the scenario as the run resolved it (defaults, flags and overrides
+    applied), so `gcs report` and `gcs view RUN_DIR` need neither the file nor its state today."""
+    path = Path(run_dir) / SCENARIO_RECORD
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps({"source": sc.source, "document": sc.document()}, indent=2) + "\n", encoding="utf-8")
+    tmp.replace(path)
+    return path
+
+
+def read_scenario_record(run_dir: str | Path) -> Scenario | None:
+    """The run's resolved scenario (None when the run has no record); ScenarioError if it is unreadable."""
+    path = Path(run_dir) / SCENARIO_RECORD
+    if not path.is_file():
+        return None
+    try:
+        rec = json.loads(path.read_text(encoding="utf-8"))
+        doc, source = rec["document"], str(rec["source"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ScenarioError(f"{path}: not a scenario record: {e}") from None
+    if not isinstance(doc, dict):
+        raise ScenarioError(f"{path}: not a scenario record: document is not a table")
+    return parse_scenario(doc, source)

@@ -281,7 +281,9 @@ def _add_run_commands(sub: argparse._SubParsersAction, common: argparse.Argument
     p.add_argument("--base-port", type=port, default=DEFAULT_BASE_PORT, help="MAVLink base port (default 14540)")
     p.add_argument("--fleet", default=DEFAULT_FLEET, help=f"fleet name (default {DEFAULT_FLEET!r})")
     p.add_argument("--drones", type=positive_int, default=None, help="fleet size (default: the simulator's)")
-    p.add_argument("--scenario", default=None, help="scenario file or name: rings, obstacles, plan, slots")
+    p.add_argument("--scenario", default=None,
+                   help="scenario file or name, or - (a JSON scenario document on stdin): rings, obstacles, "
+                        "plan, slots")
     p.add_argument("--save", type=Path, default=None, metavar="FILE.rrd", help="also write the live stream here")
     p.add_argument("--duration", type=positive_float, default=None, help="wall seconds (default: until Ctrl-C)")
     p.add_argument("--grpc-port", type=port, default=9876, help="the viewer's gRPC port (default 9876)")
@@ -618,9 +620,10 @@ def cmd_view(args: argparse.Namespace) -> int:
             view_run(args.run_dir, args.web, args.grpc_port, args.web_port, say=say, screenshot=args.screenshot)
             return 0
         from gcs.view.live import run_live
-        from gcs.view.scene import scene_from_scenario
+        from gcs.view.scene import load_scene_scenario, scene_from_scenario
 
-        scene = scene_from_scenario(args.scenario, args.drones)
+        sc, notes = load_scene_scenario(args.scenario)
+        scene = scene_from_scenario(sc, args.drones, notes=notes)
         frames = run_live(args.fleet, args.drones, args.base_port, scene, web=args.web, grpc_port=args.grpc_port,
                           web_port=args.web_port, save=args.save, duration_s=args.duration, say=say,
                           screenshot=args.screenshot)

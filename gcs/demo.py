@@ -21,13 +21,13 @@ from pathlib import Path
 from typing import Any
 
 from fleet.launcher import host_pids, read_state, state_file
-from fleet.scenario import find_scenario
+from fleet.scenario import find_scenario, write_scenario_record
 
-# mission -> (scenario file, built-in world name, built-in mission name for `gcs mission start`)
-MISSIONS: dict[str, tuple[str, str, str]] = {
-    "flock": ("flock50.toml", "flock", "flock"),
-    "race": ("race_single.toml", "race", "race"),
-    "formation": ("formation.toml", "formation", "formation"),
+# mission -> (scenario file, built-in mission name for `gcs mission start`)
+MISSIONS: dict[str, tuple[str, str]] = {
+    "flock": ("flock50.toml", "flock"),
+    "race": ("race_single.toml", "race"),
+    "formation": ("formation.toml", "formation"),
 }
 DEFAULT_TAKEOFF_ALT_M = 10.0
 HEARTBEAT_TIMEOUT_S = 30.0
@@ -36,18 +36,6 @@ STALL_TIMEOUT_S = 20.0  # sim time must advance at least this often (wall s)
 
 class DemoError(RuntimeError):
     """A demo step failed; the message says which and where the logs are."""
-
-
-def world_arg(builtin: str, scenario: Any) -> str:
-    """The `sitl run --world` value: the scenario file itself (`sitl run` takes its [world] table, wind
-    included, and its [autopilot] parameters), else the built-in world of that name."""
-    if Path(scenario.source).is_file():
-        return str(scenario.source)
-    from simulator.worlds.registry import BUILTIN
-
-    if builtin in BUILTIN:
-        return builtin
-    raise ValueError(f"scenario {scenario.name!r} has no file and {builtin!r} is no built-in world")
 
 
 # ---- processes ---------------------------------------------------------------------------
@@ -152,18 +140,24 @@ class Demo:
     def __post_init__(self) -> None:
         from rich.console import Console
 
-        from fleet.scenario import load_scenario
+        from fleet.scenario import load_scenario, with_overrides
 
         o = self.opt
         if o.mission not in MISSIONS:
             raise ValueError(f"unknown demo {o.mission!r}; one of {', '.join(MISSIONS)}")
-        sc_file, self.world_name, self.mission_name = MISSIONS[o.mission]
+        sc_file, self.mission_name = MISSIONS[o.mission]
         self.scenario_path = find_scenario(o.scenario or sc_file).resolve()
-        self.sc = load_scenario(self.scenario_path)  # ScenarioError (ValueError) names the bad key
-        self.n = int(o.drones or self.sc.fleet.n_drones)
-        self.duration_s = float(o.duration_s or self.sc.fleet.duration_s)
-        self.seed = int(o.seed if o.seed is not None else self.sc.fleet.seed)
-        self.dropout = float(o.dropout if o.dropout is not None else self.sc.fleet.dropout)
+        # read and validated here, once for the whole process tree, with this demo's flags applied: the
+        # children get this resolved scenario (sitl and the viewer its document on stdin, the fleet its
+        # companion settings), and RUN_DIR/scenario.json keeps it for `gcs report`
+        sc = load_scenario(self.scenario_path)  # ScenarioError (ValueError) names the bad key
+        flags = {"fleet.n_drones": o.drones or None, "fleet.duration_s": o.duration_s or None,
+                 "fleet.seed": o.seed, "fleet.dropout": o.dropout}
+        self.sc = with_overrides(sc, {k: v for k, v in flags.items() if v is not None})
+        self.n = self.sc.fleet.n_drones
+        self.duration_s = self.sc.fleet.duration_s
+        self.seed = self.sc.fleet.seed
+        self.dropout = self.sc.fleet.dropout
         self.run_dir = (o.out or Path("runs") / f"demo-{o.mission}-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
         self.console = Console(stderr=True, quiet=o.quiet)
 
@@ -186,14 +180,13 @@ class Demo:
     # -- steps -------------------------------------------------------------------------------
     def start_sim(self) -> None:
         o = self.opt
-        world = world_arg("" if o.scenario else self.world_name, self.sc)
-        args = ["-m", "simulator.cli", "run", "--drones", str(self.n), "--world", world, "--out", str(self.run_dir),
+        args = ["-m", "simulator.cli", "run", "--drones", str(self.n), "--world", "-", "--out", str(self.run_dir),
                 "--base-port", str(o.base_port), "--fleet", o.fleet, "--seed", str(self.seed)]
         if o.lockstep:
             args += ["--lockstep", "--hold"]  # the clock starts held: every phase change at a defined sim time
-        for name, val in self.sc.autopilot.items():
-            args += ["--param", f"{name}={val:g}"]
-        self.children.append(start_child("sitl", args, self.run_dir / "logs" / "sitl.log"))
+        # the resolved scenario on stdin: sitl takes its [world] (wind included) and [autopilot] tables
+        self.children.append(start_child("sitl", args, self.run_dir / "logs" / "sitl.log",
+                                         stdin_text=json.dumps(self.sc.document())))
 
     def start_fleet(self) -> None:
         o = self.opt
@@ -204,7 +197,7 @@ class Demo:
         from fleet.supervision import resolve_settings
 
         # the scenario this demo parsed, resolved once: `fleet up` and its hosts do not read the file again
-        settings = resolve_settings(self.sc, drones=self.n, seed=self.seed, dropout=o.dropout)
+        settings = resolve_settings(self.sc)
         args = ["-m", "fleet.cli", "up", "--settings-stdin", "--run-dir", str(self.run_dir), "--base-port",
                 str(o.base_port), "--fleet", o.fleet, "--timeout", str(60.0 + 2.0 * self.n)]
         if o.procs is not None:
@@ -416,10 +409,11 @@ class Demo:
         if not o.view:
             return
         args = ["-m", "gcs.cli", "view", "--fleet", o.fleet, "--base-port", str(o.base_port), "--drones", str(self.n),
-                "--scenario", str(self.scenario_path), "--save", str(self.run_dir / "live.rrd")]
+                "--scenario", "-", "--save", str(self.run_dir / "live.rrd")]
         if o.view == "web":
             args.append("--web")
-        self.viewer: Child | None = start_child("view", args, self.run_dir / "logs" / "view.log")
+        self.viewer: Child | None = start_child("view", args, self.run_dir / "logs" / "view.log",
+                                                stdin_text=json.dumps(self.sc.document()))
         deadline = time.monotonic() + 20.0
         while time.monotonic() < deadline and self.viewer.alive():
             lines = [ln for ln in self.viewer.tail(20).splitlines() if ln.startswith("view:")]
@@ -439,6 +433,7 @@ class Demo:
         """The whole demo; returns the run directory. Stops every child on any exit."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
         o = self.opt
+        write_scenario_record(self.run_dir, self.sc)
         self._write_run(mission=o.mission, scenario=self.sc.name, scenario_file=str(self.scenario_path),
                         n_drones=self.n, duration_s=self.duration_s, seed=self.seed, dropout=self.dropout,
                         range_m=self.sc.fleet.range_m, lockstep=o.lockstep, base_port=o.base_port, fleet=o.fleet,

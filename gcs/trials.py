@@ -33,12 +33,12 @@ def trial_overrides(overrides: Mapping[str, Any], drones: int | None, duration_s
             **({"fleet.duration_s": duration_s} if duration_s else {})}
 
 
-def run_from_batch(res: Any, scenario_file: str | None = None) -> Any:
+def run_from_batch(res: Any) -> Any:
     """A gcs.analysis.RunData from a fleet.batch.BatchResult (what `gcs report` reads from series.npz)."""
     from gcs.analysis import RunData
     from gcs.analysis.run_dir import run_kind, scenario_meta
 
-    meta = scenario_meta(scenario_file or res.scenario)
+    meta = scenario_meta(res.scenario_flown)  # the trial's overrides applied, not the file's values
     m = res.to_metrics()
     meta.update({"sim_metrics": {k: res.sim_metrics.get(k) for k in ("collisions", "crashed", "min_distance_m",
                                                                      "world", "world_kind")},
@@ -46,7 +46,7 @@ def run_from_batch(res: Any, scenario_file: str | None = None) -> Any:
                  "real_time_factor": m.get("real_time_factor")})
     return RunData(run_dir=Path("."), source="batch", kind=run_kind(meta), scenario=res.scenario, times=res.times,
                    pos=res.pos, vel=res.vel, world=dict(res.world_truth), ctrl=dict(res.ctrl_metrics), meta=meta,
-                   t0=float(res.times[0]) if len(res.times) else 0.0)
+                   t0=float(res.times[0]) if len(res.times) else 0.0, flown=res.scenario_flown)
 
 
 def _finished(world: Any) -> bool | None:
@@ -75,10 +75,7 @@ def analysed_trial(scenario_path: str, trial: int, seed: int, overrides: Mapping
     row: dict[str, Any] = {"trial": trial, "seed": seed}
     try:
         res = run_batch(scenario_path, seed=seed, overrides=ov or None)
-        run = run_from_batch(res, scenario_path)
-        for k, v in (("dropout", ov.get("fleet.dropout")), ("range_m", ov.get("fleet.range_m"))):
-            if v is not None:
-                run.meta[k] = v
+        run = run_from_batch(res)
         with tempfile.TemporaryDirectory() as tmp:
             metrics, _ = analyse(run, Path(tmp))
         metrics.pop("notes", None)

@@ -21,7 +21,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="cmd", required=True)
     run = sub.add_parser("run", help="run the simulator with one MAVLink endpoint per drone")
     run.add_argument("--drones", type=positive_int, default=1, help="number of drones (default 1)")
-    run.add_argument("--world", default="empty", help="built-in world (empty, flock, race, formation) or TOML file")
+    run.add_argument("--world", default="empty",
+                     help="built-in world (empty, flock, race, formation), a world or scenario TOML file, "
+                          "or - (a JSON world or scenario document on stdin, what gcs demo sends)")
     run.add_argument("--lockstep", action="store_true", help="advance only when companions answered each tick")
     run.add_argument("--hold", action="store_true",
                      help="start with the clock held at t = 0: no physics steps, endpoints keep serving "
@@ -75,23 +77,23 @@ def run(args: argparse.Namespace) -> int:
     from simulator.recorder import TruthRecorder
     from simulator.runner import SitlRunner
     from simulator.sim import Simulation
-    from simulator.worlds.registry import (
-        WorldError,
-        load_world_config,
-        make_world,
-        scenario_autopilot_params,
-        wind_config,
-    )
+    from simulator.worlds.registry import WorldError, load_world, make_world, wind_config
 
     def fail(msg: str) -> int:
         print(f"sitl: error: {msg}", file=sys.stderr)
         return 2
 
+    from simulator.warmup import warm_numba_cache
+
+    compile_s = warm_numba_cache()  # before any endpoint opens: nobody waits on a first-run compile
+    if compile_s > 2.0:
+        print(f"sitl: compiled the simulator's numba kernels in {compile_s:.1f} s (first run; cached now)", flush=True)
+
     try:
         airframe = Airframe.from_toml(args.airframe) if args.airframe else default_airframe()
-        cfg, source = load_world_config(args.world)
-        world = make_world(cfg, args.drones, args.seed, source)
-        wind = wind_config(cfg)
+        given = load_world(args.world)
+        world = make_world(given.config, args.drones, args.seed, given.source)
+        wind = wind_config(given.config)
     except (AirframeError, WorldError, OSError) as exc:
         return fail(str(exc))
     key = _read_key(args.signing_key) if args.signing_key else None
@@ -100,8 +102,8 @@ def run(args: argparse.Namespace) -> int:
                          extra_param_defs=MAV_PARAM_DEFS, wind=wind)
     except ValueError as exc:
         return fail(str(exc))
-    # a scenario file used as the world brings its [autopilot] table (e.g. ATT_CTRL); --param wins
-    scenario_params = [f"{k}={v}" for k, v in scenario_autopilot_params(args.world).items()]
+    # a scenario used as the world brings its [autopilot] table (e.g. ATT_CTRL); --param wins
+    scenario_params = [f"{k}={v}" for k, v in given.autopilot.items()]
     for item in scenario_params + args.param:
         name, _, value = item.partition("=")
         try:
@@ -151,7 +153,7 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     last = args.base_port + args.drones - 1
-    print(f"sitl: {args.drones} drone(s) in world {args.world!r} on udp {args.host}:{args.base_port}"
+    print(f"sitl: {args.drones} drone(s) in {given.source} on udp {args.host}:{args.base_port}"
           f"{'..' + str(last) if last != args.base_port else ''}, "
           f"{'lockstep' if args.lockstep else f'real time x{args.speed:g}'}, pid {os.getpid()}", flush=True)
     wall0 = time.monotonic()

@@ -1,10 +1,12 @@
 """Compile (and cache on disk) every numba kernel the simulator uses, in one short run.
 
-numba compiles a kernel on its first call and, with cache=True, writes it next to the module; a
-fresh checkout therefore pays seconds of compilation in the first `sitl run`, inside whatever
-timeout that process is under. `python -m simulator.warmup` (and the integration tests' session
-fixture) pays it once, up front: three drones, one per attitude loop (PID, BELBIC, ESO), armed,
-taken off and flown in OFFBOARD for a sim second.
+numba compiles a kernel on its first call and, with cache=True, writes it next to the module. A
+fresh checkout compiled the simulator's 22 kernels inside its first run, 10.7 s on this machine,
+while the companions waited for telemetry: the first `gcs demo flock` stalled at t = 0.02 s and
+its companions gave up ("lost the simulator", 10 s). So `sitl run` flies this warm-up before it
+opens any endpoint (about 0.1 s once cached), and `python -m simulator.warmup` (and the
+integration tests' session fixture) can pay it up front: three drones, one per attitude loop
+(PID, BELBIC, ESO), armed, taken off and flown in OFFBOARD for 0.2 s of sim time.
 """
 
 from __future__ import annotations
@@ -24,10 +26,10 @@ def warm_numba_cache() -> float:
         ap.arm(i)
         ap.takeoff(i, 2.0)
     thr = float(sim.airframe.hover_thrust_01)
-    while sim.t_s < 1.0:
+    while sim.t_s < 0.2:
         for i in range(3):
             ap.set_attitude_target(i, sim.t_s, 7, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), thr)
-        if sim.t_s > 0.5:
+        if sim.t_s > 0.1:
             for i in range(3):
                 ap.set_mode(i, 6, 0)
         for _ in range(10):

@@ -18,6 +18,9 @@ from typing import Any
 import numpy as np
 
 REQUIRED = object()  # a Field default: the key must be given
+# the sections a scenario document may have (fleet/scenario.py reads them all; `sitl run` reads
+# [world] and [autopilot] and rejects any other name, so a typo never passes as an empty world)
+SCENARIO_SECTIONS = ("scenario", "fleet", "world", "controller", "autopilot")
 
 
 class ScenarioError(ValueError):

@@ -49,6 +49,7 @@ class RunData:
     meta: dict[str, Any] = field(default_factory=dict)  # n_drones, dropout, range_m, params, sim_metrics, bus
     t0: float = 0.0  # mission start (sim s)
     notes: list[str] = field(default_factory=list)  # what was missing / degraded
+    flown: Any = None  # the fleet.scenario.Scenario the run flew (None: unknown)
 
     @property
     def n_drones(self) -> int:

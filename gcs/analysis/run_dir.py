@@ -34,22 +34,33 @@ def read_json(path: Path) -> dict[str, Any]:
         return {}
 
 
-def scenario_meta(name_or_path: str | None) -> dict[str, Any]:
-    """dropout, range_m, controller params and world params of a scenario (empty if unknown)."""
-    if not name_or_path:
+def scenario_meta(sc: Any) -> dict[str, Any]:
+    """dropout, range_m, controller params and world params of a fleet.scenario.Scenario (empty for None)."""
+    if sc is None:
         return {}
-    from fleet.scenario import find_scenario
-
-    try:
-        from fleet.scenario import load_scenario
-
-        path = find_scenario(name_or_path)
-        sc = load_scenario(path)
-    except (ValueError, OSError):
-        return {}
-    return {"scenario": sc.name, "scenario_file": str(path), "dropout": sc.fleet.dropout,
+    return {"scenario": sc.name, "scenario_file": sc.source, "dropout": sc.fleet.dropout,
             "range_m": sc.fleet.range_m, "controller": sc.controller.name,
             "controller_params": dict(sc.controller.params), "world_params": dict(sc.world.params)}
+
+
+def run_scenario(run_dir: Path, name_or_path: str | None, notes: list[str]) -> Any:
+    """The scenario a run flew: its RUN_DIR/scenario.json (written by gcs demo and the batch runner, flags
+    and overrides applied), else the file it names read today (said in notes); None when neither."""
+    from fleet.scenario import ScenarioError, find_scenario, load_scenario, read_scenario_record
+
+    try:
+        sc = read_scenario_record(run_dir)
+    except ScenarioError as exc:
+        notes.append(f"{exc}; the scenario file is used instead")
+        sc = None
+    if sc is not None or not name_or_path:
+        return sc
+    try:
+        sc = load_scenario(find_scenario(name_or_path))
+    except (ValueError, OSError):
+        return None
+    notes.append(f"no scenario.json in the run directory: scenario parameters from {sc.source} as it is today")
+    return sc
 
 
 def _resample_jsonl(path: Path, times: np.ndarray) -> tuple[dict[str, np.ndarray], float | None]:
@@ -213,11 +224,12 @@ def load_run(run_dir: str | Path) -> RunData:
     times, pos, vel = times[keep], pos[keep], vel[keep]
     world = {k: v[keep] for k, v in world.items() if v.shape[:1] == keep.shape}
     ctrl = {k: v[keep] for k, v in ctrl.items() if v.shape[:1] == keep.shape}
-    sc_meta = scenario_meta(run_json.get("scenario_file") or scenario)
+    flown = run_scenario(d, run_json.get("scenario_file") or scenario, notes)
+    sc_meta = scenario_meta(flown)
     meta.update({k: v for k, v in sc_meta.items() if k not in meta})
     for k in ("dropout", "range_m", "n_drones", "seed", "lockstep", "mission"):
         if k in run_json and run_json[k] is not None:
             meta[k] = run_json[k]
     scenario = scenario or str(meta.get("scenario", ""))
     return RunData(run_dir=d, source=src, kind=run_kind(meta), scenario=scenario, times=times,
-                   pos=pos, vel=vel, world=world, ctrl=ctrl, meta=meta, t0=t0, notes=notes)
+                   pos=pos, vel=vel, world=world, ctrl=ctrl, meta=meta, t0=t0, notes=notes, flown=flown)

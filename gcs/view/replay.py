@@ -52,8 +52,7 @@ def log_run(rec: Any, run_dir: str | Path) -> Scene:
 
     run = load_run(run_dir)
     full = _full_truth(run)
-    scenario = run.meta.get("scenario_file") or run.scenario
-    scene = scene_from_scenario(scenario, run.n_drones, run.meta.get("seed"), kind=run.kind)
+    scene = scene_from_scenario(run.flown, run.n_drones, run.meta.get("seed"), kind=run.kind)
     scene = ring_centres_from_world(full["world"], scene)
     t, pos = full["times"], full["pos"]
     rec.send_blueprint(rrd.blueprint(scene, rrd.eye_for(pos[len(pos) // 2:])))

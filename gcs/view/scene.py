@@ -1,8 +1,9 @@
 """What a run's world looks like, for the viewer: rings, obstacles, the formation plan and slots.
 
-Built from the run's scenario with the library's own constructors (the world registry for rings and
-obstacles, the formation controller's version-0 plan for the Q-learning path and spline), so the view
-shows the geometry the simulator and the controllers used. World NED metres throughout.
+Built from the run's resolved scenario (RUN_DIR/scenario.json, or the document gcs demo sends) with
+the library's own constructors (the world registry for rings and obstacles, the formation
+controller's version-0 plan for the Q-learning path and spline), so the view shows the geometry the
+simulator and the controllers used. World NED metres throughout.
 """
 
 from __future__ import annotations
@@ -34,18 +35,24 @@ class Scene:
     notes: tuple[str, ...] = ()
 
 
-def scene_from_scenario(scenario: str | Path | None, n: int | None = None, seed: int | None = None,
-                        kind: str | None = None) -> Scene:
-    """Scene of a scenario (file or name); an empty Scene of `kind` when there is none or it is unreadable."""
+def load_scene_scenario(scenario: str | Path | None) -> tuple[Any, tuple[str, ...]]:
+    """(fleet.scenario.Scenario or None, notes) for `gcs view --scenario` (a file, a name, or "-": the
+    document a parent such as gcs demo wrote on stdin)."""
     if not scenario:
-        return Scene(kind=kind or "generic")
+        return None, ()
     from fleet.scenario import find_scenario, load_scenario
 
     try:
-        path = find_scenario(scenario)
-        sc = load_scenario(path)
+        return load_scenario(find_scenario(scenario)), ()
     except (OSError, ValueError) as exc:
-        return Scene(kind=kind or "generic", notes=(f"scenario {scenario!s} not loaded: {exc}",))
+        return None, (f"scenario {scenario!s} not loaded: {exc}",)
+
+
+def scene_from_scenario(sc: Any, n: int | None = None, seed: int | None = None, kind: str | None = None,
+                        notes: tuple[str, ...] = ()) -> Scene:
+    """Scene of a resolved fleet.scenario.Scenario; an empty Scene of `kind` (with notes) when there is none."""
+    if sc is None:
+        return Scene(kind=kind or "generic", notes=notes)
     seed = sc.fleet.seed if seed is None else seed
     n = sc.fleet.n_drones if n is None else n
     wkind = sc.world.params.get("kind")
@@ -53,12 +60,12 @@ def scene_from_scenario(scenario: str | Path | None, n: int | None = None, seed:
         kind = {"leader": "flock", "rings": "race", "grid": "formation"}.get(str(wkind), "generic")
     params = dict(sc.controller.params)
     s = Scene(kind=kind, d_max_m=float(params.get("d_max_m") or DEFAULT_D_MAX_M), range_m=sc.fleet.range_m)
-    notes: list[str] = []
+    notes_out: list[str] = list(notes)
     try:
-        from simulator.worlds.registry import load_world_config, make_world
+        from simulator.worlds.registry import make_world
 
-        cfg, source = load_world_config(str(path))
-        world: Any = make_world(cfg, n, seed, source)  # its geometry is read by duck typing (rings, obstacles)
+        # its geometry is read by duck typing (rings, obstacles)
+        world: Any = make_world(dict(sc.world.params), n, seed, sc.source)
         if hasattr(world, "radii") and hasattr(world, "centres"):
             s.ring_centres_ned_m = np.asarray(world.centres, float)
             s.ring_normals_ned = np.asarray(world.normals, float)
@@ -66,7 +73,7 @@ def scene_from_scenario(scenario: str | Path | None, n: int | None = None, seed:
         if getattr(world, "obstacles", None) is not None:
             s.obstacles = world.obstacles
     except (OSError, ValueError, KeyError, RuntimeError) as exc:
-        notes.append(f"world geometry not built: {exc}")
+        notes_out.append(f"world geometry not built: {exc}")
     if sc.controller.name == "formation":
         try:
             from fleet.controllers.formation import plan_leader, validate_params
@@ -81,8 +88,8 @@ def scene_from_scenario(scenario: str | Path | None, n: int | None = None, seed:
             s.offsets_ned_m = np.zeros((n, 3))
             s.offsets_ned_m[: min(n, len(offs))] = offs[:n]
         except (KeyError, ValueError, RuntimeError) as exc:
-            notes.append(f"formation plan not recomputed: {exc}")
-    s.notes = tuple(notes)
+            notes_out.append(f"formation plan not recomputed: {exc}")
+    s.notes = tuple(notes_out)
     return s
 
 

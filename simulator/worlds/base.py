@@ -12,6 +12,31 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from swarm_wire.schema import Field, ScenarioError, validate_section
+
+
+def check_wind(config: Mapping[str, Any], where: str = "world") -> None:
+    """A world table's optional [wind] table, checked as Simulation will read it (WindConfig)."""
+    from simulator.physics.wind import WindConfig
+
+    wind = config.get("wind")
+    if wind is None:
+        return
+    try:
+        WindConfig.from_dict(dict(wind))
+    except (TypeError, ValueError) as e:
+        raise ScenarioError(f"{where}.wind: {e}") from None
+
+
+def validate_empty_config(config: Mapping[str, Any], where: str = "world") -> dict[str, Any]:
+    """The empty world has no keys but `kind` and an optional wind table."""
+    out = validate_section(config, {"kind": Field("str", "empty", choices=("empty",)),
+                                    "wind": Field("table", None)}, where)
+    if out["wind"] is None:
+        del out["wind"]
+    check_wind(out, where)
+    return out
+
 
 @dataclass
 class Spawn:

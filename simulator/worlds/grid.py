@@ -37,7 +37,7 @@ from typing import Any, ClassVar
 import numpy as np
 from scipy.ndimage import label
 
-from simulator.worlds.base import Spawn, World, WorldHits
+from simulator.worlds.base import Spawn, World, WorldHits, check_wind
 from simulator.worlds.obstacles import GridSpec, ObstacleError, ObstacleSet, load_obstacles
 
 DEFAULT_MAP = "formation_default.toml"  # packaged: simulator/worlds/data/
@@ -210,3 +210,16 @@ class GridWorld(World):
             "min_obstacle_clearance_per_drone_m": [float(x) for x in m],
             "n_obstacles": self.obstacles.count,
         }
+
+
+def validate_grid_config(config: Mapping[str, Any], where: str = "world") -> dict[str, Any]:
+    """A grid (formation) world table: built once to check every key (GridWorld raises naming the key)
+    and its wind table; returned unchanged (the runners pass the wind table to Simulation)."""
+    from swarm_wire.schema import ScenarioError
+
+    try:
+        GridWorld({k: v for k, v in config.items() if k != "wind"}, 1, 0)
+    except (ObstacleError, KeyError, TypeError, ValueError) as e:
+        raise ScenarioError(f"{where}: {e}") from None
+    check_wind(config, where)
+    return dict(config)

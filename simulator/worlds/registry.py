@@ -2,18 +2,25 @@
 
 A world file is TOML with a top-level `kind` ("empty", "leader", "rings", "grid"), the kind's
 own tables, and an optional [wind] table (simulator/physics/wind.py WindConfig keys). A scenario file also
-works: its [world] table is used.
+works: its [world] table is the world and its [autopilot] table the parameters; its other sections
+(fleet/scenario.py's) must be ones a scenario has, so a typo such as [wrold] is an error, not an
+empty world. Every world is checked by its kind's validator (VALIDATORS) when it is loaded.
 """
 
 from __future__ import annotations
 
 import importlib
+import json
+import sys
 import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 from simulator.worlds.base import World
+from swarm_wire.schema import SCENARIO_SECTIONS, ScenarioError
 
 # kind -> "module:Class"
 KINDS: dict[str, str] = {
@@ -25,18 +32,78 @@ KINDS: dict[str, str] = {
 # built-in world names -> packaged TOML file in simulator/worlds/data/
 BUILTIN: dict[str, str] = {"empty": "empty.toml", "flock": "flock.toml", "race": "race10.toml",
                            "formation": "formation_default.toml"}
+# kind -> "module:function" that checks a world table of that kind and fills its defaults
+VALIDATORS: dict[str, str] = {
+    "empty": "simulator.worlds.base:validate_empty_config",
+    "leader": "simulator.worlds.leader:validate_leader_config",
+    "rings": "simulator.worlds.rings:resolve_ring_config",
+    "grid": "simulator.worlds.grid:validate_grid_config",
+}
 
 
 class WorldError(ValueError):
     """Bad world name or file; the message names the file and key."""
 
 
-def load_world_config(name_or_path: str) -> tuple[dict[str, Any], str]:
-    """(config dict, source) for a built-in name or a path to a TOML file."""
+@dataclass(frozen=True)
+class WorldSource:
+    """What `sitl run --world` was given, read and validated: the world config (kind, the kind's
+    keys, an optional wind table) and, from a scenario document, its [autopilot] table."""
+
+    config: dict[str, Any]
+    autopilot: dict[str, Any]
+    source: str
+
+
+def validate_world(config: Any, where: str = "world") -> dict[str, Any]:
+    """A world table checked by its kind's validator (ScenarioError naming the dotted key); returns
+    it with defaults filled. The one check used by `sitl run`, the scenario loader and the batch runner."""
+    if not isinstance(config, Mapping):
+        raise ScenarioError(f"{where}: expected a table, got {config!r}")
+    kind = config.get("kind", "empty")
+    if kind not in VALIDATORS:
+        raise ScenarioError(f"{where}.kind: unknown world {kind!r}; known: {', '.join(sorted(VALIDATORS))}")
+    module, func = VALIDATORS[kind].split(":")
+    return getattr(importlib.import_module(module), func)(config, where)
+
+
+def world_from_document(doc: Mapping[str, Any], source: str) -> WorldSource:
+    """A world file (it has `kind`) or a scenario document (its [world] table, an empty world when it has
+    none, and its [autopilot] table; any other section must be one a scenario may have), validated."""
+    if "kind" in doc:
+        world, autopilot = doc, {}
+    else:
+        unknown = [k for k in doc if k not in SCENARIO_SECTIONS]
+        if unknown:
+            raise WorldError(f"{source}: {unknown[0]}: unknown section; known: {', '.join(SCENARIO_SECTIONS)} "
+                             "(a world file has a top-level `kind`)")
+        world, autopilot = doc.get("world", {"kind": "empty"}), doc.get("autopilot", {})
+        if not isinstance(autopilot, Mapping):
+            raise WorldError(f"{source}: autopilot: expected a table, got {autopilot!r}")
+        source = f"{source} [world]"
+    try:
+        config = validate_world(world)
+    except ScenarioError as exc:
+        raise WorldError(f"{source}: {exc}") from None
+    return WorldSource(config, dict(autopilot), source)
+
+
+def load_world(name_or_path: str, stdin: IO[str] | None = None) -> WorldSource:
+    """A built-in name, a TOML world or scenario file, or "-": a JSON world or scenario document on
+    `stdin` (what `gcs demo` sends: the scenario it resolved, so `sitl run` does not read the file)."""
+    if name_or_path == "-":
+        stream = stdin if stdin is not None else sys.stdin
+        try:
+            doc = json.load(stream)
+        except ValueError as exc:
+            raise WorldError(f"--world -: stdin is not a JSON document: {exc}") from None
+        if not isinstance(doc, dict):
+            raise WorldError("--world -: expected a JSON object on stdin")
+        return world_from_document(doc, "the document on stdin")
     if name_or_path in BUILTIN:
         res = resources.files("simulator.worlds.data").joinpath(BUILTIN[name_or_path])
         with res.open("rb") as fh:
-            return tomllib.load(fh), f"built-in world {name_or_path!r}"
+            return world_from_document(tomllib.load(fh), f"built-in world {name_or_path!r}")
     p = Path(name_or_path)
     if not p.is_file():
         raise WorldError(f"unknown world {name_or_path!r}: not a built-in ({', '.join(sorted(BUILTIN))}) "
@@ -46,23 +113,7 @@ def load_world_config(name_or_path: str) -> tuple[dict[str, Any], str]:
             data = tomllib.load(fh)
     except tomllib.TOMLDecodeError as exc:
         raise WorldError(f"world file {p}: invalid TOML: {exc}") from exc
-    if "kind" not in data and isinstance(data.get("world"), dict):  # a scenario file: use its [world]
-        return dict(data["world"]), f"{p} [world]"
-    return data, str(p)
-
-
-def scenario_autopilot_params(name_or_path: str) -> dict[str, float]:
-    """The [autopilot] table of a scenario file used as a world (empty for world files and names)."""
-    p = Path(name_or_path)
-    if name_or_path in BUILTIN or not p.is_file():
-        return {}
-    try:
-        with p.open("rb") as fh:
-            data = tomllib.load(fh)
-    except (OSError, tomllib.TOMLDecodeError):
-        return {}
-    ap = data.get("autopilot") if "kind" not in data else None
-    return {str(k): v for k, v in ap.items()} if isinstance(ap, dict) else {}
+    return world_from_document(data, str(p))
 
 
 def make_world(config: dict[str, Any], n: int, seed: int, source: str = "<config>") -> World:

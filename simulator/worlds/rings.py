@@ -33,7 +33,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from simulator.worlds.base import Spawn, World, WorldHits
+from simulator.worlds.base import Spawn, World, WorldHits, check_wind
 from swarm_wire.schema import Field, ScenarioError, validate_section
 
 F = Field
@@ -125,12 +125,12 @@ def resolve_ring_config(config: Mapping[str, Any], where: str = "world") -> dict
     wind = cfg.pop("wind", None)
     src = cfg.pop("file", None)
     if src is not None:
-        from simulator.worlds.registry import WorldError, load_world_config
+        from simulator.worlds.registry import WorldError, load_world
 
         if not isinstance(src, str):
             raise RingConfigError(f"{where}.file: expected a string, got {src!r}")
         try:
-            base, _ = load_world_config(src)
+            base = dict(load_world(src).config)
         except WorldError as exc:
             raise RingConfigError(f"{where}.file: {exc}") from None
         base_wind = base.pop("wind", None)
@@ -142,6 +142,7 @@ def resolve_ring_config(config: Mapping[str, Any], where: str = "world") -> dict
     out = validate_ring_config(cfg, where=where)
     if wind is not None:
         out["wind"] = wind
+        check_wind(out, where)
     return out
 
 

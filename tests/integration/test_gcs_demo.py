@@ -66,6 +66,12 @@ def test_demo_flock_end_to_end(tmp_path: Path, mav_base_port: int, zenoh_env: di
         assert (out / "report.md").is_file() and (out / "bus_stats.json").is_file()
         assert len(list(out.glob("drone_*.tlog"))) == 8
         assert "report.md" in p.stdout
+        # the scenario was read once, by the demo: sitl got its document on stdin, the report the run's record
+        rec = json.loads((out / "scenario.json").read_text())
+        assert rec["document"]["fleet"]["duration_s"] == 15.0 and rec["document"]["fleet"]["n_drones"] == 8
+        assert rec["source"].endswith("flock8.toml")
+        assert "the document on stdin [world]" in (out / "logs" / "sitl.log").read_text()
+        assert not any("scenario.json" in note for note in m.get("notes", [])), m.get("notes")
         time.sleep(0.5)
         assert _procs_with(f"--base-port {mav_base_port}") == []
     finally:

@@ -144,13 +144,13 @@ def test_drone_collision_crashes_both_and_is_counted():
 def test_scenario_used_as_world_brings_its_autopilot_table():
     from pathlib import Path
 
-    from simulator.worlds.registry import load_world_config, scenario_autopilot_params
+    from simulator.worlds.registry import load_world
 
     root = Path(__file__).resolve().parents[2]
-    cfg, source = load_world_config(str(root / "scenarios" / "flock50.toml"))
-    assert cfg["kind"] == "leader" and "[world]" in source
-    assert scenario_autopilot_params(str(root / "scenarios" / "flock50.toml"))["ATT_CTRL"] == 1
-    assert scenario_autopilot_params("flock") == {}
+    given = load_world(str(root / "scenarios" / "flock50.toml"))
+    assert given.config["kind"] == "leader" and "[world]" in given.source
+    assert given.autopilot["ATT_CTRL"] == 1
+    assert load_world("flock").autopilot == {}
 
 
 def test_position_kernel_equals_numpy_reference():

@@ -70,6 +70,23 @@ def test_report_sitl_layout(tmp_path: Path) -> None:
     assert "consensus_time_s" in md and "lambda2.png" in md
 
 
+def test_report_uses_the_run_s_scenario_record_not_the_file_today(tmp_path: Path) -> None:
+    """With RUN_DIR/scenario.json (what gcs demo writes) the report takes the run's parameters from it:
+    an edge length d_max = 10 m cuts the 15 m-spaced graph (lambda2 0); the file's 60 m gives 4.0."""
+    from fleet.scenario import find_scenario, load_scenario, with_overrides, write_scenario_record
+
+    sc = with_overrides(load_scenario(find_scenario("flock50")), {"controller.params.d_max_m": 10.0})
+    d = _sitl_dir(tmp_path)
+    write_scenario_record(d, sc)
+    m = write_report(d)
+    assert m["algebraic_connectivity_min"] == pytest.approx(0.0, abs=1e-9)
+    assert not any("scenario.json" in note for note in m["notes"])
+    (d / "scenario.json").unlink()
+    m = write_report(d)
+    assert m["algebraic_connectivity_min"] == pytest.approx(4.0)
+    assert any("no scenario.json" in note for note in m["notes"])
+
+
 def test_report_of_a_killed_simulator_reads_the_truth_parts(tmp_path: Path) -> None:
     """No truth.npz, only the recorder's truth.parts/ (the simulator was killed before joining them):
     the same metrics as from truth.npz, and a note that says where the truth came from."""

@@ -42,10 +42,10 @@ def test_generated_map_guarantees_path_and_bad_key() -> None:
 
 def test_default_map_is_packaged_and_builtin_world_loads() -> None:
     from simulator.worlds.obstacles import load_obstacles
-    from simulator.worlds.registry import load_world_config, make_world
+    from simulator.worlds.registry import load_world, make_world
 
     assert load_obstacles("formation_default.toml").count == 8
     assert load_obstacles("worlds/formation_default.toml").count == 8  # the old path still resolves
-    cfg, src = load_world_config("formation")
-    w = make_world(cfg, 5, 0, src)
+    given = load_world("formation")
+    w = make_world(given.config, 5, 0, given.source)
     assert w.kind == "grid" and w.obstacles.count == 8 and not w.obstacles.known.all()

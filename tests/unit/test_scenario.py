@@ -119,3 +119,42 @@ def test_overrides_are_validated_like_the_file() -> None:
                      ({"world.typo_m": 1.0}, "typo_m"), ({"nonsense": 1}, "nonsense")]:
         with pytest.raises(ScenarioError, match=key):
             with_overrides(sc, bad)
+
+
+@pytest.mark.parametrize("path", SCENARIO_FILES, ids=lambda p: p.name)
+def test_resolved_document_round_trips_through_json(path: Path) -> None:
+    """What gcs demo hands its children (and keeps in RUN_DIR/scenario.json) is the same scenario."""
+    import json
+
+    s = load_scenario(path)
+    doc = json.loads(json.dumps(s.document()))
+    again = parse_scenario(doc, s.source)
+    assert again == s
+    assert again.document() == doc
+
+
+def test_scenario_record_keeps_overrides_and_reports_a_torn_file(tmp_path: Path) -> None:
+    from fleet.scenario import read_scenario_record, with_overrides, write_scenario_record
+
+    s = with_overrides(load_scenario(ROOT / "scenarios" / "flock8.toml"), {"fleet.dropout": 0.25, "fleet.seed": 7})
+    assert read_scenario_record(tmp_path) is None
+    write_scenario_record(tmp_path, s)
+    back = read_scenario_record(tmp_path)
+    assert back == s and back.fleet.dropout == 0.25 and back.source == s.source
+    (tmp_path / "scenario.json").write_text('{"source": "x", "docu', encoding="utf-8")
+    with pytest.raises(ScenarioError, match="not a scenario record"):
+        read_scenario_record(tmp_path)
+
+
+def test_scenario_on_stdin(monkeypatch: pytest.MonkeyPatch) -> None:
+    import dataclasses
+    import io
+    import json
+
+    s = load_scenario(ROOT / "scenarios" / "race_single.toml")
+    monkeypatch.setattr("sys.stdin", io.StringIO(json.dumps(s.document())))
+    got = load_scenario("-")
+    assert got.source == "race_single (on stdin)" and dataclasses.replace(got, source=s.source) == s
+    monkeypatch.setattr("sys.stdin", io.StringIO("[1, 2]"))
+    with pytest.raises(ScenarioError, match="expected a JSON object"):
+        load_scenario("-")
