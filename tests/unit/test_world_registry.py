@@ -51,3 +51,13 @@ def test_garbage_on_stdin_is_a_clear_error() -> None:
         load_world("-", stdin=io.StringIO("[]"))
     with pytest.raises(WorldError, match="autopilot: expected a table"):
         load_world("-", stdin=io.StringIO('{"autopilot": 3}'))
+
+
+def test_sitl_run_refuses_a_misspelt_scenario_before_opening_anything(tmp_path: Path,
+                                                                        capsys: pytest.CaptureFixture) -> None:
+    from simulator.cli import main
+
+    text = (ROOT / "scenarios" / "flock8.toml").read_text().replace("[world]", "[wrold]")
+    (tmp_path / "typo.toml").write_text(text)
+    assert main(["run", "--world", str(tmp_path / "typo.toml"), "--drones", "2", "--no-truth"]) == 2
+    assert "wrold: unknown section" in capsys.readouterr().err
