@@ -71,20 +71,23 @@ def test_report_sitl_layout(tmp_path: Path) -> None:
 
 
 def test_report_uses_the_run_s_scenario_record_not_the_file_today(tmp_path: Path) -> None:
-    """With RUN_DIR/scenario.json (what gcs demo writes) the report takes the run's parameters from it:
-    an edge length d_max = 10 m cuts the 15 m-spaced graph (lambda2 0); the file's 60 m gives 4.0."""
+    """With RUN_DIR/scenario.json (what gcs demo writes) the report takes the run's parameters from it
+    (the flock analyser's proximity-graph edge d_max_m, the radio range), not from the file today."""
     from fleet.scenario import find_scenario, load_scenario, with_overrides, write_scenario_record
+    from gcs.analysis.run_dir import load_run
 
-    sc = with_overrides(load_scenario(find_scenario("flock50")), {"controller.params.d_max_m": 10.0})
+    sc = with_overrides(load_scenario(find_scenario("flock50")), {"controller.params.d_max_m": 10.0,
+                                                                   "fleet.range_m": 33.0})
     d = _sitl_dir(tmp_path)
     write_scenario_record(d, sc)
-    m = write_report(d)
-    assert m["algebraic_connectivity_min"] == pytest.approx(0.0, abs=1e-9)
-    assert not any("scenario.json" in note for note in m["notes"])
+    run = load_run(d)
+    assert run.meta["controller_params"]["d_max_m"] == 10.0 and run.flown == sc
+    assert run.meta["range_m"] == 60.0  # run.json's own figure wins over the scenario's
+    assert not any("scenario.json" in note for note in run.notes)
     (d / "scenario.json").unlink()
-    m = write_report(d)
-    assert m["algebraic_connectivity_min"] == pytest.approx(4.0)
-    assert any("no scenario.json" in note for note in m["notes"])
+    run = load_run(d)
+    assert run.meta["controller_params"]["d_max_m"] == 60.0
+    assert any("no scenario.json" in note for note in run.notes)
 
 
 def test_report_of_a_killed_simulator_reads_the_truth_parts(tmp_path: Path) -> None:
@@ -148,7 +151,7 @@ def test_trials_batch_consensus(tmp_path: Path) -> None:
     sc.write_text('[scenario]\nname = "ring"\n[fleet]\nn_drones = 2\nduration_s = 1.0\n'
                   '[world]\nkind = "empty"\n[controller]\nname = "consensus"\n')
     out = tmp_path / "trials"
-    assert main(["trials", str(sc), "--trials", "2", "--seed", "5", "--workers", "2", "--out", str(out)]) == 0
+    assert main(["trials", str(sc), "--trials", "2", "--seed", "5", "--out", str(out)]) == 0  # the pool: test_trials.py
     rows = [json.loads(x) for x in (out / "trials.jsonl").read_text().splitlines()]
     assert sorted(r["seed"] for r in rows) == [5, 6] and all(r["ok"] for r in rows)
     agg = json.loads((out / "aggregate.json").read_text())

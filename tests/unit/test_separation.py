@@ -197,9 +197,10 @@ def test_defaults_on_for_hover_and_consensus_off_for_the_papers() -> None:
     assert make_controller("consensus", 0, 2, {}, VEH).sep.enabled
     assert make_controller("hover", 0, 2, {}, VEH).uses_neighbours
     assert not make_controller("hover", 0, 2, {"separation": False}, VEH).uses_neighbours
+    swarm: dict = {}  # one formation plan for both
     for name in ("kcf", "lqr_race", "formation"):
-        assert not make_controller(name, 0, 2, {}, VEH).sep.enabled, name
-        assert make_controller(name, 0, 2, {"separation": True}, VEH).sep.enabled, name
+        assert not make_controller(name, 0, 2, {}, VEH, swarm).sep.enabled, name
+        assert make_controller(name, 0, 2, {"separation": True}, VEH, swarm).sep.enabled, name
 
 
 def test_scenario_switch_validates() -> None:
@@ -222,9 +223,10 @@ def test_papers_controllers_separation_acts_when_switched_on() -> None:
     extra = {"kcf": {"k1": 0.0, "k2": 0.0}}  # the paper's own potential saturates u at 1 m otherwise
     for name in ("kcf", "formation", "lqr_race"):
         out = {}
+        swarm: dict = {}  # formation's leader plan does not depend on `separation`: trained once, not 4 times
         for sep in (False, True):
             for dist in (1.0, 5.0):
-                c = make_controller(name, 0, 2, {"separation": sep, **extra.get(name, {})}, VEH)
+                c = make_controller(name, 0, 2, {"separation": sep, **extra.get(name, {})}, VEH, swarm)
                 nb = Neighbour(1, 1.0, o.pos_ned_m + np.array([0.0, dist, 0.0]), np.zeros(3), np.zeros(c.block_size))
                 c.update(o, [nb])
                 out[sep, dist] = c.update(o, [nb])
