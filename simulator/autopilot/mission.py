@@ -246,6 +246,10 @@ class MissionExecutor:
         state = np.where(total == 0, int(MissionState.NO_MISSION), state)
         return np.stack([np.where(total == 0, 0, self.current), total, state], axis=1)
 
+    def status_key(self) -> bytes:
+        """The arrays status_rows reads besides in_mission, as bytes: equal keys, equal rows."""
+        return self.n_items.tobytes() + self.current.tobytes() + self.started.tobytes() + self.finished.tobytes()
+
     def status(self, i: int, in_mission: bool) -> tuple[int, int, MissionState]:
         """(current seq, total, MISSION_STATE) for MISSION_CURRENT."""
         total = len(self.items[i])

@@ -18,8 +18,10 @@ REL = M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
 
 
 class Rig:
-    def __init__(self) -> None:
-        self.sim = Simulation(1)
+    def __init__(self, mavlink_params: bool = False) -> None:
+        from simulator.mavlink import PARAM_DEFS
+
+        self.sim = Simulation(1, extra_param_defs=PARAM_DEFS if mavlink_params else ())
         self.ap = self.sim.autopilot
         self.now = 100.0
         self.out: list[tuple[str, dict]] = []
@@ -194,3 +196,29 @@ def test_mission_current_streams_at_1hz_and_on_change_and_commands():
     assert rig.svc.command(0, 224, (5.0, 0, 0, 0, 0, 0, 0))[0] == M.MAV_RESULT_DENIED
     assert rig.svc.command(0, 300, (0.0, 0.0, 0, 0, 0, 0, 0))[0] == M.MAV_RESULT_ACCEPTED
     assert rig.ap.armed[0] and rig.ap.mission.current[0] == 0
+
+
+def _mission_flight_frames(quiet_check: bool) -> list[tuple[float, str, dict]]:
+    """MISSION_CURRENT / MISSION_ITEM_REACHED of a short mission flight, send_due offered at 250 Hz."""
+    rig = Rig(mavlink_params=True)  # SR_MIS_CURRENT
+    if not quiet_check:
+        rig.svc._status_key = lambda: None  # every call takes the full pass
+    upload(rig, [item_int(0, z=3.0), item_int(1, x=473978200, z=3.0)])
+    out: list[tuple[float, str, dict]] = []
+    for k in range(2500):  # 10 s of sim time
+        if k == 50:
+            assert rig.svc.command(0, 300, (0.0, 0.0, 0, 0, 0, 0, 0))[0] == M.MAV_RESULT_ACCEPTED
+        if k == 1500:
+            rig.ap.set_param(0, "SR_MIS_CURRENT", 5.0)
+        rig.sim.step()
+        rig.sim.step()
+        rig.svc.send_due(rig.sim.t_s)
+        out += [(rig.sim.t_s, n, m) for n, m in rig.take()]
+    return out
+
+
+def test_send_due_quiet_check_sends_exactly_what_the_full_pass_sends():
+    fast, full = _mission_flight_frames(True), _mission_flight_frames(False)
+    names = [n for _, n, _ in fast]
+    assert "MISSION_ITEM_REACHED" in names and names.count("MISSION_CURRENT") > 12  # 1 Hz, then 5 Hz, changes
+    assert fast == full
