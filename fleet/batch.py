@@ -430,12 +430,10 @@ class BatchRunner:
         self.rec_truth.append({k: np.array(v, dtype=float) for k, v in self.sim.world.truth().items()})
 
     def _metrics(self) -> list[dict[str, float]]:
-        """``[c.metrics() for c in self.controllers]``, per class group through its metrics_batch if it has one."""
+        """``[c.metrics() for c in self.controllers]``, per class group (Controller.metrics_batch)."""
         out: list[Any] = [None] * self.n
         for cls, idx, ctrls in self.groups:
-            batch = getattr(cls, "metrics_batch", None)
-            ms = batch(ctrls) if batch is not None and len(ctrls) > 1 else [c.metrics() for c in ctrls]
-            for i, m in zip(idx, ms, strict=True):
+            for i, m in zip(idx, cls.metrics_batch(ctrls), strict=True):
                 out[i] = m
         return out
 

@@ -35,7 +35,7 @@ import sys
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import zenoh
@@ -188,15 +188,18 @@ class HostedCompanion:
                            omega_body_radps=s.omega_body_radps.copy(), armed=s.armed,
                            mode="OFFBOARD" if s.offboard else "OTHER", sensors=self.link.sensors_at(t_s))
 
-    def write_record(self, t: float, sp: Setpoint | TrajectorySetpoint) -> None:
-        if self._record is None or t + 1e-9 < self.next_record_t_s:
-            return
-        self.next_record_t_s = t + 1.0 / self.cfg.record_rate_hz
+    def record_due(self, t: float) -> bool:
+        return self._record is not None and t + 1e-9 >= self.next_record_t_s
 
+    def write_record(self, t: float, sp: Setpoint | TrajectorySetpoint, metrics: dict[str, float]) -> None:
+        """One record line (call when record_due); metrics: the controller's metrics() (computed by the
+        host for all its recording drones at once, Controller.metrics_batch)."""
+        self.next_record_t_s = t + 1.0 / self.cfg.record_rate_hz
+        assert self._record is not None
         ctrl = self.controller
         rec = {"t_s": round(t, 4), "mission": self.agent.mission_active, "offboard": self.link.state.offboard,
                "ctrl_s": _num(self.ctrl_time_s[-1]) if self.ctrl_time_s else None,
-               "metrics": {k: _num(v) for k, v in ctrl.metrics().items()},
+               "metrics": {k: _num(v) for k, v in metrics.items()},
                "block": list(map(_num, np.asarray(ctrl.block(), dtype=float).ravel().tolist()))}
         if sp.accel_cmd_ned_mps2 is not None:
             rec["accel_cmd_ned_mps2"] = list(map(_num, np.ravel(sp.accel_cmd_ned_mps2).tolist()))
@@ -557,7 +560,14 @@ class CompanionHost:
             assert sp is not None  # step_group returned one setpoint per controller (strict zip)
             del c.ctrl_time_s[:-1000]
             c.agent.accept(o.t_s, sp)
-            c.write_record(o.t_s, sp)
+        recording: dict[type[Controller], list[int]] = defaultdict(list)
+        for k, c in enumerate(due):
+            if c.record_due(obs[k].t_s):
+                recording[type(c.controller)].append(k)
+        for cls, ks in recording.items():
+            for k, m in zip(ks, cls.metrics_batch([due[k].controller for k in ks]), strict=True):
+                due[k].write_record(obs[k].t_s, cast("Setpoint | TrajectorySetpoint", sps[k]), m)
+        for c, o in zip(due, obs, strict=True):
             if c.agent.publish_due(o.t_s):
                 try:
                     bus.publish(c.drone_id, o.t_s, o.pos_ned_m, o.vel_ned_mps, c.controller.block(),

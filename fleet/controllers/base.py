@@ -177,6 +177,12 @@ class Controller:
         """Per-drone figures for logs and reports (e.g. the KCF error against its own estimate)."""
         return {}
 
+    @classmethod
+    def metrics_batch(cls, ctrls: Sequence[Controller]) -> list[dict[str, float]]:
+        """``[c.metrics() for c in ctrls]`` for a group of this class; a class may do the array work
+        once for the group (kcf does), with the same floats."""
+        return [c.metrics() for c in ctrls]
+
 
 def step_group(cls: type[Controller], ctrls: Sequence[Controller], obs: Sequence[Observation],
                neighbours: Sequence[list[Neighbour]]) -> list[Setpoint | TrajectorySetpoint]:

@@ -449,11 +449,12 @@ class KcfFlockingController(Controller):
         return self.kcf.x
 
     @classmethod
-    def metrics_batch(cls, ctrls: Sequence[KcfFlockingController]) -> list[dict[str, float]]:
+    def metrics_batch(cls, group: Sequence[Controller]) -> list[dict[str, float]]:
         """``[c.metrics() for c in ctrls]`` with the array work done once for the group (same floats:
         the same diagonal sum, and each norm as np.linalg.norm computes it, sqrt(v.dot(v)))."""
-        if any(type(c).metrics is not KcfFlockingController.metrics for c in ctrls):
-            return [c.metrics() for c in ctrls]
+        if any(type(c).metrics is not KcfFlockingController.metrics for c in group):
+            return [c.metrics() for c in group]
+        ctrls = cast("Sequence[KcfFlockingController]", group)
         nan9 = np.full(9, np.nan)
         kcfs = [c.kcf for c in ctrls]
         init = [f.initialised for f in kcfs]
