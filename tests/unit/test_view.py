@@ -153,3 +153,22 @@ def test_viewer_runs_at_background_priority_without_touching_a_shared_session() 
         for p in (leader, member):
             p.kill()
             p.wait()
+
+
+def test_scene_from_the_document_on_stdin_equals_the_file_s(monkeypatch: pytest.MonkeyPatch) -> None:
+    """`gcs demo --view` starts `gcs view --scenario -` with its resolved scenario on stdin: the same rings."""
+    import io
+
+    from fleet.scenario import find_scenario, load_scenario
+    from gcs.view.scene import load_scene_scenario, scene_from_scenario
+
+    path = find_scenario("race3")
+    from_file = scene_from_scenario(*load_scene_scenario(str(path))[:1], 3)
+    monkeypatch.setattr("sys.stdin", io.StringIO(json.dumps(load_scenario(path).document())))
+    sc, notes = load_scene_scenario("-")
+    from_stdin = scene_from_scenario(sc, 3, notes=notes)
+    assert from_stdin.kind == "race" and from_stdin.notes == () and from_stdin.ring_centres_ned_m is not None
+    np.testing.assert_array_equal(from_stdin.ring_centres_ned_m, from_file.ring_centres_ned_m)
+    monkeypatch.setattr("sys.stdin", io.StringIO("not json"))
+    sc, notes = load_scene_scenario("-")
+    assert sc is None and "not a JSON document" in notes[0]
