@@ -434,6 +434,14 @@ class FleetLauncher:
             state_file(self.fleet, self.base_port).unlink(missing_ok=True)
 
 
+def fleet_drones(state: dict) -> list[int]:
+    """The drone ids all hosts of a fleet state file host (sorted; [] for a broken file)."""
+    try:
+        return sorted({int(i) for h in state.get("hosts", {}).values() for i in h.get("drones", [])})
+    except (AttributeError, TypeError, ValueError):
+        return []
+
+
 def host_pids(state: dict) -> list[int]:
     """The host process ids recorded in a fleet state file."""
     return [int(h["pid"]) for h in state.get("hosts", {}).values()]

@@ -54,9 +54,31 @@ def _common() -> argparse.ArgumentParser:
     g = p.add_argument_group("fleet selection")
     g.add_argument("--base-port", type=port, default=DEFAULT_BASE_PORT,
                    help=f"MAVLink base port: drone i on UDP base+i (default {DEFAULT_BASE_PORT})")
-    g.add_argument("--drones", type=positive_int, default=1, help="number of drones in the fleet (default 1)")
+    g.add_argument("--drones", type=positive_int, default=None,
+                   help="number of drones in the fleet (default: the running `fleet up`'s, else the simulator's "
+                        "from its truth stream, else 1)")
     g.add_argument("--fleet", default=DEFAULT_FLEET, help=f"fleet name on the Zenoh bus (default {DEFAULT_FLEET!r})")
+    p.set_defaults(fleet_sized=True)  # main() fills in --drones when it was left out
     return p
+
+
+def resolve_fleet_size(args: argparse.Namespace) -> None:
+    """`--drones` left out: the size of the running fleet (`fleet up`'s state file for this fleet and base
+    port), else the simulator's (its truth stream on Zenoh), else 1 with a warning. The README's
+    `gcs status` / `gcs arm` after `fleet up --drones 5` then mean all 5 drones, not drone 0 alone."""
+    if args.drones is not None:
+        return
+    from fleet.launcher import fleet_drones, read_state, supervisor_running
+    from gcs.status import simulator_size
+
+    state = read_state(args.fleet, args.base_port)
+    ids = fleet_drones(state) if state and supervisor_running(state) else []
+    n = max(ids) + 1 if ids else simulator_size(args.fleet, args.base_port)
+    if n is None:
+        print(f"gcs: warning: no running fleet {args.fleet!r} on base port {args.base_port} and no truth stream "
+              "from a simulator: drone 0 only (give --drones N)", file=sys.stderr, flush=True)
+        n = 1
+    args.drones = n
 
 
 def _select(p: argparse.ArgumentParser) -> None:
@@ -717,6 +739,8 @@ def cmd_trials(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        if getattr(args, "fleet_sized", False):
+            resolve_fleet_size(args)
         return args.func(args)
     except (ValueError, GcsError, RuntimeError, OSError) as exc:
         _err(str(exc))

@@ -108,6 +108,34 @@ def open_zenoh(base_port: int) -> Any:
     return None
 
 
+def simulator_size(fleet: str, base_port: int, timeout_s: float = 1.5) -> int | None:
+    """The simulator's number of drones, from the first valid sample of its truth stream (10 Hz of sim
+    time, every 0.2 s while the clock is held); None when none came (no simulator, or `--no-truth`)."""
+    import zenoh
+
+    from swarm_wire.codec import truth_key
+    from swarm_wire.truth import truth_size
+
+    session = open_zenoh(base_port)
+    if session is None:
+        return None
+    try:
+        sub = session.declare_subscriber(truth_key(fleet), zenoh.handlers.RingChannel(8))
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            s = sub.try_recv()
+            if s is None:
+                time.sleep(0.02)
+                continue
+            n = truth_size(s.payload.to_bytes())
+            if n is not None:
+                return n
+        return None
+    finally:
+        with contextlib.suppress(Exception):
+            session.close()
+
+
 def bus_stats(session: Any, fleet: str, n: int, timeout_s: float = 1.0) -> dict[int, dict]:
     """{drone_id: stats} from the companions (empty when none answered or no session)."""
     if session is None:

@@ -65,6 +65,17 @@ def decode_truth(buf: bytes, n_drones: int) -> tuple[tuple[float, np.ndarray] | 
     return (float(t_s), pos), None
 
 
+def truth_size(buf: bytes) -> int | None:
+    """The number of drones a truth snapshot carries (None if it is not one): what a GCS reads to learn
+    the simulator's fleet size."""
+    if len(buf) < _HEAD.size:
+        return None
+    magic, version, n, _t = _HEAD.unpack_from(buf, 0)
+    if magic != TRUTH_MAGIC or version != TRUTH_VERSION or n < 1 or len(buf) != _HEAD.size + 24 * n:
+        return None
+    return int(n)
+
+
 class TruthCache:
     """Receiver-side short history of truth snapshots, interpolated at a message's send time.
 

@@ -19,11 +19,12 @@ class Swarm:
     fleet: str
     n: int
     env: dict
+    gcs_knows_size: bool = False  # True: gcs commands without --drones (they read the running fleet's size)
 
     def gcs(self, *args: str, timeout: float = 60) -> subprocess.CompletedProcess:
-        return subprocess.run([sys.executable, "-m", "gcs.cli", *args, "--drones", str(self.n), "--base-port",
-                               str(self.base), "--fleet", self.fleet], capture_output=True, text=True,
-                              timeout=timeout, env=self.env)
+        size = () if self.gcs_knows_size else ("--drones", str(self.n))
+        return subprocess.run([sys.executable, "-m", "gcs.cli", *args, *size, "--base-port", str(self.base),
+                               "--fleet", self.fleet], capture_output=True, text=True, timeout=timeout, env=self.env)
 
     def status(self) -> list[dict]:
         r = self.gcs("status", "--json")

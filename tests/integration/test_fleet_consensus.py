@@ -79,9 +79,11 @@ def test_consensus_fleet_lockstep_kill_and_batch_agreement(procs, mav_base_port,
 def test_readme_flow_flies_to_the_ring_without_collision(procs, mav_base_port, tmp_path, record_property):
     """README "Running the pieces by hand" as written: `sitl run --drones 5 --world empty` (real time),
     `fleet up --drones 5 --controller consensus`, `gcs arm`, `gcs takeoff 10`, `gcs mission start
-    consensus`. Issue 12: drones 0 and 4 crossed paths to their ring slots and collided within 20 s.
-    Now: 0 collisions, the ring formed, and the closest approach stays near the assignment's bound."""
-    swarm = Swarm(mav_base_port, f"r{os.getpid()}", N, procs.env)
+    consensus`, the gcs commands without --drones as the README types them (they read the fleet's size
+    from `fleet up`'s state file; they used to default to drone 0 alone). Issue 12: drones 0 and 4
+    crossed paths to their ring slots and collided within 20 s. Now: 0 collisions, the ring formed,
+    and the closest approach stays near the assignment's bound."""
+    swarm = Swarm(mav_base_port, f"r{os.getpid()}", N, procs.env, gcs_knows_size=True)
     sim, _ = start_mission(procs, swarm, "consensus", tmp_path, "--world", "empty", alt_m=10.0, lockstep=False)
     slots = drone_slots(N, {})  # the default ring, as every companion assigned it
 
@@ -90,7 +92,7 @@ def test_readme_flow_flies_to_the_ring_without_collision(procs, mav_base_port, t
         rel = pos - slots
         return np.linalg.norm(rel - rel.mean(axis=0), axis=1)
 
-    rows = swarm.wait_status(lambda rows: bool(np.all(ring_err(rows) < 0.7)), 60, "the ring")
+    rows = swarm.wait_status(lambda rows: len(rows) == N and bool(np.all(ring_err(rows) < 0.7)), 60, "the ring")
     time.sleep(10)  # hold it a while (the collision of issue 12 came within 20 s of the start)
     rows = swarm.status()
     assert np.all(ring_err(rows) < 0.7), ring_err(rows)

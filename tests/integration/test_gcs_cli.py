@@ -131,3 +131,25 @@ def test_mission_without_fleet_fails_in_time(sitl: int) -> None:
 def test_bad_selection_is_a_usage_error(sitl: int) -> None:
     r = gcs(sitl, "arm", "--drone", "7")
     assert r.returncode == 2 and "outside" in r.stderr
+
+
+def test_fleet_size_comes_from_the_simulator_without_drones_flag(procs, mav_base_port: int,
+                                                                  zenoh_env: dict[str, str]) -> None:
+    """`gcs status` with no --drones and no `fleet up`: the size from the simulator's truth stream;
+    with no simulator either, drone 0 only and a warning that says so."""
+    from tests.integration.conftest import start_sitl
+
+    sim = start_sitl(procs, mav_base_port, 4, "--fleet", "sized")
+
+    def status_rows() -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "gcs.cli", "status", "--json", "--base-port", str(mav_base_port),
+                               "--fleet", "sized"], cwd=REPO, capture_output=True, text=True,
+                              timeout=60, env=zenoh_env)
+
+    r = status_rows()
+    assert r.returncode == 0, r.stderr
+    assert [row["id"] for row in json.loads(r.stdout)] == [0, 1, 2, 3]
+    sim.send_signal(signal.SIGINT)
+    sim.wait(timeout=30)
+    r = status_rows()
+    assert "drone 0 only (give --drones N)" in r.stderr, r.stderr

@@ -198,3 +198,14 @@ def test_encode_state_bytes_are_the_documented_layout():
     for bad in ((np.zeros(4), np.zeros(3)), (np.zeros(3), np.zeros(2)), (["a", "b", "c"], np.zeros(3))):
         with pytest.raises(ValueError):
             encode_state(0, 0, 0.0, *bad)
+
+
+def test_truth_size_is_the_snapshot_s_drone_count_or_none():
+    import numpy as np
+
+    from swarm_wire.truth import encode_truth, truth_size
+
+    buf = encode_truth(1.5, np.zeros((7, 3)))
+    assert truth_size(buf) == 7
+    assert truth_size(buf[:-1]) is None and truth_size(b"") is None  # torn
+    assert truth_size(b"\x00" + buf[1:]) is None  # not a truth snapshot

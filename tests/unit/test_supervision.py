@@ -75,3 +75,12 @@ def test_resolve_settings_flags_win_over_the_scenario_and_round_trip_as_json():
         resolve_settings(None, controller="hovr")
     with pytest.raises(ValueError, match="give --controller"):
         resolve_settings(None)
+
+
+def test_fleet_drones_are_the_hosts_drones_and_a_broken_file_gives_none():
+    from fleet.launcher import fleet_drones
+
+    state = {"hosts": {"0": {"drones": [0, 1, 2]}, "1": {"drones": [4, 3]}}}
+    assert fleet_drones(state) == [0, 1, 2, 3, 4]
+    assert fleet_drones({}) == [] and fleet_drones({"hosts": {"0": {"drones": ["x"]}}}) == []
+    assert fleet_drones({"hosts": []}) == []
