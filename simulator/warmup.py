@@ -4,7 +4,7 @@ numba compiles a kernel on its first call and, with cache=True, writes it next t
 fresh checkout compiled the simulator's 22 kernels inside its first run, 10.7 s on this machine,
 while the companions waited for telemetry: the first `gcs demo flock` stalled at t = 0.02 s and
 its companions gave up ("lost the simulator", 10 s). So `sitl run` flies this warm-up before it
-opens any endpoint (about 0.1 s once cached), and `python -m simulator.warmup` (and the
+opens any endpoint (0.3 s once cached), and `python -m simulator.warmup` (and the
 integration tests' session fixture) can pay it up front: three drones, one per attitude loop
 (PID, BELBIC, ESO), armed, taken off and flown in OFFBOARD for 0.2 s of sim time.
 """

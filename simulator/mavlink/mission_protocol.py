@@ -168,7 +168,7 @@ class MissionService:
         Runs at every telemetry chance (250 Hz) for every drone: the change check and the schedule
         are array operations, Python runs only for the drones that send, and a call that can send
         nothing (the status inputs as at the last call, every drone told, none due, the clock not
-        gone back) returns after comparing one byte string (93 -> ~3 us at 50 drones)."""
+        gone back) returns after comparing one byte string (93 -> 7 us at 50 drones)."""
         ex = getattr(self.ap, "mission", None)
         if ex is not None:
             while ex.reached:

@@ -39,6 +39,7 @@ from scipy.ndimage import label
 
 from simulator.worlds.base import Spawn, World, WorldHits, check_wind
 from simulator.worlds.obstacles import GridSpec, ObstacleError, ObstacleSet, load_obstacles
+from swarm_wire.schema import ScenarioError
 
 DEFAULT_MAP = "formation_default.toml"  # packaged: simulator/worlds/data/
 DEFAULT_OFFSETS = [[0.0, 0.0, 0.0], [-3.0, -3.0, 0.0], [-3.0, 3.0, 0.0], [3.0, -3.0, 0.0], [3.0, 3.0, 0.0]]
@@ -215,8 +216,6 @@ class GridWorld(World):
 def validate_grid_config(config: Mapping[str, Any], where: str = "world") -> dict[str, Any]:
     """A grid (formation) world table: built once to check every key (GridWorld raises naming the key)
     and its wind table; returned unchanged (the runners pass the wind table to Simulation)."""
-    from swarm_wire.schema import ScenarioError
-
     try:
         GridWorld({k: v for k, v in config.items() if k != "wind"}, 1, 0)
     except (ObstacleError, KeyError, TypeError, ValueError) as e:
