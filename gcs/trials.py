@@ -279,7 +279,9 @@ def run_race_trials(path: Path, args: Any, out: Path, overrides: dict[str, Any],
     else:
         text.append(racing.summary_markdown(rows, agg, "SITL (lockstep)" if args.sitl else "batch runner"))
     if args.sitl and args.compare:
-        same = {"fleet.n_drones": args.drones} if args.drones else None
+        # the same drones and mission length as the SITL races (--duration too: it compared 40 s SITL races
+        # with full-length batch ones)
+        same = trial_overrides({}, args.drones, args.duration) or None
         batch = ft.run_trials(path, args.trials, args.seed, workers, same, None, keep_samples=False, kind=ft.RACE)
         cmp = racing.compare_paths(batch, rows)
         (out / "compare.json").write_text(json.dumps(cmp, indent=2) + "\n", encoding="utf-8")

@@ -110,3 +110,20 @@ def test_gcs_trials_race_batch(tmp_path: Path) -> None:
     assert [r["seed"] for r in rows] == [3, 4]
     assert (out / "fig_compute_time.png").is_file() and (out / "fig_observer_error.png").is_file()
     assert "2 randomised trials (seeds 3..4)" in (out / "summary.md").read_text()
+
+
+def test_sitl_compare_flies_the_batch_races_with_the_sitl_duration(tmp_path, monkeypatch) -> None:
+    """`gcs trials --sitl --compare --duration 40`: the batch side flies 40 s too (it flew the scenario's
+    full length, so a short SITL race never "agreed"). Pure glue: both runners replaced."""
+    import argparse
+
+    from fleet import trials as ft
+    from gcs import trials as gt
+
+    seen: list = []
+    row = {"trial": 0, "seed": 0, "ok": True, "drones": []}
+    monkeypatch.setattr(gt, "_sitl_race_trials", lambda *a, **k: [row])
+    monkeypatch.setattr(ft, "run_trials", lambda path, n, seed, workers, ov, *a, **k: seen.append(ov) or [row])
+    args = argparse.Namespace(sitl=True, compare=True, sweep=False, trials=1, seed=0, drones=None, duration=40.0)
+    gt.run_race_trials(tmp_path / "race3.toml", args, tmp_path / "out", {}, 1)
+    assert seen == [{"fleet.duration_s": 40.0}]
