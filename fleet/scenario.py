@@ -31,7 +31,15 @@ from pathlib import Path
 from typing import Any
 
 from simulator.worlds.registry import validate_world
-from swarm_wire.schema import SCENARIO_SECTIONS, Field, ScenarioError, Schema, check_number, validate_section
+from swarm_wire.schema import (
+    SCENARIO_SECTIONS,
+    Field,
+    ScenarioError,
+    Schema,
+    check_number,
+    read_document,
+    validate_section,
+)
 
 
 def scenario_dirs() -> list[Path]:
@@ -266,12 +274,7 @@ def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario TOML file, or with "-" the JSON scenario document on stdin (a
     parent's Scenario.document()); raises ScenarioError naming the bad key."""
     if str(path) == "-":
-        try:
-            data = json.load(sys.stdin)
-        except ValueError as e:
-            raise ScenarioError(f"scenario on stdin: not a JSON document: {e}") from None
-        if not isinstance(data, dict):
-            raise ScenarioError("scenario on stdin: expected a JSON object")
+        data = read_document(sys.stdin, "scenario on stdin")
         meta = data.get("scenario")
         name = meta.get("name") if isinstance(meta, dict) else None
         return parse_scenario(data, f"{name} (on stdin)" if name else "scenario on stdin")

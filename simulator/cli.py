@@ -83,12 +83,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"sitl: error: {msg}", file=sys.stderr)
         return 2
 
-    from simulator.warmup import warm_numba_cache
-
-    compile_s = warm_numba_cache()  # before any endpoint opens: nobody waits on a first-run compile
-    if compile_s > 2.0:
-        print(f"sitl: compiled the simulator's numba kernels in {compile_s:.1f} s (first run; cached now)", flush=True)
-
     try:
         airframe = Airframe.from_toml(args.airframe) if args.airframe else default_airframe()
         given = load_world(args.world)
@@ -111,6 +105,13 @@ def run(args: argparse.Namespace) -> int:
                 sim.autopilot.set_param(i, name.strip(), float(value))
         except (ValueError, KeyError) as exc:
             return fail(f"--param {item}: {exc}")
+    from simulator.warmup import warm_numba_cache
+
+    # after the arguments are checked (a typo fails at once, not after a first-run compile), before any
+    # endpoint opens (nobody waits on the compile)
+    compile_s = warm_numba_cache()
+    if compile_s > 2.0:
+        print(f"sitl: compiled the simulator's numba kernels in {compile_s:.1f} s (first run; cached now)", flush=True)
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
     try:

@@ -9,11 +9,12 @@ both floors validate the same way."""
 from __future__ import annotations
 
 import copy
+import json
 import math
 import numbers
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
@@ -25,6 +26,18 @@ SCENARIO_SECTIONS = ("scenario", "fleet", "world", "controller", "autopilot")
 
 class ScenarioError(ValueError):
     """Invalid scenario; the message starts with the dotted key that is wrong."""
+
+
+def read_document(stream: IO[str], what: str) -> dict[str, Any]:
+    """A JSON object from stream (a resolved scenario or world a parent process wrote on stdin);
+    ScenarioError naming `what` when it is not JSON or not an object."""
+    try:
+        doc = json.load(stream)
+    except ValueError as e:
+        raise ScenarioError(f"{what}: not a JSON document: {e}") from None
+    if not isinstance(doc, dict):
+        raise ScenarioError(f"{what}: expected a JSON object")
+    return doc
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,6 @@ empty world. Every world is checked by its kind's validator (VALIDATORS) when it
 from __future__ import annotations
 
 import importlib
-import json
 import sys
 import tomllib
 from collections.abc import Mapping
@@ -20,7 +19,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from simulator.worlds.base import World
-from swarm_wire.schema import SCENARIO_SECTIONS, ScenarioError
+from swarm_wire.schema import SCENARIO_SECTIONS, ScenarioError, read_document
 
 # kind -> "module:Class"
 KINDS: dict[str, str] = {
@@ -92,13 +91,10 @@ def load_world(name_or_path: str, stdin: IO[str] | None = None) -> WorldSource:
     """A built-in name, a TOML world or scenario file, or "-": a JSON world or scenario document on
     `stdin` (what `gcs demo` sends: the scenario it resolved, so `sitl run` does not read the file)."""
     if name_or_path == "-":
-        stream = stdin if stdin is not None else sys.stdin
         try:
-            doc = json.load(stream)
-        except ValueError as exc:
-            raise WorldError(f"--world -: stdin is not a JSON document: {exc}") from None
-        if not isinstance(doc, dict):
-            raise WorldError("--world -: expected a JSON object on stdin")
+            doc = read_document(stdin if stdin is not None else sys.stdin, "--world - (stdin)")
+        except ScenarioError as exc:
+            raise WorldError(str(exc)) from None
         return world_from_document(doc, "the document on stdin")
     if name_or_path in BUILTIN:
         res = resources.files("simulator.worlds.data").joinpath(BUILTIN[name_or_path])
