@@ -39,7 +39,13 @@ from fleet.controllers.base import (
     vec_row,
 )
 from fleet.controllers.flocking import FlockingParams, flocking_accel_batch, flocking_accel_one
-from fleet.estimators.kcf import KalmanConsensusFilter, pack_rows_many, step_arrays_batch
+from fleet.estimators.kcf import (
+    KalmanConsensusFilter,
+    pack_index,
+    pack_rows_many,
+    scatter_rows,
+    step_arrays_batch,
+)
 from fleet.scenario import controller_params, register_controller_schema
 from swarm_wire.schema import Field
 
@@ -258,6 +264,7 @@ class KcfFlockingController(Controller):
         self.last_u = np.zeros(3)
         self.last_z: np.ndarray | None = None
         self._rows = _NeighbourRows()  # update_batch's conversion cache (used on the group's first controller)
+        self._pack: tuple | None = None  # update_batch's last neighbour packing (`_packed`, the first controller's)
 
     def _gamma(self, t_s: float, pos: np.ndarray, x_hat: np.ndarray) -> float:
         if not self.kcf.initialised:
@@ -392,14 +399,21 @@ class KcfFlockingController(Controller):
         # fresh age, the clamped age is then in [0, max_age_s]), so step_arrays_batch uses them as
         # packed (prepacked) when the filters' max age is the controller's
         sel = has_blk & fresh
-        (ests, ages), k_est = pack_rows_many(owner, sel, (blk, age), nb)
+        ok = fresh & q_ok & p_ok  # the flocking law's rows
+        if np.array_equal(sel, ok):
+            # the usual tick: both take the same rows, packed once ([pos, vel, block] rows side by side)
+            pad, ages, k_est = c0._packed(na if keep.all() else None, owner, sel, rows, age, nb)
+            k_fl = k_est
+            ests = pad[:, :, 6:]
+            pj = pad[:, :, 3:6]
+            qj = pad[:, :, :3] + pj * ages[:, :, None]  # extrapolate by age: q_j + p_j age (padding stays 0)
+        else:
+            (ests, ages), k_est = pack_rows_many(owner, sel, (blk, age), nb)
+            with np.errstate(invalid="ignore"):  # rows with NaN are not selected
+                # extrapolate by age: q_j + p_j age
+                (qj, pj), k_fl = pack_rows_many(owner, ok, (qa + pa * age[:, None], pa), nb)
         kcfs = [c.kcf for c in group]
         x_hat = step_arrays_batch(kcfs, dt, zs, ests, ages, k_est, prepacked=kcfs[0].max_age_s == max_age)
-
-        ok = fresh & q_ok & p_ok
-        with np.errstate(invalid="ignore"):  # rows with NaN are not selected
-            # extrapolate by age: q_j + p_j age
-            (qj, pj), k_fl = pack_rows_many(owner, ok, (qa + pa * age[:, None], pa), nb)
         pos = np.array([o.pos_ned_m for o in obs], dtype=float).reshape(nb, 3)
         vel = np.array([o.vel_ned_mps for o in obs], dtype=float).reshape(nb, 3)
         init = np.array([c.kcf.initialised for c in group])
@@ -432,6 +446,26 @@ class KcfFlockingController(Controller):
             out.append(Setpoint(quat_wxyz=q[b], thrust_01=float(thr[b]), body_rates_radps=None,
                                 accel_cmd_ned_mps2=ulim[b].copy()))
         return out
+
+    def _packed(self, na: Any, owner: np.ndarray, sel: np.ndarray, rows: np.ndarray, age: np.ndarray, nb: int
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`pack_rows_many(owner, sel, (rows, age), nb)` (read-only padded rows (nb, K, W), ages
+        (nb, K), counts (nb,)) for update_batch. The rows' packing is kept and handed out again
+        while the receiver hands out the same arrays `na` (a NeighbourArrays, or None: not kept)
+        and the same rows are selected; the ages are packed every tick."""
+        pk = self._pack
+        if pk is not None and na is not None and pk[0] is na and np.array_equal(pk[1], sel):
+            dest, cnt, k, pad = pk[2:]
+        else:
+            every = bool(sel.all())
+            dest, cnt, k = pack_index(owner, sel, nb)
+            pad = scatter_rows(dest, rows, None if every else sel, nb, k)
+            pad.flags.writeable = False
+            self._pack = (na, sel, dest, cnt, k, pad) if na is not None else None
+        ages = np.zeros(nb * k)
+        if dest.size:
+            ages[dest] = age[sel]
+        return pad, ages.reshape(nb, k), cnt
 
     @staticmethod
     def _states_slow(nbs: list[Neighbour], fresh: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

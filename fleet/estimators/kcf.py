@@ -27,6 +27,7 @@ estimate, the filter is uninitialised and :attr:`x` is NaN (neighbours ignore Na
 
 from __future__ import annotations
 
+import operator
 from collections.abc import Iterable, Sequence
 from typing import cast
 
@@ -241,6 +242,106 @@ def pack_rows_many(owner: np.ndarray, sel: np.ndarray, vals: Sequence[np.ndarray
     return outs, cnt
 
 
+def pack_index(owner: np.ndarray, sel: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """The destinations `pack_rows` puts the rows sel into: (dest (m,) flat rows of the (n * k)
+    padded layout, counts (n,), k = max count). Rows must be sorted by owner (stable) for `pack_rows`'s
+    order, which is what `pack_rows_many` assumes too."""
+    o = owner[sel]
+    cnt = np.bincount(o, minlength=n) if o.size else np.zeros(n, dtype=np.int64)
+    k = int(cnt.max()) if n else 0
+    if not o.size:
+        return np.zeros(0, dtype=np.int64), cnt, k
+    start = np.cumsum(cnt) - cnt
+    return o * k + (np.arange(o.size) - start[o]), cnt, k
+
+
+def scatter_rows(dest: np.ndarray, rows: np.ndarray, sel: np.ndarray | None, n: int, k: int) -> np.ndarray:
+    """(n, k, W) zeros with the rows[sel] (all rows if sel is None) of rows (M, W) put at the flat
+    rows dest (`pack_index`): each row's bytes copied as one item (a void view), not element by
+    element; the same array as ``out[dest] = rows[sel]``."""
+    rows = np.asarray(rows, dtype=float)
+    width = rows.shape[1]
+    out = np.zeros((n * k, width))
+    if dest.size:
+        item = np.dtype((np.void, 8 * width))
+        try:
+            src = rows.view(item)  # (M, 1); needs a contiguous last axis
+        except ValueError:
+            out[dest] = rows if sel is None else rows[sel]
+        else:
+            out.view(item)[dest] = src if sel is None else src[sel]
+    return out.reshape(n, k, width)
+
+
+class _StateBank:
+    """The x (B, 9, 1) and P (B, 9, 9) of a group of filters in two stacked arrays.
+
+    Each filter's ``kf.x`` / ``kf.P`` is a view of its row (what the batched step writes), so a
+    tick neither builds the stacks from 2B arrays nor writes 2B rows back. A filter whose x or P
+    was rebound since (its scalar step, a re-initialisation, a caller's assignment) is noticed by
+    identity and its row is copied in again (`sync`), so the bank never serves stale values.
+    """
+
+    __slots__ = ("filters", "x", "P", "xv", "Pv")
+
+    def __reduce__(self) -> tuple:
+        # a copied or unpickled filter's x / P are no views of a copied bank: the copy starts empty
+        # (its group builds a new bank and copies the rows in)
+        return (_StateBank, ([],))
+
+    def __init__(self, filters: Sequence[KalmanConsensusFilter]) -> None:
+        self.filters = list(filters)
+        nb = len(self.filters)
+        self.x = np.zeros((nb, DIM, 1))
+        self.P = np.zeros((nb, DIM, DIM))
+        self.xv: list[np.ndarray | None] = [None] * nb  # the views handed to the filters
+        self.Pv: list[np.ndarray | None] = [None] * nb
+
+    def same(self, filters: Sequence[KalmanConsensusFilter]) -> bool:
+        fl = self.filters
+        return len(fl) == len(filters) and all(map(operator.is_, fl, filters))
+
+    def sync(self, rows: Iterable[int]) -> None:
+        """Copy in the x / P of the filters at rows that no longer hold their bank views."""
+        fl, xv, Pv, X, P = self.filters, self.xv, self.Pv, self.x, self.P
+        for b in rows:
+            kf = fl[b].kf
+            if kf.x is not xv[b]:
+                X[b] = kf.x
+                kf.x = xv[b] = X[b]
+            if kf.P is not Pv[b]:
+                P[b] = kf.P
+                kf.P = Pv[b] = P[b]
+
+
+def _bank(filters: list[KalmanConsensusFilter]) -> _StateBank:
+    """The group's `_StateBank`, kept on its first filter (a new one when the group changed)."""
+    f0 = filters[0]
+    bank = f0.__dict__.get("_state_bank")
+    if bank is None or not bank.same(filters):
+        bank = f0._state_bank = _StateBank(filters)
+    return bank
+
+
+def _transitions(fl: list[KalmanConsensusFilter], pr: list[int], dts: list[float]
+                 ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``[fl[k]._transition(d) for k, d in zip(pr, dts)]`` with one call per distinct dt.
+
+    The filters share their configuration (so their Q and transition cache key); a repeated dt
+    gets the same cache entry back, unless the shared cache could be cleared within these calls
+    (then every call is made, as before)."""
+    if len(_TRANSITIONS) + len(dts) >= _TRANSITIONS_MAX:
+        return [fl[k]._transition(d) for k, d in zip(pr, dts, strict=True)]
+    memo: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+    out = []
+    for k, d in zip(pr, dts, strict=True):
+        tr = memo.get(d)
+        if tr is None:
+            tr = memo[d] = fl[k]._transition(d)
+        out.append(tr)
+    return out
+
+
 def step_arrays_batch(filters: list[KalmanConsensusFilter], dt_s: np.ndarray, zs: list[np.ndarray | None],
                       ests: np.ndarray, ages_s: np.ndarray, counts: np.ndarray, prepacked: bool = False) -> np.ndarray:
     """Many filters' :meth:`KalmanConsensusFilter.step_arrays` at once; returns their x (B, 9).
@@ -250,7 +351,12 @@ def step_arrays_batch(filters: list[KalmanConsensusFilter], dt_s: np.ndarray, zs
     (stacked matmul/inv/eigvalsh run the same BLAS/LAPACK kernel per matrix, the neighbour sum
     accumulates rows in the same order). Filters with a different configuration than the first,
     uninitialised ones and (B < 2) groups go through the scalar method. Each filter keeps its own
-    x and P; filterpy's diagnostics (x_prior, S, K, ...) are not kept on the batched path.
+    x and P (views of the group's `_StateBank` rows after this call); filterpy's diagnostics
+    (x_prior, S, K, ...) are not kept on the batched path.
+
+    The consensus gain g = min(mu dt, cap / (k lambda_max(P))) needs lambda_max only when the
+    second term can be the smaller: lambda_max <= ||P||_F for a symmetric P, so a filter with
+    cap / (k ||P||_F (1 + 1e-6)) >= mu dt has g = mu dt exactly and skips its eigvalsh.
 
     prepacked: the caller guarantees that every row b, k < counts[b] passes the filters' own
     neighbour check (finite estimate, finite age in [-1e-6, max_age_s] of filters[0]) and that
@@ -301,34 +407,61 @@ def step_arrays_batch(filters: list[KalmanConsensusFilter], dt_s: np.ndarray, zs
             vec.append(b)
     if not vec:
         return out
+    bank = _bank(filters)
+    bank.sync(vec)
+    full = len(vec) == nb  # every filter: work on the bank itself, no row selection
     idx = np.array(vec)
     fl = [filters[b] for b in vec]
-    x = np.array([f.kf.x for f in fl], dtype=float)  # (V, 9, 1)
-    P = np.array([f.kf.P for f in fl], dtype=float)  # (V, 9, 9)
+    if full:
+        x, P = bank.x, bank.P  # (V, 9, 1), (V, 9, 9): updated in place (the filters' views)
+    else:
+        x, P = bank.x[idx], bank.P[idx]
     dt = dt_s[idx]
     pr = np.flatnonzero(dt > 0)
     if pr.size:
         # each filter's own cache (it keeps the first dt of a rounded key, as the scalar step does)
-        trans = [fl[k]._transition(d) for k, d in zip(pr.tolist(), dt[pr].tolist(), strict=True)]
-        # C-ordered cores: np.dot of the (Fortran-ordered) F equals a C-ordered matmul, not an F-ordered one
-        F = np.ascontiguousarray(np.stack([tr[0] for tr in trans]))
-        Qd = np.stack([tr[1] for tr in trans])
-        for kp, tr in zip(pr, trans, strict=True):
-            fl[kp].kf.F, fl[kp].kf.Q = tr
-        x[pr] = np.matmul(F, x[pr])
-        P[pr] = np.matmul(np.matmul(F, P[pr]), F.transpose(0, 2, 1)) + Qd
+        trans = _transitions(fl, pr.tolist(), dt[pr].tolist())
+        F0 = trans[0][0]
+        if all(tr[0] is F0 for tr in trans):  # one dt for all (lockstep): the same matrices, broadcast
+            F = np.broadcast_to(np.ascontiguousarray(F0), (pr.size, DIM, DIM))
+            Qd = trans[0][1]
+        else:
+            # C-ordered cores: np.dot of the (Fortran-ordered) F equals a C-ordered matmul, not an F-ordered one
+            F = np.ascontiguousarray(np.stack([tr[0] for tr in trans]))
+            Qd = np.stack([tr[1] for tr in trans])
+        for kp, tr in zip(pr.tolist(), trans, strict=True):
+            kf = fl[kp].kf
+            kf.F, kf.Q = tr
+        if pr.size == len(vec):
+            x[:] = np.matmul(F, x)
+            P[:] = np.matmul(np.matmul(F, P), F.transpose(0, 2, 1)) + Qd
+        else:
+            x[pr] = np.matmul(F, x[pr])
+            P[pr] = np.matmul(np.matmul(F, P[pr]), F.transpose(0, 2, 1)) + Qd
 
     kv = k_nb[idx]
     gains = np.zeros(len(vec))
     cs = np.flatnonzero(kv > 0) if f0.mu > 0 else np.zeros(0, dtype=np.int64)
     if cs.size:
+        every = cs.size == len(vec)
         xc = x[cs, :, 0]
         kc = kv[cs]
-        disagreement = np.sum(xs[idx[cs]], axis=1) - kc[:, None] * xc
-        lam = np.linalg.eigvalsh(P[cs])[:, -1]
-        g = np.minimum(f0.mu * np.maximum(dt[cs], 0.0), f0.consensus_cap / (kc * np.maximum(lam, 1e-12)))
+        Pc = P if every else P[cs]
+        disagreement = np.sum(xs if every and full else xs[idx[cs]], axis=1) - kc[:, None] * xc
+        g0 = f0.mu * np.maximum(dt[cs], 0.0)
+        # lambda_max <= ||P||_F: where even that bound leaves mu dt the smaller term, g = mu dt
+        bound = np.sqrt(np.einsum("bij,bij->b", Pc, Pc)) * (1.0 + 1e-6)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            easy = np.isfinite(bound) & (f0.consensus_cap / (kc * np.maximum(bound, 1e-12)) >= g0)
+        if easy.all():
+            g = g0
+        else:
+            g = g0.copy()
+            hard = np.flatnonzero(~easy)
+            lam = np.linalg.eigvalsh(Pc[hard])[:, -1]
+            g[hard] = np.minimum(g0[hard], f0.consensus_cap / (kc[hard] * np.maximum(lam, 1e-12)))
         gains[cs] = g
-        x[cs, :, 0] = xc + g[:, None] * np.matmul(P[cs], disagreement[:, :, None])[:, :, 0]
+        x[cs, :, 0] = xc + g[:, None] * np.matmul(Pc, disagreement[:, :, None])[:, :, 0]
 
     up = [k for k, b in enumerate(vec) if zv[b] is not None]
     innov = None
@@ -354,12 +487,14 @@ def step_arrays_batch(filters: list[KalmanConsensusFilter], dt_s: np.ndarray, zs
         for kb, lk in zip(big, lam, strict=True):
             if lk > f0.p_max:
                 P[kb] *= f0.p_max / float(lk)
-    P = 0.5 * (P + P.transpose(0, 2, 1))
-    for k, f in enumerate(fl):
-        f.kf.x = x[k]
-        f.kf.P = P[k]
-        f.last_n_neighbours = int(kv[k])
-        f.last_consensus_gain = gains[k]
+    if full:
+        np.multiply(0.5, P + P.transpose(0, 2, 1), out=P)
+    else:
+        bank.x[idx] = x
+        bank.P[idx] = 0.5 * (P + P.transpose(0, 2, 1))
+    for f, kn, g_ in zip(fl, kv.tolist(), gains.tolist(), strict=True):
+        f.last_n_neighbours = kn
+        f.last_consensus_gain = g_
     if innov is not None:
         for j, k in enumerate(up):
             fl[k].kf.y = innov[j][:, None]

@@ -215,3 +215,79 @@ def test_batch_runner_trajectories_do_not_depend_on_batching(monkeypatch: pytest
     for k in a.ctrl_metrics:
         np.testing.assert_array_equal(a.ctrl_metrics[k], b.ctrl_metrics[k])
     assert a.bus["totals"] == b.bus["totals"]
+
+
+def test_pack_index_and_scatter_rows_equal_pack_rows_many() -> None:
+    """The shared packing of update_batch (one index, rows copied as void items) == pack_rows_many."""
+    from fleet.estimators.kcf import pack_index, pack_rows_many, scatter_rows
+
+    rng = np.random.default_rng(11)
+    for trial in range(60):
+        n = int(rng.integers(1, 12))
+        cnt = rng.integers(0, 9, n)
+        owner = np.repeat(np.arange(n), cnt)
+        m = owner.size
+        base = rng.normal(size=(m, 19))
+        base[rng.random((m, 19)) < 0.05] = np.nan
+        base[rng.random((m, 19)) < 0.05] = -0.0
+        rows = base[:, :15] if trial % 2 else np.ascontiguousarray(base[:, :15])  # a view, as NeighbourArrays.vals
+        age = rng.uniform(0, 1, m)
+        sel = np.ones(m, dtype=bool) if trial % 3 == 0 else rng.random(m) < 0.7
+        (want, want_age), want_cnt = pack_rows_many(owner, sel, (rows, age), n)
+        dest, cnt, k = pack_index(owner, sel, n)
+        got = scatter_rows(dest, rows, None if sel.all() else sel, n, k)
+        got_age = np.zeros(n * k)
+        got_age[dest] = age[sel]
+        np.testing.assert_array_equal(cnt, want_cnt)
+        assert got.shape == want.shape and got.tobytes() == want.tobytes()  # bit patterns: NaN, -0.0
+        assert got_age.reshape(n, k).tobytes() == want_age.tobytes()
+        # a source whose last axis is not contiguous takes the element-wise path, same result
+        strided = np.asfortranarray(rows)
+        if strided.shape[1] > 1 and m > 1:
+            assert scatter_rows(dest, strided, None if sel.all() else sel, n, k).tobytes() == want.tobytes()
+
+
+@pytest.mark.parametrize("p_scale", [1e-3, 3.0, 50.0])
+def test_step_arrays_batch_state_bank_and_gain_bound(p_scale: float) -> None:
+    """The batched step keeps x / P in one bank (kf.x / kf.P are views) and skips eigvalsh where the
+    ||P||_F bound decides the consensus gain; both bit-identical to the scalar step, also when x / P
+    are rebound between ticks, the filters are deep-copied, the group changes and dt differs."""
+    rng = np.random.default_rng(int(p_scale * 10) + 3)
+    n = 12
+    mk = lambda: KalmanConsensusFilter(q_psd=0.01, r_meas=0.5, mu=1.0, p0_diag=p_scale)  # noqa: E731
+    ref = [mk() for _ in range(n)]
+    bat = copy.deepcopy(ref)
+    easy = hard = 0
+    for tick in range(60):
+        k = 8
+        ests = rng.normal(0, 2, (n * k, 9))
+        ages = rng.uniform(0, 0.5, n * k)
+        owner = np.repeat(np.arange(n), k)
+        sel = rng.random(n * k) < (0.9 if tick % 5 else 0.2)
+        e, cnt = pack_rows(owner, sel, ests, n)
+        a, _ = pack_rows(owner, sel, ages, n)
+        zs = [rng.normal(0, 1, 9) if rng.random() < (0.9 if tick < 2 else 0.1) else None for _ in range(n)]
+        dt = np.full(n, 0.02) if tick % 4 else rng.choice([0.02, 0.04, 0.0], n)
+        if tick == 20:  # a caller rebinds some filters' state (both copies alike)
+            for f in (ref[3], bat[3]):
+                f.kf.x = f.kf.x + 1.0
+            for f in (ref[5], bat[5]):
+                f.kf.P = f.kf.P * 2.0
+        if tick == 30:
+            bat = copy.deepcopy(bat)
+        if tick == 40:  # another group: the bank follows
+            ref, bat = ref[::-1], bat[::-1]
+        xr = np.array([f.step_arrays(dt[i], zs[i], e[i, :cnt[i]], a[i, :cnt[i]]) for i, f in enumerate(ref)])
+        xb = step_arrays_batch(bat, dt, zs, e, a, cnt, prepacked=bool(sel.all()))
+        assert xr.tobytes() == xb.tobytes()
+        for f, g in zip(ref, bat, strict=True):
+            assert f.P.tobytes() == g.P.tobytes()
+            assert f.last_consensus_gain == g.last_consensus_gain
+            assert f.last_n_neighbours == g.last_n_neighbours
+            if f.initialised and f.last_n_neighbours:
+                easy += f.last_consensus_gain == f.mu * 0.02
+                hard += 0 < f.last_consensus_gain < f.mu * 0.02
+    if p_scale <= 3.0:
+        assert easy > 0  # gains decided by the bound
+    if p_scale >= 3.0:
+        assert hard > 0  # gains from eigvalsh
