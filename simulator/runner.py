@@ -19,7 +19,6 @@ the lockstep barrier neither waits nor times out nor detaches anyone. Holds happ
 
 from __future__ import annotations
 
-import select
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -121,7 +120,6 @@ class SitlRunner:
         self._mission_start_t_s = 0.0
         self._next_eso_t = 0.0
         self._sensors: dict = {}
-        self._fds = endpoints.filenos() if endpoints is not None else []
         # drones whose companion missed a tick: not waited for until it answers again (a dead
         # companion must not slow the whole fleet down to one tick per timeout). Per drone the
         # answer (time_boot_ms) it was detached at, _NOT_DETACHED otherwise; compared with the
@@ -143,18 +141,17 @@ class SitlRunner:
         self.stopped = True
 
     # ---- pieces --------------------------------------------------------------------------
-    def _io(self, wait_s: float) -> None:
-        """Wait up to wait_s for datagrams, then handle everything pending."""
-        if self.endpoints is None:
+    def _io(self, wait_s: float, wake_on_datagram: bool = True) -> None:
+        """Wait up to wait_s, then handle every pending datagram. wake_on_datagram: the wait ends at
+        the first datagram (lockstep, held clock); False: the full wait (real-time pacing, where a
+        setpoint takes effect at the next physics step anyway, so waking for each of 50 arriving
+        datagrams would only cost CPU)."""
+        if self.endpoints is None or not wake_on_datagram:
             if wait_s > 0:
                 time.sleep(wait_s)
-            return
-        if wait_s > 0 and self._fds:
-            try:
-                select.select(self._fds, [], [], wait_s)
-            except (InterruptedError, ValueError):
-                pass
-        self.endpoints.poll(self.sim.t_s)
+            wait_s = 0.0
+        if self.endpoints is not None:
+            self.endpoints.poll(self.sim.t_s, wait_s)
 
     def _after_step(self) -> None:
         t = self.sim.t_s
@@ -405,7 +402,7 @@ class SitlRunner:
                         wall0, sim0 = time.monotonic(), self.sim.t_s
                     self._io(0.0)
                 else:
-                    self._io(max(0.0, (self.sim.dt_s - behind) / self.speed))
+                    self._io(max(0.0, (self.sim.dt_s - behind) / self.speed), wake_on_datagram=False)
             self._check_hold_at()
             if self.on_tick is not None:
                 self.on_tick(self)

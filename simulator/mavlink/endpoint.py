@@ -28,12 +28,13 @@ import simulator.mavlink.commands as commands
 import simulator.mavlink.position_target as ptarget
 from simulator.autopilot.api import MavResult
 from simulator.mavlink.commands import CommandRequest, Outcome
-from simulator.mavlink.framing import Encoder, FrameFilter, Parser, payload_of
+from simulator.mavlink.framing import Encoder, FrameFilter, Parser, PayloadPacker, frame_many, payload_of
 from simulator.mavlink.mission_protocol import HANDLED as MISSION_MSGS
 from simulator.mavlink.mission_protocol import MissionService
 from simulator.mavlink.params_protocol import ParamService, ParamTable
 from simulator.mavlink.stream_schedule import StreamSchedule
 from simulator.mavlink.telemetry import (
+    ARRAY_BUILDERS,
     MSG_CLASS,
     STATE_BUILDERS,
     STATE_COLS,
@@ -88,6 +89,9 @@ KEEPALIVE_CHECK_S = 0.05  # wall: how often poll() looks for drones whose keep-a
 NO_ANSWER_MS = -1  # answer_ms(): no accepted SET_ATTITUDE_TARGET yet
 _SAT = M.MAVLink_set_attitude_target_message
 _SAT_FILTER = FrameFilter((_SAT,))
+_HOT_COLS = np.array([s.msg_id in ARRAY_BUILDERS for s in STREAMS])  # streams packed for all drones at once
+_HOT_K = np.flatnonzero(_HOT_COLS)
+_PACKERS = {int(k): PayloadPacker(MSG_CLASS[STREAMS[k].msg_id]) for k in _HOT_K}
 
 
 class _Drone:
@@ -166,7 +170,7 @@ class MavlinkEndpoints:
         self._drones: list[_Drone] = []
         self._dirty: list[_Drone] = []  # drones with queued frames (flushed once per poll/send_due)
         self._by_fd: dict[int, _Drone] = {}
-        self._poller = select.poll()
+        self._poller = select.epoll()  # registered once: a wait costs O(ready sockets), not O(n)
         try:
             for i in range(self.n):
                 port = self.base_port + i
@@ -194,7 +198,7 @@ class MavlinkEndpoints:
                 if tlog_dir is not None:
                     d.tlog = TlogWriter(Path(tlog_dir) / f"drone_{i + 1}.tlog", self.wall0_s)
                 self._by_fd[sock.fileno()] = d
-                self._poller.register(sock.fileno(), select.POLLIN)
+                self._poller.register(sock.fileno(), select.EPOLLIN)
         except BaseException:
             self.close()
             raise
@@ -244,10 +248,6 @@ class MavlinkEndpoints:
         """UDP port of each drone (index i)."""
         return [d.port for d in self._drones]
 
-    def filenos(self) -> list[int]:
-        """Socket file descriptors, for select()/poll() by the caller."""
-        return [d.sock.fileno() for d in self._drones if d.sock.fileno() >= 0]
-
     def counters(self, i: int) -> dict[str, int]:
         """A copy of drone i's link counters (keys COUNTER_KEYS)."""
         self._sync_autopilot_counters()
@@ -284,13 +284,18 @@ class MavlinkEndpoints:
         """(n,) int64 round(1000 * sim time) of the last LOCAL_POSITION_NED sent per drone (live array)."""
         return self._local_pos_sent_ms
 
-    def poll(self, t_s: float) -> int:
-        """Read and handle all pending datagrams at sim time t_s; returns the number of valid frames."""
+    def poll(self, t_s: float, wait_s: float = 0.0) -> int:
+        """Read and handle all pending datagrams at sim time t_s, first waiting up to wait_s (wall)
+        for one to arrive; returns the number of valid frames."""
         if self._closed:
             return 0
         self._t_s = t_s
         handled = 0
-        for fd, _ev in self._poller.poll(0):
+        try:
+            ready = self._poller.poll(wait_s if wait_s > 0 else 0)
+        except InterruptedError:
+            ready = []
+        for fd, _ev in ready:
             d = self._by_fd.get(fd)
             if d is None:
                 continue
@@ -362,13 +367,10 @@ class MavlinkEndpoints:
                 self._flush(d)
             except Exception:  # closing must not fail
                 pass
-            try:
-                self._poller.unregister(d.sock.fileno())
-            except (KeyError, ValueError, OSError):
-                pass
-            d.sock.close()
+            d.sock.close()  # closing a socket removes it from the epoll set
             if d.tlog is not None:
                 d.tlog.close()
+        self._poller.close()
 
     def __enter__(self) -> MavlinkEndpoints:
         return self
@@ -686,38 +688,126 @@ class MavlinkEndpoints:
         return False
 
     def _send_streams(self, t_s: float, due: np.ndarray, sensors: Mapping[str, Mapping[int, Any]]) -> int:
+        """Queue the due streams' frames: per drone in stream order, as one `_emit_values` per frame would.
+
+        The 50 Hz state streams (`ARRAY_BUILDERS`) are built and packed for all their drones at
+        once (`PayloadPacker`); the other streams and the world sensors one payload at a time. Then
+        every unsigned frame of the tick is made in one `frame_many` pass (signed links: `Encoder`).
+        """
         rows = np.flatnonzero(due[:, STATE_COLS].any(axis=1))
         batch = self._batch(rows, t_s, self.model) if rows.size else None
-        pos_of = {int(i): r for r, i in enumerate(rows)}
+        row_of = np.full(self.n, -1, dtype=np.int64)
+        row_of[rows] = np.arange(rows.size)
         if batch is not None:
-            for i, r in pos_of.items():
-                self._drones[i].last_pos = batch.pos[r]
-        n_frames = 0
-        wall = time.monotonic()
-        ii, kk = np.nonzero(due)
-        marks = {i: len(self._drones[i].out) for i in set(ii.tolist())}
+            pos = batch.pos
+            for r, i in enumerate(rows.tolist()):
+                self._drones[i].last_pos = pos[r]
+        counters = [d.counters for d in self._drones]
+        chunks: list[np.ndarray] = []  # payload bytes, flat
+        ent_i: list[np.ndarray] = []
+        ent_k: list[np.ndarray] = []
+        ent_j: list[np.ndarray] = []
+        ent_len: list[np.ndarray] = []
+        size = 0
+        for k in np.flatnonzero(due[:, _HOT_COLS].any(axis=0)).tolist():
+            k = int(_HOT_K[k])
+            drones = np.flatnonzero(due[:, k])
+            assert batch is not None
+            r = row_of[drones]
+            cols = batch.columns(STREAMS[k].msg_id, ARRAY_BUILDERS[STREAMS[k].msg_id])
+            packer = _PACKERS[k]
+            pay, ok = packer.pack([c[r] if isinstance(c, np.ndarray) else c for c in cols], drones.size)
+            if not ok.all():
+                for i in drones[~ok].tolist():
+                    counters[i]["encode_errors"] += 1
+                drones, pay = drones[ok], pay[ok]
+            chunks.append(pay.ravel())
+            ent_i.append(drones)
+            ent_k.append(np.full(drones.size, k))
+            ent_j.append(np.zeros(drones.size, dtype=np.int64))
+            ent_len.append(np.full(drones.size, packer.size))
+            size += pay.size
+        cold_i: list[int] = []
+        cold_k: list[int] = []
+        cold_j: list[int] = []
+        cold_pay: list[bytes] = []
+        cold_cls: list[Any] = []
+        ii, kk = np.nonzero(due & ~_HOT_COLS)
         for i, k in zip(ii.tolist(), kk.tolist(), strict=True):
-            d = self._drones[i]
             s = STREAMS[k]
             if s.sensor:
                 try:
-                    items = sensor_payloads(s.sensor, sensors[s.sensor][i], t_s, self.origin, d.last_pos)
+                    items = sensor_payloads(s.sensor, sensors[s.sensor][i], t_s, self.origin, self._drones[i].last_pos)
                 except Exception:  # a bad world reading must not stop telemetry
-                    d.counters["bad_sensor"] += 1
+                    counters[i]["bad_sensor"] += 1
                     continue
-                for cls, item in items:
-                    n_frames += self._emit_values(d, cls, item, t_s)
-                continue
-            assert batch is not None
-            vals = STATE_BUILDERS[s.msg_id](batch, pos_of[i])
-            if vals is not None and self._emit_values(d, MSG_CLASS[s.msg_id], vals, t_s):
-                n_frames += 1
-                if k == 0:
-                    self._mark_heartbeat(d, wall)
-        for i, m in marks.items():
+            else:
+                assert batch is not None
+                vals = STATE_BUILDERS[s.msg_id](batch, int(row_of[i]))
+                items = [] if vals is None else [(MSG_CLASS[s.msg_id], vals)]
+            for j, (cls, vals) in enumerate(items):
+                try:
+                    cold_pay.append(cls.unpacker.pack(*vals))
+                except (struct.error, OverflowError, TypeError, ValueError):
+                    counters[i]["encode_errors"] += 1
+                    continue
+                cold_i.append(i)
+                cold_k.append(k)
+                cold_j.append(j)
+                cold_cls.append(cls)
+        if cold_pay:
+            chunks.append(np.frombuffer(b"".join(cold_pay), dtype=np.uint8))
+            ent_i.append(np.array(cold_i))
+            ent_k.append(np.array(cold_k))
+            ent_j.append(np.array(cold_j))
+            ent_len.append(np.array([len(p) for p in cold_pay]))
+        if not ent_i:
+            return 0
+        e_i, e_k, e_j, e_len = (np.concatenate(a) for a in (ent_i, ent_k, ent_j, ent_len))
+        e_off = np.zeros(e_len.size, dtype=np.int64)
+        np.cumsum(e_len[:-1], out=e_off[1:])
+        n_hot = e_len.size - len(cold_pay)
+        cls_of = [MSG_CLASS[STREAMS[k].msg_id] for k in e_k[:n_hot].tolist()] + cold_cls
+        order = np.lexsort((e_j, e_k, e_i))  # per drone, in stream order: the frames' sequence numbers
+        e_i, e_off, e_len = e_i[order], e_off[order], e_len[order]
+        payload = np.concatenate(chunks) if len(chunks) > 1 else chunks[0]
+        bounds = np.flatnonzero(np.diff(e_i)) + 1
+        starts = np.concatenate(([0], bounds)).tolist()
+        ends = np.concatenate((bounds, [e_i.size])).tolist()
+        drones_sent = e_i[starts].tolist()
+        if self.signing_key is None:
+            cls_sorted = [cls_of[e] for e in order.tolist()]
+            seq = np.array([self._drones[i].mav.seq for i in drones_sent], dtype=np.uint8)
+            link = np.repeat(np.arange(len(drones_sent)), np.subtract(ends, starts))
+            buf, off = frame_many(payload, e_off, e_len, [c.id for c in cls_sorted],
+                                  [c.crc_extra for c in cls_sorted], link, seq,
+                                  [i + 1 for i in drones_sent], np.full(len(drones_sent), M.MAV_COMP_ID_AUTOPILOT1))
+            raw = buf.tobytes()
+            offs = off.tolist()
+            per_drone = [[raw[offs[e]:offs[e + 1]] for e in range(a, b)] for a, b in zip(starts, ends, strict=True)]
+            for i, s_next in zip(drones_sent, seq.tolist(), strict=True):
+                self._drones[i].mav.seq = s_next
+        else:  # signed links: Encoder frames (and signs) one at a time, in the same order
+            flat = payload.tobytes()
+            ol = list(zip(e_off.tolist(), e_len.tolist(), [cls_of[e] for e in order.tolist()], strict=True))
+            per_drone = [[self._drones[i].enc.pack_raw(c, flat[o:o + n]) for o, n, c in ol[a:b]]
+                         for i, a, b in zip(drones_sent, starts, ends, strict=True)]
+        wall = time.monotonic()
+        hb_sent = np.zeros(self.n, dtype=bool)
+        hb_sent[e_i[e_k[order] == 0]] = True
+        n_frames = 0
+        for i, frames in zip(drones_sent, per_drone, strict=True):
             d = self._drones[i]
-            d.tick_frames = d.out[m:]
+            if not d.out:
+                self._dirty.append(d)
+            d.out.extend(frames)
+            if d.tlog is not None:
+                d.tlog.write_many(t_s, frames)
+            d.tick_frames = frames
             d.tick_t = t_s
+            n_frames += len(frames)
+            if hb_sent[i]:
+                self._mark_heartbeat(d, wall)
         return n_frames
 
     def resend_tick(self, t_s: float) -> int:

@@ -4,6 +4,8 @@ Dialect: ardupilotmega (includes common). `Link` is a pymavlink `MAVLink` object
 parse incoming bytes and as the sequence/signing state for outgoing frames. `Encoder.pack()`
 builds a frame from a message class and a tuple of payload values in wire order (struct order
 of `cls.unpacker`), which is ~3x cheaper than building a pymavlink message object and packing it.
+`PayloadPacker` and `frame_many` are the batched twins of `cls.unpacker.pack` and `Encoder.pack`
+(one message type for many rows; many unsigned frames in one compiled pass), bit-identical to them.
 `FrameFilter` is the receiving twin: it takes the unsigned MAVLink 2 frames of a few hot message
 types out of a datagram (CRC checked, decoded with struct) and leaves the rest to pymavlink. Both
 the simulator's endpoints and the companions use them (pure MAVLink, no simulator state).
@@ -12,11 +14,16 @@ the simulator's endpoints and the companions use them (pure MAVLink, no simulato
 from __future__ import annotations
 
 import hashlib
+import re
 import struct
 import time
+from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from simulator.physics._numba import jit
 
 try:  # the same C CRC pymavlink uses when available
     from fastcrc.crc16 import mcrf4xx as _mcrf4xx
@@ -94,7 +101,6 @@ class Encoder:
             mav.signing.sign_outgoing = True
             mav.signing.link_id = link_id
             mav.signing.timestamp = signing_now_10us()
-        self.frames = 0
 
     def _frame(self, msg_id: int, crc_extra: int, payload: bytes) -> bytes:
         payload = payload.rstrip(b"\x00") or b"\x00"  # MAVLink 2 payload truncation
@@ -107,7 +113,6 @@ class Encoder:
         mav.seq = (mav.seq + 1) & 0xFF
         body = hdr + payload
         frame = body + _CRC.pack(crc16(body[1:] + bytes((crc_extra,))))
-        self.frames += 1
         if self.key is not None:  # == signed
             sg = mav.signing
             ts = max(sg.timestamp, signing_now_10us())
@@ -123,6 +128,117 @@ class Encoder:
     def pack_raw(self, cls: type[mavlink2.MAVLink_message], payload: bytes) -> bytes:
         """Frame for an already packed payload (e.g. PARAM_VALUE with a byte-wise int32)."""
         return self._frame(cls.id, cls.crc_extra, payload)
+
+
+_NP_CODE = {"B": "u1", "b": "i1", "H": "u2", "h": "i2", "I": "u4", "i": "i4", "Q": "u8", "q": "i8",
+            "f": "f4", "d": "f8"}
+
+
+class PayloadPacker:
+    """`cls.unpacker.pack(*row)` for many rows at once (numeric messages only).
+
+    `pack(cols, n)` takes the payload as columns in wire order, each an (n,) array or a scalar
+    shared by all rows, and returns the (n, size) payload bytes and an (n,) mask of the rows struct
+    would have packed: a finite double that overflows float32 and an integer outside its field's
+    range make struct raise, so those rows are flagged instead (their bytes are garbage). Floats
+    round to float32 as struct does (the same C cast); an integer field given a non-integer
+    column is a programming error (TypeError), as it is for struct.
+    """
+
+    def __init__(self, cls: type[mavlink2.MAVLink_message]) -> None:
+        codes: list[str] = []
+        for count, code in re.findall(r"(\d*)([a-zA-Z])", cls.unpacker.format.lstrip("<")):
+            if code not in _NP_CODE:
+                raise ValueError(f"{cls.__name__}: field type {code!r} is not numeric")
+            codes += [code] * int(count or 1)
+        self.codes = codes
+        self.dtype = np.dtype([(f"f{j}", "<" + _NP_CODE[c]) for j, c in enumerate(codes)])
+        if self.dtype.itemsize != cls.unpacker.size:
+            raise ValueError(f"{cls.__name__}: {self.dtype.itemsize} bytes, struct says {cls.unpacker.size}")
+        self.size = cls.unpacker.size
+
+    def pack(self, cols: Sequence[Any], n: int) -> tuple[np.ndarray, np.ndarray]:
+        if len(cols) != len(self.codes):
+            raise ValueError(f"{len(cols)} columns for {len(self.codes)} fields")
+        out = np.zeros(n, dtype=self.dtype)
+        ok = np.ones(n, dtype=bool)
+        for j, (code, v) in enumerate(zip(self.codes, cols, strict=True)):
+            name = f"f{j}"
+            if code in "fd":
+                a = np.asarray(v, dtype=np.float64)
+                if code == "f":
+                    with np.errstate(over="ignore"):
+                        y = a.astype(np.float32)
+                    ok &= ~(np.isinf(y) & ~np.isinf(a))
+                    out[name] = y
+                else:
+                    out[name] = a
+                continue
+            a = np.asarray(v)
+            if a.dtype.kind not in "biu":
+                raise TypeError(f"field {j} ({code}) needs integers, got {a.dtype}")
+            info = np.iinfo(np.dtype(_NP_CODE[code]))
+            if a.dtype.kind == "i" or info.min < 0:
+                ok &= a >= info.min
+            if a.dtype.kind == "u" or info.max < 2**63:
+                ok &= a <= info.max
+            out[name] = a.astype(out.dtype[name], casting="unsafe")
+        return out.view(np.uint8).reshape(n, self.size), ok
+
+
+@jit
+def _frame_kernel(payload, pay_off, pay_len, msg_id, crc_extra, link, seq, sysid, compid, out, frame_off):
+    pos = 0
+    for e in range(pay_len.size):
+        a = pay_off[e]
+        n = pay_len[e]
+        while n > 1 and payload[a + n - 1] == 0:  # MAVLink 2 payload truncation (one byte stays)
+            n -= 1
+        lk = link[e]
+        frame_off[e] = pos
+        mid = msg_id[e]
+        out[pos] = 253
+        out[pos + 1] = n
+        out[pos + 2] = 0
+        out[pos + 3] = 0
+        out[pos + 4] = seq[lk]
+        out[pos + 5] = sysid[lk]
+        out[pos + 6] = compid[lk]
+        out[pos + 7] = mid & 0xFF
+        out[pos + 8] = (mid >> 8) & 0xFF
+        out[pos + 9] = (mid >> 16) & 0xFF
+        for j in range(n):
+            out[pos + 10 + j] = payload[a + j]
+        crc = 0xFFFF
+        for j in range(1, 11 + n):  # header after the magic, payload, then crc_extra (X.25 / MCRF4XX)
+            b = out[pos + j] if j < 10 + n else crc_extra[e]
+            tmp = (b ^ (crc & 0xFF)) & 0xFF
+            tmp = (tmp ^ (tmp << 4)) & 0xFF
+            crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+        out[pos + 10 + n] = crc & 0xFF
+        out[pos + 11 + n] = crc >> 8
+        seq[lk] = (seq[lk] + 1) & 0xFF
+        pos += 12 + n
+    frame_off[pay_len.size] = pos
+
+
+def frame_many(payload: np.ndarray, pay_off: np.ndarray, pay_len: np.ndarray, msg_id: np.ndarray,
+               crc_extra: np.ndarray, link: np.ndarray, seq: np.ndarray, sysid: np.ndarray, compid: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Unsigned MAVLink 2 frames of many payloads in one pass: what `Encoder.pack_raw` gives, in order.
+
+    Entry e's payload is payload[pay_off[e] : pay_off[e] + pay_len[e]] (uint8); link[e] indexes the
+    per-link arrays seq (uint8, the next sequence number of each link, advanced in place as frames
+    are made), sysid and compid. Returns the frames back to back (uint8) and their (F + 1) offsets.
+    """
+    pay_len = np.asarray(pay_len, dtype=np.int64)
+    pay_off = np.asarray(pay_off, dtype=np.int64)
+    out = np.empty(int(pay_len.sum()) + 12 * pay_len.size, dtype=np.uint8)
+    frame_off = np.empty(pay_len.size + 1, dtype=np.int64)
+    _frame_kernel(np.asarray(payload, dtype=np.uint8), pay_off, pay_len, np.asarray(msg_id, dtype=np.int64),
+                  np.asarray(crc_extra, dtype=np.int64), np.asarray(link, dtype=np.int64), seq,
+                  np.asarray(sysid, dtype=np.int64), np.asarray(compid, dtype=np.int64), out, frame_off)
+    return out[: frame_off[-1]], frame_off
 
 
 Decoded = tuple[int, int, int, tuple[Any, ...]]  # (msg_id, sysid, compid, values in unpacker order)

@@ -10,7 +10,7 @@ flat-earth approximation; LOCAL_POSITION_NED is relative to that origin.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -107,6 +107,12 @@ def _clamp_int(v: float, lo: int, hi: int) -> int:
     return lo if v < lo else hi if v > hi else int(v)
 
 
+def clamp_int_array(v: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """`_clamp_int` of every element (NaN -> 0, clipped to [lo, hi], truncated toward 0), int64."""
+    v = np.asarray(v, dtype=float)
+    return np.where(np.isnan(v), 0.0, np.clip(v, lo, hi)).astype(np.int64)
+
+
 @dataclass
 class Origin:
     """World-origin geodetic reference for the flat-earth conversion."""
@@ -156,10 +162,14 @@ def pressure_hpa(alt_amsl_m: np.ndarray) -> np.ndarray:
 
 
 class StateBatch:
-    """Noisy telemetry quantities for a set of drones at one sim time, as Python lists per row.
+    """Noisy telemetry quantities for a set of drones at one sim time.
 
     `snaps` is either per-drone `VehicleSnapshot`s or their columns (`SnapshotRows`, what
     `Autopilot.snapshot_rows` builds in one pass); the payloads are the same bytes either way.
+    Each quantity is an array (`array(name)`, rows in `rows` order, for the `ARRAY_BUILDERS`) and,
+    on first use as an attribute (`batch.pos`), the same values as Python lists per row for the
+    scalar builders (list indexing is what makes a one-row build cheap; the lists are made only
+    for the quantities a scalar builder reads this tick).
     """
 
     def __init__(
@@ -170,6 +180,7 @@ class StateBatch:
         self.t_ms = time_boot_ms(t_s)
         self.t_us = max(int(t_s * 1e6), 0)
         self.unix_us = int((wall0_s + t_s) * 1e6)
+        self.n = len(rows)
         cols = snaps if isinstance(snaps, SnapshotRows) else SnapshotRows.from_snapshots(snaps)
         self.snaps = cols
         self.armed = cols.armed
@@ -195,34 +206,40 @@ class StateBatch:
         gs = np.hypot(vel[:, 0], vel[:, 1])
         cog = np.where(gs > 0.1, np.rint(np.degrees(np.arctan2(vel[:, 1], vel[:, 0])) * 100.0) % 36000, 0)
         mag = rotate_world_to_body(me.quat_wxyz, np.broadcast_to(np.array(MAG_NED_GAUSS), vel.shape))
-        self.pos = me.pos_ned_m.tolist()
-        self.vel = vel.tolist()
-        self.quat = me.quat_wxyz.tolist()
-        self.euler = eul.tolist()
-        self.gyro = me.omega_body_radps.tolist()
-        self.acc = me.specific_force_body_mps2.tolist()
-        self.mag = mag.tolist()
-        self.lat = lat.tolist()
-        self.lon = lon.tolist()
-        self.alt_m = alt.tolist()
-        self.rel_alt_m = (home[:, 2] - me.pos_ned_m[:, 2]).tolist()
-        self.home = home.tolist()
-        self.home_lat = hlat.tolist()
-        self.home_lon = hlon.tolist()
-        self.home_alt_m = halt.tolist()
-        self.baro_amsl = baro_amsl.tolist()
-        self.baro_rel = (baro_amsl - halt).tolist()
-        self.baro_local = me.baro_alt_m.tolist()
-        self.pressure = pressure_hpa(baro_amsl).tolist()
-        self.hdg = yaw_cdeg.astype(int).tolist()
-        self.gs = gs.tolist()
-        self.cog = np.asarray(cog).astype(int).tolist()
-        self.h_acc_mm = np.maximum(std[rows, 0] * 1000.0, 1.0).tolist()
-        self.v_acc_mm = np.maximum(std[rows, 0] * 1500.0, 1.0).tolist()
-        self.vel_acc_mm = np.maximum(std[rows, 1] * 1000.0, 1.0).tolist()
+        self._arrays: dict[str, np.ndarray] = {
+            "pos": me.pos_ned_m, "vel": vel, "quat": me.quat_wxyz, "euler": eul, "gyro": me.omega_body_radps,
+            "acc": me.specific_force_body_mps2, "mag": mag, "lat": lat, "lon": lon, "alt_m": alt,
+            "rel_alt_m": home[:, 2] - me.pos_ned_m[:, 2], "home": home, "home_lat": hlat, "home_lon": hlon,
+            "home_alt_m": halt, "baro_amsl": baro_amsl, "baro_rel": baro_amsl - halt,
+            "baro_local": me.baro_alt_m, "pressure": pressure_hpa(baro_amsl), "hdg": yaw_cdeg.astype(int),
+            "gs": gs, "cog": np.asarray(cog).astype(int),
+            "h_acc_mm": np.maximum(std[rows, 0] * 1000.0, 1.0), "v_acc_mm": np.maximum(std[rows, 0] * 1500.0, 1.0),
+            "vel_acc_mm": np.maximum(std[rows, 1] * 1000.0, 1.0),
+        }
         self.origin = origin
         self._targets: dict | None = None
         self._fence: tuple | None = None
+        self._columns: dict[int, tuple] = {}
+
+    def columns(self, msg_id: int, build: Callable[[StateBatch], tuple]) -> tuple:
+        """`build(self)` (an array builder's payload columns), computed once per batch."""
+        cols = self._columns.get(msg_id)
+        if cols is None:
+            cols = self._columns[msg_id] = build(self)
+        return cols
+
+    def array(self, name: str) -> np.ndarray:
+        """Quantity `name` for all rows (e.g. "pos": (n, 3) NED m)."""
+        return self._arrays[name]
+
+    def __getattr__(self, name: str) -> list:
+        """`batch.<quantity>`: the quantity as per-row Python lists, made once on first use."""
+        arrays = self.__dict__.get("_arrays")
+        if arrays is None or name not in arrays:
+            raise AttributeError(name)
+        value = arrays[name].tolist()
+        setattr(self, name, value)
+        return value
 
     def fence_bits(self) -> tuple[list[int], list[int], list[int]] | None:
         """Per-row MAV_SYS_STATUS_GEOFENCE bits (present, enabled, health) from the snapshot's `fence`
@@ -297,27 +314,55 @@ def b_sys_status(b: StateBatch, r: int) -> tuple:
             0, 0, 0, 0, 0, 0, _clamp_int(b.battery_remaining_pct[r], -1, 100), 0, 0, 0)
 
 
-def b_attitude(b: StateBatch, r: int) -> tuple:
-    e, g = b.euler[r], b.gyro[r]
-    return (b.t_ms, e[0], e[1], e[2], g[0], g[1], g[2])
+_I32 = (-2**31, 2**31 - 1)
+_I16 = (-32768, 32767)
 
 
-def b_attitude_quaternion(b: StateBatch, r: int) -> tuple:
-    q, g = b.quat[r], b.gyro[r]
-    return (b.t_ms, q[0], q[1], q[2], q[3], g[0], g[1], g[2], 0.0, 0.0, 0.0, 0.0)
+def a_attitude(b: StateBatch) -> tuple:
+    e, g = b.array("euler"), b.array("gyro")
+    return (b.t_ms, e[:, 0], e[:, 1], e[:, 2], g[:, 0], g[:, 1], g[:, 2])
 
 
-def b_local_position(b: StateBatch, r: int) -> tuple:
-    p, v = b.pos[r], b.vel[r]
-    return (b.t_ms, p[0], p[1], p[2], v[0], v[1], v[2])
+def a_attitude_quaternion(b: StateBatch) -> tuple:
+    q, g = b.array("quat"), b.array("gyro")
+    return (b.t_ms, q[:, 0], q[:, 1], q[:, 2], q[:, 3], g[:, 0], g[:, 1], g[:, 2], 0.0, 0.0, 0.0, 0.0)
 
 
-def b_global_position(b: StateBatch, r: int) -> tuple:
-    v = b.vel[r]
-    return (b.t_ms, b.lat[r], b.lon[r], _clamp_int(b.alt_m[r] * 1000.0, -2**31, 2**31 - 1),
-            _clamp_int(b.rel_alt_m[r] * 1000.0, -2**31, 2**31 - 1),
-            _clamp_int(v[0] * 100.0, -32768, 32767), _clamp_int(v[1] * 100.0, -32768, 32767),
-            _clamp_int(v[2] * 100.0, -32768, 32767), b.hdg[r])
+def a_local_position(b: StateBatch) -> tuple:
+    p, v = b.array("pos"), b.array("vel")
+    return (b.t_ms, p[:, 0], p[:, 1], p[:, 2], v[:, 0], v[:, 1], v[:, 2])
+
+
+def a_global_position(b: StateBatch) -> tuple:
+    v = b.array("vel") * 100.0
+    return (b.t_ms, b.array("lat"), b.array("lon"), clamp_int_array(b.array("alt_m") * 1000.0, *_I32),
+            clamp_int_array(b.array("rel_alt_m") * 1000.0, *_I32), clamp_int_array(v[:, 0], *_I16),
+            clamp_int_array(v[:, 1], *_I16), clamp_int_array(v[:, 2], *_I16), b.array("hdg"))
+
+
+def a_highres_imu(b: StateBatch) -> tuple:
+    a, g, m = b.array("acc"), b.array("gyro"), b.array("mag")
+    return (b.t_us, a[:, 0], a[:, 1], a[:, 2], g[:, 0], g[:, 1], g[:, 2], m[:, 0], m[:, 1], m[:, 2],
+            b.array("pressure"), 0.0, b.array("baro_amsl"), 20.0, 0x1FFF, 0)
+
+
+# the 50 Hz state streams: payload columns for all rows of a batch at once (endpoint.py packs them
+# with PayloadPacker and frames them with frame_many); their one-row builders below are views of these
+ARRAY_BUILDERS = {
+    M.MAVLINK_MSG_ID_ATTITUDE: a_attitude,
+    M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: a_attitude_quaternion,
+    M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: a_local_position,
+    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: a_global_position,
+    M.MAVLINK_MSG_ID_HIGHRES_IMU: a_highres_imu,
+}
+
+
+def _row_of(msg_id: int) -> Callable[[StateBatch, int], tuple]:
+    """The one-row builder of an array builder: row r of its columns (computed once per batch)."""
+    def build(b: StateBatch, r: int) -> tuple:
+        cols = b.columns(msg_id, ARRAY_BUILDERS[msg_id])
+        return tuple(c[r] if isinstance(c, np.ndarray) else c for c in cols)
+    return build
 
 
 def b_gps_raw(b: StateBatch, r: int) -> tuple:
@@ -356,12 +401,6 @@ def b_battery_status(b: StateBatch, r: int) -> tuple:
     return (_clamp_int(b.battery_consumed_mah[r], -1, 2**31 - 1), -1, 32767, *cells,
             _clamp_int(b.battery_current_a[r] * 100.0, -1, 32767), 0, M.MAV_BATTERY_FUNCTION_ALL,
             M.MAV_BATTERY_TYPE_LIPO, _clamp_int(pct, -1, 100), 0, charge, 0, 0, 0, 0, 0, 0)
-
-
-def b_highres_imu(b: StateBatch, r: int) -> tuple:
-    a, g, m = b.acc[r], b.gyro[r], b.mag[r]
-    return (b.t_us, a[0], a[1], a[2], g[0], g[1], g[2], m[0], m[1], m[2], b.pressure[r], 0.0,
-            b.baro_amsl[r], 20.0, 0x1FFF, 0)
 
 
 def b_system_time(b: StateBatch, r: int) -> tuple:
@@ -410,16 +449,12 @@ def b_attitude_target(b: StateBatch, r: int) -> tuple | None:
 STATE_BUILDERS = {
     M.MAVLINK_MSG_ID_HEARTBEAT: b_heartbeat,
     M.MAVLINK_MSG_ID_SYS_STATUS: b_sys_status,
-    M.MAVLINK_MSG_ID_ATTITUDE: b_attitude,
-    M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: b_attitude_quaternion,
-    M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: b_local_position,
-    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: b_global_position,
+    **{msg_id: _row_of(msg_id) for msg_id in ARRAY_BUILDERS},
     M.MAVLINK_MSG_ID_GPS_RAW_INT: b_gps_raw,
     M.MAVLINK_MSG_ID_VFR_HUD: b_vfr_hud,
     M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: b_extended_sys_state,
     M.MAVLINK_MSG_ID_HOME_POSITION: b_home_position,
     M.MAVLINK_MSG_ID_BATTERY_STATUS: b_battery_status,
-    M.MAVLINK_MSG_ID_HIGHRES_IMU: b_highres_imu,
     M.MAVLINK_MSG_ID_SYSTEM_TIME: b_system_time,
     M.MAVLINK_MSG_ID_ALTITUDE: b_altitude,
     M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: b_gps_global_origin,

@@ -45,6 +45,20 @@ class TlogWriter:
             return
         self.frames += 1
 
+    def write_many(self, t_s: float, frames: list[bytes]) -> None:
+        """`write(t_s, f)` for each frame, in one file write (the same bytes)."""
+        if self._f.closed or not frames:
+            return
+        us = max(self._wall0_us + int(t_s * 1e6), self._last_us)
+        self._last_us = us
+        ts = _TS.pack(us)
+        try:
+            self._f.write(ts + ts.join(frames))
+        except OSError as exc:
+            self._fail(exc)
+            return
+        self.frames += len(frames)
+
     def flush(self) -> None:
         if not self._f.closed:
             try:
