@@ -63,7 +63,7 @@ from fleet.scenario import (
 from simulator.autopilot.modes import FlightMode
 from simulator.sensors.noise import STD_DEFAULTS, STD_NAMES, SensorModel, Truth
 from simulator.sim import Simulation
-from swarm_wire.codec import encode_state, sender_status
+from swarm_wire.codec import encode_state, encode_states, sender_status
 from swarm_wire.truth import encode_truth
 
 OFFBOARD_DEADLINE_S = 10.0  # sim seconds after the mission start for every drone to be in OFFBOARD
@@ -385,22 +385,42 @@ class BatchRunner:
         self.setpoints_sent += int(rows.size + att.size)
 
     def _publish(self, t: float, obs: list[Observation]) -> None:
-        """Bus publish on each Agent's schedule; each payload is ingested once for all receivers."""
+        """Bus publish on each Agent's schedule; each payload is ingested once for all receivers.
+
+        The due drones' payloads are packed at once (`encode_states`, the same bytes as one
+        `encode_state` per drone; rows it would refuse are not put on the air), then ingested in
+        drone order; blocks or states of irregular shape take the per-drone call."""
         rx = self.rx
         assert rx is not None
-        crashed, on_ground = None, None
-        for i, (a, o) in enumerate(zip(self.agents, obs, strict=True)):
-            if not a.publish_due(t):
+        due = [i for i, a in enumerate(self.agents) if a.publish_due(t)]
+        if not due:
+            return
+        # what the drone's companion learns over MAVLink (heartbeat, landed state); both are set together
+        crashed = self.sim.physics.crashed.tolist()
+        on_ground = (self.sim.physics.landed | ~self.sim.autopilot.armed).tolist()
+        blocks = [self.controllers[i].block() for i in due]
+        status = [sender_status(crashed[i], on_ground[i]) for i in due]
+        seqs = self._seq[due].tolist()
+        payloads: list[bytes | None] | None = None
+        try:
+            pos = np.array([obs[i].pos_ned_m for i in due], dtype=float)
+            vel = np.array([obs[i].vel_ned_mps for i in due], dtype=float)
+            blk = np.array(blocks, dtype=float)
+        except (ValueError, TypeError):  # ragged or non-numeric: encode_state per drone decides
+            pass
+        else:
+            if pos.shape == vel.shape == (len(due), 3) and blk.ndim == 2:
+                payloads = encode_states(due, seqs, t, pos, vel, blk, status)
+        if payloads is None:
+            payloads = []
+            for i, s, b, st in zip(due, seqs, blocks, status, strict=True):
+                try:
+                    payloads.append(encode_state(i, s, t, obs[i].pos_ned_m, obs[i].vel_ned_mps, b, st))
+                except ValueError:
+                    payloads.append(None)  # a non-finite local state is not put on the air
+        for i, payload in zip(due, payloads, strict=True):
+            if payload is None:
                 continue
-            # what the drone's companion learns over MAVLink (heartbeat, landed state); both are set together
-            if crashed is None or on_ground is None:
-                crashed = self.sim.physics.crashed.tolist()
-                on_ground = (self.sim.physics.landed | ~self.sim.autopilot.armed).tolist()
-            try:
-                payload = encode_state(i, int(self._seq[i]), t, o.pos_ned_m, o.vel_ned_mps, self.controllers[i].block(),
-                                       sender_status(crashed[i], on_ground[i]))
-            except ValueError:
-                continue  # a non-finite local state is not put on the air
             self._seq[i] = (self._seq[i] + 1) % (2**32)
             self.bus_counters[i].published += 1
             rx.ingest(None, payload, t)

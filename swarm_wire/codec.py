@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -122,6 +123,63 @@ def encode_state(
             raise ValueError(f"bad status {status}")
     head = _HEADER.pack(magic, version, drone_id, seq, t_s, *vals[:6].tolist(), blk.size, status)
     return head + vals[6:].astype(_F8, copy=False).tobytes()
+
+
+_RECORDS: dict[int, np.dtype] = {}  # block length -> the packed record of one message
+
+
+def _record_dtype(k: int) -> np.dtype:
+    """One message as a packed numpy record, byte for byte `_HEADER` + k little-endian doubles."""
+    dt = _RECORDS.get(k)
+    if dt is None:
+        dt = _RECORDS[k] = np.dtype([("magic", "u1"), ("version", "u1"), ("id", "<i2"), ("seq", "<u4"), ("t", "<f8"),
+                                     ("vals", "<f8", (6,)), ("k", "<u2"), ("status", "u1"), ("blk", "<f8", (k,))])
+        assert dt.itemsize == HEADER_SIZE + 8 * k
+    return dt
+
+
+def encode_states(
+    drone_ids: Sequence[int],
+    seqs: Sequence[int],
+    t_s: float,
+    pos_ned_m: np.ndarray,
+    vel_ned_mps: np.ndarray,
+    blocks: np.ndarray,
+    statuses: Sequence[int],
+) -> list[bytes | None]:
+    """`encode_state` of B messages sent at one time t_s at once: row b is the payload of
+    ``encode_state(drone_ids[b], seqs[b], t_s, pos_ned_m[b], vel_ned_mps[b], blocks[b], statuses[b])``,
+    the same bytes, or None where that call raises ValueError. pos / vel (B, 3), blocks (B, k)."""
+    pos = np.asarray(pos_ned_m, dtype=np.float64)
+    vel = np.asarray(vel_ned_mps, dtype=np.float64)
+    blk = np.asarray(blocks, dtype=np.float64)
+    nb = len(drone_ids)
+    if pos.shape != (nb, 3) or vel.shape != (nb, 3) or blk.ndim != 2 or blk.shape[0] != nb or len(seqs) != nb \
+            or len(statuses) != nb:
+        raise ValueError("encode_states: need (B, 3) positions and velocities, (B, k) blocks, B ids, seqs, statuses")
+    k = blk.shape[1]
+    ids = np.asarray(drone_ids, dtype=np.int64).reshape(nb)
+    sq = np.asarray(seqs, dtype=np.int64).reshape(nb)
+    st = np.asarray(statuses, dtype=np.int64).reshape(nb)
+    good = np.isfinite(pos).all(axis=1) & np.isfinite(vel).all(axis=1) & np.isfinite(blk).all(axis=1)
+    good &= (ids >= 0) & (ids <= 32767) & (sq >= 0) & (sq < 2**32)
+    good &= (st == STATUS_FLYING) | (st == STATUS_LANDED) | (st == STATUS_CRASHED)
+    if not (math.isfinite(t_s) and t_s >= 0.0) or k > MAX_BLOCK_LEN:
+        good[:] = False
+    rec = np.zeros(nb, dtype=_record_dtype(k))
+    rec["magic"] = STATE_MAGIC
+    rec["version"] = STATE_VERSION
+    rec["id"] = np.where(good, ids, 0)
+    rec["seq"] = np.where(good, sq, 0)
+    rec["t"] = t_s
+    rec["vals"][:, :3] = pos
+    rec["vals"][:, 3:] = vel
+    rec["k"] = k
+    rec["status"] = np.where(good, st, 0)
+    rec["blk"] = blk
+    raw = rec.tobytes()
+    size = rec.dtype.itemsize
+    return [raw[b * size:(b + 1) * size] if g else None for b, g in enumerate(good.tolist())]
 
 
 _new = object.__new__

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -164,3 +165,32 @@ def test_offboard_refused_raises_after_the_deadline() -> None:
     # each drone asked again every MODE_RETRY_S (0.5 s) of sim time
     assert len(asked) == 2 * len(np.unique(np.round(asked, 6)))
     assert np.allclose(np.diff(np.unique(np.round(asked, 6))), 0.5)
+
+
+def test_batched_publish_equals_encode_state_per_drone(monkeypatch) -> None:
+    """The runner packs the due drones' bus messages with one encode_states call: the run equals one
+    with the per-drone encode_state (trajectories, metrics, bus counters and link matrices)."""
+    import fleet.batch as fb
+    from swarm_wire.codec import encode_state
+
+    scen = Path(__file__).resolve().parents[2] / "scenarios" / "flock8.toml"
+    ov = {"fleet.dropout": 0.2, "fleet.latency_ms": 30, "fleet.jitter_ms": 10}
+    a = run_batch(scen, n_drones=6, duration_s=2.0, seed=5, overrides=ov)
+
+    def per_drone(ids, seqs, t, pos, vel, blk, status):
+        out = []
+        for args in zip(ids, seqs, pos, vel, blk, status, strict=True):
+            try:
+                out.append(encode_state(args[0], args[1], t, *args[2:]))
+            except ValueError:
+                out.append(None)
+        return out
+
+    monkeypatch.setattr(fb, "encode_states", per_drone)
+    b = run_batch(scen, n_drones=6, duration_s=2.0, seed=5, overrides=ov)
+    assert a.pos.tobytes() == b.pos.tobytes() and a.vel.tobytes() == b.vel.tobytes()
+    for k in a.ctrl_metrics:
+        np.testing.assert_array_equal(a.ctrl_metrics[k], b.ctrl_metrics[k])
+    assert a.bus["totals"] == b.bus["totals"] and a.bus["totals"]["sent"] > 0
+    for f in a.bus["links"]:
+        np.testing.assert_array_equal(a.bus["links"][f], b.bus["links"][f])

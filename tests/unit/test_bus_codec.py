@@ -209,3 +209,33 @@ def test_truth_size_is_the_snapshot_s_drone_count_or_none():
     assert truth_size(buf) == 7
     assert truth_size(buf[:-1]) is None and truth_size(b"") is None  # torn
     assert truth_size(b"\x00" + buf[1:]) is None  # not a truth snapshot
+
+
+@pytest.mark.parametrize("k", [0, 1, 9, MAX_BLOCK_LEN + 1])
+def test_encode_states_equals_encode_state_per_message(k: int) -> None:
+    """The batch runner's packing of all due messages at once: the same bytes as encode_state per
+    row, None where encode_state raises ValueError (non-finite, ids / seqs / status out of range)."""
+    from swarm_wire.codec import encode_states
+
+    rng = np.random.default_rng(k)
+    nb = 24
+    pos, vel, blk = rng.normal(size=(nb, 3)), rng.normal(size=(nb, 3)), rng.normal(size=(nb, k))
+    pos[3, 1], vel[4, 0], pos[5, 2], vel[6, 1] = np.nan, np.inf, -0.0, -np.inf
+    if k:
+        blk[7, 0], blk[8, -1] = np.nan, -0.0
+    ids = list(range(nb))
+    ids[9], ids[10] = 32768, -1
+    seqs = rng.integers(0, 2**32, nb).tolist()
+    seqs[11], seqs[12], seqs[13] = 2**32, -1, 2**32 - 1
+    status = [STATUS_FLYING, STATUS_LANDED, STATUS_CRASHED] * (nb // 3)
+    status[14] = 3
+    for t in (12.5, 0.0, -1.0, float("nan")):
+        got = encode_states(ids, seqs, t, pos, vel, blk, status)
+        for b in range(nb):
+            try:
+                want = encode_state(ids[b], seqs[b], t, pos[b], vel[b], blk[b], status[b])
+            except ValueError:
+                want = None
+            assert got[b] == want, (t, b)
+        if t == 12.5 and k <= MAX_BLOCK_LEN:
+            assert sum(g is not None for g in got) == nb - (9 if k else 8)
