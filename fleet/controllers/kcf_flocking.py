@@ -413,7 +413,8 @@ class KcfFlockingController(Controller):
                 # extrapolate by age: q_j + p_j age
                 (qj, pj), k_fl = pack_rows_many(owner, ok, (qa + pa * age[:, None], pa), nb)
         kcfs = [c.kcf for c in group]
-        x_hat = step_arrays_batch(kcfs, dt, zs, ests, ages, k_est, prepacked=kcfs[0].max_age_s == max_age)
+        x_hat = step_arrays_batch(kcfs, dt, zs, ests, ages, k_est, prepacked=kcfs[0].max_age_s == max_age,
+                                  z_checked=True)
         pos = np.array([o.pos_ned_m for o in obs], dtype=float).reshape(nb, 3)
         vel = np.array([o.vel_ned_mps for o in obs], dtype=float).reshape(nb, 3)
         init = np.array([c.kcf.initialised for c in group])

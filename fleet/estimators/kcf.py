@@ -242,6 +242,62 @@ def pack_rows_many(owner: np.ndarray, sel: np.ndarray, vals: Sequence[np.ndarray
     return outs, cnt
 
 
+def _neighbour_sums_np(xs: np.ndarray, ag: np.ndarray) -> np.ndarray:
+    """Reference of `neighbour_sums`: propagate the padded (B, K, 9) rows by their ages (as
+    step_arrays does; padding rows stay 0) and sum them over k (numpy's reduce: row by row)."""
+    a = np.where(ag > 1e-9, ag, 0.0)[:, :, None]
+    if xs.shape[1]:
+        q, p, u = xs[:, :, :3], xs[:, :, 3:6], xs[:, :, 6:]
+        prop = np.empty(xs.shape)
+        prop[:, :, :3] = q + p * a + 0.5 * u * a * a
+        prop[:, :, 3:6] = p + u * a
+        prop[:, :, 6:] = u
+        xs = prop
+    return np.sum(xs, axis=1)
+
+
+def _neighbour_sums_py(xs: np.ndarray, ag: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover - compiled
+    """Kernel of `neighbour_sums`: the reference's float operations per element, in its order
+    (q + p a + ((0.5 u) a) a, p + u a, u; numpy's sum starts from +0.0 and adds rows 0.. K-1).
+    out (B, 9) must hold zeros."""
+    nb, kk = ag.shape
+    for b in range(nb):
+        for k in range(kk):
+            a = ag[b, k]
+            if not a > 1e-9:
+                a = 0.0
+            for d in range(3):
+                q = xs[b, k, d]
+                p = xs[b, k, 3 + d]
+                u = xs[b, k, 6 + d]
+                v0 = (q + p * a) + ((0.5 * u) * a) * a
+                v1 = p + u * a
+                out[b, d] += v0
+                out[b, 3 + d] += v1
+                out[b, 6 + d] += u
+
+
+try:
+    from simulator.physics._numba import jit as _jit
+
+    _neighbour_sums_kernel = _jit(_neighbour_sums_py)
+except Exception:  # pragma: no cover - numba is a dependency; keep working without it
+    _neighbour_sums_kernel = None
+
+
+def neighbour_sums(xs: np.ndarray, ag: np.ndarray) -> np.ndarray:
+    """sum_k expm(A age_bk) x_bk of padded neighbour rows xs (B, K, 9) with ages ag (B, K): the
+    consensus sum of step_arrays_batch, bit-identical to `_neighbour_sums_np` (compiled: one
+    pass, no (B, K, 9) temporaries; basic IEEE operations in the same order, no fused multiply-add)."""
+    nb = ag.shape[0]
+    out = np.zeros((nb, DIM))
+    if _neighbour_sums_kernel is None or xs.dtype != np.float64 or ag.dtype != np.float64:
+        return _neighbour_sums_np(xs, ag)
+    if xs.shape[1]:
+        _neighbour_sums_kernel(xs, ag, out)
+    return out
+
+
 def pack_index(owner: np.ndarray, sel: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, int]:
     """The destinations `pack_rows` puts the rows sel into: (dest (m,) flat rows of the (n * k)
     padded layout, counts (n,), k = max count). Rows must be sorted by owner (stable) for `pack_rows`'s
@@ -282,7 +338,7 @@ class _StateBank:
     identity and its row is copied in again (`sync`), so the bank never serves stale values.
     """
 
-    __slots__ = ("filters", "x", "P", "xv", "Pv")
+    __slots__ = ("filters", "x", "P", "xv", "Pv", "same_config")
 
     def __reduce__(self) -> tuple:
         # a copied or unpickled filter's x / P are no views of a copied bank: the copy starts empty
@@ -296,6 +352,8 @@ class _StateBank:
         self.P = np.zeros((nb, DIM, DIM))
         self.xv: list[np.ndarray | None] = [None] * nb  # the views handed to the filters
         self.Pv: list[np.ndarray | None] = [None] * nb
+        # every filter configured like the first (`_config_key`, fixed at construction): no per-tick check
+        self.same_config = bool(nb) and all(_config_key(f) == _config_key(self.filters[0]) for f in self.filters)
 
     def same(self, filters: Sequence[KalmanConsensusFilter]) -> bool:
         fl = self.filters
@@ -343,7 +401,8 @@ def _transitions(fl: list[KalmanConsensusFilter], pr: list[int], dts: list[float
 
 
 def step_arrays_batch(filters: list[KalmanConsensusFilter], dt_s: np.ndarray, zs: list[np.ndarray | None],
-                      ests: np.ndarray, ages_s: np.ndarray, counts: np.ndarray, prepacked: bool = False) -> np.ndarray:
+                      ests: np.ndarray, ages_s: np.ndarray, counts: np.ndarray, prepacked: bool = False,
+                      z_checked: bool = False) -> np.ndarray:
     """Many filters' :meth:`KalmanConsensusFilter.step_arrays` at once; returns their x (B, 9).
 
     Row b is ``filters[b].step_arrays(dt_s[b], zs[b], ests[b, :counts[b]], ages_s[b, :counts[b]])``
@@ -361,7 +420,8 @@ def step_arrays_batch(filters: list[KalmanConsensusFilter], dt_s: np.ndarray, zs
     prepacked: the caller guarantees that every row b, k < counts[b] passes the filters' own
     neighbour check (finite estimate, finite age in [-1e-6, max_age_s] of filters[0]) and that
     the rows are left-aligned with zero padding (what `pack_rows` gives): they are used as they are
-    instead of being checked and packed again (the same arrays result).
+    instead of being checked and packed again (the same arrays result). z_checked: every z is None
+    or a finite float64 (9,) array (what the KCF controller's `_prelude` passes), not checked again.
     """
     nb = len(filters)
     out = np.full((nb, DIM), np.nan)
@@ -378,9 +438,12 @@ def step_arrays_batch(filters: list[KalmanConsensusFilter], dt_s: np.ndarray, zs
     for z in zs:
         v = None
         if z is not None:
-            v = np.asarray(z, dtype=float).ravel()
-            if v.shape != (m,) or not np.all(np.isfinite(v)):
-                v = None
+            if z_checked and m == DIM:
+                v = z
+            else:
+                v = np.asarray(z, dtype=float).ravel()
+                if v.shape != (m,) or not np.all(np.isfinite(v)):
+                    v = None
         zv.append(v)
     if prepacked:
         xs, ag, k_nb = ests, ages_s, counts
@@ -390,24 +453,16 @@ def step_arrays_batch(filters: list[KalmanConsensusFilter], dt_s: np.ndarray, zs
         ok &= (ages_s <= f0.max_age_s) & (ages_s >= -1e-6)
         owner = np.repeat(np.arange(nb), ests.shape[1])
         (xs, ag), k_nb = pack_rows_many(owner, ok.ravel(), (ests.reshape(-1, DIM), ages_s.reshape(-1)), nb)
-    a = np.where(ag > 1e-9, ag, 0.0)[:, :, None]
-    if xs.shape[1]:  # propagate to now, as step_arrays (padding rows stay 0)
-        q, p, u = xs[:, :, :3], xs[:, :, 3:6], xs[:, :, 6:]
-        prop = np.empty(xs.shape)
-        prop[:, :, :3] = q + p * a + 0.5 * u * a * a
-        prop[:, :, 3:6] = p + u * a
-        prop[:, :, 6:] = u
-        xs = prop
-
     vec = []
+    bank = _bank(filters) if nb >= 2 else None
+    same_cfg = bank is not None and bank.same_config
     for b, f in enumerate(filters):
-        if nb < 2 or not f.initialised or (f is not f0 and _config_key(f) != key0):
+        if bank is None or not f.initialised or (not same_cfg and f is not f0 and _config_key(f) != key0):
             out[b] = f.step_arrays(dt_s[b], zv[b], ests[b, :counts[b]], ages_s[b, :counts[b]])
         else:
             vec.append(b)
-    if not vec:
+    if bank is None or not vec:
         return out
-    bank = _bank(filters)
     bank.sync(vec)
     full = len(vec) == nb  # every filter: work on the bank itself, no row selection
     idx = np.array(vec)
@@ -447,7 +502,9 @@ def step_arrays_batch(filters: list[KalmanConsensusFilter], dt_s: np.ndarray, zs
         xc = x[cs, :, 0]
         kc = kv[cs]
         Pc = P if every else P[cs]
-        disagreement = np.sum(xs if every and full else xs[idx[cs]], axis=1) - kc[:, None] * xc
+        # each neighbour row propagated to now (expm(A age) = I + A age + A^2 age^2 / 2, A^3 = 0) and summed
+        sums = neighbour_sums(xs, ag)
+        disagreement = (sums if every and full else sums[idx[cs]]) - kc[:, None] * xc
         g0 = f0.mu * np.maximum(dt[cs], 0.0)
         # lambda_max <= ||P||_F: where even that bound leaves mu dt the smaller term, g = mu dt
         bound = np.sqrt(np.einsum("bij,bij->b", Pc, Pc)) * (1.0 + 1e-6)

@@ -256,6 +256,8 @@ def test_step_arrays_batch_state_bank_and_gain_bound(p_scale: float) -> None:
     n = 12
     mk = lambda: KalmanConsensusFilter(q_psd=0.01, r_meas=0.5, mu=1.0, p0_diag=p_scale)  # noqa: E731
     ref = [mk() for _ in range(n)]
+    if p_scale == 3.0:  # one filter configured otherwise: it takes the scalar step inside the batch
+        ref[7] = KalmanConsensusFilter(q_psd=0.01, r_meas=0.5, mu=0.5, p0_diag=p_scale)
     bat = copy.deepcopy(ref)
     easy = hard = 0
     for tick in range(60):
@@ -291,3 +293,23 @@ def test_step_arrays_batch_state_bank_and_gain_bound(p_scale: float) -> None:
         assert easy > 0  # gains decided by the bound
     if p_scale >= 3.0:
         assert hard > 0  # gains from eigvalsh
+
+
+def test_neighbour_sums_kernel_equals_numpy_reference() -> None:
+    """The compiled consensus sum (propagate by age, sum over k) == the numpy expression it
+    replaced, bit for bit: strided and contiguous rows, -0.0 (numpy's sum starts from +0.0),
+    zero / negative / NaN ages, K = 0 and 1, values over six orders of magnitude."""
+    from fleet.estimators.kcf import _neighbour_sums_np, neighbour_sums
+
+    rng = np.random.default_rng(21)
+    for trial in range(400):
+        nb, k = int(rng.integers(1, 60)), int(rng.integers(0, 50)) if trial % 5 else int(rng.integers(0, 2))
+        base = rng.normal(0, 10, (nb, k, 15)) * rng.choice([1e-3, 1.0, 1e3], (nb, k, 15))
+        xs = base[:, :, 6:] if trial % 2 else np.ascontiguousarray(base[:, :, 6:])
+        ages = rng.uniform(-0.1, 1.0, (nb, k))
+        ages[rng.random((nb, k)) < 0.1] = 0.0
+        ages[rng.random((nb, k)) < 0.02] = np.nan
+        xs[rng.random((nb, k, 9)) < 0.02] = -0.0
+        if trial % 7 == 0:
+            xs[...] = -0.0
+        assert neighbour_sums(xs, ages).tobytes() == _neighbour_sums_np(xs, ages).tobytes(), trial
