@@ -414,8 +414,9 @@ def step_arrays_batch(filters: list[KalmanConsensusFilter], dt_s: np.ndarray, zs
     (x_prior, S, K, ...) are not kept on the batched path.
 
     The consensus gain g = min(mu dt, cap / (k lambda_max(P))) needs lambda_max only when the
-    second term can be the smaller: lambda_max <= ||P||_F for a symmetric P, so a filter with
-    cap / (k ||P||_F (1 + 1e-6)) >= mu dt has g = mu dt exactly and skips its eigvalsh.
+    second term can be the smaller: lambda_max <= ||P||_F and <= ||P^2||_F^(1/2) for a symmetric P,
+    so a filter with cap / (k bound (1 + 1e-6)) >= mu dt has g = mu dt exactly and skips its
+    eigvalsh (the margin covers the rounding of the bounds and of eigvalsh's own result).
 
     prepacked: the caller guarantees that every row b, k < counts[b] passes the filters' own
     neighbour check (finite estimate, finite age in [-1e-6, max_age_s] of filters[0]) and that
@@ -515,8 +516,16 @@ def step_arrays_batch(filters: list[KalmanConsensusFilter], dt_s: np.ndarray, zs
         else:
             g = g0.copy()
             hard = np.flatnonzero(~easy)
-            lam = np.linalg.eigvalsh(Pc[hard])[:, -1]
-            g[hard] = np.minimum(g0[hard], f0.consensus_cap / (kc[hard] * np.maximum(lam, 1e-12)))
+            # the tighter lambda_max <= ||P^2||_F^(1/2) for the others (9 x 9 products are cheaper than eigvalsh)
+            Ph = Pc[hard]
+            P2 = np.matmul(Ph, Ph)
+            bound2 = np.sqrt(np.sqrt(np.einsum("bij,bij->b", P2, P2))) * (1.0 + 1e-6)
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                easy2 = np.isfinite(bound2) & (f0.consensus_cap / (kc[hard] * np.maximum(bound2, 1e-12)) >= g0[hard])
+            hard = hard[~easy2]
+            if hard.size:
+                lam = np.linalg.eigvalsh(Pc[hard])[:, -1]
+                g[hard] = np.minimum(g0[hard], f0.consensus_cap / (kc[hard] * np.maximum(lam, 1e-12)))
         gains[cs] = g
         x[cs, :, 0] = xc + g[:, None] * np.matmul(Pc, disagreement[:, :, None])[:, :, 0]
 

@@ -139,6 +139,7 @@ class Autopilot:
         self.sp_yaw = np.full(n, np.nan)
         self.sp_yaw_rate = np.full(n, np.nan)
         self.traj_active = np.zeros(n, dtype=bool)  # the cascade flew drone i's trajectory setpoint last tick
+        self.skip_idle_cascade = True  # False: run the position cascade even when no drone flies it (tests)
         # outputs of the cascade
         self.q_sp = physics.quat_wxyz.copy()
         self.rate_sp = np.zeros((n, 3))
@@ -580,14 +581,24 @@ class Autopilot:
 
         off = (mode == FlightMode.OFFBOARD) & self.armed
         traj = off & (self.sp_kind == SP_KIND_TRAJECTORY)
+        q_sp: np.ndarray | None
         if traj.any() or self.traj_active.any():
             q_sp, thrust = self._trajectory_cascade(dt_s, traj, vz_override, climb_limit)
+        elif self.skip_idle_cascade and off.all():
+            # every drone flies OFFBOARD attitude setpoints (a swarm mission): none flies the
+            # cascade's output and its only state, the velocity integrators, is reset below, so
+            # it is not run (the same setpoints and state as running it)
+            q_sp = thrust = None
         else:  # no trajectory setpoints flown: the cascade exactly as before they existed
             q_sp, thrust = self.pos_ctrl.update(dt_s, pos, ph.vel_ned_mps, self.pos_sp, vz_override,
                                                 climb_limit, self.yaw_sp, self.cruise_speed_mps)
         off_att = off & ~traj  # attitude setpoints bypass the position cascade
-        self.q_sp = np.where(off_att[:, None], self._offboard_q(), q_sp)
-        self.thrust_sp_N = np.where(off_att, self.sp_thrust_01 * self.airframe.max_thrust_N, thrust)
+        if q_sp is None:
+            self.q_sp = self._offboard_q()
+            self.thrust_sp_N = self.sp_thrust_01 * self.airframe.max_thrust_N
+        else:
+            self.q_sp = np.where(off_att[:, None], self._offboard_q(), q_sp)
+            self.thrust_sp_N = np.where(off_att, self.sp_thrust_01 * self.airframe.max_thrust_N, thrust)
         rates_used = np.stack([(self.sp_mask & b) == 0 for b in
                                (IGNORE_ROLL_RATE, IGNORE_PITCH_RATE, IGNORE_YAW_RATE)], axis=1)
         att_ignored = (self.sp_mask & IGNORE_ATTITUDE) != 0

@@ -242,3 +242,36 @@ def test_hold_after_a_long_offboard_flight_far_from_the_old_setpoint_holds_in_pl
     hold_pos = s.physics.pos_ned_m[0].copy()
     s.run_for(2.5)
     assert np.linalg.norm(s.physics.pos_ned_m[0, :2] - hold_pos[:2]) < 0.5
+
+
+def test_idle_position_cascade_skipped_without_changing_anything() -> None:
+    """With every drone on OFFBOARD attitude setpoints the autopilot does not run the position
+    cascade (nobody flies its output, its integrators are reset): the same states, bit for bit, as
+    running it; also across a drone leaving OFFBOARD (HOLD) and coming back, and a crash-free
+    wobbly stream of attitudes and thrusts."""
+    sims = [airborne(4), airborne(4)]
+    sims[1].autopilot.skip_idle_cascade = False
+    rng = np.random.default_rng(3)
+    for k in range(400):
+        t = sims[0].t_s
+        q = rng.normal([1.0, 0.0, 0.0, 0.0], 0.05, (4, 4))
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        thr = rng.uniform(0.4, 0.6, 4)
+        for s in sims:
+            ap = s.autopilot
+            ap.set_attitude_targets(np.arange(4), t, np.full(4, 7), q, np.zeros((4, 3)), thr)
+            if k in (20, 40):
+                for i in range(4):
+                    ap.set_mode(i, 6, 0)  # OFFBOARD
+            if k == 200:
+                ap.set_mode(2, 4, 3)  # drone 2 to HOLD (AUTO LOITER): the cascade runs again
+            if k == 260:
+                ap.set_mode(2, 6, 0)
+            s.run_for(0.02)
+        a, b = sims[0], sims[1]
+        assert a.physics.pos_ned_m.tobytes() == b.physics.pos_ned_m.tobytes()
+        assert a.physics.quat_wxyz.tobytes() == b.physics.quat_wxyz.tobytes()
+        for attr in ("q_sp", "thrust_sp_N", "rate_sp", "mode"):
+            assert getattr(a.autopilot, attr).tobytes() == getattr(b.autopilot, attr).tobytes(), (k, attr)
+        assert a.autopilot.pos_ctrl.vel_int.tobytes() == b.autopilot.pos_ctrl.vel_int.tobytes()
+    assert np.all(sims[0].autopilot.mode == FlightMode.OFFBOARD)
