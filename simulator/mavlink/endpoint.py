@@ -36,6 +36,7 @@ from simulator.mavlink.stream_schedule import StreamSchedule
 from simulator.mavlink.telemetry import (
     ARRAY_BUILDERS,
     MSG_CLASS,
+    SENSOR_ARRAY_BUILDERS,
     STATE_BUILDERS,
     STATE_COLS,
     STREAM_INDEX,
@@ -89,7 +90,9 @@ KEEPALIVE_CHECK_S = 0.05  # wall: how often poll() looks for drones whose keep-a
 NO_ANSWER_MS = -1  # answer_ms(): no accepted SET_ATTITUDE_TARGET yet
 _SAT = M.MAVLink_set_attitude_target_message
 _SAT_FILTER = FrameFilter((_SAT,))
-_HOT_COLS = np.array([s.msg_id in ARRAY_BUILDERS for s in STREAMS])  # streams packed for all drones at once
+# streams packed for all drones at once
+_HOT_COLS = np.array([s.msg_id in ARRAY_BUILDERS if not s.sensor else s.sensor in SENSOR_ARRAY_BUILDERS
+                      for s in STREAMS])
 _HOT_K = np.flatnonzero(_HOT_COLS)
 _PACKERS = {int(k): PayloadPacker(MSG_CLASS[STREAMS[k].msg_id]) for k in _HOT_K}
 
@@ -169,6 +172,7 @@ class MavlinkEndpoints:
         out_templates = list(outputs)
         self._drones: list[_Drone] = []
         self._dirty: list[_Drone] = []  # drones with queued frames (flushed once per poll/send_due)
+        self._pending_sp: list[tuple[_Drone, tuple]] = []  # fast-path setpoints, applied at the end of poll()
         self._by_fd: dict[int, _Drone] = {}
         self._poller = select.epoll()  # registered once: a wait costs O(ready sockets), not O(n)
         try:
@@ -307,6 +311,7 @@ class MavlinkEndpoints:
                 except OSError:  # e.g. ECONNREFUSED from an ICMP error; keep going
                     continue
                 handled += self._on_datagram(d, data, addr, t_s)
+        self._apply_setpoints()
         wall = time.monotonic()
         if self.param_service.streaming:
             self.param_service.poll(t_s)
@@ -342,6 +347,10 @@ class MavlinkEndpoints:
             for kind, per_drone in sensors.items():
                 col = self._sensor_cols.get(kind)
                 if col is None or not per_drone:
+                    continue
+                keys = np.array(list(per_drone))
+                if keys.dtype.kind in "iu":  # drone indices (the usual case): one array operation
+                    present[keys[(keys >= 0) & (keys < self.n)], col] = True
                     continue
                 for i in per_drone:
                     if isinstance(i, (int, np.integer)) and 0 <= i < self.n:
@@ -443,12 +452,56 @@ class MavlinkEndpoints:
         if (v[9] != 0 and v[9] != d.sysid) or v[10] not in (0, M.MAV_COMP_ID_AUTOPILOT1):
             c["wrong_target"] += 1
             return True
+        self._pending_sp.append((d, v))
+        return True
+
+    def _apply_setpoints(self) -> None:
+        """The SET_ATTITUDE_TARGETs the fast path took since the last call, in arrival order: one
+        `Autopilot.set_attitude_targets` call per round of distinct drones (the same checks, state
+        and counters as one `set_attitude_target` each; a drone's second setpoint goes in the next
+        round, so the last one wins as before)."""
+        pending = self._pending_sp
+        if not pending:
+            return
+        self._pending_sp = []
+        many = getattr(self.autopilot, "set_attitude_targets", None)
+        while pending:
+            seen: set[int] = set()
+            now, later = [], []
+            for item in pending:
+                (later if item[0].i in seen else now).append(item)
+                seen.add(item[0].i)
+            pending = later
+            if many is None or len(now) == 1:
+                for d, v in now:
+                    self._setpoint_fast(d, v)
+                continue
+            # v: SET_ATTITUDE_TARGET in wire order (time_boot_ms, q[4], rates[3], thrust, sys, comp, mask)
+            idx = np.array([d.i for d, _v in now])
+            vals = np.array([v[:9] for _d, v in now], dtype=float)
+            try:
+                res = many(idx, self.autopilot.t_s, np.array([v[11] for _d, v in now], dtype=np.int64),
+                           vals[:, 1:5], vals[:, 5:8], vals[:, 8])
+            except Exception:  # one at a time instead, where an error is counted per setpoint
+                log.exception("set_attitude_targets failed; applying %d setpoints one at a time", len(now))
+                for d, v in now:
+                    self._setpoint_fast(d, v)
+                continue
+            ok = res == int(MavResult.ACCEPTED)
+            for (d, v), good in zip(now, ok.tolist(), strict=True):
+                if good:
+                    t_sp = v[0] / 1000.0
+                    d.last_sp_t = t_sp
+                    self._answer_ms[d.i] = int(round(t_sp * 1000))
+                else:
+                    d.counters["rejected_setpoints"] += 1
+
+    def _setpoint_fast(self, d: _Drone, v: tuple) -> None:
         try:
             self._setpoint(d, v[0], v[11], v[1:5], v[5:8], v[8])
         except Exception:
-            c["handler_errors"] += 1
+            d.counters["handler_errors"] += 1
             log.exception("drone %d: error handling SET_ATTITUDE_TARGET", d.sysid)
-        return True
 
     def _register(self, d: _Drone, addr: tuple[str, int]) -> None:
         known = addr in d.clients
@@ -461,6 +514,7 @@ class MavlinkEndpoints:
         c["rx_datagrams"] += 1
         if self.signing_key is None and len(data) > 12 and data[0] == 253 and self._fast_setpoint(d, data, addr, t_s):
             return 1
+        self._apply_setpoints()  # what came before this datagram takes effect first (e.g. before an OFFBOARD switch)
         mav = d.mav
         mav.reset_buffer()
         msgs: list[Any] = []
@@ -706,17 +760,12 @@ class MavlinkEndpoints:
         chunks: list[np.ndarray] = []  # payload bytes, flat
         ent_i: list[np.ndarray] = []
         ent_k: list[np.ndarray] = []
-        ent_j: list[np.ndarray] = []
         ent_len: list[np.ndarray] = []
-        size = 0
-        for k in np.flatnonzero(due[:, _HOT_COLS].any(axis=0)).tolist():
-            k = int(_HOT_K[k])
-            drones = np.flatnonzero(due[:, k])
-            assert batch is not None
-            r = row_of[drones]
-            cols = batch.columns(STREAMS[k].msg_id, ARRAY_BUILDERS[STREAMS[k].msg_id])
+        cold = due.copy()
+
+        def add_columns(k: int, drones: np.ndarray, cols: tuple) -> None:
             packer = _PACKERS[k]
-            pay, ok = packer.pack([c[r] if isinstance(c, np.ndarray) else c for c in cols], drones.size)
+            pay, ok = packer.pack(cols, drones.size)
             if not ok.all():
                 for i in drones[~ok].tolist():
                     counters[i]["encode_errors"] += 1
@@ -724,15 +773,36 @@ class MavlinkEndpoints:
             chunks.append(pay.ravel())
             ent_i.append(drones)
             ent_k.append(np.full(drones.size, k))
-            ent_j.append(np.zeros(drones.size, dtype=np.int64))
             ent_len.append(np.full(drones.size, packer.size))
-            size += pay.size
+            cold[:, k] = False
+
+        for k in np.flatnonzero(due[:, _HOT_COLS].any(axis=0)).tolist():
+            k = int(_HOT_K[k])
+            drones = np.flatnonzero(due[:, k])
+            s = STREAMS[k]
+            if not s.sensor:
+                assert batch is not None
+                r = row_of[drones]
+                cols = batch.columns(s.msg_id, ARRAY_BUILDERS[s.msg_id])
+                add_columns(k, drones, tuple(c[r] if isinstance(c, np.ndarray) else c for c in cols))
+                continue
+            build, widths = SENSOR_ARRAY_BUILDERS[s.sensor]
+            try:
+                z = np.array([sensors[s.sensor][i] for i in drones.tolist()], dtype=float)
+            except (ValueError, TypeError):  # ragged or not numeric: one reading at a time below
+                continue
+            if z.ndim != 2 or z.shape[1] not in widths:
+                continue
+            good = np.isfinite(z[:, :widths[0]]).all(axis=1)
+            for i in drones[~good].tolist():  # a bad world reading must not stop telemetry
+                counters[i]["bad_sensor"] += 1
+            add_columns(k, drones[good], build(z[good], t_s, self.origin))
         cold_i: list[int] = []
         cold_k: list[int] = []
         cold_j: list[int] = []
         cold_pay: list[bytes] = []
         cold_cls: list[Any] = []
-        ii, kk = np.nonzero(due & ~_HOT_COLS)
+        ii, kk = np.nonzero(cold)
         for i, k in zip(ii.tolist(), kk.tolist(), strict=True):
             s = STREAMS[k]
             if s.sensor:
@@ -759,11 +829,13 @@ class MavlinkEndpoints:
             chunks.append(np.frombuffer(b"".join(cold_pay), dtype=np.uint8))
             ent_i.append(np.array(cold_i))
             ent_k.append(np.array(cold_k))
-            ent_j.append(np.array(cold_j))
             ent_len.append(np.array([len(p) for p in cold_pay]))
         if not ent_i:
             return 0
-        e_i, e_k, e_j, e_len = (np.concatenate(a) for a in (ent_i, ent_k, ent_j, ent_len))
+        e_i, e_k, e_len = (np.concatenate(a) for a in (ent_i, ent_k, ent_len))
+        e_j = np.zeros(e_len.size, dtype=np.int64)  # frame j of one stream (an obstacle sensor gives several)
+        if cold_j:
+            e_j[e_len.size - len(cold_j):] = cold_j
         e_off = np.zeros(e_len.size, dtype=np.int64)
         np.cumsum(e_len[:-1], out=e_off[1:])
         n_hot = e_len.size - len(cold_pay)

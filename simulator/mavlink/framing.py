@@ -152,7 +152,16 @@ class PayloadPacker:
                 raise ValueError(f"{cls.__name__}: field type {code!r} is not numeric")
             codes += [code] * int(count or 1)
         self.codes = codes
-        self.dtype = np.dtype([(f"f{j}", "<" + _NP_CODE[c]) for j, c in enumerate(codes)])
+        # runs of consecutive fields of one type, each one (n, count) sub-array of the record
+        self._runs: list[tuple[str, int, int]] = []
+        for j, code in enumerate(codes):
+            if self._runs and self._runs[-1][0] == code:
+                c, a, m = self._runs[-1]
+                self._runs[-1] = (c, a, m + 1)
+            else:
+                self._runs.append((code, j, 1))
+        self.dtype = np.dtype([(f"r{j}", "<" + _NP_CODE[c], (m,)) for j, (c, _a, m) in enumerate(self._runs)])
+        self._int_info = {c: np.iinfo(np.dtype(_NP_CODE[c])) for c, _a, _m in self._runs if c not in "fd"}
         if self.dtype.itemsize != cls.unpacker.size:
             raise ValueError(f"{cls.__name__}: {self.dtype.itemsize} bytes, struct says {cls.unpacker.size}")
         self.size = cls.unpacker.size
@@ -162,27 +171,31 @@ class PayloadPacker:
             raise ValueError(f"{len(cols)} columns for {len(self.codes)} fields")
         out = np.zeros(n, dtype=self.dtype)
         ok = np.ones(n, dtype=bool)
-        for j, (code, v) in enumerate(zip(self.codes, cols, strict=True)):
-            name = f"f{j}"
+        for name, (code, a0, m) in zip(self.dtype.names, self._runs, strict=True):
             if code in "fd":
-                a = np.asarray(v, dtype=np.float64)
+                block = np.empty((n, m))
+                for c in range(m):
+                    block[:, c] = cols[a0 + c]
                 if code == "f":
                     with np.errstate(over="ignore"):
-                        y = a.astype(np.float32)
-                    ok &= ~(np.isinf(y) & ~np.isinf(a))
+                        y = block.astype(np.float32)
+                    bad = np.isinf(y) & ~np.isinf(block)
+                    if bad.any():
+                        ok &= ~bad.any(axis=1)
                     out[name] = y
                 else:
-                    out[name] = a
+                    out[name] = block
                 continue
-            a = np.asarray(v)
-            if a.dtype.kind not in "biu":
-                raise TypeError(f"field {j} ({code}) needs integers, got {a.dtype}")
-            info = np.iinfo(np.dtype(_NP_CODE[code]))
-            if a.dtype.kind == "i" or info.min < 0:
-                ok &= a >= info.min
-            if a.dtype.kind == "u" or info.max < 2**63:
-                ok &= a <= info.max
-            out[name] = a.astype(out.dtype[name], casting="unsafe")
+            info = self._int_info[code]
+            for c in range(m):
+                a = np.asarray(cols[a0 + c])
+                if a.dtype.kind not in "biu":
+                    raise TypeError(f"field {a0 + c} ({code}) needs integers, got {a.dtype}")
+                if a.dtype.kind == "i" or info.min < 0:
+                    ok &= a >= info.min
+                if a.dtype.kind == "u" or info.max < 2**63:
+                    ok &= a <= info.max
+                out[name][:, c] = a.astype(out.dtype[name].base, casting="unsafe")
         return out.view(np.uint8).reshape(n, self.size), ok
 
 

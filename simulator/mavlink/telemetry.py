@@ -148,12 +148,20 @@ def euler_zyx(q: np.ndarray) -> np.ndarray:
     return np.stack([roll, pitch, yaw], axis=1)
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """np.cross of (k,3) rows, the same products and differences in the same order (the same bits),
+    without np.cross's general-shape overhead (~10x on 50 rows)."""
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=1)
+
+
 def rotate_world_to_body(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rotate world vectors v (k,3) into the body frame of q (k,4 wxyz body->world)."""
     w = q[:, 0:1]
     u = -q[:, 1:4]  # conjugate
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+    t = 2.0 * _cross(u, v)
+    return v + w * t + _cross(u, t)
 
 
 def pressure_hpa(alt_amsl_m: np.ndarray) -> np.ndarray:
@@ -484,12 +492,8 @@ def sensor_payloads(
     if kind == "leader":
         if a.shape not in ((9,), (10,)) or not np.all(np.isfinite(a[:9])):
             raise ValueError(f"leader reading must be finite (9,) or (10,), got {a.shape}")
-        lat, lon, alt = origin.to_global(a[None, 0:3])
-        cov = float(a[9]) ** 2 if a.shape == (10,) else float("nan")
-        v, u = a[3:6].tolist(), a[6:9].tolist()
-        return [(M.MAVLink_follow_target_message, (
-            t_ms, 0, int(lat[0]), int(lon[0]), float(alt[0]), *v, *u, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
-            cov, cov, cov, 1 | 2 | 4))]
+        cols = a_follow_target(a[None], t_s, origin)
+        return [(M.MAVLink_follow_target_message, tuple(c[0] if isinstance(c, np.ndarray) else c for c in cols))]
     if kind == "next_ring":
         if a.shape not in ((8,), (9,)) or not np.all(np.isfinite(a)):
             raise ValueError(f"next_ring reading must be finite (8,) or (9,), got {a.shape}")
@@ -510,6 +514,19 @@ def sensor_payloads(
                 t_ms, p[0], p[1], p[2], 0.0, 1000.0, k & 0xFFFF, M.MAV_DISTANCE_SENSOR_UNKNOWN, M.MAV_FRAME_LOCAL_NED)))
         return out
     raise ValueError(f"unknown sensor kind {kind!r}")
+
+
+def a_follow_target(z: np.ndarray, t_s: float, origin: Origin) -> tuple:
+    """FOLLOW_TARGET payload columns of m leader readings z (m, 9) or (m, 10), finite in the first 9:
+    [q(3) pos NED m, p(3) vel m/s, u(3) accel m/s^2, (pos std m)] (position covariance NaN without it)."""
+    lat, lon, alt = origin.to_global(z[:, 0:3])
+    cov = z[:, 9] ** 2 if z.shape[1] == 10 else np.nan
+    return (time_boot_ms(t_s), 0, lat, lon, alt, z[:, 3], z[:, 4], z[:, 5], z[:, 6], z[:, 7], z[:, 8],
+            1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, cov, cov, cov, 1 | 2 | 4)
+
+
+# world sensors whose stream is built for all drones at once (endpoint.py), with the reading width they take
+SENSOR_ARRAY_BUILDERS = {"leader": (a_follow_target, (9, 10))}
 
 
 def landed_name(state: int) -> str:

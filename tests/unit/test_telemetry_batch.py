@@ -205,3 +205,13 @@ def test_send_streams_matches_one_message_at_a_time():
         assert ep.counters(1)["bad_sensor"] > 0 and ep.counters(2)["encode_errors"] > 0
     finally:
         ep.close()
+
+
+def test_cross_matches_numpy():
+    """rotate_world_to_body's cross product gives np.cross's bits."""
+    from simulator.mavlink.telemetry import _cross
+
+    rng = np.random.default_rng(0)
+    for scale in (1e-6, 1.0, 1e6):
+        a, b = rng.normal(size=(50, 3)) * scale, rng.normal(size=(50, 3))
+        assert np.array_equal(np.cross(a, b), _cross(a, b))
