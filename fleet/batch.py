@@ -290,10 +290,12 @@ class BatchRunner:
                 me.quat_wxyz.astype(f32).astype(float), me.omega_body_radps.astype(f32).astype(float))
 
     def _sensors_for(self, i: int, t: float) -> dict[str, np.ndarray]:
+        """Drone i's world sensor readings no older than SENSOR_MAX_AGE_S (the companion's
+        `sensors_at`): the same read-only arrays on every tick until the next reading, as there."""
         out: dict[str, np.ndarray] = {}
         for kind, per in self._sensors.items():
             if i in per and t - self._sensor_t[kind] <= SENSOR_MAX_AGE_S:
-                out[kind] = np.array(per[i], dtype=float)
+                out[kind] = per[i]
         return out
 
     def _observations(self, t: float) -> list[Observation]:
@@ -435,7 +437,11 @@ class BatchRunner:
         if t + 1e-9 >= self._next_sensor:
             self._next_sensor = t + self.sensor_period_s
             for kind, per in sim.sensors().items():
-                self._sensors[kind] = {int(k): np.asarray(v) for k, v in per.items()}
+                rows = {}
+                for k, v in per.items():
+                    a = rows[int(k)] = np.array(v, dtype=float)
+                    a.flags.writeable = False  # offered on every tick until the next reading
+                self._sensors[kind] = rows
                 self._sensor_t[kind] = t
         if self.recording and t + 1e-9 >= self._next_rec:
             self._next_rec += self.record_every_s

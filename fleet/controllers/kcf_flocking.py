@@ -284,7 +284,7 @@ class KcfFlockingController(Controller):
         z = obs.sensors.get("leader")
         if z is not None:
             z = np.asarray(z, dtype=float)
-            if z.shape == (9,) and self.last_z is not None and z.tolist() == self.last_z.tolist():
+            if z is self.last_z or (z.shape == (9,) and self.last_z is not None and z.tolist() == self.last_z.tolist()):
                 # == np.array_equal here; checked first: the same sample is offered again on most
                 # ticks (sensors are held ~0.25 s) and last_z is finite, so z is too: fuse it once only
                 z = None

@@ -194,3 +194,24 @@ def test_batched_publish_equals_encode_state_per_drone(monkeypatch) -> None:
     assert a.bus["totals"] == b.bus["totals"] and a.bus["totals"]["sent"] > 0
     for f in a.bus["links"]:
         np.testing.assert_array_equal(a.bus["links"][f], b.bus["links"][f])
+
+
+@pytest.mark.parametrize("name", ["flock8", "race_single"])
+def test_shared_sensor_arrays_equal_fresh_copies(monkeypatch, name: str) -> None:
+    """The runner offers one read-only array per world sensor reading on every tick until the next
+    (as the companion's sensors_at does); a run equals one with a fresh copy per tick (the old way)."""
+    from fleet.batch import BatchRunner
+
+    scen = Path(__file__).resolve().parents[2] / "scenarios" / f"{name}.toml"
+    a = run_batch(scen, n_drones=4, duration_s=2.0, seed=3)
+    shared = BatchRunner._sensors_for
+
+    def fresh(self, i, t):
+        return {k: np.array(v, dtype=float) for k, v in shared(self, i, t).items()}
+
+    monkeypatch.setattr(BatchRunner, "_sensors_for", fresh)
+    b = run_batch(scen, n_drones=4, duration_s=2.0, seed=3)
+    assert a.pos.tobytes() == b.pos.tobytes() and a.vel.tobytes() == b.vel.tobytes()
+    for k in a.ctrl_metrics:
+        if "compute" not in k and "wall" not in k:  # timings
+            assert a.ctrl_metrics[k].tobytes() == b.ctrl_metrics[k].tobytes(), k
