@@ -592,9 +592,12 @@ class HostReceiver:
                 ok = np.flatnonzero(st >= 0)
                 if ok.size:
                     pidx = todo[ok]
-                    Q = qs[0][None] if len(qs) == 1 else np.stack(qs)
-                    g = st[ok]
-                    d3 = Q[g, js[pidx]] - Q[g, self._rid[ri[pidx]]]
+                    if len(qs) == 1:  # one send time (the usual tick): rows of one position table
+                        d3 = qs[0].take(js[pidx], axis=0) - qs[0].take(self._rid[ri[pidx]], axis=0)
+                    else:
+                        Q = np.stack(qs)
+                        g = st[ok]
+                        d3 = Q[g, js[pidx]] - Q[g, self._rid[ri[pidx]]]
                     dx, dy, dz = d3[:, 0], d3[:, 1], d3[:, 2]
                     d = np.sqrt(dx * dx + dy * dy + dz * dz)
                     far = ~(d < range_m)
@@ -652,7 +655,9 @@ class HostReceiver:
                 self._hnb[sr, sj] = self._nb[sm]
                 self._dirty[sr] = True
                 if self._aw is not None:  # neighbour_arrays(): the held rows (flat (R * n) index: one put)
-                    self._hrow[sr * n + sj] = self._mrow.take(sm, axis=0)
+                    # each row's bytes as one item (a void view of the two float64 tables): the same copy
+                    item = np.dtype((np.void, self._hrow.strides[0]))
+                    self._hrow.view(item)[sr * n + sj, 0] = self._mrow.view(item)[sm, 0]
                 self.version += 1
         done = np.flatnonzero(resolved)
         if done.size:

@@ -399,7 +399,7 @@ class Autopilot:
         k = idx.size
         if k == 0:
             return np.zeros(0, dtype=np.int64)
-        if np.unique(idx).size != k:
+        if k > 1 and not (idx[1:] > idx[:-1]).all() and np.unique(idx).size != k:  # ascending: distinct
             raise ValueError("set_attitude_targets: drone indices must be distinct")
         mask = np.broadcast_to(np.asarray(type_mask, dtype=np.int64), (k,))
         q = np.asarray(q_wxyz, dtype=float).reshape(k, 4)
@@ -416,7 +416,8 @@ class Autopilot:
                 bad |= ((mask & bit) == 0) & ~(np.isfinite(r) & ~(np.abs(r) > _MAX_RATE_SP_RADPS))
             qn = q / norm[:, None]
         ok = ~bad
-        np.add.at(self.rejected_setpoints, idx[bad], 1)
+        if bad.any():
+            np.add.at(self.rejected_setpoints, idx[bad], 1)
         i_ok = idx[ok]
         self._note_setpoints(i_ok, SP_KIND_ATTITUDE)
         self.sp_mask[i_ok] = mask[ok]

@@ -275,3 +275,35 @@ def test_idle_position_cascade_skipped_without_changing_anything() -> None:
             assert getattr(a.autopilot, attr).tobytes() == getattr(b.autopilot, attr).tobytes(), (k, attr)
         assert a.autopilot.pos_ctrl.vel_int.tobytes() == b.autopilot.pos_ctrl.vel_int.tobytes()
     assert np.all(sims[0].autopilot.mode == FlightMode.OFFBOARD)
+
+
+def test_set_attitude_targets_sorted_rows_and_duplicates():
+    """Ascending rows (the batch runner's, checked distinct without a sort) and all-valid ticks
+    (no rejection counted) store what the scalar calls store; repeated rows are refused, sorted or not."""
+    import pytest
+
+    n = 8
+    sims = [airborne(n), airborne(n)]
+    r = np.random.default_rng(5)
+    for step in range(4):
+        idx = np.arange(n) if step % 2 == 0 else np.sort(r.choice(n, 5, replace=False))
+        k = idx.size
+        q = r.normal(0, 1, (k, 4))
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        rates, thr = r.normal(0, 1, (k, 3)), r.uniform(0.2, 0.8, k)
+        if step == 3:
+            thr[0] = 2.0  # one rejected row
+        a = sims[0].autopilot
+        want = [a.set_attitude_target(int(i), a.t_s, 7, qq, rr, float(tt)).result
+                for i, qq, rr, tt in zip(idx, q, rates, thr, strict=True)]
+        got = sims[1].autopilot.set_attitude_targets(idx, sims[1].autopilot.t_s, 7, q, rates, thr)
+        assert got.tolist() == [int(w) for w in want]
+        for s in sims:
+            s.run_for(0.02)
+    for name in ("sp_q", "sp_rates", "sp_thrust_01", "sp_mask", "sp_rx_t_s", "rejected_setpoints"):
+        assert getattr(sims[0].autopilot, name).tobytes() == getattr(sims[1].autopilot, name).tobytes(), name
+    assert sims[1].autopilot.rejected_setpoints.sum() == 1
+    for dup in ([0, 1, 1, 2], [2, 0, 2]):
+        with pytest.raises(ValueError):
+            sims[1].autopilot.set_attitude_targets(dup, 0.0, 7, np.tile(LEVEL, (len(dup), 1)), np.zeros((len(dup), 3)),
+                                                   0.5)
