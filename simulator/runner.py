@@ -19,6 +19,7 @@ the lockstep barrier neither waits nor times out nor detaches anyone. Holds happ
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -35,6 +36,7 @@ if TYPE_CHECKING:  # (imported where a publisher is made: simulator/cli.py)
 LOCKSTEP_TICK_S = 0.02
 LOCKSTEP_TIMEOUT_S = 1.0
 TELEMETRY_PERIOD_S = 0.004  # how often the runner offers the endpoints a chance to send (sim s)
+CLOCK_IO_PERIOD_S = 0.005  # while the clock runs: how often (wall) clock commands and status queries are served
 RTF_WINDOW_S = 1.0
 STEADY_AFTER_S = 2.0  # sim s after the mission clock starts from which setpoint ages count as steady state
 COLLISION_LOG_PER_S = 20  # collision log lines per second of sim time, at most
@@ -371,8 +373,11 @@ class SitlRunner:
         if self.held:
             self._log(f"sitl: clock held at t = {self.sim.t_s:.3f} s")
             self._publish_status()
+        next_clock_io = -math.inf
         while not self.stopped and self.sim.t_s < end_t - 1e-9:
-            self._clock_io()
+            if self.held or time.monotonic() >= next_clock_io:  # (a Zenoh poll per physics step cost ~2 %)
+                next_clock_io = time.monotonic() + CLOCK_IO_PERIOD_S
+                self._clock_io()
             if self.held:
                 self._serve_held()
                 wall0, sim0 = time.monotonic(), self.sim.t_s  # re-anchor real-time pacing on release
@@ -400,7 +405,8 @@ class SitlRunner:
                         self._advance(chunk)
                     if behind > 0.25:  # overloaded: slow down instead of skipping ticks
                         wall0, sim0 = time.monotonic(), self.sim.t_s
-                    self._io(0.0)
+                    if behind >= 2.0 * self.sim.dt_s:  # catching up; on time, the wait below polls next
+                        self._io(0.0)
                 else:
                     self._io(max(0.0, (self.sim.dt_s - behind) / self.speed), wake_on_datagram=False)
             self._check_hold_at()

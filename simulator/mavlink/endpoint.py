@@ -95,6 +95,9 @@ _HOT_COLS = np.array([s.msg_id in ARRAY_BUILDERS if not s.sensor else s.sensor i
                       for s in STREAMS])
 _HOT_K = np.flatnonzero(_HOT_COLS)
 _PACKERS = {int(k): PayloadPacker(MSG_CLASS[STREAMS[k].msg_id]) for k in _HOT_K}
+_STREAM_MSG_ID = np.array([s.msg_id for s in STREAMS])
+_STREAM_CRC_EXTRA = np.array([MSG_CLASS[s.msg_id].crc_extra for s in STREAMS])
+_COMPIDS = np.full(256, M.MAV_COMP_ID_AUTOPILOT1)
 
 
 class _Drone:
@@ -111,7 +114,8 @@ class _Drone:
         self.clients: dict[tuple[str, int], float] = {}
         self.outputs: list[tuple[str, int]] = []
         self.dests: list[tuple[str, int]] = []
-        self.out: list[bytes] = []
+        self.out: list[bytes] = []  # queued chunks: one frame, or a telemetry tick's frames that fit one datagram
+        self.out_frames = 0  # frames in out
         self.counters: dict[str, int] = dict.fromkeys(COUNTER_KEYS, 0)
         self.tlog: TlogWriter | None = None
         self.params: ParamTable
@@ -120,7 +124,8 @@ class _Drone:
         self.last_hb_wall = -math.inf
         self.statustext_id = 0
         self.last_pos: list[float] | None = None
-        self.tick_frames: list[bytes] = []  # the frames of the last telemetry tick (resend_tick)
+        self.tick_frames: list[bytes] = []  # the chunks of the last telemetry tick (resend_tick)
+        self.tick_n = 0  # and their number of frames
         self.tick_t: float = -math.inf
 
     def rebuild_dests(self) -> None:
@@ -782,9 +787,11 @@ class MavlinkEndpoints:
             s = STREAMS[k]
             if not s.sensor:
                 assert batch is not None
-                r = row_of[drones]
                 cols = batch.columns(s.msg_id, ARRAY_BUILDERS[s.msg_id])
-                add_columns(k, drones, tuple(c[r] if isinstance(c, np.ndarray) else c for c in cols))
+                if drones.size != rows.size:  # (else every batch row, in order)
+                    r = row_of[drones]
+                    cols = tuple(c[r] if isinstance(c, np.ndarray) else c for c in cols)
+                add_columns(k, drones, cols)
                 continue
             build, widths = SENSOR_ARRAY_BUILDERS[s.sensor]
             try:
@@ -801,7 +808,6 @@ class MavlinkEndpoints:
         cold_k: list[int] = []
         cold_j: list[int] = []
         cold_pay: list[bytes] = []
-        cold_cls: list[Any] = []
         ii, kk = np.nonzero(cold)
         for i, k in zip(ii.tolist(), kk.tolist(), strict=True):
             s = STREAMS[k]
@@ -824,7 +830,6 @@ class MavlinkEndpoints:
                 cold_i.append(i)
                 cold_k.append(k)
                 cold_j.append(j)
-                cold_cls.append(cls)
         if cold_pay:
             chunks.append(np.frombuffer(b"".join(cold_pay), dtype=np.uint8))
             ent_i.append(np.array(cold_i))
@@ -838,49 +843,58 @@ class MavlinkEndpoints:
             e_j[e_len.size - len(cold_j):] = cold_j
         e_off = np.zeros(e_len.size, dtype=np.int64)
         np.cumsum(e_len[:-1], out=e_off[1:])
-        n_hot = e_len.size - len(cold_pay)
-        cls_of = [MSG_CLASS[STREAMS[k].msg_id] for k in e_k[:n_hot].tolist()] + cold_cls
         order = np.lexsort((e_j, e_k, e_i))  # per drone, in stream order: the frames' sequence numbers
-        e_i, e_off, e_len = e_i[order], e_off[order], e_len[order]
+        e_i, e_k, e_off, e_len = e_i[order], e_k[order], e_off[order], e_len[order]
         payload = np.concatenate(chunks) if len(chunks) > 1 else chunks[0]
         bounds = np.flatnonzero(np.diff(e_i)) + 1
         starts = np.concatenate(([0], bounds)).tolist()
         ends = np.concatenate((bounds, [e_i.size])).tolist()
-        drones_sent = e_i[starts].tolist()
+        drones_sent = [self._drones[i] for i in e_i[starts].tolist()]
+        # every stream's frames are of its own message class (a sensor's too: sensor_payloads)
+        blocks: list[list[bytes]] = []
         if self.signing_key is None:
-            cls_sorted = [cls_of[e] for e in order.tolist()]
-            seq = np.array([self._drones[i].mav.seq for i in drones_sent], dtype=np.uint8)
+            seq = np.array([d.mav.seq for d in drones_sent], dtype=np.uint8)
             link = np.repeat(np.arange(len(drones_sent)), np.subtract(ends, starts))
-            buf, off = frame_many(payload, e_off, e_len, [c.id for c in cls_sorted],
-                                  [c.crc_extra for c in cls_sorted], link, seq,
-                                  [i + 1 for i in drones_sent], np.full(len(drones_sent), M.MAV_COMP_ID_AUTOPILOT1))
+            tlogs = [d.tlog for d in drones_sent]
+            stamps = None if all(tl is None for tl in tlogs) else np.frombuffer(
+                b"".join(tl.stamp(t_s) if tl is not None else bytes(8) for tl in tlogs), dtype=np.uint8)
+            buf, off, logged = frame_many(payload, e_off, e_len, _STREAM_MSG_ID[e_k], _STREAM_CRC_EXTRA[e_k], link,
+                                          seq, [d.sysid for d in drones_sent], _COMPIDS[:len(drones_sent)], stamps)
             raw = buf.tobytes()
+            rec = logged.tobytes() if logged is not None else b""
             offs = off.tolist()
-            per_drone = [[raw[offs[e]:offs[e + 1]] for e in range(a, b)] for a, b in zip(starts, ends, strict=True)]
-            for i, s_next in zip(drones_sent, seq.tolist(), strict=True):
-                self._drones[i].mav.seq = s_next
+            limit = self.max_datagram_bytes
+            for d, a, b, s_next in zip(drones_sent, starts, ends, seq.tolist(), strict=True):
+                d.mav.seq = s_next
+                lo, hi = offs[a], offs[b]
+                if 0 < limit and hi - lo <= limit:  # the tick's frames fit one datagram: one chunk
+                    blocks.append([raw[lo:hi]])
+                else:
+                    blocks.append([raw[offs[e]:offs[e + 1]] for e in range(a, b)])
+                if d.tlog is not None:
+                    d.tlog.write_records(rec[lo + 8 * a:hi + 8 * b], b - a)
         else:  # signed links: Encoder frames (and signs) one at a time, in the same order
             flat = payload.tobytes()
-            ol = list(zip(e_off.tolist(), e_len.tolist(), [cls_of[e] for e in order.tolist()], strict=True))
-            per_drone = [[self._drones[i].enc.pack_raw(c, flat[o:o + n]) for o, n, c in ol[a:b]]
-                         for i, a, b in zip(drones_sent, starts, ends, strict=True)]
+            ol = list(zip(e_off.tolist(), e_len.tolist(), [MSG_CLASS[STREAMS[k].msg_id] for k in e_k.tolist()],
+                          strict=True))
+            for d, a, b in zip(drones_sent, starts, ends, strict=True):
+                blocks.append([d.enc.pack_raw(c, flat[o:o + n]) for o, n, c in ol[a:b]])
+                if d.tlog is not None:
+                    d.tlog.write_many(t_s, blocks[-1])
         wall = time.monotonic()
         hb_sent = np.zeros(self.n, dtype=bool)
-        hb_sent[e_i[e_k[order] == 0]] = True
-        n_frames = 0
-        for i, frames in zip(drones_sent, per_drone, strict=True):
-            d = self._drones[i]
+        hb_sent[e_i[e_k == 0]] = True
+        for d, chunk, a, b in zip(drones_sent, blocks, starts, ends, strict=True):
             if not d.out:
                 self._dirty.append(d)
-            d.out.extend(frames)
-            if d.tlog is not None:
-                d.tlog.write_many(t_s, frames)
-            d.tick_frames = frames
+            d.out.extend(chunk)
+            d.out_frames += b - a
+            d.tick_frames = chunk
+            d.tick_n = b - a
             d.tick_t = t_s
-            n_frames += len(frames)
-            if hb_sent[i]:
+            if hb_sent[d.i]:
                 self._mark_heartbeat(d, wall)
-        return n_frames
+        return int(e_i.size)
 
     def resend_tick(self, t_s: float) -> int:
         """Send again, to every current client, the frames of each drone's last telemetry tick if
@@ -894,7 +908,8 @@ class MavlinkEndpoints:
                 if not d.out:
                     self._dirty.append(d)
                 d.out.extend(d.tick_frames)
-                n += len(d.tick_frames)
+                d.out_frames += d.tick_n
+                n += d.tick_n
         self._flush_all()
         return n
 
@@ -953,6 +968,7 @@ class MavlinkEndpoints:
         if not d.out:
             self._dirty.append(d)
         d.out.append(frame)
+        d.out_frames += 1
         if d.tlog is not None:
             d.tlog.write(t_s, frame)
 
@@ -970,7 +986,8 @@ class MavlinkEndpoints:
         if not out:
             return
         d.out = []
-        d.counters["tx_frames"] += len(out)
+        d.counters["tx_frames"] += d.out_frames
+        d.out_frames = 0
         d.counters["tx_errors"] += send_datagrams(d.sock, d.dests, pack_datagrams(out, self.max_datagram_bytes))
 
     def _maintain(self, wall: float) -> None:

@@ -200,8 +200,10 @@ class PayloadPacker:
 
 
 @jit
-def _frame_kernel(payload, pay_off, pay_len, msg_id, crc_extra, link, seq, sysid, compid, out, frame_off):
+def _frame_kernel(payload, pay_off, pay_len, msg_id, crc_extra, link, seq, sysid, compid, out, frame_off,
+                  stamps, logged):
     pos = 0
+    log = logged.size > 0
     for e in range(pay_len.size):
         a = pay_off[e]
         n = pay_len[e]
@@ -231,27 +233,38 @@ def _frame_kernel(payload, pay_off, pay_len, msg_id, crc_extra, link, seq, sysid
         out[pos + 10 + n] = crc & 0xFF
         out[pos + 11 + n] = crc >> 8
         seq[lk] = (seq[lk] + 1) & 0xFF
+        if log:  # the tlog record: the link's 8-byte stamp, then the frame
+            rp = pos + 8 * e
+            for j in range(8):
+                logged[rp + j] = stamps[lk * 8 + j]
+            for j in range(12 + n):
+                logged[rp + 8 + j] = out[pos + j]
         pos += 12 + n
     frame_off[pay_len.size] = pos
 
 
 def frame_many(payload: np.ndarray, pay_off: np.ndarray, pay_len: np.ndarray, msg_id: np.ndarray,
-               crc_extra: np.ndarray, link: np.ndarray, seq: np.ndarray, sysid: np.ndarray, compid: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray]:
+               crc_extra: np.ndarray, link: np.ndarray, seq: np.ndarray, sysid: np.ndarray, compid: np.ndarray,
+               stamps: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Unsigned MAVLink 2 frames of many payloads in one pass: what `Encoder.pack_raw` gives, in order.
 
     Entry e's payload is payload[pay_off[e] : pay_off[e] + pay_len[e]] (uint8); link[e] indexes the
     per-link arrays seq (uint8, the next sequence number of each link, advanced in place as frames
-    are made), sysid and compid. Returns the frames back to back (uint8) and their (F + 1) offsets.
+    are made), sysid and compid. Returns the frames back to back (uint8), their (F + 1) offsets and,
+    with `stamps` (8 bytes per link, uint8), the tlog records (stamp + frame each; frame e's record
+    starts at offset[e] + 8 e), else None.
     """
     pay_len = np.asarray(pay_len, dtype=np.int64)
     pay_off = np.asarray(pay_off, dtype=np.int64)
     out = np.empty(int(pay_len.sum()) + 12 * pay_len.size, dtype=np.uint8)
     frame_off = np.empty(pay_len.size + 1, dtype=np.int64)
+    logged = np.empty(out.size + 8 * pay_len.size if stamps is not None else 0, dtype=np.uint8)
     _frame_kernel(np.asarray(payload, dtype=np.uint8), pay_off, pay_len, np.asarray(msg_id, dtype=np.int64),
                   np.asarray(crc_extra, dtype=np.int64), np.asarray(link, dtype=np.int64), seq,
-                  np.asarray(sysid, dtype=np.int64), np.asarray(compid, dtype=np.int64), out, frame_off)
-    return out[: frame_off[-1]], frame_off
+                  np.asarray(sysid, dtype=np.int64), np.asarray(compid, dtype=np.int64), out, frame_off,
+                  np.asarray(stamps if stamps is not None else np.zeros(0), dtype=np.uint8), logged)
+    end = int(frame_off[-1])
+    return out[:end], frame_off, logged[: end + 8 * pay_len.size] if stamps is not None else None
 
 
 Decoded = tuple[int, int, int, tuple[Any, ...]]  # (msg_id, sysid, compid, values in unpacker order)

@@ -30,34 +30,32 @@ class TlogWriter:
         self.frames = 0
         self.error: OSError | None = None
 
+    def stamp(self, t_s: float) -> bytes:
+        """The 8-byte timestamp of a frame logged at sim time t_s (never before the last one)."""
+        us = max(self._wall0_us + int(t_s * 1e6), self._last_us)
+        self._last_us = us
+        return _TS.pack(us)
+
     def write(self, t_s: float, frame: bytes) -> None:
         """Log one complete MAVLink frame at sim time t_s (seconds)."""
-        if self._f.closed:
-            return
-        us = self._wall0_us + int(t_s * 1e6)
-        if us < self._last_us:
-            us = self._last_us
-        self._last_us = us
-        try:
-            self._f.write(_TS.pack(us) + frame)
-        except OSError as exc:
-            self._fail(exc)
-            return
-        self.frames += 1
+        self.write_records(self.stamp(t_s) + frame, 1)
 
     def write_many(self, t_s: float, frames: list[bytes]) -> None:
         """`write(t_s, f)` for each frame, in one file write (the same bytes)."""
-        if self._f.closed or not frames:
+        if frames:
+            ts = self.stamp(t_s)
+            self.write_records(ts + ts.join(frames), len(frames))
+
+    def write_records(self, records: bytes, frames: int) -> None:
+        """Append `frames` already stamped records (timestamp + frame each, as `stamp` makes them)."""
+        if self._f.closed:
             return
-        us = max(self._wall0_us + int(t_s * 1e6), self._last_us)
-        self._last_us = us
-        ts = _TS.pack(us)
         try:
-            self._f.write(ts + ts.join(frames))
+            self._f.write(records)
         except OSError as exc:
             self._fail(exc)
             return
-        self.frames += len(frames)
+        self.frames += frames
 
     def flush(self) -> None:
         if not self._f.closed:

@@ -104,11 +104,14 @@ def test_frame_many_matches_encoder():
         link_of.append(int(rng.integers(0, 3)))
     lens = np.array([len(p) for p in pays])
     offs = np.concatenate(([0], np.cumsum(lens)[:-1]))
-    buf, off = frame_many(np.frombuffer(b"".join(pays), dtype=np.uint8), offs, lens, [c.id for c in cls_of],
-                          [c.crc_extra for c in cls_of], link_of, seq, [1, 7, 200], [1, 1, 1])
-    raw = buf.tobytes()
+    stamps = np.frombuffer(b"".join(struct.pack(">Q", 10**15 + lk) for lk in range(3)), dtype=np.uint8)
+    buf, off, logged = frame_many(np.frombuffer(b"".join(pays), dtype=np.uint8), offs, lens, [c.id for c in cls_of],
+                                  [c.crc_extra for c in cls_of], link_of, seq, [1, 7, 200], [1, 1, 1], stamps)
+    raw, rec = buf.tobytes(), logged.tobytes()
     for e, (p, cls, lk) in enumerate(zip(pays, cls_of, link_of, strict=True)):
-        assert raw[off[e]:off[e + 1]] == encs[lk].pack_raw(cls, p), e
+        frame = encs[lk].pack_raw(cls, p)
+        assert raw[off[e]:off[e + 1]] == frame, e
+        assert rec[off[e] + 8 * e:off[e + 1] + 8 * (e + 1)] == struct.pack(">Q", 10**15 + lk) + frame, e  # tlog record
     assert seq.tolist() == [mav.seq for mav in links]
 
 
@@ -191,11 +194,14 @@ def test_send_streams_matches_one_message_at_a_time():
             seqs = [d.mav.seq for d in ep._drones]
             for d in ep._drones:
                 d.out.clear()
+                d.out_frames = 0
             captured.clear()
             ep._send_streams(t, due, sensors)
             ref = _reference_frames(ep, captured[0], due, sensors, t, seqs)
             for i, (frames, seq_after) in ref.items():
-                assert ep._drones[i].out == frames, (t, i)
+                d = ep._drones[i]
+                assert b"".join(d.out) == b"".join(frames) and d.out_frames == len(frames), (t, i)
+                assert all(len(c) <= ep.max_datagram_bytes for c in d.out)
                 assert ep._drones[i].mav.seq == seq_after, (t, i)
             ep._schedule.advance(due, t)
             checked += 1
