@@ -265,6 +265,7 @@ class KcfFlockingController(Controller):
         self.last_z: np.ndarray | None = None
         self._rows = _NeighbourRows()  # update_batch's conversion cache (used on the group's first controller)
         self._pack: tuple | None = None  # update_batch's last neighbour packing (`_packed`, the first controller's)
+        self._veh_cache: tuple | None = None  # update_batch's vehicle arrays (`_vehicle_arrays`)
 
     def _gamma(self, t_s: float, pos: np.ndarray, x_hat: np.ndarray) -> float:
         if not self.kcf.initialised:
@@ -435,18 +436,27 @@ class KcfFlockingController(Controller):
             sep = separation_accel(pos, vel, owner[ok], q_ok_rows, pa[ok], c0.sep)
             has = np.bincount(owner[ok], minlength=nb) > 0  # the scalar path adds only with neighbours
             u = np.where(has[:, None], u + sep, u)
-        veh = [c.vehicle for c in ctrls]
-        tmax = np.array([v.max_thrust_N for v in veh])
-        q, thr, ulim = attitude_fast_batch(u, p["yaw_rad"], np.array([v.mass_kg for v in veh]), tmax,
-                                           np.array([v.g_mps2 for v in veh]), math.radians(p["max_tilt_deg"]),
+        mass, tmax, g = c0._vehicle_arrays(ctrls)
+        q, thr, ulim = attitude_fast_batch(u, p["yaw_rad"], mass, tmax, g, math.radians(p["max_tilt_deg"]),
                                            p["min_thrust_01"] * tmax)
         out: list[Setpoint | TrajectorySetpoint] = []
-        for b, c in enumerate(group):
-            c.gamma = float(gamma[b])
+        for b, (c, gb, tb) in enumerate(zip(group, gamma.tolist(), thr.tolist(), strict=True)):
+            c.gamma = gb
             c.last_u = ulim[b]
-            out.append(Setpoint(quat_wxyz=q[b], thrust_01=float(thr[b]), body_rates_radps=None,
-                                accel_cmd_ned_mps2=ulim[b].copy()))
+            out.append(Setpoint(quat_wxyz=q[b], thrust_01=tb, body_rates_radps=None, accel_cmd_ned_mps2=ulim[b].copy()))
         return out
+
+    def _vehicle_arrays(self, ctrls: Sequence[Controller]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(mass, max thrust, g) of the group's vehicles as arrays, kept while they are the same
+        (frozen) VehicleInfo objects."""
+        veh = [c.vehicle for c in ctrls]
+        hit = self._veh_cache
+        if hit is not None and len(hit[0]) == len(veh) and all(map(_IS, hit[0], veh)):
+            return hit[1]
+        arrs = (np.array([v.mass_kg for v in veh]), np.array([v.max_thrust_N for v in veh]),
+                np.array([v.g_mps2 for v in veh]))
+        self._veh_cache = (veh, arrs)
+        return arrs
 
     def _packed(self, na: Any, owner: np.ndarray, sel: np.ndarray, rows: np.ndarray, age: np.ndarray, nb: int
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
