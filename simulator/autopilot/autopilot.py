@@ -73,6 +73,14 @@ _TRAJ_FIELDS = ("position",) * 3 + ("velocity",) * 3 + ("acceleration",) * 3 + (
 SP_KIND_ATTITUDE, SP_KIND_TRAJECTORY = 0, 1  # Autopilot.sp_kind: the last accepted offboard setpoint's kind
 _CUSTOM_MODE = np.array([modes.encode(m) for m in sorted(FlightMode)], dtype=np.int64)  # by FlightMode value
 _TILT_PREARM_RAD = float(np.radians(30))
+# flight modes as plain ints for array comparisons (an IntEnum operand costs numpy ~4 us a compare)
+_MODE_HOLD = int(FlightMode.HOLD)
+_MODE_LAND = int(FlightMode.LAND)
+_MODE_MISSION = int(FlightMode.MISSION)
+_MODE_OFFBOARD = int(FlightMode.OFFBOARD)
+_MODE_RTL = int(FlightMode.RTL)
+_MODE_TAKEOFF = int(FlightMode.TAKEOFF)
+_RATE_BITS = np.array([IGNORE_ROLL_RATE, IGNORE_PITCH_RATE, IGNORE_YAW_RATE], dtype=np.int64)
 
 
 class Autopilot:
@@ -565,22 +573,22 @@ class Autopilot:
         vz_override = np.full(n, np.nan)
         climb_limit = np.full(n, np.inf)
 
-        to = mode == FlightMode.TAKEOFF
+        to = mode == _MODE_TAKEOFF
         climb_limit[to] = np.broadcast_to(np.asarray(p["MPC_TKO_SPEED"], float), (n,))[to]
         for i in np.flatnonzero(to & self.armed & (np.abs(pos[:, 2] - self.pos_sp[:, 2]) < 0.3)):
             target_z = self.pos_sp[i, 2]
             self._set_mode(int(i), FlightMode.HOLD)
             self.pos_sp[i, 2] = target_z
 
-        rtl = mode == FlightMode.RTL
+        rtl = mode == _MODE_RTL
         for i in np.flatnonzero(rtl & self.armed):
             self._rtl_step(int(i))
         mission_fly = self._mission_step(t, climb_limit)
-        landing = (mode == FlightMode.LAND) | (rtl & (self.rtl_phase == 2)) | self._mission_landing
+        landing = (mode == _MODE_LAND) | (rtl & (self.rtl_phase == 2)) | self._mission_landing
         vz_override[landing] = np.broadcast_to(np.asarray(p["MPC_LAND_SPEED"], float), (n,))[landing]
         self._geofence_step()
 
-        off = (mode == FlightMode.OFFBOARD) & self.armed
+        off = (mode == _MODE_OFFBOARD) & self.armed
         traj = off & (self.sp_kind == SP_KIND_TRAJECTORY)
         q_sp: np.ndarray | None
         if traj.any() or self.traj_active.any():
@@ -600,13 +608,12 @@ class Autopilot:
         else:
             self.q_sp = np.where(off_att[:, None], self._offboard_q(), q_sp)
             self.thrust_sp_N = np.where(off_att, self.sp_thrust_01 * self.airframe.max_thrust_N, thrust)
-        rates_used = np.stack([(self.sp_mask & b) == 0 for b in
-                               (IGNORE_ROLL_RATE, IGNORE_PITCH_RATE, IGNORE_YAW_RATE)], axis=1)
+        rates_used = (self.sp_mask[:, None] & _RATE_BITS) == 0  # (n, 3): roll, pitch, yaw rate used
         att_ignored = (self.sp_mask & IGNORE_ATTITUDE) != 0
         self.rate_sp = np.where(off_att[:, None] & rates_used, self.sp_rates, 0.0)
         self.rate_only = off_att[:, None] & rates_used & att_ignored[:, None]
         # on the ground in a position mode: stay down at idle until a takeoff is commanded
-        grounded = ph.landed & ~off & (mode != FlightMode.TAKEOFF) & ~mission_fly
+        grounded = ph.landed & ~off & (mode != _MODE_TAKEOFF) & ~mission_fly
         self.thrust_sp_N[grounded | ~self.armed] = 0.0
         # the cascade's output is not flown on the ground, disarmed or under OFFBOARD attitude
         # setpoints: its velocity integrator must not wind up against a stale pos_sp meanwhile (a
@@ -652,7 +659,7 @@ class Autopilot:
 
     def mission_status_rows(self) -> np.ndarray:
         """`mission_status` of every drone: (n, 3) int64 [current seq, total, MISSION_STATE]."""
-        return self.mission.status_rows((self.mode == FlightMode.MISSION) & self.armed)
+        return self.mission.status_rows((self.mode == _MODE_MISSION) & self.armed)
 
     def mission_status(self, i: int) -> tuple[int, int, int]:
         """(current seq, total items, MAV MISSION_STATE) of drone i (MISSION_CURRENT)."""
@@ -663,7 +670,7 @@ class Autopilot:
         """Step the MISSION drones; writes pos_sp/yaw_sp/climb_limit, applies the executor's
         actions. Returns the drones that fly even from the ground (their mission climbs)."""
         n = self.n
-        active = (self.mode == FlightMode.MISSION) & self.armed & ~self.physics.crashed
+        active = (self.mode == _MODE_MISSION) & self.armed & ~self.physics.crashed
         self._mission_landing = np.zeros(n, dtype=bool)
         if not active.any():
             return self._mission_landing
@@ -686,7 +693,7 @@ class Autopilot:
             elif kind == "text":
                 sev, text = cast("tuple[int, str]", value)
                 self._event(i, int(sev), str(text))
-        return out.fly & (self.mode == FlightMode.MISSION)
+        return out.fly & (self.mode == _MODE_MISSION)
 
     def _geofence_step(self) -> None:
         """Check the geofence of the armed drones in the air; GF_ACTION on each new breach, once."""
@@ -780,7 +787,7 @@ class Autopilot:
             self.crash_event(int(i), "CRASH: vehicle stopped")
         p = self.p
         loss_t = p.per_drone("COM_OF_LOSS_T")
-        off = (self.mode == FlightMode.OFFBOARD) & self.armed
+        off = (self.mode == _MODE_OFFBOARD) & self.armed
         lost = off & (t - self.sp_rx_t_s > loss_t)
         for i in np.flatnonzero(lost):
             i = int(i)
@@ -789,7 +796,7 @@ class Autopilot:
             self.failsafe_t_s[i] = t
             self._event(i, SEV_WARNING, "Failsafe: offboard lost, holding")
         hold_t = p.per_drone("COM_OBL_HOLD_T")
-        expire = self.in_air_hold_failsafe & (self.mode == FlightMode.HOLD) & (t - self.failsafe_t_s > hold_t)
+        expire = self.in_air_hold_failsafe & (self.mode == _MODE_HOLD) & (t - self.failsafe_t_s > hold_t)
         for i in np.flatnonzero(expire & self.armed):
             i = int(i)
             self._set_mode(i, FlightMode.LAND)
@@ -832,9 +839,9 @@ class Autopilot:
         """`landed_state(i)` for each drone in rows, vectorised (int MAV_LANDED_STATE values)."""
         mode = self.mode[rows]
         out = np.full(len(rows), int(LandedState.IN_AIR), dtype=np.int64)
-        landing = (mode == FlightMode.LAND) | ((mode == FlightMode.RTL) & (self.rtl_phase[rows] == 2))
+        landing = (mode == _MODE_LAND) | ((mode == _MODE_RTL) & (self.rtl_phase[rows] == 2))
         out[landing] = int(LandedState.LANDING)
-        out[mode == FlightMode.TAKEOFF] = int(LandedState.TAKEOFF)
+        out[mode == _MODE_TAKEOFF] = int(LandedState.TAKEOFF)
         out[self.physics.landed[rows] | ~self.armed[rows]] = int(LandedState.ON_GROUND)
         return out
 
@@ -893,7 +900,7 @@ class Autopilot:
         rows = np.asarray(rows, dtype=np.intp)
         armed = self.armed[rows]
         traj = self.traj_active[rows] & armed
-        att = (self.mode[rows] == FlightMode.OFFBOARD) & armed & ~traj & (self.sp_kind[rows] == SP_KIND_ATTITUDE)
+        att = (self.mode[rows] == _MODE_OFFBOARD) & armed & ~traj & (self.sp_kind[rows] == SP_KIND_ATTITUDE)
         t2 = traj[:, None]
         mask = self.sp_mask[rows]
         rate_cmd = att[:, None] & np.stack([(mask & b) == 0 for b in

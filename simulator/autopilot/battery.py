@@ -22,6 +22,7 @@ _RHO_AIR = 1.225
 _ROTOR_DISC_M2 = 4 * np.pi * 0.12**2  # four 9.5 inch rotors
 _EFFICIENCY = 0.6
 _AVIONICS_W = 5.0
+_SQRT_2_RHO_A = np.sqrt(2 * _RHO_AIR * _ROTOR_DISC_M2)  # the momentum-theory denominator, computed once
 
 
 class Battery:
@@ -44,7 +45,7 @@ class Battery:
         """Drain for dt_s seconds at the given total thrust (N) where powered (armed)."""
         soc = self.remaining()
         v_oc = self.params.per_drone("BAT_N_CELLS") * (3.5 + 0.7 * soc)
-        p_w = np.where(powered, np.maximum(thrust_N, 0.0) ** 1.5 / np.sqrt(2 * _RHO_AIR * _ROTOR_DISC_M2)
+        p_w = np.where(powered, np.maximum(thrust_N, 0.0) ** 1.5 / _SQRT_2_RHO_A
                        / _EFFICIENCY + _AVIONICS_W, 0.5)
         self.current_a = p_w / v_oc
         self.voltage_v = v_oc - self.current_a * self.params.per_drone("BAT_R_INT")
