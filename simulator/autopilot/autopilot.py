@@ -574,7 +574,7 @@ class Autopilot:
         climb_limit = np.full(n, np.inf)
 
         to = mode == _MODE_TAKEOFF
-        climb_limit[to] = np.broadcast_to(np.asarray(p["MPC_TKO_SPEED"], float), (n,))[to]
+        climb_limit[to] = p.per_drone("MPC_TKO_SPEED")[to]
         for i in np.flatnonzero(to & self.armed & (np.abs(pos[:, 2] - self.pos_sp[:, 2]) < 0.3)):
             target_z = self.pos_sp[i, 2]
             self._set_mode(int(i), FlightMode.HOLD)
@@ -585,7 +585,7 @@ class Autopilot:
             self._rtl_step(int(i))
         mission_fly = self._mission_step(t, climb_limit)
         landing = (mode == _MODE_LAND) | (rtl & (self.rtl_phase == 2)) | self._mission_landing
-        vz_override[landing] = np.broadcast_to(np.asarray(p["MPC_LAND_SPEED"], float), (n,))[landing]
+        vz_override[landing] = p.per_drone("MPC_LAND_SPEED")[landing]
         self._geofence_step()
 
         off = (mode == _MODE_OFFBOARD) & self.armed
