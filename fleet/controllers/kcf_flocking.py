@@ -507,7 +507,22 @@ class KcfFlockingController(Controller):
         P = np.array([f.kf.P for f in kcfs], dtype=float).reshape(len(kcfs), 9, 9)
         tr = ((P[:, 0, 0] + P[:, 1, 1]) + P[:, 2, 2]).tolist()  # np.trace(P[:3, :3])
         sq = np.sqrt
-        u_norm = [float(sq(u.dot(u))) for u in (np.asarray(c.last_u, dtype=float).ravel() for c in ctrls)]
+        us = [np.asarray(c.last_u, dtype=float).ravel() for c in ctrls]
+        if all(u.shape == (3,) for u in us):
+            # each row's u.dot(u) as the 1 x 3 by 3 x 1 product (the same dot; flocking_accel_batch's norm)
+            U = np.array(us)
+            u_norm = sq(np.matmul(U[:, None, :], U[:, :, None])[:, 0, 0]).tolist()
+        else:
+            u_norm = [float(sq(u.dot(u))) for u in us]
+        err = [b for b, c in enumerate(ctrls) if c.last_z is not None and init[b]]
+        e_pos: dict[int, float] = {}
+        e_vel: dict[int, float] = {}
+        if err:
+            Z = np.array([ctrls[b].last_z[:6] for b in err], dtype=float)
+            D = x[err, :6] - Z
+            dp, dv = np.ascontiguousarray(D[:, :3]), np.ascontiguousarray(D[:, 3:])
+            e_pos = dict(zip(err, sq(np.matmul(dp[:, None, :], dp[:, :, None])[:, 0, 0]).tolist(), strict=True))
+            e_vel = dict(zip(err, sq(np.matmul(dv[:, None, :], dv[:, :, None])[:, 0, 0]).tolist(), strict=True))
         xl = x.tolist()
         out = []
         for b, c in enumerate(ctrls):
@@ -522,11 +537,9 @@ class KcfFlockingController(Controller):
                 "kcf_q_hat_e_m": xb[1], "kcf_p_hat_e_mps": xb[4],
                 "kcf_q_hat_d_m": xb[2], "kcf_p_hat_d_mps": xb[5],
             }
-            if c.last_z is not None and init[b]:
-                d = x[b, :3] - c.last_z[:3]
-                e = x[b, 3:6] - c.last_z[3:6]
-                m["kcf_err_pos_m"] = float(sq(d.dot(d)))
-                m["kcf_err_vel_mps"] = float(sq(e.dot(e)))
+            if b in e_pos:
+                m["kcf_err_pos_m"] = e_pos[b]
+                m["kcf_err_vel_mps"] = e_vel[b]
             out.append(m)
         return out
 

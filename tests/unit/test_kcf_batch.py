@@ -313,3 +313,28 @@ def test_neighbour_sums_kernel_equals_numpy_reference() -> None:
         if trial % 7 == 0:
             xs[...] = -0.0
         assert neighbour_sums(xs, ages).tobytes() == _neighbour_sums_np(xs, ages).tobytes(), trial
+
+
+def test_metrics_batch_norms_equal_metrics_on_a_run() -> None:
+    """metrics_batch's stacked norms (1 x 3 by 3 x 1 products) == metrics()' np.linalg.norm, on the
+    controllers of a short flock run (initialised and not, with and without a leader sample)."""
+    from pathlib import Path
+
+    from fleet.batch import BatchRunner, apply_overrides
+    from fleet.controllers.kcf_flocking import KcfFlockingController
+    from fleet.scenario import load_scenario
+
+    sc, runner = apply_overrides(load_scenario(Path(__file__).resolve().parents[2] / "scenarios" / "flock8.toml"), {})
+    br = BatchRunner(sc, 8, 2, runner, 10.0, 0.1)
+    br.takeoff()
+    checked = 0
+    for k in range(6):
+        if k == 1:
+            br.start_mission()
+        br.advance_to(br.sim.t_s + 0.37)
+        got, want = KcfFlockingController.metrics_batch(br.controllers), [c.metrics() for c in br.controllers]
+        for g, w in zip(got, want, strict=True):
+            assert g.keys() == w.keys()
+            assert all(np.array([g[key]]).tobytes() == np.array([w[key]]).tobytes() for key in w)
+            checked += "kcf_err_pos_m" in w
+    assert checked > 0
