@@ -311,7 +311,9 @@ def flocking_accel_batch(
             order = order[(counts[order] > 0) & ~bad[order]]
             if order.size:
                 cs = counts[order]
-                ks, first = np.unique(cs, return_index=True)
+                # cs is sorted: each count's first position from where it changes (== np.unique's return_index)
+                first = np.flatnonzero(np.concatenate(([True], cs[1:] != cs[:-1])))
+                ks = cs[first]
                 bounds = list(zip(ks.tolist(), first.tolist(), [*first[1:].tolist(), order.size], strict=True))
                 # agents sorted by count: a group is a contiguous slice
                 DQ, DP, R = DQ[order], DP[order], R[order]
@@ -350,7 +352,9 @@ def flocking_accel_batch(
     lu = np.asarray(leader_u, dtype=float)
     g = np.asarray(gamma, dtype=float).reshape(nb)
     lead = (g != 0) & np.isfinite(lq).all(axis=1) & np.isfinite(lp).all(axis=1) & np.isfinite(lu).all(axis=1)
-    if lead.any():
+    if lead.all():  # every agent (the usual tick): no row selection, the same elementwise operations
+        u = u + g[:, None] * (lu - prm.k3 * (q_i - lq) - prm.k4 * (p_i - lp))
+    elif lead.any():
         li = np.flatnonzero(lead)
         u[li] = u[li] + g[li, None] * (lu[li] - prm.k3 * (q_i[li] - lq[li]) - prm.k4 * (p_i[li] - lp[li]))
     if prm.a_max_mps2 > 0:

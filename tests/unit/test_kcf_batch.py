@@ -153,7 +153,8 @@ def test_attitude_fast_batch_rows_equal_attitude_fast() -> None:
         np.testing.assert_array_equal(ulim[r], ur)
 
 
-def test_flocking_accel_batch_rows_equal_one() -> None:
+@pytest.mark.parametrize("leader", ["some", "all"])
+def test_flocking_accel_batch_rows_equal_one(leader: str) -> None:
     rng = np.random.default_rng(5)
     prm = FlockingParams(interaction_tau_s=0.125)
     b, k = 30, 12
@@ -163,8 +164,11 @@ def test_flocking_accel_batch_rows_equal_one() -> None:
     qj[3, 0] = qi[3]  # a coincident neighbour: scalar path
     cnt[3] = max(cnt[3], 1)
     lq, lp, lu = rng.normal(0, 20, (b, 3)), rng.normal(0, 2, (b, 3)), rng.normal(0, 0.2, (b, 3))
-    lq[4] = np.nan
-    g = (rng.random(b) < 0.7).astype(float)
+    if leader == "some":
+        lq[4] = np.nan
+        g = (rng.random(b) < 0.7).astype(float)
+    else:  # every agent tracks the leader: the no-selection path
+        g = np.ones(b)
     u = flocking_accel_batch(qi, pi, qj, pj, cnt, lq, lp, lu, g, prm)
     for r in range(b):
         one = flocking_accel_one(qi[r], pi[r], qj[r, :cnt[r]], pj[r, :cnt[r]], lq[r], lp[r], lu[r], g[r], prm)
