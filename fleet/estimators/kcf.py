@@ -359,9 +359,13 @@ class _StateBank:
         fl = self.filters
         return len(fl) == len(filters) and all(map(operator.is_, fl, filters))
 
-    def sync(self, rows: Iterable[int]) -> None:
+    def sync(self, rows: Sequence[int]) -> None:
         """Copy in the x / P of the filters at rows that no longer hold their bank views."""
         fl, xv, Pv, X, P = self.filters, self.xv, self.Pv, self.x, self.P
+        if len(rows) == len(fl):  # every filter (the usual call): all still on their views?
+            kfs = [f.kf for f in fl]
+            if all(map(operator.is_, [k.x for k in kfs], xv)) and all(map(operator.is_, [k.P for k in kfs], Pv)):
+                return
         for b in rows:
             kf = fl[b].kf
             if kf.x is not xv[b]:
@@ -390,6 +394,8 @@ def _transitions(fl: list[KalmanConsensusFilter], pr: list[int], dts: list[float
     (then every call is made, as before)."""
     if len(_TRANSITIONS) + len(dts) >= _TRANSITIONS_MAX:
         return [fl[k]._transition(d) for k, d in zip(pr, dts, strict=True)]
+    if dts and dts.count(dts[0]) == len(dts):  # one dt for all (lockstep)
+        return [fl[pr[0]]._transition(dts[0])] * len(dts)
     memo: dict[float, tuple[np.ndarray, np.ndarray]] = {}
     out = []
     for k, d in zip(pr, dts, strict=True):
@@ -534,7 +540,8 @@ def step_arrays_batch(filters: list[KalmanConsensusFilter], dt_s: np.ndarray, zs
     if up:
         H, R = f0.kf.H, f0.kf.R
         ui = np.array(up)
-        z = np.stack(cast("list[np.ndarray]", [zv[vec[k]] for k in up]))[:, :, None]  # up: rows with a sample
+        # up: rows with a sample
+        z = np.array(cast("list[np.ndarray]", [zv[vec[k]] for k in up]), dtype=float)[:, :, None]
         xu, Pu = x[ui], P[ui]
         y = z - np.matmul(H, xu)
         PHT = np.matmul(Pu, H.T)
@@ -547,7 +554,11 @@ def step_arrays_batch(filters: list[KalmanConsensusFilter], dt_s: np.ndarray, zs
                                                                                    K.transpose(0, 2, 1))
         innov = y[:, :, 0]
 
-    big = np.flatnonzero(np.trace(P, axis1=1, axis2=2) > f0.p_max)
+    # with a non-negative diagonal, 9 max(diag) bounds the trace (and its rounding): where even that
+    # stays under p_max (the usual case) no filter is over it
+    diag = P.diagonal(axis1=1, axis2=2)
+    small = len(P) and diag.min() >= 0.0 and diag.max() * DIM * (1.0 + 1e-9) <= f0.p_max
+    big = np.zeros(0, dtype=np.int64) if small else np.flatnonzero(np.trace(P, axis1=1, axis2=2) > f0.p_max)
     if big.size:
         lam = np.linalg.eigvalsh(P[big])[:, -1]
         for kb, lk in zip(big, lam, strict=True):

@@ -342,3 +342,29 @@ def test_metrics_batch_norms_equal_metrics_on_a_run() -> None:
             assert all(np.array([g[key]]).tobytes() == np.array([w[key]]).tobytes() for key in w)
             checked += "kcf_err_pos_m" in w
     assert checked > 0
+
+
+def test_step_arrays_batch_p_max_scaling_equals_scalar() -> None:
+    """Filters whose P grows past p_max (scaled down by lambda_max) and ones far below it (the
+    9 max(diag) pre-check skips the trace): batch == scalar step, bit for bit."""
+    rng = np.random.default_rng(8)
+    n = 10
+    ref = [KalmanConsensusFilter(q_psd=50.0 if i % 2 else 0.01, r_meas=0.5, mu=1.0, p0_diag=1.0, p_max=40.0)
+           for i in range(n)]
+    bat = copy.deepcopy(ref)
+    scaled = 0
+    for tick in range(50):
+        k = 4
+        owner = np.repeat(np.arange(n), k)
+        sel = rng.random(n * k) < 0.8
+        e, cnt = pack_rows(owner, sel, rng.normal(0, 2, (n * k, 9)), n)
+        a, _ = pack_rows(owner, sel, rng.uniform(0, 0.3, n * k), n)
+        zs = [rng.normal(0, 1, 9) if tick == 0 or (i % 2 == 0 and rng.random() < 0.3) else None for i in range(n)]
+        dt = np.full(n, 0.05)
+        xr = np.array([f.step_arrays(dt[i], zs[i], e[i, :cnt[i]], a[i, :cnt[i]]) for i, f in enumerate(ref)])
+        xb = step_arrays_batch(bat, dt, zs, e, a, cnt)
+        assert xr.tobytes() == xb.tobytes()
+        for f, g in zip(ref, bat, strict=True):
+            assert f.P.tobytes() == g.P.tobytes()
+        scaled += sum(np.trace(f.P) > 0.9 * 40.0 for f in ref)
+    assert scaled > 0
