@@ -371,14 +371,38 @@ class KcfFlockingController(Controller):
             return super().update_batch(ctrls, obs, neighbours)  # a landed / crashed neighbour: the scalar law
         p = c0.p
         max_age = p["neighbour_max_age_s"]
-        t = np.empty(nb)
-        dt = np.empty(nb)
         zs: list[np.ndarray | None] = []
-        me = np.empty(nb, dtype=np.int64)
-        for b, (c, o) in enumerate(zip(group, obs, strict=True)):
-            t[b], dt[b], z = c._prelude(o)
-            zs.append(z)
-            me[b] = c.drone_id
+        if cls._prelude is KcfFlockingController._prelude:
+            # `_prelude` per controller, inlined (the same steps; every p["dt_s"] is p's, checked above)
+            tl: list[float] = []
+            dtl: list[float] = []
+            dt0 = p["dt_s"]
+            for c, o in zip(group, obs, strict=True):
+                tb = float(o.t_s)
+                last = c._t_last
+                dtl.append(dt0 if last is None else max(0.0, tb - last))
+                c._t_last = tb
+                tl.append(tb)
+                z = o.sensors.get("leader")
+                if z is not None:
+                    z = np.asarray(z, dtype=float)
+                    lz = c.last_z
+                    if z is lz or (z.shape == (9,) and lz is not None and z.tolist() == lz.tolist()):
+                        z = None
+                    elif z.shape != (9,) or not np.isfinite(z).all():
+                        z = None
+                    else:
+                        c._t_sensed = tb
+                        c.last_z = z
+                zs.append(z)
+            t, dt = np.array(tl), np.array(dtl)
+        else:
+            t = np.empty(nb)
+            dt = np.empty(nb)
+            for b, (c, o) in enumerate(zip(group, obs, strict=True)):
+                t[b], dt[b], z = c._prelude(o)
+                zs.append(z)
+        me = np.fromiter(map(_DRONE_ID, group), dtype=np.int64, count=nb)
         if na is not None:  # NeighbourLists (HostReceiver.neighbour_lists): rows already numeric
             owner, ids, ts, rows, oks = na.owner, na.sender, na.t_s, na.vals, na.ok
             keep = ids != me[owner]
