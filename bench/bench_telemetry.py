@@ -5,6 +5,11 @@ possible), with one pymavlink-free client socket per drone that drains its datag
 process CPU seconds per simulated second (the real-time fraction of one core).
 
     python bench/bench_telemetry.py [--drones 50] [--seconds 5] [--base-port 25000] [--batch 1400]
+    python bench/bench_telemetry.py --world scenarios/flock50.toml --setpoints   # the real autopilot
+
+--world flies the real Simulation of a world or scenario file (drones armed and taken off, its
+sensors read at 10 Hz as `sitl run` does, e.g. the leader's FOLLOW_TARGET) instead of a fake
+autopilot, and times only the endpoint's poll + send_due calls (physics excluded).
 """
 
 from __future__ import annotations
@@ -57,9 +62,23 @@ def main() -> None:
     ap_.add_argument("--batch", type=int, default=1400, help="max datagram bytes (0 = one frame each)")
     ap_.add_argument("--rate", type=float, default=250.0, help="send_due/poll calls per sim second")
     ap_.add_argument("--setpoints", action="store_true", help="clients also send SET_ATTITUDE_TARGET at 50 Hz")
+    ap_.add_argument("--world", default=None, help="world/scenario file: fly the real simulator's autopilot")
     a = ap_.parse_args()
     n = a.drones
-    ap = FakeAutopilot(n)
+    sim = None
+    if a.world:
+        from simulator.sim import Simulation
+        from simulator.worlds.registry import load_world, make_world, wind_config
+
+        given = load_world(a.world)
+        sim = Simulation(n, make_world(given.config, n, 0, given.source), seed=0, extra_param_defs=PARAM_DEFS,
+                         wind=wind_config(given.config))
+        for i in range(n):
+            sim.autopilot.arm(i)
+            sim.autopilot.takeoff(i, 5.0)
+        ap = sim.autopilot
+    else:
+        ap = FakeAutopilot(n)
     ep = MavlinkEndpoints(ap, base_port=a.base_port, max_datagram_bytes=a.batch)
     clients = []
     encs = []
@@ -79,13 +98,30 @@ def main() -> None:
         rx_bytes = 0
         rx_dgrams = 0
         client_cpu = 0.0
+        sensors: dict = {}
         c0 = time.process_time()
         w0 = time.perf_counter()
-        for k in range(steps):
-            t = k * dt
-            ap.t_s = t
+        warm = int(0.5 * a.rate)  # the first 0.5 sim s warm up (numba kernels load from the cache) and are not timed
+        for k in range(-warm, steps):
+            if k == 0:
+                rx_bytes = rx_dgrams = 0
+                client_cpu = 0.0
+                frames0 = sum(ep.counters(i)["tx_frames"] for i in range(n))
+                c0 = time.process_time()
+                w0 = time.perf_counter()
+            if sim is not None:  # physics and world sensors are not the endpoint's: timed and subtracted
+                cc = time.process_time()
+                while sim.t_s < (k + warm) * dt - 1e-9:
+                    sim.step()
+                if k % int(a.rate / 10) == 0:
+                    sensors = sim.sensors()
+                client_cpu += time.process_time() - cc
+                t = sim.t_s
+            else:
+                t = (k + warm) * dt
+                ap.t_s = t
             ep.poll(t)
-            ep.send_due(t, {})
+            ep.send_due(t, sensors)
             # drain client sockets (its CPU time is measured and subtracted: it is not the simulator's)
             cc = time.process_time()
             for i, s in enumerate(clients):
@@ -103,12 +139,13 @@ def main() -> None:
             client_cpu += time.process_time() - cc
         cpu = time.process_time() - c0 - client_cpu
         wall = time.perf_counter() - w0
-        frames = sum(ep.counters(i)["tx_frames"] for i in range(n))
+        frames = sum(ep.counters(i)["tx_frames"] for i in range(n)) - frames0
         print(f"drones={n} sim_s={a.seconds} batch={a.batch} rate={a.rate}Hz setpoints={a.setpoints}")
         print(f"frames sent={frames} ({frames / a.seconds:.0f}/s), datagrams received={rx_dgrams}, "
               f"bytes={rx_bytes / a.seconds / 1e6:.2f} MB/s")
         print(f"endpoint CPU per sim second = {cpu / a.seconds * 100:.1f}% of one core "
-              f"(client drain excluded: {client_cpu / a.seconds * 100:.1f}%), wall {wall:.2f}s")
+              f"(client drain{' and physics' if sim else ''} excluded: {client_cpu / a.seconds * 100:.1f}%), "
+              f"wall {wall:.2f}s")
     finally:
         for s in clients:
             s.close()

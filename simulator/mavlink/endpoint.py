@@ -445,10 +445,10 @@ class MavlinkEndpoints:
 
         Returns False (caller falls back to pymavlink) for anything else or a bad CRC.
         """
-        frames = _SAT_FILTER.split(data)
-        if len(frames) != 1 or isinstance(frames[0], bytes):
+        frame = _SAT_FILTER.single(data)
+        if frame is None:
             return False
-        v = frames[0][3]
+        v = frame[3]
         c = d.counters
         c["rx_frames"] += 1
         self._register(d, addr)

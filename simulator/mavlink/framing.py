@@ -288,6 +288,19 @@ class FrameFilter:
         self._ignore = ignore - self._types.keys()
         self.ignored = 0
 
+    def single(self, data: bytes) -> Decoded | None:
+        """`split(data)`'s one Decoded item when the datagram is exactly one CRC-valid unsigned frame of
+        a wanted type (the commonest datagram: one setpoint), else None; without split's loop."""
+        n = len(data)
+        if n < 12 or data[0] != 253 or data[2] != 0 or n != 12 + data[1]:
+            return None
+        msg_id = data[7] | data[8] << 8 | data[9] << 16
+        t = self._types.get(msg_id)
+        if t is None or crc16(data[1:n - 2] + t[0]) != (data[n - 2] | data[n - 1] << 8):
+            return None
+        body, size = data[10:n - 2], t[2]
+        return (msg_id, data[5], data[6], t[1].unpack(body.ljust(size, b"\x00") if len(body) < size else body[:size]))
+
     def split(self, data: bytes) -> list[Decoded | bytes]:
         out: list[Decoded | bytes] = []
         raw_from = -1  # start of the current run of frames left to pymavlink

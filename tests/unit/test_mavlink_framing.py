@@ -181,3 +181,32 @@ def test_origin_to_ned_inverts_to_global_within_its_rounding() -> None:
     assert np.all(np.abs(back - ned)[:, :2] < 6e-3)
     np.testing.assert_allclose(back[:, 2], ned[:, 2], atol=1e-9)
     np.testing.assert_allclose(o.to_ned(o.lat_deg, o.lon_deg, o.alt_m), [[0.0, 0.0, 0.0]], atol=1e-9)
+
+
+def test_frame_filter_single_is_split_of_a_one_frame_datagram():
+    """`single` decodes exactly what `split` decodes when the datagram is one wanted frame, and
+    refuses everything else: other types, two frames, bad CRCs, signed, truncated, garbage."""
+    import random
+
+    sat = M.MAVLink_set_attitude_target_message
+    filt = FrameFilter((sat,))
+    tx = Parser(None, 255, 190)
+    rng = random.Random(4)
+    cases = []
+    for k in range(300):
+        q = [rng.uniform(-1, 1) for _ in range(4)] if k % 5 else [0.0, 0.0, 0.0, 0.0]  # zero tail: truncated
+        f = tx.set_attitude_target_encode(k, 1 + k % 3, 1, k % 8, q, 0.0, 0.0, 0.0, 0.0 if k % 7 == 0 else 0.5)
+        frame = bytes(f.pack(tx))
+        cases += [frame, frame + frame, frame[:-1], frame[:-1] + bytes((frame[-1] ^ 1,)),
+                  bytes(tx.heartbeat_encode(2, 12, 0, 0, 4).pack(tx)), frame[:7] + b"\x00" + frame[8:]]
+    signer = Parser(None, 3, 1)
+    signer.signing.secret_key, signer.signing.sign_outgoing = bytes(32), True
+    cases += [bytes(signer.set_attitude_target_encode(1, 1, 1, 0, [1, 0, 0, 0], 0, 0, 0, 0.5).pack(signer)),
+              b"", b"\xfd", bytes(40)]
+    n_single = 0
+    for data in cases:
+        items = filt.split(data)
+        want = items[0] if len(items) == 1 and not isinstance(items[0], bytes) else None
+        assert filt.single(data) == want, data
+        n_single += want is not None
+    assert n_single == 300
