@@ -427,11 +427,9 @@ class KcfFlockingController(Controller):
         ok = fresh & q_ok & p_ok  # the flocking law's rows
         if np.array_equal(sel, ok):
             # the usual tick: both take the same rows, packed once ([pos, vel, block] rows side by side)
-            pad, ages, k_est = c0._packed(na if keep.all() else None, owner, sel, rows, age, nb)
+            (pq, pj, ests), ages, k_est = c0._packed(na if keep.all() else None, owner, sel, rows, age, nb)
             k_fl = k_est
-            ests = pad[:, :, 6:]
-            pj = pad[:, :, 3:6]
-            qj = pad[:, :, :3] + pj * ages[:, :, None]  # extrapolate by age: q_j + p_j age (padding stays 0)
+            qj = pq + pj * ages[:, :, None]  # extrapolate by age: q_j + p_j age (padding stays 0)
         else:
             (ests, ages), k_est = pack_rows_many(owner, sel, (blk, age), nb)
             with np.errstate(invalid="ignore"):  # rows with NaN are not selected
@@ -483,24 +481,26 @@ class KcfFlockingController(Controller):
         return arrs
 
     def _packed(self, na: Any, owner: np.ndarray, sel: np.ndarray, rows: np.ndarray, age: np.ndarray, nb: int
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """`pack_rows_many(owner, sel, (rows, age), nb)` (read-only padded rows (nb, K, W), ages
-        (nb, K), counts (nb,)) for update_batch. The rows' packing is kept and handed out again
-        while the receiver hands out the same arrays `na` (a NeighbourArrays, or None: not kept)
-        and the same rows are selected; the ages are packed every tick."""
+                ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], np.ndarray, np.ndarray]:
+        """`pack_rows_many(owner, sel, (rows[:, :3], rows[:, 3:6], rows[:, 6:], age), nb)` for
+        update_batch: read-only padded (nb, K, 3) positions, (nb, K, 3) velocities, (nb, K, W - 6)
+        blocks (each contiguous), ages (nb, K), counts (nb,). The rows' packing is kept and handed
+        out again while the receiver hands out the same arrays `na` (a NeighbourArrays, or None: not
+        kept) and the same rows are selected; the ages are packed every tick."""
         pk = self._pack
         if pk is not None and na is not None and pk[0] is na and np.array_equal(pk[1], sel):
-            dest, cnt, k, pad = pk[2:]
+            dest, cnt, k, pads = pk[2:]
         else:
-            every = bool(sel.all())
+            every = None if sel.all() else sel
             dest, cnt, k = pack_index(owner, sel, nb)
-            pad = scatter_rows(dest, rows, None if every else sel, nb, k)
-            pad.flags.writeable = False
-            self._pack = (na, sel, dest, cnt, k, pad) if na is not None else None
+            pads = tuple(scatter_rows(dest, part, every, nb, k) for part in (rows[:, :3], rows[:, 3:6], rows[:, 6:]))
+            for a in pads:
+                a.flags.writeable = False
+            self._pack = (na, sel, dest, cnt, k, pads) if na is not None else None
         ages = np.zeros(nb * k)
         if dest.size:
             ages[dest] = age[sel]
-        return pad, ages.reshape(nb, k), cnt
+        return pads, ages.reshape(nb, k), cnt
 
     @staticmethod
     def _states_slow(nbs: list[Neighbour], fresh: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -245,6 +245,9 @@ def test_pack_index_and_scatter_rows_equal_pack_rows_many() -> None:
         np.testing.assert_array_equal(cnt, want_cnt)
         assert got.shape == want.shape and got.tobytes() == want.tobytes()  # bit patterns: NaN, -0.0
         assert got_age.reshape(n, k).tobytes() == want_age.tobytes()
+        for lo, hi in ((0, 3), (3, 6), (6, 15)):  # column slices (update_batch packs pos, vel, block apart)
+            (want_part,), _ = pack_rows_many(owner, sel, (rows[:, lo:hi],), n)
+            assert scatter_rows(dest, rows[:, lo:hi], None if sel.all() else sel, n, k).tobytes() == want_part.tobytes()
         # a source whose last axis is not contiguous takes the element-wise path, same result
         strided = np.asfortranarray(rows)
         if strided.shape[1] > 1 and m > 1:
