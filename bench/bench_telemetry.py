@@ -53,6 +53,9 @@ class FakeAutopilot:
     def set_attitude_target(self, i, t_s, type_mask, q, rates, thrust):
         return ACCEPTED
 
+    def set_param(self, i, name, value):
+        return ACCEPTED
+
 
 def main() -> None:
     ap_ = argparse.ArgumentParser()
