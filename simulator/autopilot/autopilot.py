@@ -575,13 +575,13 @@ class Autopilot:
 
         to = mode == _MODE_TAKEOFF
         climb_limit[to] = p.per_drone("MPC_TKO_SPEED")[to]
-        for i in np.flatnonzero(to & self.armed & (np.abs(pos[:, 2] - self.pos_sp[:, 2]) < 0.3)):
+        for i in (to & self.armed & (np.abs(pos[:, 2] - self.pos_sp[:, 2]) < 0.3)).nonzero()[0]:
             target_z = self.pos_sp[i, 2]
             self._set_mode(int(i), FlightMode.HOLD)
             self.pos_sp[i, 2] = target_z
 
         rtl = mode == _MODE_RTL
-        for i in np.flatnonzero(rtl & self.armed):
+        for i in (rtl & self.armed).nonzero()[0]:
             self._rtl_step(int(i))
         mission_fly = self._mission_step(t, climb_limit)
         landing = (mode == _MODE_LAND) | (rtl & (self.rtl_phase == 2)) | self._mission_landing
@@ -756,7 +756,7 @@ class Autopilot:
         tilt = quat.tilt_rad(q)
         tmax = np.radians(self.p.per_drone("OFFB_TILT_MAX"))
         over = tilt > tmax
-        if np.any(over):  # keep yaw, scale roll and pitch down to the tilt limit
+        if over.any():  # keep yaw, scale roll and pitch down to the tilt limit
             eul = quat.to_euler(q[over])
             s = tmax[over] / tilt[over]
             q[over] = quat.from_euler(eul[:, 0] * s, eul[:, 1] * s, eul[:, 2])
@@ -779,9 +779,9 @@ class Autopilot:
                 self._event(i, SEV_INFO, "RTL: landing at home")
 
     def _failsafes(self, t: float) -> None:
-        i: int | np.integer  # a drone: numpy from flatnonzero, int where it is passed on
+        i: int | np.integer  # a drone: numpy from nonzero, int where it is passed on
         ph = self.physics
-        for i in np.flatnonzero(ph.crashed & ~self.crash_reported):
+        for i in (ph.crashed & ~self.crash_reported).nonzero()[0]:
             self.crash_reported[i] = True
             self.armed[i] = False
             self.crash_event(int(i), "CRASH: vehicle stopped")
@@ -789,7 +789,7 @@ class Autopilot:
         loss_t = p.per_drone("COM_OF_LOSS_T")
         off = (self.mode == _MODE_OFFBOARD) & self.armed
         lost = off & (t - self.sp_rx_t_s > loss_t)
-        for i in np.flatnonzero(lost):
+        for i in lost.nonzero()[0]:
             i = int(i)
             self._set_mode(i, FlightMode.HOLD)
             self.in_air_hold_failsafe[i] = True
@@ -797,7 +797,7 @@ class Autopilot:
             self._event(i, SEV_WARNING, "Failsafe: offboard lost, holding")
         hold_t = p.per_drone("COM_OBL_HOLD_T")
         expire = self.in_air_hold_failsafe & (self.mode == _MODE_HOLD) & (t - self.failsafe_t_s > hold_t)
-        for i in np.flatnonzero(expire & self.armed):
+        for i in (expire & self.armed).nonzero()[0]:
             i = int(i)
             self._set_mode(i, FlightMode.LAND)
             self.pos_sp[i, :2] = ph.pos_ned_m[i, :2]
@@ -805,12 +805,12 @@ class Autopilot:
         soc = self.battery.remaining()
         flying = self.armed & ~ph.landed
         low = flying & (soc < p.per_drone("BAT_LOW_THR")) & (self.low_batt_stage < 1)
-        for i in np.flatnonzero(low):
+        for i in low.nonzero()[0]:
             self.low_batt_stage[i] = 1
             self._set_mode(int(i), FlightMode.RTL)
             self._event(int(i), SEV_WARNING, "Low battery: returning")
         crit = flying & (soc < p.per_drone("BAT_CRIT_THR")) & (self.low_batt_stage < 2)
-        for i in np.flatnonzero(crit):
+        for i in crit.nonzero()[0]:
             self.low_batt_stage[i] = 2
             self._set_mode(int(i), FlightMode.LAND)
             self.pos_sp[i, :2] = ph.pos_ned_m[i, :2]
@@ -821,7 +821,7 @@ class Autopilot:
         on_ground = self.armed & ph.landed & (self.thrust_sp_N < self.airframe.weight_N)
         self.landed_time_s = np.where(on_ground, self.landed_time_s + dt_s, 0.0)
         limit = np.where(self.has_flown, self.p.per_drone("COM_DISARM_LAND"), self.p.per_drone("COM_DISARM_PRFLT"))
-        for i in np.flatnonzero(on_ground & (self.landed_time_s > limit) & (limit > 0)):
+        for i in (on_ground & (self.landed_time_s > limit) & (limit > 0)).nonzero()[0]:
             self._disarm(int(i), "Landed: auto-disarmed" if self.has_flown[i] else "Auto-disarmed (no takeoff)")
 
     # ---- telemetry ---------------------------------------------------------------------------

@@ -39,7 +39,7 @@ class Battery:
 
     def remaining(self) -> np.ndarray:
         """State of charge, 0..1."""
-        return np.clip(1.0 - self.consumed_mah / self.capacity_mah(), 0.0, 1.0)
+        return (1.0 - self.consumed_mah / self.capacity_mah()).clip(0.0, 1.0)  # np.clip's ufunc, no wrapper
 
     def update(self, dt_s: float, thrust_N: np.ndarray, powered: np.ndarray) -> None:
         """Drain for dt_s seconds at the given total thrust (N) where powered (armed)."""
