@@ -303,8 +303,16 @@ class BatchRunner:
         ap = self.sim.autopilot
         armed = np.asarray(ap.armed, dtype=bool).tolist()
         mode = np.where(np.asarray(ap.mode) == int(FlightMode.OFFBOARD), "OFFBOARD", "OTHER").tolist()
-        live = [kind for kind in self._sensors if t - self._sensor_t[kind] <= SENSOR_MAX_AGE_S]
-        sensors = [self._sensors_for(i, t) for i in range(self.n)] if live else [{} for _ in range(self.n)]
+        live = [(kind, per) for kind, per in self._sensors.items() if t - self._sensor_t[kind] <= SENSOR_MAX_AGE_S]
+        if not live:
+            sensors: list[dict[str, np.ndarray]] = [{} for _ in range(self.n)]
+        elif type(self)._sensors_for is not BatchRunner._sensors_for:  # overridden: ask it per drone
+            sensors = [self._sensors_for(i, t) for i in range(self.n)]
+        elif len(live) == 1:  # `_sensors_for` for all drones at once (the same dicts)
+            kind, per = live[0]
+            sensors = [{kind: per[i]} if i in per else {} for i in range(self.n)]
+        else:
+            sensors = [{kind: per[i] for kind, per in live if i in per} for i in range(self.n)]
         return [Observation(t, i, p_i, v_i, q_i, w_i, a_i, m_i, s_i)
                 for i, (p_i, v_i, q_i, w_i, a_i, m_i, s_i) in enumerate(zip(pos, vel, q, w, armed, mode, sensors,
                                                                              strict=True))]

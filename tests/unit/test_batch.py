@@ -215,3 +215,22 @@ def test_shared_sensor_arrays_equal_fresh_copies(monkeypatch, name: str) -> None
     for k in a.ctrl_metrics:
         if "compute" not in k and "wall" not in k:  # timings
             assert a.ctrl_metrics[k].tobytes() == b.ctrl_metrics[k].tobytes(), k
+
+
+def test_observation_sensors_equal_sensors_for_per_drone() -> None:
+    """_observations builds every drone's sensor dict at once: the same dicts (keys, order, the very
+    arrays) as `_sensors_for(i, t)` per drone, with one kind, two kinds and a stale kind."""
+    from fleet.batch import RUNNER_DEFAULTS, BatchRunner
+    from fleet.scenario import load_scenario
+
+    sc = load_scenario(Path(__file__).resolve().parents[2] / "scenarios" / "flock8.toml")
+    br = BatchRunner(sc, 4, 1, dict(RUNNER_DEFAULTS), 10.0, 0.1)
+    a, b, c = (np.arange(9.0) + k for k in range(3))
+    for sensors, stamps in (({"leader": {0: a, 2: b}}, {"leader": 0.0}),
+                            ({"leader": {0: a, 2: b}, "obstacles": {1: c, 2: a}}, {"leader": 0.0, "obstacles": 0.05}),
+                            ({"leader": {0: a, 2: b}, "obstacles": {1: c}}, {"leader": -1.0, "obstacles": 0.0})):
+        br._sensors, br._sensor_t = sensors, stamps
+        got = [o.sensors for o in br._observations(0.1)]
+        want = [br._sensors_for(i, 0.1) for i in range(4)]
+        assert [list(g) for g in got] == [list(w) for w in want]
+        assert all(g[k] is w[k] for g, w in zip(got, want, strict=True) for k in w)
