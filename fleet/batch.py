@@ -306,7 +306,7 @@ class BatchRunner:
         live = [(kind, per) for kind, per in self._sensors.items() if t - self._sensor_t[kind] <= SENSOR_MAX_AGE_S]
         if not live:
             sensors: list[dict[str, np.ndarray]] = [{} for _ in range(self.n)]
-        elif type(self)._sensors_for is not BatchRunner._sensors_for:  # overridden: ask it per drone
+        elif type(self)._sensors_for is not _BASE_SENSORS_FOR:  # overridden or patched: ask it per drone
             sensors = [self._sensors_for(i, t) for i in range(self.n)]
         elif len(live) == 1:  # `_sensors_for` for all drones at once (the same dicts)
             kind, per = live[0]
@@ -569,6 +569,8 @@ class BatchRunner:
             extra={"sim_time_s": sim_time, "setpoints_sent": self.setpoints_sent}, scenario_flown=self.sc,
         )
 
+
+_BASE_SENSORS_FOR = BatchRunner._sensors_for  # _observations' one-pass sensor dicts stand for this one
 
 def bus_summary(counters: list[BusCounters], emulated: bool = True, n: int | None = None) -> dict[str, Any]:
     """Counters summed over receivers ("totals") plus the link matrices [receiver, sender].
