@@ -86,6 +86,7 @@ _SEV_CRITICAL = M.MAV_SEVERITY_CRITICAL
 _SEV_WARNING = M.MAV_SEVERITY_WARNING
 _SEV_INFO = M.MAV_SEVERITY_INFO
 MAX_DATAGRAMS_PER_POLL = 2000  # per socket per poll() call
+BATCH_SETPOINTS_FROM = 12  # fewer setpoints in a poll: one scalar call each (cheaper than numpy's fixed cost)
 KEEPALIVE_CHECK_S = 0.05  # wall: how often poll() looks for drones whose keep-alive heartbeat is due
 NO_ANSWER_MS = -1  # answer_ms(): no accepted SET_ATTITUDE_TARGET yet
 _SAT = M.MAVLink_set_attitude_target_message
@@ -464,7 +465,8 @@ class MavlinkEndpoints:
         """The SET_ATTITUDE_TARGETs the fast path took since the last call, in arrival order: one
         `Autopilot.set_attitude_targets` call per round of distinct drones (the same checks, state
         and counters as one `set_attitude_target` each; a drone's second setpoint goes in the next
-        round, so the last one wins as before)."""
+        round, so the last one wins as before); a round of fewer than BATCH_SETPOINTS_FROM goes
+        one `set_attitude_target` at a time."""
         pending = self._pending_sp
         if not pending:
             return
@@ -477,7 +479,7 @@ class MavlinkEndpoints:
                 (later if item[0].i in seen else now).append(item)
                 seen.add(item[0].i)
             pending = later
-            if many is None or len(now) == 1:
+            if many is None or len(now) < BATCH_SETPOINTS_FROM:
                 for d, v in now:
                     self._setpoint_fast(d, v)
                 continue

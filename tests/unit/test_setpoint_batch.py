@@ -50,9 +50,17 @@ def _frames() -> list[list[tuple[int, bytes]]]:
     ]
 
 
-def _fly(ports_at: int, scalar: bool) -> tuple[dict[str, np.ndarray], list[dict[str, int]], np.ndarray]:
+def _fly(ports_at: int, scalar: bool) -> tuple[dict[str, np.ndarray], list[dict[str, int]], np.ndarray, list[int]]:
     sim = Simulation(4, seed=1, extra_param_defs=PARAM_DEFS)
     ap = sim.autopilot
+    batch_sizes: list[int] = []
+    many = ap.set_attitude_targets
+
+    def counted(idx, *rest):
+        batch_sizes.append(len(idx))
+        return many(idx, *rest)
+
+    ap.set_attitude_targets = counted
     ep = MavlinkEndpoints(ScalarOnly(ap) if scalar else ap, base_port=ports_at, seed=1)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
@@ -69,13 +77,16 @@ def _fly(ports_at: int, scalar: bool) -> tuple[dict[str, np.ndarray], list[dict[
                 sim.step()
         state = {k: getattr(ap, k).copy() for k in ("sp_q", "sp_rates", "sp_thrust_01", "sp_mask", "sp_rx_t_s",
                                                     "sp_kind", "sp_stream_start_t_s", "rejected_setpoints")}
-        return state, [ep.counters(i) for i in range(4)], ep.answer_ms().copy()
+        return state, [ep.counters(i) for i in range(4)], ep.answer_ms().copy(), batch_sizes
     finally:
         sock.close()
         ep.close()
 
 
-def test_batched_receive_matches_one_at_a_time():
+def test_batched_receive_matches_one_at_a_time(monkeypatch):
+    import simulator.mavlink.endpoint as endpoint
+
+    monkeypatch.setattr(endpoint, "BATCH_SETPOINTS_FROM", 2)  # 4 drones: batched from two setpoints on
     batched = _fly(PORT_BASE, scalar=False)
     one_by_one = _fly(PORT_BASE + 4, scalar=True)
     for k, v in batched[0].items():
@@ -86,3 +97,4 @@ def test_batched_receive_matches_one_at_a_time():
     assert [c[i]["rejected_setpoints"] for i in range(4)] == [1, 1, 1, 0] and c[3]["wrong_target"] == 1
     assert batched[2].tolist() == [120, 100, 100, 160]  # drone 0's round-2 setpoint has a NaN roll rate
     assert batched[0]["sp_thrust_01"][0] == np.float32(0.7)  # drone 0's second setpoint of round 1 won
+    assert batched[3] and min(batched[3]) >= 2 and not one_by_one[3]  # the batched call did the work
