@@ -117,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         endpoints = MavlinkEndpoints(sim.autopilot, base_port=args.base_port, host=args.host, outputs=args.output,
                                      signing_key=key, tlog_dir=args.out, seed=args.seed)
-    except OSError as exc:
+    except (OSError, ValueError) as exc:
         return fail(str(exc))
     truth = None
     session = None

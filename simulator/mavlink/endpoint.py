@@ -86,6 +86,7 @@ _SEV_CRITICAL = M.MAV_SEVERITY_CRITICAL
 _SEV_WARNING = M.MAV_SEVERITY_WARNING
 _SEV_INFO = M.MAV_SEVERITY_INFO
 MAX_DATAGRAMS_PER_POLL = 2000  # per socket per poll() call
+MAX_DRONES = 255  # sysid i + 1 is one byte
 BATCH_SETPOINTS_FROM = 12  # fewer setpoints in a poll: one scalar call each (cheaper than numpy's fixed cost)
 KEEPALIVE_CHECK_S = 0.05  # wall: how often poll() looks for drones whose keep-alive heartbeat is due
 NO_ANSWER_MS = -1  # answer_ms(): no accepted SET_ATTITUDE_TARGET yet
@@ -98,7 +99,6 @@ _HOT_K = np.flatnonzero(_HOT_COLS)
 _PACKERS = {int(k): PayloadPacker(MSG_CLASS[STREAMS[k].msg_id]) for k in _HOT_K}
 _STREAM_MSG_ID = np.array([s.msg_id for s in STREAMS])
 _STREAM_CRC_EXTRA = np.array([MSG_CLASS[s.msg_id].crc_extra for s in STREAMS])
-_COMPIDS = np.full(256, M.MAV_COMP_ID_AUTOPILOT1)
 
 
 class _Drone:
@@ -162,6 +162,9 @@ class MavlinkEndpoints:
     ) -> None:
         self.autopilot = autopilot
         self.n = int(autopilot.n)
+        if self.n > MAX_DRONES:
+            raise ValueError(f"{self.n} drones: MAVLink system ids are 1-{MAX_DRONES}, so at most {MAX_DRONES} "
+                             "drones can have endpoints (the batch runner has no such limit)")
         self.base_port = int(base_port)
         self.host = host
         self.client_timeout_s = float(client_timeout_s)
@@ -861,7 +864,8 @@ class MavlinkEndpoints:
             stamps = None if all(tl is None for tl in tlogs) else np.frombuffer(
                 b"".join(tl.stamp(t_s) if tl is not None else bytes(8) for tl in tlogs), dtype=np.uint8)
             buf, off, logged = frame_many(payload, e_off, e_len, _STREAM_MSG_ID[e_k], _STREAM_CRC_EXTRA[e_k], link,
-                                          seq, [d.sysid for d in drones_sent], _COMPIDS[:len(drones_sent)], stamps)
+                                          seq, [d.sysid for d in drones_sent],
+                                          np.full(len(drones_sent), M.MAV_COMP_ID_AUTOPILOT1), stamps)
             raw = buf.tobytes()
             rec = logged.tobytes() if logged is not None else b""
             offs = off.tolist()

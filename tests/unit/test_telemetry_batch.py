@@ -3,6 +3,7 @@ bit-identical to packing and framing one message at a time (struct, Encoder)."""
 
 from __future__ import annotations
 
+import os
 import struct
 from pathlib import Path
 
@@ -27,6 +28,7 @@ from simulator.worlds.registry import load_world, make_world
 
 EDGE_FLOATS = [0.0, -0.0, 1.5, np.nan, np.inf, -np.inf, 3.4028234e38, 3.4028236e38, 1e39, -1e39, 1e-46, 7e9]
 ROOT = Path(__file__).resolve().parents[2]
+PORT_BASE = int(os.environ.get("SWARM_TEST_PORT_BASE", 12000 + (os.getpid() % 400) * 20)) + 14
 
 
 def _random_cols(codes: list[str], n: int, rng: np.random.Generator) -> list:
@@ -154,7 +156,7 @@ def test_send_streams_matches_one_message_at_a_time():
     n = 4
     given = load_world(str(ROOT / "scenarios" / "flock50.toml"))
     sim = Simulation(n, make_world(given.config, n, 2, given.source), seed=2, extra_param_defs=PARAM_DEFS)
-    ep = MavlinkEndpoints(sim.autopilot, base_port=0, seed=2)
+    ep = MavlinkEndpoints(sim.autopilot, base_port=PORT_BASE, seed=2)
     captured = []
     real_batch = ep._batch
 
@@ -221,3 +223,10 @@ def test_cross_matches_numpy():
     for scale in (1e-6, 1.0, 1e6):
         a, b = rng.normal(size=(50, 3)) * scale, rng.normal(size=(50, 3))
         assert np.array_equal(np.cross(a, b), _cross(a, b))
+
+
+def test_more_drones_than_system_ids_is_refused():
+    """sysid i + 1 is one byte: a 256th drone cannot have an endpoint (it used to fail every frame)."""
+    sim = Simulation(256, seed=0, extra_param_defs=PARAM_DEFS)
+    with pytest.raises(ValueError, match="at most 255"):
+        MavlinkEndpoints(sim.autopilot, base_port=PORT_BASE)
