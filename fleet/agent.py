@@ -12,15 +12,16 @@ decisions into MAVLink and Zenoh; the batch runner (fleet/batch.py) into autopil
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from itertools import repeat
 from operator import is_not
-from typing import ClassVar, Literal
+from typing import ClassVar, Literal, cast
 
 import numpy as np
 
 from fleet.bus.bus import RateLimiter
-from fleet.controllers.base import Controller, Observation, Setpoint, TrajectorySetpoint
+from fleet.controllers.base import Controller, Observation, Setpoint, SetpointBatch, TrajectorySetpoint
 
 MODE_RETRY_S = 0.5  # sim seconds between OFFBOARD requests while a mission waits for it
 OFFBOARD_STREAM_MIN_S = 0.3  # a companion streams setpoints this long before it asks for OFFBOARD
@@ -283,7 +284,7 @@ class CommandTable:
         self.rates_body_radps[r] = cmd.rates_body_radps
         self.thrust_01[r] = cmd.thrust_01
 
-    def accept(self, t_s: float, sps: list[Setpoint]) -> np.ndarray:
+    def accept(self, t_s: float, sps: Sequence[Setpoint | TrajectorySetpoint]) -> np.ndarray:
         """Validate every agent's setpoint (== Agent.accept each); returns the rows accepted."""
         n = len(self.agents)
         ok = self._wire(sps) if len(sps) == n else None
@@ -303,13 +304,19 @@ class CommandTable:
             self._all_started = bool(self._started.all())
         return idx
 
-    def _wire(self, sps: list[Setpoint]) -> np.ndarray | None:
+    def _wire(self, sps: Sequence[Setpoint | TrajectorySetpoint]) -> np.ndarray | None:
         """`wire_setpoint` for all rows at once, written into the table where valid; returns the valid
         mask, or None (nothing written) when the inputs are not all of the usual shapes."""
         n = len(sps)
+        arrays = type(sps) is SetpointBatch and sps.untouched  # no item made: the batch's arrays are its items
         try:
-            q = np.array([sp.quat_wxyz for sp in sps], dtype=float)
-            thr = np.array([sp.thrust_01 for sp in sps], dtype=float)
+            if arrays:  # the same floats as the rows' quat_wxyz and float(thrust[b])
+                batch = cast(SetpointBatch, sps)
+                q = np.array(batch.quat, dtype=float)
+                thr = np.array(batch.thrust, dtype=float)
+            else:
+                q = np.array([sp.quat_wxyz for sp in sps], dtype=float)
+                thr = np.array([sp.thrust_01 for sp in sps], dtype=float)
         except (TypeError, ValueError, AttributeError):
             return None
         if q.shape != (n, 4) or thr.shape != (n,):
@@ -317,7 +324,7 @@ class CommandTable:
         ok = np.isfinite(q).all(axis=1) & np.isfinite(thr)
         mask = np.full(n, TYPE_MASK_IGNORE_RATES, dtype=np.int64)
         rates = np.zeros((n, 3))
-        body = [sp.body_rates_radps for sp in sps]
+        body = [] if arrays else [sp.body_rates_radps for sp in sps]  # a SetpointBatch has no body rates
         if any(map(is_not, body, repeat(None))):
             for r, br in enumerate(body):
                 if br is not None:

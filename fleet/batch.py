@@ -38,7 +38,7 @@ import json
 import math
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -50,7 +50,7 @@ from fleet.bus.host_receiver import HostReceiver
 from fleet.bus.link_emulation import LinkParams
 from fleet.bus.receiver import BusCounters
 from fleet.controllers import make_controller
-from fleet.controllers.base import Controller, Observation, VehicleInfo, step_group
+from fleet.controllers.base import Controller, Observation, ObservationBatch, VehicleInfo, step_group
 from fleet.gc_quiet import quiet_gc
 from fleet.scenario import (
     OVERRIDE_SECTIONS,
@@ -298,26 +298,30 @@ class BatchRunner:
                 out[kind] = per[i]
         return out
 
-    def _observations(self, t: float) -> list[Observation]:
+    def _observations(self, t: float) -> ObservationBatch:
+        """Every drone's observation of tick t (an `ObservationBatch`: the arrays, each drone's
+        `Observation` made when read; the flags and sensor offers are fixed now)."""
         pos, vel, q, w = self._telemetry()
         ap = self.sim.autopilot
-        armed = np.asarray(ap.armed, dtype=bool).tolist()
-        mode = np.where(np.asarray(ap.mode) == int(FlightMode.OFFBOARD), "OFFBOARD", "OTHER").tolist()
+        armed = np.array(ap.armed, dtype=bool)
+        offboard = np.asarray(ap.mode) == int(FlightMode.OFFBOARD)
         live = [(kind, per) for kind, per in self._sensors.items() if t - self._sensor_t[kind] <= SENSOR_MAX_AGE_S]
+        sensors: Any
         if not live:
-            sensors: list[dict[str, np.ndarray]] = [{} for _ in range(self.n)]
-        elif type(self)._sensors_for is not _BASE_SENSORS_FOR:  # overridden or patched: ask it per drone
+            sensors = _no_sensors
+        elif type(self)._sensors_for is not _BASE_SENSORS_FOR:  # overridden or patched: ask it per drone, now
             sensors = [self._sensors_for(i, t) for i in range(self.n)]
-        elif len(live) == 1:  # `_sensors_for` for all drones at once (the same dicts)
+        elif len(live) == 1:  # `_sensors_for` (the same dicts), made with the drone's observation
             kind, per = live[0]
-            sensors = [{kind: per[i]} if i in per else {} for i in range(self.n)]
-        else:
-            sensors = [{kind: per[i] for kind, per in live if i in per} for i in range(self.n)]
-        return [Observation(t, i, p_i, v_i, q_i, w_i, a_i, m_i, s_i)
-                for i, (p_i, v_i, q_i, w_i, a_i, m_i, s_i) in enumerate(zip(pos, vel, q, w, armed, mode, sensors,
-                                                                             strict=True))]
 
-    def _control_tick(self, t: float) -> list[Observation]:
+            def sensors(i: int) -> dict[str, np.ndarray]:
+                return {kind: per[i]} if i in per else {}
+        else:
+            def sensors(i: int) -> dict[str, np.ndarray]:
+                return {kind: per[i] for kind, per in live if i in per}
+        return ObservationBatch(t, pos, vel, q, w, armed, offboard, sensors)
+
+    def _control_tick(self, t: float) -> ObservationBatch:
         """One control tick of every drone, as the companion host runs it (fleet/host.py `_tick`,
         `_answer`): deliver, observe, mission start, controllers, accept, OFFBOARD rule, stream the
         latest valid commands, publish."""
@@ -331,7 +335,7 @@ class BatchRunner:
                     a.start_mission(o)
             self._mission_pending = any(a.mission_pending for a in self.agents)
             self._mission_active = any(a.mission_active for a in self.agents)
-        sps: list[Any] = [None] * self.n
+        sps: Any = [None] * self.n
         for cls, idx, ctrls in self.groups:
             # the group's neighbour lists (lazy: KCF reads them as arrays, HostReceiver.neighbour_lists)
             if rx is None:
@@ -340,7 +344,11 @@ class BatchRunner:
                 nbs = rx.neighbour_lists(idx, t)
             else:  # a receiver with the per-drone API only (tests plug in one BusReceiver per drone)
                 nbs = [rx.neighbours(i, t) for i in idx]
-            out = step_group(cls, ctrls, [obs[i] for i in idx], nbs)
+            whole = len(idx) == self.n  # one group of every drone, in drone order: the batch itself
+            out = step_group(cls, ctrls, obs if whole else [obs[i] for i in idx], nbs)
+            if whole:
+                sps = out  # e.g. a SetpointBatch, which CommandTable.accept reads as arrays
+                continue
             for i, sp in zip(idx, out, strict=True):
                 sps[i] = sp
         self.commands.accept(t, sps)
@@ -394,7 +402,7 @@ class BatchRunner:
                                     cmd.thrust_01[att])
         self.setpoints_sent += int(rows.size + att.size)
 
-    def _publish(self, t: float, obs: list[Observation]) -> None:
+    def _publish(self, t: float, obs: Sequence[Observation]) -> None:
         """Bus publish on each Agent's schedule; each payload is ingested once for all receivers.
 
         The due drones' payloads are packed at once (`encode_states`, the same bytes as one
@@ -571,6 +579,11 @@ class BatchRunner:
 
 
 _BASE_SENSORS_FOR = BatchRunner._sensors_for  # _observations' one-pass sensor dicts stand for this one
+
+
+def _no_sensors(i: int) -> dict[str, np.ndarray]:
+    """No live world sensor reading: an empty dict per drone."""
+    return {}
 
 def bus_summary(counters: list[BusCounters], emulated: bool = True, n: int | None = None) -> dict[str, Any]:
     """Counters summed over receivers ("totals") plus the link matrices [receiver, sender].

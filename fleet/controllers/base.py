@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, final
 
@@ -93,6 +93,98 @@ class Setpoint:
     accel_cmd_ned_mps2: np.ndarray | None = None  # the virtual acceleration u_i, if the law has one
 
 
+class ObservationBatch(Sequence[Observation]):
+    """Every drone's `Observation` of one tick, kept as arrays and built one by one when read.
+
+    Item i is ``Observation(t_s, i, pos[i], vel[i], quat[i], omega[i], armed[i], mode[i],
+    sensors(i))`` (row views of the arrays, as a list built from them would hold), made on first
+    access and then the same object every time. A batch law may instead read the arrays directly
+    (`pos`, `vel`, ...) while `untouched` (no item handed out yet, so nothing can have rebound an
+    item's fields); it then computes from the very floats the items would hold.
+    `armed` is a bool array, `offboard` a bool array (mode "OFFBOARD", else "OTHER"), `sensors` a
+    per-drone list of dicts or a callable i -> dict (called once per item, when it is made).
+    """
+
+    __slots__ = ("t_s", "pos", "vel", "quat", "omega", "armed", "offboard", "_sensors", "_items", "_flags",
+                 "untouched")
+
+    def __init__(self, t_s: float, pos: np.ndarray, vel: np.ndarray, quat: np.ndarray, omega: np.ndarray,
+                 armed: np.ndarray, offboard: np.ndarray, sensors: Any) -> None:
+        self.t_s = t_s
+        self.pos, self.vel, self.quat, self.omega = pos, vel, quat, omega
+        self.armed, self.offboard = armed, offboard
+        self._sensors = sensors
+        self._items: list[Observation | None] = [None] * len(pos)
+        self._flags: tuple[list[bool], list[str]] | None = None
+        self.untouched = True
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def _make(self, i: int) -> Observation:
+        if self._flags is None:
+            self._flags = (self.armed.tolist(), np.where(self.offboard, "OFFBOARD", "OTHER").tolist())
+        s = self._sensors
+        o = Observation(self.t_s, i, self.pos[i], self.vel[i], self.quat[i], self.omega[i], self._flags[0][i],
+                        self._flags[1][i], s(i) if callable(s) else s[i])
+        self._items[i] = o
+        return o
+
+    def __getitem__(self, i: Any) -> Any:
+        self.untouched = False
+        if isinstance(i, slice):
+            return [self[k] for k in range(*i.indices(len(self._items)))]
+        o = self._items[i]
+        if o is None:
+            o = self._make(range(len(self._items))[i])
+        return o
+
+    def __iter__(self) -> Iterator[Observation]:
+        self.untouched = False
+        items = self._items
+        for i in range(len(items)):
+            o = items[i]
+            yield self._make(i) if o is None else o
+
+
+class SetpointBatch(Sequence[Setpoint]):
+    """A group's attitude setpoints as arrays; item b is ``Setpoint(quat[b], float(thrust[b]), None,
+    accel[b])`` (row views), made on first access and then the same object every time. A consumer
+    may read the arrays instead while `untouched` (no item handed out, so none can have been changed):
+    `CommandTable.accept` does."""
+
+    __slots__ = ("quat", "thrust", "accel", "_items", "untouched")
+
+    def __init__(self, quat: np.ndarray, thrust: np.ndarray, accel: np.ndarray | None) -> None:
+        self.quat, self.thrust, self.accel = quat, thrust, accel
+        self._items: list[Setpoint | None] = [None] * len(thrust)
+        self.untouched = True
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def _make(self, b: int) -> Setpoint:
+        sp = Setpoint(self.quat[b], float(self.thrust[b]), None, None if self.accel is None else self.accel[b])
+        self._items[b] = sp
+        return sp
+
+    def __getitem__(self, b: Any) -> Any:
+        self.untouched = False
+        if isinstance(b, slice):
+            return [self[k] for k in range(*b.indices(len(self._items)))]
+        sp = self._items[b]
+        if sp is None:
+            sp = self._make(range(len(self._items))[b])
+        return sp
+
+    def __iter__(self) -> Iterator[Setpoint]:
+        self.untouched = False
+        items = self._items
+        for b in range(len(items)):
+            sp = items[b]
+            yield self._make(b) if sp is None else sp
+
+
 @final  # wire_setpoint dispatches on type(sp) is TrajectorySetpoint
 @dataclass
 class TrajectorySetpoint:
@@ -155,7 +247,7 @@ class Controller:
 
     @classmethod
     def update_batch(cls, ctrls: Sequence[Controller], obs: Sequence[Observation],
-                     neighbours: Sequence[list[Neighbour]]) -> list[Setpoint | TrajectorySetpoint]:
+                     neighbours: Sequence[list[Neighbour]]) -> Sequence[Setpoint | TrajectorySetpoint]:
         """One tick of many instances of this class at once: ``[c.update(o, nb) ...]`` in order.
 
         Call it as ``type(c).update_batch(group, ...)`` on a group of controllers of one class
@@ -185,7 +277,7 @@ class Controller:
 
 
 def step_group(cls: type[Controller], ctrls: Sequence[Controller], obs: Sequence[Observation],
-               neighbours: Sequence[list[Neighbour]]) -> list[Setpoint | TrajectorySetpoint]:
+               neighbours: Sequence[list[Neighbour]]) -> Sequence[Setpoint | TrajectorySetpoint]:
     """One control tick of a group of controllers of one class (the companion host's, the batch
     runner's and the point-mass loop's call): `cls.update_batch`, or for a class that
     `records_compute_time`, each scalar update() timed (wall and thread CPU) into its `compute`;
