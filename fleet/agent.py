@@ -308,6 +308,7 @@ class CommandTable:
         """`wire_setpoint` for all rows at once, written into the table where valid; returns the valid
         mask, or None (nothing written) when the inputs are not all of the usual shapes."""
         n = len(sps)
+        att = cast("Sequence[Setpoint]", sps)  # a TrajectorySetpoint has no quaternion: AttributeError, None
         arrays = type(sps) is SetpointBatch and sps.untouched  # no item made: the batch's arrays are its items
         try:
             if arrays:  # the same floats as the rows' quat_wxyz and float(thrust[b])
@@ -315,8 +316,8 @@ class CommandTable:
                 q = np.array(batch.quat, dtype=float)
                 thr = np.array(batch.thrust, dtype=float)
             else:
-                q = np.array([sp.quat_wxyz for sp in sps], dtype=float)
-                thr = np.array([sp.thrust_01 for sp in sps], dtype=float)
+                q = np.array([sp.quat_wxyz for sp in att], dtype=float)
+                thr = np.array([sp.thrust_01 for sp in att], dtype=float)
         except (TypeError, ValueError, AttributeError):
             return None
         if q.shape != (n, 4) or thr.shape != (n,):
@@ -324,7 +325,7 @@ class CommandTable:
         ok = np.isfinite(q).all(axis=1) & np.isfinite(thr)
         mask = np.full(n, TYPE_MASK_IGNORE_RATES, dtype=np.int64)
         rates = np.zeros((n, 3))
-        body = [] if arrays else [sp.body_rates_radps for sp in sps]  # a SetpointBatch has no body rates
+        body = [] if arrays else [sp.body_rates_radps for sp in att]  # a SetpointBatch has no body rates
         if any(map(is_not, body, repeat(None))):
             for r, br in enumerate(body):
                 if br is not None:

@@ -349,7 +349,7 @@ class KcfFlockingController(Controller):
 
     @classmethod
     def update_batch(cls, ctrls: Sequence[Controller], obs: Sequence[Observation],
-                     neighbours: Sequence[list[Neighbour]]) -> list[Setpoint | TrajectorySetpoint]:
+                     neighbours: Sequence[list[Neighbour]]) -> Sequence[Setpoint | TrajectorySetpoint]:
         """``[c.update(o, nb) ...]`` computed for the whole group at once, bit-identical to that loop.
 
         The neighbour lists are read into flat arrays once (each distinct payload array converted
@@ -542,7 +542,7 @@ class KcfFlockingController(Controller):
         e_pos: dict[int, float] = {}
         e_vel: dict[int, float] = {}
         if err:
-            Z = np.array([ctrls[b].last_z[:6] for b in err], dtype=float)
+            Z = np.array([cast(np.ndarray, ctrls[b].last_z)[:6] for b in err], dtype=float)
             D = x[err, :6] - Z
             dp, dv = np.ascontiguousarray(D[:, :3]), np.ascontiguousarray(D[:, 3:])
             e_pos = dict(zip(err, sq(np.matmul(dp[:, None, :], dp[:, :, None])[:, 0, 0]).tolist(), strict=True))

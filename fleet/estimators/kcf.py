@@ -55,6 +55,7 @@ class KalmanConsensusFilter:
     """Per-drone KCF over the 9-state leader model; call :meth:`step` once per control tick."""
 
     _batch_key: tuple  # set on first use by _config_key
+    _state_bank: _StateBank  # set on a group's first filter by _bank
 
     def __init__(
         self,

@@ -591,6 +591,7 @@ class Autopilot:
         off = (mode == _MODE_OFFBOARD) & self.armed
         traj = off & (self.sp_kind == SP_KIND_TRAJECTORY)
         q_sp: np.ndarray | None
+        thrust: np.ndarray | None
         if traj.any() or self.traj_active.any():
             q_sp, thrust = self._trajectory_cascade(dt_s, traj, vz_override, climb_limit)
         elif self.skip_idle_cascade and off.all():
@@ -606,6 +607,7 @@ class Autopilot:
             self.q_sp = self._offboard_q()
             self.thrust_sp_N = self.sp_thrust_01 * self.airframe.max_thrust_N
         else:
+            assert thrust is not None  # the cascades return both or neither
             self.q_sp = np.where(off_att[:, None], self._offboard_q(), q_sp)
             self.thrust_sp_N = np.where(off_att, self.sp_thrust_01 * self.airframe.max_thrust_N, thrust)
         rates_used = (self.sp_mask[:, None] & _RATE_BITS) == 0  # (n, 3): roll, pitch, yaw rate used

@@ -477,7 +477,8 @@ class MavlinkEndpoints:
         many = getattr(self.autopilot, "set_attitude_targets", None)
         while pending:
             seen: set[int] = set()
-            now, later = [], []
+            now: list[tuple[_Drone, tuple]] = []
+            later: list[tuple[_Drone, tuple]] = []
             for item in pending:
                 (later if item[0].i in seen else now).append(item)
                 seen.add(item[0].i)
@@ -488,7 +489,7 @@ class MavlinkEndpoints:
                 continue
             # v: SET_ATTITUDE_TARGET in wire order (time_boot_ms, q[4], rates[3], thrust, sys, comp, mask)
             idx = np.array([d.i for d, _v in now])
-            vals = np.array([v[:9] for _d, v in now], dtype=float)
+            vals = np.array([v[:9] for _d, v in now], dtype=np.float64)
             try:
                 res = many(idx, self.autopilot.t_s, np.array([v[11] for _d, v in now], dtype=np.int64),
                            vals[:, 1:5], vals[:, 5:8], vals[:, 8])
@@ -786,16 +787,16 @@ class MavlinkEndpoints:
             ent_len.append(np.full(drones.size, packer.size))
             cold[:, k] = False
 
-        for k in np.flatnonzero(due[:, _HOT_COLS].any(axis=0)).tolist():
-            k = int(_HOT_K[k])
+        for hot in np.flatnonzero(due[:, _HOT_COLS].any(axis=0)).tolist():
+            k = int(_HOT_K[hot])
             drones = np.flatnonzero(due[:, k])
             s = STREAMS[k]
             if not s.sensor:
                 assert batch is not None
                 cols = batch.columns(s.msg_id, ARRAY_BUILDERS[s.msg_id])
                 if drones.size != rows.size:  # (else every batch row, in order)
-                    r = row_of[drones]
-                    cols = tuple(c[r] if isinstance(c, np.ndarray) else c for c in cols)
+                    sel = row_of[drones]
+                    cols = tuple(c[sel] if isinstance(c, np.ndarray) else c for c in cols)
                 add_columns(k, drones, cols)
                 continue
             build, widths = SENSOR_ARRAY_BUILDERS[s.sensor]
@@ -826,6 +827,7 @@ class MavlinkEndpoints:
                 assert batch is not None
                 vals = STATE_BUILDERS[s.msg_id](batch, int(row_of[i]))
                 items = [] if vals is None else [(MSG_CLASS[s.msg_id], vals)]
+            cls: Any
             for j, (cls, vals) in enumerate(items):
                 try:
                     cold_pay.append(cls.unpacker.pack(*vals))

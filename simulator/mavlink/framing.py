@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from simulator.physics._numba import jit
@@ -161,6 +162,7 @@ class PayloadPacker:
             else:
                 self._runs.append((code, j, 1))
         self.dtype = np.dtype([(f"r{j}", "<" + _NP_CODE[c], (m,)) for j, (c, _a, m) in enumerate(self._runs)])
+        self._names = [f"r{j}" for j in range(len(self._runs))]
         self._int_info = {c: np.iinfo(np.dtype(_NP_CODE[c])) for c, _a, _m in self._runs if c not in "fd"}
         if self.dtype.itemsize != cls.unpacker.size:
             raise ValueError(f"{cls.__name__}: {self.dtype.itemsize} bytes, struct says {cls.unpacker.size}")
@@ -171,7 +173,7 @@ class PayloadPacker:
             raise ValueError(f"{len(cols)} columns for {len(self.codes)} fields")
         out = np.zeros(n, dtype=self.dtype)
         ok = np.ones(n, dtype=bool)
-        for name, (code, a0, m) in zip(self.dtype.names, self._runs, strict=True):
+        for name, (code, a0, m) in zip(self._names, self._runs, strict=True):
             if code in "fd":
                 block = np.empty((n, m))
                 for c in range(m):
@@ -243,8 +245,8 @@ def _frame_kernel(payload, pay_off, pay_len, msg_id, crc_extra, link, seq, sysid
     frame_off[pay_len.size] = pos
 
 
-def frame_many(payload: np.ndarray, pay_off: np.ndarray, pay_len: np.ndarray, msg_id: np.ndarray,
-               crc_extra: np.ndarray, link: np.ndarray, seq: np.ndarray, sysid: np.ndarray, compid: np.ndarray,
+def frame_many(payload: np.ndarray, pay_off: ArrayLike, pay_len: ArrayLike, msg_id: ArrayLike,
+               crc_extra: ArrayLike, link: ArrayLike, seq: np.ndarray, sysid: ArrayLike, compid: ArrayLike,
                stamps: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Unsigned MAVLink 2 frames of many payloads in one pass: what `Encoder.pack_raw` gives, in order.
 
