@@ -119,7 +119,7 @@ class Simulation:
                 self._crash(int(i), "world", hits.reasons.get(int(i), "hit world geometry"))
         if self.steps % COLLISION_CHECK_DIV == 0:
             self._check_drone_collisions()
-        if not np.array_equal(ph.crashed, self._crashed_before):  # usually nothing new: skip the scan
+        if ph.crashed.tobytes() != self._crashed_before.tobytes():  # usually nothing new: skip the scan (1 us)
             new_crash = ph.crashed & ~self._crashed_before
             for i in np.flatnonzero(new_crash):
                 i = int(i)

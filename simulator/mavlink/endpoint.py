@@ -32,7 +32,7 @@ from simulator.mavlink.framing import Encoder, FrameFilter, Parser, PayloadPacke
 from simulator.mavlink.mission_protocol import HANDLED as MISSION_MSGS
 from simulator.mavlink.mission_protocol import MissionService
 from simulator.mavlink.params_protocol import ParamService, ParamTable
-from simulator.mavlink.stream_schedule import StreamSchedule
+from simulator.mavlink.stream_schedule import DUE_EPS_S, StreamSchedule
 from simulator.mavlink.telemetry import (
     ARRAY_BUILDERS,
     MSG_CLASS,
@@ -349,6 +349,10 @@ class MavlinkEndpoints:
             self._refresh_params(t_s)
         n_frames = self._pop_events(t_s)
         self.missions.send_due(t_s)  # MISSION_CURRENT, MISSION_ITEM_REACHED
+        if self._schedule.next_due.min() > t_s + DUE_EPS_S:  # no stream due (4 of 5 calls at 250 Hz)
+            self._flush_all()
+            self._maintain(time.monotonic())
+            return n_frames
         due = self._schedule.due(t_s)
         if sensors:
             present = np.zeros((self.n, len(STREAMS)), dtype=bool)
