@@ -36,6 +36,7 @@ if TYPE_CHECKING:  # (imported where a publisher is made: simulator/cli.py)
 LOCKSTEP_TICK_S = 0.02
 LOCKSTEP_TIMEOUT_S = 1.0
 TELEMETRY_PERIOD_S = 0.004  # how often the runner offers the endpoints a chance to send (sim s)
+REALTIME_PASS_STEPS = 2  # real time: physics steps per loop pass (4 ms at 500 Hz; a setpoint waits <= 2 ms more)
 CLOCK_IO_PERIOD_S = 0.005  # while the clock runs: how often (wall) clock commands and status queries are served
 RTF_WINDOW_S = 1.0
 STEADY_AFTER_S = 2.0  # sim s after the mission clock starts from which setpoint ages count as steady state
@@ -397,7 +398,8 @@ class SitlRunner:
             else:
                 target = sim0 + (now - wall0) * self.speed
                 behind = target - self.sim.t_s
-                if behind >= self.sim.dt_s:
+                pass_s = REALTIME_PASS_STEPS * self.sim.dt_s
+                if behind >= pass_s:
                     chunk = min(behind, 0.05)  # never more than 50 ms of sim per pass: keeps I/O responsive
                     if self.hold_at_t_s is not None:  # stop exactly at a scheduled hold
                         chunk = min(chunk, self.hold_at_t_s - self.sim.t_s)
@@ -405,10 +407,10 @@ class SitlRunner:
                         self._advance(chunk)
                     if behind > 0.25:  # overloaded: slow down instead of skipping ticks
                         wall0, sim0 = time.monotonic(), self.sim.t_s
-                    if behind >= 2.0 * self.sim.dt_s:  # catching up; on time, the wait below polls next
+                    if behind >= 2.0 * pass_s:  # catching up; on time, the wait below polls next
                         self._io(0.0)
                 else:
-                    self._io(max(0.0, (self.sim.dt_s - behind) / self.speed), wake_on_datagram=False)
+                    self._io(max(0.0, (pass_s - behind) / self.speed), wake_on_datagram=False)
             self._check_hold_at()
             if self.on_tick is not None:
                 self.on_tick(self)
