@@ -15,7 +15,7 @@ import math
 import time
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, final
+from typing import Any, ClassVar, TypeVar, final
 
 import numpy as np
 
@@ -93,7 +93,44 @@ class Setpoint:
     accel_cmd_ned_mps2: np.ndarray | None = None  # the virtual acceleration u_i, if the law has one
 
 
-class ObservationBatch(Sequence[Observation]):
+_T = TypeVar("_T")
+
+
+class _LazyItems(Sequence[_T]):
+    """A sequence whose item i is made by `_make(i)` on first access, then the same object every
+    time; `untouched` stays True until an item is handed out (so a consumer may read the arrays the
+    items would be made from instead)."""
+
+    __slots__ = ("_items", "untouched")
+
+    def __init__(self, n: int) -> None:
+        self._items: list[_T | None] = [None] * n
+        self.untouched = True
+
+    def _make(self, i: int) -> _T:
+        raise NotImplementedError
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def __getitem__(self, i: Any) -> Any:
+        self.untouched = False
+        if isinstance(i, slice):
+            return [self[k] for k in range(*i.indices(len(self._items)))]
+        item = self._items[i]
+        if item is None:
+            item = self._make(range(len(self._items))[i])
+        return item
+
+    def __iter__(self) -> Iterator[_T]:
+        self.untouched = False
+        items = self._items
+        for i in range(len(items)):
+            item = items[i]
+            yield self._make(i) if item is None else item
+
+
+class ObservationBatch(_LazyItems[Observation]):
     """Every drone's `Observation` of one tick, kept as arrays and built one by one when read.
 
     Item i is ``Observation(t_s, i, pos[i], vel[i], quat[i], omega[i], armed[i], mode[i],
@@ -105,8 +142,7 @@ class ObservationBatch(Sequence[Observation]):
     per-drone list of dicts or a callable i -> dict (called once per item, when it is made).
     """
 
-    __slots__ = ("t_s", "pos", "vel", "quat", "omega", "armed", "offboard", "_sensors", "_items", "_flags",
-                 "untouched")
+    __slots__ = ("t_s", "pos", "vel", "quat", "omega", "armed", "offboard", "_sensors", "_flags")
 
     def __init__(self, t_s: float, pos: np.ndarray, vel: np.ndarray, quat: np.ndarray, omega: np.ndarray,
                  armed: np.ndarray, offboard: np.ndarray, sensors: Any) -> None:
@@ -114,12 +150,8 @@ class ObservationBatch(Sequence[Observation]):
         self.pos, self.vel, self.quat, self.omega = pos, vel, quat, omega
         self.armed, self.offboard = armed, offboard
         self._sensors = sensors
-        self._items: list[Observation | None] = [None] * len(pos)
         self._flags: tuple[list[bool], list[str]] | None = None
-        self.untouched = True
-
-    def __len__(self) -> int:
-        return len(self._items)
+        super().__init__(len(pos))
 
     def _make(self, i: int) -> Observation:
         if self._flags is None:
@@ -130,60 +162,22 @@ class ObservationBatch(Sequence[Observation]):
         self._items[i] = o
         return o
 
-    def __getitem__(self, i: Any) -> Any:
-        self.untouched = False
-        if isinstance(i, slice):
-            return [self[k] for k in range(*i.indices(len(self._items)))]
-        o = self._items[i]
-        if o is None:
-            o = self._make(range(len(self._items))[i])
-        return o
-
-    def __iter__(self) -> Iterator[Observation]:
-        self.untouched = False
-        items = self._items
-        for i in range(len(items)):
-            o = items[i]
-            yield self._make(i) if o is None else o
-
-
-class SetpointBatch(Sequence[Setpoint]):
+class SetpointBatch(_LazyItems[Setpoint]):
     """A group's attitude setpoints as arrays; item b is ``Setpoint(quat[b], float(thrust[b]), None,
     accel[b])`` (row views), made on first access and then the same object every time. A consumer
     may read the arrays instead while `untouched` (no item handed out, so none can have been changed):
     `CommandTable.accept` does."""
 
-    __slots__ = ("quat", "thrust", "accel", "_items", "untouched")
+    __slots__ = ("quat", "thrust", "accel")
 
     def __init__(self, quat: np.ndarray, thrust: np.ndarray, accel: np.ndarray | None) -> None:
         self.quat, self.thrust, self.accel = quat, thrust, accel
-        self._items: list[Setpoint | None] = [None] * len(thrust)
-        self.untouched = True
-
-    def __len__(self) -> int:
-        return len(self._items)
+        super().__init__(len(thrust))
 
     def _make(self, b: int) -> Setpoint:
         sp = Setpoint(self.quat[b], float(self.thrust[b]), None, None if self.accel is None else self.accel[b])
         self._items[b] = sp
         return sp
-
-    def __getitem__(self, b: Any) -> Any:
-        self.untouched = False
-        if isinstance(b, slice):
-            return [self[k] for k in range(*b.indices(len(self._items)))]
-        sp = self._items[b]
-        if sp is None:
-            sp = self._make(range(len(self._items))[b])
-        return sp
-
-    def __iter__(self) -> Iterator[Setpoint]:
-        self.untouched = False
-        items = self._items
-        for b in range(len(items)):
-            sp = items[b]
-            yield self._make(b) if sp is None else sp
-
 
 @final  # wire_setpoint dispatches on type(sp) is TrajectorySetpoint
 @dataclass
