@@ -282,19 +282,23 @@ class KcfFlockingController(Controller):
         t = float(obs.t_s)
         dt = self.p["dt_s"] if self._t_last is None else max(0.0, t - self._t_last)
         self._t_last = t
-        z = obs.sensors.get("leader")
-        if z is not None:
-            z = np.asarray(z, dtype=float)
-            if z is self.last_z or (z.shape == (9,) and self.last_z is not None and z.tolist() == self.last_z.tolist()):
-                # == np.array_equal here; checked first: the same sample is offered again on most
-                # ticks (sensors are held ~0.25 s) and last_z is finite, so z is too: fuse it once only
-                z = None
-            elif z.shape != (9,) or not np.isfinite(z).all():
-                z = None
-            else:
-                self._t_sensed = t
-                self.last_z = z
-        return t, dt, z
+        return t, dt, self._new_sample(obs.sensors.get("leader"), t)
+
+    def _new_sample(self, z: Any, t: float) -> np.ndarray | None:
+        """The leader sample z to fuse at t (then kept as last_z), or None: absent, malformed, or the
+        sample fused last (the same sample is offered again on most ticks, sensors are held ~0.25 s)."""
+        if z is None:
+            return None
+        z = np.asarray(z, dtype=float)
+        lz = self.last_z
+        if z is lz or (z.shape == (9,) and lz is not None and z.tolist() == lz.tolist()):
+            # == np.array_equal here, checked first: last_z is finite, so z is too
+            return None
+        if z.shape != (9,) or not np.isfinite(z).all():
+            return None
+        self._t_sensed = t
+        self.last_z = z
+        return z
 
     def _attitude(self, u: np.ndarray) -> Setpoint:
         v = self.vehicle
@@ -383,18 +387,7 @@ class KcfFlockingController(Controller):
                 dtl.append(dt0 if last is None else max(0.0, tb - last))
                 c._t_last = tb
                 tl.append(tb)
-                z = o.sensors.get("leader")
-                if z is not None:
-                    z = np.asarray(z, dtype=float)
-                    lz = c.last_z
-                    if z is lz or (z.shape == (9,) and lz is not None and z.tolist() == lz.tolist()):
-                        z = None
-                    elif z.shape != (9,) or not np.isfinite(z).all():
-                        z = None
-                    else:
-                        c._t_sensed = tb
-                        c.last_z = z
-                zs.append(z)
+                zs.append(c._new_sample(o.sensors.get("leader"), tb))
             t, dt = np.array(tl), np.array(dtl)
         else:
             t = np.empty(nb)
