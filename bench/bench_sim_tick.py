@@ -9,6 +9,10 @@
       answers every LOCAL_POSITION_NED at once with a SET_ATTITUDE_TARGET stamped with its time, so
       only the simulator's cost is measured. Reports wall ms per 20 ms tick and simulator CPU ms per
       tick (from /proc).
+  python bench/bench_sim_tick.py realtime --drones 50 [--world scenarios/flock50.toml] [--seconds 20]
+      `sitl run` in real time (its world, tlogs in --out, truth on Zenoh) with the same instant
+      fleet: the simulator's CPU in % of one core, without the companion hosts competing for the
+      cores (goal 6 of issue 11 measures it inside the full fleet: bench_fleet.py run).
   --profile (step): cProfile of one run, top 25 by tottime.
 
 Prints one JSON line per run. Ports: --base-port (default 39300).
@@ -121,7 +125,7 @@ def _lpn_times(data: bytes) -> list[int]:
     return out
 
 
-def bench_lockstep(a: argparse.Namespace, n: int) -> dict:
+def bench_lockstep(a: argparse.Namespace, n: int, realtime: bool = False) -> dict:
     os.environ.setdefault("MAVLINK20", "1")
     from pymavlink.dialects.v20 import ardupilotmega as M
 
@@ -131,8 +135,9 @@ def bench_lockstep(a: argparse.Namespace, n: int) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         log = Path(tmp) / "sitl.log"
         fh = log.open("w")
-        sim = subprocess.Popen([sys.executable, "-m", "simulator.cli", "run", "--drones", str(n), "--lockstep",
-                                "--no-truth", "--base-port", str(a.base_port)], stdout=fh, stderr=subprocess.STDOUT,
+        mode = ["--world", a.world, "--out", str(Path(tmp) / "run")] if realtime else ["--lockstep", "--no-truth"]
+        sim = subprocess.Popen([sys.executable, "-m", "simulator.cli", "run", "--drones", str(n), *mode,
+                                "--base-port", str(a.base_port)], stdout=fh, stderr=subprocess.STDOUT,
                                env=env, start_new_session=True)
         fh.close()
         socks = []
@@ -194,6 +199,11 @@ def bench_lockstep(a: argparse.Namespace, n: int) -> dict:
             ticks = (t1 - t0) / 20.0
             if ticks <= 0:
                 raise RuntimeError("no ticks advanced: " + log.read_text()[-2000:])
+            if realtime:
+                return {"bench": "sim_realtime", "drones": n, "world": a.world, "seconds": a.seconds,
+                        "sim_cpu_pct_of_core": round(100 * (c1 - c0) / (w1 - w0), 1),
+                        "fake_fleet_cpu_pct_of_core": round(100 * (f1 - f0) / (w1 - w0), 1),
+                        "rtf": round((t1 - t0) / 1e3 / (w1 - w0), 3)}
             return {"bench": "sim_lockstep", "drones": n, "ticks": int(ticks),
                     "wall_ms_per_tick": round((w1 - w0) / ticks * 1e3, 3),
                     "sim_cpu_ms_per_tick": round((c1 - c0) / ticks * 1e3, 3),
@@ -207,7 +217,7 @@ def bench_lockstep(a: argparse.Namespace, n: int) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", choices=["step", "lockstep"])
+    ap.add_argument("what", choices=["step", "lockstep", "realtime"])
     ap.add_argument("--drones", type=int, nargs="+", default=[50])
     ap.add_argument("--att", choices=sorted(ATT), default="pid")
     ap.add_argument("--seconds", type=float, default=5.0)
@@ -215,18 +225,21 @@ def main() -> int:
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--batch-setpoints", action="store_true",
                     help="step: setpoints through Autopilot.set_attitude_targets (one call per tick)")
+    ap.add_argument("--world", default="scenarios/flock50.toml", help="realtime: the world or scenario file")
     ap.add_argument("--base-port", type=int, default=39300)
     a = ap.parse_args()
     if a.what == "step":
         rows = bench_step(a)
     else:
         rows = []
+        rt = a.what == "realtime"
+        key = "sim_cpu_pct_of_core" if rt else "wall_ms_per_tick"
         for n in a.drones:
-            runs = [bench_lockstep(a, n) for _ in range(a.reps)]
-            runs.sort(key=lambda r: r["wall_ms_per_tick"])
+            runs = sorted((bench_lockstep(a, n, realtime=rt) for _ in range(a.reps)), key=lambda r: r[key])
             med = dict(runs[len(runs) // 2])
-            med["runs_wall_ms_per_tick"] = [r["wall_ms_per_tick"] for r in runs]
-            med["runs_sim_cpu_ms_per_tick"] = [r["sim_cpu_ms_per_tick"] for r in runs]
+            med["runs_" + key] = [r[key] for r in runs]
+            if not rt:
+                med["runs_sim_cpu_ms_per_tick"] = [r["sim_cpu_ms_per_tick"] for r in runs]
             rows.append(med)
     for r in rows:
         r["date"] = time.strftime("%Y-%m-%d")

@@ -6,6 +6,7 @@ process CPU seconds per simulated second (the real-time fraction of one core).
 
     python bench/bench_telemetry.py [--drones 50] [--seconds 5] [--base-port 25000] [--batch 1400]
     python bench/bench_telemetry.py --world scenarios/flock50.toml --setpoints   # the real autopilot
+    ... --tlog DIR (each drone's .tlog, as `sitl run --out` writes) --profile (cProfile, top 30)
 
 --world flies the real Simulation of a world or scenario file (drones armed and taken off, its
 sensors read at 10 Hz as `sitl run` does, e.g. the leader's FOLLOW_TARGET) instead of a fake
@@ -15,7 +16,9 @@ autopilot, and times only the endpoint's poll + send_due calls (physics excluded
 from __future__ import annotations
 
 import argparse
+import cProfile
 import math
+import pstats
 import socket
 import time
 from collections import deque
@@ -66,6 +69,8 @@ def main() -> None:
     ap_.add_argument("--rate", type=float, default=250.0, help="send_due/poll calls per sim second")
     ap_.add_argument("--setpoints", action="store_true", help="clients also send SET_ATTITUDE_TARGET at 50 Hz")
     ap_.add_argument("--world", default=None, help="world/scenario file: fly the real simulator's autopilot")
+    ap_.add_argument("--tlog", default=None, help="directory: write each drone's .tlog, as `sitl run --out` does")
+    ap_.add_argument("--profile", action="store_true", help="cProfile the timed part: top 30 by tottime")
     a = ap_.parse_args()
     n = a.drones
     sim = None
@@ -82,7 +87,8 @@ def main() -> None:
         ap = sim.autopilot
     else:
         ap = FakeAutopilot(n)
-    ep = MavlinkEndpoints(ap, base_port=a.base_port, max_datagram_bytes=a.batch)
+    ep = MavlinkEndpoints(ap, base_port=a.base_port, max_datagram_bytes=a.batch, tlog_dir=a.tlog)
+    prof = cProfile.Profile() if a.profile else None
     clients = []
     encs = []
     try:
@@ -112,6 +118,8 @@ def main() -> None:
                 frames0 = sum(ep.counters(i)["tx_frames"] for i in range(n))
                 c0 = time.process_time()
                 w0 = time.perf_counter()
+                if prof is not None:
+                    prof.enable()
             if sim is not None:  # physics and world sensors are not the endpoint's: timed and subtracted
                 cc = time.process_time()
                 while sim.t_s < (k + warm) * dt - 1e-9:
@@ -141,6 +149,8 @@ def main() -> None:
                     rx_dgrams += 1
             client_cpu += time.process_time() - cc
         cpu = time.process_time() - c0 - client_cpu
+        if prof is not None:
+            prof.disable()
         wall = time.perf_counter() - w0
         frames = sum(ep.counters(i)["tx_frames"] for i in range(n)) - frames0
         print(f"drones={n} sim_s={a.seconds} batch={a.batch} rate={a.rate}Hz setpoints={a.setpoints}")
@@ -149,6 +159,8 @@ def main() -> None:
         print(f"endpoint CPU per sim second = {cpu / a.seconds * 100:.1f}% of one core "
               f"(client drain{' and physics' if sim else ''} excluded: {client_cpu / a.seconds * 100:.1f}%), "
               f"wall {wall:.2f}s")
+        if prof is not None:
+            pstats.Stats(prof).sort_stats("tottime").print_stats(30)
     finally:
         for s in clients:
             s.close()

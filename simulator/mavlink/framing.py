@@ -143,7 +143,9 @@ class PayloadPacker:
     would have packed: a finite double that overflows float32 and an integer outside its field's
     range make struct raise, so those rows are flagged instead (their bytes are garbage). Floats
     round to float32 as struct does (the same C cast); an integer field given a non-integer
-    column is a programming error (TypeError), as it is for struct.
+    column is a programming error (TypeError), as it is for struct. Integer columns go through
+    int64 (a uint64 value above 2**63 - 1 is flagged). The bytes are written by one compiled pass
+    (`_pack_kernel`); the columns are only gathered here.
     """
 
     def __init__(self, cls: type[mavlink2.MAVLink_message]) -> None:
@@ -153,52 +155,76 @@ class PayloadPacker:
                 raise ValueError(f"{cls.__name__}: field type {code!r} is not numeric")
             codes += [code] * int(count or 1)
         self.codes = codes
-        # runs of consecutive fields of one type, each one (n, count) sub-array of the record
-        self._runs: list[tuple[str, int, int]] = []
-        for j, code in enumerate(codes):
-            if self._runs and self._runs[-1][0] == code:
-                c, a, m = self._runs[-1]
-                self._runs[-1] = (c, a, m + 1)
-            else:
-                self._runs.append((code, j, 1))
-        self.dtype = np.dtype([(f"r{j}", "<" + _NP_CODE[c], (m,)) for j, (c, _a, m) in enumerate(self._runs)])
-        self._names = [f"r{j}" for j in range(len(self._runs))]
-        self._int_info = {c: np.iinfo(np.dtype(_NP_CODE[c])) for c, _a, _m in self._runs if c not in "fd"}
-        if self.dtype.itemsize != cls.unpacker.size:
-            raise ValueError(f"{cls.__name__}: {self.dtype.itemsize} bytes, struct says {cls.unpacker.size}")
+        sizes = [struct.calcsize("<" + c) for c in codes]
+        offsets = np.concatenate(([0], np.cumsum(sizes)[:-1])).astype(np.int64)
         self.size = cls.unpacker.size
+        if sum(sizes) != self.size:
+            raise ValueError(f"{cls.__name__}: {sum(sizes)} bytes, struct says {self.size}")
+        self._float_j = [j for j, c in enumerate(codes) if c in "fd"]
+        self._int_j = [j for j, c in enumerate(codes) if c not in "fd"]
+        self._f_off = offsets[self._float_j]
+        self._f_is32 = np.array([codes[j] == "f" for j in self._float_j], dtype=np.bool_)
+        self._i_off = offsets[self._int_j]
+        self._i_size = np.array([sizes[j] for j in self._int_j], dtype=np.int64)
+        info = [np.iinfo(np.dtype(_NP_CODE[codes[j]])) for j in self._int_j]
+        self._i_min = np.array([int(x.min) for x in info], dtype=np.int64)
+        self._i_max = np.array([min(int(x.max), 2**63 - 1) for x in info], dtype=np.int64)
 
     def pack(self, cols: Sequence[Any], n: int) -> tuple[np.ndarray, np.ndarray]:
         if len(cols) != len(self.codes):
             raise ValueError(f"{len(cols)} columns for {len(self.codes)} fields")
-        out = np.zeros(n, dtype=self.dtype)
-        ok = np.ones(n, dtype=bool)
-        for name, (code, a0, m) in zip(self._names, self._runs, strict=True):
-            if code in "fd":
-                block = np.empty((n, m))
-                for c in range(m):
-                    block[:, c] = cols[a0 + c]
-                if code == "f":
-                    with np.errstate(over="ignore"):
-                        y = block.astype(np.float32)
-                    bad = np.isinf(y) & ~np.isinf(block)
-                    if bad.any():
-                        ok &= ~bad.any(axis=1)
-                    out[name] = y
-                else:
-                    out[name] = block
-                continue
-            info = self._int_info[code]
-            for c in range(m):
-                a = np.asarray(cols[a0 + c])
+        floats = np.empty((len(self._float_j), n))
+        for r, j in enumerate(self._float_j):
+            floats[r] = cols[j]
+        ints = np.empty((len(self._int_j), n), dtype=np.int64)
+        ok = np.ones(n, dtype=np.bool_)
+        for r, j in enumerate(self._int_j):
+            a = cols[j]
+            if not (type(a) is int and -2**63 <= a < 2**63):  # (an int64-sized Python int needs no checks)
+                a = np.asarray(a)
                 if a.dtype.kind not in "biu":
-                    raise TypeError(f"field {a0 + c} ({code}) needs integers, got {a.dtype}")
-                if a.dtype.kind == "i" or info.min < 0:
-                    ok &= a >= info.min
-                if a.dtype.kind == "u" or info.max < 2**63:
-                    ok &= a <= info.max
-                out[name][:, c] = a.astype(out.dtype[name].base, casting="unsafe")
-        return out.view(np.uint8).reshape(n, self.size), ok
+                    raise TypeError(f"field {j} ({self.codes[j]}) needs integers, got {a.dtype}")
+                if a.dtype == np.uint64:
+                    ok &= a <= 2**63 - 1
+            ints[r] = a
+        out = np.empty((n, self.size), dtype=np.uint8)
+        _pack_kernel(floats, ints, self._f_off, self._f_is32, self._i_off, self._i_size, self._i_min,
+                     self._i_max, out, ok)
+        return out, ok
+
+
+@jit
+def _pack_kernel(floats, ints, f_off, f_is32, i_off, i_size, i_min, i_max, out, ok):
+    """Little-endian field bytes of every row; ok[r] cleared where struct would refuse row r."""
+    s32 = np.empty(1, np.float32)
+    b32 = s32.view(np.uint8)
+    s64 = np.empty(1, np.float64)
+    b64 = s64.view(np.uint8)
+    si = np.empty(1, np.int64)
+    bi = si.view(np.uint8)
+    for r in range(out.shape[0]):
+        for j in range(f_off.size):
+            x = floats[j, r]
+            o = f_off[j]
+            if f_is32[j]:
+                y = np.float32(x)
+                if np.isinf(y) and not np.isinf(x):  # struct: "float too large to pack with f format"
+                    ok[r] = False
+                s32[0] = y
+                for b in range(4):
+                    out[r, o + b] = b32[b]
+            else:
+                s64[0] = x
+                for b in range(8):
+                    out[r, o + b] = b64[b]
+        for j in range(i_off.size):
+            v = ints[j, r]
+            if v < i_min[j] or v > i_max[j]:
+                ok[r] = False
+            si[0] = v
+            o = i_off[j]
+            for b in range(i_size[j]):  # two's complement, little endian: the low bytes
+                out[r, o + b] = bi[b]
 
 
 @jit
