@@ -85,7 +85,7 @@ UID_BASE = 0x5357524D00000000  # "SWRM" << 32, | sysid
 _SEV_CRITICAL = M.MAV_SEVERITY_CRITICAL
 _SEV_WARNING = M.MAV_SEVERITY_WARNING
 _SEV_INFO = M.MAV_SEVERITY_INFO
-MAX_DATAGRAMS_PER_POLL = 2000  # per socket per poll() call
+MAX_DATAGRAMS_PER_POLL = 2000  # per socket per poll() call (rounds of one datagram per ready socket)
 MAX_DRONES = 255  # sysid i + 1 is one byte
 BATCH_SETPOINTS_FROM = 12  # fewer setpoints in a poll: one scalar call each (cheaper than numpy's fixed cost)
 KEEPALIVE_CHECK_S = 0.05  # wall: how often poll() looks for drones whose keep-alive heartbeat is due
@@ -304,19 +304,26 @@ class MavlinkEndpoints:
             return 0
         self._t_s = t_s
         handled = 0
-        try:
-            ready = self._poller.poll(wait_s if wait_s > 0 else 0)
-        except InterruptedError:
-            ready = []
-        for fd, _ev in ready:
-            d = self._by_fd.get(fd)
-            if d is None:
-                continue
-            for _ in range(MAX_DATAGRAMS_PER_POLL):
+        # rounds: one datagram from every ready socket, then ask epoll again (one syscall tells which
+        # sockets still hold datagrams, where reading each until EAGAIN costs a failed recvfrom per
+        # socket); a drone's datagrams stay in their order
+        timeout = wait_s if wait_s > 0 else 0
+        for _ in range(MAX_DATAGRAMS_PER_POLL):
+            try:
+                ready = self._poller.poll(timeout)
+            except InterruptedError:
+                break
+            if not ready:
+                break
+            timeout = 0
+            for fd, _ev in ready:
+                d = self._by_fd.get(fd)
+                if d is None:
+                    continue
                 try:
                     data, addr = d.sock.recvfrom(65535)
                 except (BlockingIOError, InterruptedError):
-                    break
+                    continue
                 except OSError:  # e.g. ECONNREFUSED from an ICMP error; keep going
                     continue
                 handled += self._on_datagram(d, data, addr, t_s)
