@@ -11,8 +11,9 @@
       tick (from /proc).
   python bench/bench_sim_tick.py realtime --drones 50 [--world scenarios/flock50.toml] [--seconds 20]
       `sitl run` in real time (its world, tlogs in --out, truth on Zenoh) with the same instant
-      fleet: the simulator's CPU in % of one core, without the companion hosts competing for the
-      cores (goal 6 of issue 11 measures it inside the full fleet: bench_fleet.py run).
+      fleet, every drone switched to OFFBOARD after take-off (as a mission does): the simulator's
+      CPU in % of one core, without the companion hosts competing for the cores (goal 6 of issue
+      11 measures it inside the full fleet: bench_fleet.py run).
   --profile (step): cProfile of one run, top 25 by tottime.
 
 Prints one JSON line per run. Ports: --base-port (default 39300).
@@ -193,6 +194,11 @@ def bench_lockstep(a: argparse.Namespace, n: int, realtime: bool = False) -> dic
                                 s.send(encs[i]._frame(82, M.MAVLink_set_attitude_target_message.crc_extra, payload))
 
             answer_loop(8.0)  # take off and settle in lockstep
+            if realtime:  # then fly the setpoints, as a swarm mission does (all drones OFFBOARD)
+                for i, s in enumerate(socks):
+                    s.send(encs[i].pack(M.MAVLink_command_long_message,
+                                        (1, 6, 0, 0, 0, 0, 0, M.MAV_CMD_DO_SET_MODE, i + 1, 1, 0)))
+                answer_loop(2.0)
             c0, w0, t0, f0 = cpu_s(sim.pid), time.monotonic(), max(last_t), time.process_time()
             answer_loop(a.seconds)
             c1, w1, t1, f1 = cpu_s(sim.pid), time.monotonic(), max(last_t), time.process_time()

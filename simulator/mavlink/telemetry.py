@@ -19,6 +19,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from simulator.autopilot.api import LandedState, SnapshotRows, VehicleSnapshot
 from simulator.autopilot.params import ParamDef
 from simulator.mavlink.position_target import echo_type_mask
+from simulator.physics._numba import jit, np_max, np_min
 from simulator.sensors.noise import Measured, SensorModel, Truth
 
 M = mavlink2
@@ -164,6 +165,38 @@ def rotate_world_to_body(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     return v + w * t + _cross(u, t)
 
 
+def euler_and_mag(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(`euler_zyx(q)`, `rotate_world_to_body(q, MAG_NED_GAUSS)`), bit-identical: the arguments of
+    arctan2/arcsin and the rotation in one compiled pass, the inverse trigonometry in numpy."""
+    q = np.ascontiguousarray(q, dtype=float)
+    args = np.empty((5, q.shape[0]))
+    mag = np.empty((q.shape[0], 3))
+    _attitude_terms_kernel(q, np.array(MAG_NED_GAUSS), args, mag)
+    eul = np.empty((q.shape[0], 3))
+    np.arctan2(args[0], args[1], out=eul[:, 0])
+    np.arcsin(args[2], out=eul[:, 1])
+    np.arctan2(args[3], args[4], out=eul[:, 2])
+    return eul, mag
+
+
+@jit
+def _attitude_terms_kernel(q, v, args, mag):
+    for r in range(q.shape[0]):
+        w, x, y, z = q[r, 0], q[r, 1], q[r, 2], q[r, 3]
+        args[0, r] = 2.0 * (w * x + y * z)  # euler_zyx's expressions, in its order
+        args[1, r] = 1.0 - 2.0 * (x * x + y * y)
+        args[2, r] = np_min(np_max(2.0 * (w * y - z * x), -1.0), 1.0)  # np.clip
+        args[3, r] = 2.0 * (w * z + x * y)
+        args[4, r] = 1.0 - 2.0 * (y * y + z * z)
+        u0, u1, u2 = -x, -y, -z  # rotate_world_to_body: the conjugate's vector part, _cross twice
+        t0 = 2.0 * (u1 * v[2] - u2 * v[1])
+        t1 = 2.0 * (u2 * v[0] - u0 * v[2])
+        t2 = 2.0 * (u0 * v[1] - u1 * v[0])
+        mag[r, 0] = v[0] + w * t0 + (u1 * t2 - u2 * t1)
+        mag[r, 1] = v[1] + w * t1 + (u2 * t0 - u0 * t2)
+        mag[r, 2] = v[2] + w * t2 + (u0 * t1 - u1 * t0)
+
+
 def pressure_hpa(alt_amsl_m: np.ndarray) -> np.ndarray:
     """ISA static pressure at an altitude, hPa."""
     return 1013.25 * np.power(np.maximum(1.0 - 2.25577e-5 * alt_amsl_m, 1e-6), 5.25588)
@@ -208,12 +241,11 @@ class StateBatch:
         lat, lon, alt = origin.to_global(me.pos_ned_m)
         hlat, hlon, halt = origin.to_global(home)
         baro_amsl = origin.alt_m + me.baro_alt_m
-        eul = euler_zyx(me.quat_wxyz)
+        eul, mag = euler_and_mag(me.quat_wxyz)
         yaw_cdeg = np.rint(np.degrees(eul[:, 2]) * 100.0) % 36000
         vel = me.vel_ned_mps
         gs = np.hypot(vel[:, 0], vel[:, 1])
         cog = np.where(gs > 0.1, np.rint(np.degrees(np.arctan2(vel[:, 1], vel[:, 0])) * 100.0) % 36000, 0)
-        mag = rotate_world_to_body(me.quat_wxyz, np.broadcast_to(np.array(MAG_NED_GAUSS), vel.shape))
         self._arrays: dict[str, np.ndarray] = {
             "pos": me.pos_ned_m, "vel": vel, "quat": me.quat_wxyz, "euler": eul, "gyro": me.omega_body_radps,
             "acc": me.specific_force_body_mps2, "mag": mag, "lat": lat, "lon": lon, "alt_m": alt,

@@ -14,6 +14,7 @@ import numpy as np
 
 from simulator.autopilot.params import ParamDef
 from simulator.physics import quaternion as quat
+from simulator.physics._numba import jit
 
 SENS_PARAM_DEFS: list[ParamDef] = [
     ParamDef("SENS_POS_STD", 0.05, 0.0, 100.0, doc="position noise std per axis, m"),
@@ -67,11 +68,48 @@ class SensorModel:
         noise = self.rng.standard_normal((k, 16))
         pos = truth.pos_ned_m + noise[:, 0:3] * s[:, 0:1]
         vel = truth.vel_ned_mps + noise[:, 3:6] * s[:, 1:2]
-        dq = quat.from_rotvec(noise[:, 6:9] * s[:, 2:3])
-        q = quat.multiply(truth.quat_wxyz, dq)  # body-frame perturbation
-        q /= np.linalg.norm(q, axis=1, keepdims=True)
-        q *= np.where(q[:, :1] < 0.0, -1.0, 1.0)  # canonical sign, w >= 0
+        q = perturb_attitude(truth.quat_wxyz, noise[:, 6:9] * s[:, 2:3])
         gyro = truth.omega_body_radps + noise[:, 9:12] * s[:, 3:4]
         acc = truth.specific_force_body_mps2 + noise[:, 12:15] * s[:, 4:5]
         baro = -truth.pos_ned_m[:, 2] + noise[:, 15] * s[:, 5]
         return Measured(pos, vel, q, gyro, acc, baro)
+
+
+def perturb_attitude_reference(quat_wxyz: np.ndarray, rotvec_rad: np.ndarray) -> np.ndarray:
+    """The true attitude (k,4) turned by a body-frame rotation vector (k,3), renormalised, w >= 0."""
+    q = quat.multiply(quat_wxyz, quat.from_rotvec(rotvec_rad))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q *= np.where(q[:, :1] < 0.0, -1.0, 1.0)  # canonical sign, w >= 0
+    return q
+
+
+def perturb_attitude(quat_wxyz: np.ndarray, rotvec_rad: np.ndarray) -> np.ndarray:
+    """`perturb_attitude_reference`, bit-identical: sin and cos from numpy, the rest (the exponential
+    map's scaling, the Hamilton product, the norm summed in numpy's order) in one compiled pass
+    instead of ~40 numpy calls on (k, 4) arrays."""
+    angle = np.linalg.norm(rotvec_rad, axis=-1)
+    half = 0.5 * angle
+    out = np.empty((rotvec_rad.shape[0], 4))
+    _perturb_kernel(np.ascontiguousarray(quat_wxyz, dtype=float), np.ascontiguousarray(rotvec_rad, dtype=float),
+                    angle, np.sin(half), np.cos(half), out)
+    return out
+
+
+@jit
+def _perturb_kernel(q_true, rv, angle, sin_half, cos_half, out):
+    for r in range(out.shape[0]):
+        a = angle[r]
+        k = sin_half[r] / a if a > 1e-8 else 0.5 - a * a / 48.0  # quat.from_rotvec's Taylor fallback
+        w2, x2, y2, z2 = cos_half[r], rv[r, 0] * k, rv[r, 1] * k, rv[r, 2] * k
+        w1, x1, y1, z1 = q_true[r, 0], q_true[r, 1], q_true[r, 2], q_true[r, 3]
+        qw = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
+        qx = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
+        qy = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
+        qz = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
+        nrm = np.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)  # np.linalg.norm: squares summed in order
+        qw, qx, qy, qz = qw / nrm, qx / nrm, qy / nrm, qz / nrm
+        sign = -1.0 if qw < 0.0 else 1.0
+        out[r, 0] = qw * sign
+        out[r, 1] = qx * sign
+        out[r, 2] = qy * sign
+        out[r, 3] = qz * sign

@@ -44,3 +44,15 @@ def test_seeded_reproducible_and_rows():
     c = SensorModel(5, seed=10).measure(np.array([1, 3]), truth(2), std)
     assert np.array_equal(a.pos_ned_m, b.pos_ned_m) and not np.array_equal(a.pos_ned_m, c.pos_ned_m)
     assert a.pos_ned_m.shape == (2, 3)
+
+
+def test_perturb_attitude_matches_reference():
+    """The compiled attitude perturbation gives the numpy reference's bits (random attitudes, noise
+    from tiny to large, the exponential map's Taylor branch at zero noise)."""
+    from simulator.sensors.noise import perturb_attitude, perturb_attitude_reference
+
+    rng = np.random.default_rng(11)
+    q = rng.normal(size=(30_000, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    rv = rng.normal(size=(30_000, 3)) * rng.choice([0.0, 1e-9, 1e-3, 0.1, 3.0], size=(30_000, 1))
+    assert np.array_equal(perturb_attitude(q, rv), perturb_attitude_reference(q, rv))

@@ -230,3 +230,20 @@ def test_more_drones_than_system_ids_is_refused():
     sim = Simulation(256, seed=0, extra_param_defs=PARAM_DEFS)
     with pytest.raises(ValueError, match="at most 255"):
         MavlinkEndpoints(sim.autopilot, base_port=PORT_BASE)
+
+
+def test_euler_and_mag_match_their_references():
+    """StateBatch's compiled attitude terms give euler_zyx's and rotate_world_to_body's bits, also
+    for non-unit quaternions (pitch argument clipped), signed zeros and a NaN row."""
+    from simulator.mavlink.telemetry import MAG_NED_GAUSS, euler_and_mag, euler_zyx, rotate_world_to_body
+
+    rng = np.random.default_rng(5)
+    q = rng.normal(size=(20_000, 4))
+    q[:10_000] /= np.linalg.norm(q[:10_000], axis=1, keepdims=True)
+    q[-3:] = [[1.0, -0.0, 0.0, -0.0], [0.0, 1.0, 0.0, 0.0], [np.nan, 0.0, 0.0, 0.0]]
+    eul, mag = euler_and_mag(q)
+    with np.errstate(invalid="ignore"):
+        ref_eul = euler_zyx(q)
+    ref_mag = rotate_world_to_body(q, np.broadcast_to(np.array(MAG_NED_GAUSS), (q.shape[0], 3)))
+    assert np.array_equal(eul, ref_eul, equal_nan=True)
+    assert np.array_equal(mag, ref_mag, equal_nan=True)
