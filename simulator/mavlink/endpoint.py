@@ -184,6 +184,7 @@ class MavlinkEndpoints:
         self._pending_sp: list[tuple[_Drone, tuple]] = []  # fast-path setpoints, applied at the end of poll()
         self._by_fd: dict[int, _Drone] = {}
         self._poller = select.epoll()  # registered once: a wait costs O(ready sockets), not O(n)
+        self._rx_wall = time.monotonic()  # wall time of the poll round being read (client last-heard times)
         try:
             for i in range(self.n):
                 port = self.base_port + i
@@ -316,6 +317,7 @@ class MavlinkEndpoints:
             if not ready:
                 break
             timeout = 0
+            self._rx_wall = time.monotonic()
             for fd, _ev in ready:
                 d = self._by_fd.get(fd)
                 if d is None:
@@ -527,7 +529,7 @@ class MavlinkEndpoints:
 
     def _register(self, d: _Drone, addr: tuple[str, int]) -> None:
         known = addr in d.clients
-        d.clients[addr] = time.monotonic()
+        d.clients[addr] = self._rx_wall  # (the poll's wall time: a client times out after seconds)
         if not known:
             d.rebuild_dests()
 

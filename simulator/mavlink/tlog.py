@@ -32,7 +32,9 @@ class TlogWriter:
 
     def stamp(self, t_s: float) -> bytes:
         """The 8-byte timestamp of a frame logged at sim time t_s (never before the last one)."""
-        us = max(self._wall0_us + int(t_s * 1e6), self._last_us)
+        us = self._wall0_us + int(t_s * 1e6)
+        if us < self._last_us:
+            us = self._last_us
         self._last_us = us
         return _TS.pack(us)
 
