@@ -47,7 +47,7 @@ from simulator.mavlink.telemetry import (
     sensor_payloads,
     time_boot_ms,
 )
-from simulator.mavlink.tlog import TlogWriter
+from simulator.mavlink.tlog import TlogWriter, stamp_many
 from simulator.mavlink.transport import drop_silent_clients, expand_output, pack_datagrams, send_datagrams
 from simulator.sensors.noise import STD_DEFAULTS, STD_NAMES, SensorModel
 
@@ -124,7 +124,6 @@ class _Drone:
         self.last_sp_t: float | None = None
         self.last_hb_wall = -math.inf
         self.statustext_id = 0
-        self.last_pos: list[float] | None = None
         self.tick_frames: list[bytes] = []  # the chunks of the last telemetry tick (resend_tick)
         self.tick_n = 0  # and their number of frames
         self.tick_t: float = -math.inf
@@ -185,6 +184,7 @@ class MavlinkEndpoints:
         self._by_fd: dict[int, _Drone] = {}
         self._poller = select.epoll()  # registered once: a wait costs O(ready sockets), not O(n)
         self._rx_wall = time.monotonic()  # wall time of the poll round being read (client last-heard times)
+        self._last_pos = np.full((self.n, 3), np.nan)  # each drone's last noisy position sent (NED m; NaN: none yet)
         try:
             for i in range(self.n):
                 port = self.base_port + i
@@ -777,10 +777,8 @@ class MavlinkEndpoints:
         row_of = np.full(self.n, -1, dtype=np.int64)
         row_of[rows] = np.arange(rows.size)
         if batch is not None:
-            pos = batch.pos
-            for r, i in enumerate(rows.tolist()):
-                self._drones[i].last_pos = pos[r]
-        counters = [d.counters for d in self._drones]
+            self._last_pos[rows] = batch.array("pos")
+        drones_all = self._drones
         chunks: list[np.ndarray] = []  # payload bytes, flat
         ent_i: list[np.ndarray] = []
         ent_k: list[np.ndarray] = []
@@ -792,7 +790,7 @@ class MavlinkEndpoints:
             pay, ok = packer.pack(cols, drones.size)
             if not ok.all():
                 for i in drones[~ok].tolist():
-                    counters[i]["encode_errors"] += 1
+                    drones_all[i].counters["encode_errors"] += 1
                 drones, pay = drones[ok], pay[ok]
             chunks.append(pay.ravel())
             ent_i.append(drones)
@@ -821,7 +819,7 @@ class MavlinkEndpoints:
                 continue
             good = np.isfinite(z[:, :widths[0]]).all(axis=1)
             for i in drones[~good].tolist():  # a bad world reading must not stop telemetry
-                counters[i]["bad_sensor"] += 1
+                drones_all[i].counters["bad_sensor"] += 1
             add_columns(k, drones[good], build(z[good], t_s, self.origin))
         cold_i: list[int] = []
         cold_k: list[int] = []
@@ -832,9 +830,11 @@ class MavlinkEndpoints:
             s = STREAMS[k]
             if s.sensor:
                 try:
-                    items = sensor_payloads(s.sensor, sensors[s.sensor][i], t_s, self.origin, self._drones[i].last_pos)
+                    own = self._last_pos[i]
+                    items = sensor_payloads(s.sensor, sensors[s.sensor][i], t_s, self.origin,
+                                            None if np.isnan(own[0]) else own)
                 except Exception:  # a bad world reading must not stop telemetry
-                    counters[i]["bad_sensor"] += 1
+                    drones_all[i].counters["bad_sensor"] += 1
                     continue
             else:
                 assert batch is not None
@@ -845,7 +845,7 @@ class MavlinkEndpoints:
                 try:
                     cold_pay.append(cls.unpacker.pack(*vals))
                 except (struct.error, OverflowError, TypeError, ValueError):
-                    counters[i]["encode_errors"] += 1
+                    drones_all[i].counters["encode_errors"] += 1
                     continue
                 cold_i.append(i)
                 cold_k.append(k)
@@ -876,8 +876,7 @@ class MavlinkEndpoints:
             seq = np.array([d.mav.seq for d in drones_sent], dtype=np.uint8)
             link = np.repeat(np.arange(len(drones_sent)), np.subtract(ends, starts))
             tlogs = [d.tlog for d in drones_sent]
-            stamps = None if all(tl is None for tl in tlogs) else np.frombuffer(
-                b"".join(tl.stamp(t_s) if tl is not None else bytes(8) for tl in tlogs), dtype=np.uint8)
+            stamps = None if all(tl is None for tl in tlogs) else np.frombuffer(stamp_many(tlogs, t_s), dtype=np.uint8)
             buf, off, logged = frame_many(payload, e_off, e_len, _STREAM_MSG_ID[e_k], _STREAM_CRC_EXTRA[e_k], link,
                                           seq, [d.sysid for d in drones_sent],
                                           np.full(len(drones_sent), M.MAV_COMP_ID_AUTOPILOT1), stamps)

@@ -509,7 +509,7 @@ MSG_CLASS = {mid: M.mavlink_map[mid] for mid in [s.msg_id for s in STREAMS]}
 
 
 def sensor_payloads(
-    kind: str, reading: np.ndarray, t_s: float, origin: Origin, own_pos_ned_m: Sequence[float] | None
+    kind: str, reading: np.ndarray, t_s: float, origin: Origin, own_pos_ned_m: Sequence[float] | np.ndarray | None
 ) -> list[tuple[type, tuple]]:
     """Message class + payload tuples for one drone's world-sensor reading (see docs/mavlink.md).
 

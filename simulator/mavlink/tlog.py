@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import struct
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 _TS = struct.Struct(">Q")
@@ -80,3 +81,23 @@ class TlogWriter:
             self._f.close()
         except OSError:
             pass
+
+
+def stamp_many(tlogs: Sequence[TlogWriter | None], t_s: float) -> bytes:
+    """`b"".join(tl.stamp(t_s) for tl in tlogs)` with 8 zero bytes for a None: one tick's stamps of
+    many links at once (the same bytes and writer state; links that share a stamp share its packing)."""
+    t_us = int(t_s * 1e6)
+    out: list[bytes] = []
+    last_us, last_b = None, b""
+    for tl in tlogs:
+        if tl is None:
+            out.append(bytes(8))
+            continue
+        us = tl._wall0_us + t_us
+        if us < tl._last_us:
+            us = tl._last_us
+        tl._last_us = us
+        if us != last_us:
+            last_us, last_b = us, _TS.pack(us)
+        out.append(last_b)
+    return b"".join(out)
