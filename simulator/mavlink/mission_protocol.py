@@ -178,7 +178,7 @@ class MissionService:
         rate = self._rates()
         key = self._status_key()
         if key is not None and key == self._told_key and self._last_due_t <= t_s < self._due_floor_t \
-                and np.array_equal(rate, self._told_rate):
+                and (rate is self._told_rate or np.array_equal(rate, self._told_rate)):  # (a cached parameter array)
             self._last_due_t = t_s
             return
         status = self._current_rows()
