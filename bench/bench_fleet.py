@@ -5,7 +5,8 @@
       world), armed, taken off, mission started; then measures over --seconds of wall time: the
       real-time factor, CPU of the simulator and of all hosts (% of one core, and ms of CPU per
       drone per sim second), the fleet's total RSS (simulator + hosts), setpoint age at the
-      autopilot (p50/p99), lockstep timeouts, collisions.
+      autopilot (p50/p99), lockstep timeouts, collisions, and the calibration loop's time before
+      and after (bench_sitl.calibration_s: how loaded the shared machine was).
   python bench/bench_fleet.py curve [--sizes 1 10 25 50 100] [--seconds 15] [--out FILE.json]
       RTF against N for full SITL lockstep, full SITL real time and the batch runner (hover), each
       with CPU per drone, in one run; prints a markdown table (BENCHMARKS.md "RTF against N").
@@ -25,7 +26,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_sitl import clients, cpu_s, gcs, pump, start, stop
+from bench_sitl import calibration_s, clients, cpu_s, gcs, pump, start, stop
 
 
 def rss_mb(pid: int) -> float:
@@ -40,6 +41,7 @@ def fleet_run(drones: int, lockstep: bool, procs: int | None, scenario: str | No
     from fleet.scenario import find_scenario
 
     fleet = f"bench{os.getpid()}"
+    calib0 = calibration_s()
     world = ["--world", str(find_scenario(scenario))] if scenario else ["--world", "empty"]
     cmd = [sys.executable, "-m", "simulator.cli", "run", "--drones", str(drones), *world, "--base-port",
            str(base_port), "--fleet", fleet, "--out", str(tmp)]
@@ -89,6 +91,7 @@ def fleet_run(drones: int, lockstep: bool, procs: int | None, scenario: str | No
             stop(up)
         stop(sim)
     m = json.loads((tmp / "sim_metrics.json").read_text())
+    calib1 = calibration_s()
     per_drone_ms = 1000.0 * (sim_cpu + host_cpu) / max(rtf, 1e-9) / drones  # CPU ms per drone per sim second
     return {"bench": "fleet_run", "drones": drones, "lockstep": lockstep, "procs": len(host_pids),
             "scenario": scenario or "hover", "rtf": round(rtf, 3), "startup_s": round(startup_s, 1),
@@ -96,7 +99,7 @@ def fleet_run(drones: int, lockstep: bool, procs: int | None, scenario: str | No
             "cpu_ms_per_drone_per_sim_s": round(per_drone_ms, 2), "rss_total_mb": round(rss, 0),
             "setpoint_age_ms": m.get("setpoint_age_ms"), "setpoint_age_mission_ms": m.get("setpoint_age_mission_ms"),
             "lockstep_timeouts": m.get("lockstep_timeouts"),
-            "collisions": m.get("collisions")}
+            "collisions": m.get("collisions"), "calibration_s": [calib0, calib1]}
 
 
 def batch_run(drones: int, seconds: float) -> dict:

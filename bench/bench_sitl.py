@@ -32,6 +32,17 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / CLK
 
 
+def calibration_s() -> float:
+    """Wall seconds of `for i in range(10_000_000): s += i` here and now: how fast this shared machine
+    is at the moment (0.8-0.97 s on a quiet evening, 1.1-1.9 s on a loaded one); quote it with a
+    CPU figure."""
+    t0 = time.perf_counter()
+    s = 0
+    for i in range(10_000_000):
+        s += i
+    return round(time.perf_counter() - t0, 2)
+
+
 def start(cmd: list[str], log: Path, env: dict) -> subprocess.Popen:
     fh = log.open("w")
     p = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env, start_new_session=True)
