@@ -33,13 +33,11 @@ def cpu_s(pid: int) -> float:
 
 
 def calibration_s() -> float:
-    """Wall seconds of `for i in range(10_000_000): s += i` here and now: how fast this shared machine
-    is at the moment (0.8-0.97 s on a quiet evening, 1.1-1.9 s on a loaded one); quote it with a
-    CPU figure."""
+    """Wall seconds of `for i in range(10_000_000): s += i` run at module level (as `python -c`
+    runs it: the figure BENCHMARKS.md quotes) here and now: how fast this shared machine is at the
+    moment (0.8-0.97 s on a quiet evening, 1.1-1.9 s on a loaded one); quote it with a CPU figure."""
     t0 = time.perf_counter()
-    s = 0
-    for i in range(10_000_000):
-        s += i
+    exec("s = 0\nfor i in range(10_000_000):\n    s += i", {})
     return round(time.perf_counter() - t0, 2)
 
 
