@@ -33,11 +33,15 @@ class TlogWriter:
 
     def stamp(self, t_s: float) -> bytes:
         """The 8-byte timestamp of a frame logged at sim time t_s (never before the last one)."""
-        us = self._wall0_us + int(t_s * 1e6)
+        return _TS.pack(self._advance_us(int(t_s * 1e6)))
+
+    def _advance_us(self, t_us: int) -> int:
+        """The stamp (us) of a frame at sim time t_us, which becomes the last one."""
+        us = self._wall0_us + t_us
         if us < self._last_us:
             us = self._last_us
         self._last_us = us
-        return _TS.pack(us)
+        return us
 
     def write(self, t_s: float, frame: bytes) -> None:
         """Log one complete MAVLink frame at sim time t_s (seconds)."""
@@ -93,10 +97,7 @@ def stamp_many(tlogs: Sequence[TlogWriter | None], t_s: float) -> bytes:
         if tl is None:
             out.append(bytes(8))
             continue
-        us = tl._wall0_us + t_us
-        if us < tl._last_us:
-            us = tl._last_us
-        tl._last_us = us
+        us = tl._advance_us(t_us)
         if us != last_us:
             last_us, last_b = us, _TS.pack(us)
         out.append(last_b)

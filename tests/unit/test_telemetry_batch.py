@@ -247,3 +247,23 @@ def test_euler_and_mag_match_their_references():
     ref_mag = rotate_world_to_body(q, np.broadcast_to(np.array(MAG_NED_GAUSS), (q.shape[0], 3)))
     assert np.array_equal(eul, ref_eul, equal_nan=True)
     assert np.array_equal(mag, ref_mag, equal_nan=True)
+
+
+def test_stamp_many_is_stamp_per_link(tmp_path):
+    """A tick's stamps in one call: the bytes and writer state of one `stamp` per link, a None link
+    8 zero bytes, a link whose last frame was later keeps that time (stamps never go back)."""
+    from simulator.mavlink.tlog import TlogWriter, stamp_many
+
+    def writers(tag: str) -> list:
+        ws = [TlogWriter(tmp_path / f"{tag}{k}.tlog", 1.7e9) for k in range(4)]
+        ws[2].stamp(5.0)  # this link logged a frame at t = 5 s already
+        return [ws[0], None, ws[2], ws[3], ws[1]]
+
+    a, b = writers("a"), writers("b")
+    for t in (1.0, 1.0, 2.5, 6.0):
+        ref = b"".join(w.stamp(t) if w is not None else bytes(8) for w in a)
+        assert stamp_many(b, t) == ref
+        assert [w._last_us for w in a if w is not None] == [w._last_us for w in b if w is not None]
+    for w in a + b:
+        if w is not None:
+            w.close()
