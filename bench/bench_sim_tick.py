@@ -126,7 +126,7 @@ def _lpn_times(data: bytes) -> list[int]:
     return out
 
 
-def bench_lockstep(a: argparse.Namespace, n: int, realtime: bool = False) -> dict:
+def bench_instant_fleet(a: argparse.Namespace, n: int, realtime: bool = False) -> dict:
     os.environ.setdefault("MAVLINK20", "1")
     from pymavlink.dialects.v20 import ardupilotmega as M
 
@@ -241,7 +241,7 @@ def main() -> int:
         rt = a.what == "realtime"
         key = "sim_cpu_pct_of_core" if rt else "wall_ms_per_tick"
         for n in a.drones:
-            runs = sorted((bench_lockstep(a, n, realtime=rt) for _ in range(a.reps)), key=lambda r: r[key])
+            runs = sorted((bench_instant_fleet(a, n, realtime=rt) for _ in range(a.reps)), key=lambda r: r[key])
             med = dict(runs[len(runs) // 2])
             med["runs_" + key] = [r[key] for r in runs]
             if not rt:
