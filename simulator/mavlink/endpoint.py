@@ -92,6 +92,7 @@ KEEPALIVE_CHECK_S = 0.05  # wall: how often poll() looks for drones whose keep-a
 NO_ANSWER_MS = -1  # answer_ms(): no accepted SET_ATTITUDE_TARGET yet
 _SAT = M.MAVLink_set_attitude_target_message
 _SAT_FILTER = FrameFilter((_SAT,))
+_STATE_COL_IDX = np.flatnonzero(STATE_COLS)  # the stream columns built from the state batch
 # streams packed for all drones at once
 _HOT_COLS = np.array([s.msg_id in ARRAY_BUILDERS if not s.sensor else s.sensor in SENSOR_ARRAY_BUILDERS
                       for s in STREAMS])
@@ -358,7 +359,10 @@ class MavlinkEndpoints:
             self._refresh_params(t_s)
         n_frames = self._pop_events(t_s)
         self.missions.send_due(t_s)  # MISSION_CURRENT, MISSION_ITEM_REACHED
-        if self._schedule.next_due.min() > t_s + DUE_EPS_S:  # no stream due (4 of 5 calls at 250 Hz)
+        # no stream that can go out is due (4 of 5 calls at 250 Hz): without world sensors only the state
+        # streams can (a sensor stream whose reading is absent stays due, so the minimum over all would not do)
+        nd = self._schedule.next_due
+        if (nd.min() if sensors else nd[:, _STATE_COL_IDX].min()) > t_s + DUE_EPS_S:
             self._flush_all()
             self._maintain(time.monotonic())
             return n_frames
