@@ -72,6 +72,7 @@ class Simulation:
         self.n = n
         self.airframe = airframe or default_airframe()
         self.world = world if world is not None else World({}, n, seed)
+        self._world_has_geometry = type(self.world).hits is not World.hits
         self.rng = np.random.default_rng(seed)
         self.sensor_rng = np.random.default_rng([seed, 1])
         self.physics = QuadPhysics(self.airframe, n, dt_s=dt_s, wind=wind, seed=seed)
@@ -113,10 +114,11 @@ class Simulation:
         ph.step(cmd)
         self.world.step(ph.t_s, ph.dt_s, ph.pos_ned_m, ph.vel_ned_mps)
         self.steps += 1
-        hits = self.world.hits(ph.pos_ned_m, self._prev_pos, self.airframe.collision_radius_m)
-        if hits.hit.any():
-            for i in np.flatnonzero(hits.hit & ~ph.crashed):
-                self._crash(int(i), "world", hits.reasons.get(int(i), "hit world geometry"))
+        if self._world_has_geometry:  # (World.hits itself reports no hits: an open-sky world skips the call)
+            hits = self.world.hits(ph.pos_ned_m, self._prev_pos, self.airframe.collision_radius_m)
+            if hits.hit.any():
+                for i in np.flatnonzero(hits.hit & ~ph.crashed):
+                    self._crash(int(i), "world", hits.reasons.get(int(i), "hit world geometry"))
         if self.steps % COLLISION_CHECK_DIV == 0:
             self._check_drone_collisions()
         if ph.crashed.tobytes() != self._crashed_before.tobytes():  # usually nothing new: skip the scan (1 us)
