@@ -585,6 +585,7 @@ def _no_sensors(i: int) -> dict[str, np.ndarray]:
     """No live world sensor reading: an empty dict per drone."""
     return {}
 
+
 def bus_summary(counters: list[BusCounters], emulated: bool = True, n: int | None = None) -> dict[str, Any]:
     """Counters summed over receivers ("totals") plus the link matrices [receiver, sender].
 

@@ -162,6 +162,7 @@ class ObservationBatch(_LazyItems[Observation]):
         self._items[i] = o
         return o
 
+
 class SetpointBatch(_LazyItems[Setpoint]):
     """A group's attitude setpoints as arrays; item b is ``Setpoint(quat[b], float(thrust[b]), None,
     accel[b])`` (row views), made on first access and then the same object every time. A consumer
@@ -178,6 +179,7 @@ class SetpointBatch(_LazyItems[Setpoint]):
         sp = Setpoint(self.quat[b], float(self.thrust[b]), None, None if self.accel is None else self.accel[b])
         self._items[b] = sp
         return sp
+
 
 @final  # wire_setpoint dispatches on type(sp) is TrajectorySetpoint
 @dataclass
