@@ -5,7 +5,9 @@ is due (the 20 ms sim-time grid the lockstep barrier also uses), how a controlle
 validated and clipped into what SET_ATTITUDE_TARGET carries (float32 fields), when the bus
 publish is due (a sim-time rate limiter), when a mission starts (at once or at a scheduled sim
 time) and the OFFBOARD entry rule (request OFFBOARD only after setpoints have streamed for
-max(COM_OF_STRM_T, OFFBOARD_STREAM_MIN_S), retry every MODE_RETRY_S of sim time). The host (fleet/host.py) turns its
+max(COM_OF_STRM_T, OFFBOARD_STREAM_MIN_S), retry every MODE_RETRY_S of sim time; once the drone has
+flown OFFBOARD in this mission, ask again only while it is in the offboard-loss failsafe's HOLD:
+a drone the failsafe or the operator put into LAND, RTL or another mode stays there). The host (fleet/host.py) turns its
 decisions into MAVLink and Zenoh; the batch runner (fleet/batch.py) into autopilot calls.
 """
 
@@ -132,6 +134,7 @@ class Agent:
         self.mission_start_t_s: float | None = None  # scheduled start (sim time), pending until reached
         self._pending_mission: str | None = None
         self._last_offboard_req_t_s = -math.inf
+        self.offboard_flown = False  # the drone has been in OFFBOARD during the current mission
 
     @property
     def last_command(self) -> AttitudeCommand | TrajectoryCommand | None:
@@ -193,6 +196,7 @@ class Agent:
         self.mission_id = self._pending_mission or self.mission_id
         self._pending_mission = None
         self.mission_active = True
+        self.offboard_flown = False
         hook = getattr(self.controller, "on_mission_start", None)
         if hook is not None:
             hook(obs)
@@ -201,10 +205,16 @@ class Agent:
         self.mission_active = False
         self._pending_mission = None
 
-    def offboard_request_due(self, t_s: float, armed: bool, offboard: bool) -> bool:
+    def offboard_request_due(self, t_s: float, armed: bool, offboard: bool, holding: bool = True) -> bool:
         """OFFBOARD is asked for only after setpoints streamed for max(COM_OF_STRM_T, OFFBOARD_STREAM_MIN_S),
-        and again every MODE_RETRY_S of sim time until the drone is in it."""
+        and again every MODE_RETRY_S of sim time until the drone is in it. Once the drone has flown
+        OFFBOARD in this mission, only while `holding` (in the offboard-loss failsafe's HOLD, not yet
+        moved on to LAND): a drone that landed, or that the operator took over, is left alone."""
+        if offboard and self.mission_active:
+            self.offboard_flown = True
         if not (self.mission_active and armed and not offboard):
+            return False
+        if self.offboard_flown and not holding:
             return False
         if t_s - self.first_setpoint_t_s < self.offboard_stream_s - _EPS:
             return False

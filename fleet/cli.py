@@ -33,7 +33,8 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-listen", action="append", default=[], help="Zenoh endpoint to listen on")
     p.add_argument("--peer-wait-ms", type=float_in(0.0, 60000.0), default=None,
                    help="how long a control tick waits for a lagging companion host's previous tick (wall ms, "
-                        "default 1000; 0 = never wait, for real-time runs that must not stall)")
+                        "default 800, below the simulator's 1 s lockstep timeout; 0 = never wait, for real-time "
+                        "runs that must not stall)")
     p.add_argument("--wait-for-sim", action="store_true",
                    help="when the simulator goes silent (no telemetry for 1.5 s, $SWARM_SIM_LOSS_S), log it and "
                         "keep waiting for it instead of exiting (exit code 5)")
@@ -87,6 +88,11 @@ def build_parser() -> argparse.ArgumentParser:
                       help="before flying, wait up to S s until the hosts of every other drone are heard "
                            "(fleet up sets it)")
     _common(host)
+    rt = sub.add_parser("router", help="run the Zenoh router of a fleet spread over several hosts (every part "
+                                       "a client of it: --zenoh-connect)")
+    rt.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                    help="Zenoh endpoint to listen on, repeatable (default tcp/127.0.0.1:7447; "
+                         "tcp/0.0.0.0:7447 for every interface)")
     comp = sub.add_parser("companion", help="run one drone's companion alone (a host of one)")
     comp.add_argument("--id", type=int_at_least(0), required=True, help="drone index (sysid - 1)")
     comp.add_argument("--record-dir", type=Path, help="write controller metrics to DIR/drone_<id>.jsonl")
@@ -164,6 +170,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     from rich.progress import Progress
 
     from fleet.launcher import EXIT_SIM_LOST, FleetLauncher, default_procs, take_over_stale
+    from fleet.presence import EXIT_BUS_LOST
 
     # validated once here (or by the `gcs demo` that started us), before starting N processes
     s = _settings_from_stdin() if args.settings_stdin else companion_settings(args)
@@ -210,6 +217,11 @@ def cmd_up(args: argparse.Namespace) -> int:
             launcher.poll_status()  # a restarted host's READY/FAILED, for `fleet restart`
             if not launcher.alive():
                 codes = launcher.exit_codes()
+                if EXIT_BUS_LOST in codes.values():
+                    console.print(f"[red]fleet: lost the Zenoh bus: {sum(c == EXIT_BUS_LOST for c in codes.values())} "
+                                  f"of {len(codes)} companion host(s) could not get their Zenoh session back and "
+                                  f"exited; exiting (code {EXIT_BUS_LOST}; is the router up, the network there?)")
+                    return EXIT_BUS_LOST
                 if EXIT_SIM_LOST in codes.values():
                     console.print(f"[red]fleet: lost the simulator: {sum(c == EXIT_SIM_LOST for c in codes.values())} "
                                   f"of {len(codes)} companion host(s) heard no telemetry and exited; exiting "
@@ -245,10 +257,16 @@ def cmd_restart(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_router(args: argparse.Namespace) -> int:
+    from fleet.router import DEFAULT_LISTEN, run_router
+
+    return run_router(args.listen or [DEFAULT_LISTEN], log=lambda text: print(text, flush=True))
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     return {"up": cmd_up, "down": cmd_down, "restart": cmd_restart, "host": cmd_host,
-            "companion": cmd_host}[args.cmd](args)
+            "companion": cmd_host, "router": cmd_router}[args.cmd](args)
 
 
 if __name__ == "__main__":

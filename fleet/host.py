@@ -22,6 +22,14 @@ dead or frozen simulator is that quiet) logs `lost the simulator: no telemetry f
 closes its records and exits with EXIT_SIM_LOST (`--wait-for-sim`: logs it and keeps waiting for
 the same simulator). A host that starts while its fleet flies a mission (`fleet restart`) asks its
 peers for the mission state (fleet/mission.py host_mission_key) before READY and rejoins it.
+
+A host that was away (stopped, starved, or cut off from Zenoh) rejoins by itself at the
+simulator's current tick (fleet/presence.py): it drains the telemetry that queued meanwhile,
+reopens its Zenoh session when the far side may have expired it, and ticks again on the first
+datagram that arrives after that. Its drones' failsafe decides what they fly meanwhile; once back,
+a drone in the failsafe's HOLD goes back to OFFBOARD while the mission runs, one that the failsafe
+took on to LAND stays there (`Agent.offboard_request_due`). A host whose Zenoh session does not
+come back within `bus_loss_s` says so and exits (EXIT_BUS_LOST) rather than tick blind.
 """
 
 from __future__ import annotations
@@ -38,7 +46,6 @@ from dataclasses import dataclass, field
 from typing import Any, cast
 
 import numpy as np
-import zenoh
 
 from fleet.agent import Agent
 from fleet.bus.host_bus import HostBus
@@ -68,15 +75,28 @@ from fleet.mission import (
     host_mission_key,
     mission_key,
 )
+from fleet.presence import EXIT_BUS_LOST, REOPEN_AFTER_GAP_S, AwayWatch, BusWatch
 from fleet.supervision import StatusWriter
+from swarm_wire.ids import id_ranges
 from swarm_wire.ports import zenoh_config
+from swarm_wire.zenoh_session import zenoh_error_text
 
-STARTUP_PARAMS = ("VEH_MASS_KG", "THR_MAX_N", "COM_OF_STRM_T")
+STARTUP_PARAMS = ("VEH_MASS_KG", "THR_MAX_N", "COM_OF_STRM_T", "COM_OF_LOSS_T", "COM_OBL_HOLD_T")
 MAV_CMD_DO_SET_MODE = 176
 GATHER_S = 0.02  # wall s a tick waits for the rest of its hosted drones' telemetry
 EXIT_SIM_LOST = 5  # run_host's exit code when the simulator went silent (fleet up exits with it too)
 MISSION_QUERY_S = 1.0  # wall s a starting host waits for its peers' mission states
 KEEPALIVE_S = 0.2  # while a tick waits for a lagging peer: re-send the last setpoints this often (wall s)
+REJOIN_S = 0.04  # a detached peer host is waited for again once it marks a tick this close (simulator/lockstep.py)
+HOLD_MARGIN_S = 0.5  # sim s before the offboard-loss failsafe's HOLD turns into LAND: too late to retake OFFBOARD
+
+
+class HostWasAway(Exception):
+    """Raised inside a wait when the host's loop finds it did not run for a while (AwayWatch)."""
+
+    def __init__(self, gap_s: float) -> None:
+        super().__init__(f"away for {gap_s:.1f} s")
+        self.gap_s = gap_s
 
 
 @dataclass
@@ -98,7 +118,9 @@ class HostConfig:
     autostart: bool = False  # start the mission without waiting for the GCS
     zenoh_connect: list[str] = field(default_factory=list)
     zenoh_listen: list[str] = field(default_factory=list)
-    peer_wait_s: float = 1.0  # how long a tick waits for a lagging peer host's previous tick (wall s)
+    # how long a tick waits for a lagging peer host's previous tick (wall s): below the simulator's lockstep
+    # timeout (1 s), so a host gives up on an absent peer before the simulator gives up on its own drones
+    peer_wait_s: float = 0.8
     fleet_wait_s: float = 0.0  # before the first tick, wait this long for every other host of the fleet
     log_every_s: float = 5.0
     record_dir: str | None = None  # companions/drone_<i>.jsonl: controller metrics at record_rate_hz (sim time)
@@ -113,6 +135,8 @@ class HostConfig:
     sim_loss_s: float = field(default_factory=lambda: float(os.environ.get("SWARM_SIM_LOSS_S", "1.5")))
     sim_stall_s: float = field(default_factory=lambda: float(os.environ.get("SWARM_SIM_STALL_S", "10")))
     wait_for_sim: bool = False  # on losing the simulator, keep waiting for it instead of exiting
+    # the Zenoh path lost (the simulator silent on Zenoh while its MAVLink telemetry arrives) this long: exit
+    bus_loss_s: float = field(default_factory=lambda: float(os.environ.get("SWARM_BUS_LOSS_S", "30")))
     status_fd: int | None = None  # the supervisor's status pipe (fleet/supervision.py): READY/FAILED per drone
 
     @property
@@ -128,17 +152,8 @@ class SimulatorLost(RuntimeError):
     """No hosted drone's endpoint sent anything for sim_loss_s (the simulator died or froze)."""
 
 
-def id_ranges(ids: list[int]) -> str:
-    """'drone 3', 'drones 0-4', 'drones 0-2,5' (for log lines)."""
-    ids = sorted(ids)
-    parts, k = [], 0
-    while k < len(ids):
-        j = k
-        while j + 1 < len(ids) and ids[j + 1] == ids[j] + 1:
-            j += 1
-        parts.append(str(ids[k]) if j == k else f"{ids[k]}-{ids[j]}")
-        k = j + 1
-    return ("drone " if len(ids) == 1 else "drones ") + ",".join(parts)
+class BusLost(RuntimeError):
+    """The host's Zenoh session did not come back within bus_loss_s."""
 
 
 def _num(v: float) -> float | None:
@@ -158,6 +173,9 @@ class HostedCompanion:
         self.vehicle: VehicleInfo | None = None
         self.answered_t_s = -1.0
         self.rx_wall_s = 0.0  # wall time this drone's endpoint last sent anything (simulator-loss check)
+        self.stale = False  # the host was away: what the link holds is old until a datagram arrives again
+        self.resync_wall_s = 0.0  # wall time of the host's last return (older heartbeats are stale)
+        self.loss_t_s: float | None = None  # sim time of the last setpoint before the vehicle lost them
         self.ctrl_time_s: list[float] = []
         self.next_record_t_s = 0.0
         self.warned_no_truth = False
@@ -249,8 +267,14 @@ class CompanionHost:
         self._lost_t_s = -1.0  # latest sim time heard before the simulator went silent
         self._mission_cmd: MissionCommand | None = None  # the latest start command (answered to peers)
         self._mission_state = encode_mission_state(cfg.host_id, False, None)
-        self._mission_queryable: zenoh.Queryable[None] | None = None
         self._keepalive_sent = 0  # keep-alive setpoints sent during the current peer wait
+        self._absent_peers: set[int] = set()  # peers logged as away at the simulator (until it waits for them)
+        self._truth_behind: float | None = None  # a truth wait timed out for this send time: not waited for again
+        self.away = AwayWatch()
+        self.bus_watch = BusWatch(loss_s=cfg.bus_loss_s)
+        self.returns: list[tuple[float, float]] = []  # (gap wall s, sim time of the first tick back)
+        self._resyncing = False
+        self._bus_error = ""  # the last failed reopen's error (for the give-up line)
 
     @property
     def bus(self) -> HostBus:
@@ -318,7 +342,7 @@ class CompanionHost:
         links = {c.drone_id: c.link for c in c0}
         self.bus.drone_rejected = lambda i: {"companion_mavlink": {"parse_errors": links[i].rx_parse_errors}}
         self._missions = self.bus.control_queue(mission_key(cfg.fleet))
-        self._ack_pub = {c.drone_id: self.bus.publisher(ack_key(cfg.fleet, c.drone_id)) for c in c0}
+        self._ack_put = {c.drone_id: self.bus.publisher(ack_key(cfg.fleet, c.drone_id)) for c in c0}
         self._shared: dict[str, Any] = {}  # the hosted drones' Controller.shared (one swarm)
         for c in c0:
             p = c.link.params
@@ -337,8 +361,7 @@ class CompanionHost:
         self._answer()
         self._check_links()
         active = self._query_mission()
-        self._mission_queryable = self.bus.session.declare_queryable(host_mission_key(cfg.fleet, cfg.host_id),
-                                                                     self._on_mission_query)
+        self.bus.queryable(host_mission_key(cfg.fleet, cfg.host_id), self._on_mission_query)
         now = time.monotonic()
         for c in c0:
             assert c.vehicle is not None  # set with the agent above
@@ -350,6 +373,7 @@ class CompanionHost:
                 c.agent.schedule_mission("autostart", None)
         if active is not None:
             self._rejoin(active)
+        self.away.reset(time.monotonic())  # start-up's waits (links, peers, mission query) are no absence
 
     def _missing(self) -> dict[int, str]:
         """What each hosted drone still lacks to be READY ({} when none lacks anything):
@@ -433,7 +457,7 @@ class CompanionHost:
                 else:
                     ok, reason = self._start(c, cmd) if cmd.action == "start" else self._stop(c)
                     self._handled[c.drone_id] = (cmd.id, ok, reason)
-                self._ack_pub[c.drone_id].put(MissionAck(cmd.id, c.drone_id, ok, reason).encode())
+                self._ack_put[c.drone_id](MissionAck(cmd.id, c.drone_id, ok, reason).encode())
             self._note_mission(cmd)
 
     # ---- the running mission, for a host that (re)starts mid-mission -----------------------
@@ -527,11 +551,19 @@ class CompanionHost:
         prev = self._prev_tick_t
         self._keepalive_sent = 0
         # the first tick has no previous one to wait for (the hello handshake already saw every peer)
-        late = bus.wait_peers(prev, self.cfg.peer_wait_s, self.detached_peers, self._keep_alive) if prev >= 0 else []
+        detached_before = set(self.detached_peers)
+        late = (bus.wait_peers(prev, self.cfg.peer_wait_s, self.detached_peers, self._keep_alive, REJOIN_S)
+                if prev >= 0 else [])
         if late:
             self.peer_timeouts += len(late)
             self.log(f"peer host(s) {late} did not mark t = {prev:.2f} s within "
-                     f"{self.cfg.peer_wait_s:g} s: not waited for until they mark again")
+                     f"{self.cfg.peer_wait_s:g} s: not waited for until they mark a recent tick again")
+        self._absent_peers &= {h for h in self._absent_peers if bus.host_absent(h)}
+        absent = sorted(set(self.detached_peers) - detached_before - set(late) - self._absent_peers)
+        if absent:  # logged once per absence (such a peer may be detached again at every tick until it rejoins)
+            self._absent_peers.update(absent)
+            self.log(f"peer host(s) {absent} are away at the simulator (its lockstep barrier does not wait for "
+                     f"their drones) at t = {prev:.2f} s: not waited for until they mark a recent tick again")
         self._wait_truth(prev)
         bus.poll(t)
         self._handle_missions()
@@ -582,6 +614,7 @@ class CompanionHost:
         then no longer trips the offboard-loss failsafe (COM_OF_LOSS_T, 0.5 s) of this host's drones
         in a real-time run (it did: one SIGSTOPped host put the whole fleet in HOLD); in lockstep the
         same stamp answers no new tick, so the barrier and the results are unchanged."""
+        self._beat()
         waited = self.cfg.peer_wait_s - left_s
         if waited < KEEPALIVE_S * (1 + self._keepalive_sent):
             return
@@ -594,26 +627,42 @@ class CompanionHost:
     def _wait_truth(self, t_send_s: float) -> None:
         """Range decisions need the truth at the send time of what is delivered now (at most the
         previous tick): wait for it (infinite range needs none). A simulator that publishes no truth
-        (`sitl run --no-truth`) is waited for once, then the radio drops what needs it (counted)."""
+        (`sitl run --no-truth`) is waited for once, then the radio drops what needs it (counted). A
+        wait that timed out is not repeated until the truth has caught up with that send time (a
+        host cut off from the truth must not spend the timeout at every tick)."""
         bus = self.bus
         if t_send_s < 0 or math.isinf(bus.link.range_m) or self._truth_absent:
             return
-        first = bus.receiver.truth.latest_t_s is None
-        if bus.wait_truth(t_send_s, 2.0 if first else self.cfg.peer_wait_s):
+        latest = bus.receiver.truth.latest_t_s
+        if self._truth_behind is not None:
+            if latest is None or latest < self._truth_behind - 1e-9:
+                return
+            self._truth_behind = None
+            self.log(f"ground truth from the simulator arrives again (t = {latest:.2f} s)")
+        first = latest is None
+        if bus.wait_truth(t_send_s, 2.0 if first else self.cfg.peer_wait_s, self._beat):
             return
         self.truth_timeouts += 1
         if first:
             self._truth_absent = True
             self.log("WARNING: no ground truth from the simulator over Zenoh: not waiting for it (the radio "
                      "emulation drops every message it needs truth for, counted as dropped_no_truth)")
+        else:
+            self._truth_behind = t_send_s
+            self.log(f"no ground truth for t = {t_send_s:.2f} s within {self.cfg.peer_wait_s:g} s: not waiting for "
+                     "it until it arrives again (messages it is needed for are dropped, dropped_no_truth)")
 
     def _answer(self) -> None:
         for c in self.comps:
             s, a = c.link.state, c._agent
             if s.t_s <= c.answered_t_s or a is None or a.last_command is None or a.tick_due(s.t_s):
                 continue  # nothing new, or its tick is still gathering: answer with that tick's setpoint
+            if s.offboard:
+                c.loss_t_s = None
+            elif c.loss_t_s is None and s.t_s - c.answered_t_s > c.link.params["COM_OF_LOSS_T"]:
+                c.loss_t_s = c.answered_t_s  # the vehicle has had no setpoint since: its failsafe runs
             c.answered_t_s = s.t_s
-            if a.offboard_request_due(s.t_s, s.armed, s.offboard):
+            if a.offboard_request_due(s.t_s, s.armed, s.offboard, self._holding(c)):
                 c.link.mav.command_long_send(c.link.sysid, 1, MAV_CMD_DO_SET_MODE, 0,
                                              mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_MAIN_OFFBOARD, 0,
                                              0, 0, 0, 0)
@@ -622,6 +671,84 @@ class CompanionHost:
                 c.link.send_attitude_target(s.t_s, cmd.q_wxyz, cmd.thrust_01, cmd.rates_body_radps, cmd.type_mask)
             else:
                 c.link.send_position_target(s.t_s, cmd)
+
+    def _holding(self, c: HostedCompanion) -> bool:
+        """The drone holds (AUTO.LOITER, as a heartbeat heard since the host's last return says) and, if
+        it lost its setpoints, not for so long that the offboard-loss failsafe has moved it on to LAND
+        (COM_OF_LOSS_T + COM_OBL_HOLD_T of sim time, less a margin for a heartbeat not yet heard)."""
+        s, p = c.link.state, c.link.params
+        if s.heartbeat_wall_s <= c.resync_wall_s or not (s.main_mode == PX4_MAIN_AUTO and s.sub_mode == PX4_SUB_LOITER):
+            return False
+        return c.loss_t_s is None or s.t_s - c.loss_t_s < p["COM_OF_LOSS_T"] + p["COM_OBL_HOLD_T"] - HOLD_MARGIN_S
+
+    def _beat(self) -> None:
+        """The loop ran just now; raises HostWasAway when it had not for AwayWatch.gap_s."""
+        gap = self.away.beat(time.monotonic())
+        if gap is not None:
+            raise HostWasAway(gap)
+
+    def _returned(self, gap_s: float) -> None:
+        """Back from an absence of gap_s (wall): drain what queued, wait for the simulator's current
+        tick, reopen the Zenoh session when its far side may have expired it."""
+        reopen = gap_s >= REOPEN_AFTER_GAP_S
+        self.log(f"was away for {gap_s:.1f} s (stopped or starved) at t = {self._tick_t:.2f} s: adopting the "
+                 "simulator's current tick" + ("; reopening the Zenoh session" if reopen else ""))
+        self._resync()
+        if reopen:
+            self._reopen_bus()
+        if self.bus.sim_heard_wall is not None:  # silence while this process did not run is no lost bus
+            self.bus.sim_heard_wall = time.monotonic()
+        self.returns.append((gap_s, -1.0))
+
+    def _resync(self) -> None:
+        """Drain every hosted link; tick again only on datagrams that arrive after this. The simulator's
+        silence is judged afresh from here (a host that did not run cannot tell how quiet it was)."""
+        for c in self.comps:
+            c.link.poll()
+            c.stale = c.link.state.t_s >= 0
+            c.rx_wall_s = c.resync_wall_s = time.monotonic()  # after the drain: what it read is older
+        self._gather_since = None
+        self._resyncing = any(c.stale for c in self.comps)
+
+    def _reopen_bus(self) -> bool:
+        try:
+            self.bus.reconnect()
+        except Exception as exc:  # zenoh's own error types: a client whose router is down
+            self._bus_error = zenoh_error_text(exc)
+            ok = False
+        else:
+            self._bus_error = ""
+            ok = True
+        self.away.reset(time.monotonic())  # an open that waits for its router is not an absence
+        return ok
+
+    def _check_bus(self, now: float) -> None:
+        """The Zenoh path's liveness (fleet/presence.py BusWatch): stop answering while it is down,
+        reopen the session, resume on the simulator's current tick once it is heard again, give up
+        after bus_loss_s."""
+        if self.sim_lost_since is not None:
+            return
+        if self.bus_watch.lost:  # no ticks run meanwhile: take the truth in here, to hear the simulator again
+            self.bus.drain_truth()
+        ev = self.bus_watch.check(now, self.bus.sim_heard_wall, max(c.rx_wall_s for c in self.comps))
+        if ev is None:
+            return
+        if ev.kind == "lost":
+            self.log(f"lost the Zenoh bus at t = {self._tick_t:.2f} s: nothing from the simulator for "
+                     f"{ev.silent_s:.1f} s while its MAVLink telemetry arrives; not answering until it is back "
+                     f"(the drones fail safe), giving up after {self.bus_watch.loss_s:g} s")
+        elif ev.kind == "reopen":
+            self.log("reopening the Zenoh session" if self._reopen_bus() else
+                     f"cannot reopen the Zenoh session yet: {self._bus_error}")
+        elif ev.kind == "back":
+            self.log(f"the Zenoh bus is back after {ev.silent_s:.1f} s: adopting the simulator's current tick")
+            self._resync()
+        else:
+            why = f"; the last reopen failed: {self._bus_error}" if self._bus_error else ""
+            msg = (f"lost the Zenoh bus for {ev.silent_s:.0f} s (nothing from the simulator, its MAVLink telemetry "
+                   f"still arriving){why}; exiting (code {EXIT_BUS_LOST}) rather than fly blind")
+            self.log(msg)
+            raise BusLost(msg)
 
     def _gathering(self, due: list[HostedCompanion]) -> bool:
         """True while a tick should wait for the rest of its drones' telemetry (up to GATHER_S of wall
@@ -653,12 +780,37 @@ class CompanionHost:
             readable = []
         self.bus.drain_wake()
         now = time.monotonic()
+        gap = self.away.beat(now)
+        if gap is not None:
+            self._returned(gap)
         for fd in readable:
             c = self.by_fd.get(fd)
             if c is not None and c.link.poll():
                 c.rx_wall_s = now
+                c.stale = False
         self._check_simulator(now)
+        self._check_bus(now)
         self._handle_missions()
+        if self._resyncing and not any(c.stale for c in self.comps):
+            self._resyncing = False
+            t_back = max(c.link.state.t_s for c in self.comps)
+            if self.returns and self.returns[-1][1] < 0:
+                self.returns[-1] = (self.returns[-1][0], t_back)
+            self.log(f"back with the fleet at t = {t_back:.2f} s (the simulator's tick; the last one before was "
+                     f"t = {self._tick_t:.2f} s)")
+        if not (self._resyncing or self.bus_watch.lost):
+            try:
+                self._tick_and_answer()
+            except HostWasAway as exc:  # stopped inside a tick's waits: that tick is stale, drop it
+                self._returned(exc.gap_s)
+        self.bus.service()
+        now = time.monotonic()
+        if now >= self._next_log:  # one drone's status line per pass: every drone every log_every_s, no burst
+            self._next_log = now + self.cfg.log_every_s / len(self.comps)
+            self._log_status(self.comps[self._log_rr % len(self.comps)])
+            self._log_rr += 1
+
+    def _tick_and_answer(self) -> None:
         due = self._due()
         if due and self._gathering(due):
             due = []
@@ -670,12 +822,6 @@ class CompanionHost:
             del self.tick_wall_s[:-2000]
         else:
             self._answer()
-        self.bus.service()
-        now = time.monotonic()
-        if now >= self._next_log:  # one drone's status line per pass: every drone every log_every_s, no burst
-            self._next_log = now + self.cfg.log_every_s / len(self.comps)
-            self._log_status(self.comps[self._log_rr % len(self.comps)])
-            self._log_rr += 1
 
     def _check_simulator(self, now: float) -> None:
         """The simulator is lost when no hosted drone's endpoint sent anything for sim_loss_s: log it
@@ -785,12 +931,6 @@ class CompanionHost:
                 c.link.poll()
                 if MAV_CMD_DO_SET_MODE in c.link.acks:
                     pending.discard(c.drone_id)
-        if self._mission_queryable is not None:
-            try:
-                self._mission_queryable.undeclare()
-            except Exception:  # the session may be gone already
-                pass
-            self._mission_queryable = None
         if self._bus is not None:
             self._bus.close()
         for c in self.comps:
@@ -840,6 +980,8 @@ def run_host(cfg: HostConfig, parent_pid: int | None = None) -> int:
         return 4
     except SimulatorLost:
         return EXIT_SIM_LOST  # the log line said why; close() below closes the records
+    except BusLost:
+        return EXIT_BUS_LOST
     finally:
         host.close()
     return 0

@@ -41,11 +41,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from fleet.presence import EXIT_BUS_LOST
 from fleet.supervision import StatusReader, host_failed, host_ready
 
 EXIT_SIM_LOST = 5  # = fleet.host.EXIT_SIM_LOST (not imported: the launcher stays light)
 EXIT_MEANING = {3: "a drone never answered at start-up", 4: "a drone heard no truth or neighbour over Zenoh",
-                EXIT_SIM_LOST: "lost the simulator", -signal.SIGKILL: "killed by SIGKILL"}
+                EXIT_SIM_LOST: "lost the simulator", EXIT_BUS_LOST: "lost the Zenoh bus",
+                -signal.SIGKILL: "killed by SIGKILL"}
 RESTART_MARKER = "=== fleet restart {id}: host of {drones} restarted (pid {pid}) ==="
 
 

@@ -85,6 +85,10 @@ class VehicleState:
         return (self.custom_mode >> 16) & 0xFF
 
     @property
+    def sub_mode(self) -> int:
+        return (self.custom_mode >> 24) & 0xFF
+
+    @property
     def offboard(self) -> bool:
         return self.main_mode == PX4_MAIN_OFFBOARD
 

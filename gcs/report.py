@@ -18,6 +18,8 @@ from fleet.batch import json_default
 from gcs.analysis import ANALYSERS, RunData
 from gcs.analysis.common import min_distance_series
 from gcs.analysis.run_dir import load_run, read_json
+from gcs.analysis.timeline import timeline_events, timeline_lines
+from simulator.recorder import read_truth
 
 
 # ---- analysis ----------------------------------------------------------------------------
@@ -114,6 +116,7 @@ def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> dict
     elif run.meta.get("bus"):
         metrics["bus_stats_file"] = "bus_stats.json"
     metrics["figures"] = [f for f, _ in figs]
+    metrics["timeline"] = run_timeline(run)
     write_view_file(run.run_dir, out, metrics)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=json_default) + "\n", encoding="utf-8")
     lines = [f"# Run report: {run.scenario or run.run_dir.name}", "",
@@ -123,10 +126,25 @@ def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> dict
     lines += [f"| `{k}` | {_fmt(metrics.get(k))} |" for k in key_metrics(run.kind) if k in metrics]
     lines += ["", "All figures are in `metrics.json` (fields: docs/gcs.md).", "", "## Figures", ""]
     lines += [f"- `{f}`: {cap}\n\n  ![{cap}]({f})" for f, cap in figs]
+    if metrics["timeline"]:
+        lines += ["", "## Timeline", "", "Absent companions, router outages and every mode change from the mission "
+                  "start on (sim time):", ""] + timeline_lines(metrics["timeline"], float(run.times[-1]))
     if run.notes:
         lines += ["", "## Notes", ""] + [f"- {n}" for n in run.notes]
     (out / "report.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
     return metrics
+
+
+def run_timeline(run: RunData) -> list[dict[str, Any]]:
+    """timeline_events of a SITL run (truth.npz's modes, sim_metrics.json's absences and router outages)."""
+    sm = run.meta.get("sim_metrics") or {}
+    tr = read_truth(run.run_dir) if run.source == "sitl" else None
+    if tr is None or "mode" not in tr or "armed" not in tr:
+        t, mode, armed = np.zeros(0), np.zeros((0, run.n_drones), int), np.zeros((0, run.n_drones), bool)
+    else:
+        t, mode, armed = tr["t_s"], tr["mode"], tr["armed"]
+    return timeline_events(t, mode, armed, sm.get("companion_absences") or [], sm.get("router_outages") or [],
+                           run.t0)
 
 
 def write_view_file(run_dir: Path, out: Path, metrics: dict[str, Any]) -> None:

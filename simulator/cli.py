@@ -139,9 +139,19 @@ def run(args: argparse.Namespace) -> int:
 
             truth = TruthPublisher(args.fleet, args.drones, session=session)
         clock_link = ZenohClockLink(session, args.fleet)
+    barrier_pub = None
+    if session is not None:
+        from swarm_wire.barrier import barrier_key
+
+        barrier_pub = session.declare_publisher(barrier_key(args.fleet))
     recorder = TruthRecorder(sim, args.out / "truth.npz") if args.out else None
+    bus_up = None
+    if session is not None and zcfg.mode == "client":  # a client of a router: the clock needs it (lockstep)
+        zs = session
+        bus_up = lambda: any(True for _ in zs.info.routers_zid())  # noqa: E731
     runner = SitlRunner(sim, endpoints, lockstep=args.lockstep, speed=args.speed, truth_publisher=truth,
-                        recorder=recorder, hold=args.hold, clock_link=clock_link)
+                        recorder=recorder, hold=args.hold, clock_link=clock_link,
+                        barrier_publisher=None if barrier_pub is None else barrier_pub.put, bus_up=bus_up)
     view = None
     if truth is not None:  # full truth for `gcs view`, sent only while a viewer subscribes
         from simulator.view_stream import ViewPublisher
@@ -178,6 +188,8 @@ def run(args: argparse.Namespace) -> int:
         metrics = sim.metrics()
         metrics.update({"wall_time_s": round(wall, 3), "real_time_factor": round(sim.t_s / max(wall, 1e-9), 3),
                         "lockstep_timeouts": runner.stats.lockstep_timeouts,
+                        "companion_absences": [a.as_dict() for a in runner.barrier.absences],
+                        "router_outages": runner.bus_outages,
                         "clock_commands_dropped": runner.clock_drops,
                         "setpoint_age_ms": runner.stats.setpoint_age.summary_ms(),
                         "setpoint_age_mission_ms": (None if runner.stats.setpoint_age_mission is None else

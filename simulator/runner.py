@@ -15,6 +15,10 @@ Clock hold (`hold=True`, `sitl run --hold`; control over Zenoh, simulator/clock_
 held no physics step runs, the endpoints keep serving (commands take effect at the held time), the
 held tick's telemetry is repeated every HELD_REPEAT_S of wall time so companions can attach, and
 the lockstep barrier neither waits nor times out nor detaches anyone. Holds happen on the tick grid.
+
+A lockstep clock also holds while the simulator's Zenoh session has lost its router (`bus_up`, a
+client of `fleet router`): the companions would fly their ticks without truth or neighbours. It
+runs again as soon as the router is back; each outage is kept for sim_metrics.json.
 """
 
 from __future__ import annotations
@@ -28,7 +32,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from simulator import clock_control as cc
+from simulator.lockstep import LockstepBarrier
 from simulator.sim import Simulation
+from swarm_wire.barrier import BARRIER_PERIOD_S, encode_barrier
 
 if TYPE_CHECKING:  # (imported where a publisher is made: simulator/cli.py)
     from simulator.view_stream import ViewPublisher
@@ -38,10 +44,11 @@ LOCKSTEP_TIMEOUT_S = 1.0
 TELEMETRY_PERIOD_S = 0.004  # how often the runner offers the endpoints a chance to send (sim s)
 REALTIME_PASS_STEPS = 2  # real time: physics steps per loop pass (4 ms at 500 Hz; a setpoint waits <= 2 ms more)
 CLOCK_IO_PERIOD_S = 0.005  # while the clock runs: how often (wall) clock commands and status queries are served
+BUS_CHECK_PERIOD_S = 0.1  # how often (wall) the Zenoh router's presence is checked (bus_up)
+BUS_REJOIN_GRACE_S = 5.0  # after a router outage the barrier waits this long (wall) before it times out
 RTF_WINDOW_S = 1.0
 STEADY_AFTER_S = 2.0  # sim s after the mission clock starts from which setpoint ages count as steady state
 COLLISION_LOG_PER_S = 20  # collision log lines per second of sim time, at most
-_NOT_DETACHED = np.iinfo(np.int64).min
 
 
 class AgeHistogram:
@@ -102,7 +109,9 @@ class SitlRunner:
     def __init__(self, sim: Simulation, endpoints, lockstep: bool = False, speed: float = 1.0,
                  truth_publisher=None, truth_period_s: float = 0.02, recorder=None,
                  on_tick: Callable[[SitlRunner], None] | None = None, hold: bool = False,
-                 clock_link=None, log: Callable[[str], None] | None = None) -> None:
+                 clock_link=None, log: Callable[[str], None] | None = None,
+                 barrier_publisher: Callable[[bytes], None] | None = None,
+                 bus_up: Callable[[], bool] | None = None) -> None:
         if not (speed > 0 and np.isfinite(speed)):
             raise ValueError(f"speed must be a positive number, got {speed}")
         self.sim = sim
@@ -123,11 +132,18 @@ class SitlRunner:
         self._mission_start_t_s = 0.0
         self._next_eso_t = 0.0
         self._sensors: dict = {}
-        # drones whose companion missed a tick: not waited for until it answers again (a dead
-        # companion must not slow the whole fleet down to one tick per timeout). Per drone the
-        # answer (time_boot_ms) it was detached at, _NOT_DETACHED otherwise; compared with the
-        # endpoint's answer/sent arrays in a few numpy operations per poll, whatever N.
-        self._detached_ms = np.full(sim.n, _NOT_DETACHED, dtype=np.int64)
+        # drones whose companion missed a tick are away (not waited for) until they answer a recent
+        # state: a few numpy operations per poll on the endpoint's answer/sent arrays, whatever N.
+        # Its status goes out on swarm/<fleet>/sim/barrier (barrier_publisher) on every change.
+        self.barrier = LockstepBarrier(sim.n)
+        self.barrier_publisher = barrier_publisher
+        self._barrier_next_wall = 0.0
+        self.bus_up = bus_up
+        self.bus_hold = False  # lockstep, and the Zenoh router is gone: held until it is back
+        self.bus_outages: list[dict[str, float | None]] = []  # {"t_s", "wall_s"} per router outage
+        self._bus_lost_wall = 0.0
+        self._bus_next_check = 0.0
+        self._grace_until_wall = 0.0  # the barrier's first waits after a router outage last until then
         # clock hold (see the module docstring); clock_link: a ZenohClockLink-like object or None
         self.held = bool(hold)
         self.hold_at_t_s: float | None = None
@@ -207,6 +223,7 @@ class SitlRunner:
                 self._next_eso_t = t + 0.1
                 self._send_attitude_debug(t)
             self.endpoints.send_due(t, self._sensors)
+            self.barrier.note_sent(int(round(t * 1000)), time.monotonic())
 
     # ---- clock hold ------------------------------------------------------------------------
     def clock_status(self) -> cc.ClockStatus:
@@ -219,6 +236,18 @@ class SitlRunner:
                 self.clock_link.publish(self.clock_status())
             except Exception as exc:  # the clock status is best effort
                 self._log(f"sitl: clock status not published: {exc!r}")
+
+    def _publish_barrier(self) -> None:
+        """The barrier status (who is away) on a change and every BARRIER_PERIOD_S of wall time."""
+        now = time.monotonic()
+        if self.barrier_publisher is None or not (self.barrier.changed or now >= self._barrier_next_wall):
+            return
+        self.barrier.changed = False
+        self._barrier_next_wall = now + BARRIER_PERIOD_S
+        try:
+            self.barrier_publisher(encode_barrier(self.sim.t_s, self.held, self.barrier.away))
+        except Exception as exc:  # best effort, as the clock status
+            self._log(f"sitl: barrier status not published: {exc!r}")
 
     def hold(self) -> None:
         """Hold the clock now (at the current sim time)."""
@@ -276,10 +305,37 @@ class SitlRunner:
             self.apply_clock_command(payload)
         if time.monotonic() >= self._status_next_wall:
             self._publish_status()
+        self._publish_barrier()
         try:
             link.answer_queries(self.clock_status())
         except Exception:
             pass
+
+    def _check_bus(self) -> None:
+        """Hold a lockstep clock while the Zenoh router is gone (see the module docstring)."""
+        now = time.monotonic()
+        if self.bus_up is None or now < self._bus_next_check:
+            return
+        self._bus_next_check = now + BUS_CHECK_PERIOD_S
+        try:
+            up = self.bus_up()
+        except Exception:  # a session being torn down
+            up = False
+        t = self.sim.t_s
+        if not up and not self.bus_hold and self._bus_lost_wall == 0.0:
+            self._bus_lost_wall = now
+            self.bus_outages.append({"t_s": round(t, 3), "wall_s": None})
+            self.bus_hold = self.lockstep
+            self._log(f"sitl: lost the Zenoh router at t = {t:.3f} s: " +
+                      ("the lockstep clock waits for it (no companion flies a tick without its neighbours)"
+                       if self.lockstep else "the companions fly without truth and neighbours until it is back"))
+        elif up and self._bus_lost_wall:
+            wall = now - self._bus_lost_wall
+            self.bus_outages[-1]["wall_s"] = round(wall, 3)
+            self._bus_lost_wall = 0.0
+            self.bus_hold = False
+            self._grace_until_wall = now + BUS_REJOIN_GRACE_S
+            self._log(f"sitl: the Zenoh router is back after {wall:.1f} s: the clock runs again at t = {t:.3f} s")
 
     def _check_hold_at(self) -> None:
         if self.hold_at_t_s is not None and self.sim.t_s >= self.hold_at_t_s - 1e-9:
@@ -351,12 +407,16 @@ class SitlRunner:
 
     def _waiting_mask(self) -> np.ndarray:
         """(n,) bool: armed drones with an attached companion that have not answered their latest state yet."""
-        ap = self.sim.autopilot
-        ans = self.endpoints.answer_ms()
-        cand = ap.armed & ~self.sim.physics.crashed
-        det = self._detached_ms
-        det[cand & (det != _NOT_DETACHED) & (ans != det)] = _NOT_DETACHED  # answered again: wait for it
-        return cand & (det == _NOT_DETACHED) & (ans >= 0) & (ans < self.endpoints.state_sent_ms())
+        ep = self.endpoints
+        cand = self.sim.autopilot.armed & ~self.sim.physics.crashed
+        waiting = self.barrier.waiting(cand, ep.answer_ms(), ep.state_sent_ms(), self.sim.t_s, time.monotonic())
+        back = self.barrier.pop_rejoined()
+        if back:
+            ids = [a.drone for a in back]
+            self._log(f"sitl: drone(s) {ids[:10]}{' ...' if len(ids) > 10 else ''} answer in time again at "
+                      f"t = {self.sim.t_s:.3f} s (away since t = {min(a.from_t_s for a in back):.3f} s): "
+                      "waited for from this tick on")
+        return waiting
 
     def _waiting_for(self) -> list[int]:
         """Armed drones with an attached companion that have not answered their latest state yet."""
@@ -376,10 +436,11 @@ class SitlRunner:
             self._publish_status()
         next_clock_io = -math.inf
         while not self.stopped and self.sim.t_s < end_t - 1e-9:
-            if self.held or time.monotonic() >= next_clock_io:  # (a Zenoh poll per physics step cost ~2 %)
+            if self.held or self.bus_hold or time.monotonic() >= next_clock_io:  # (a Zenoh poll per step cost ~2 %)
                 next_clock_io = time.monotonic() + CLOCK_IO_PERIOD_S
                 self._clock_io()
-            if self.held:
+                self._check_bus()
+            if self.held or self.bus_hold:
                 self._serve_held()
                 wall0, sim0 = time.monotonic(), self.sim.t_s  # re-anchor real-time pacing on release
                 if self.on_tick is not None:
@@ -388,6 +449,8 @@ class SitlRunner:
             self._held_tick_sent = False
             now = time.monotonic()
             self.stats.update_rtf(now, self.sim.t_s)
+            if self.lockstep and self.barrier.away.any():
+                self._waiting_mask()  # an away companion that answers in time rejoins, also while none ticks
             attached = self.lockstep and self._any_attached()
             if attached:
                 # to the next multiple of the tick, so ticks and 50 Hz streams share one grid
@@ -416,26 +479,35 @@ class SitlRunner:
                 self.on_tick(self)
 
     def _any_attached(self) -> bool:
+        """Some armed drone has a companion that answers (has answered, and is not away): lockstep
+        ticks; else the clock paces at `speed`, so away companions can answer in time and rejoin."""
         ep = self.endpoints
         if ep is None:
             return False
-        return bool(np.any((ep.answer_ms() >= 0) & self.sim.autopilot.armed))
+        return bool(np.any((ep.answer_ms() >= 0) & self.sim.autopilot.armed & ~self.barrier.away))
 
     def _lockstep_wait(self) -> None:
-        deadline = time.monotonic() + LOCKSTEP_TIMEOUT_S
+        # after a router outage the companions need a moment to hear the bus again (fleet/presence.py)
+        start = time.monotonic()
+        deadline = max(start + LOCKSTEP_TIMEOUT_S, self._grace_until_wall)
         self._io(0.0)
         self.stats.lockstep_waits += 1
         while not self.stopped:
             waiting = self._waiting_mask()
             if not waiting.any():
                 return
+            self._check_bus()
+            if self.bus_hold:  # the router went while waiting: the clock holds, nobody times out
+                return
             left = deadline - time.monotonic()
             if left <= 0:
                 self.stats.lockstep_timeouts += 1
-                self._detached_ms[waiting] = self.endpoints.answer_ms()[waiting]
-                ids = np.flatnonzero(waiting)
-                print(f"sitl: lockstep timeout at t = {self.sim.t_s:.3f} s: no setpoint within "
-                      f"{LOCKSTEP_TIMEOUT_S:g} s from drone(s) {ids[:10].tolist()}{' ...' if len(ids) > 10 else ''} "
-                      "(not waited for until they answer again)", flush=True)
+                self._grace_until_wall = 0.0
+                ids = self.barrier.detach(waiting, self.endpoints.answer_ms(), self.sim.t_s)
+                self._publish_barrier()
+                more = " ..." if len(ids) > 10 else ""
+                self._log(f"sitl: lockstep timeout at t = {self.sim.t_s:.3f} s: no setpoint within "
+                          f"{time.monotonic() - start:.1f} s from drone(s) {ids[:10]}{more} "
+                          "(away: not waited for until they answer a state in time)")
                 return
             self._io(min(left, 0.005))

@@ -33,7 +33,10 @@ def zenoh_base_port(mavlink_base_port: int = DEFAULT_MAVLINK_BASE_PORT) -> int:
 
 def zenoh_config(mavlink_base_port: int, slot: int, connect: list[str] | None = None,
                  listen: list[str] | None = None) -> ZenohConfig:
-    """Loopback peer config for a process in `slot`, or the user's explicit endpoints."""
+    """Loopback peer config for a process in `slot`; a client of the router(s) `connect` (no listen);
+    or a peer with the user's explicit endpoints (listen, maybe connect)."""
+    if connect and not listen:
+        return ZenohConfig.client(connect)
     if connect or listen:
         return ZenohConfig(connect=tuple(connect or ()), listen=tuple(listen or ()))
     return ZenohConfig.loopback(zenoh_base_port(mavlink_base_port), slot)

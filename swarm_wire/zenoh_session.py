@@ -7,14 +7,23 @@ scouting (on by default for peers, restricted to what the peers advertise, i.e. 
 then completes the peer mesh. Multicast scouting is OFF, so nothing leaves 127.0.0.1.
 Slots: 0 = simulator/hub, 1 + i = drone i, anything >= 1 + n_drones = tools (GCS, bench).
 
-Other hosts: pass listen/connect endpoints explicitly (e.g. listen on tcp/0.0.0.0:7447 and
-connect to tcp/<host>:7447), or run a zenohd router and use `ZenohConfig.client(router)`.
+Other hosts: run a router (`fleet router`, a session in router mode, or any zenohd) and make
+every part its client (`ZenohConfig.client(router)`, what `--zenoh-connect` alone gives), or pass
+listen/connect endpoints explicitly (a peer).
+
+Liveness (every mode): a link's lease is LEASE_MS with KEEP_ALIVE keep-alives per lease, so a
+silently cut link is closed within 5 s (Zenoh's default is 10 s, longer than the pauses a host
+must ride out); a lost connect endpoint (a restarted router) is retried from CONNECT_RETRY_MS up to
+CONNECT_RETRY_MAX_MS apart, so a fleet is whole again within about a second of the router's
+return. Above that, companion hosts watch the simulator's samples themselves and reopen their
+session when it goes quiet (fleet/presence.py): Zenoh heals a broken link, not every split view.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -23,6 +32,11 @@ import zenoh
 
 DEFAULT_BASE_PORT = 7450
 BASE_PORT_ENV = "SWARM_ZENOH_BASE_PORT"
+LEASE_MS = 5000
+KEEP_ALIVE = 4  # keep-alives per lease (every 1.25 s)
+CONNECT_RETRY_MS, CONNECT_RETRY_MAX_MS = 250, 1000
+CONNECT_TIMEOUT_MS = 2000  # how long a client's open waits for its router before it fails
+MODES = ("peer", "client", "router")
 
 
 def drone_slot(drone_id: int) -> int:
@@ -34,7 +48,7 @@ def drone_slot(drone_id: int) -> int:
 class ZenohConfig:
     """What goes into zenoh.Config. Empty listen means: do not listen at all (never 0.0.0.0)."""
 
-    mode: str = "peer"  # "peer" or "client"
+    mode: str = "peer"  # "peer", "client" or "router"
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
     multicast_scouting: bool = False
@@ -42,8 +56,8 @@ class ZenohConfig:
     extra_json5: Mapping[str, str] = field(default_factory=dict)  # zenoh config path -> json5 value
 
     def __post_init__(self) -> None:
-        if self.mode not in ("peer", "client"):
-            raise ValueError(f"zenoh mode {self.mode!r}: use 'peer' or 'client'")
+        if self.mode not in MODES:
+            raise ValueError(f"zenoh mode {self.mode!r}: use one of {', '.join(MODES)}")
 
     @classmethod
     def loopback(cls, base_port: int, slot: int) -> ZenohConfig:
@@ -81,14 +95,27 @@ class ZenohConfig:
         """Build the zenoh.Config (every relevant key set explicitly, nothing left to defaults)."""
         c = zenoh.Config()
         c.insert_json5("mode", json.dumps(self.mode))
-        if self.mode == "peer":
+        if self.mode != "client":
             c.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         c.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        c.insert_json5("connect/retry", json.dumps({"period_init_ms": CONNECT_RETRY_MS,
+                                                    "period_max_ms": CONNECT_RETRY_MAX_MS,
+                                                    "period_increase_factor": 2}))
+        if self.mode == "client":
+            c.insert_json5("connect/timeout_ms", json.dumps(CONNECT_TIMEOUT_MS))
+        c.insert_json5("transport/link/tx/lease", json.dumps(LEASE_MS))
+        c.insert_json5("transport/link/tx/keep_alive", json.dumps(KEEP_ALIVE))
         c.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
         c.insert_json5("scouting/gossip/enabled", json.dumps(self.gossip_scouting))
         for path, value in self.extra_json5.items():
             c.insert_json5(path, value)
         return c
+
+
+def zenoh_error_text(exc: BaseException) -> str:
+    """A Zenoh error as one readable line: its first line without the Rust source location."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return re.sub(r" at /\S+\.rs:\d+\.?", "", text).strip()
 
 
 def open_session(cfg: ZenohConfig) -> zenoh.Session:

@@ -18,7 +18,13 @@ f64 t_s): each host puts one after it has put every state message of a control t
 keeps a session's puts in order on a link, so a host that has seen peer P's mark for tick t has
 also received P's states of tick t. Waiting for the previous tick's marks of every live peer
 before a tick makes what each receiver sees independent of process timing and of how the
-drones are grouped into hosts (see docs/architecture.md, "Companion hosts").
+drones are grouped into hosts (see docs/architecture.md, "Companion hosts"). A peer that does
+not mark in time, or whose drones the simulator itself no longer waits for (its barrier status,
+swarm_wire/barrier.py), is not waited for until it marks a recent tick again (`late_peers`).
+
+`sim_heard_wall` is when the simulator was last heard (its truth or its barrier status): what a
+host watches to notice that its Zenoh path is down (fleet/presence.py), and `reconnect()` reopens
+the session with every declaration (the host's own publishers and queryables included).
 """
 
 from __future__ import annotations
@@ -38,6 +44,7 @@ import zenoh
 
 from fleet.badinput import BadInput
 from fleet.controllers.base import Neighbour
+from swarm_wire.barrier import BarrierStatus, barrier_key, decode_barrier
 from swarm_wire.codec import STATUS_FLYING, check_fleet_name, encode_state, state_key, stats_key, truth_key
 from swarm_wire.truth import decode_truth
 from swarm_wire.zenoh_session import ZenohConfig, open_session
@@ -62,6 +69,32 @@ def hello_key(fleet: str, host_id: int | str = "*") -> str:
 
 def encode_tick(host_id: int, t_s: float) -> bytes:
     return _TICK.pack(TICK_MAGIC, TICK_VERSION, host_id, t_s)
+
+
+def late_peers(peer_ticks: dict[int, float], detached: dict[int, float], t_s: float, rejoin_s: float,
+               absent: Callable[[int], bool]) -> list[int]:
+    """The peer hosts still to wait for before a tick that needs every peer's mark of t_s.
+
+    detached: peers not waited for (host -> its mark when it was detached); updated in place. A
+    detached peer is waited for again once it marks a new tick no older than t_s - rejoin_s: a
+    new mark of a stale tick (a host working off its backlog, or stuck in its own waits) does not
+    bring it back, or this host would wait the full timeout for it at every tick. absent(host):
+    the simulator does not wait for that host's drones either; a peer that is absent and behind
+    is detached at once.
+    """
+    late = []
+    for host, t_mark in list(peer_ticks.items()):
+        if host in detached:
+            if t_mark <= detached[host] or t_mark < t_s - rejoin_s - 1e-9:
+                continue
+            del detached[host]  # caught up: waited for from now on
+        if t_mark >= t_s - 1e-9:
+            continue
+        if absent(host):
+            detached[host] = t_mark
+            continue
+        late.append(host)
+    return late
 
 
 def decode_tick(buf: bytes) -> tuple[int, float] | None:
@@ -123,6 +156,12 @@ class HostBus:
         self.peer_hello: dict[int, tuple[frozenset[int], frozenset[int]]] = {}  # host -> (its drones, hosts it hears)
         self._hello_next_wall = 0.0
         self._control_keys: list[tuple[str, Callable[[zenoh.Sample], None]]] = []  # control_queue() subscriptions
+        self._extra_pub_keys: list[str] = []  # publisher(): re-declared by reconnect
+        self._extra_pubs: dict[str, zenoh.Publisher] = {}
+        self._extra_queryable_keys: list[tuple[str, Callable[[zenoh.Query], None]]] = []  # queryable()
+        self._extra_queryables: list[zenoh.Queryable[None]] = []
+        self.sim_heard_wall: float | None = None  # wall time the simulator was last heard on Zenoh
+        self.sim_barrier: BarrierStatus | None = None
         self.reconnects = 0
         self._declare()
 
@@ -141,23 +180,54 @@ class HostBus:
         self._pub_hello = s.declare_publisher(hello_key(self.fleet, self.host_id))
         self._control_subs = [s.declare_subscriber(tick_key(self.fleet), self._on_tick),
                               s.declare_subscriber(hello_key(self.fleet), self._on_hello),
+                              s.declare_subscriber(barrier_key(self.fleet), self._on_barrier),
                               *(s.declare_subscriber(key, cb) for key, cb in self._control_keys)]
+        self._extra_pubs = {key: s.declare_publisher(key) for key in self._extra_pub_keys}
+        self._extra_queryables = [s.declare_queryable(key, cb) for key, cb in self._extra_queryable_keys]
 
     def reconnect(self) -> None:
-        """Retry the Zenoh link: undeclare everything, close the session and open a new one from the
-        same config (what a host does before READY when it hears neither the simulator's truth nor
-        any neighbour). Counters, sequence numbers and control queues are kept. Only for a bus that
-        opened its own session."""
+        """Reopen the Zenoh link: open a new session from the same config, then undeclare everything
+        on the old one, close it and declare everything on the new one (what a host does before READY
+        when it hears neither the simulator's truth nor any neighbour, and in flight when its Zenoh
+        path went quiet). Counters, sequence numbers, peer marks and control queues are kept. Raises
+        (zenoh's error) when no new session opens: a client (its router down) keeps its old session,
+        which goes on trying by itself; a peer that listens must free its port first, so it is left
+        with an in-process session until a later call succeeds. Only for a bus that opened its own
+        session."""
         if not self._own_session:
             raise RuntimeError("reconnect() needs a bus that owns its Zenoh session")
+        if not self._zenoh_config.listen:
+            new = open_session(self._zenoh_config)
+            self._close_session()
+        else:
+            self._close_session()
+            try:
+                new = self._open_retrying()
+            except Exception:
+                self.session = open_session(ZenohConfig.isolated())
+                self._declare()
+                raise
+        self.session = new
+        self.reconnects += 1
+        self._declare()
+
+    def _close_session(self) -> None:
         self._undeclare()
         try:
             self.session.close()
         except zenoh.ZError:
             pass
-        self.session = open_session(self._zenoh_config)
-        self.reconnects += 1
-        self._declare()
+
+    def _open_retrying(self, attempts: int = 10, pause_s: float = 0.1) -> zenoh.Session:
+        """Open from the bus's config, retrying while the closed session's port is released."""
+        for k in range(attempts):
+            try:
+                return open_session(self._zenoh_config)
+            except zenoh.ZError:
+                if k + 1 == attempts:
+                    raise
+                time.sleep(pause_s)
+        raise AssertionError("unreachable")
 
     def _count_async(self, source: str, reason: str) -> None:  # Zenoh threads
         with self._bad_lock:
@@ -207,6 +277,22 @@ class HostBus:
         self.peer_ticks.setdefault(host, -math.inf)  # a known peer is waited for from its first tick on
         self._wake()
 
+    def _on_barrier(self, sample: zenoh.Sample) -> None:  # Zenoh thread
+        st = decode_barrier(sample.payload.to_bytes())
+        if st is None:
+            self._count_async("barrier", "malformed")
+            return
+        self.sim_heard_wall = time.monotonic()
+        prev, self.sim_barrier = self.sim_barrier, st
+        if prev is None or prev.absent != st.absent:
+            self._wake()
+
+    def host_absent(self, host: int) -> bool:
+        """True when the simulator's barrier waits for none of that peer host's drones (known from its hello)."""
+        st = self.sim_barrier
+        hello = self.peer_hello.get(host)
+        return st is not None and hello is not None and bool(hello[0]) and hello[0] <= st.absent
+
     def say_hello(self) -> None:
         """Announce this host (its drones, and the peers it hears); repeated every 0.5 s by service()."""
         self._hello_next_wall = time.monotonic() + 0.5
@@ -254,8 +340,17 @@ class HostBus:
         self._control_subs.append(self.session.declare_subscriber(key, on_sample))
         return q
 
-    def publisher(self, key: str) -> zenoh.Publisher:
-        return self.session.declare_publisher(key)
+    def publisher(self, key: str) -> Callable[[bytes], None]:
+        """A put function for key on the bus's current session (kept across reconnect)."""
+        if key not in self._extra_pubs:
+            self._extra_pub_keys.append(key)
+            self._extra_pubs[key] = self.session.declare_publisher(key)
+        return lambda payload: self._extra_pubs[key].put(payload)
+
+    def queryable(self, key: str, callback: Callable[[zenoh.Query], None]) -> None:
+        """Declare a queryable answered by callback (on a Zenoh thread), kept across reconnect."""
+        self._extra_queryable_keys.append((key, callback))
+        self._extra_queryables.append(self.session.declare_queryable(key, callback))
 
     # --- publish ---------------------------------------------------------------------------------
     def publish(self, drone_id: int, t_s: float, pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray,
@@ -271,24 +366,18 @@ class HostBus:
         self._pub_tick.put(encode_tick(self.host_id, t_s))
 
     def wait_peers(self, t_s: float, timeout_s: float, detached: dict[int, float],
-                   on_wait: Callable[[float], None] | None = None) -> list[int]:
+                   on_wait: Callable[[float], None] | None = None, rejoin_s: float = 0.04) -> list[int]:
         """Block until every live peer host's tick mark is >= t_s, or timeout_s of wall time.
 
         Peers that missed the deadline are put in `detached` (with their last mark) and not waited
-        for again until they mark a newer tick; returns them. on_wait(wait_s) may do other I/O.
+        for again until they mark a tick no older than t_s - rejoin_s (`late_peers`); returns them.
+        on_wait(wait_s) may do other I/O (and may raise to abandon the wait).
         """
         deadline = time.monotonic() + timeout_s
         import select
 
         while True:
-            late = []
-            for host, t_mark in list(self.peer_ticks.items()):
-                if host in detached:
-                    if t_mark == detached[host]:
-                        continue
-                    del detached[host]  # it marked again: wait for it from now on
-                if t_mark < t_s - 1e-9:
-                    late.append(host)
+            late = late_peers(self.peer_ticks, detached, t_s, rejoin_s, self.host_absent)
             if not late:
                 return []
             left = deadline - time.monotonic()
@@ -304,31 +393,40 @@ class HostBus:
             if on_wait is not None:
                 on_wait(left)
 
-    def _drain_truth(self) -> None:
+    def drain_truth(self) -> None:
+        """Take in the truth samples that arrived (decoded, for the radio emulation; sim_heard_wall)."""
         rx = self.receiver
-        for _ in range(self.truth_ring_capacity):
+        for k in range(self.truth_ring_capacity):
             s = self._sub_truth.try_recv()
             if s is None:
+                if k:
+                    self.sim_heard_wall = time.monotonic()
                 return
             payload = s.payload.to_bytes()
             if not rx.ingest_truth(payload):
                 self.bad_input.note("truth", decode_truth(payload, self.n)[1] or "not_monotonic")
 
-    def wait_truth(self, t_s: float, timeout_s: float) -> bool:
+    def wait_truth(self, t_s: float, timeout_s: float, on_wait: Callable[[], None] | None = None) -> bool:
         """Block (briefly) until the simulator's truth covers sim time t_s; False after timeout_s.
 
         The range decision for a message sent at t_s needs the truth at t_s. The simulator puts that
         snapshot before it sends the next tick's telemetry, but Zenoh and UDP race, so a host that
-        delivered without it would decide some messages a tick later than another run would."""
-        deadline = time.monotonic() + timeout_s
+        delivered without it would decide some messages a tick later than another run would.
+        on_wait() is called every 50 ms of waiting (it may raise to abandon the wait)."""
+        now = time.monotonic()
+        deadline, next_cb = now + timeout_s, now + 0.05
         truth = self.receiver.truth
         while True:
-            self._drain_truth()
+            self.drain_truth()
             latest = truth.latest_t_s
             if latest is not None and latest >= t_s - 1e-9:
                 return True
-            if time.monotonic() >= deadline:
+            now = time.monotonic()
+            if now >= deadline:
                 return False
+            if on_wait is not None and now >= next_cb:
+                next_cb = now + 0.05
+                on_wait()
             time.sleep(0.0002)
 
     # --- receive -------------------------------------------------------------------------------
@@ -338,7 +436,7 @@ class HostBus:
         stats_period_s of wall time. Returns the number of (message, receiver) deliveries."""
         self._t_last_s = t_now_s
         rx = self.receiver
-        self._drain_truth()
+        self.drain_truth()
         for _ in range(self.ring_capacity):
             s = self._sub_state.try_recv()
             if s is None:
@@ -442,8 +540,8 @@ class HostBus:
     def _undeclare(self) -> None:
         ents: list[zenoh.Subscriber[Any] | zenoh.Queryable[Any] | zenoh.Publisher] = [
             *self._control_subs, *self._queryables.values(), self._sub_state, self._sub_truth, self._pub_tick,
-            self._pub_hello,
-            *self._pub_state.values(), *self._pub_stats.values()]
+            self._pub_hello, *self._pub_state.values(), *self._pub_stats.values(), *self._extra_pubs.values(),
+            *self._extra_queryables]
         for ent in ents:
             try:
                 ent.undeclare()

@@ -3,7 +3,11 @@ last message of each type, as stock pymavlink scripts do."""
 
 from __future__ import annotations
 
+import bisect
+import math
+import threading
 import time
+from pathlib import Path
 
 from pymavlink import mavutil
 
@@ -72,3 +76,75 @@ class Gcs(MavlinkUdp):
 
     def armed(self) -> bool:
         return bool(self.last["HEARTBEAT"].base_mode & 128)
+
+
+class ModeLog:
+    """A pymavlink client on one drone's endpoint recording each mode change (wall time, mode) from the
+    drone's heartbeats, in a thread; `last` also keeps the latest LOCAL_POSITION_NED."""
+
+    def __init__(self, port: int, sysid: int) -> None:
+        self.gcs = Gcs(port, sysid)
+        self.changes: list[tuple[float, str]] = []
+        self.lpn: list[tuple[float, int]] = []  # (wall, time_boot_ms)
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        prev_hb = prev_lp = None
+        while not self._stop:
+            self.gcs.pump(0.05)
+            hb, lp = self.gcs.last.get("HEARTBEAT"), self.gcs.last.get("LOCAL_POSITION_NED")
+            if hb is not None and hb is not prev_hb:
+                prev_hb = hb
+                mode = mavutil.mode_string_v10(hb)
+                if not self.changes or self.changes[-1][1] != mode:
+                    self.changes.append((time.monotonic(), mode))
+            if lp is not None and lp is not prev_lp:
+                prev_lp = lp
+                self.lpn.append((time.monotonic(), lp.time_boot_ms))
+
+    def mode(self) -> str | None:
+        return self.changes[-1][1] if self.changes else None
+
+    def t_s(self) -> float:
+        """The latest sim time heard (LOCAL_POSITION_NED time_boot_ms), -1 before any."""
+        return self.lpn[-1][1] / 1000.0 if self.lpn else -1.0
+
+    def since(self, t: float) -> list[str]:
+        """Modes from the one in force at t on."""
+        before = [m for w, m in self.changes if w <= t][-1:]
+        return before + [m for w, m in self.changes if w > t]
+
+    def wait(self, mode: str, timeout_s: float) -> float:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.mode() == mode:
+                return self.changes[-1][0]
+            time.sleep(0.02)
+        raise AssertionError(f"drone {self.gcs.sysid - 1} not in {mode} within {timeout_s} s: {self.changes}")
+
+    def rtf(self, t0: float, t1: float) -> float:
+        """Sim seconds per wall second between wall times t0 and t1 (from LOCAL_POSITION_NED stamps)."""
+        pts = self.lpn[bisect.bisect_left(self.lpn, (t0,)):bisect.bisect_right(self.lpn, (t1, math.inf))]
+        assert len(pts) > 10, f"too few LOCAL_POSITION_NED samples between {t0} and {t1}"
+        return (pts[-1][1] - pts[0][1]) / 1000.0 / (pts[-1][0] - pts[0][0])
+
+    def close(self) -> None:
+        self._stop = True
+        self._thread.join(2)
+        self.gcs.close()
+
+
+def read_tlog(path: Path) -> tuple[int, float]:
+    """(frames, last timestamp in s since the epoch) of a tlog, read with pymavlink to its end."""
+    mlog = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
+    n, last = 0, 0.0
+    while True:
+        m = mlog.recv_match()
+        if m is None:
+            break
+        if m.get_type() != "BAD_DATA":
+            n, last = n + 1, m._timestamp
+    mlog.close()
+    return n, last

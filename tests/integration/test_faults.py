@@ -24,9 +24,7 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -34,64 +32,10 @@ import pytest
 from fleet.controllers.consensus import drone_slots
 from simulator.recorder import read_truth
 from tests.integration.fleetflow import Swarm, start_mission
-from tests.integration.mavclient import Gcs, mavutil
+from tests.integration.mavclient import ModeLog, read_tlog
 
 pytestmark = pytest.mark.integration
 N = 3
-
-
-class ModeLog:
-    """A pymavlink client on one drone's endpoint recording each mode change (wall time, mode) from the
-    drone's heartbeats, in a thread; `last` also keeps the latest LOCAL_POSITION_NED."""
-
-    def __init__(self, port: int, sysid: int) -> None:
-        self.gcs = Gcs(port, sysid)
-        self.changes: list[tuple[float, str]] = []
-        self.lpn: list[tuple[float, int]] = []  # (wall, time_boot_ms)
-        self._stop = False
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        prev_hb = prev_lp = None
-        while not self._stop:
-            self.gcs.pump(0.05)
-            hb, lp = self.gcs.last.get("HEARTBEAT"), self.gcs.last.get("LOCAL_POSITION_NED")
-            if hb is not None and hb is not prev_hb:
-                prev_hb = hb
-                mode = mavutil.mode_string_v10(hb)
-                if not self.changes or self.changes[-1][1] != mode:
-                    self.changes.append((time.monotonic(), mode))
-            if lp is not None and lp is not prev_lp:
-                prev_lp = lp
-                self.lpn.append((time.monotonic(), lp.time_boot_ms))
-
-    def mode(self) -> str | None:
-        return self.changes[-1][1] if self.changes else None
-
-    def since(self, t: float) -> list[str]:
-        """Modes from the one in force at t on."""
-        before = [m for w, m in self.changes if w <= t][-1:]
-        return before + [m for w, m in self.changes if w > t]
-
-    def wait(self, mode: str, timeout_s: float) -> float:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if self.mode() == mode:
-                return self.changes[-1][0]
-            time.sleep(0.02)
-        raise AssertionError(f"drone {self.gcs.sysid - 1} not in {mode} within {timeout_s} s: {self.changes}")
-
-    def rtf(self, t0: float, t1: float) -> float:
-        """Sim seconds per wall second between wall times t0 and t1 (from LOCAL_POSITION_NED stamps)."""
-        pts = [(w, ms) for w, ms in self.lpn if t0 <= w <= t1]
-        assert len(pts) > 10, f"too few LOCAL_POSITION_NED samples between {t0} and {t1}"
-        return (pts[-1][1] - pts[0][1]) / 1000.0 / (pts[-1][0] - pts[0][0])
-
-    def close(self) -> None:
-        self._stop = True
-        self._thread.join(2)
-        self.gcs.close()
 
 
 def _state(swarm: Swarm) -> dict:
@@ -109,20 +53,6 @@ def _ring_err(rows: list[dict]) -> np.ndarray:
 def _fleet(swarm: Swarm, *args: str, timeout: float = 90) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "fleet.cli", *args, "--fleet", swarm.fleet, "--base-port",
                            str(swarm.base)], capture_output=True, text=True, timeout=timeout, env=swarm.env)
-
-
-def _read_tlog(path: Path) -> tuple[int, float]:
-    """(frames, last timestamp in s since the epoch) of a tlog, read with pymavlink to its end."""
-    mlog = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
-    n, last = 0, 0.0
-    while True:
-        m = mlog.recv_match()
-        if m is None:
-            break
-        if m.get_type() != "BAD_DATA":
-            n, last = n + 1, m._timestamp
-    mlog.close()
-    return n, last
 
 
 def test_companion_stop_kill_restart_then_simulator_kill(procs, mav_base_port, zenoh_env, tmp_path):
@@ -204,7 +134,7 @@ def test_companion_stop_kill_restart_then_simulator_kill(procs, mav_base_port, z
     # nothing recorded is lost: every tlog reads to its last flushed frame (flushed once a second), every
     # companion record line is whole JSON up to about the kill
     for i in range(N):
-        frames, last = _read_tlog(run / f"drone_{i + 1}.tlog")
+        frames, last = read_tlog(run / f"drone_{i + 1}.tlog")
         assert frames > 1000 and wall_kill - last < 2.5, (i, frames, wall_kill - last)
         rec = [json.loads(ln) for ln in (run / "companions" / f"drone_{i}.jsonl").read_text().splitlines()]
         assert rec and rec[-1]["mission"], rec[-1:]
@@ -312,7 +242,7 @@ def test_full_run_directory_keeps_the_simulator_flying(procs, mav_base_port, tmp
         assert out.count("tlog stops here") <= N and "sitl: stopped at" in out, out[-2000:]
         assert "Traceback" not in out, out[-3000:]
         for i in range(N):
-            frames, _ = _read_tlog(run_dir / f"drone_{i + 1}.tlog")
+            frames, _ = read_tlog(run_dir / f"drone_{i + 1}.tlog")
             assert frames > 0
         print(f"full run dir: {out.count('tlog stops here')} tlog(s) stopped, RTF on the full disk {rtf:.3f}")
     finally:

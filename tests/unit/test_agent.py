@@ -202,3 +202,21 @@ def test_offboard_rule_needs_a_valid_setpoint_first() -> None:
     a.accept(5.0, _sp())
     assert not a.offboard_request_due(5.2, True, False)
     assert a.offboard_request_due(5.3, True, False)
+
+
+def test_offboard_is_taken_back_only_from_the_failsafe_hold() -> None:
+    """Once flown, OFFBOARD is asked for again only while the drone holds (the offboard-loss
+    failsafe's HOLD); a drone the failsafe moved on to LAND stays there; a new mission starts afresh."""
+    a = Agent(0, _Ctrl(), offboard_stream_s=0.3)
+    a.accept(0.0, _sp())
+    a.schedule_mission("m", None)
+    a.start_mission(None)  # type: ignore[arg-type]
+    assert a.offboard_request_due(0.3, True, False, holding=False)  # first entry: from any armed mode
+    assert not a.offboard_request_due(1.0, True, True)  # in OFFBOARD: flown
+    assert not a.offboard_request_due(5.0, True, False, holding=False)  # lost it, now in LAND: left alone
+    assert a.offboard_request_due(5.5, True, False, holding=True)  # lost it, holding: taken back
+    a.stop_mission()
+    assert not a.offboard_request_due(9.0, True, False, holding=True)  # no mission: never
+    a.schedule_mission("m2", None)
+    a.start_mission(None)  # type: ignore[arg-type]
+    assert a.offboard_request_due(10.0, True, False, holding=False)  # a new mission: first entry again

@@ -210,3 +210,30 @@ def test_formation_report_key_metrics_table(tmp_path: Path) -> None:
     assert "consensus_time_s" not in rows
     # the flock report's table is the one it always was
     assert key_metrics("flock") == REQUIRED[:-2] + ("dropout", "range_m", "real_time_factor")
+
+
+def test_timeline_groups_absences_outages_and_mode_changes() -> None:
+    """The report's timeline (gcs/analysis/timeline.py): which drones were away from when to when, the
+    router's outage, and each drone's modes from the mission start on, drones with the same event on one line."""
+    from gcs.analysis.timeline import timeline_events, timeline_lines
+    from simulator.autopilot.modes import FlightMode as F
+
+    t = np.round(np.arange(0.0, 10.0, 0.1), 3)
+    mode = np.full((t.size, 3), int(F.OFFBOARD))
+    mode[t < 1.0] = int(F.HOLD)  # before the mission start (t0 = 0.5): the entry at 1.0 s is an event, these not
+    mode[(t >= 3.0) & (t < 6.0), 2] = int(F.HOLD)
+    mode[t >= 6.0, 2] = int(F.LAND)
+    armed = np.ones((t.size, 3), dtype=bool)
+    armed[t >= 9.0, 2] = False
+    absences = [{"drone": 2, "from_t_s": 2.5, "to_t_s": 7.0}, {"drone": 1, "from_t_s": 8.0, "to_t_s": None}]
+    outages = [{"t_s": 4.0, "wall_s": 3.2}]
+    ev = timeline_events(t, mode, armed, absences, outages, t0_s=0.5)
+    assert [(e["t_s"], e["event"], e["drones"]) for e in ev] == [
+        (1.0, "mode", [0, 1, 2]), (2.5, "away", [2]), (3.0, "mode", [2]), (4.0, "router_outage", []),
+        (6.0, "mode", [2]), (8.0, "away", [1]), (9.0, "mode", [2])]
+    assert (ev[2]["from"], ev[2]["to"]) == ("OFFBOARD", "HOLD") and (ev[6]["from"], ev[6]["to"]) == ("LAND", "DISARMED")
+    lines = timeline_lines(ev, end_t_s=9.9)
+    assert lines[0] == "- t = 1.00 s: drones 0-2 HOLD -> OFFBOARD"
+    assert "drone 2 away" in lines[1] and "to t = 7.00 s (4.50 s)" in lines[1]
+    assert "for 3.2 s of wall time" in lines[3]
+    assert "drone 1 away" in lines[5] and "to the end of the run (1.90 s)" in lines[5]

@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from fleet.host import id_ranges
 from fleet.mission import MissionCommand, MissionError, decode_mission_state, encode_mission_state, host_mission_key
+from swarm_wire.ids import id_ranges
 
 
 def test_round_trip_active_and_idle():
