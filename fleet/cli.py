@@ -91,8 +91,22 @@ def build_parser() -> argparse.ArgumentParser:
     rt = sub.add_parser("router", help="run the Zenoh router of a fleet spread over several hosts (every part "
                                        "a client of it: --zenoh-connect)")
     rt.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                    help="Zenoh endpoint to listen on, repeatable (default tcp/127.0.0.1:7447; "
-                         "tcp/0.0.0.0:7447 for every interface)")
+                    help="Zenoh endpoint to listen on, repeatable (default tcp/127.0.0.1:7447; beyond loopback "
+                         "tls/0.0.0.0:7447 with --zenoh-tls)")
+    rt.add_argument("--zenoh-tls", metavar="DIR", help="mutual TLS and access control from the directory `fleet keys` "
+                                                      "wrote (router.pem, ca.pem, fleet.json)")
+    rt.add_argument("--insecure", action="store_true",
+                    help="allow a plain tcp/ endpoint beyond loopback (no authentication: anyone can join)")
+    ks = sub.add_parser("keys", help="make a fleet's certificates for Zenoh TLS (a CA, one per part) and the layout "
+                                     "the router's access control is built from")
+    ks.add_argument("--out", type=Path, required=True, help="directory to write (ca.pem, NAME.pem/.key, fleet.json)")
+    ks.add_argument("--fleet", default=DEFAULT_FLEET, help=f"fleet name (default {DEFAULT_FLEET})")
+    ks.add_argument("--companions", action="append", default=[], metavar="A-B", required=True,
+                    help="the drones one companion computer hosts, repeatable (e.g. --companions 0-4 "
+                         "--companions 5-9): one certificate drones-A-B each")
+    ks.add_argument("--router-address", action="append", default=[], metavar="ADDR",
+                    help="an address or name the parts connect to the router by (in its certificate), repeatable")
+    ks.add_argument("--days", type=int_at_least(1), default=365, help="validity in days (default 365)")
     comp = sub.add_parser("companion", help="run one drone's companion alone (a host of one)")
     comp.add_argument("--id", type=int_at_least(0), required=True, help="drone index (sysid - 1)")
     comp.add_argument("--record-dir", type=Path, help="write controller metrics to DIR/drone_<id>.jsonl")
@@ -152,9 +166,12 @@ def cmd_host(args: argparse.Namespace) -> int:
         raise SystemExit(f"fleet: error: drone {max(ids)} but the fleet has {s['n_drones']} drone(s)")
     key = None
     if args.signing_key:
-        from simulator.cli import _read_key
+        from swarm_wire.mavlink_udp import read_signing_key
 
-        key = _read_key(args.signing_key)
+        try:
+            key = read_signing_key(args.signing_key)
+        except ValueError as exc:
+            raise SystemExit(f"fleet: error: {exc}") from None
     extra = {} if args.peer_wait_ms is None else {"peer_wait_s": args.peer_wait_ms / 1000.0}
     extra["fleet_wait_s"] = getattr(args, "fleet_wait", 0.0)
     extra["wait_for_sim"] = args.wait_for_sim
@@ -260,13 +277,29 @@ def cmd_restart(args: argparse.Namespace) -> int:
 def cmd_router(args: argparse.Namespace) -> int:
     from fleet.router import DEFAULT_LISTEN, run_router
 
-    return run_router(args.listen or [DEFAULT_LISTEN], log=lambda text: print(text, flush=True))
+    return run_router(args.listen or [DEFAULT_LISTEN], args.zenoh_tls, args.insecure,
+                      log=lambda text: print(text, flush=True))
+
+
+def cmd_keys(args: argparse.Namespace) -> int:
+    from fleet.keys import make_keys, parse_range
+
+    try:
+        layout = make_keys(args.out, args.fleet, [parse_range(r) for r in args.companions], args.router_address,
+                           args.days)
+    except (ValueError, OSError) as exc:
+        print(f"fleet: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"fleet: keys for fleet {layout.fleet!r} in {args.out}: ca.pem, router, sim, gcs, "
+          f"{', '.join(sorted(layout.companions))} (NAME.pem + NAME.key each), fleet.json; keep ca.key off the "
+          "fleet's machines")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     return {"up": cmd_up, "down": cmd_down, "restart": cmd_restart, "host": cmd_host,
-            "companion": cmd_host, "router": cmd_router}[args.cmd](args)
+            "companion": cmd_host, "router": cmd_router, "keys": cmd_keys}[args.cmd](args)
 
 
 if __name__ == "__main__":

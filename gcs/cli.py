@@ -16,6 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from gcs.link import GcsError, LinkSet
+from gcs.target import LOOPBACK, target_from_args
 from simulator.argtypes import finite_float, port, positive_float, positive_int
 
 DEFAULT_BASE_PORT = 14540
@@ -58,8 +59,21 @@ def _common() -> argparse.ArgumentParser:
                    help="number of drones in the fleet (default: the running `fleet up`'s, else the simulator's "
                         "from its truth stream, else 1)")
     g.add_argument("--fleet", default=DEFAULT_FLEET, help=f"fleet name on the Zenoh bus (default {DEFAULT_FLEET!r})")
+    _reach(g)
     p.set_defaults(fleet_sized=True)  # main() fills in --drones when it was left out
     return p
+
+
+def _reach(g: argparse._ActionsContainer) -> None:
+    """How the GCS reaches a fleet on other hosts (docs/deploy.md)."""
+    g.add_argument("--sim-host", default=LOOPBACK, metavar="ADDR",
+                   help=f"the simulator's address (its `sitl run --host`; default {LOOPBACK})")
+    g.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                   help="MAVLink 2 signing key file (the simulator's --signing-key): commands are signed")
+    g.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                   help="the fleet's Zenoh router (e.g. tls/HOST:7447), repeatable; default: the loopback mesh")
+    g.add_argument("--zenoh-tls", default=None, metavar="DIR",
+                   help="TLS identity for the router: the directory `fleet keys` wrote (ca.pem, gcs.pem, gcs.key)")
 
 
 def resolve_fleet_size(args: argparse.Namespace) -> None:
@@ -73,7 +87,7 @@ def resolve_fleet_size(args: argparse.Namespace) -> None:
 
     state = read_state(args.fleet, args.base_port)
     ids = fleet_drones(state) if state and supervisor_running(state) else []
-    n = max(ids) + 1 if ids else simulator_size(args.fleet, args.base_port)
+    n = max(ids) + 1 if ids else simulator_size(target_from_args(args))
     if n is None:
         print(f"gcs: warning: no running fleet {args.fleet!r} on base port {args.base_port} and no truth stream "
               "from a simulator: drone 0 only (give --drones N)", file=sys.stderr, flush=True)
@@ -282,6 +296,10 @@ def _add_run_commands(sub: argparse._SubParsersAction, common: argparse.Argument
     p.add_argument("--no-report", action="store_true", help="do not write the report at the end")
     p.add_argument("--view", nargs="?", const="native", choices=("native", "web"), default=None,
                    help="open the live 3-D view beside the demo (`gcs view`; web: the local web viewer)")
+    p.add_argument("--attach", action="store_true",
+                   help="fly the mission on a simulator (`sitl run --lockstep --hold`) and fleet already running, "
+                        "on this or other hosts: start and stop nothing (docs/deploy.md)")
+    _reach(p)
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("record", parents=[common], help="record a tlog per drone (GCS side) and the bus counters")
@@ -367,7 +385,7 @@ def _with_links(args: argparse.Namespace, action: Callable[[LinkSet], list]) -> 
     from gcs.commands import DroneResult
 
     ids = parse_selection(args.drone, args.drones)
-    with LinkSet(ids, args.base_port) as links:
+    with target_from_args(args).links(ids) as links:
         silent = links.wait_heartbeats(HEARTBEAT_TIMEOUT_S)
         out = [DroneResult(i, False, "NO_HEARTBEAT", links.heartbeat_error(i, HEARTBEAT_TIMEOUT_S)) for i in silent]
         online = [i for i in ids if i not in silent]
@@ -415,15 +433,16 @@ def cmd_status(args: argparse.Namespace) -> int:
     from gcs.status import gather, table
 
     ids = parse_selection(args.drone, args.drones)
-    with LinkSet(ids, args.base_port) as links:
+    target = target_from_args(args)
+    with target.links(ids) as links:
         silent = links.wait_heartbeats(HEARTBEAT_TIMEOUT_S)
-        rows = gather(links, args.fleet, args.drones, args.base_port)
+        rows = gather(links, target, args.drones)
         for i in silent:
             _err(links.heartbeat_error(i, HEARTBEAT_TIMEOUT_S))
     if args.json:
         print(json.dumps(rows, indent=2), flush=True)
     else:
-        _console().print(table(rows, f"fleet {args.fleet!r}, udp base {args.base_port}"))
+        _console().print(table(rows, target.describe()))
     return 1 if silent else 0
 
 
@@ -435,9 +454,10 @@ def cmd_watch(args: argparse.Namespace) -> int:
     from gcs.status import LINK_LOST_S, StatsPoller, link_lost, row, swarm_figures, table
 
     ids = parse_selection(args.drone, args.drones)
-    poller = StatsPoller(args.base_port, args.fleet, args.drones)
+    target = target_from_args(args)
+    poller = StatsPoller(target, args.drones)
     period = 1.0 / args.rate
-    title = f"fleet {args.fleet!r}, udp base {args.base_port}"
+    title = target.describe()
 
     def f(v: float | None, unit: str) -> str:
         return "-" if v is None else f"{v:.2f} {unit}"
@@ -452,7 +472,7 @@ def cmd_watch(args: argparse.Namespace) -> int:
         return out
 
     try:
-        with LinkSet(ids, args.base_port) as links, Live(console=_console(), auto_refresh=False) as live:
+        with target.links(ids) as links, Live(console=_console(), auto_refresh=False) as live:
             from gcs.rejects import LinkCounters
 
             counters, next_counters = LinkCounters(links), 0.0  # MAVLink reject counts, every 2 s
@@ -500,7 +520,7 @@ def cmd_mission(args: argparse.Namespace) -> int:
     from gcs.mission import build_command, send_mission
 
     cmd = build_command(args.mission_cmd, getattr(args, "mission", ""), getattr(args, "start_t_s", None))
-    acks = send_mission(cmd, args.fleet, args.drones, args.base_port, args.timeout)
+    acks = send_mission(cmd, target_from_args(args), args.drones, args.timeout)
     con = _console()
     what = f"mission {args.mission_cmd}" + (f" {cmd.mission}" if cmd.mission else "")
     bad = []
@@ -594,7 +614,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     opt = DemoOptions(mission=args.mission, drones=args.drones, duration_s=args.duration, out=args.out,
                       dropout=args.dropout, lockstep=not args.realtime, base_port=args.base_port, fleet=args.fleet,
                       seed=args.seed, scenario=args.scenario, takeoff_alt_m=args.takeoff_alt,
-                      report=not args.no_report, procs=args.procs, view=args.view)
+                      report=not args.no_report, procs=args.procs, view=args.view, attach=args.attach,
+                      target=target_from_args(args))
     try:
         run_dir, metrics = run_demo(opt)
     except DemoError as exc:
@@ -617,7 +638,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     con = _console()
     con.print(f"record: {len(ids)} drone(s) into {args.run_dir} "
               f"({f'{args.duration:g} s' if args.duration else 'Ctrl-C to stop'})")
-    counts = record(args.run_dir, ids, args.base_port, args.fleet, args.drones, args.duration)
+    counts = record(args.run_dir, ids, target_from_args(args), args.drones, args.duration)
     silent = [i for i in ids if not counts.get(i)]
     con.print(f"record: {sum(counts.values())} messages; gcs_drone_<sysid>.tlog and bus_stats.json in "
               f"{args.run_dir}")
@@ -646,7 +667,7 @@ def cmd_view(args: argparse.Namespace) -> int:
 
         sc, notes = load_scene_scenario(args.scenario)
         scene = scene_from_scenario(sc, args.drones, notes=notes)
-        frames = run_live(args.fleet, args.drones, args.base_port, scene, web=args.web, grpc_port=args.grpc_port,
+        frames = run_live(target_from_args(args), args.drones, scene, web=args.web, grpc_port=args.grpc_port,
                           web_port=args.web_port, save=args.save, duration_s=args.duration, say=say,
                           screenshot=args.screenshot)
     except ViewUnavailable as exc:

@@ -11,23 +11,23 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from gcs.target import FleetTarget
 from simulator import clock_control as cc
 
 
 class SimClock:
     """Release/hold the simulator's clock over Zenoh and follow its status."""
 
-    def __init__(self, base_port: int, fleet: str, on_error: type[Exception] = RuntimeError,
+    def __init__(self, target: FleetTarget, on_error: type[Exception] = RuntimeError,
                  status_timeout_s: float = 10.0) -> None:
         import zenoh
 
-        from gcs.status import open_zenoh
-
-        self.fleet = fleet
+        fleet = self.fleet = target.fleet
         self.on_error = on_error
-        self.session = open_zenoh(base_port)
-        if self.session is None:
-            raise on_error(f"could not open a Zenoh session for base port {base_port}")
+        try:
+            self.session = target.open_zenoh_or_raise()
+        except (RuntimeError, ValueError) as exc:
+            raise on_error(str(exc)) from None
         self._status: cc.ClockStatus | None = None
         self._sub = self.session.declare_subscriber(cc.status_key(fleet), zenoh.handlers.RingChannel(64))
         self._pub = self.session.declare_publisher(cc.clock_key(fleet))

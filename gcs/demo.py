@@ -22,6 +22,7 @@ from typing import Any
 
 from fleet.launcher import host_pids, read_state, state_file
 from fleet.scenario import find_scenario, write_scenario_record
+from gcs.target import FleetTarget
 
 # mission -> (scenario file, built-in mission name for `gcs mission start`)
 MISSIONS: dict[str, tuple[str, str]] = {
@@ -109,6 +110,45 @@ class _Terminated(BaseException):
     """SIGTERM to the demo: unwind like Ctrl-C so everything is stopped."""
 
 
+def _reach_args(t: FleetTarget, host_flag: str) -> list[str]:
+    """The flags that give a demo's simulator or fleet the GCS's way to reach them (router, TLS, signing)."""
+    out = [] if t.sim_host == "127.0.0.1" else [host_flag, t.sim_host]
+    for ep in t.zenoh_connect:
+        out += ["--zenoh-connect", ep]
+    if t.zenoh_tls:
+        out += ["--zenoh-tls", t.zenoh_tls]
+    if t.signing_key is not None:
+        raise DemoError("a demo started here cannot hand its signing key on: start `sitl run --signing-key` and "
+                        "`fleet up --signing-key` by hand and use `gcs demo --attach --signing-key FILE`")
+    return out
+
+
+class _AttachedWatch:
+    """The drones whose companion the simulator has heard (its barrier status, swarm_wire/barrier.py)."""
+
+    def __init__(self, target: FleetTarget) -> None:
+        from swarm_wire.barrier import barrier_key
+
+        self.session = target.open_zenoh_or_raise()
+        self._attached: frozenset[int] = frozenset()
+        self._sub = self.session.declare_subscriber(barrier_key(target.fleet), self._on_sample)
+
+    def _on_sample(self, sample: Any) -> None:  # Zenoh thread
+        from swarm_wire.barrier import decode_barrier
+
+        st = decode_barrier(sample.payload.to_bytes())
+        if st is not None:
+            self._attached = st.attached
+
+    def attached(self) -> frozenset[int]:
+        return self._attached
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self._sub.undeclare()
+            self.session.close()
+
+
 # ---- the demo ----------------------------------------------------------------------------
 @dataclass
 class DemoOptions:
@@ -126,7 +166,16 @@ class DemoOptions:
     report: bool = True
     quiet: bool = False
     procs: int | None = None  # companion host processes (None: fleet up's default)
-    view: str | None = None  # "native" | "web": `gcs view` beside the demo (issue 15)
+    view: str | None = None  # "native" | "web": `gcs view` beside the demo
+    # attach: fly the mission on a simulator and fleet already running, started by hand on any hosts
+    # (`sitl run --lockstep --hold`, `fleet up`): nothing is started or stopped, readiness comes from
+    # the simulator's barrier status over Zenoh; target says how to reach them
+    attach: bool = False
+    target: FleetTarget | None = None
+
+    @property
+    def fleet_target(self) -> FleetTarget:
+        return self.target if self.target is not None else FleetTarget(self.base_port, self.fleet)
 
 
 @dataclass
@@ -184,6 +233,7 @@ class Demo:
                 "--base-port", str(o.base_port), "--fleet", o.fleet, "--seed", str(self.seed)]
         if o.lockstep:
             args += ["--lockstep", "--hold"]  # the clock starts held: every phase change at a defined sim time
+        args += _reach_args(o.fleet_target, "--host")
         # the resolved scenario on stdin: sitl takes its [world] (wind included) and [autopilot] tables
         self.children.append(start_child("sitl", args, self.run_dir / "logs" / "sitl.log",
                                          stdin_text=json.dumps(self.sc.document())))
@@ -202,17 +252,17 @@ class Demo:
                 str(o.base_port), "--fleet", o.fleet, "--timeout", str(60.0 + 2.0 * self.n)]
         if o.procs is not None:
             args += ["--procs", str(o.procs)]
+        args += _reach_args(o.fleet_target, "--sim-host")
         self.children.append(start_child("fleet", args, self.run_dir / "logs" / "fleet.log",
                                          stdin_text=json.dumps(settings)))
 
     def wait_startup(self) -> None:
         from fleet.supervision import ready_in_state
-        from gcs.link import LinkSet
 
         n = self.n
         with self._progress() as prog:
             t_sim = prog.add_task("simulator: heartbeats", total=n)
-            with LinkSet(range(n), self.opt.base_port) as links:
+            with self.opt.fleet_target.links(range(n)) as links:
                 deadline = time.monotonic() + HEARTBEAT_TIMEOUT_S
                 for ln in links:
                     ln.send_heartbeat()
@@ -225,21 +275,31 @@ class Demo:
                         break
                     if time.monotonic() > deadline:
                         silent = [ln.drone_id for ln in links if ln.state.heartbeat_wall_s == 0]
+                        where = (f"sitl log: {self.children[0].log}" if self.children
+                                 else links.heartbeat_error(silent[0], HEARTBEAT_TIMEOUT_S))
                         raise DemoError(f"no heartbeat from drone(s) {silent} after {HEARTBEAT_TIMEOUT_S:g} s "
-                                        f"(sitl log: {self.children[0].log})")
-            self.start_fleet()
+                                        f"({where})")
+            if not self.opt.attach:
+                self.start_fleet()
             t_fl = prog.add_task("fleet: companions READY", total=n)
             deadline = time.monotonic() + 60.0 + 2.0 * n
             ready: set[int] = set()
+            attached = _AttachedWatch(self.opt.fleet_target) if self.opt.attach else None
             while len(ready) < n:
                 self._check_children()
-                ready = ready_in_state(read_state(self.opt.fleet, self.opt.base_port) or {}) & set(range(n))
+                if attached is not None:
+                    ready = set(attached.attached()) & set(range(n))
+                else:
+                    ready = ready_in_state(read_state(self.opt.fleet, self.opt.base_port) or {}) & set(range(n))
                 prog.update(t_fl, completed=len(ready))
                 if time.monotonic() > deadline:
                     missing = sorted(set(range(n)) - ready)
-                    raise DemoError(f"companion(s) {missing} not READY after {60.0 + 2.0 * n:g} s "
-                                    f"(logs in {self.run_dir / 'logs'})")
+                    where = ("their hosts' logs: is `fleet up` running with this --fleet and --base-port?"
+                             if attached is not None else f"logs in {self.run_dir / 'logs'}")
+                    raise DemoError(f"companion(s) {missing} not READY after {60.0 + 2.0 * n:g} s ({where})")
                 time.sleep(0.2)
+            if attached is not None:
+                attached.close()
         with contextlib.suppress(ValueError, KeyError, TypeError):
             self.companion_pids = host_pids(read_state(self.opt.fleet, self.opt.base_port) or {})
 
@@ -259,11 +319,10 @@ class Demo:
         at t = 0; the clock then runs in 1 s slices (released with hold_at_t_s) and the check is
         made while it is held: the takeoff ends at the same sim time run after run."""
         from gcs import commands as c
-        from gcs.link import LinkSet
         from simulator.autopilot import modes
 
         alt = float(self.opt.takeoff_alt_m or self.sc.world.params.get("takeoff_alt_m", DEFAULT_TAKEOFF_ALT_M))
-        with LinkSet(range(self.n), self.opt.base_port) as links:
+        with self.opt.fleet_target.links(range(self.n)) as links:
             if links.wait_heartbeats(10.0):
                 raise DemoError("drones stopped sending heartbeats before takeoff")
             links.wait_until(lambda: all(ln.state.pos_ned_m is not None and ln.state.landed_state is not None
@@ -319,7 +378,6 @@ class Demo:
 
         Lockstep: sent while the clock is held at t, scheduled to start at the next tick t + 0.02 s,
         and the clock is released to hold again at exactly start + duration_s."""
-        from gcs.link import LinkSet
         from gcs.mission import build_command, send_mission
 
         o = self.opt
@@ -329,7 +387,7 @@ class Demo:
             if msg.get_type() == "LOCAL_POSITION_NED":
                 clock["t"] = msg.time_boot_ms / 1000.0
 
-        with LinkSet([0], o.base_port) as links:  # drone 0's sim clock only (others would cost CPU)
+        with o.fleet_target.links([0]) as links:  # drone 0's sim clock only (others would cost CPU)
             links.links[0].handlers.append(on_msg)
             links.wait_until(lambda: clock["t"] >= 0, 5.0)
             start_t = None
@@ -338,7 +396,7 @@ class Demo:
 
                 start_t = round(self.clock.status().t_s + LOCKSTEP_TICK_S, 6)
             cmd = build_command("start", self.mission_name, start_t_s=start_t)
-            acks = send_mission(cmd, o.fleet, self.n, o.base_port, timeout_s=15.0)
+            acks = send_mission(cmd, o.fleet_target, self.n, timeout_s=15.0)
             bad = [i for i in range(self.n) if i not in acks or not acks[i].ok]
             if bad:
                 why = "; ".join(f"{i}: {acks[i].reason if i in acks else 'no ack'}" for i in bad[:10])
@@ -373,16 +431,13 @@ class Demo:
     def finish(self) -> None:
         """Mission stop, bus stats, land (commands acknowledged; touchdown is not awaited)."""
         from gcs import commands as c
-        from gcs.link import LinkSet
         from gcs.mission import build_command, send_mission
-        from gcs.status import bus_stats, open_zenoh
-
         o = self.opt
-        acks = send_mission(build_command("stop"), o.fleet, self.n, o.base_port, timeout_s=10.0)
+        acks = send_mission(build_command("stop"), o.fleet_target, self.n, timeout_s=10.0)
         if len(acks) < self.n:
             self.console.print(f"[yellow]demo: mission stop acknowledged by {len(acks)} of {self.n} drones")
-        save_bus_stats(self.run_dir / "bus_stats.json", o.base_port, o.fleet, self.n, bus_stats, open_zenoh)
-        with LinkSet(range(self.n), o.base_port) as links:
+        save_bus_stats(self.run_dir / "bus_stats.json", o.fleet_target, self.n)
+        with o.fleet_target.links(range(self.n)) as links:
             links.wait_heartbeats(5.0)
             res = c.run_command(links, c.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan),
                                 timeout_s=5.0)
@@ -451,13 +506,14 @@ class Demo:
         try:
             self.console.print(f"demo: {o.mission} with {self.n} drones, {self.duration_s:g} s sim, "
                                f"run directory {self.run_dir}")
-            self.start_sim()
-            self.start_view()
+            if not o.attach:
+                self.start_sim()
+                self.start_view()
             self.wait_startup()
             if o.lockstep:
                 from gcs.clock import SimClock
 
-                self.clock = SimClock(o.base_port, o.fleet, on_error=DemoError)
+                self.clock = SimClock(o.fleet_target, on_error=DemoError)
             self.takeoff()
             self.mission()
             self.finish()
@@ -474,12 +530,12 @@ class Demo:
         return self.run_dir
 
 
-def save_bus_stats(path: Path, base_port: int, fleet: str, n: int, bus_stats: Any = None,
-                   open_zenoh: Any = None) -> dict[str, Any]:
+def save_bus_stats(path: Path, target: FleetTarget, n: int) -> dict[str, Any]:
     """fleet.bus.bus.collect_stats of every companion into path ({"drones": {id: stats}, "totals": ...})."""
-    if bus_stats is None or open_zenoh is None:
-        from gcs.status import bus_stats, open_zenoh
-    session = open_zenoh(base_port)
+    from gcs.status import bus_stats
+
+    fleet = target.fleet
+    session = target.open_zenoh()
     try:
         stats = bus_stats(session, fleet, n, timeout_s=2.0)
     finally:
@@ -503,7 +559,10 @@ def run_demo(opt: DemoOptions) -> tuple[Path, dict[str, Any] | None]:
     demo = Demo(opt)
     run_dir = demo.execute()
     metrics = None
-    if opt.report:
+    if opt.attach and not (run_dir / "truth.npz").exists() and not (run_dir / "truth.parts").exists():
+        demo.console.print(f"demo: no report: the simulator keeps its records on its own host (`sitl run --out`); "
+                           f"put them in {run_dir} and run `gcs report {run_dir}`")
+    elif opt.report:
         from gcs.report import write_report
 
         metrics = write_report(run_dir)

@@ -81,6 +81,7 @@ class DroneLink(MavlinkUdp):
     drone_id: int
     base_port: int
     host: str = DEFAULT_HOST
+    signing_key: bytes | None = None
     state: DroneState = field(default_factory=DroneState)
     statustext: list[tuple[float, str]] = field(default_factory=list)  # (wall time, text)
     # (wall time, severity, text) of STATUSTEXTs of severity CRITICAL or worse (e.g. a crash report)
@@ -88,7 +89,8 @@ class DroneLink(MavlinkUdp):
     handlers: list[Callable[[DroneLink, mavlink2.MAVLink_message], None]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        MavlinkUdp.__init__(self, self.drone_id, self.base_port, self.host, GCS_SYSID, GCS_COMPID, M.MAV_TYPE_GCS)
+        MavlinkUdp.__init__(self, self.drone_id, self.base_port, self.host, GCS_SYSID, GCS_COMPID, M.MAV_TYPE_GCS,
+                            self.signing_key)
         self._chunks: dict[int, dict[int, str]] = {}
 
     def poll(self) -> int:
@@ -163,8 +165,9 @@ class DroneLink(MavlinkUdp):
 class LinkSet:
     """The links of the selected drones, polled together."""
 
-    def __init__(self, ids: Iterable[int], base_port: int, host: str = DEFAULT_HOST) -> None:
-        self.links: dict[int, DroneLink] = {i: DroneLink(i, base_port, host) for i in ids}
+    def __init__(self, ids: Iterable[int], base_port: int, host: str = DEFAULT_HOST,
+                 signing_key: bytes | None = None) -> None:
+        self.links: dict[int, DroneLink] = {i: DroneLink(i, base_port, host, signing_key) for i in ids}
 
     def __iter__(self):
         return iter(self.links.values())
@@ -208,8 +211,9 @@ class LinkSet:
 
     def heartbeat_error(self, drone_id: int, timeout_s: float) -> str:
         ln = self.links[drone_id]
+        hint = "" if ln.signing_key else ", and without MAVLink signing (else give --signing-key)"
         return (f"no heartbeat from drone {drone_id} on udp {ln.address} after {timeout_s:g} s"
-                " - is `sitl run` running (with enough --drones on that --base-port)?")
+                f" - is `sitl run` running there (with enough --drones on that --base-port{hint})?")
 
     def wait_until(self, cond: Callable[[], bool], timeout_s: float) -> bool:
         """Poll until cond() is true or timeout_s passes; returns cond()."""

@@ -8,6 +8,7 @@ import uuid
 from pathlib import Path
 
 from fleet.mission import MissionAck, MissionCommand, MissionError, ack_key, decode_ack, mission_key
+from gcs.target import FleetTarget
 
 BUILTIN_MISSIONS = ("flock", "race", "formation", "hover", "consensus")
 REPUBLISH_S = 0.5
@@ -32,16 +33,12 @@ def build_command(action: str, name: str = "", start_t_s: float | None = None) -
                           params=dict(sc.controller.params), start_t_s=start_t_s)
 
 
-def send_mission(cmd: MissionCommand, fleet: str, n: int, base_port: int,
-                 timeout_s: float = 10.0) -> dict[int, MissionAck]:
+def send_mission(cmd: MissionCommand, target: FleetTarget, n: int, timeout_s: float = 10.0) -> dict[int, MissionAck]:
     """Publish cmd (re-published every 0.5 s) until drones 0..n-1 acked or timeout_s; returns the acks."""
     import zenoh
 
-    from gcs.status import open_zenoh
-
-    session = open_zenoh(base_port)
-    if session is None:
-        raise RuntimeError(f"could not open a Zenoh session for base port {base_port}")
+    fleet = target.fleet
+    session = target.open_zenoh_or_raise()
     acks: dict[int, MissionAck] = {}
     try:
         sub = session.declare_subscriber(ack_key(fleet, "*"), zenoh.handlers.RingChannel(max(64, 4 * n)))

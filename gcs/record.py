@@ -13,7 +13,8 @@ import time
 from pathlib import Path
 from typing import Any, BinaryIO
 
-from gcs.link import DroneLink, LinkSet
+from gcs.link import DroneLink
+from gcs.target import FleetTarget
 
 
 def _writer(fh: BinaryIO, counts: dict[int, int]):
@@ -26,7 +27,7 @@ def _writer(fh: BinaryIO, counts: dict[int, int]):
     return on_msg
 
 
-def record(run_dir: Path, ids: list[int], base_port: int, fleet: str, n_drones: int,
+def record(run_dir: Path, ids: list[int], target: FleetTarget, n_drones: int,
            duration_s: float | None = None, on_tick: Any = None) -> dict[int, int]:
     """Record until duration_s wall seconds passed (None: until KeyboardInterrupt); returns message counts."""
     from gcs.demo import save_bus_stats
@@ -36,7 +37,7 @@ def record(run_dir: Path, ids: list[int], base_port: int, fleet: str, n_drones: 
     files: list[BinaryIO] = []
     t0 = time.monotonic()
     try:
-        with LinkSet(ids, base_port) as links:
+        with target.links(ids) as links:
             for ln in links:
                 fh: BinaryIO = (run_dir / f"gcs_drone_{ln.sysid}.tlog").open("ab")
                 files.append(fh)
@@ -59,5 +60,5 @@ def record(run_dir: Path, ids: list[int], base_port: int, fleet: str, n_drones: 
             with contextlib.suppress(OSError):
                 fh.close()
     with contextlib.suppress(Exception):
-        save_bus_stats(run_dir / "bus_stats.json", base_port, fleet, n_drones)
+        save_bus_stats(run_dir / "bus_stats.json", target, n_drones)
     return counts

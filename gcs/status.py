@@ -12,6 +12,7 @@ import time
 from typing import Any
 
 from gcs.link import DroneLink, LinkSet, M
+from gcs.target import FleetTarget
 from simulator.autopilot import modes
 
 JSON_FIELDS = ("id", "online", "state", "mode", "custom_mode", "armed", "system_status", "pos_ned_m", "alt_m",
@@ -95,20 +96,7 @@ def mode_name(custom_mode: int) -> str:
     return modes.name(m) if m is not None else f"UNKNOWN(0x{custom_mode:08x})"
 
 
-def open_zenoh(base_port: int) -> Any:
-    """A Zenoh session in the first free GCS slot (1000 up); None when Zenoh cannot be opened."""
-    from swarm_wire.ports import GCS_SLOT_BASE, zenoh_config
-    from swarm_wire.zenoh_session import open_session
-
-    for k in range(10):
-        try:
-            return open_session(zenoh_config(base_port, GCS_SLOT_BASE + k))
-        except Exception:  # port in use or bad config: try the next slot
-            continue
-    return None
-
-
-def simulator_size(fleet: str, base_port: int, timeout_s: float = 1.5) -> int | None:
+def simulator_size(target: FleetTarget, timeout_s: float = 1.5) -> int | None:
     """The simulator's number of drones, from the first valid sample of its truth stream (10 Hz of sim
     time, every 0.2 s while the clock is held); None when none came (no simulator, or `--no-truth`)."""
     import zenoh
@@ -116,11 +104,11 @@ def simulator_size(fleet: str, base_port: int, timeout_s: float = 1.5) -> int | 
     from swarm_wire.codec import truth_key
     from swarm_wire.truth import truth_size
 
-    session = open_zenoh(base_port)
+    session = target.open_zenoh()
     if session is None:
         return None
     try:
-        sub = session.declare_subscriber(truth_key(fleet), zenoh.handlers.RingChannel(8))
+        sub = session.declare_subscriber(truth_key(target.fleet), zenoh.handlers.RingChannel(8))
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             s = sub.try_recv()
@@ -251,18 +239,18 @@ def _mission_cell(r: dict[str, Any]) -> str:
 class StatsPoller:
     """Background thread refreshing the bus stats every period_s (for `gcs watch`)."""
 
-    def __init__(self, base_port: int, fleet: str, n: int, period_s: float = 2.0) -> None:
-        self.base_port, self.fleet, self.n, self.period_s = base_port, fleet, n, period_s
+    def __init__(self, target: FleetTarget, n: int, period_s: float = 2.0) -> None:
+        self.target, self.n, self.period_s = target, n, period_s
         self.stats: dict[int, dict] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
 
     def _run(self) -> None:
-        session = open_zenoh(self.base_port)
+        session = self.target.open_zenoh()
         try:
             while not self._stop.is_set():
-                self.stats = bus_stats(session, self.fleet, self.n, timeout_s=1.0)
+                self.stats = bus_stats(session, self.target.fleet, self.n, timeout_s=1.0)
                 self._stop.wait(self.period_s)
         finally:
             if session is not None:
@@ -273,16 +261,16 @@ class StatsPoller:
         self._stop.set()
 
 
-def gather(links: LinkSet, fleet: str, n: int, base_port: int, settle_s: float = 1.2,
+def gather(links: LinkSet, target: FleetTarget, n: int, settle_s: float = 1.2,
            stats_timeout_s: float = 1.0) -> list[dict[str, Any]]:
     """Rows for the drones in `links`: telemetry for settle_s after the heartbeats, bus stats in parallel."""
     result: dict[int, dict] = {}
 
     def get_stats() -> None:
-        session = open_zenoh(base_port)
+        session = target.open_zenoh()
         try:
             time.sleep(0.3)  # let gossip connect us to the companions before querying
-            result.update(bus_stats(session, fleet, n, stats_timeout_s))
+            result.update(bus_stats(session, target.fleet, n, stats_timeout_s))
         finally:
             if session is not None:
                 with contextlib.suppress(Exception):

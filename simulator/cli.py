@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 from simulator.argtypes import port, positive_float, positive_int
+from swarm_wire.mavlink_udp import read_signing_key
 
 DEFAULT_BASE_PORT = 14540
 DEFAULT_FLEET = "default"
@@ -52,16 +53,6 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _read_key(path: Path) -> bytes:
-    raw = path.read_bytes().strip()
-    try:
-        key = bytes.fromhex(raw.decode("ascii"))
-    except (UnicodeDecodeError, ValueError):
-        key = raw
-    if len(key) != 32:
-        raise SystemExit(f"sitl: signing key {path} must be 32 bytes (or 64 hex chars), got {len(key)} bytes")
-    return key
-
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
@@ -90,7 +81,10 @@ def run(args: argparse.Namespace) -> int:
         wind = wind_config(given.config)
     except (AirframeError, WorldError, OSError) as exc:
         return fail(str(exc))
-    key = _read_key(args.signing_key) if args.signing_key else None
+    try:
+        key = read_signing_key(args.signing_key) if args.signing_key else None
+    except ValueError as exc:
+        return fail(str(exc))
     try:
         sim = Simulation(args.drones, world, airframe, dt_s=1.0 / args.physics_hz, seed=args.seed,
                          extra_param_defs=MAV_PARAM_DEFS, wind=wind)

@@ -138,6 +138,7 @@ class SitlRunner:
         self.barrier = LockstepBarrier(sim.n)
         self.barrier_publisher = barrier_publisher
         self._barrier_next_wall = 0.0
+        self._attached_sent = np.zeros(sim.n, dtype=bool)
         self.bus_up = bus_up
         self.bus_hold = False  # lockstep, and the Zenoh router is gone: held until it is back
         self.bus_outages: list[dict[str, float | None]] = []  # {"t_s", "wall_s"} per router outage
@@ -238,14 +239,19 @@ class SitlRunner:
                 self._log(f"sitl: clock status not published: {exc!r}")
 
     def _publish_barrier(self) -> None:
-        """The barrier status (who is away) on a change and every BARRIER_PERIOD_S of wall time."""
+        """The barrier status (who is attached, who is away) on a change and every BARRIER_PERIOD_S of wall time."""
+        if self.barrier_publisher is None:
+            return
         now = time.monotonic()
-        if self.barrier_publisher is None or not (self.barrier.changed or now >= self._barrier_next_wall):
+        attached = np.zeros(self.sim.n, dtype=bool) if self.endpoints is None else self.endpoints.answer_ms() >= 0
+        if not (self.barrier.changed or now >= self._barrier_next_wall or not np.array_equal(attached,
+                                                                                             self._attached_sent)):
             return
         self.barrier.changed = False
+        self._attached_sent = attached
         self._barrier_next_wall = now + BARRIER_PERIOD_S
         try:
-            self.barrier_publisher(encode_barrier(self.sim.t_s, self.held, self.barrier.away))
+            self.barrier_publisher(encode_barrier(self.sim.t_s, self.held, self.barrier.away, attached))
         except Exception as exc:  # best effort, as the clock status
             self._log(f"sitl: barrier status not published: {exc!r}")
 

@@ -19,6 +19,21 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 HEARTBEAT_PERIOD_S = 1.0
 
 
+def read_signing_key(path: str | os.PathLike[str]) -> bytes:
+    """A MAVLink 2 signing key file: 32 raw bytes or 64 hex characters (ValueError naming the file otherwise)."""
+    try:
+        raw = open(path, "rb").read().strip()
+    except OSError as exc:
+        raise ValueError(f"cannot read the signing key {path}: {exc.strerror}") from None
+    try:
+        key = bytes.fromhex(raw.decode("ascii"))
+    except (UnicodeDecodeError, ValueError):
+        key = raw
+    if len(key) != 32:
+        raise ValueError(f"signing key {path} must be 32 bytes (or 64 hex characters), got {len(key)} bytes")
+    return key
+
+
 class MavlinkUdp:
     """A pymavlink `udpout` connection to drone drone_id's endpoint, sending as
     (source_system, source_component) and heartbeating as heartbeat_type."""

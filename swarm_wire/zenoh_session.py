@@ -30,6 +30,8 @@ from typing import Any
 
 import zenoh
 
+from swarm_wire.tls import TlsFiles
+
 DEFAULT_BASE_PORT = 7450
 BASE_PORT_ENV = "SWARM_ZENOH_BASE_PORT"
 LEASE_MS = 5000
@@ -53,6 +55,8 @@ class ZenohConfig:
     connect: tuple[str, ...] = ()
     multicast_scouting: bool = False
     gossip_scouting: bool = True
+    tls: TlsFiles | None = None  # mutual TLS (tls/ endpoints): the fleet CA and this part's certificate
+    access_control: Mapping[str, Any] | None = None  # a router's Zenoh access_control block
     extra_json5: Mapping[str, str] = field(default_factory=dict)  # zenoh config path -> json5 value
 
     def __post_init__(self) -> None:
@@ -78,9 +82,9 @@ class ZenohConfig:
         return cls(gossip_scouting=False)
 
     @classmethod
-    def client(cls, router_endpoints: tuple[str, ...] | list[str]) -> ZenohConfig:
-        """Client of one or more zenohd routers (companions on other hosts)."""
-        return cls(mode="client", connect=tuple(router_endpoints))
+    def client(cls, router_endpoints: tuple[str, ...] | list[str], tls: TlsFiles | None = None) -> ZenohConfig:
+        """Client of one or more routers (`fleet router` or zenohd): every part of a fleet over several hosts."""
+        return cls(mode="client", connect=tuple(router_endpoints), tls=tls)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> ZenohConfig:
@@ -105,6 +109,15 @@ class ZenohConfig:
             c.insert_json5("connect/timeout_ms", json.dumps(CONNECT_TIMEOUT_MS))
         c.insert_json5("transport/link/tx/lease", json.dumps(LEASE_MS))
         c.insert_json5("transport/link/tx/keep_alive", json.dumps(KEEP_ALIVE))
+        if self.tls is not None:
+            tls: dict[str, Any] = {"root_ca_certificate": self.tls.ca, "enable_mtls": True}
+            if self.mode != "client":
+                tls.update(listen_private_key=self.tls.key, listen_certificate=self.tls.cert)
+            if self.mode != "router" or self.connect:
+                tls.update(connect_private_key=self.tls.key, connect_certificate=self.tls.cert)
+            c.insert_json5("transport/link/tls", json.dumps(tls))
+        if self.access_control is not None:
+            c.insert_json5("access_control", json.dumps(self.access_control))
         c.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
         c.insert_json5("scouting/gossip/enabled", json.dumps(self.gossip_scouting))
         for path, value in self.extra_json5.items():

@@ -32,6 +32,7 @@ from urllib.parse import quote
 
 import numpy as np
 
+from gcs.target import FleetTarget
 from gcs.view import ViewUnavailable, require_rerun, rrd
 from gcs.view.scene import Scene, ring_centres_from_world
 
@@ -350,20 +351,19 @@ class LiveView:
                 sub.undeclare()
 
 
-def run_live(fleet: str, n: int | None, base_port: int, scene: Scene, web: bool = False,
+def run_live(target: FleetTarget, n: int | None, scene: Scene, web: bool = False,
              grpc_port: int = DEFAULT_GRPC_PORT, web_port: int = DEFAULT_WEB_PORT, save: Path | None = None,
              duration_s: float | None = None, say: Callable[[str], None] = print, log_path: Path | None = None,
              screenshot: Path | None = None) -> int:
     """`gcs view` without a run directory: until Ctrl-C, duration_s wall seconds or the native viewer's
     window closing (by hand, or once it saved `screenshot`); returns frames logged."""
     rr = require_rerun()
-    from gcs.status import open_zenoh
-
     background_priority()
-
-    session = open_zenoh(base_port)
-    if session is None:
-        raise ViewUnavailable(f"cannot open a Zenoh session for base port {base_port} (all GCS slots busy?)")
+    fleet, base_port = target.fleet, target.base_port
+    try:
+        session = target.open_zenoh_or_raise()
+    except (RuntimeError, ValueError) as exc:
+        raise ViewUnavailable(str(exc)) from None
     viewer = None
     live = None
     rec = None

@@ -28,7 +28,7 @@ def _free_tcp() -> int:
 def test_live_view_of_a_running_simulator(procs, mav_base_port: int, zenoh_env: dict[str, str], tmp_path: Path,
                                           monkeypatch: pytest.MonkeyPatch) -> None:
     """`sitl run` sends its view stream once a viewer subscribes; LiveView logs it as sim-time batches."""
-    from gcs.status import open_zenoh
+    from gcs.target import FleetTarget
     from gcs.view import rrd
     from gcs.view.live import LiveView
     from gcs.view.scene import Scene
@@ -37,8 +37,7 @@ def test_live_view_of_a_running_simulator(procs, mav_base_port: int, zenoh_env: 
     sim = procs.start("sitl", "-m", "simulator.cli", "run", "--drones", "3", "--world", "flock", "--base-port",
                       str(mav_base_port), "--fleet", "viewtest", "--speed", "2")
     procs.wait_log(sim, "sitl: 3 drone(s)", 60.0)
-    session = open_zenoh(mav_base_port)
-    assert session is not None
+    session = FleetTarget(mav_base_port, "viewtest").open_zenoh_or_raise()
     out = tmp_path / "live.rrd"
     rec = rrd.new_recording("live-test")
     rec.save(out)
