@@ -19,7 +19,8 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", type=Path, help="scenario TOML (controller, its parameters, radio)")
     p.add_argument("--base-port", type=int_at_least(1024), default=DEFAULT_MAVLINK_BASE_PORT,
                    help=f"drone i's MAVLink endpoint is UDP base+i (default {DEFAULT_MAVLINK_BASE_PORT})")
-    p.add_argument("--host", default="127.0.0.1", help="simulator host (default 127.0.0.1)")
+    p.add_argument("--sim-host", "--host", dest="sim_host", default="127.0.0.1", metavar="ADDR",
+                   help="the simulator's address, its `sitl run --host` (default 127.0.0.1)")
     p.add_argument("--fleet", default=DEFAULT_FLEET, help=f"fleet name, the Zenoh key prefix (default {DEFAULT_FLEET})")
     p.add_argument("--range", dest="range_m", type=float_in(0.0, 1e9), help="radio range (m)")
     p.add_argument("--dropout", type=float_in(0.0, 1.0), help="Bernoulli message loss probability")
@@ -29,8 +30,14 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--control-hz", type=float_in(1.0, 1000.0), help="control rate (default: scenario's, else 50)")
     p.add_argument("--autostart", action="store_true", help="start the mission without waiting for the GCS")
     p.add_argument("--signing-key", type=Path, help="MAVLink 2 signing key file (same as sitl's)")
-    p.add_argument("--zenoh-connect", action="append", default=[], help="Zenoh endpoint to connect to")
-    p.add_argument("--zenoh-listen", action="append", default=[], help="Zenoh endpoint to listen on")
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                   help="the fleet's Zenoh router, e.g. tls/HOST:7447 (repeatable; alone: a client of it)")
+    p.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on as a peer (loopback unless --insecure)")
+    p.add_argument("--zenoh-tls", metavar="DIR",
+                   help="TLS identity for the router: the directory `fleet keys` wrote (ca.pem and the drones-A-B "
+                        "pair that covers these drones)")
+    p.add_argument("--insecure", action="store_true", help="allow a plain --zenoh-listen beyond loopback")
     p.add_argument("--peer-wait-ms", type=float_in(0.0, 60000.0), default=None,
                    help="how long a control tick waits for a lagging companion host's previous tick (wall ms, "
                         "default 800, below the simulator's 1 s lockstep timeout; 0 = never wait, for real-time "
@@ -63,6 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--run-dir", type=Path, help="where per-companion logs go (default runs/fleet-<fleet>-<time>)")
     up.add_argument("--timeout", type=float_in(1.0, 3600.0), default=60.0, help="startup timeout (s)")
     up.add_argument("--settings-stdin", action="store_true", help=argparse.SUPPRESS)  # from `gcs demo`
+    up.add_argument("--ids", type=drone_ids, default=None, metavar="A-B",
+                    help="only these drones' companions (a fleet spread over several computers: each runs its "
+                         "share, e.g. --ids 0-4 here and --ids 5-9 there; default all)")
     up.add_argument("--procs", type=int_at_least(1), default=None,
                     help="companion host processes K (default: one per CPU core beside the simulator's, at "
                          "most N); each hosts N/K companions with their own MAVLink link and controller; "
@@ -132,8 +142,9 @@ def companion_settings(args: argparse.Namespace) -> dict[str, Any]:
 def _forward_args(args: argparse.Namespace) -> list[str]:
     """The flags `fleet up` passes on to every companion besides the resolved settings (its stdin)."""
     out: list[str] = []
-    for flag, val in (("--base-port", args.base_port), ("--host", args.host), ("--fleet", args.fleet),
-                      ("--signing-key", args.signing_key), ("--peer-wait-ms", args.peer_wait_ms)):
+    for flag, val in (("--base-port", args.base_port), ("--sim-host", args.sim_host), ("--fleet", args.fleet),
+                      ("--signing-key", args.signing_key), ("--peer-wait-ms", args.peer_wait_ms),
+                      ("--zenoh-tls", args.zenoh_tls)):
         if val is not None:
             out += [flag, str(val)]
     for ep in args.zenoh_connect:
@@ -142,6 +153,8 @@ def _forward_args(args: argparse.Namespace) -> list[str]:
         out += ["--zenoh-listen", ep]
     if args.autostart:
         out.append("--autostart")
+    if args.insecure:
+        out.append("--insecure")
     if args.wait_for_sim:
         out.append("--wait-for-sim")
     return out
@@ -159,6 +172,7 @@ def _settings_from_stdin() -> dict[str, Any]:
 
 def cmd_host(args: argparse.Namespace) -> int:
     from fleet.host import HostConfig, run_host
+    from swarm_wire.zenoh_session import zenoh_exposure
 
     s = _settings_from_stdin() if getattr(args, "settings_stdin", False) else companion_settings(args)
     ids = [args.id] if args.cmd == "companion" else args.ids
@@ -175,9 +189,20 @@ def cmd_host(args: argparse.Namespace) -> int:
     extra = {} if args.peer_wait_ms is None else {"peer_wait_s": args.peer_wait_ms / 1000.0}
     extra["fleet_wait_s"] = getattr(args, "fleet_wait", 0.0)
     extra["wait_for_sim"] = args.wait_for_sim
-    cfg = HostConfig(drone_ids=ids, host=args.host, base_port=args.base_port, fleet=args.fleet,
+    why = zenoh_exposure(args.zenoh_listen, args.zenoh_connect, args.zenoh_tls, args.insecure)
+    if why is not None:
+        raise SystemExit(f"fleet: error: {why}")
+    if args.zenoh_tls:
+        from swarm_wire.tls import TlsError, companion_identity, load_identity
+
+        try:
+            load_identity(args.zenoh_tls, companion_identity(args.zenoh_tls, ids))
+        except TlsError as exc:
+            raise SystemExit(f"fleet: error: {exc}") from None
+    cfg = HostConfig(drone_ids=ids, host=args.sim_host, base_port=args.base_port, fleet=args.fleet,
                      signing_key=key, autostart=args.autostart, zenoh_connect=args.zenoh_connect,
-                     zenoh_listen=args.zenoh_listen, record_dir=str(args.record_dir) if args.record_dir else None,
+                     zenoh_listen=args.zenoh_listen, zenoh_tls=args.zenoh_tls,
+                     record_dir=str(args.record_dir) if args.record_dir else None,
                      status_fd=getattr(args, "status_fd", None), **extra, **s)
     return run_host(cfg, getattr(args, "parent_pid", None))
 
@@ -199,7 +224,28 @@ def cmd_up(args: argparse.Namespace) -> int:
         print(f"fleet: error: {err}", file=sys.stderr)
         return 2
     run_dir = args.run_dir or Path("runs") / f"fleet-{args.fleet}-{time.strftime('%Y%m%d-%H%M%S')}"
-    launcher = FleetLauncher(n, _forward_args(args), s, run_dir, args.fleet, args.base_port, args.procs)
+    from swarm_wire.zenoh_session import zenoh_exposure
+
+    why = zenoh_exposure(args.zenoh_listen, args.zenoh_connect, args.zenoh_tls, args.insecure)
+    if why is not None:
+        print(f"fleet: error: {why}", file=sys.stderr)
+        return 2
+    if args.ids is not None and max(args.ids) >= n:
+        print(f"fleet: error: --ids {args.ids[0]}-{args.ids[-1]} but the fleet has {n} drone(s)", file=sys.stderr)
+        return 2
+    if args.zenoh_tls:  # every host checks its own identity at start; one line here instead of K
+        from fleet.launcher import split_drones
+        from swarm_wire.tls import TlsError, companion_identity, load_identity
+
+        mine = args.ids or list(range(n))
+        try:
+            for ids in split_drones(mine, args.procs or default_procs(len(mine))):
+                load_identity(args.zenoh_tls, companion_identity(args.zenoh_tls, ids))
+        except TlsError as exc:
+            print(f"fleet: error: {exc}", file=sys.stderr)
+            return 2
+    launcher = FleetLauncher(n, _forward_args(args), s, run_dir, args.fleet, args.base_port, args.procs,
+                             drone_ids=args.ids)
     console = Console(stderr=True)
     stop = {"flag": False}
 

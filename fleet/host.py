@@ -79,6 +79,7 @@ from fleet.presence import EXIT_BUS_LOST, REOPEN_AFTER_GAP_S, AwayWatch, BusWatc
 from fleet.supervision import StatusWriter
 from swarm_wire.ids import id_ranges
 from swarm_wire.ports import zenoh_config
+from swarm_wire.tls import companion_identity, load_identity
 from swarm_wire.zenoh_session import zenoh_error_text
 
 STARTUP_PARAMS = ("VEH_MASS_KG", "THR_MAX_N", "COM_OF_STRM_T", "COM_OF_LOSS_T", "COM_OBL_HOLD_T")
@@ -118,6 +119,7 @@ class HostConfig:
     autostart: bool = False  # start the mission without waiting for the GCS
     zenoh_connect: list[str] = field(default_factory=list)
     zenoh_listen: list[str] = field(default_factory=list)
+    zenoh_tls: str | None = None  # the directory `fleet keys` wrote: this host presents the drones-A-B pair covering it
     # how long a tick waits for a lagging peer host's previous tick (wall s): below the simulator's lockstep
     # timeout (1 s), so a host gives up on an absent peer before the simulator gives up on its own drones
     peer_wait_s: float = 0.8
@@ -336,7 +338,8 @@ class CompanionHost:
         self._wait_all({c.drone_id for c in c0}, "startup parameters " + ", ".join(STARTUP_PARAMS),
                        cfg.connect_timeout_s, ask, lambda c: all(p in c.link.params for p in STARTUP_PARAMS))
         link = LinkParams.from_dict({"seed": cfg.seed, **cfg.link})
-        zcfg = zenoh_config(cfg.base_port, 1 + cfg.host_id, cfg.zenoh_connect, cfg.zenoh_listen)
+        tls = load_identity(cfg.zenoh_tls, companion_identity(cfg.zenoh_tls, cfg.drone_ids)) if cfg.zenoh_tls else None
+        zcfg = zenoh_config(cfg.base_port, 1 + cfg.host_id, cfg.zenoh_connect, cfg.zenoh_listen, tls)
         self._bus = HostBus([c.drone_id for c in c0], cfg.n_drones, host_id=cfg.host_id, fleet=cfg.fleet, link=link,
                            zenoh_config=zcfg, log=self.log)
         links = {c.drone_id: c.link for c in c0}

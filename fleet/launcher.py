@@ -76,14 +76,15 @@ def default_procs(n_drones: int) -> int:
     return max(1, min(n_drones, (os.cpu_count() or 2) - 1))
 
 
-def split_drones(n_drones: int, procs: int) -> list[list[int]]:
-    """Contiguous, nearly equal groups of drone ids, one per host."""
-    procs = max(1, min(procs, n_drones))
-    q, r = divmod(n_drones, procs)
+def split_drones(ids: list[int], procs: int) -> list[list[int]]:
+    """Contiguous, nearly equal groups of the drone ids (sorted), one per host."""
+    ids = sorted(ids)
+    procs = max(1, min(procs, len(ids)))
+    q, r = divmod(len(ids), procs)
     out, i = [], 0
     for k in range(procs):
         m = q + (1 if k < r else 0)
-        out.append(list(range(i, i + m)))
+        out.append(ids[i:i + m])
         i += m
     return out
 
@@ -263,6 +264,7 @@ class FleetLauncher:
     fleet: str = "default"
     base_port: int = 14540
     procs_per_fleet: int | None = None  # K hosts (None: default_procs)
+    drone_ids: list[int] | None = None  # the drones this launcher hosts (None: all; a fleet on several computers)
     procs: dict[int, subprocess.Popen] = field(default_factory=dict)  # host id (first drone) -> process
     groups: dict[int, list[int]] = field(default_factory=dict)  # host id -> hosted drone ids
     reported: set[int] = field(default_factory=set)
@@ -285,14 +287,15 @@ class FleetLauncher:
         Stops waiting early when should_stop() turns true (a Ctrl-C during start-up).
         """
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        k = self.procs_per_fleet or default_procs(self.n_drones)
+        mine = sorted(self.drone_ids) if self.drone_ids is not None else list(range(self.n_drones))
+        k = self.procs_per_fleet or default_procs(len(mine))
         self.fleet_wait_s = max(5.0, timeout_s - 5.0)
-        for ids in split_drones(self.n_drones, k):
+        for ids in split_drones(mine, k):
             self.groups[ids[0]] = ids
             self._spawn(ids[0])
         self.write_state()
         deadline = time.monotonic() + timeout_s
-        pending = set(range(self.n_drones))
+        pending = set(mine)
         while pending and time.monotonic() < deadline and not (should_stop is not None and should_stop()):
             self.poll_status()
             pending -= self.ready() | set(self.failures)
@@ -300,7 +303,7 @@ class FleetLauncher:
                 if p.poll() is not None:
                     pending -= set(self.groups[h])
             if progress is not None:
-                progress(self.n_drones - len(pending), self.n_drones)
+                progress(len(mine) - len(pending), len(mine))
             if pending:
                 time.sleep(0.2)
         self.poll_status()
@@ -399,6 +402,7 @@ class FleetLauncher:
         tmp.write_text(json.dumps(
             {"supervisor_pid": os.getpid(), "supervisor_start": proc_start_time(os.getpid()),
              "fleet": self.fleet, "base_port": self.base_port, "run_dir": str(self.run_dir),
+             "n_drones": self.n_drones,
              "hosts": {str(h): {"pid": p.pid, "start": proc_start_time(p.pid), "drones": self.groups[h],
                                 "ready": sorted(self.status[h].ready),
                                 "failed": {str(i): w for i, w in sorted(self.status[h].failed.items())},
@@ -442,6 +446,15 @@ def fleet_drones(state: dict) -> list[int]:
         return sorted({int(i) for h in state.get("hosts", {}).values() for i in h.get("drones", [])})
     except (AttributeError, TypeError, ValueError):
         return []
+
+
+def fleet_size(state: dict) -> int | None:
+    """The size of the whole fleet a state file's `fleet up` is part of (it may host only some drones)."""
+    try:
+        return int(state["n_drones"])
+    except (KeyError, TypeError, ValueError):
+        ids = fleet_drones(state)
+        return max(ids) + 1 if ids else None
 
 
 def host_pids(state: dict) -> list[int]:

@@ -10,14 +10,13 @@ unless told `--insecure`: mutual TLS keeps out whoever has no certificate of the
 access control (`fleet_access_control`, default deny) lets each part put only its own keys, so a
 stolen companion certificate cannot speak for the simulator, the GCS or another computer's drones.
 Zenoh drops a refused message silently; the router counts every refusal from Zenoh's own
-access-control log (its trace lines, read from this process's stderr) and reports them at most
+access-control log (its trace lines, read from this process's output) and reports them at most
 once a second per sender, key and action. It prints one line when it listens and one per session
 that comes or goes, and runs until SIGTERM or SIGINT.
 """
 
 from __future__ import annotations
 
-import ipaddress
 import os
 import re
 import signal
@@ -30,11 +29,13 @@ from typing import Any
 
 from fleet.keys import FleetLayout
 from swarm_wire.tls import load_identity
-from swarm_wire.zenoh_session import ZenohConfig, open_session, zenoh_error_text
+from swarm_wire.zenoh_session import ZenohConfig, loopback_endpoint, open_session, zenoh_error_text, zenoh_exposure
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 ACL_LOG_TARGET = "zenoh::net::routing::interceptor::access_control"
+TLS_LOG_TARGET = "zenoh_link_tls"
 _REFUSAL = re.compile(r"CertCommonName\(([^)]*)\).*? is unauthorized to (.+?) \((ingress|egress)\) on (\S+)")
+_TLS_REFUSAL = re.compile(r"zenoh_link_tls\S*:\s*(.*?)(?:\. Hint|$)")
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 
 
@@ -66,31 +67,6 @@ def fleet_access_control(layout: FleetLayout) -> dict[str, Any]:
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
-def loopback_endpoint(endpoint: str) -> bool:
-    """True for a tcp/udp/tls endpoint on a loopback address (127.0.0.0/8, ::1, localhost)."""
-    _proto, _, addr = endpoint.partition("/")
-    host = addr.rsplit(":", 1)[0].strip("[]")
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
-def check_listen(listen: list[str], tls_dir: str | None, insecure: bool) -> str | None:
-    """Why these endpoints may not be listened on (None when they may)."""
-    for ep in listen:
-        proto = ep.partition("/")[0]
-        if proto == "tls" and tls_dir is None:
-            return f"{ep} is a TLS endpoint: give --zenoh-tls DIR (the directory `fleet keys` wrote)"
-        if proto != "tls" and not loopback_endpoint(ep) and not insecure:
-            return (f"refusing to listen on {ep} without TLS: anyone on that network could join the fleet's bus, "
-                    "publish ground truth, clock and mission commands and every drone's state. Listen on "
-                    f"tls/{ep.partition('/')[2]} with --zenoh-tls DIR (`fleet keys`), or pass --insecure to accept it")
-    return None
-
-
 class RefusalLog:
     """Counts the access-control refusals in Zenoh's log lines; one summary line per second per
     (sender, action, key), the first at once."""
@@ -103,11 +79,19 @@ class RefusalLog:
         self._lock = threading.Lock()
 
     def line(self, text: str) -> bool:
-        """Take one log line; True if it was a refusal."""
-        m = _REFUSAL.search(_ANSI.sub("", text))
-        if m is None:
+        """Take one log line; True if it was the access control's (a refusal is counted, the rest dropped)
+        or a refused TLS handshake (counted)."""
+        plain = _ANSI.sub("", text)
+        tls = _TLS_REFUSAL.search(plain) if TLS_LOG_TARGET in plain and "WARN" in plain else None
+        if tls is not None:  # a peer without a certificate of the fleet CA
+            k = ("", "TLS connection", f"({tls.group(1)})")
+        elif ACL_LOG_TARGET in plain:
+            m = _REFUSAL.search(plain)
+            if m is None:
+                return True
+            k = (m.group(1), m.group(2), f"on {m.group(4)}")
+        else:
             return False
-        k = (m.group(1), m.group(2), m.group(4))
         with self._lock:
             self.counts[k] += 1
             self._pending[k] += 1
@@ -121,19 +105,19 @@ class RefusalLog:
             out = [(k, self._pending.pop(k), self.counts[k]) for k in due]
             for k in due:
                 self._next_wall[k] = now + 1.0
-        for (who, action, key), n, total in out:
-            self.log(f"fleet router: refused {n} {action} from {who or 'a session without a certificate'} on {key} "
-                     f"({total} so far)")
+        for (who, action, what), n, total in out:
+            self.log(f"fleet router: refused {n} {action}(s) from {who or 'peers without a fleet certificate'} "
+                     f"{what} ({total} so far)")
 
 
-def _capture_stderr(on_line: Callable[[str], bool]) -> None:
-    """Route this process's stderr (Zenoh's log) through on_line; lines it does not take go on to the
-    original stderr."""
+def _capture_zenoh_log(on_line: Callable[[str], bool]) -> None:
+    """Route this process's standard output, where Zenoh's log goes, through on_line; lines it does not
+    take go on to the original standard output, where Python's own prints now go directly."""
     r, w = os.pipe()
-    original = os.dup(2)
-    os.dup2(w, 2)
+    original = os.dup(1)
+    os.dup2(w, 1)
     os.close(w)
-    sys.stderr = os.fdopen(os.dup(original), "w", buffering=1)
+    sys.stdout = os.fdopen(os.dup(original), "w", buffering=1)
 
     def pump() -> None:
         with os.fdopen(r, "r", errors="replace") as fh:
@@ -147,7 +131,7 @@ def _capture_stderr(on_line: Callable[[str], bool]) -> None:
 def run_router(listen: list[str], tls_dir: str | None = None, insecure: bool = False,
                log: Callable[[str], None] = print) -> int:
     """Serve until a signal; 2 with a one-line error when the endpoints cannot be opened."""
-    why = check_listen(listen, tls_dir, insecure)
+    why = zenoh_exposure(listen, [], tls_dir, insecure)
     if why is not None:
         log(f"fleet router: error: {why}")
         return 2
@@ -165,7 +149,7 @@ def run_router(listen: list[str], tls_dir: str | None = None, insecure: bool = F
         import zenoh
 
         os.environ["RUST_LOG"] = f"{os.environ.get('RUST_LOG') or 'warn'},{ACL_LOG_TARGET}=trace"
-        _capture_stderr(refusals.line)
+        _capture_zenoh_log(refusals.line)
         zenoh.init_log_from_env_or("warn")
     if any(not loopback_endpoint(ep) for ep in listen) and tls is None:
         log(f"fleet router: WARNING: --insecure: listening on {', '.join(listen)} without TLS or access control; "

@@ -82,12 +82,13 @@ def resolve_fleet_size(args: argparse.Namespace) -> None:
     `gcs status` / `gcs arm` after `fleet up --drones 5` then mean all 5 drones, not drone 0 alone."""
     if args.drones is not None:
         return
-    from fleet.launcher import fleet_drones, read_state, supervisor_running
+    from fleet.launcher import fleet_size, read_state, supervisor_running
     from gcs.status import simulator_size
 
     state = read_state(args.fleet, args.base_port)
-    ids = fleet_drones(state) if state and supervisor_running(state) else []
-    n = max(ids) + 1 if ids else simulator_size(target_from_args(args))
+    n = fleet_size(state) if state and supervisor_running(state) else None
+    if n is None:
+        n = simulator_size(target_from_args(args))
     if n is None:
         print(f"gcs: warning: no running fleet {args.fleet!r} on base port {args.base_port} and no truth stream "
               "from a simulator: drone 0 only (give --drones N)", file=sys.stderr, flush=True)

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from simulator.argtypes import port, positive_float, positive_int
 from swarm_wire.mavlink_udp import read_signing_key
+from swarm_wire.zenoh_session import loopback_endpoint, zenoh_error_text, zenoh_exposure
 
 DEFAULT_BASE_PORT = 14540
 DEFAULT_FLEET = "default"
@@ -35,7 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--speed", type=positive_float, default=1.0, help="real-time factor target (default 1)")
     run.add_argument("--base-port", type=port, default=DEFAULT_BASE_PORT,
                      help=f"drone i listens on UDP base+i (default {DEFAULT_BASE_PORT})")
-    run.add_argument("--host", default="127.0.0.1", help="address to bind the endpoints (default 127.0.0.1)")
+    run.add_argument("--host", default="127.0.0.1",
+                     help="address to bind the endpoints (default 127.0.0.1; beyond loopback only with --signing-key "
+                          "or --insecure)")
     run.add_argument("--seed", type=int, default=0, help="seed for spawn, noise and wind (default 0)")
     run.add_argument("--signing-key", type=Path, help="file with a 32-byte MAVLink 2 signing key (hex or raw)")
     run.add_argument("--airframe", help="airframe TOML file (default: the formation paper's airframe)")
@@ -44,14 +47,30 @@ def build_parser() -> argparse.ArgumentParser:
                      help="also push telemetry to HOST:PORT (may use {i} or {port}, e.g. 127.0.0.1:{15000+i})")
     run.add_argument("--fleet", default=DEFAULT_FLEET, help="fleet name for the Zenoh ground-truth key")
     run.add_argument("--no-truth", action="store_true", help="do not publish ground truth on Zenoh")
-    run.add_argument("--zenoh-connect", action="append", default=[], help="Zenoh endpoint to connect to")
-    run.add_argument("--zenoh-listen", action="append", default=[], help="Zenoh endpoint to listen on")
+    run.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                     help="the fleet's Zenoh router, e.g. tls/HOST:7447 (repeatable; alone: a client of it)")
+    run.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT",
+                     help="Zenoh endpoint to listen on as a peer (loopback unless --insecure)")
+    run.add_argument("--zenoh-tls", metavar="DIR",
+                     help="TLS identity for the router: the directory `fleet keys` wrote (ca.pem, sim.pem, sim.key)")
+    run.add_argument("--insecure", action="store_true",
+                     help="allow MAVLink endpoints (--host) or a Zenoh listener beyond loopback without "
+                          "authentication (anyone who reaches them can command every drone)")
     run.add_argument("--out", type=Path, help="run directory: tlog per drone and sim_metrics.json")
     run.add_argument("--duration", type=positive_float, help="stop after this many simulated seconds")
     run.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                      help="set an autopilot parameter on every drone at start (repeatable)")
     return ap
 
+
+
+def mavlink_exposure(host: str, signed: bool, insecure: bool) -> str | None:
+    """Why the endpoints may not bind to host (None when they may): beyond loopback they must be signed."""
+    if signed or insecure or loopback_endpoint(f"udp/{host}:0"):
+        return None
+    return (f"--host {host} opens every drone's MAVLink endpoint (arm, takeoff, mode, setpoints, parameters) to "
+            "anyone on that network: give --signing-key FILE (MAVLink 2 signing; companions and gcs take the same "
+            "key), or --insecure to accept that")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -85,6 +104,18 @@ def run(args: argparse.Namespace) -> int:
         key = read_signing_key(args.signing_key) if args.signing_key else None
     except ValueError as exc:
         return fail(str(exc))
+    why = mavlink_exposure(args.host, key is not None, args.insecure) or zenoh_exposure(
+        args.zenoh_listen, args.zenoh_connect, args.zenoh_tls, args.insecure)
+    if why is not None:
+        return fail(why)
+    tls = None
+    if args.zenoh_tls:
+        from swarm_wire.tls import TlsError, load_identity
+
+        try:
+            tls = load_identity(args.zenoh_tls, "sim")
+        except TlsError as exc:
+            return fail(str(exc))
     try:
         sim = Simulation(args.drones, world, airframe, dt_s=1.0 / args.physics_hz, seed=args.seed,
                          extra_param_defs=MAV_PARAM_DEFS, wind=wind)
@@ -122,12 +153,15 @@ def run(args: argparse.Namespace) -> int:
         from swarm_wire.ports import zenoh_config
         from swarm_wire.zenoh_session import open_session
 
-        zcfg = zenoh_config(args.base_port, 0, args.zenoh_connect, args.zenoh_listen)
+        zcfg = zenoh_config(args.base_port, 0, args.zenoh_connect, args.zenoh_listen, tls)
         try:
             session = open_session(zcfg)
         except Exception as exc:  # zenoh raises its own error types
             endpoints.close()
-            return fail(f"cannot open the Zenoh session: {exc}")
+            where = f" to the router at {', '.join(args.zenoh_connect)}" if zcfg.mode == "client" else ""
+            hint = (" (is the router up, and sim.pem from this fleet's `fleet keys`?)" if tls is not None else
+                    " (is `fleet router` up there?)" if zcfg.mode == "client" else " (a port in use?)")
+            return fail(f"cannot open the Zenoh session{where}: {zenoh_error_text(exc)}{hint}")
         if not args.no_truth:
             from swarm_wire.truth import TruthPublisher
 
@@ -158,6 +192,9 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     last = args.base_port + args.drones - 1
+    if args.insecure and mavlink_exposure(args.host, key is not None, False) is not None:
+        print(f"sitl: WARNING: --insecure: every drone's MAVLink endpoint on udp {args.host} takes unsigned commands "
+              "and setpoints from anyone who reaches it", flush=True)
     print(f"sitl: {args.drones} drone(s) in {given.source} on udp {args.host}:{args.base_port}"
           f"{'..' + str(last) if last != args.base_port else ''}, "
           f"{'lockstep' if args.lockstep else f'real time x{args.speed:g}'}, pid {os.getpid()}", flush=True)

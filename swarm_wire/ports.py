@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 
+from swarm_wire.tls import TlsFiles
 from swarm_wire.zenoh_session import BASE_PORT_ENV, DEFAULT_BASE_PORT, ZenohConfig
 
 DEFAULT_MAVLINK_BASE_PORT = 14540
@@ -32,11 +33,11 @@ def zenoh_base_port(mavlink_base_port: int = DEFAULT_MAVLINK_BASE_PORT) -> int:
 
 
 def zenoh_config(mavlink_base_port: int, slot: int, connect: list[str] | None = None,
-                 listen: list[str] | None = None) -> ZenohConfig:
+                 listen: list[str] | None = None, tls: TlsFiles | None = None) -> ZenohConfig:
     """Loopback peer config for a process in `slot`; a client of the router(s) `connect` (no listen);
-    or a peer with the user's explicit endpoints (listen, maybe connect)."""
+    or a peer with the user's explicit endpoints (listen, maybe connect). tls: the part's identity."""
     if connect and not listen:
-        return ZenohConfig.client(connect)
+        return ZenohConfig.client(connect, tls)
     if connect or listen:
-        return ZenohConfig(connect=tuple(connect or ()), listen=tuple(listen or ()))
+        return ZenohConfig(connect=tuple(connect or ()), listen=tuple(listen or ()), tls=tls)
     return ZenohConfig.loopback(zenoh_base_port(mavlink_base_port), slot)

@@ -21,6 +21,7 @@ session when it goes quiet (fleet/presence.py): Zenoh heals a broken link, not e
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import os
 import re
@@ -123,6 +124,33 @@ class ZenohConfig:
         for path, value in self.extra_json5.items():
             c.insert_json5(path, value)
         return c
+
+
+def loopback_endpoint(endpoint: str) -> bool:
+    """True for a tcp/udp/tls endpoint on a loopback address (127.0.0.0/8, ::1, localhost)."""
+    _proto, _, addr = endpoint.partition("/")
+    host = addr.rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def zenoh_exposure(listen: list[str], connect: list[str], tls_dir: str | None, insecure: bool) -> str | None:
+    """Why a part may not use these endpoints (None when it may): a tls/ endpoint needs a TLS identity,
+    and a plain listener beyond loopback needs an explicit --insecure (anyone could join through it)."""
+    for ep in [*listen, *connect]:
+        if ep.partition("/")[0] == "tls" and tls_dir is None:
+            return f"{ep} is a TLS endpoint: give --zenoh-tls DIR (the directory `fleet keys` wrote)"
+    for ep in listen:
+        proto = ep.partition("/")[0]
+        if proto != "tls" and not loopback_endpoint(ep) and not insecure:
+            return (f"refusing to listen on {ep} without TLS: anyone on that network could join the fleet's bus, "
+                    "publish ground truth, clock and mission commands and every drone's state. Listen on "
+                    f"tls/{ep.partition('/')[2]} with --zenoh-tls DIR (`fleet keys`), or pass --insecure to accept it")
+    return None
 
 
 def zenoh_error_text(exc: BaseException) -> str:
